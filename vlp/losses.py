@@ -1,0 +1,191 @@
+"""The VLP losses (training only): ALP (agent-centric) and SLP (ego-car-centric).
+
+Both are small modules, tensors in and a dict out, usable in any codebase (see
+docs/integration.md). Each holds its trainable adapter MLP (frozen-LM embedding -> the driving
+model's feature width) and a learnable logit scale; the driving model itself is untouched, so
+at inference nothing of this exists: drop the modules (and their `alp.` / `slp.` checkpoint
+keys) and parameters and FLOPs equal the baseline's.
+
+Shared loss (`contrastive_loss`): L2-normalise both sides, `logits = scale * a @ b.T`,
+symmetric cross-entropy against the identity. Pairs `j != i` whose texts are identical
+(`ids[j] == ids[i]`, e.g. the text bank's row, which is per distinct text) are removed from the
+negatives (logit -inf): two parked cars with the same prompt are not pushed apart.
+
+Small batches: with N = 1 the loss is exactly 0 (one class); with N = 0 (no agents) the loss is
+a 0 that still depends on the inputs and the module's parameters, so `loss.backward()` works
+and DDP sees every parameter used. Accuracy is NaN for N = 0.
+
+Returned dicts (every tensor but the loss is detached, for logging):
+- ALPLoss:  {"loss_alp", "alp_scale", "alp_acc", "alp_n", "alp_empty"}
+- SLPLoss:  {"loss_slp", "slp_scale", "slp_acc", "slp_n"}
+Keys starting with "loss" are the ones to sum (mmdet's `_parse_losses` does exactly that).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def _similarity_logits(a: torch.Tensor, b: torch.Tensor, logit_scale, ids) -> torch.Tensor:
+    a = F.normalize(a.float(), dim=-1)  # (N, C)
+    b = F.normalize(b.float(), dim=-1)  # (N, C)
+    logits = logit_scale * a @ b.T  # (N, N)
+    if ids is not None:
+        ids = torch.as_tensor(ids, device=logits.device)
+        if ids.shape != (len(a),):
+            raise ValueError(f"ids must have shape ({len(a)},), got {tuple(ids.shape)}")
+        same = ids[:, None] == ids[None, :]  # (N, N)
+        same.fill_diagonal_(False)
+        logits = logits.masked_fill(same, float("-inf"))
+    return logits
+
+
+def _zero_with_graph(*tensors) -> torch.Tensor:
+    """A scalar 0 that depends on every tensor given (so backward reaches their graphs)."""
+    out = None
+    for t in tensors:
+        if isinstance(t, torch.Tensor) and t.is_floating_point():
+            term = t.sum() * 0.0
+            out = term if out is None else out + term
+    return out if out is not None else torch.zeros(())
+
+
+def contrastive_stats(a: torch.Tensor, b: torch.Tensor, logit_scale, ids=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """`(loss, acc)`: the symmetric loss and the detached top-1 matching accuracy (both directions)."""
+    if a.shape != b.shape or a.dim() != 2:
+        raise ValueError(f"a and b must both be (N, C), got {tuple(a.shape)} and {tuple(b.shape)}")
+    n = len(a)
+    if n == 0:
+        return _zero_with_graph(a, b, logit_scale), torch.tensor(float("nan"))
+    logits = _similarity_logits(a, b, logit_scale, ids)  # (N, N)
+    target = torch.arange(n, device=logits.device)
+    loss = (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target)) / 2
+    with torch.no_grad():
+        acc = ((logits.argmax(1) == target).float().mean() + (logits.argmax(0) == target).float().mean()) / 2
+    return loss, acc
+
+
+def contrastive_loss(a: torch.Tensor, b: torch.Tensor, logit_scale, ids=None) -> torch.Tensor:
+    """Symmetric InfoNCE over `N` pairs `(a_i, b_i)`; `a, b (N, C)`, `ids (N,)` or None -> scalar.
+
+    `logit_scale` is the multiplier itself (not its log). Entries `j != i` with
+    `ids[j] == ids[i]` are masked out of the negatives (set to -inf).
+    """
+    return contrastive_stats(a, b, logit_scale, ids)[0]
+
+
+def masked_mean_pool(bev: torch.Tensor, masks, batch_idx) -> tuple[torch.Tensor, torch.Tensor]:
+    """Average the BEV features over each agent's mask.
+
+    bev `(B, C, H, W)`, masks `(N, H, W)` bool (numpy or torch), batch_idx `(N,)` int: agent `i`
+    pools `bev[batch_idx[i]]` over `masks[i]`. Returns `(pooled (N, C), counts (N,))`; an agent
+    with an empty mask pools to 0 (count 0). Sparse: gathers only the masked cells, so the cost is
+    O(cells in masks x C), not O(N x H x W x C).
+    """
+    B, C, H, W = bev.shape
+    masks = torch.as_tensor(masks, device=bev.device)
+    batch_idx = torch.as_tensor(batch_idx, device=bev.device, dtype=torch.long)
+    if masks.dim() != 3 or masks.shape[1:] != (H, W):
+        raise ValueError(f"masks must be (N, {H}, {W}) to match bev {tuple(bev.shape)}, got {tuple(masks.shape)}")
+    if batch_idx.shape != (len(masks),):
+        raise ValueError(f"batch_idx must be ({len(masks)},), got {tuple(batch_idx.shape)}")
+    if len(batch_idx) and (batch_idx.min() < 0 or batch_idx.max() >= B):
+        raise ValueError(f"batch_idx out of range for a batch of {B}")
+    n, h, w = masks.bool().nonzero(as_tuple=True)  # (nnz,) each
+    feats = bev[batch_idx[n], :, h, w]  # (nnz, C)
+    pooled = torch.zeros(len(masks), C, dtype=bev.dtype, device=bev.device).index_add(0, n, feats)  # (N, C)
+    counts = torch.bincount(n, minlength=len(masks))  # (N,)
+    return pooled / counts.clamp(min=1).to(bev.dtype)[:, None], counts
+
+
+class Adapter(nn.Module):
+    """The MLP adapter (`F_bev` / `F_ego`): frozen-LM embedding `(N, D)` -> feature width `(N, C)`."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: int | None = None):
+        super().__init__()
+        hidden = hidden or max(in_dim, out_dim)
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.GELU(), nn.Linear(hidden, out_dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x.to(self.net[0].weight.dtype))
+
+
+class _ScaledContrast(nn.Module):
+    def __init__(self, init_scale: float, max_scale: float):
+        super().__init__()
+        if not 0 < init_scale <= max_scale:
+            raise ValueError(f"need 0 < init_scale <= max_scale, got {init_scale}, {max_scale}")
+        self.max_scale = float(max_scale)
+        self.log_scale = nn.Parameter(torch.tensor(math.log(init_scale)))  # CLIP: log(1/0.07)
+
+    def scale(self) -> torch.Tensor:
+        """The logit multiplier, `exp(log_scale)` clamped at `max_scale` (no gradient past the clamp)."""
+        return self.log_scale.clamp(max=math.log(self.max_scale)).exp()
+
+
+class ALPLoss(_ScaledContrast):
+    """Agent-centric alignment: pooled BEV features of GT footprints vs adapted prompt embeddings.
+
+    Args:
+        text_dim: the LM's embedding width D (the bank's `.dim`).
+        bev_dim: the BEV map's channels C.
+        hidden: the adapter's hidden width (default max(D, C)).
+        init_scale: initial logit scale (CLIP's 1/0.07).
+        max_scale: the logit scale is clamped at this (CLIP's 100).
+    """
+
+    def __init__(self, text_dim: int, bev_dim: int, hidden: int | None = None, init_scale: float = 1 / 0.07, max_scale: float = 100.0):
+        super().__init__(init_scale, max_scale)
+        self.F_bev = Adapter(text_dim, bev_dim, hidden)
+
+    def forward(self, bev, masks, batch_idx, text_emb, text_ids=None) -> dict:
+        """bev `(B, C, H, W)`, masks `(N, H, W)` bool, batch_idx `(N,)`, text_emb `(N, D)`, text_ids `(N,)`.
+
+        Agents with an empty mask are left out of the loss and counted in `alp_empty`.
+        """
+        a_bev, counts = masked_mean_pool(bev, masks, batch_idx)  # (N, C), (N,)
+        if len(text_emb) != len(a_bev):
+            raise ValueError(f"text_emb has {len(text_emb)} rows for {len(a_bev)} agents")
+        text_emb = torch.as_tensor(text_emb, device=bev.device)
+        keep = counts > 0  # (N,)
+        n_empty = int((~keep).sum())
+        if n_empty:
+            a_bev, text_emb = a_bev[keep], text_emb[keep]
+            text_ids = None if text_ids is None else torch.as_tensor(text_ids, device=bev.device)[keep]
+        a_exp = self.F_bev(text_emb)  # (N', C)
+        scale = self.scale()
+        loss, acc = contrastive_stats(a_bev, a_exp, scale, text_ids)
+        if len(a_bev) == 0:
+            loss = loss + _zero_with_graph(bev, a_exp, scale)
+        return {"loss_alp": loss, "alp_scale": scale.detach(), "alp_acc": acc, "alp_n": torch.tensor(len(a_bev)), "alp_empty": torch.tensor(n_empty)}
+
+
+class SLPLoss(_ScaledContrast):
+    """Ego-car-centric alignment: the planner's ego query feature vs the adapted SLP prompt embedding.
+
+    Args:
+        text_dim: the LM's embedding width D.
+        query_dim: the ego feature's width C.
+        hidden, init_scale, max_scale: as `ALPLoss`.
+    """
+
+    def __init__(self, text_dim: int, query_dim: int, hidden: int | None = None, init_scale: float = 1 / 0.07, max_scale: float = 100.0):
+        super().__init__(init_scale, max_scale)
+        self.F_ego = Adapter(text_dim, query_dim, hidden)
+
+    def forward(self, ego_feat, text_emb, text_ids=None) -> dict:
+        """ego_feat `(B, C)`, text_emb `(B, D)`, text_ids `(B,)` -> dict."""
+        if ego_feat.dim() == 3 and ego_feat.shape[1] == 1:  # VAD-style (B, 1, C)
+            ego_feat = ego_feat[:, 0]
+        text_emb = torch.as_tensor(text_emb, device=ego_feat.device)
+        if len(text_emb) != len(ego_feat):
+            raise ValueError(f"text_emb has {len(text_emb)} rows for a batch of {len(ego_feat)}")
+        e_exp = self.F_ego(text_emb)  # (B, C)
+        scale = self.scale()
+        loss, acc = contrastive_stats(ego_feat, e_exp, scale, text_ids)
+        if len(ego_feat) == 0:
+            loss = loss + _zero_with_graph(e_exp, scale)
+        return {"loss_slp": loss, "slp_scale": scale.detach(), "slp_acc": acc, "slp_n": torch.tensor(len(ego_feat))}
