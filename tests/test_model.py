@@ -1,0 +1,151 @@
+"""The driving model: output shapes, Lift-Splat geometry by hand, the ego-status flag, config and presets."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from data.errors import VLPError
+from vlp import config as C
+from vlp.model import DrivingModel, count_params, select_command
+
+# nuScenes-like front camera (REFERENCE.md): 1600x900, fx = fy = 1266, cx = 816, cy = 491,
+# mounted 1.5 m ahead of the ego origin and 1.5 m high, looking forward (yaw 0).
+FRONT_K = np.array([[1266.0, 0, 816], [0, 1266, 491], [0, 0, 1]])
+CAM_TO_EGO_AXES = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # cam z -> ego x, cam x -> -y, cam y -> -z
+
+
+def front_cam2ego(t=(1.5, 0.0, 1.5)):
+    T = np.eye(4)
+    T[:3, :3] = CAM_TO_EGO_AXES
+    T[:3, 3] = t
+    return T
+
+
+def yaw_cam2ego(yaw_deg):
+    y = np.deg2rad(yaw_deg)
+    rz = np.array([[np.cos(y), -np.sin(y), 0], [np.sin(y), np.cos(y), 0], [0, 0, 1]])
+    T = front_cam2ego()
+    T[:3, :3] = rz @ CAM_TO_EGO_AXES
+    return T
+
+
+def tiny_batch(cfg, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    m = cfg.model
+    K = torch.tensor(FRONT_K, dtype=torch.float32)
+    K[0] *= m.image_w / 1600
+    K[1] *= m.image_h / 900
+    yaws = (0, -55, 55, 180, 110, -110)
+    T = torch.tensor(np.stack([yaw_cam2ego(y) for y in yaws]), dtype=torch.float32)
+    return {
+        "images": torch.randint(0, 256, (B, 6, 3, m.image_h, m.image_w), generator=g, dtype=torch.uint8),
+        "intrinsics": K.expand(B, 6, 3, 3).clone(),
+        "cam2ego": T.expand(B, 6, 4, 4).clone(),
+        "command": torch.tensor([2, 0][:B] + [1] * max(0, B - 2)),
+        "ego_status": torch.randn(B, 6, generator=g),
+    }
+
+
+def test_forward_returns_the_contract_shapes():
+    cfg = C.build("tiny")
+    m = cfg.model
+    out = DrivingModel(m)(tiny_batch(cfg, B=2))
+    assert out["bev"].shape == (2, m.bev_channels, m.bev_h, m.bev_w) == (2, 32, 50, 25)
+    assert out["ego_feat"].shape == (2, m.bev_channels)
+    assert out["traj"].shape == (2, 3, 6, 2)
+    assert out["occ_logits"].shape == (2, 5, m.bev_h, m.bev_w)
+    assert all(torch.isfinite(v).all() for v in out.values())
+
+
+def test_select_command_picks_the_gt_commands_waypoints():
+    traj = torch.arange(2 * 3 * 6 * 2, dtype=torch.float32).view(2, 3, 6, 2)
+    sel = select_command(traj, torch.tensor([2, 0]))
+    assert torch.equal(sel[0], traj[0, 2]) and torch.equal(sel[1], traj[1, 0])
+
+
+def test_a_front_camera_point_at_known_depth_lands_in_the_hand_computed_cell():
+    cfg = C.build("tiny")  # images 128x72, stride 8 -> features 16x9; depths linspace(1, 45, 24); BEV 50x25 at 1.2 m
+    lift = DrivingModel(cfg.model).lift
+    K = torch.tensor(FRONT_K, dtype=torch.float32)
+    K[0] *= 128 / 1600  # fx' = 101.28, cx' = 65.28
+    K[1] *= 72 / 900  # fy' = 101.28, cy' = 39.28
+    T = torch.tensor(front_cam2ego(), dtype=torch.float32)
+    pts = lift.geometry(K.view(1, 1, 3, 3), T.view(1, 1, 4, 4), (9, 16), (72, 128))  # (1, 1, 24, 9, 16, 3)
+    assert pts.shape == (1, 1, 24, 9, 16, 3)
+    # feature cell (row 4, col 8) sits at pixel (u, v) = (8.5 * 8, 4.5 * 8) = (68, 36); depth bin 12 = 1 + 12 * 44 / 23
+    d = 1 + 12 * 44 / 23  # 23.9565 m along the optical axis
+    x_cam, y_cam = (68 - 65.28) / 101.28 * d, (36 - 39.28) / 101.28 * d  # 0.6434, -0.7758
+    expected = np.array([1.5 + d, -x_cam, 1.5 - y_cam])  # ego: (25.4565, -0.6434, 2.2758)
+    np.testing.assert_allclose(pts[0, 0, 12, 4, 8].numpy(), expected, atol=1e-4)
+    # rows: floor((25.4565 + 30) / 1.2) = 46; cols: floor((-0.6434 + 15) / 1.2) = 11
+    idx, valid = lift.cell_index(pts)
+    assert bool(valid[0, 0, 12, 4, 8]) and int(idx[0, 0, 12, 4, 8]) == 46 * 25 + 11
+    # splat: all depth mass of that pixel at bin 12 and a feature only there -> exactly that BEV cell lights up
+    depth = torch.zeros(1, 1, 24, 9, 16)
+    depth[0, 0, 12, 4, 8] = 1.0
+    feats = torch.zeros(1, 1, 32, 9, 16)
+    feats[0, 0, :, 4, 8] = torch.arange(1.0, 33.0)
+    bev = lift.splat(depth, feats, pts)  # (1, 32, 50, 25)
+    nz = bev.abs().sum(1)[0].nonzero().tolist()
+    assert nz == [[46, 11]]
+    assert torch.equal(bev[0, :, 46, 11], torch.arange(1.0, 33.0))
+
+
+def test_points_behind_the_range_or_above_the_height_limit_are_dropped():
+    cfg = C.build("tiny")
+    lift = DrivingModel(cfg.model).lift
+    pts = torch.tensor([[0.0, 0.0, 0.0], [31.0, 0.0, 0.0], [0.0, -15.5, 0.0], [0.0, 0.0, 10.0], [-29.9, 14.9, -3.9]])
+    idx, valid = lift.cell_index(pts)
+    assert valid.tolist() == [True, False, False, False, True]
+    assert int(idx[0]) == 25 * 25 + 12 and int(idx[4]) == 0 * 25 + 24  # (x=0 -> row 25, y=0 -> col 12); rear-left corner
+
+
+def test_ego_status_is_ignored_unless_the_flag_is_on():
+    cfg = C.build("tiny")
+    torch.manual_seed(0)
+    off = DrivingModel(cfg.model).eval()
+    b = tiny_batch(cfg)
+    b2 = dict(b, ego_status=b["ego_status"] + 5)
+    assert torch.equal(off(b)["traj"], off(b2)["traj"])
+    cfg.model.use_ego_status = True
+    on = DrivingModel(cfg.model).eval()
+    assert count_params(on) > count_params(off)
+    assert not torch.allclose(on(b)["traj"], on(b2)["traj"])
+
+
+def test_presets_list_only_what_they_change_and_build_distinct_sizes():
+    sizes = {}
+    for name in ("tiny", "small", "base"):
+        doc = json.loads((C.PRESET_DIR / f"{name}.json").read_text())
+        defaults = C.Config().to_dict()
+        for section, fields in doc.items():
+            if section.startswith("_"):
+                continue
+            for k, v in fields.items():
+                d = defaults[section][k]
+                assert (list(d) if isinstance(d, tuple) else d) != v, f"{name}.json repeats the default {section}.{k}"
+        sizes[name] = count_params(DrivingModel(C.build(name).model))
+    assert sizes["tiny"] < sizes["small"] < sizes["base"]
+    base = C.build("base").model
+    assert (base.bev_h, base.bev_w, base.bev_channels) == (100, 50, 256)  # 0.6 m cells over VAD's 60 x 30 m
+
+
+def test_set_overrides_are_type_checked_and_unknown_keys_rejected():
+    cfg = C.build("tiny", set_items=["model.bev_channels=64", "vlp.mode=alp", "train.lr=1e-3", "model.z_range=[-3, 2]"])
+    assert cfg.model.bev_channels == 64 and cfg.vlp.mode == "alp" and cfg.train.lr == 1e-3
+    assert cfg.model.z_range == (-3.0, 2.0)
+    with pytest.raises(VLPError, match="unknown config key model.bev_chanels"):
+        C.build("tiny", set_items=["model.bev_chanels=64"])
+    with pytest.raises(VLPError, match="model.bev_channels: expected an integer"):
+        C.build("tiny", set_items=["model.bev_channels=6.5"])
+    with pytest.raises(VLPError, match="vlp.mode"):
+        C.build("tiny", set_items=["vlp.mode=clip"])
+    with pytest.raises(VLPError, match="unknown preset"):
+        C.build("huge")
+
+
+def test_config_round_trips_through_its_json():
+    cfg = C.build("small", set_items=["vlp.w_alp=0.5"])
+    again = C.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg

@@ -1,0 +1,226 @@
+"""The camera-to-BEV driving model: image CNN -> Lift-Splat -> BEV encoder -> occupancy + planner.
+
+`DrivingModel(cfg.model).forward(batch)` takes
+  images     (B, N, 3, H, W) uint8 (resized camera images, N = 6 cameras)
+  intrinsics (B, N, 3, 3) float (already scaled to the resized image)
+  cam2ego    (B, N, 4, 4) float (camera frame: x right, y down, z forward -> current ego frame)
+  command    (B,) long (0 right, 1 left, 2 straight)
+  ego_status (B, 6) float (only read when `use_ego_status`)
+and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "occ_logits": (B, K, H, W)}`.
+The BEV map follows `vlp/grid.py` (rows along x forward from x_min, columns along y left from y_min).
+The model holds no VLP parts: the adapters and logit scales live in the losses, so the
+inference model is the baseline's, parameter for parameter.
+
+Pixel convention: the intrinsics map camera rays to continuous pixel coordinates where the
+image spans [0, W] x [0, H]; scaling an image by (sx, sy) scales row 0 of K by sx and row 1
+by sy. A feature cell (i, j) of a stride-(s_h, s_w) feature map sits at pixel
+((j + 0.5) * s_w, (i + 0.5) * s_h).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from vlp.config import ModelConfig
+from vlp.grid import BEVGrid
+
+IMAGE_MEAN = (0.485, 0.456, 0.406)
+IMAGE_STD = (0.229, 0.224, 0.225)
+
+
+def grid_of(cfg: ModelConfig) -> BEVGrid:
+    return BEVGrid(x_range=tuple(cfg.x_range), y_range=tuple(cfg.y_range), bev_h=cfg.bev_h, bev_w=cfg.bev_w)
+
+
+class ConvBNReLU(nn.Sequential):
+    def __init__(self, cin: int, cout: int, k: int = 3, stride: int = 1):
+        super().__init__(nn.Conv2d(cin, cout, k, stride, k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class ResBlock(nn.Module):
+    def __init__(self, c: int):
+        super().__init__()
+        self.body = nn.Sequential(ConvBNReLU(c, c), nn.Conv2d(c, c, 3, 1, 1, bias=False), nn.BatchNorm2d(c))
+
+    def forward(self, x):
+        return F.relu(x + self.body(x))
+
+
+class ImageBackbone(nn.Module):
+    """Small CNN (random init): a strided stem, then one strided stage per extra channel entry."""
+
+    def __init__(self, channels: tuple, blocks: int):
+        super().__init__()
+        layers: list[nn.Module] = [ConvBNReLU(3, channels[0], stride=2)]
+        for cin, cout in zip(channels[:-1], channels[1:]):
+            layers.append(ConvBNReLU(cin, cout, stride=2))
+            layers.extend(ResBlock(cout) for _ in range(blocks))
+        self.layers = nn.Sequential(*layers)
+        self.stride = 2 ** len(channels)
+        self.out_channels = channels[-1]
+
+    def forward(self, x):
+        return self.layers(x)  # (B*N, C_b, H/stride, W/stride)
+
+
+class LiftSplat(nn.Module):
+    """Per-pixel depth distribution x image features, splatted into the BEV grid (sum pooling)."""
+
+    def __init__(self, cfg: ModelConfig, in_channels: int):
+        super().__init__()
+        self.D, self.C = cfg.depth_bins, cfg.image_channels
+        self.grid = grid_of(cfg)
+        self.z_range = tuple(cfg.z_range)
+        self.depth_net = nn.Conv2d(in_channels, self.D + self.C, 1)
+        self.register_buffer("depths", torch.linspace(cfg.depth_min, cfg.depth_max, self.D), persistent=False)
+
+    def geometry(self, intrinsics, cam2ego, feat_hw: tuple, image_hw: tuple):
+        """Ego-frame points of every (depth bin, feature cell): (B, N, D, fH, fW, 3)."""
+        fH, fW = feat_hw
+        H, W = image_hw
+        dev, dt = intrinsics.device, intrinsics.dtype
+        v = (torch.arange(fH, device=dev, dtype=dt) + 0.5) * (H / fH)  # (fH,) pixel rows
+        u = (torch.arange(fW, device=dev, dtype=dt) + 0.5) * (W / fW)  # (fW,) pixel cols
+        d = self.depths.to(dt)  # (D,)
+        uu = u.view(1, 1, fW).expand(self.D, fH, fW)
+        vv = v.view(1, fH, 1).expand(self.D, fH, fW)
+        dd = d.view(self.D, 1, 1).expand(self.D, fH, fW)
+        frustum = torch.stack([uu * dd, vv * dd, dd], -1)  # (D, fH, fW, 3) homogeneous pixel x depth
+        rot = cam2ego[..., :3, :3] @ torch.linalg.inv(intrinsics)  # (B, N, 3, 3)
+        pts = torch.einsum("bnij,dhwj->bndhwi", rot, frustum)  # (B, N, D, fH, fW, 3)
+        return pts + cam2ego[..., :3, 3][:, :, None, None, None, :]
+
+    def cell_index(self, pts):
+        """Flat BEV cell index (row * W + col) of each point and whether it lies in the grid: (...,), (...,)."""
+        g = self.grid
+        pts = pts.double()  # float64 like BEVGrid.to_cell: a point on a cell edge gets the same cell everywhere
+        row = torch.floor((pts[..., 0] - g.x_range[0]) / g.dx).long()
+        col = torch.floor((pts[..., 1] - g.y_range[0]) / g.dy).long()
+        z = pts[..., 2]
+        valid = (row >= 0) & (row < g.bev_h) & (col >= 0) & (col < g.bev_w) & (z >= self.z_range[0]) & (z < self.z_range[1])
+        return row * g.bev_w + col, valid
+
+    def splat(self, depth_prob, feats, pts):
+        """depth_prob (B, N, D, fH, fW), feats (B, N, C, fH, fW), pts (B, N, D, fH, fW, 3) -> (B, C, H, W)."""
+        B = depth_prob.shape[0]
+        g = self.grid
+        C = feats.shape[2]
+        x = depth_prob.unsqueeze(-1) * feats.permute(0, 1, 3, 4, 2).unsqueeze(2)  # (B, N, D, fH, fW, C)
+        idx, valid = self.cell_index(pts)  # (B, N, D, fH, fW)
+        idx = idx + torch.arange(B, device=idx.device).view(B, 1, 1, 1, 1) * (g.bev_h * g.bev_w)
+        flat_valid = valid.reshape(-1)
+        out = x.new_zeros(B * g.bev_h * g.bev_w, C)
+        out.index_add_(0, idx.reshape(-1)[flat_valid], x.reshape(-1, C)[flat_valid])  # (B*H*W, C)
+        return out.view(B, g.bev_h, g.bev_w, C).permute(0, 3, 1, 2).contiguous()  # (B, C, H, W)
+
+    def forward(self, img_feats, intrinsics, cam2ego, image_hw):
+        B, N = intrinsics.shape[:2]
+        fH, fW = img_feats.shape[-2:]
+        out = self.depth_net(img_feats).view(B, N, self.D + self.C, fH, fW)
+        depth_prob = out[:, :, : self.D].softmax(2)  # (B, N, D, fH, fW)
+        feats = out[:, :, self.D :]  # (B, N, C_img, fH, fW)
+        pts = self.geometry(intrinsics.float(), cam2ego.float(), (fH, fW), image_hw)
+        return self.splat(depth_prob, feats, pts)  # (B, C_img, H, W)
+
+
+def sine_pos_embed(grid: BEVGrid, dim: int) -> torch.Tensor:
+    """Fixed 2D sine positional encoding of the BEV cell centres (metres): (H*W, dim)."""
+    xs = torch.tensor(grid.cell_centres()[0], dtype=torch.float32)
+    ys = torch.tensor(grid.cell_centres()[1], dtype=torch.float32)
+    half = dim // 2
+    freqs = torch.exp(torch.arange(0, half, 2, dtype=torch.float32) * (-math.log(1000.0) / half))  # (half/2,)
+
+    def enc(v, span):
+        a = (v / span)[:, None] * freqs[None] * 2 * math.pi * 8  # (L, half/2)
+        return torch.cat([a.sin(), a.cos()], -1)  # (L, half)
+
+    ex = enc(xs, grid.x_range[1] - grid.x_range[0])  # (H, half)
+    ey = enc(ys, grid.y_range[1] - grid.y_range[0])  # (W, half)
+    pe = torch.cat([ex[:, None].expand(-1, len(ys), -1), ey[None].expand(len(xs), -1, -1)], -1)  # (H, W, 2*half)
+    pe = pe.reshape(-1, pe.shape[-1])
+    if pe.shape[1] < dim:
+        pe = F.pad(pe, (0, dim - pe.shape[1]))
+    return pe  # (H*W, dim)
+
+
+class DecoderLayer(nn.Module):
+    """Pre-norm cross-attention of the ego query over BEV tokens, then an FFN."""
+
+    def __init__(self, c: int, heads: int, ffn: int, dropout: float):
+        super().__init__()
+        self.norm_q = nn.LayerNorm(c)
+        self.attn = nn.MultiheadAttention(c, heads, dropout=dropout, batch_first=True)
+        self.norm_f = nn.LayerNorm(c)
+        self.ffn = nn.Sequential(nn.Linear(c, ffn), nn.GELU(), nn.Dropout(dropout), nn.Linear(ffn, c))
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, q, keys, values):
+        a, _ = self.attn(self.norm_q(q), keys, values, need_weights=False)  # (B, 1, C)
+        q = q + self.drop(a)
+        return q + self.drop(self.ffn(self.norm_f(q)))  # (B, 1, C)
+
+
+class Planner(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        c = cfg.bev_channels
+        self.cfg = cfg
+        self.ego_query = nn.Parameter(torch.randn(1, 1, c) * 0.02)
+        self.cmd_embed = nn.Embedding(cfg.num_commands, c)
+        self.status_mlp = nn.Sequential(nn.Linear(6, c), nn.ReLU(), nn.Linear(c, c)) if cfg.use_ego_status else None
+        self.register_buffer("pos", sine_pos_embed(grid_of(cfg), c), persistent=False)  # (H*W, C)
+        self.pos_proj = nn.Linear(c, c)
+        self.layers = nn.ModuleList(DecoderLayer(c, cfg.planner_heads, cfg.planner_ffn, cfg.dropout) for _ in range(cfg.planner_layers))
+        self.norm = nn.LayerNorm(c)
+        self.head = nn.Sequential(nn.Linear(c, c), nn.ReLU(), nn.Linear(c, cfg.num_commands * cfg.fut_steps * 2))
+
+    def forward(self, bev, command, ego_status=None):
+        B, C = bev.shape[:2]
+        tokens = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
+        keys = tokens + self.pos_proj(self.pos)[None]  # (B, H*W, C)
+        q = self.ego_query.expand(B, -1, -1) + self.cmd_embed(command)[:, None]  # (B, 1, C)
+        if self.status_mlp is not None:
+            q = q + self.status_mlp(ego_status.float())[:, None]
+        for layer in self.layers:
+            q = layer(q, keys, tokens)  # (B, 1, C)
+        ego_feat = self.norm(q[:, 0])  # (B, C)
+        deltas = self.head(ego_feat).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
+        return ego_feat, deltas.cumsum(2)  # positions = cumulative per-step displacements
+
+
+class DrivingModel(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.grid = grid_of(cfg)
+        self.backbone = ImageBackbone(tuple(cfg.backbone_channels), cfg.backbone_blocks)
+        self.lift = LiftSplat(cfg, self.backbone.out_channels)
+        c = cfg.bev_channels
+        self.bev_encoder = nn.Sequential(ConvBNReLU(cfg.image_channels, c), *[ResBlock(c) for _ in range(cfg.bev_blocks)])
+        self.occ_head = nn.Sequential(ConvBNReLU(c, c), nn.Conv2d(c, cfg.num_classes, 1))
+        self.planner = Planner(cfg)
+        self.register_buffer("mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1) * 255, persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGE_STD).view(1, 3, 1, 1) * 255, persistent=False)
+
+    def forward(self, batch: dict) -> dict:
+        images = batch["images"]
+        B, N, _, H, W = images.shape
+        x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
+        feats = self.backbone(x)  # (B*N, C_b, fH, fW)
+        bev = self.lift(feats, batch["intrinsics"], batch["cam2ego"], (H, W))  # (B, C_img, bev_h, bev_w)
+        bev = self.bev_encoder(bev)  # (B, C, bev_h, bev_w)
+        occ_logits = self.occ_head(bev)  # (B, K, bev_h, bev_w)
+        ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"))  # (B, C), (B, 3, 6, 2)
+        return {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits}
+
+
+def select_command(traj, command):
+    """traj (B, 3, 6, 2), command (B,) -> the GT command's waypoints (B, 6, 2)."""
+    return traj[torch.arange(traj.shape[0], device=traj.device), command]
+
+
+def count_params(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
