@@ -1,0 +1,280 @@
+"""The text bank: the cached LM embeddings of one prompt variant, loaded once into one tensor.
+
+Stage two never runs the LM. At start-up `TextBank.load` joins
+`WORK/prompts/prompts.parquet` (key -> text_hash) with the shards that
+`WORK/embeddings/<lm>/manifest.json` commits (text_hash -> embedding) and builds
+
+- `emb (M, D)`: one contiguous tensor, one row per *distinct* text needed, so equal rows mean
+  identical texts (the contrastive losses use the row as the text id);
+- a key -> row index, so `rows(keys)` turns prompt keys into int64 rows when the dataset
+  index is built and a training step is integer indexing only (`bank.emb[rows]`).
+
+Everything is checked before training starts: the manifest (format, LM id, dim, dtype, shard
+files and row counts, optionally the shards' sha256), and that *every* needed text has an
+embedding; otherwise a `VLPError` with counts, example keys and the command that makes the
+missing files. Never a zero vector, never a failure mid-epoch.
+
+Only pyarrow, numpy and torch are imported: nothing from `pipeline` and never `transformers`.
+The join is vectorised in Arrow (dictionary encoding + `index_in` hash lookups), so ~1M prompts
+resolve in about a second (see `bench/bench_bank.py`).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from data.errors import VLPError
+
+MANIFEST_FORMAT = 1
+_DTYPES = {"float16": np.float16, "float32": np.float32}
+_N_EXAMPLES = 5  # example keys shown in an error message
+
+
+def prompt_key(paradigm: str, kind: str, variant: str, token: str) -> str:
+    """The lookup key of a prompt (docs/contracts.md): `<paradigm>/<kind>/<variant>/<token>`."""
+    return f"{paradigm}/{kind}/{variant}/{token}"
+
+
+def _examples(values: Sequence[str]) -> str:
+    shown = ", ".join(repr(v) for v in list(values)[:_N_EXAMPLES])
+    return shown + (", ..." if len(values) > _N_EXAMPLES else "")
+
+
+def _to_string_array(keys):
+    import pyarrow as pa
+
+    if isinstance(keys, pa.ChunkedArray):
+        keys = keys.combine_chunks()
+    if isinstance(keys, pa.Array):
+        return keys.cast(pa.string()) if keys.type != pa.string() else keys
+    if isinstance(keys, np.ndarray):
+        keys = keys.tolist()
+    return pa.array(list(keys), type=pa.string())
+
+
+class TextBank:
+    """Embeddings of one LM and prompt variant: `emb (M, D)`, `dim`, `rows(keys)`.
+
+    Build it with `TextBank.load(...)`. Attributes: `emb` (torch tensor `(M, D)`), `dim`,
+    `lm`, `variant`, `work`, `manifest` (the parsed manifest.json), `keys` (pyarrow string
+    array of the prompt keys it holds), `key_rows (K,) int64` (their rows), `hashes` (pyarrow
+    string array `(M,)`: the text_hash of each row).
+    """
+
+    def __init__(self, emb, keys, key_rows: np.ndarray, hashes, lm: str, variant: str, work: Path, manifest: dict):
+        self.emb = emb  # (M, D)
+        self.keys = keys  # (K,) pyarrow string
+        self.key_rows = key_rows  # (K,) int64 into emb
+        self.hashes = hashes  # (M,) pyarrow string
+        self.lm, self.variant, self.work, self.manifest = lm, variant, Path(work), manifest
+        self._dict: dict[str, int] | None = None  # built on the first small lookup
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def dim(self) -> int:
+        return int(self.emb.shape[1])
+
+    def __len__(self) -> int:
+        return int(self.emb.shape[0])
+
+    def __repr__(self) -> str:
+        return f"TextBank(lm={self.lm!r}, variant={self.variant!r}, keys={len(self.keys)}, rows={len(self)}, dim={self.dim}, dtype={self.emb.dtype})"
+
+    def to(self, device) -> "TextBank":
+        """Move `emb` to a device (in place; returns self)."""
+        self.emb = self.emb.to(device)
+        return self
+
+    def key(self, paradigm: str, kind: str, token: str) -> str:
+        """The key of a prompt of this bank's variant, e.g. `bank.key("alp", "fg", ann_token)`."""
+        return prompt_key(paradigm, kind, self.variant, token)
+
+    # ------------------------------------------------------------------ lookup
+    def rows(self, keys: Iterable[str]) -> np.ndarray:
+        """Prompt keys -> `(Q,) int64` rows of `emb`. Raises `VLPError` (counts, examples) if any is unknown.
+
+        Resolve all of a dataset's keys in one call: large queries are one vectorised Arrow hash
+        join (O(K + Q)); small ones use a key -> row dict built once on first use.
+        """
+        import pyarrow.compute as pc
+
+        q = _to_string_array(keys)
+        n = len(q)
+        if n == 0:
+            return np.zeros(0, dtype=np.int64)
+        if n * 8 >= len(self.keys):
+            pos = pc.index_in(q, value_set=self.keys)  # (Q,) int32, null where unknown
+            missing_mask = pos.is_null()
+            n_missing = pc.sum(missing_mask).as_py() or 0
+            if n_missing:
+                self._raise_unknown(q.filter(missing_mask).to_pylist(), n)
+            return self.key_rows[pos.to_numpy(zero_copy_only=False).astype(np.int64)]
+        if self._dict is None:
+            self._dict = dict(zip(self.keys.to_pylist(), self.key_rows.tolist()))
+        d = self._dict
+        ql = q.to_pylist()
+        out = np.fromiter((d.get(k, -1) for k in ql), dtype=np.int64, count=n)
+        if (out < 0).any():
+            self._raise_unknown([k for k, r in zip(ql, out) if r < 0], n)
+        return out
+
+    def _raise_unknown(self, missing: list, n: int) -> None:
+        other = sorted({str(k).split("/")[2] for k in missing if isinstance(k, str) and k.count("/") >= 3} - {self.variant})
+        hint = f"; some are keys of variant(s) {other}, this bank holds variant {self.variant!r}" if other else ""
+        raise VLPError(
+            f"{len(missing)} of {n} prompt keys are not in the text bank ({len(self.keys)} keys of variant "
+            f"{self.variant!r} from {self.work / 'prompts' / 'prompts.parquet'}, lm {self.lm!r}){hint}: "
+            f"e.g. {_examples(missing)}; rebuild the prompts (python cli.py build-prompts ... --work {self.work} "
+            f"--variants {self.variant}) and embed them (python cli.py embed --work {self.work} --lm {self.lm})"
+        )
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def load(
+        cls,
+        work,
+        lm: str,
+        variant: str = "full",
+        keys: Iterable[str] | None = None,
+        dtype=None,
+        verify_sha256: bool = False,
+        expect_dim: int | None = None,
+        progress: bool = True,
+    ) -> "TextBank":
+        """Load the embeddings that `variant`'s prompts (or just `keys`) need from `lm`'s cache.
+
+        work: the WORK folder; lm: the LM id (`WORK/embeddings/<lm>/`); variant: the prompt
+        variant (`full`, `no-traj`, ...); keys: only these prompt keys (default: every prompt of
+        the variant); dtype: torch dtype of `emb` (default float32; float16 halves the memory);
+        verify_sha256: also check each shard's checksum against the manifest (reads every byte);
+        expect_dim: fail unless the LM's dim is this (e.g. the checkpoint's text_dim).
+        """
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        import pyarrow.parquet as pq
+        import torch
+
+        dtype = torch.float32 if dtype is None else dtype
+        work = Path(work)
+        prompts_path = work / "prompts" / "prompts.parquet"
+        make_prompts = f"python cli.py build-prompts --dataroot DATAROOT --work {work} --variants {variant}"
+        make_emb = f"python cli.py embed --work {work} --lm {lm}"
+
+        # ---- prompts of the variant: key -> text_hash
+        if not prompts_path.exists():
+            raise VLPError(f"no prompts table {prompts_path}; make it with: {make_prompts}")
+        names = pq.read_schema(prompts_path).names
+        for col in ("key", "text_hash"):
+            if col not in names:
+                raise VLPError(f"{prompts_path}: prompts table has no column {col!r} (columns: {names})")
+        cols = ["key", "text_hash"] + (["variant"] if "variant" in names else [])
+        table = pq.read_table(prompts_path, columns=cols)
+        if "variant" in names:
+            var_col = table.column("variant")
+        else:  # the key's third field is the variant
+            var_col = pc.list_element(pc.split_pattern(table.column("key"), "/"), 2)
+        table = table.filter(pc.equal(var_col, variant))
+        if table.num_rows == 0:
+            have = sorted(v for v in pc.unique(var_col).to_pylist() if v is not None)
+            raise VLPError(f"{prompts_path}: no prompts of variant {variant!r} (variants present: {have}); make them with: {make_prompts}")
+        all_keys = table.column("key").combine_chunks().cast(pa.string())  # (K,)
+        all_hash = table.column("text_hash").combine_chunks().cast(pa.string())  # (K,)
+        if keys is not None:
+            q = _to_string_array(keys)
+            pos = pc.index_in(q, value_set=all_keys)
+            if pos.null_count:
+                missing = q.filter(pos.is_null()).to_pylist()
+                raise VLPError(
+                    f"{len(missing)} of {len(q)} requested prompt keys are not prompts of variant {variant!r} in "
+                    f"{prompts_path}: e.g. {_examples(missing)}; make them with: {make_prompts}"
+                )
+            q = pc.unique(q)
+            pos = pc.index_in(q, value_set=all_keys)
+            all_keys, all_hash = q, pc.take(all_hash, pos)
+        enc = pc.dictionary_encode(all_hash)  # distinct texts, in order of first use
+        hashes = enc.dictionary  # (M,) distinct text_hash
+        key_rows = enc.indices.to_numpy(zero_copy_only=False).astype(np.int64)  # (K,)
+        M = len(hashes)
+
+        # ---- the embedding cache of the LM
+        cache = work / "embeddings" / lm
+        manifest_path = cache / "manifest.json"
+        if not manifest_path.exists():
+            what = "an unfinished embedding run (no manifest yet)" if cache.exists() else "no embedding cache"
+            raise VLPError(f"{what} for lm {lm!r}: {manifest_path} is missing; make it with: {make_emb}")
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except json.JSONDecodeError as e:
+            raise VLPError(f"{manifest_path}: not valid JSON ({e}); rerun: {make_emb}") from None
+        for field in ("format", "lm", "dim", "dtype", "shards"):
+            if field not in manifest:
+                raise VLPError(f"{manifest_path}: manifest has no field {field!r}")
+        if manifest["format"] != MANIFEST_FORMAT:
+            raise VLPError(f"{manifest_path}: manifest format {manifest['format']!r}, this version reads format {MANIFEST_FORMAT}; rerun: {make_emb}")
+        if manifest["lm"] != lm:
+            raise VLPError(f"{manifest_path}: field 'lm' is {manifest['lm']!r}, expected {lm!r}")
+        dim, cache_dtype = manifest["dim"], manifest["dtype"]
+        if not isinstance(dim, int) or dim <= 0:
+            raise VLPError(f"{manifest_path}: field 'dim' must be a positive int, got {dim!r}")
+        if cache_dtype not in _DTYPES:
+            raise VLPError(f"{manifest_path}: field 'dtype' is {cache_dtype!r}, expected one of {list(_DTYPES)}")
+        if expect_dim is not None and dim != expect_dim:
+            raise VLPError(f"lm {lm!r} has embedding dim {dim} ({manifest_path}) but {expect_dim} is expected (the checkpoint's text_dim); use the LM the run was trained with")
+        value_type = pa.float16() if cache_dtype == "float16" else pa.float32()
+
+        np_out = np.float16 if dtype == torch.float16 else np.float32
+        out = np.empty((M, dim), dtype=np_out)  # (M, D)
+        filled = np.zeros(M, dtype=bool)
+        shards = manifest["shards"]
+        bar = None
+        if progress and shards:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(shards), desc=f"text bank {lm}/{variant}", unit="shard", file=sys.stderr, leave=False, disable=len(shards) < 4)
+        for sh in shards:
+            path = cache / sh["file"]
+            if not path.exists():
+                raise VLPError(f"{manifest_path}: shard {sh['file']} listed in the manifest is missing at {path}; rerun: {make_emb}")
+            if verify_sha256 and "sha256" in sh:
+                from data.io import sha256_file
+
+                if sha256_file(path) != sh["sha256"]:
+                    raise VLPError(f"{path}: sha256 does not match the manifest's (corrupt or replaced shard); rerun: {make_emb}")
+            pf = pq.ParquetFile(path)
+            if "rows" in sh and pf.metadata.num_rows != sh["rows"]:
+                raise VLPError(f"{path}: {pf.metadata.num_rows} rows, the manifest says {sh['rows']}; rerun: {make_emb}")
+            t = pf.read(columns=["text_hash", "embedding"])
+            col = t.column("embedding").combine_chunks()  # (n,) fixed_size_list
+            if not pa.types.is_fixed_size_list(col.type) or col.type.list_size != dim or col.type.value_type != value_type:
+                raise VLPError(f"{path}: column 'embedding' is {col.type}, the manifest says fixed_size_list<{cache_dtype}>[{dim}]")
+            if col.null_count:
+                raise VLPError(f"{path}: column 'embedding' has {col.null_count} null rows")
+            pos = pc.index_in(t.column("text_hash").combine_chunks().cast(pa.string()), value_set=hashes)
+            pos = pos.to_numpy(zero_copy_only=False)  # (n,) float with NaN where not needed
+            pos = np.where(np.isnan(pos), -1, pos).astype(np.int64) if pos.dtype.kind == "f" else pos.astype(np.int64)
+            need = pos >= 0
+            if need.any():
+                vals = col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), dim)  # (n, D)
+                out[pos[need]] = vals[need]
+                filled[pos[need]] = True
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+
+        if not filled.all():
+            missing_rows = np.flatnonzero(~filled)
+            miss_keys = pc.filter(all_keys, pa.array(np.isin(key_rows, missing_rows))).to_pylist()
+            raise VLPError(
+                f"{len(missing_rows)} of {M} distinct texts ({len(miss_keys)} of {len(all_keys)} prompt keys of variant "
+                f"{variant!r}) have no embedding in {cache} ({manifest.get('rows', '?')} rows in {len(shards)} shards): "
+                f"e.g. {_examples(miss_keys)}; embed them with: {make_emb}"
+            )
+        emb = torch.from_numpy(out)
+        if emb.dtype != dtype:
+            emb = emb.to(dtype)
+        return cls(emb, all_keys, key_rows, hashes, lm, variant, work, manifest)
