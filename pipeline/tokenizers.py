@@ -267,3 +267,38 @@ def load_gpt2_tokenizer(max_length: int = 1024) -> BPETokenizer:
         clean=None,
         model_max_length=max_length,
     )
+
+
+def load_hf_dir_tokenizer(path: str | os.PathLike, max_length: int = 512) -> BPETokenizer:
+    """The fast tokenizer (`tokenizer.json`) of an HF-format model directory, e.g. MiniLM's WordPiece.
+
+    Its start/end tokens ([CLS]/[SEP] for BERT) are read from what its post-processor adds to an
+    empty text; its own normaliser (lower-casing, accents) runs inside the backend.
+    """
+    from tokenizers import Tokenizer
+
+    f = Path(path) / "tokenizer.json"
+    if not f.is_file():
+        raise VLPError(f"no tokenizer.json in {path}")
+    tok = Tokenizer.from_file(str(f))
+    tok.no_truncation()
+    tok.no_padding()
+    specials = tok.encode("", add_special_tokens=True).ids
+    if len(specials) not in (0, 2):
+        raise VLPError(f"{f}: post-processor adds {len(specials)} tokens to an empty text; expected 0 or 2")
+    pad_id = 0
+    cfg = Path(path) / "tokenizer_config.json"
+    if cfg.is_file():
+        pad = json.loads(cfg.read_text(encoding="utf-8")).get("pad_token")
+        pad = pad.get("content") if isinstance(pad, dict) else pad
+        if pad and tok.token_to_id(pad) is not None:
+            pad_id = tok.token_to_id(pad)
+    return BPETokenizer(
+        name=f"hf:{Path(path).name}",
+        backend=tok,
+        bos_id=specials[0] if specials else None,
+        eos_id=specials[1] if specials else None,
+        pad_id=pad_id,
+        clean=None,
+        model_max_length=max_length,
+    )
