@@ -1,0 +1,191 @@
+"""`cli.py evaluate` end to end on a hand-made world: a run (predict faked) and the baselines."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pa = pytest.importorskip("pyarrow")
+
+import cli  # noqa: E402
+from vlp import evaluate as ev  # noqa: E402
+
+T = 0.5 * np.arange(1, 7)
+STRAIGHT = np.stack([5.0 * T, np.zeros(6)], -1)  # 5 m/s along x
+STOP = np.zeros((6, 2))
+
+
+def fsl(rows, *shape, kind=None):
+    """A fixed_size_list Arrow column (like the derived tables) from nested rows."""
+    kind = kind or pa.float32()
+    t = kind
+    for n in reversed(shape):
+        t = pa.list_(t, n)
+    arr = np.asarray(rows)
+    return pa.array((arr.astype(bool) if kind == pa.bool_() else arr).tolist(), type=t)
+
+
+def world():
+    """Val samples v0..v3 and train samples t0..t3; the ego drives at 5 m/s in all of them.
+
+    v0: GT straight on, a car far ahead.   v1: GT stops; a parked car at x = 12 m.
+    v2: GT future only 4 steps (excluded under stp3).   v3: GT straight, a pedestrian well to the left.
+    """
+    toks = ["v0", "v1", "v2", "v3", "t0", "t1", "t2", "t3"]
+    fut = [STRAIGHT, STOP, STRAIGHT, STRAIGHT, STRAIGHT, STRAIGHT, STOP, STRAIGHT]
+    mask = [[1] * 6, [1] * 6, [1, 1, 1, 1, 0, 0], [1] * 6] + [[1] * 6] * 4
+    samples = pa.table({
+        "sample_token": toks,
+        "scene_name": [f"scene-{t}" for t in toks],
+        "split": ["val"] * 4 + ["train"] * 4,
+        "ego_fut_traj": fsl(fut, 6, 2),
+        "ego_fut_mask": fsl(mask, 6, kind=pa.bool_()),
+        "ego_status": fsl([[5.0, 0, 0, 0, 0, 5.0]] * 8, 6),
+        "command_id": pa.array([2] * 8, pa.int64()),
+    })
+    agents_rows = [  # sample, category, x, y, l, w
+        ("v0", "vehicle.car", 45.0, 0.0, 4.0, 2.0),
+        ("v1", "vehicle.car", 12.0, 0.0, 4.0, 2.0),
+        ("v1", "movable_object.barrier", 5.0, 0.0, 0.5, 2.0),  # not an obstacle for the metric
+        ("v3", "human.pedestrian.adult", 5.0, 8.0, 0.6, 0.6),
+    ]
+    agents = pa.table({
+        "token": [f"a{i}" for i in range(len(agents_rows))],
+        "sample_token": [r[0] for r in agents_rows],
+        "category": [r[1] for r in agents_rows],
+        "x": pa.array([r[2] for r in agents_rows], pa.float32()),
+        "y": pa.array([r[3] for r in agents_rows], pa.float32()),
+        "l": pa.array([r[4] for r in agents_rows], pa.float32()),
+        "w": pa.array([r[5] for r in agents_rows], pa.float32()),
+        "yaw": pa.array([0.0] * len(agents_rows), pa.float32()),
+        "fut_traj": fsl([[[r[2], r[3]]] * 6 for r in agents_rows], 6, 2),
+        "fut_yaw": fsl([[0.0] * 6] * len(agents_rows), 6),
+        "fut_mask": fsl([[True] * 6] * len(agents_rows), 6, kind=pa.bool_()),
+    })
+    lanes = pa.table({
+        "token": ["v1/e0", "v1/e1"],
+        "sample_token": ["v1", "v1"],
+        "element_token": ["e0", "e1"],
+        "kind": ["lane_divider", "boundary"],
+        "points": pa.array([[[-30.0, 2.0], [30.0, 2.0]], [[-30.0, -4.0], [30.0, -4.0]]],
+                           type=pa.list_(pa.list_(pa.float32(), 2))),
+    })
+    return {"samples": samples, "agents": agents, "lanes": lanes}
+
+
+@pytest.fixture
+def setup(tmp_path, monkeypatch):
+    tables = world()
+    monkeypatch.setattr(ev, "load_table", lambda work, name: tables[name])
+    monkeypatch.setattr(ev, "split_rows", lambda samples, spec: np.flatnonzero(
+        np.array(samples.column("split").to_pylist()) == spec))
+    monkeypatch.setattr(ev, "reference_param_count", lambda config: 1234)
+    occ = np.zeros((4, 5, 4, 4), dtype=bool)
+    occ[:, 0, :2] = True
+    fake = {
+        "sample_token": ["v0", "v1", "v2", "v3"],
+        "traj": np.stack([STRAIGHT] * 4).astype(np.float32),
+        "traj_all": np.stack([np.stack([STRAIGHT] * 3)] * 4).astype(np.float32),
+        "occ_pred": occ, "occ_gt": occ.copy(), "n_params": 1234, "latency_ms": 12.5,
+    }
+    calls = []
+
+    def predict(run_dir, split, dataroot=None, work=None, batch_size=8):
+        calls.append((split, work))
+        return dict(fake)
+
+    monkeypatch.setattr("vlp.infer.predict", predict)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"data": {"work": str(tmp_path / "work")}, "vlp": {"mode": "alp,slp"}}))
+    return {"run": run, "work": tmp_path / "work", "fake": fake, "calls": calls}
+
+
+# hand values over v0, v1, v3 (v2 excluded): only v1 is off (GT stops: L2 2.5, 5, ..., 15 m) and collides
+# with the parked car at steps 3, 4, 5 (footprint x in [x_w - 0.602, x_w + 3.482], car x in [10, 14]).
+HAND_STP3_L2 = {"1s": 3.75 / 3, "2s": 6.25 / 3, "3s": 8.75 / 3}
+HAND_STP3_COL = {"1s": 0.0, "2s": 100 * (2 / 4) / 3, "3s": 100 * (3 / 6) / 3}
+
+
+def test_evaluate_run_writes_the_result_json_plots_and_prints_a_table(setup, capsys):
+    rc = cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "2"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert setup["calls"] == [("val", str(setup["work"]))]  # work taken from the run's config.json
+    res = json.loads((setup["run"] / "eval-val.json").read_text())
+    assert res["protocol"] == "stp3" and res["split"] == "val"
+    assert (res["n_samples"], res["n_evaluated"], res["n_excluded_no_full_future"]) == (4, 3, 1)
+    for k, v in HAND_STP3_L2.items():
+        assert res["L2"][k] == pytest.approx(v)
+    for k, v in HAND_STP3_COL.items():
+        assert res["col"][k] == pytest.approx(v)
+    assert res["n_gt_collision_steps"] == 0
+    assert res["iou"]["vehicle"] == 1.0 and res["iou"]["pedestrian"] is None  # empty union -> null
+    assert res["n_params"] == res["n_params_without_vlp"] == 1234 and res["params_equal_baseline"]
+    assert res["latency_ms"] == 12.5
+    for key in ("horizon_png", "bev_png"):
+        with open(res["files"][key], "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    assert "L2 1s" in out and "Col% 3s" in out and f"{HAND_STP3_L2['1s']:.2f}" in out
+    assert "IoU vehicle" in out and "1 excluded without a full future" in out
+    assert "equal" in out
+
+
+def test_uniad_protocol_keeps_all_samples_and_writes_its_own_file(setup):
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--protocol", "uniad", "--plots", "0"]) == 0
+    res = json.loads((setup["run"] / "eval-val-uniad.json").read_text())
+    assert not (setup["run"] / "eval-val.json").exists()
+    assert res["n_excluded_no_full_future"] == 0 and res["n_evaluated"] == 4
+    # per-step values at steps 2, 4, 6 over 4 samples: only v1 is off (5, 10, 15 m); v2's step 6 is masked
+    assert res["L2"]["1s"] == pytest.approx(5 / 4) and res["L2"]["3s"] == pytest.approx(15 / 4)
+    assert res["col"] == pytest.approx({"1s": 0.0, "2s": 25.0, "3s": 0.0, "avg": 25 / 3})
+    assert res["files"] == {"json": str(setup["run"] / "eval-val-uniad.json")}
+
+
+def test_inference_params_differing_from_the_preset_without_vlp_are_flagged(setup, capsys):
+    setup["fake"]["n_params"] = 1300  # e.g. adapters left in the inference model
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0"]) == 0
+    captured = capsys.readouterr()
+    assert "NOT equal" in captured.out and "1300" in captured.err
+    assert json.loads((setup["run"] / "eval-val.json").read_text())["params_equal_baseline"] is False
+
+
+def test_prediction_for_an_unknown_sample_is_a_user_error(setup, capsys):
+    setup["fake"]["sample_token"] = ["v0", "v1", "v2", "zz"]
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val"]) == 2
+    assert "samples table has no sample_token 'zz'" in capsys.readouterr().err
+
+
+def test_baselines_go_through_the_same_metrics_and_compare_side_by_side(setup, capsys):
+    work = setup["work"]
+    assert cli.main(["evaluate", "--baseline", "const-vel", "--work", str(work), "--split", "val", "--plots", "0"]) == 0
+    cv = json.loads((work / "baselines" / "const-vel" / "eval-val.json").read_text())
+    # the ego drives at 5 m/s in every sample: constant velocity predicts exactly the fake run's trajectories
+    for k, v in HAND_STP3_L2.items():
+        assert cv["L2"][k] == pytest.approx(v)
+    assert cv["col"]["3s"] == pytest.approx(HAND_STP3_COL["3s"]) and cv["n_params"] == 0
+    assert cli.main(["evaluate", "--baseline", "ego-mlp", "--work", str(work), "--split", "val", "--plots", "0"]) == 0
+    mlp_dir = work / "baselines" / "ego-mlp"
+    cfg = json.loads((mlp_dir / "config.json").read_text())
+    assert cfg["train_split"] == "train" and cfg["train_info"]["n_train"] == 4 and (mlp_dir / "model.pt").is_file()
+    capsys.readouterr()
+    rc = cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0",
+                   "--compare", str(work / "baselines" / "const-vel" / "eval-val.json"),
+                   str(mlp_dir / "eval-val.json")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    table_rows = [line.split()[0] for line in out.splitlines() if line.split()[:1] in (["run"], ["const-vel"], ["ego-mlp"])]
+    assert table_rows[:3] == ["run", "const-vel", "ego-mlp"]
+
+
+def test_compare_refuses_a_result_of_another_protocol(setup, capsys):
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--protocol", "uniad", "--plots", "0"]) == 0
+    rc = cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0",
+                   "--compare", str(setup["run"] / "eval-val-uniad.json")])
+    assert rc == 2 and "protocol uniad" in capsys.readouterr().err
+
+
+def test_eval_file_names_are_safe_for_split_specs():
+    assert ev.eval_stem("val&city:boston", ev.EvalConfig()) == "eval-val-city-boston"
+    assert ev.eval_stem("val", ev.EvalConfig(protocol="uniad", rotate_footprint=True)) == "eval-val-uniad-rotated"

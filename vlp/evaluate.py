@@ -1,0 +1,319 @@
+"""Evaluate a trained run or a reference baseline on a split: L2 / collision, BEV IoU, params, latency.
+
+`evaluate_predictions` turns a predict-style dict (`vlp.infer.predict`, `vlp.baselines`) plus
+the samples and agents tables into a result dict (see `vlp/metrics.py` for the conventions);
+`evaluate_run` / `evaluate_baseline` do the I/O: `OUT/eval-<split>[-uniad][-rotated].json`
+(atomic) and PNG plots under `OUT/plots/`.
+"""
+from __future__ import annotations
+
+import json
+import re
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from data.errors import VLPError
+from data.io import write_json_atomic
+
+EVAL_FORMAT = 1
+
+
+@dataclass
+class EvalConfig:
+    protocol: str = "stp3"  # stp3 (ST-P3 / VAD: horizon means, full futures only) | uniad (per-step, masked)
+    rotate_footprint: bool = False  # rotate the ego footprint by the trajectory heading (VAD: axis-aligned)
+    plots: int = 6  # BEV pictures of this many samples (0: write no PNGs)
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def load_table(work, name: str):
+    """A derived table `WORK/tables/<name>.parquet` as a pyarrow Table."""
+    from data.tables import load_table as _load
+
+    return _load(work, name)
+
+
+def split_rows(samples, spec: str) -> np.ndarray:
+    """Row indices of the samples table in split `spec` (data/splits.py semantics)."""
+    from vlp.data import resolve_samples
+
+    return resolve_samples(samples, spec)
+
+
+def _gt_for(samples, tokens: list[str]):
+    """GT trajectories `(N, 6, 2)`, masks `(N, 6)` and samples-table rows for the predicted tokens."""
+    from vlp.metrics import _column
+
+    all_tokens = _column(samples, "sample_token").astype(str)
+    index = {t: i for i, t in enumerate(all_tokens)}
+    missing = [t for t in tokens if t not in index]
+    if missing:
+        raise VLPError(f"samples table has no sample_token {missing[0]!r} ({len(missing)} predicted samples missing)")
+    rows = np.array([index[t] for t in tokens], dtype=np.int64)
+    fut = _column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]  # (N, 6, 2)
+    mask = _column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)  # (N, 6)
+    return np.where(mask[..., None], fut, 0.0), mask, rows
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConfig(), split: str = "") -> dict:
+    """Result dict for a predict-style dict. Keeps per-sample arrays under `"_arrays"` (not saved)."""
+    from vlp.metrics import (
+        OBSTACLE_CATEGORIES,
+        OCC_CLASSES,
+        CollisionConfig,
+        bev_iou,
+        obstacles_from_agents,
+        planning_metrics,
+    )
+
+    tokens = [str(t) for t in pred["sample_token"]]
+    traj = np.asarray(pred["traj"], dtype=np.float64)
+    if traj.shape != (len(tokens), 6, 2):
+        raise VLPError(f"prediction traj has shape {traj.shape}, expected ({len(tokens)}, 6, 2)")
+    if len(set(tokens)) != len(tokens):
+        raise VLPError("prediction has duplicate sample_token entries")
+    if not np.isfinite(traj).all():
+        bad = int(np.flatnonzero(~np.isfinite(traj).all(axis=(1, 2)))[0])
+        raise VLPError(f"predicted trajectory of sample {tokens[bad]} is not finite")
+    gt, mask, _ = _gt_for(samples, tokens)
+    ccfg = CollisionConfig(rotate_footprint=cfg.rotate_footprint)
+    obstacles = obstacles_from_agents(agents, tokens)
+    plan = planning_metrics(traj, gt, mask, obstacles, cfg.protocol, ccfg)
+    g = ccfg.grid
+    res = {
+        "format": EVAL_FORMAT,
+        "split": split,
+        "protocol": cfg.protocol,
+        "rotate_footprint": cfg.rotate_footprint,
+        "n_samples": plan["n_samples"],
+        "n_evaluated": plan["n_evaluated"],
+        "n_excluded_no_full_future": plan["n_excluded"],
+        "n_masked_steps": plan["n_masked_steps"],
+        "n_gt_collision_steps": plan["n_gt_collision_steps"],
+        "L2": plan["L2"],
+        "col": plan["col"],
+        "per_step": plan["per_step"],
+        "collision_setup": {
+            "grid": {"x_range": list(g.x_range), "y_range": list(g.y_range), "cells": [g.bev_h, g.bev_w]},
+            "ego_length": ccfg.ego_length, "ego_width": ccfg.ego_width, "ego_front_offset": ccfg.ego_front_offset,
+            "obstacle_categories": list(OBSTACLE_CATEGORIES), "n_obstacle_box_steps": len(obstacles),
+        },
+        "n_params": pred.get("n_params"),
+        "latency_ms": pred.get("latency_ms"),
+    }
+    if pred.get("occ_pred") is not None and pred.get("occ_gt") is not None:
+        res["iou"] = bev_iou(pred["occ_pred"], pred["occ_gt"], OCC_CLASSES)
+    res["_arrays"] = {"tokens": tokens, "pred": traj, "gt": gt, "gt_mask": mask, **plan["_arrays"]}
+    return res
+
+
+def public(result: dict) -> dict:
+    """The JSON-serialisable part of a result (no per-sample arrays), NaN -> null."""
+
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items() if not k.startswith("_")}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, (float, np.floating)):
+            return None if not np.isfinite(v) else float(v)
+        if isinstance(v, np.integer):
+            return int(v)
+        return v
+
+    return clean(result)
+
+
+# --------------------------------------------------------------------------- table
+
+
+def _fmt(v, nd: int = 2) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def _fmt_params(n) -> str:
+    if n is None:
+        return "n/a"
+    return f"{n / 1e6:.2f}M" if n >= 1e5 else str(int(n))
+
+
+def format_table(rows: list[tuple[str, dict]]) -> str:
+    """An aligned text table: one line per (name, result); IoU per class below when present."""
+    keys = ("1s", "2s", "3s", "avg")
+    head = ["", *(f"L2 {k}" for k in keys), *(f"Col% {k}" for k in keys), "params", "ms/sample", "n"]
+    lines = []
+    for name, r in rows:
+        lines.append([
+            name, *(_fmt(r["L2"][k]) for k in keys), *(_fmt(r["col"][k]) for k in keys),
+            _fmt_params(r.get("n_params")), _fmt(r.get("latency_ms"), 3), str(r.get("n_evaluated", "")),
+        ])
+    iou_rows = [(name, r["iou"]) for name, r in rows if r.get("iou")]
+    if iou_rows:
+        classes = [c for c in iou_rows[0][1]]
+        ihead = ["", *(f"IoU {c}" for c in classes)]
+        ilines = [[name, *(_fmt(iou.get(c), 3) for c in classes)] for name, iou in iou_rows]
+    blocks = [_align(head, lines)]
+    if iou_rows:
+        blocks.append(_align(ihead, ilines))
+    r0 = rows[0][1] if rows else {}
+    proto = r0.get("protocol", "")
+    note = f"protocol {proto}" + (
+        " (horizon = mean over its steps; samples without a full future excluded)"
+        if proto == "stp3" else " (value at the horizon's step; masked steps count 0)"
+    )
+    if r0.get("rotate_footprint"):
+        note += "; footprint rotated by heading"
+    notes = [note] + [
+        f"{name}: {r.get('n_samples')} samples, {r.get('n_excluded_no_full_future')} excluded without a full "
+        f"future, {r.get('n_gt_collision_steps')} steps not counted (GT collides)"
+        for name, r in rows
+    ]
+    return "\n\n".join(blocks) + "\n\n" + "\n".join(notes)
+
+
+def _align(head: list[str], lines: list[list[str]]) -> str:
+    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
+    fmt = lambda row: "  ".join(str(x).ljust(w) if i == 0 else str(x).rjust(w) for i, (x, w) in enumerate(zip(row, widths)))
+    return "\n".join([fmt(head), "  ".join("-" * w for w in widths), *(fmt(r) for r in lines)])
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def eval_stem(split: str, cfg: EvalConfig) -> str:
+    """`eval-<split>` plus `-uniad` / `-rotated` for non-default settings; split specs slugged."""
+    slug = re.sub(r"[^A-Za-z0-9._-]+", "-", split).strip("-") or "split"
+    return f"eval-{slug}" + ("-uniad" if cfg.protocol == "uniad" else "") + ("-rotated" if cfg.rotate_footprint else "")
+
+
+def load_result(path) -> tuple[str, dict]:
+    """A saved eval JSON (or a run folder + split: see `evaluate_cli`) as (name, result)."""
+    p = Path(path)
+    if not p.is_file():
+        raise VLPError(f"no eval result file {p}")
+    try:
+        data = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise VLPError(f"{p} is not valid JSON: {e}") from None
+    for key in ("L2", "col", "per_step"):
+        if key not in data:
+            raise VLPError(f"{p} is not an eval result (no field {key!r})")
+    return data.get("name") or p.parent.name, data
+
+
+def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents, work, cfg: EvalConfig,
+                  compare: list[tuple[str, dict]] = ()) -> dict:
+    """Write `OUT/<stem>.json` and the plots; return the public result (with file paths)."""
+    out_dir = Path(out_dir)
+    stem = eval_stem(split, cfg)
+    pub = public(result)
+    pub["name"] = name
+    files = {}
+    if cfg.plots > 0:
+        from vlp import plots
+
+        pdir = out_dir / "plots"
+        files["horizon_png"] = str(pdir / f"{stem}-horizon.png")
+        plots.plot_horizon([(name, pub), *compare], files["horizon_png"], title=f"{name} on {split}")
+        lanes = _maybe_table(work, "lanes")
+        items = plots.bev_items(result, samples, agents, lanes, n=cfg.plots)
+        files["bev_png"] = str(pdir / f"{stem}-bev.png")
+        plots.plot_bev_grid(items, files["bev_png"], title=f"{name} on {split}: GT (green) vs predicted (red)")
+    path = out_dir / f"{stem}.json"
+    files["json"] = str(path)
+    pub["files"] = files
+    write_json_atomic(path, pub)
+    return pub
+
+
+def _maybe_table(work, name):
+    try:
+        return load_table(work, name)
+    except VLPError as e:
+        print(f"warning: {e}; plots without {name}", file=sys.stderr)
+        return None
+
+
+# --------------------------------------------------------------------------- runs and baselines
+
+
+def reference_param_count(config: dict) -> int:
+    """Parameters of the same preset's driving model without VLP (what inference must run)."""
+    from vlp.config import from_dict
+    from vlp.model import DrivingModel, count_params
+
+    cfg = from_dict(config)
+    cfg.vlp.mode = "none"
+    return count_params(DrivingModel(cfg.model))
+
+
+def _read_run_config(run_dir: Path) -> dict:
+    path = run_dir / "config.json"
+    if not path.is_file():
+        raise VLPError(f"{run_dir} is not a run folder (no config.json)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise VLPError(f"{path} is not valid JSON: {e}") from None
+
+
+def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig = EvalConfig(),
+                 batch_size: int = 8, compare: list[tuple[str, dict]] = ()) -> dict:
+    """Predict with a trained run (`vlp.infer.predict`) and evaluate; writes into the run folder."""
+    run_dir = Path(run_dir)
+    config = _read_run_config(run_dir)
+    work = work or config.get("data", {}).get("work") or None
+    if not work:
+        raise VLPError(f"{run_dir}/config.json has no data.work; pass --work")
+    from vlp.infer import predict
+
+    pred = predict(str(run_dir), split, dataroot=dataroot, work=work, batch_size=batch_size)
+    samples, agents = load_table(work, "samples"), load_table(work, "agents")
+    result = evaluate_predictions(pred, samples, agents, cfg, split)
+    ref = reference_param_count(config)
+    result["n_params_without_vlp"] = ref
+    result["params_equal_baseline"] = bool(pred.get("n_params") == ref)
+    result["vlp_mode"] = config.get("vlp", {}).get("mode")
+    if not result["params_equal_baseline"]:
+        print(f"warning: inference runs {pred.get('n_params')} parameters, the preset without VLP has {ref}",
+              file=sys.stderr)
+    return write_outputs(run_dir, run_dir.name, split, result, samples, agents, work, cfg, compare)
+
+
+def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = "train",
+                      cfg: EvalConfig = EvalConfig(), mlp_cfg=None, compare: list[tuple[str, dict]] = ()) -> dict:
+    """Fit (ego-mlp) and evaluate a reference baseline; writes into `out` (default WORK/baselines/<name>)."""
+    from vlp import baselines
+
+    if name not in baselines.BASELINES:
+        raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(baselines.BASELINES)}")
+    mlp_cfg = mlp_cfg or baselines.EgoMLPConfig()
+    out = Path(out) if out else Path(work) / "baselines" / name
+    samples, agents = load_table(work, "samples"), load_table(work, "agents")
+    eval_rows = split_rows(samples, split)
+    train_rows = split_rows(samples, train_split) if name == "ego-mlp" else None
+    if train_rows is not None and len(np.intersect1d(train_rows, eval_rows)):
+        print(f"warning: train split {train_split!r} and eval split {split!r} share "
+              f"{len(np.intersect1d(train_rows, eval_rows))} samples", file=sys.stderr)
+    pred, model = baselines.baseline_predict(name, samples, train_rows, eval_rows, mlp_cfg, progress=True)
+    config = {"baseline": name, "work": str(work), "train_split": train_split if model else None,
+              "ego_mlp": asdict(mlp_cfg) if model else None, "train_info": model.info if model else None}
+    write_json_atomic(out / "config.json", config)
+    if model is not None:
+        import torch
+
+        from data.io import atomic_path
+
+        with atomic_path(out / "model.pt") as tmp:
+            torch.save(model.state(), tmp)
+    result = evaluate_predictions(pred, samples, agents, cfg, split)
+    result["baseline"] = name
+    return write_outputs(out, name, split, result, samples, agents, work, cfg, compare)
