@@ -1,0 +1,716 @@
+"""ALP / SLP prompts: templates, vectorised rendering, and the `prompts.parquet` build.
+
+One row per prompt (docs/contracts.md): `key = <paradigm>/<kind>/<variant>/<token>`.
+
+- `alp/ego`  one per sample: the ego car, its box at the origin, its future trajectory.
+- `alp/fg`   one per agents row with `in_range` and a detection `label`: label, position,
+             l x w x h, heading, future trajectory (valid steps of the 6).
+- `alp/lane` one per lanes row: its kind and where it runs (4 points of the polyline).
+- `slp/ego`  one per sample: the high-level command, current speed, future trajectory.
+
+Templates (TEMPLATE_VERSION 1; all geometry in the sample's ego frame, x forward, y left,
+metres; numbers rounded half away from zero to 0.1 m and 1 degree)::
+
+    a car at 12.3,-4.5, 4.6x1.9x1.7 m, heading 12°, moves 0.6,0.1 1.2,0.2 1.8,0.3 ...
+    the ego car, 4.1x1.9x1.6 m at the origin, moves 2.1,0.0 4.3,0.1 ...
+    a lane divider through 12.3,-4.5 5.0,-4.4 -2.0,-4.3 -10.0,-4.3
+    the ego car will turn left, speed 5.2 m/s, moves 2.1,0.0 4.3,0.3 ...
+
+A trajectory ("moves ...") lists the future positions at 0.5 s steps as offsets from the
+agent's printed position (for the ego: from the origin): printed position + offset = the
+rounded future position. Trailing invalid steps are left out, an invalid step before a valid
+one is written `?`; no valid step gives "future unknown", all valid offsets 0.0,0.0 give
+"static". A full-variant prompt must fit CLIP's context (TOKEN_BUDGET ids incl. start/end);
+where the 6 steps do not fit, the trajectory is written at 1 s steps ("moves each 1 s ...",
+steps 2, 4, 6) — rare, for fast agents far from the ego. The CLIP token count is computed
+exactly by `estimate_clip_tokens` (checked against the real CLIP BPE in the tests).
+
+Variants (the paper's prompt-field ablation) each drop one field group:
+
+    group    alp/ego             alp/fg                          alp/lane      slp/ego
+    label    "the ego car"       "a car"                         "a lane divider"  -
+    bbox     size at the origin  position, l x w x h, heading    its points        -
+    traj     future trajectory   future trajectory               -             speed + trajectory
+    command  -                   -                               -             "will turn left"
+
+A dropped label is replaced by a neutral subject ("an object", "a map element") so the text
+stays a sentence. A kind without the dropped group is still emitted for that variant, with
+text identical to `full` (so stage two can look up every variant for every kind).
+Changing any template string must bump TEMPLATE_VERSION (the rebuild fingerprint).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from data.errors import VLPError
+
+TEMPLATE_VERSION = 1
+FORMAT_VERSION = 1  # prompts.parquet layout; bump with the columns
+VARIANTS = ("full", "no-label", "no-bbox", "no-traj", "no-command")
+DROPS = {"full": None, "no-label": "label", "no-bbox": "bbox", "no-traj": "traj", "no-command": "command"}
+# field groups each prompt kind holds (a variant dropping any other group equals `full`)
+GROUPS = {
+    ("alp", "ego"): ("label", "bbox", "traj"),
+    ("alp", "fg"): ("label", "bbox", "traj"),
+    ("alp", "lane"): ("label", "bbox"),
+    ("slp", "ego"): ("command", "traj"),
+}
+KINDS = tuple(GROUPS)  # build order: alp/ego, alp/fg, alp/lane, slp/ego
+
+LABEL_PHRASES = {  # detection class -> noun phrase
+    "barrier": "a barrier",
+    "bicycle": "a bicycle",
+    "bus": "a bus",
+    "car": "a car",
+    "construction_vehicle": "a construction vehicle",
+    "motorcycle": "a motorcycle",
+    "pedestrian": "a pedestrian",
+    "traffic_cone": "a traffic cone",
+    "trailer": "a trailer",
+    "truck": "a truck",
+}
+LANE_PHRASES = {
+    "lane_divider": "a lane divider",
+    "road_divider": "a road divider",
+    "ped_crossing": "a pedestrian crossing",
+    "boundary": "a road boundary",
+}
+COMMAND_PHRASES = {"left": " will turn left", "right": " will turn right", "straight": " will go straight"}
+NO_LABEL_AGENT = "an object"
+NO_LABEL_LANE = "a map element"
+EGO_LABEL = "the ego car"
+SLP_SUBJECT = "the ego car"
+
+
+@dataclass
+class PromptConfig:
+    variants: tuple = VARIANTS          # which variants to render (each listed once)
+    split: str = "all"                  # split spec (data/splits.py): train, val, city:boston, a&b, all
+    token_budget: int = 76              # max CLIP ids (incl. start/end) of a full-variant prompt; < 77
+    lane_points: int = 4                # points written per map element (by arc length)
+    ego_size: tuple = (4.084, 1.85, 1.56)  # ego box l, w, h in m (nuScenes' Renault Zoe; VAD's footprint)
+
+
+def parse_variants(spec: str | list | tuple | None) -> tuple:
+    """'full,no-traj' -> ('full', 'no-traj'). Unknown names are a VLPError."""
+    if spec is None:
+        return VARIANTS
+    names = [v.strip() for v in (spec.split(",") if isinstance(spec, str) else spec) if v.strip()]
+    if not names:
+        raise VLPError(f"--variants {spec!r} names no variant; choose from {', '.join(VARIANTS)}")
+    bad = [v for v in names if v not in DROPS]
+    if bad:
+        raise VLPError(f"unknown prompt variant {bad[0]!r}; variants: {', '.join(VARIANTS)}")
+    return tuple(dict.fromkeys(names))
+
+
+# ----------------------------------------------------------------------------- number formatting
+
+
+def _tenths(v) -> np.ndarray:
+    """Round to 0.1 half away from zero -> int64 tenths (NaN must be excluded by the caller)."""
+    v = np.asarray(v, dtype=np.float64)
+    return (np.sign(v) * np.floor(np.abs(v) * 10.0 + 0.5)).astype(np.int64)
+
+
+def fmt_tenths(t: np.ndarray):
+    """int64 tenths -> pyarrow strings '-12.3', '0.0' (never '-0.0')."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    t = np.asarray(t, dtype=np.int64)
+    a = np.abs(t)
+    sign = pc.if_else(pa.array(t < 0), "-", "")
+    return pc.binary_join_element_wise(
+        sign, pc.cast(pa.array(a // 10), pa.string()), ".", pc.cast(pa.array(a % 10), pa.string()), ""
+    )
+
+
+def fmt1(v) -> "pa.Array":
+    """Floats -> strings rounded to 0.1 ('4.2', '-3.1')."""
+    return fmt_tenths(_tenths(v))
+
+
+def fmt_deg(yaw_rad) -> "pa.Array":
+    """Heading in radians -> whole degrees in [-179, 180] as strings."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    d = np.degrees(np.asarray(yaw_rad, dtype=np.float64))
+    d = (np.sign(d) * np.floor(np.abs(d) + 0.5)).astype(np.int64)
+    d = (d + 179) % 360 - 179
+    return pc.cast(pa.array(d), pa.string())
+
+
+def _join(*parts, sep=""):
+    import pyarrow.compute as pc
+
+    return pc.binary_join_element_wise(*parts, sep, null_handling="skip")
+
+
+def _pair(xt: np.ndarray, yt: np.ndarray):
+    """tenths -> 'x,y' strings."""
+    return _join(fmt_tenths(xt), ",", fmt_tenths(yt))
+
+
+# ----------------------------------------------------------------------------- column access
+
+
+def _fixed(col, shape: tuple) -> np.ndarray:
+    """A (nested) fixed_size_list column -> float64 array (N, *shape)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    n = len(arr)
+    while pa.types.is_fixed_size_list(arr.type) or pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type):
+        arr = pc.list_flatten(arr)
+    out = arr.to_numpy(zero_copy_only=False)
+    size = int(np.prod(shape))
+    if out.size != n * size:
+        raise VLPError(f"column of type {col.type} holds {out.size} values for {n} rows, expected {size} each")
+    return out.astype(np.float64 if out.dtype != bool else bool).reshape((n,) + shape)
+
+
+def _str_col(table, name: str):
+    import pyarrow as pa
+
+    col = table.column(name)
+    col = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if pa.types.is_dictionary(col.type):
+        col = col.dictionary_decode()
+    return col.cast(pa.string())
+
+
+def _require(table, name: str, columns: list[str]) -> None:
+    missing = [c for c in columns if c not in table.column_names]
+    if missing:
+        raise VLPError(f"table {name}: missing column(s) {', '.join(missing)} (rebuild it with `cli.py build-tables`)")
+
+
+def _check_finite(table_name: str, tokens, field_name: str, values: np.ndarray) -> None:
+    bad = ~np.isfinite(values)
+    if bad.ndim > 1:
+        bad = bad.reshape(len(bad), -1).any(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise VLPError(f"table {table_name}: {int(bad.sum())} row(s) with non-finite {field_name}, "
+                       f"first token {tokens[i]}")
+
+
+# ----------------------------------------------------------------------------- trajectories
+
+
+def traj_phrase(off_x: np.ndarray, off_y: np.ndarray, mask: np.ndarray, steps=None):
+    """Offsets in tenths (N, S) + validity (N, S) -> ', moves ...' / ', static' / ', future unknown'.
+
+    `steps` selects a subset of the S steps (e.g. (1, 3, 5) for 1 s steps)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if steps is not None:
+        off_x, off_y, mask = off_x[:, steps], off_y[:, steps], mask[:, steps]
+    n, s = mask.shape
+    any_valid = mask.any(axis=1)
+    # index of the last valid step (-1 when none); steps after it are left out
+    last = np.where(any_valid, s - 1 - np.argmax(mask[:, ::-1], axis=1), -1)
+    static = any_valid & ~(mask & ((off_x != 0) | (off_y != 0))).any(axis=1)
+    pts = []
+    for k in range(s):
+        p = _pair(off_x[:, k], off_y[:, k])
+        p = pc.if_else(pa.array(mask[:, k]), p, "?")
+        pts.append(pc.if_else(pa.array(k <= last), p, pa.scalar(None, pa.string())))
+    head = ", moves each 1 s " if steps is not None else ", moves "
+    out = _join(_const(head, n), _join(*pts, sep=" "), sep="")
+    out = pc.if_else(pa.array(static), ", static", out)
+    return pc.if_else(pa.array(any_valid), out, ", future unknown")
+
+
+# ----------------------------------------------------------------------------- CLIP token count
+
+
+def estimate_clip_tokens(texts) -> np.ndarray:
+    """Exact CLIP BPE id count (incl. start/end) of prompts written by these templates.
+
+    CLIP pre-tokenises into letter runs, single digits and punctuation runs; every template
+    word is one BPE token except 'divider' (2), and '°' is one token that does not merge with
+    following punctuation. Counted with numpy over the Arrow string buffer (no Python loop).
+    """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    arr = texts.combine_chunks() if isinstance(texts, pa.ChunkedArray) else texts
+    arr = arr.cast(pa.large_string())
+    n = len(arr)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.frombuffer(arr.buffers()[1], dtype=np.int64)[arr.offset : arr.offset + n + 1]
+    data = np.frombuffer(arr.buffers()[2], dtype=np.uint8)[offsets[0] : offsets[-1]]
+    offsets = offsets - offsets[0]
+    # byte classes: 0 space/ignored, 1 letter, 2 digit, 3 punctuation, 4 single-token char
+    lut = np.full(256, 3, dtype=np.int8)
+    lut[[9, 10, 11, 12, 13, 32]] = 0
+    lut[ord("a") : ord("z") + 1] = 1
+    lut[ord("A") : ord("Z") + 1] = 1
+    lut[ord("0") : ord("9") + 1] = 2
+    lut[0xC2] = 4  # '°' = C2 B0: one token
+    lut[0xB0] = 0
+    cls = lut[data]
+    prev = np.empty_like(cls)
+    prev[0] = 0
+    prev[1:] = cls[:-1]
+    starts = offsets[:-1][np.diff(offsets) > 0]
+    prev[starts] = 0  # each text starts a new run
+    tok = (cls == 2) | (cls == 4) | (((cls == 1) | (cls == 3)) & (cls != prev))
+    csum = np.concatenate([[0], np.cumsum(tok, dtype=np.int64)])
+    counts = csum[offsets[1:]] - csum[offsets[:-1]]
+    counts += pc.count_substring(arr, "divider").to_numpy(zero_copy_only=False).astype(np.int64)
+    return counts + 2
+
+
+# ----------------------------------------------------------------------------- per-kind pieces
+
+
+@dataclass
+class Pieces:
+    """Text pieces of one prompt kind: `parts[group]` (None = group absent), composed in order."""
+
+    paradigm: str
+    kind: str
+    token: object  # pa string array
+    sample_token: object
+    label: object  # pa string array (class / lane kind / 'ego')
+    order: list  # [(group or None, full piece, dropped piece)]
+    extra: dict = field(default_factory=dict)
+
+    def text(self, variant: str):
+        drop = DROPS[variant]
+        parts = [dropped if g is not None and g == drop else piece for g, piece, dropped in self.order]
+        return _join(*[p for p in parts if p is not None], sep="")
+
+
+def _fit_traj(pieces: Pieces, group_index: int, slow_phrase_fn, budget: int):
+    """Rewrite the trajectory piece at 1 s steps where the full text is over budget."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    n_tok = estimate_clip_tokens(pieces.text("full"))
+    over = n_tok > budget
+    if over.any():
+        g, piece, dropped = pieces.order[group_index]
+        coarse = slow_phrase_fn(np.flatnonzero(over))
+        pieces.order[group_index] = (g, pc.replace_with_mask(piece, pa.array(over), coarse), dropped)
+        n_tok = estimate_clip_tokens(pieces.text("full"))
+    pieces.extra["coarse"] = int(over.sum())
+    pieces.extra["over_budget"] = int((n_tok > budget).sum())
+    pieces.extra["n_tokens"] = n_tok
+
+
+def _const(s: str, n: int):
+    import pyarrow as pa
+
+    return pa.array([s], pa.string()).take(np.zeros(n, dtype=np.int64))
+
+
+def ego_pieces(samples, cfg: PromptConfig) -> tuple[Pieces, Pieces]:
+    """ALP ego and SLP ego pieces from the samples table."""
+    import pyarrow as pa
+
+    _require(samples, "samples", ["sample_token", "ego_fut_traj", "ego_fut_mask", "command", "ego_status"])
+    tok = _str_col(samples, "sample_token")
+    n = len(tok)
+    fut = _fixed(samples.column("ego_fut_traj"), (6, 2))
+    mask = _fixed(samples.column("ego_fut_mask"), (6,)).astype(bool)
+    status = _fixed(samples.column("ego_status"), (6,))
+    toks = tok.to_pylist() if n else []
+    _check_finite("samples", toks, "ego_fut_traj", np.where(mask[..., None], fut, 0.0))
+    _check_finite("samples", toks, "ego_status[5] (speed)", status[:, 5])
+    ft = _tenths(np.where(mask[..., None], fut, 0.0))
+    fx, fy = ft[..., 0], ft[..., 1]
+    traj = traj_phrase(fx, fy, mask)
+    l, w, h = cfg.ego_size
+    size = _join(fmt1([l] * n), "x", fmt1([w] * n), "x", fmt1([h] * n), " m at the origin", sep="")
+    bbox = _join(_const(",", n), _const(" ", n), size, sep="")
+    alp = Pieces("alp", "ego", tok, tok, _const("ego", n), [
+        ("label", _const(EGO_LABEL, n), _const(NO_LABEL_AGENT, n)),
+        ("bbox", bbox, None),
+        ("traj", traj, None),
+    ])
+    _fit_traj(alp, 2, lambda idx: traj_phrase(fx[idx], fy[idx], mask[idx], steps=[1, 3, 5]), cfg.token_budget)
+
+    cmd = _str_col(samples, "command").to_pylist()
+    bad = [i for i, c in enumerate(cmd) if c not in COMMAND_PHRASES]
+    if bad:
+        raise VLPError(f"table samples: command {cmd[bad[0]]!r} of sample {toks[bad[0]]} is not one of "
+                       f"{', '.join(COMMAND_PHRASES)}")
+    command = pa.array([COMMAND_PHRASES[c] for c in cmd], pa.string()) if n else pa.array([], pa.string())
+    speed = _join(_const(", speed ", n), fmt1(status[:, 5]), _const(" m/s", n), sep="")
+
+    def slp_traj(idx=None, steps=None):
+        if idx is None:
+            return _join(speed, traj_phrase(fx, fy, mask, steps=steps), sep="")
+        return _join(speed.take(pa.array(idx)), traj_phrase(fx[idx], fy[idx], mask[idx], steps=steps), sep="")
+
+    slp = Pieces("slp", "ego", tok, tok, _const("ego", n), [
+        (None, _const(SLP_SUBJECT, n), None),
+        ("command", command, None),
+        ("traj", slp_traj(), None),
+    ])
+    _fit_traj(slp, 2, lambda idx: slp_traj(idx, steps=[1, 3, 5]), cfg.token_budget)
+    return alp, slp
+
+
+def fg_pieces(agents, cfg: PromptConfig) -> Pieces:
+    """ALP foreground pieces for agents rows with in_range and a label (caller filters)."""
+    import pyarrow as pa
+
+    _require(agents, "agents", ["token", "sample_token", "label", "x", "y", "l", "w", "h", "yaw",
+                                "fut_traj", "fut_mask"])
+    tok = _str_col(agents, "token")
+    n = len(tok)
+    toks = tok.to_pylist() if n else []
+    cols = {c: agents.column(c).to_numpy().astype(np.float64) for c in ("x", "y", "l", "w", "h", "yaw")}
+    for c, v in cols.items():
+        _check_finite("agents", toks, c, v)
+    fut = _fixed(agents.column("fut_traj"), (6, 2))
+    mask = _fixed(agents.column("fut_mask"), (6,)).astype(bool)
+    _check_finite("agents", toks, "fut_traj", np.where(mask[..., None], fut, 0.0))
+    labels = _str_col(agents, "label")
+    lab = labels.to_pylist()
+    bad = [i for i, v in enumerate(lab) if v not in LABEL_PHRASES]
+    if bad:
+        raise VLPError(f"table agents: label {lab[bad[0]]!r} of annotation {toks[bad[0]]} is not a detection "
+                       f"class ({', '.join(LABEL_PHRASES)})")
+    import pyarrow.compute as pc
+
+    keys = pa.array(list(LABEL_PHRASES), pa.string())
+    phrases = pa.array(list(LABEL_PHRASES.values()), pa.string())
+    label_piece = phrases.take(pc.index_in(labels, value_set=keys))
+    xt, yt = _tenths(cols["x"]), _tenths(cols["y"])
+    bbox = _join(_const(" at ", n), _pair(xt, yt), _const(", ", n), fmt1(cols["l"]), _const("x", n),
+                 fmt1(cols["w"]), _const("x", n), fmt1(cols["h"]), _const(" m, heading ", n),
+                 fmt_deg(cols["yaw"]), _const("°", n), sep="")
+    ft = _tenths(np.where(mask[..., None], fut, 0.0))
+    ox = np.where(mask, ft[..., 0] - xt[:, None], 0)
+    oy = np.where(mask, ft[..., 1] - yt[:, None], 0)
+    p = Pieces("alp", "fg", tok, _str_col(agents, "sample_token"), labels, [
+        ("label", label_piece, _const(NO_LABEL_AGENT, n)),
+        ("bbox", bbox, None),
+        ("traj", traj_phrase(ox, oy, mask), None),
+    ])
+    _fit_traj(p, 2, lambda idx: traj_phrase(ox[idx], oy[idx], mask[idx], steps=[1, 3, 5]), cfg.token_budget)
+    return p
+
+
+def lane_points(points_col, kinds: list, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """list<FLOAT[2]> polylines -> (N, n_points) x and y tenths sampled by arc length.
+
+    Open polylines: fractions 0, 1/(k-1), ..., 1 (both ends). Closed outlines (ped crossings):
+    fractions 0, 1/k, ..., (k-1)/k around the outline."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    arr = points_col.combine_chunks() if isinstance(points_col, pa.ChunkedArray) else points_col
+    n = len(arr)
+    lens = pc.list_value_length(arr).fill_null(0).to_numpy(zero_copy_only=False).astype(np.int64)
+    flat = pc.list_flatten(arr)
+    xy = _fixed(flat, (2,)) if len(flat) else np.zeros((0, 2))
+    starts = np.concatenate([[0], np.cumsum(lens)])[:-1]
+    seg = np.zeros(len(xy))
+    if len(xy) > 1:
+        seg[1:] = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    seg[starts[lens > 0]] = 0.0  # no segment across polylines
+    cum = np.cumsum(seg)  # global, non-decreasing
+    base = cum[np.minimum(starts, max(len(cum) - 1, 0))] if len(cum) else np.zeros(n)
+    total = np.where(lens > 0, cum[np.minimum(starts + lens - 1, max(len(cum) - 1, 0))] - base, 0) if len(cum) else np.zeros(n)
+    closed = np.array([k == "ped_crossing" for k in kinds], dtype=bool)
+    k = np.arange(n_points, dtype=np.float64)
+    frac = np.where(closed[:, None], k / n_points, k / max(n_points - 1, 1))  # (N, P)
+    target = base[:, None] + frac * total[:, None]
+    # first vertex with cum >= target inside each polyline, then interpolate from its predecessor
+    j = np.searchsorted(cum, target, side="left")
+    lo, hi = starts[:, None], (starts + lens - 1)[:, None]
+    j = np.clip(j, lo, hi)
+    i = np.maximum(j - 1, lo)
+    span = cum[j] - cum[i]
+    t = np.where(span > 0, (target - cum[i]) / np.where(span > 0, span, 1.0), 0.0)
+    pts = xy[i] + t[..., None] * (xy[j] - xy[i])  # (N, P, 2)
+    return _tenths(pts[..., 0]), _tenths(pts[..., 1])
+
+
+def lane_pieces(lanes, cfg: PromptConfig) -> Pieces:
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    _require(lanes, "lanes", ["token", "sample_token", "kind", "points"])
+    tok = _str_col(lanes, "token")
+    n = len(tok)
+    toks = tok.to_pylist() if n else []
+    kinds = _str_col(lanes, "kind")
+    kl = kinds.to_pylist()
+    bad = [i for i, v in enumerate(kl) if v not in LANE_PHRASES]
+    if bad:
+        raise VLPError(f"table lanes: kind {kl[bad[0]]!r} of {toks[bad[0]]} is not one of {', '.join(LANE_PHRASES)}")
+    lens = pc.list_value_length(lanes.column("points")).fill_null(0).to_numpy(zero_copy_only=False)
+    if n and (lens == 0).any():
+        raise VLPError(f"table lanes: {int((lens == 0).sum())} element(s) without points, "
+                       f"first {toks[int(np.flatnonzero(lens == 0)[0])]}")
+    xt, yt = lane_points(lanes.column("points"), kl, cfg.lane_points)
+    if n and not np.isfinite(xt.astype(float)).all():
+        raise VLPError("table lanes: non-finite points")
+    pts = []
+    for k in range(cfg.lane_points):
+        p = _pair(xt[:, k], yt[:, k])
+        if k > 0:  # a repeated point (short or degenerate element) is written once
+            same = (xt[:, k] == xt[:, k - 1]) & (yt[:, k] == yt[:, k - 1])
+            p = pc.if_else(pa.array(same), pa.scalar(None, pa.string()), p)
+        pts.append(p)
+    keys = pa.array(list(LANE_PHRASES), pa.string())
+    phrases = pa.array(list(LANE_PHRASES.values()), pa.string())
+    label_piece = phrases.take(pc.index_in(kinds, value_set=keys))
+    where = _join(_const(" through ", n), _join(*pts, sep=" "), sep="")
+    return Pieces("alp", "lane", tok, _str_col(lanes, "sample_token"), kinds, [
+        ("label", label_piece, _const(NO_LABEL_LANE, n)),
+        ("bbox", where, None),
+    ])
+
+
+# ----------------------------------------------------------------------------- hashing, table
+
+
+def text_hashes(texts) -> "pa.Array":
+    """sha256 hex of the UTF-8 text of each string."""
+    import pyarrow as pa
+
+    sha = hashlib.sha256
+    return pa.array([sha(s.encode("utf-8")).hexdigest() for s in texts.to_pylist()], pa.string())
+
+
+PROMPT_COLUMNS = ("key", "paradigm", "kind", "token", "sample_token", "city", "split", "variant",
+                  "text", "text_hash", "label", "template_version", "n_tokens")
+
+
+def prompt_schema():
+    import pyarrow as pa
+
+    s = pa.string()
+    return pa.schema([("key", s), ("paradigm", s), ("kind", s), ("token", s), ("sample_token", s),
+                      ("city", s), ("split", s), ("variant", s), ("text", s), ("text_hash", s),
+                      ("label", s), ("template_version", pa.int32()), ("n_tokens", pa.int32())])
+
+
+def pieces_tables(p: Pieces, variants: tuple, city, split):
+    """Yield (variant, pa.Table) for one kind: one table per variant."""
+    import pyarrow as pa
+
+    n = len(p.token)
+    groups = GROUPS[(p.paradigm, p.kind)]
+    full_text = full_hash = None
+    for v in variants:
+        same_as_full = DROPS[v] not in groups
+        if same_as_full and full_text is not None:
+            text, hashes = full_text, full_hash
+        else:
+            text = p.text(v)
+            hashes = text_hashes(text)
+            if v == "full" or same_as_full:
+                full_text, full_hash = text, hashes
+        n_tok = estimate_clip_tokens(text)
+        key = _join(_const(f"{p.paradigm}/{p.kind}/{v}/", n), p.token, sep="")
+        yield v, pa.table({
+            "key": key, "paradigm": _const(p.paradigm, n), "kind": _const(p.kind, n), "token": p.token,
+            "sample_token": p.sample_token, "city": city, "split": split, "variant": _const(v, n),
+            "text": text, "text_hash": hashes, "label": p.label,
+            "template_version": pa.array(np.full(n, TEMPLATE_VERSION, dtype=np.int32)),
+            "n_tokens": pa.array(n_tok.astype(np.int32)),
+        }, schema=prompt_schema())
+
+
+def _lookup(sample_tokens, samples_tok, values):
+    """values[index of sample token] for each sample token (all present: caller filtered)."""
+    import pyarrow.compute as pc
+
+    idx = pc.index_in(sample_tokens, value_set=samples_tok)
+    return values.take(idx)
+
+
+def select_rows(samples, agents, lanes, split: str):
+    """Filter to the split; agents to in_range & labelled. -> (samples, agents, lanes, scenes)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from data.splits import resolve_split
+
+    _require(samples, "samples", ["sample_token", "scene_name", "city", "split"])
+    _require(agents, "agents", ["sample_token", "label", "in_range"])
+    _require(lanes, "lanes", ["sample_token"])
+    scenes = resolve_split(split, samples)
+    keep = pc.is_in(_str_col(samples, "scene_name"), value_set=pa.array(sorted(scenes), pa.string()))
+    samples = samples.filter(keep)
+    stok = _str_col(samples, "sample_token")
+    a_keep = pc.and_(pc.and_(pc.is_in(_str_col(agents, "sample_token"), value_set=stok),
+                             pc.fill_null(agents.column("in_range"), False)),
+                     pc.not_equal(pc.fill_null(_str_col(agents, "label"), ""), ""))
+    agents = agents.filter(a_keep)
+    lanes = lanes.filter(pc.is_in(_str_col(lanes, "sample_token"), value_set=stok))
+    return samples, agents, lanes, scenes
+
+
+def render_prompts(samples, agents, lanes, cfg: PromptConfig | None = None, progress: bool = False):
+    """Yield (paradigm, kind, variant, pa.Table, Pieces) for every kind and variant (no I/O).
+
+    `samples`, `agents`, `lanes` are pyarrow tables with the columns of docs/contracts.md,
+    already filtered to the wanted split (see `select_rows`)."""
+    cfg = cfg or PromptConfig()
+    variants = parse_variants(cfg.variants)
+    stok = _str_col(samples, "sample_token")
+    city = _str_col(samples, "city")
+    split = _str_col(samples, "split")
+    alp_ego, slp_ego = ego_pieces(samples, cfg)
+    fg = fg_pieces(agents, cfg)
+    fg_city, fg_split = _lookup(fg.sample_token, stok, city), _lookup(fg.sample_token, stok, split)
+    lane = lane_pieces(lanes, cfg)
+    ln_city, ln_split = _lookup(lane.sample_token, stok, city), _lookup(lane.sample_token, stok, split)
+    for p, c, s in ((alp_ego, city, split), (fg, fg_city, fg_split), (lane, ln_city, ln_split),
+                    (slp_ego, city, split)):
+        for v, t in pieces_tables(p, variants, c, s):
+            yield p.paradigm, p.kind, v, t, p
+
+
+# ----------------------------------------------------------------------------- build
+
+
+def _tables_fingerprint_input(tables_dir: Path) -> str:
+    m = tables_dir / "manifest.json"
+    if not m.is_file():
+        raise VLPError(f"{m} not found: the derived tables are missing (run `cli.py build-tables` first)")
+    from data.io import sha256_file
+
+    return sha256_file(m)
+
+
+def prompts_fingerprint(work: Path, cfg: PromptConfig) -> dict:
+    """The explicit inputs of a build (stored in WORK/prompts/manifest.json)."""
+    return {
+        "format": FORMAT_VERSION,
+        "template_version": TEMPLATE_VERSION,
+        "tables_manifest_sha256": _tables_fingerprint_input(Path(work) / "tables"),
+        "variants": list(parse_variants(cfg.variants)),
+        "split": cfg.split,
+        "config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()
+                   if k not in ("variants", "split")},
+    }
+
+
+def prompts_up_to_date(work: Path, cfg: PromptConfig) -> dict | None:
+    """The stored manifest when prompts.parquet matches the inputs, else None."""
+    from data.io import fingerprint
+
+    out = Path(work) / "prompts"
+    mpath, ppath = out / "manifest.json", out / "prompts.parquet"
+    if not (mpath.is_file() and ppath.is_file()):
+        return None
+    try:
+        man = json.loads(mpath.read_text())
+    except (OSError, ValueError):
+        return None
+    if man.get("fingerprint") != fingerprint(prompts_fingerprint(work, cfg)):
+        return None
+    if man.get("bytes") != ppath.stat().st_size:
+        return None
+    return man
+
+
+def format_stats(stats: list[dict]) -> str:
+    """Aligned summary table: rows, distinct share, token max / p99 per kind and variant."""
+    head = ("kind", "variant", "rows", "distinct", "share", "tok max", "tok p99", "1s-steps", "over")
+    rows = [(d["kind"], d["variant"], f"{d['rows']:,}", f"{d['distinct']:,}",
+             f"{d['distinct'] / d['rows']:.3f}" if d["rows"] else "-", str(d["max_tokens"]),
+             str(d["p99_tokens"]), f"{d['coarse']:,}", f"{d['over_budget']:,}") for d in stats]
+    widths = [max(len(r[i]) for r in [head] + rows) for i in range(len(head))]
+    line = lambda r: "  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+    return "\n".join([line(head), line(tuple("-" * w for w in widths))] + [line(r) for r in rows])
+
+
+def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progress: bool = False) -> list[dict]:
+    """Render and write prompts.parquet atomically; -> per kind/variant stats."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+    from tqdm import tqdm
+
+    from data.io import atomic_path
+
+    variants = parse_variants(cfg.variants)
+    stats = []
+    bar = tqdm(total=len(KINDS) * len(variants), desc="prompts", unit="part", disable=not progress,
+               file=sys.stderr)
+    with atomic_path(path) as tmp:
+        with pq.ParquetWriter(tmp, prompt_schema(), compression="zstd") as w:
+            for paradigm, kind, v, t, p in render_prompts(samples, agents, lanes, cfg):
+                w.write_table(t, row_group_size=1 << 20)
+                n_tok = t.column("n_tokens").to_numpy()
+                stats.append({
+                    "kind": f"{paradigm}/{kind}", "variant": v, "rows": t.num_rows,
+                    "distinct": pc.count_distinct(t.column("text_hash")).as_py() if t.num_rows else 0,
+                    "max_tokens": int(n_tok.max()) if len(n_tok) else 0,
+                    "p99_tokens": int(np.percentile(n_tok, 99, method="higher")) if len(n_tok) else 0,
+                    "coarse": p.extra.get("coarse", 0), "over_budget": int((n_tok > cfg.token_budget).sum()),
+                })
+                bar.update(1)
+    bar.close()
+    return stats
+
+
+def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=None, progress: bool = True,
+                  log=print) -> dict:
+    """Build WORK/prompts/prompts.parquet (+ manifest.json, written last). A rerun with unchanged
+    inputs (tables manifest, template version, variants, split, config) is a no-op.
+
+    -> the manifest dict, with "noop": True when nothing was rebuilt."""
+    from data.io import fingerprint, sha256_file, write_json_atomic
+
+    cfg = cfg or PromptConfig()
+    cfg.variants = parse_variants(cfg.variants)
+    work = Path(work)
+    t0 = time.perf_counter()
+    if dataroot is not None:
+        from data.tables import ensure_tables
+
+        ensure_tables(dataroot, version, work, progress=progress)
+    elif not (work / "tables" / "manifest.json").is_file():
+        raise VLPError(f"{work / 'tables'}: no derived tables; pass --dataroot/--version "
+                       "(or run `cli.py build-tables` first)")
+    man = prompts_up_to_date(work, cfg)
+    if man is not None:
+        log(f"prompts up to date: {work / 'prompts' / 'prompts.parquet'} ({man['rows']:,} rows, "
+            f"fingerprint {man['fingerprint'][:12]}); nothing to do")
+        return dict(man, noop=True)
+    from data.tables import load_table
+
+    inputs = prompts_fingerprint(work, cfg)
+    samples = load_table(work, "samples")
+    agents = load_table(work, "agents", columns=["token", "sample_token", "label", "x", "y", "l", "w", "h", "yaw",
+                                                 "fut_traj", "fut_mask", "in_range"])
+    lanes = load_table(work, "lanes", columns=["token", "sample_token", "kind", "points"])
+    samples, agents, lanes, scenes = select_rows(samples, agents, lanes, cfg.split)
+    out = work / "prompts" / "prompts.parquet"
+    stats = write_prompts(out, samples, agents, lanes, cfg, progress=progress)
+    man = {
+        "format": FORMAT_VERSION, "template_version": TEMPLATE_VERSION,
+        "fingerprint": fingerprint(inputs), "inputs": inputs,
+        "rows": int(sum(d["rows"] for d in stats)), "bytes": out.stat().st_size,
+        "sha256": sha256_file(out), "scenes": len(scenes), "samples": samples.num_rows, "stats": stats,
+    }
+    write_json_atomic(work / "prompts" / "manifest.json", man)
+    log(f"wrote {out} ({man['rows']:,} rows, {len(scenes)} scenes, {samples.num_rows:,} samples) "
+        f"in {time.perf_counter() - t0:.1f} s")
+    log(format_stats(stats))
+    return dict(man, noop=False)
