@@ -132,20 +132,34 @@ def train_ego_mlp(feats: np.ndarray, traj: np.ndarray, mask: np.ndarray, cfg: Eg
     from tqdm import tqdm
 
     t0 = time.perf_counter()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a few-thousand-parameter MLP: threading only adds overhead (and contention)
+    try:
+        loss_val = _fit(net, opt, sched, x, y, m, cfg, gen, tqdm(range(cfg.epochs), desc="ego-mlp", unit="epoch",
+                                                                 disable=not progress, leave=False))
+    finally:
+        torch.set_num_threads(threads)
+    info = {"n_train": int(len(x)), "final_loss_l1": loss_val, "train_s": time.perf_counter() - t0}
+    return EgoMLP(net, mean.astype(np.float32), std, cfg, info)
+
+
+def _fit(net, opt, sched, x, y, m, cfg: EgoMLPConfig, gen, epochs) -> float:
+    """The training loop; returns the last batch's L1 loss."""
+    import torch
+
     loss_val = float("nan")
-    for _ in tqdm(range(cfg.epochs), desc="ego-mlp", unit="epoch", disable=not progress, leave=False):
+    for _ in epochs:
         perm = torch.randperm(len(x), generator=gen)
         for i in range(0, len(x), cfg.batch_size):
             b = perm[i : i + cfg.batch_size]
             pred = net(x[b]).reshape(-1, N_STEPS, 2)  # (B, 6, 2)
-            loss = ((pred - y[b]).abs() * m[b]).sum() / (m[b].sum() * 2).clamp(min=1)
+            loss = ((pred - y[b]).abs() * m[b]).sum() / (m[b].sum() * 2).clamp(min=1)  # mean L1 over valid coords
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sched.step()
             loss_val = float(loss.detach())
-    info = {"n_train": int(len(x)), "final_loss_l1": loss_val, "train_s": time.perf_counter() - t0}
-    return EgoMLP(net, mean.astype(np.float32), std, cfg, info)
+    return loss_val
 
 
 # --------------------------------------------------------------------------- predict-style dicts
