@@ -1,0 +1,878 @@
+"""Derived per-sample tables from a nuScenes-format dataroot: samples, agents, lanes, cameras.
+
+`ensure_tables(dataroot, version, work)` builds `WORK/tables/*.parquet` when they are missing
+or stale and is a no-op otherwise; `WORK/tables/manifest.json` is written last and is the
+commit marker. Staleness is a content fingerprint: sha256 of every input file (the 13 JSON
+tables, vlp_splits.json, the map expansion files, the official split lists when used) plus
+the build config and `FORMAT_VERSION` (bump it by hand when the tables' meaning changes).
+No file times go into the key.
+
+Frames and rules (docs/contracts.md):
+- Geometry is in the sample's current ego frame: the ego pose of its LIDAR_TOP keyframe
+  (x forward, y left, z up, metres).
+- Ego future: the ego poses of the next 6 keyframes via `sample.next`; mask 0 past the scene end.
+- Command: VAD's rule on the last valid future point (y >= 2 left, y <= -2 right, else
+  straight; no valid point -> straight); command_id in VAD's order (0 right, 1 left, 2 straight).
+- ego_status: (vx, vy, ax, ay, yaw_rate, speed) in the current ego frame from keyframe poses,
+  causal where possible: velocity from the previous keyframe (forward difference at a scene's
+  first keyframe), acceleration from the two previous velocities (0 at the first two
+  keyframes), yaw rate like velocity.
+- Agents: box centre and yaw in the current ego frame; velocity by the devkit's
+  `box_velocity` (centred difference over prev/next annotation, `max_time_diff` 1.5 s,
+  doubled for the centred case, one-sided at a chain end, NaN when neither or the gap is too
+  long), rotated into the ego frame; the future: `sample_annotation.next` chain, 6 steps,
+  positions and yaw in the current ego frame, a step valid only while the chain's
+  annotation lies on the k-th next keyframe of the same scene (a gap ends the future).
+- Lanes: dividers (road_divider, lane_divider), ped crossings (closed outline) and road
+  boundaries (rings of the union of road_segment and lane polygons) as polylines clipped to
+  VAD's range (x in [-30, 30], y in [-15, 15]); a clipped element that falls apart into
+  several pieces gives one row per piece (element_token `<token>`, `<token>#1`, ...).
+- Cameras: 6 views; cam2ego maps camera coordinates into the sample's current ego frame via
+  the ego pose at the camera's own timestamp (ego motion between camera and lidar included).
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from data.errors import VLPError
+
+FORMAT_VERSION = 1  # bump by hand when the tables' content or meaning changes
+TABLE_NAMES: tuple[str, ...] = ("samples", "agents", "lanes", "cameras")
+COMMANDS: tuple[str, ...] = ("right", "left", "straight")  # index = command_id (VAD's order)
+
+
+@dataclass
+class TablesConfig:
+    fut_steps: int = 6                     # future keyframes (3 s at 2 Hz)
+    x_range: tuple = (-30.0, 30.0)         # m, ego frame, VAD's perception/map range (forward)
+    y_range: tuple = (-15.0, 15.0)         # m, ego frame (left)
+    max_time_diff: float = 1.5             # s, devkit box_velocity (doubled for centred differences)
+    command_threshold: float = 2.0         # m, |y| of the last valid future point for left/right
+    boundary_chunk: int = 64               # vertices per piece of a boundary ring (clip speed only)
+
+
+# --------------------------------------------------------------------------------------------
+# small helpers
+
+class _Log:
+    """Collects warnings (printed to stderr as `warning: ...`) and per-stage wall times."""
+
+    def __init__(self, progress: bool):
+        self.progress = progress
+        self.warnings: list[str] = []
+        self.timings: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def warn(self, msg: str) -> None:
+        self.warnings.append(msg)
+        print(f"warning: {msg}", file=sys.stderr)
+
+    def info(self, msg: str) -> None:
+        if self.progress:
+            print(msg, file=sys.stderr)
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.timings[stage] = round(self.timings.get(stage, 0.0) + now - self._t, 4)
+        self._t = now
+
+
+def _fsl(values: np.ndarray, *shape: int):
+    """numpy `(N, *shape)` -> nested Arrow fixed_size_list (DuckDB FLOAT[a][b] ...)."""
+    import pyarrow as pa
+
+    arr = pa.array(np.ascontiguousarray(values).reshape(-1))
+    for n in reversed(shape):
+        arr = pa.FixedSizeListArray.from_arrays(arr, n)
+    return arr
+
+
+def _tables_dir(work: str | os.PathLike) -> Path:
+    return Path(work) / "tables"
+
+
+def _build_cmd(work: Any, dataroot: Any = None, version: str | None = None) -> str:
+    d = dataroot if dataroot is not None else "DATAROOT"
+    v = f" --version {version}" if version else ""
+    return f"python cli.py build-tables --dataroot {d}{v} --work {work}"
+
+
+# --------------------------------------------------------------------------------------------
+# fingerprint, ensure, load
+
+def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConfig | None = None
+                      ) -> tuple[str, dict[str, str]]:
+    """-> (fingerprint hex, {input file (relative): sha256}). Content only, no file times."""
+    from data.io import fingerprint, sha256_file
+    from data.nuscenes import input_files
+    from data.splits import OFFICIAL_SPLITS
+
+    root = Path(dataroot)
+    cfg = cfg or TablesConfig()
+    files: dict[str, str] = {}
+    for p in input_files(root, version):
+        if not p.is_file():
+            continue  # a missing table is reported by the reader with its name
+        files[str(p.relative_to(root))] = sha256_file(p)
+    if not (root / version / "vlp_splits.json").is_file() and OFFICIAL_SPLITS.is_file():
+        files["<toolkit>/data/nuscenes_splits.json"] = sha256_file(OFFICIAL_SPLITS)
+    fp = fingerprint({"format": FORMAT_VERSION, "version": version, "config": asdict(cfg), "files": files})
+    return fp, files
+
+
+def read_manifest(work: str | os.PathLike) -> dict | None:
+    import json
+
+    p = _tables_dir(work) / "manifest.json"
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text())
+    except ValueError:
+        return None
+
+
+def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
+                  cfg: TablesConfig | None = None) -> tuple[bool, str, str, str]:
+    """-> (up to date?, reason, resolved version, current fingerprint)."""
+    from data.nuscenes import resolve_version
+
+    version = resolve_version(dataroot, version)
+    fp, _ = input_fingerprint(dataroot, version, cfg)
+    man = read_manifest(work)
+    if man is None:
+        return False, "no manifest.json", version, fp
+    if man.get("fingerprint") != fp:
+        return False, "inputs changed (fingerprint differs)", version, fp
+    missing = [n for n in TABLE_NAMES if not (_tables_dir(work) / f"{n}.parquet").is_file()]
+    if missing:
+        return False, f"missing {', '.join(missing)}", version, fp
+    return True, "up to date", version, fp
+
+
+def ensure_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
+                  progress: bool = True, force: bool = False, cfg: TablesConfig | None = None) -> Path:
+    """Build WORK/tables when missing or stale (or `force`); otherwise a no-op that says so."""
+    ok, reason, version, fp = tables_status(dataroot, version, work, cfg)
+    out = _tables_dir(work)
+    if ok and not force:
+        if progress:
+            print(f"tables in {out} are up to date (fingerprint {fp[:12]}); nothing to do", file=sys.stderr)
+        return out
+    if progress:
+        print(f"building tables in {out} ({'forced' if ok else reason})", file=sys.stderr)
+    build_tables(dataroot, version, work, progress=progress, cfg=cfg)
+    return out
+
+
+def load_table(work: str | os.PathLike, name: str, columns: list[str] | None = None):
+    """WORK/tables/<name>.parquet -> pyarrow.Table (VLPError naming the file and the command to run)."""
+    import pyarrow.parquet as pq
+
+    if name not in TABLE_NAMES:
+        raise VLPError(f"unknown table {name!r} (tables: {', '.join(TABLE_NAMES)})")
+    d = _tables_dir(work)
+    path = d / f"{name}.parquet"
+    if not path.is_file():
+        raise VLPError(f"{path}: table {name!r} not built; run `{_build_cmd(work)}` first")
+    if not (d / "manifest.json").is_file():
+        raise VLPError(f"{d / 'manifest.json'}: missing, the tables in {d} are incomplete; "
+                       f"run `{_build_cmd(work)}` first")
+    try:
+        return pq.read_table(path, columns=columns)
+    except (KeyError, ValueError) as e:  # unknown column
+        raise VLPError(f"{path}: table {name!r}: {e}") from None
+    except OSError as e:
+        raise VLPError(f"{path}: table {name!r} unreadable ({e}); rerun `{_build_cmd(work)} --force`") from None
+
+
+# --------------------------------------------------------------------------------------------
+# the build
+
+@dataclass
+class _Samples:
+    rows: np.ndarray          # (S,) row in db sample table, in output order
+    scene_of: np.ndarray      # (S,) scene row
+    frame_idx: np.ndarray     # (S,)
+    nextk: np.ndarray         # (S, K) output positions of the k-th next keyframe, -1 past the end
+    prev: np.ndarray          # (S,) output position of the previous keyframe, -1 at the start
+    pos_of_row: np.ndarray    # (n_sample_rows,) output position, -1 for dropped samples
+    ego_t: np.ndarray = field(default=None)  # (S, 3) LIDAR_TOP keyframe ego translation (global)
+    ego_q: np.ndarray = field(default=None)  # (S, 4)
+    ego_R: np.ndarray = field(default=None)  # (S, 3, 3)
+    lidar_sd: np.ndarray = field(default=None)  # (S,) sample_data row of LIDAR_TOP
+
+
+def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
+                 progress: bool = True, cfg: TablesConfig | None = None) -> dict:
+    """Build all four tables and the manifest (written last). Returns the manifest."""
+    import pyarrow as pa
+
+    from data import nuscenes
+    from data.io import sha256_file, write_json_atomic, write_parquet_atomic
+
+    cfg = cfg or TablesConfig()
+    root = Path(dataroot)
+    version = nuscenes.resolve_version(root, version)
+    out = _tables_dir(work)
+    log = _Log(progress)
+    t0 = time.perf_counter()
+    fp, files = input_fingerprint(root, version, cfg)
+    log.lap("fingerprint")
+    # A rebuild first withdraws the old commit marker: a crash midway leaves no manifest
+    # pointing at a mix of old and new tables.
+    (out / "manifest.json").unlink(missing_ok=True)
+
+    db = nuscenes.load(root, version, progress=progress)
+    for rel, h in db.hashes.items():
+        if files.get(rel) != h:
+            raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
+    log.lap("read")
+
+    scenes = _scene_info(db, log)
+    smp = _order_samples(db, scenes, cfg, log)
+    sd = _keyframe_sample_data(db, smp, log)
+    samples = _samples_table(db, scenes, smp, sd, cfg, log)
+    log.lap("samples")
+    agents = _agents_table(db, smp, cfg, log)
+    log.lap("agents")
+    cameras = _cameras_table(db, smp, sd, log)
+    log.lap("cameras")
+    lanes, map_hashes = _lanes_table(root, samples, cfg, log)
+    log.lap("lanes")
+    for rel, h in map_hashes.items():
+        if files.get(rel) != h:
+            raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
+    del db
+
+    tables = {"samples": samples, "agents": agents, "lanes": lanes, "cameras": cameras}
+    entries = {}
+    for name in TABLE_NAMES:
+        path = out / f"{name}.parquet"
+        t = tables[name]
+        md = dict(t.schema.metadata or {})
+        md[b"vlp_fingerprint"] = fp.encode()
+        t = t.replace_schema_metadata(md)
+        write_parquet_atomic(path, t, row_group_size=1 << 17)
+        entries[name] = {"file": path.name, "rows": t.num_rows, "sha256": sha256_file(path)}
+        log.lap(f"write {name}")
+    nan_v = int(np.isnan(agents.column("vx").to_numpy(zero_copy_only=False)).sum()) if agents.num_rows else 0
+    manifest = {
+        "format": FORMAT_VERSION,
+        "fingerprint": fp,
+        "dataroot": str(root.resolve()),
+        "version": version,
+        "config": asdict(cfg),
+        "inputs": files,
+        "tables": entries,
+        "stats": {"scenes": len(set(samples.column("scene_token").to_pylist())),
+                  "agents_nan_velocity": nan_v},
+        "warnings": log.warnings,
+        "timings_s": log.timings,
+        "total_s": round(time.perf_counter() - t0, 3),
+    }
+    write_json_atomic(out / "manifest.json", manifest)
+    log.info(f"tables written to {out}: " + ", ".join(f"{n} {e['rows']} rows" for n, e in entries.items())
+             + f" in {manifest['total_s']:.1f} s")
+    return manifest
+
+
+# -- scenes and samples ---------------------------------------------------------------------
+
+@dataclass
+class _Scenes:
+    names: list[str]
+    tokens: list[str]
+    location: list[str]   # per scene row
+    city: list[str]
+    split: list[str]
+    lists: dict | None
+    lists_source: str
+
+
+def _scene_info(db, log: _Log) -> _Scenes:
+    from data.nuscenes import LOCATIONS
+    from data.splits import load_split_lists, scene_split_names
+
+    names = db.strings("scene", "name")
+    tokens = db.strings("scene", "token")
+    db.index("scene")
+    log_rows = db.refs("scene", "log_token", "log")
+    locs_by_log = db.strings("log", "location")
+    location = [locs_by_log[i] for i in log_rows]
+    for j, loc in enumerate(location):
+        if loc not in LOCATIONS:
+            lr = int(log_rows[j])
+            n_bad = sum(1 for l in location if l not in LOCATIONS)
+            raise VLPError(f"{db.file('log')}: token {db.records['log'][lr]['token']!r} field 'location': "
+                           f"unknown location {loc!r} (scene {names[j]!r}; known: {', '.join(LOCATIONS)})"
+                           + (f" ({n_bad} scenes like this)" if n_bad > 1 else ""))
+    city = [LOCATIONS[l] for l in location]
+    try:
+        lists, source = load_split_lists(db.dataroot, db.version)
+        split = scene_split_names(names, lists, db.version)
+        unlisted = sum(1 for s in split if not s)
+        if unlisted:
+            log.warn(f"{unlisted} of {len(names)} scenes are in no split of {source}; their split is ''")
+    except VLPError as e:
+        log.warn(f"{e}; the split column is '' for every scene")
+        lists, source, split = None, "", [""] * len(names)
+    return _Scenes(names, tokens, location, city, split, lists, source)
+
+
+def _order_samples(db, scenes: _Scenes, cfg: TablesConfig, log: _Log) -> _Samples:
+    """Walk each scene's keyframe chain (first_sample_token, sample.next) -> output order."""
+    n_rows = len(db.records["sample"])
+    scene_of_row = db.refs("sample", "scene_token", "scene")
+    nxt_row = db.refs("sample", "next", "sample", allow_empty=True)
+    sidx = db.index("sample")
+    first = db.values("scene", "first_sample_token")
+    rows: list[int] = []
+    scene_of: list[int] = []
+    frame: list[int] = []
+    empty: list[str] = []
+    for j, tok in enumerate(first):
+        if tok == "" or tok is None:
+            empty.append(scenes.names[j])
+            continue
+        if tok not in sidx:
+            raise VLPError(f"{db.file('scene')}: token {scenes.tokens[j]!r} field 'first_sample_token': "
+                           f"sample {tok!r} does not exist")
+        r = sidx[tok]
+        k = 0
+        while r >= 0:
+            if scene_of_row[r] != j:
+                rec = db.records["sample"][r]
+                raise VLPError(f"{db.file('sample')}: token {rec['token']!r} field 'scene_token': the sample is "
+                               f"in the keyframe chain of scene {scenes.names[j]!r} but names another scene")
+            if k > n_rows:
+                raise VLPError(f"{db.file('sample')}: scene {scenes.names[j]!r}: the sample.next chain has a cycle")
+            rows.append(r)
+            scene_of.append(j)
+            frame.append(k)
+            k += 1
+            r = int(nxt_row[r])
+    if empty:
+        log.warn(f"skipped {len(empty)} empty scene(s) with no keyframes: {', '.join(empty[:5])}"
+                 + (" ..." if len(empty) > 5 else ""))
+    rows_a = np.asarray(rows, dtype=np.int64)
+    pos_of_row = np.full(n_rows, -1, dtype=np.int64)
+    pos_of_row[rows_a] = np.arange(len(rows_a))
+    if len(rows_a) != len(set(rows)):
+        raise VLPError(f"{db.file('sample')}: some samples lie in the keyframe chains of several scenes")
+    orphans = n_rows - len(rows_a)
+    if orphans:
+        log.warn(f"skipped {orphans} sample(s) that no scene's keyframe chain reaches")
+    s = len(rows_a)
+    nxt = np.where(nxt_row[rows_a] >= 0, pos_of_row[np.maximum(nxt_row[rows_a], 0)], -1)
+    nextk = np.full((s, cfg.fut_steps), -1, dtype=np.int64)
+    cur = nxt
+    for k in range(cfg.fut_steps):
+        nextk[:, k] = cur
+        cur = np.where(cur >= 0, nxt[np.maximum(cur, 0)], -1)
+    prev = np.full(s, -1, dtype=np.int64)
+    has = nxt >= 0
+    prev[nxt[has]] = np.flatnonzero(has)
+    return _Samples(rows=rows_a, scene_of=np.asarray(scene_of, dtype=np.int64),
+                    frame_idx=np.asarray(frame, dtype=np.int64), nextk=nextk, prev=prev, pos_of_row=pos_of_row)
+
+
+@dataclass
+class _KeySD:
+    rows: np.ndarray      # keyframe sample_data rows (kept samples only)
+    pos: np.ndarray       # output sample position of each
+    channel: list[str]
+    ego_t: np.ndarray     # (n, 3)
+    ego_q: np.ndarray     # (n, 4)
+    cs_rows: np.ndarray   # calibrated_sensor row
+
+
+def _keyframe_sample_data(db, smp: _Samples, log: _Log) -> _KeySD:
+    from data.geometry import quat_to_matrix
+    from data.nuscenes import CAMERAS, LIDAR
+
+    key = np.asarray(db.values("sample_data", "is_key_frame"), dtype=bool)
+    rows = np.flatnonzero(key)
+    srow = db.refs("sample_data", "sample_token", "sample", rows=rows)
+    pos = smp.pos_of_row[srow]
+    keep = pos >= 0
+    rows, pos = rows[keep], pos[keep]
+    cs = db.refs("sample_data", "calibrated_sensor_token", "calibrated_sensor", rows=rows)
+    sensor_of_cs = db.refs("calibrated_sensor", "sensor_token", "sensor")
+    channels = db.strings("sensor", "channel")
+    channel = [channels[sensor_of_cs[c]] for c in cs]
+    wanted = set(CAMERAS) | {LIDAR}
+    sel = np.asarray([c in wanted for c in channel], dtype=bool)
+    rows, pos, cs = rows[sel], pos[sel], cs[sel]
+    channel = [c for c, k in zip(channel, sel) if k]
+    ep = db.refs("sample_data", "ego_pose_token", "ego_pose", rows=rows)
+    ego_t = db.floats("ego_pose", "translation", 3, rows=ep)
+    ego_q = db.quats("ego_pose", "rotation", rows=ep)
+    # the sample's ego frame: its LIDAR_TOP keyframe
+    s = len(smp.rows)
+    is_lidar = np.asarray([c == LIDAR for c in channel], dtype=bool)
+    lid = np.flatnonzero(is_lidar)
+    counts = np.bincount(pos[lid], minlength=s)
+    if (counts == 0).any():
+        p = int(np.flatnonzero(counts == 0)[0])
+        tok = db.records["sample"][smp.rows[p]]["token"]
+        raise VLPError(f"{db.file('sample_data')}: sample {tok!r} has no LIDAR_TOP keyframe "
+                       f"(field 'sample_token'; {int((counts == 0).sum())} samples like this); "
+                       "the ego frame is the LIDAR_TOP keyframe's ego pose")
+    if (counts > 1).any():
+        p = int(np.flatnonzero(counts > 1)[0])
+        tok = db.records["sample"][smp.rows[p]]["token"]
+        raise VLPError(f"{db.file('sample_data')}: sample {tok!r} has {counts[p]} LIDAR_TOP keyframes "
+                       "(field 'is_key_frame'); expected one")
+    lidar_sd = np.empty(s, dtype=np.int64)
+    lidar_sd[pos[lid]] = lid
+    smp.lidar_sd = lidar_sd
+    smp.ego_t = ego_t[lidar_sd]
+    smp.ego_q = ego_q[lidar_sd]
+    smp.ego_R = quat_to_matrix(smp.ego_q)
+    return _KeySD(rows=rows, pos=pos, channel=channel, ego_t=ego_t, ego_q=ego_q, cs_rows=cs)
+
+
+def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesConfig, log: _Log):
+    import json
+
+    import pyarrow as pa
+
+    from data.geometry import matrix_yaw, wrap_angle
+    from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY
+
+    s = len(smp.rows)
+    ts = db.floats("sample", "timestamp").astype(np.int64)[smp.rows]
+    R, t = smp.ego_R, smp.ego_t
+    fut, mask = _future_in_frame(t[smp.nextk.clip(0)], smp.nextk >= 0, R, t)  # (S,K,3), (S,K)
+    fut_xy = fut[..., :2]
+    n_valid = mask.sum(axis=1)
+    last = np.where(n_valid[:, None] > 0, fut_xy[np.arange(s), np.maximum(n_valid - 1, 0)][:, None, :], 0.0)[:, 0]
+    cmd_id = command_ids(last[:, 1], cfg.command_threshold)
+    # ego status from neighbouring keyframes (causal where possible)
+    yaw = matrix_yaw(R)
+    tsec = ts * 1e-6
+    prev, nxt = smp.prev, smp.nextk[:, 0]
+    has_p, has_n = prev >= 0, nxt >= 0
+    a_i = np.where(has_p, prev, np.where(has_n, np.arange(s), np.arange(s)))
+    b_i = np.where(has_p, np.arange(s), np.where(has_n, nxt, np.arange(s)))
+    dt = tsec[b_i] - tsec[a_i]
+    good = dt > 0
+    dts = np.where(good, dt, 1.0)
+    v_g = np.where(good[:, None], (t[b_i] - t[a_i]) / dts[:, None], 0.0)  # (S, 3) global
+    yaw_rate = np.where(good, wrap_angle(yaw[b_i] - yaw[a_i]) / dts, 0.0)
+    dtp = np.where(has_p, tsec - tsec[np.maximum(prev, 0)], 1.0)
+    acc_ok = has_p & (dtp > 0)
+    a_g = np.where(acc_ok[:, None], (v_g - v_g[np.maximum(prev, 0)]) / np.where(acc_ok, dtp, 1.0)[:, None], 0.0)
+    v_e = np.einsum("sji,sj->si", R, v_g)
+    a_e = np.einsum("sji,sj->si", R, a_g)
+    speed = np.linalg.norm(v_e[:, :2], axis=1)
+    ego_status = np.stack([v_e[:, 0], v_e[:, 1], a_e[:, 0], a_e[:, 1], yaw_rate, speed], axis=1)
+
+    sample_tok = np.asarray(db.strings("sample", "token"), dtype=object)[smp.rows]
+    prev_tok = np.where(has_p, sample_tok[np.maximum(prev, 0)], "")
+    next_tok = np.where(has_n, sample_tok[np.maximum(nxt, 0)], "")
+    sc = smp.scene_of
+    col = lambda lst: [lst[i] for i in sc]  # noqa: E731
+    table = pa.table({
+        "sample_token": pa.array(sample_tok.tolist(), pa.string()),
+        "scene_token": pa.array(col(scenes.tokens), pa.string()),
+        "scene_name": pa.array(col(scenes.names), pa.string()),
+        "location": pa.array(col(scenes.location), pa.string()),
+        "city": pa.array(col(scenes.city), pa.string()),
+        "split": pa.array(col(scenes.split), pa.string()),
+        "timestamp": pa.array(ts, pa.int64()),
+        "frame_idx": pa.array(smp.frame_idx.astype(np.int32)),
+        "ego_translation": _fsl(t.astype(np.float64), 3),
+        "ego_rotation": _fsl(smp.ego_q.astype(np.float64), 4),
+        "ego_yaw": pa.array(yaw.astype(np.float64)),
+        "ego_fut_traj": _fsl(np.where(mask[..., None], fut_xy, 0.0).astype(np.float32), cfg.fut_steps, 2),
+        "ego_fut_mask": _fsl(mask, cfg.fut_steps),
+        "command": pa.array([COMMANDS[i] for i in cmd_id], pa.string()),
+        "command_id": pa.array(cmd_id.astype(np.int8)),
+        "fut_valid": pa.array(mask.all(axis=1)),
+        "ego_status": _fsl(ego_status.astype(np.float32), 6),
+        "prev_sample_token": pa.array(prev_tok.tolist(), pa.string()),
+        "next_sample_token": pa.array(next_tok.tolist(), pa.string()),
+        "lidar_sample_data_token": pa.array(
+            [db.records["sample_data"][sd.rows[i]]["token"] for i in smp.lidar_sd], pa.string()),
+    })
+    md = {SPLITS_META_KEY: json.dumps(scenes.lists or {}).encode(),
+          SPLITS_SOURCE_META_KEY: scenes.lists_source.encode()}
+    return table.replace_schema_metadata(md)
+
+
+def command_ids(last_y: np.ndarray, threshold: float = 2.0) -> np.ndarray:
+    """VAD's command rule on the last valid future point's lateral offset (ego frame, y left):
+    y >= threshold -> 1 (left), y <= -threshold -> 0 (right), else 2 (straight)."""
+    last_y = np.asarray(last_y, dtype=np.float64)
+    return np.where(last_y >= threshold, 1, np.where(last_y <= -threshold, 0, 2)).astype(np.int64)
+
+
+def _future_in_frame(points: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarray):
+    """Global points `(N, K, 3)` into frames (R `(N,3,3)`, t `(N,3)`); -> (points `(N,K,3)`, mask `(N,K)`).
+    The mask is cumulative: a step is valid only if all steps before it are."""
+    loc = np.einsum("nji,nkj->nki", R, points - t[:, None, :])
+    mask = np.cumprod(valid, axis=1).astype(bool)
+    return np.where(mask[..., None], loc, 0.0), mask
+
+
+# -- agents ---------------------------------------------------------------------------------
+
+def box_velocity_global(trans: np.ndarray, times: np.ndarray, prev: np.ndarray, nxt: np.ndarray,
+                        max_time_diff: float = 1.5) -> np.ndarray:
+    """The devkit's `NuScenes.box_velocity`, vectorised: `(A, 3)` global velocity, NaN when undefined.
+
+    trans `(A, 3)`, times `(A,)` seconds (the annotations' sample timestamps), prev/nxt `(A,)`
+    annotation rows (-1 when absent). Centred difference when both neighbours exist (allowed gap
+    2 * max_time_diff), one-sided at a chain end (gap max_time_diff), NaN when neither exists
+    or the gap is larger.
+    """
+    a = np.arange(len(trans))
+    has_p, has_n = prev >= 0, nxt >= 0
+    first = np.where(has_p, prev, a)
+    last = np.where(has_n, nxt, a)
+    dt = times[last] - times[first]
+    limit = np.where(has_p & has_n, 2 * max_time_diff, max_time_diff)
+    ok = (has_p | has_n) & (dt <= limit) & (dt > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = (trans[last] - trans[first]) / np.where(ok, dt, 1.0)[:, None]
+    return np.where(ok[:, None], v, np.nan)
+
+
+def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
+    import pyarrow as pa
+
+    from data.geometry import quat_to_matrix
+    from data.labels import category_to_detection_name
+
+    T = "sample_annotation"
+    n = len(db.records[T])
+    srow = db.refs(T, "sample_token", "sample")
+    pos = smp.pos_of_row[srow]
+    kept = pos >= 0
+    if not kept.all():
+        log.warn(f"skipped {int((~kept).sum())} annotation(s) of samples outside every scene's keyframe chain")
+    trans = db.floats(T, "translation", 3)
+    size = db.floats(T, "size", 3)            # (w, l, h)
+    if (size < 0).any():
+        j = int(np.flatnonzero((size < 0).any(axis=1))[0])
+        raise db._bad(T, j, "size", f"negative box size {db.records[T][j]['size']!r}", int((size < 0).any(axis=1).sum()))
+    quat = db.quats(T, "rotation")
+    prev = db.refs(T, "prev", T, allow_empty=True)
+    nxt = db.refs(T, "next", T, allow_empty=True)
+    inst = db.refs(T, "instance_token", "instance")
+    cat_of_inst = db.refs("instance", "category_token", "category")
+    cat_names = db.strings("category", "name")
+    cat = cat_of_inst[inst]
+    n_lidar = db.floats(T, "num_lidar_pts").astype(np.int64)
+    n_radar = db.floats(T, "num_radar_pts").astype(np.int64) if n and "num_radar_pts" in db.records[T][0] \
+        else np.zeros(n, dtype=np.int64)
+    vis_vals = db.values(T, "visibility_token") if n and "visibility_token" in db.records[T][0] else [""] * n
+    vis_names = {r.get("token"): r.get("level", "") for r in db.records["visibility"]}
+    unknown_vis = {v for v in set(vis_vals) if v not in vis_names and v != ""}
+    if unknown_vis:
+        j = next(i for i, v in enumerate(vis_vals) if v in unknown_vis)
+        raise db._bad(T, j, "visibility_token", f"visibility {vis_vals[j]!r} does not exist")
+    vis_int = {v: (int(v) if str(v).isdigit() else -1) for v in set(vis_vals)}
+    attr_names = {r.get("token"): r.get("name", "") for r in db.records["attribute"]}
+    try:
+        attrs = [",".join(attr_names[a] for a in r.get("attribute_tokens", ())) for r in db.records[T]]
+    except KeyError as e:
+        j = next(i for i, r in enumerate(db.records[T]) if any(a not in attr_names for a in r.get("attribute_tokens", ())))
+        raise db._bad(T, j, "attribute_tokens", f"attribute {e.args[0]!r} does not exist") from None
+
+    # velocity: devkit rule in global coordinates, NaN when undefined
+    times = db.floats("sample", "timestamp")[srow] * 1e-6
+    v_g = box_velocity_global(trans, times, prev, nxt, cfg.max_time_diff)
+    nan_v = int(np.isnan(v_g[kept, 0]).sum())
+    if nan_v:
+        log.warn(f"{nan_v} of {int(kept.sum())} annotations have no velocity (no prev/next annotation within "
+                 f"{cfg.max_time_diff} s): vx, vy are NaN")
+
+    # keep annotations of kept samples, in output-sample order
+    order = np.flatnonzero(kept)
+    order = order[np.argsort(pos[order], kind="stable")]
+    p = pos[order]
+    R = smp.ego_R[p]                     # (A, 3, 3) current ego rotation
+    et = smp.ego_t[p]                    # (A, 3)
+    Rb = quat_to_matrix(quat[order])     # (A, 3, 3) box rotation (global)
+    loc = np.einsum("aji,aj->ai", R, trans[order] - et)                   # (A, 3)
+    yaw = _rel_yaw(R, Rb[:, :, 0])
+    v3 = v_g[order].copy()
+    v3[:, 2] = 0.0
+    v_e = np.einsum("aji,aj->ai", R, v3)                                   # (A, 3), NaN kept
+    # future: the next chain, valid while it lands on the k-th next keyframe
+    K = cfg.fut_steps
+    chain = np.full((len(order), K), -1, dtype=np.int64)
+    cur = nxt[order]
+    for k in range(K):
+        chain[:, k] = cur
+        cur = np.where(cur >= 0, nxt[np.maximum(cur, 0)], -1)
+    c0 = np.maximum(chain, 0)
+    on_time = (chain >= 0) & (pos[c0] == smp.nextk[p]) & (smp.nextk[p] >= 0)
+    fut, fmask = _future_in_frame(trans[c0], on_time, R, et)               # (A, K, 3), (A, K)
+    Rf = quat_to_matrix(quat[c0.reshape(-1)])[:, :, 0].reshape(len(order), K, 3)  # future boxes' x axes
+    fyaw = _rel_yaw(np.repeat(R[:, None], K, axis=1).reshape(-1, 3, 3), Rf.reshape(-1, 3)).reshape(len(order), K)
+    fyaw = np.where(fmask, fyaw, 0.0)
+    in_range = ((loc[:, 0] >= cfg.x_range[0]) & (loc[:, 0] <= cfg.x_range[1])
+                & (loc[:, 1] >= cfg.y_range[0]) & (loc[:, 1] <= cfg.y_range[1])
+                & (n_lidar[order] + n_radar[order] > 0))
+    labels_by_cat = [category_to_detection_name(c) for c in cat_names]
+    tok = db.strings(T, "token")
+    stok = db.strings("sample", "token")
+    itok = db.strings("instance", "token")
+    cat_o = cat[order]
+    return pa.table({
+        "token": pa.array([tok[i] for i in order], pa.string()),
+        "sample_token": pa.array([stok[i] for i in srow[order]], pa.string()),
+        "instance_token": pa.array([itok[i] for i in inst[order]], pa.string()),
+        "category": pa.array([cat_names[i] for i in cat_o], pa.string()),
+        "label": pa.array([labels_by_cat[i] for i in cat_o], pa.string()),
+        "attributes": pa.array([attrs[i] for i in order], pa.string()),
+        "x": pa.array(loc[:, 0].astype(np.float32)),
+        "y": pa.array(loc[:, 1].astype(np.float32)),
+        "z": pa.array(loc[:, 2].astype(np.float32)),
+        "l": pa.array(size[order, 1].astype(np.float32)),
+        "w": pa.array(size[order, 0].astype(np.float32)),
+        "h": pa.array(size[order, 2].astype(np.float32)),
+        "yaw": pa.array(yaw.astype(np.float32)),
+        "vx": pa.array(v_e[:, 0].astype(np.float32)),
+        "vy": pa.array(v_e[:, 1].astype(np.float32)),
+        "num_lidar_pts": pa.array(n_lidar[order].astype(np.int32)),
+        "num_radar_pts": pa.array(n_radar[order].astype(np.int32)),
+        "visibility": pa.array(np.asarray([vis_int[vis_vals[i]] for i in order], dtype=np.int8)),
+        "visibility_level": pa.array([vis_names.get(vis_vals[i], "") for i in order], pa.string()),
+        "fut_traj": _fsl(fut[..., :2].astype(np.float32), K, 2),
+        "fut_yaw": _fsl(fyaw.astype(np.float32), K),
+        "fut_mask": _fsl(fmask, K),
+        "in_range": pa.array(in_range),
+    })
+
+
+def _rel_yaw(R: np.ndarray, box_x: np.ndarray) -> np.ndarray:
+    """Yaw of a box (its global x axis `(N, 3)`) in the frames R `(N, 3, 3)`: atan2(ey . bx, ex . bx)."""
+    ex, ey = R[:, :, 0], R[:, :, 1]
+    return np.arctan2((ey * box_x).sum(-1), (ex * box_x).sum(-1))
+
+
+# -- cameras --------------------------------------------------------------------------------
+
+def _cameras_table(db, smp: _Samples, sd: _KeySD, log: _Log):
+    import pyarrow as pa
+
+    from data.geometry import invert_transform, make_transform
+    from data.nuscenes import CAMERAS
+
+    cam_idx = {c: i for i, c in enumerate(CAMERAS)}
+    sel = np.asarray([c in cam_idx for c in sd.channel], dtype=bool)
+    j = np.flatnonzero(sel)
+    ci = np.asarray([cam_idx[sd.channel[k]] for k in j], dtype=np.int64)
+    key = sd.pos[j] * len(CAMERAS) + ci
+    order = np.argsort(key, kind="stable")
+    j, ci, key = j[order], ci[order], key[order]
+    dup = np.flatnonzero(np.diff(key) == 0)
+    if len(dup):
+        r = sd.rows[j[dup[0]]]
+        raise db._bad("sample_data", int(r), "is_key_frame",
+                      f"a second {CAMERAS[ci[dup[0]]]} keyframe for its sample ({len(dup)} like this)")
+    s = len(smp.rows)
+    missing = s * len(CAMERAS) - len(j)
+    if missing:
+        log.warn(f"{missing} camera view(s) missing: {int((np.bincount(sd.pos[j], minlength=s) < 6).sum())} "
+                 "samples have fewer than 6 camera keyframes")
+    rows = sd.rows[j]
+    cs = sd.cs_rows[j]
+    s2e_t = db.floats("calibrated_sensor", "translation", 3, rows=cs)
+    s2e_q = db.quats("calibrated_sensor", "rotation", rows=cs)
+    intr = db.values("calibrated_sensor", "camera_intrinsic", rows=cs)
+    try:
+        K = np.asarray(intr, dtype=np.float64).reshape(len(cs), 9) if len(cs) else np.zeros((0, 9))
+        bad = ~np.isfinite(K).all(axis=1)
+    except ValueError:
+        bad = None
+    if bad is None or bad.any():
+        k = next(i for i, v in enumerate(intr) if np.asarray(v, dtype=object).shape != (3, 3)
+                 or not np.isfinite(np.asarray(v, dtype=np.float64)).all()) if bad is None else int(np.flatnonzero(bad)[0])
+        raise db._bad("calibrated_sensor", int(cs[k]), "camera_intrinsic",
+                      f"expected a finite 3x3 matrix for {CAMERAS[ci[k]]}, got {intr[k]!r}")
+    p = sd.pos[j]
+    T_s2e = make_transform(s2e_q, s2e_t)                        # (n, 4, 4) camera -> ego(t_cam)
+    T_e2g_cam = make_transform(sd.ego_q[j], sd.ego_t[j])       # ego(t_cam) -> global
+    T_g2e_cur = invert_transform(make_transform(smp.ego_R[p], smp.ego_t[p]))  # global -> current ego
+    cam2ego = T_g2e_cur @ T_e2g_cam @ T_s2e                     # (n, 4, 4)
+    width = db.floats("sample_data", "width", rows=rows).astype(np.int32) if len(rows) else np.zeros(0, np.int32)
+    height = db.floats("sample_data", "height", rows=rows).astype(np.int32) if len(rows) else np.zeros(0, np.int32)
+    sdtok = db.strings("sample_data", "token")
+    fname = db.values("sample_data", "filename", rows=rows)
+    stok = db.strings("sample", "token")
+    return pa.table({
+        "sample_token": pa.array([stok[smp.rows[i]] for i in p], pa.string()),
+        "channel": pa.array([CAMERAS[i] for i in ci], pa.string()),
+        "sample_data_token": pa.array([sdtok[r] for r in rows], pa.string()),
+        "filename": pa.array(fname, pa.string()),
+        "timestamp": pa.array(db.floats("sample_data", "timestamp", rows=rows).astype(np.int64)
+                              if len(rows) else np.zeros(0, np.int64)),
+        "width": pa.array(width),
+        "height": pa.array(height),
+        "intrinsic": _fsl(K.astype(np.float32), 9),
+        "sensor2ego_translation": _fsl(s2e_t.astype(np.float32), 3),
+        "sensor2ego_rotation": _fsl(s2e_q.astype(np.float32), 4),
+        "cam2ego": _fsl(cam2ego.reshape(-1, 16).astype(np.float32), 16),
+    })
+
+
+# -- lanes ----------------------------------------------------------------------------------
+
+def _lanes_table(root: Path, samples, cfg: TablesConfig, log: _Log):
+    import pyarrow as pa
+
+    from data.nuscenes import load_map
+
+    locs = samples.column("location").to_numpy(zero_copy_only=False)
+    stoks = np.asarray(samples.column("sample_token").to_pylist(), dtype=object)
+    ego_t = np.asarray(samples.column("ego_translation").combine_chunks().flatten().to_numpy()).reshape(-1, 3)
+    ego_yaw = samples.column("ego_yaw").to_numpy()
+    parts = []
+    hashes = {}
+    for loc in sorted(set(locs.tolist())):
+        m = load_map(root, loc)
+        hashes[m.file] = m.sha256
+        rows = np.flatnonzero(locs == loc)
+        parts.append(_lanes_for_map(m, stoks[rows], ego_t[rows, :2], ego_yaw[rows], cfg, log))
+    schema = pa.schema([("token", pa.string()), ("sample_token", pa.string()), ("element_token", pa.string()),
+                        ("kind", pa.string()), ("points", pa.list_(pa.list_(pa.float32(), 2)))])
+    if not parts:
+        return schema.empty_table(), hashes
+    return pa.concat_tables([p.cast(schema) for p in parts]), hashes
+
+
+def map_elements(m, cfg: TablesConfig | None = None):
+    """A map's lane elements as global LineStrings -> (geoms, kinds, element tokens, group ids).
+
+    Boundary rings (union of road_segment and lane polygons) are cut into pieces of
+    `cfg.boundary_chunk` vertices so that clipping touches only the nearby part of a long
+    ring; the pieces of one ring share a group id and are merged again after clipping.
+    """
+    import shapely
+
+    cfg = cfg or TablesConfig()
+    geoms, kinds, toks, groups = [], [], [], []
+
+    def add(g, kind, tok, grp):
+        geoms.append(g)
+        kinds.append(kind)
+        toks.append(tok)
+        groups.append(grp)
+
+    gid = 0
+    for layer in ("road_divider", "lane_divider"):
+        for tok, xy in m.lines(layer):
+            if len(xy) >= 2:
+                add(shapely.linestrings(xy), layer, tok, gid)
+                gid += 1
+    for tok, ext, _ in m.polygons("ped_crossing"):
+        if len(ext) >= 3:
+            ring = np.vstack([ext, ext[:1]]) if not np.array_equal(ext[0], ext[-1]) else ext
+            add(shapely.linestrings(ring), "ped_crossing", tok, gid)
+            gid += 1
+    polys = []
+    for layer in ("road_segment", "lane"):
+        for _, ext, holes in m.polygons(layer):
+            if len(ext) >= 3:
+                polys.append(shapely.polygons(ext, holes=[h for h in holes if len(h) >= 3] or None))
+    if polys:
+        arr = np.asarray(polys, dtype=object)
+        bad = ~shapely.is_valid(arr)
+        if bad.any():
+            arr[bad] = shapely.make_valid(arr[bad])
+        union = shapely.union_all(arr)
+        rings = []
+        for poly in shapely.get_parts(union):
+            if shapely.get_type_id(poly) != 3:  # only polygons carry boundary rings
+                continue
+            rings.append(shapely.get_exterior_ring(poly))
+            rings += list(shapely.get_interior_ring(poly, i) for i in range(shapely.get_num_interior_rings(poly)))
+        step = max(2, int(cfg.boundary_chunk))
+        for n, ring in enumerate(rings):
+            xy = shapely.get_coordinates(ring)
+            for a in range(0, len(xy) - 1, step - 1):
+                seg = xy[a:a + step]
+                if len(seg) >= 2:
+                    add(shapely.linestrings(seg), "boundary", f"boundary-{n}", gid)
+            gid += 1
+    return (np.asarray(geoms, dtype=object), np.asarray(kinds, dtype=object),
+            np.asarray(toks, dtype=object), np.asarray(groups, dtype=np.int64))
+
+
+def _lanes_for_map(m, stoks: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray, cfg: TablesConfig, log: _Log):
+    """Clip every element near each sample to the sample's range box, vectorised over all pairs."""
+    import pyarrow as pa
+    import shapely
+
+    geoms, kinds, toks, groups = map_elements(m, cfg)
+    s = len(stoks)
+    empty = pa.table({"token": pa.array([], pa.string()), "sample_token": pa.array([], pa.string()),
+                      "element_token": pa.array([], pa.string()), "kind": pa.array([], pa.string()),
+                      "points": pa.array([], pa.list_(pa.list_(pa.float32(), 2)))})
+    if not len(geoms) or not s:
+        return empty
+    x0, x1 = cfg.x_range
+    y0, y1 = cfg.y_range
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]])       # (5, 2) ego frame
+    c, sn = np.cos(ego_yaw), np.sin(ego_yaw)
+    gx = ego_xy[:, None, 0] + c[:, None] * corners[:, 0] - sn[:, None] * corners[:, 1]  # (S, 5)
+    gy = ego_xy[:, None, 1] + sn[:, None] * corners[:, 0] + c[:, None] * corners[:, 1]
+    boxes = shapely.polygons(np.stack([gx, gy], axis=-1))                          # (S,)
+    tree = shapely.STRtree(geoms)
+    bi, gi = tree.query(boxes, predicate="intersects")                             # pairs
+    if not len(bi):
+        return empty
+    clipped = shapely.intersection(geoms[gi], boxes[bi])                           # (P,)
+    # merge the clipped parts of each (sample, group): boundary pieces and crossing outlines
+    part, pidx = shapely.get_parts(clipped, return_index=True)
+    is_line = shapely.get_type_id(part) == 1
+    part, pidx = part[is_line], pidx[is_line]
+    key = bi[pidx] * (int(groups.max()) + 1) + groups[gi[pidx]]
+    uk, inv = np.unique(key, return_inverse=True)
+    srt = np.argsort(inv, kind="stable")
+    part, pidx, inv = part[srt], pidx[srt], inv[srt]
+    multi = shapely.multilinestrings(part, indices=inv)                            # (G,)
+    merged = shapely.line_merge(multi, directed=True)
+    piece, midx = shapely.get_parts(merged, return_index=True)
+    is_line = (shapely.get_type_id(piece) == 1) & (shapely.length(piece) > 1e-6)
+    piece, midx = piece[is_line], midx[is_line]
+    # representative pair of each group -> sample, element token, kind
+    first_pair = np.zeros(len(uk), dtype=np.int64)
+    first_pair[inv] = pidx
+    b_of = bi[first_pair][midx]
+    g_of = gi[first_pair][midx]
+    # piece number within its group
+    grp = midx
+    starts = np.r_[0, np.flatnonzero(np.diff(grp)) + 1]
+    nth = np.arange(len(grp)) - np.repeat(starts, np.diff(np.r_[starts, len(grp)]))
+    coords, cidx = shapely.get_coordinates(piece, return_index=True)             # (M, 2)
+    bb = b_of[cidx]
+    dx, dy = coords[:, 0] - ego_xy[bb, 0], coords[:, 1] - ego_xy[bb, 1]
+    cc, ss = c[bb], sn[bb]
+    local = np.stack([cc * dx + ss * dy, -ss * dx + cc * dy], axis=1).astype(np.float32)
+    local[:, 0] = np.clip(local[:, 0], x0, x1)  # remove 1e-12 overshoot from the rotation
+    local[:, 1] = np.clip(local[:, 1], y0, y1)
+    offsets = np.r_[0, np.cumsum(np.bincount(cidx, minlength=len(piece)))].astype(np.int32)
+    pts = pa.ListArray.from_arrays(pa.array(offsets), _fsl(local, 2))
+    etok = [t if k == 0 else f"{t}#{k}" for t, k in zip(toks[g_of].tolist(), nth.tolist())]
+    st = stoks[b_of].tolist()
+    return pa.table({
+        "token": pa.array([f"{a}/{b}" for a, b in zip(st, etok)], pa.string()),
+        "sample_token": pa.array(st, pa.string()),
+        "element_token": pa.array(etok, pa.string()),
+        "kind": pa.array(kinds[g_of].tolist(), pa.string()),
+        "points": pts,
+    })
