@@ -189,3 +189,33 @@ def test_compare_refuses_a_result_of_another_protocol(setup, capsys):
 def test_eval_file_names_are_safe_for_split_specs():
     assert ev.eval_stem("val&city:boston", ev.EvalConfig()) == "eval-val-city-boston"
     assert ev.eval_stem("val", ev.EvalConfig(protocol="uniad", rotate_footprint=True)) == "eval-val-uniad-rotated"
+
+
+def test_baselines_on_tables_built_from_a_nuscenes_format_dataroot(tmp_path, capsys):
+    """The real path: build-tables output, split resolution from vlp_splits.json, the agents' futures."""
+    tables = pytest.importorskip("data.tables")
+    from nusc_fixture import NuscFixture
+
+    fx = NuscFixture()
+    fx.add_scene("scene-0001", "boston-seaport", poses=[(2.5 * i, 0.0, 0.0) for i in range(10)])
+    # val: the ego moves at 5 m/s for one keyframe, then stops at x = 5; a car is parked at x = 15 (x in [13, 17])
+    val = fx.add_scene("scene-0002", "boston-seaport", poses=[(0.0, 0, 0), (2.5, 0, 0)] + [(5.0, 0, 0)] * 6)
+    fx.add_instance("vehicle.car", [(tok, (15.0, 0.0, 0.0), 0.0) for tok in val], size=(2.0, 4.0, 1.5))
+    fx.splits = {"train": ["scene-0001"], "val": ["scene-0002"]}
+    root, work = fx.write(tmp_path / "root"), tmp_path / "work"
+    tables.build_tables(root, None, work, progress=False)
+
+    assert cli.main(["evaluate", "--baseline", "const-vel", "--work", str(work), "--split", "val", "--plots", "1"]) == 0
+    res = json.loads((work / "baselines" / "const-vel" / "eval-val.json").read_text())
+    # 8 val keyframes, only the first two have 6 future keyframes. Constant velocity (5 m/s) vs GT:
+    # sample 0 errors 0, 0, 2.5, 5, 7.5, 10; sample 1 errors 0, 2.5, 5, 7.5, 10, 12.5.
+    assert (res["n_samples"], res["n_evaluated"], res["n_excluded_no_full_future"]) == (8, 2, 6)
+    assert res["L2"]["1s"] == pytest.approx(0.625, abs=1e-4)
+    assert res["L2"]["3s"] == pytest.approx((25 / 6 + 37.5 / 6) / 2, abs=1e-4)
+    # footprints reach the car at steps 4-6 (sample 0) and 3-5 (sample 1)
+    assert res["col"]["2s"] == pytest.approx(100 * (1 / 4 + 2 / 4) / 2)
+    assert res["col"]["3s"] == pytest.approx(50.0)
+    assert res["files"]["bev_png"].endswith("eval-val-bev.png")
+    assert cli.main(["evaluate", "--baseline", "ego-mlp", "--work", str(work), "--split", "val", "--plots", "0"]) == 0
+    cfg = json.loads((work / "baselines" / "ego-mlp" / "config.json").read_text())
+    assert cfg["train_info"]["n_train"] == 10

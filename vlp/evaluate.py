@@ -173,7 +173,7 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
         note += "; footprint rotated by heading"
     notes = [note] + [
         f"{name}: {r.get('n_samples')} samples, {r.get('n_excluded_no_full_future')} excluded without a full "
-        f"future, {r.get('n_gt_collision_steps')} steps not counted (GT collides)"
+        f"future, {r.get('n_gt_collision_steps')} step(s) not counted (the GT trajectory collides there)"
         for name, r in rows
     ]
     return "\n\n".join(blocks) + "\n\n" + "\n".join(notes)

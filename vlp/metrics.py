@@ -93,7 +93,7 @@ class CollisionConfig:
     # pose positions (rear axle), about 0.94 m (LIDAR_TOP's x offset) behind the lidar, so the
     # same footprint is centred 0.5 + 0.94 = 1.44 m ahead of our trajectory point.
     ego_front_offset: float = 1.44
-    rotate_footprint: bool = False  # False: axis-aligned as VAD (heading ignored); True: heading from waypoints
+    rotate_footprint: bool = False  # False: axis-aligned as VAD (heading ignored); True: heading from waypoints (GT and predicted)
     min_heading_step: float = 0.1  # m; a shorter step keeps the previous heading (stopped car)
 
 

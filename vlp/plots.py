@@ -160,7 +160,7 @@ def plot_bev_grid(items: list[dict], path, title: str = "", cols: int = 3,
         ax.set_xlabel("y (m, left)", fontsize=6)
         ax.set_ylabel("x (m, forward)", fontsize=6)
         flag = f", collides at {', '.join(f'{DT_S * (t + 1):g}s' for t in np.flatnonzero(hit))}" if hit.any() else ""
-        ax.set_title(f"{it['token'][:10]}  L2 {it['l2']:.2f} m{flag}", fontsize=7)
+        ax.set_title(f"{it['token'][:12]}  L2 {it['l2']:.2f} m{flag}", fontsize=7)
     if items:
         from matplotlib.lines import Line2D
 
