@@ -1,0 +1,355 @@
+"""Read-only DuckDB SQL over a work folder: views `samples, agents, lanes, cameras, prompts,
+embeddings` (see docs/sql-examples.md for worked examples).
+
+- `samples`, `agents`, `lanes`, `cameras`: WORK/tables/<name>.parquet (docs/contracts.md).
+- `prompts`: WORK/prompts/prompts.parquet.
+- `embeddings`: the union over every WORK/embeddings/<lm>/manifest.json of the shards that
+  manifest lists (only those: a shard not yet in a manifest is not committed), columns
+  `text_hash, embedding (FLOAT[]), n_tokens, truncated, lm`. No cache is an empty view.
+
+Read-only guarantee: the database is in memory; only single read statements (SELECT / WITH /
+FROM / DESCRIBE / SHOW / SUMMARIZE / EXPLAIN of those) are accepted, as DuckDB's own parser
+classifies them; and before the query runs DuckDB's external file access is switched off
+(`enable_external_access=false`, only the view files readable) and the configuration is
+locked, so COPY ... TO, ATTACH, EXPORT, INSTALL or reading/writing any other file fail even if
+a statement got through. DuckDB may spill to a private temp folder outside WORK.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from data.errors import VLPError
+
+TABLES = ("samples", "agents", "lanes", "cameras")
+VIEWS = TABLES + ("prompts", "embeddings")
+EMBEDDING_COLUMNS = "text_hash VARCHAR, embedding FLOAT[], n_tokens INTEGER, truncated BOOLEAN, lm VARCHAR"
+READ_STATEMENTS = ("SELECT",)  # StatementType names accepted as they are (DESCRIBE/SHOW/SUMMARIZE parse as SELECT)
+
+
+def _q(s: str) -> str:
+    """SQL string literal."""
+    return "'" + str(s).replace("'", "''") + "'"
+
+
+@dataclass
+class ViewFiles:
+    """The files behind each view (what the query may read)."""
+
+    tables: dict  # name -> Path
+    prompts: Path | None
+    embeddings: dict  # lm -> [Path] (shards listed in its manifest)
+
+    def all_files(self) -> list[Path]:
+        files = list(self.tables.values()) + ([self.prompts] if self.prompts else [])
+        for shards in self.embeddings.values():
+            files += shards
+        return files
+
+
+def _build_hint(work: Path) -> str:
+    return f"python cli.py build-prompts --dataroot DATAROOT --work {work}"
+
+
+def find_view_files(work) -> ViewFiles:
+    """Locate the view files under WORK; clear errors for a missing/empty WORK or missing tables."""
+    work = Path(work)
+    if not work.exists():
+        raise VLPError(f"work folder {work} does not exist (build it with `{_build_hint(work)}`)")
+    if not work.is_dir():
+        raise VLPError(f"work folder {work} is not a folder")
+    if not any(work.iterdir()):
+        raise VLPError(f"work folder {work} is empty: run `{_build_hint(work)}` first")
+    tdir = work / "tables"
+    if not (tdir / "manifest.json").is_file():
+        raise VLPError(f"{tdir / 'manifest.json'} not found: the derived tables are missing; run "
+                       f"`python cli.py build-tables --dataroot DATAROOT --work {work}` (or build-prompts) first")
+    tables = {}
+    for name in TABLES:
+        p = tdir / f"{name}.parquet"
+        if not p.is_file():
+            raise VLPError(f"{p}: table {name!r} missing; rerun `python cli.py build-tables --dataroot DATAROOT "
+                           f"--work {work} --force`")
+        tables[name] = p
+    prompts = work / "prompts" / "prompts.parquet"
+    embeddings: dict = {}
+    edir = work / "embeddings"
+    if edir.is_dir():
+        for mpath in sorted(edir.glob("*/manifest.json")):
+            try:
+                man = json.loads(mpath.read_text())
+                shards = [s["file"] for s in man.get("shards", [])]
+            except (OSError, ValueError, TypeError, KeyError) as e:
+                raise VLPError(f"{mpath}: unreadable embedding manifest ({e})") from None
+            lm = str(man.get("lm") or mpath.parent.name)
+            paths = []
+            for f in shards:
+                p = mpath.parent / f
+                if not p.is_file():
+                    raise VLPError(f"{mpath}: lists shard {f} but {p} does not exist (rerun `cli.py embed`)")
+                paths.append(p)
+            if lm in embeddings:
+                raise VLPError(f"{mpath}: lm {lm!r} also has another manifest under {edir}")
+            embeddings[lm] = paths
+    return ViewFiles(tables=tables, prompts=prompts if prompts.is_file() else None, embeddings=embeddings)
+
+
+def _embeddings_sql(embeddings: dict) -> str:
+    parts = []
+    for lm, paths in embeddings.items():
+        if not paths:
+            continue
+        files = ", ".join(_q(p) for p in paths)
+        parts.append(f"SELECT text_hash::VARCHAR AS text_hash, embedding::FLOAT[] AS embedding, "
+                     f"n_tokens::INTEGER AS n_tokens, truncated::BOOLEAN AS truncated, {_q(lm)} AS lm "
+                     f"FROM read_parquet([{files}])")
+    if not parts:
+        return (f"SELECT * FROM (SELECT NULL::VARCHAR AS text_hash, NULL::FLOAT[] AS embedding, "
+                f"NULL::INTEGER AS n_tokens, NULL::BOOLEAN AS truncated, NULL::VARCHAR AS lm) WHERE false")
+    return " UNION ALL ".join(parts)
+
+
+class ReadOnlySQL:
+    """An in-memory DuckDB with the WORK views, locked so queries can only read.
+
+    Use as a context manager; `query(sql)` -> pyarrow.Table."""
+
+    def __init__(self, work, threads: int | None = None):
+        import duckdb
+
+        self.work = Path(work)
+        self.files = find_view_files(self.work)
+        self._tmp = tempfile.mkdtemp(prefix="vlp-sql-")
+        self.con = duckdb.connect(":memory:")
+        try:
+            con = self.con
+            for name, p in self.files.tables.items():
+                con.execute(f"CREATE VIEW {name} AS SELECT * FROM read_parquet({_q(p)})")
+            if self.files.prompts is not None:
+                con.execute(f"CREATE VIEW prompts AS SELECT * FROM read_parquet({_q(self.files.prompts)})")
+            con.execute(f"CREATE VIEW embeddings AS {_embeddings_sql(self.files.embeddings)}")
+            allowed = ", ".join(_q(p.resolve()) for p in self.files.all_files())
+            con.execute(f"SET temp_directory = {_q(self._tmp)}")
+            if threads:
+                con.execute(f"SET threads = {int(threads)}")
+            con.execute(f"SET allowed_paths = [{allowed}]")
+            con.execute("SET enable_external_access = false")
+            con.execute("SET lock_configuration = true")
+        except duckdb.Error as e:
+            self.close()
+            raise VLPError(f"{self.work}: could not open the views: {e}") from None
+
+    def close(self) -> None:
+        try:
+            self.con.close()
+        finally:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def check(self, sql: str) -> None:
+        """Accept exactly one read statement (DuckDB's parser decides); VLPError otherwise."""
+        import duckdb
+
+        try:
+            stmts = self.con.extract_statements(sql)
+        except duckdb.Error as e:
+            raise VLPError(str(e)) from None
+        if len(stmts) != 1:
+            raise VLPError(f"sql: give exactly one statement (got {len(stmts)})")
+        st = stmts[0]
+        kind = st.type.name
+        if kind == "EXPLAIN":  # EXPLAIN [ANALYZE] <statement>: the inner statement must be a read too
+            inner = re.sub(r"^\s*explain\s+(analyze\s+)?", "", st.query, flags=re.IGNORECASE)
+            try:
+                inner_st = self.con.extract_statements(inner)
+            except duckdb.Error as e:
+                raise VLPError(str(e)) from None
+            if len(inner_st) == 1 and inner_st[0].type.name in READ_STATEMENTS:
+                return
+            kind = "EXPLAIN " + (inner_st[0].type.name if inner_st else "?")
+        elif kind in READ_STATEMENTS:
+            return
+        raise VLPError(f"sql is read-only: {kind} statements are not allowed (use SELECT, WITH, DESCRIBE, "
+                       "SHOW, SUMMARIZE or EXPLAIN)")
+
+    def query(self, sql: str):
+        import duckdb
+
+        self.check(sql)
+        try:
+            rel = self.con.sql(sql)
+            if rel is None:  # a statement without a result
+                import pyarrow as pa
+
+                return pa.table({})
+            return rel.to_arrow_table()
+        except duckdb.CatalogException as e:
+            msg = str(e)
+            if self.files.prompts is None and re.search(r"\bprompts\b", msg):
+                raise VLPError(f"{self.work / 'prompts' / 'prompts.parquet'} not found: run "
+                               f"`{_build_hint(self.work)}` first") from None
+            raise VLPError(msg) from None
+        except duckdb.Error as e:
+            raise VLPError(str(e)) from None
+
+
+def run_query(work, sql: str, threads: int | None = None):
+    """-> pyarrow.Table of the query's result (read-only)."""
+    with ReadOnlySQL(work, threads=threads) as db:
+        return db.query(sql)
+
+
+# ----------------------------------------------------------------------------- output formats
+
+
+def _cell(v, max_list: int = 8) -> str:
+    if v is None:
+        return "NULL"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return format(v, ".6g")
+    if isinstance(v, (list, tuple)):
+        items = [_cell(x, max_list) for x in v[:max_list]]
+        more = f", ... ({len(v)} values)" if len(v) > max_list else ""
+        return "[" + ", ".join(items) + more + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_cell(x, max_list)}" for k, x in v.items()) + "}"
+    if isinstance(v, bytes):
+        return v.hex()
+    return str(v).replace("\n", "\\n")
+
+
+def format_table(table, max_rows: int = 1000) -> str:
+    """Aligned text table (numbers right-aligned), like DuckDB's CLI, plus a row count."""
+    import pyarrow as pa
+
+    n = table.num_rows
+    if table.column_names == ["explain_key", "explain_value"]:  # EXPLAIN: print the plan as it is
+        return "".join(f"{k}\n{v}\n" for k, v in zip(*(c.to_pylist() for c in table.columns)))
+    shown = table.slice(0, max_rows) if n > max_rows else table
+    names = table.column_names
+    numeric = [pa.types.is_integer(f.type) or pa.types.is_floating(f.type) or pa.types.is_decimal(f.type)
+               for f in table.schema]
+    cols = [[_cell(v) for v in _tidy_float32(shown.column(i)).to_pylist()] for i in range(len(names))]
+    widths = [max([len(h)] + [len(c) for c in col]) for h, col in zip(names, cols)]
+
+    def line(cells):
+        return "  ".join(c.rjust(w) if num else c.ljust(w) for c, w, num in zip(cells, widths, numeric)).rstrip()
+
+    out = [line(names), line(["-" * w for w in widths])]
+    out += [line([col[r] for col in cols]) for r in range(shown.num_rows)]
+    tail = f"({n:,} row{'s' if n != 1 else ''}" + (f"; showing the first {max_rows:,}: use --format csv, json or "
+                                                    "parquet with --out FILE for all" if n > max_rows else "") + ")"
+    return "\n".join(out + [tail]) + "\n"
+
+
+def _plain(v):
+    if isinstance(v, float) and v != v:
+        return None
+    if isinstance(v, float) and v in (float("inf"), float("-inf")):
+        return None
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, bytes):
+        return v.hex()
+    return v
+
+
+def _tidy_float32(arr):
+    """float32 values (also inside lists) -> float64 holding their shortest float32 repr, so text
+    output prints 8.097105, not 8.097105026245117."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if isinstance(arr, pa.ChunkedArray):
+        arr = arr.combine_chunks()
+    t = arr.type
+    if pa.types.is_float32(t):
+        return pc.cast(pc.cast(arr, pa.string()), pa.float64())
+    if pa.types.is_fixed_size_list(t) and arr.offset == 0:
+        return pa.FixedSizeListArray.from_arrays(_tidy_float32(arr.values), t.list_size, mask=arr.is_null())
+    if pa.types.is_list(t) and arr.offset == 0:
+        return pa.ListArray.from_arrays(arr.offsets, _tidy_float32(arr.values), mask=arr.is_null())
+    return arr
+
+
+def _rows(table) -> list[dict]:
+    import pyarrow as pa
+
+    cols = [_tidy_float32(c) for c in table.columns]
+    return pa.table(cols, names=table.column_names).to_pylist() if cols else []
+
+
+def format_json(table) -> str:
+    """A JSON array of row objects, one per line (NaN/inf as null)."""
+    rows = [json.dumps(_plain(r), default=str, allow_nan=False) for r in _rows(table)]
+    return "[" + ",\n".join(rows) + "]\n"
+
+
+def format_csv(table) -> bytes:
+    """CSV with a header; nested values (lists, structs) written as JSON."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    cols = []
+    for f, col in zip(table.schema, table.columns):
+        col = _tidy_float32(col)
+        if pa.types.is_nested(f.type) or pa.types.is_binary(f.type) or pa.types.is_large_binary(f.type):
+            col = pa.array([None if v is None else json.dumps(_plain(v), default=str) for v in col.to_pylist()],
+                           pa.string())
+        cols.append(col)
+    buf = io.BytesIO()
+    pacsv.write_csv(pa.table(cols, names=table.column_names), buf)
+    return buf.getvalue()
+
+
+FORMATS = ("table", "csv", "json", "parquet")
+
+
+def check_out(out, work) -> None:
+    """An output file inside WORK is refused: sql never writes under WORK."""
+    if out is None or work is None:
+        return
+    o, w = Path(out).resolve(), Path(work).resolve()
+    if o == w or w in o.parents:
+        raise VLPError(f"--out {out} is inside the work folder {work}; sql never writes under WORK")
+
+
+def write_result(table, fmt: str, out=None, work=None, stdout=None) -> None:
+    """Write the result to `out` (atomically) or stdout. `out` under WORK is refused."""
+    import sys
+
+    from data.io import write_bytes_atomic, write_parquet_atomic
+
+    if fmt not in FORMATS:
+        raise VLPError(f"unknown --format {fmt!r} (formats: {', '.join(FORMATS)})")
+    check_out(out, work)
+    if fmt == "parquet":
+        if out is None:
+            raise VLPError("--format parquet needs --out FILE")
+        write_parquet_atomic(out, table)
+        return
+    data = {"table": lambda: format_table(table).encode(), "csv": lambda: format_csv(table),
+            "json": lambda: format_json(table).encode()}[fmt]()
+    if out is not None:
+        write_bytes_atomic(out, data)
+    else:
+        stream = stdout or sys.stdout
+        stream.flush()
+        stream.buffer.write(data) if hasattr(stream, "buffer") else stream.write(data.decode())
+        stream.flush()

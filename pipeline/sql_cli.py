@@ -1,0 +1,27 @@
+"""`python cli.py sql --work WORK "SELECT ..." [--format table|csv|json|parquet] [--out FILE]`
+
+Runs one read-only DuckDB query over the views samples, agents, lanes, cameras, prompts and
+embeddings of WORK (pipeline/sql.py). Output: an aligned table by default; csv / json to
+stdout or --out; parquet needs --out. SQL errors print DuckDB's message, exit 2.
+Examples: docs/sql-examples.md.
+"""
+from __future__ import annotations
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("query", help='one SQL statement, e.g. "SELECT kind, count(*) FROM prompts GROUP BY kind"')
+    parser.add_argument("--work", required=True, help="work folder (WORK/tables, WORK/prompts, WORK/embeddings)")
+    parser.add_argument("--format", default="table", choices=("table", "csv", "json", "parquet"),
+                        help="output format (default: an aligned table)")
+    parser.add_argument("--out", default=None, help="write to FILE (atomically) instead of stdout; "
+                                                    "not inside WORK")
+    parser.add_argument("--threads", type=int, default=None, help="DuckDB threads (default: all cores)")
+
+
+def run(args) -> int:
+    from pipeline.sql import check_out, run_query, write_result
+
+    check_out(args.out, args.work)  # refuse a bad --out before running the query
+    table = run_query(args.work, args.query, threads=args.threads)
+    write_result(table, args.format, out=args.out, work=args.work)
+    return 0

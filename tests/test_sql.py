@@ -1,0 +1,230 @@
+"""`cli.py sql`: views over tables, prompts and embeddings; output formats; read-only guarantee."""
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from data.errors import VLPError
+from pipeline import prompts as P
+from pipeline import sql as S
+from test_prompts import agent_row, fixture_rows, sample_row, write_tables
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def work(tmp_path):
+    """Tables for two samples (Singapore, Boston) and their prompts."""
+    w = tmp_path / "work"
+    s, a, ln = fixture_rows()
+    s.append(sample_row("s2", scene="scene-0002", city="boston", split="val", command="right"))
+    a.append(agent_row("car2", "s2", "car", 1.0, 1.0))
+    write_tables(w, s, a, ln)
+    P.build_prompts(w, P.PromptConfig(), progress=False, log=lambda *a: None)
+    return w
+
+
+def write_embeddings(work: Path, lm: str, hashes, dim: int, dtype, listed=True, extra_unlisted=False):
+    """A fake embedding cache in the contract's layout: shard + manifest.json (written last)."""
+    d = work / "embeddings" / lm
+    d.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(len(lm))
+    emb = rng.normal(size=(len(hashes), dim)).astype(dtype)
+    emb[0] = 1.0  # a known vector for the similarity query
+    t = pa.table({"text_hash": pa.array(hashes, pa.string()),
+                  "embedding": pa.FixedSizeListArray.from_arrays(pa.array(emb.reshape(-1)), dim),
+                  "n_tokens": pa.array(np.full(len(hashes), 9, np.int32)),
+                  "truncated": pa.array(np.zeros(len(hashes), bool))})
+    pq.write_table(t, d / "part-00000.parquet")
+    if extra_unlisted:  # a shard being written by an interrupted run: not in the manifest
+        pq.write_table(t, d / "part-00001.parquet")
+    shards = [{"file": "part-00000.parquet", "rows": len(hashes), "sha256": "x"}] if listed else []
+    (d / "manifest.json").write_text(json.dumps({"format": 1, "lm": lm, "dim": dim, "rows": len(hashes),
+                                                 "dtype": np.dtype(dtype).name, "shards": shards}))
+    return emb
+
+
+def tree_digest(root: Path) -> dict:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def cli(capfd):
+    """Run `cli.py sql ARGS` in this process -> (returncode, stdout, stderr)."""
+    import cli as entry
+
+    def run(*args):
+        rc = entry.main(["sql", *args])
+        out, err = capfd.readouterr()
+        return subprocess.CompletedProcess(args, rc, out, err)
+
+    return run
+
+
+# ----------------------------------------------------------------------------- views
+
+
+def test_all_six_views_exist_and_read_the_work_files(work):
+    t = S.run_query(work, "SELECT name FROM (SHOW TABLES) ORDER BY name")
+    assert t.column("name").to_pylist() == sorted(S.VIEWS)
+    n = S.run_query(work, "SELECT count(*) AS n FROM prompts").column("n")[0].as_py()
+    assert n == pq.read_metadata(work / "prompts" / "prompts.parquet").num_rows
+    t = S.run_query(work, "SELECT token FROM agents WHERE label = 'car' ORDER BY token")
+    assert t.column("token").to_pylist() == ["car1", "car2"]
+
+
+def test_an_absent_embedding_cache_is_an_empty_view_with_the_contract_columns(work):
+    t = S.run_query(work, "DESCRIBE embeddings")
+    cols = dict(zip(t.column("column_name").to_pylist(), t.column("column_type").to_pylist()))
+    assert cols == {"text_hash": "VARCHAR", "embedding": "FLOAT[]", "n_tokens": "INTEGER",
+                    "truncated": "BOOLEAN", "lm": "VARCHAR"}
+    assert S.run_query(work, "SELECT count(*) AS n FROM embeddings").column("n")[0].as_py() == 0
+
+
+def test_embeddings_view_unions_the_listed_shards_of_every_lm(work):
+    hashes = S.run_query(work, "SELECT DISTINCT text_hash FROM prompts ORDER BY 1").column(0).to_pylist()
+    write_embeddings(work, "minilm", hashes, 4, np.float16, extra_unlisted=True)
+    write_embeddings(work, "clip-rn101", hashes[:5], 3, np.float32)
+    write_embeddings(work, "gpt2", hashes, 3, np.float32, listed=False)  # no committed shard yet
+    t = S.run_query(work, "SELECT lm, count(*) AS n, min(len(embedding)) AS d FROM embeddings GROUP BY lm ORDER BY lm")
+    assert t.to_pylist() == [{"lm": "clip-rn101", "n": 5, "d": 3}, {"lm": "minilm", "n": len(hashes), "d": 4}]
+    # nearest prompts by cosine similarity (float16 shards read as FLOAT)
+    q = ("WITH e AS (SELECT text_hash, embedding::FLOAT[4] AS v FROM embeddings WHERE lm = 'minilm') "
+         "SELECT p.key, array_cosine_similarity(e.v, [1, 1, 1, 1]::FLOAT[4]) AS sim FROM e JOIN prompts p "
+         "USING (text_hash) ORDER BY sim DESC, p.key LIMIT 3")
+    t = S.run_query(work, q)
+    assert t.column("sim")[0].as_py() == pytest.approx(1.0)
+    assert S.run_query(work, f"SELECT text_hash FROM prompts WHERE key = '{t.column('key')[0].as_py()}'"
+                       ).column(0)[0].as_py() == hashes[0]
+
+
+def test_a_manifest_listing_a_missing_shard_is_an_error(work):
+    write_embeddings(work, "minilm", ["a" * 64], 4, np.float16)
+    (work / "embeddings" / "minilm" / "part-00000.parquet").unlink()
+    with pytest.raises(VLPError, match=r"lists shard part-00000.parquet"):
+        S.run_query(work, "SELECT 1")
+
+
+# ----------------------------------------------------------------------------- output formats
+
+
+Q = "SELECT kind, count(*) AS n, max(n_tokens) AS max_tokens FROM prompts WHERE variant = 'full' GROUP BY kind ORDER BY kind"
+WANT = [{"kind": "ego", "n": 4}, {"kind": "fg", "n": 4}, {"kind": "lane", "n": 2}]
+
+
+def test_table_output_is_aligned_with_a_row_count(work, cli):
+    r = cli("--work", str(work), Q)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].split() == ["kind", "n", "max_tokens"]
+    assert set(lines[1].replace(" ", "")) == {"-"}
+    assert [ln.split()[:2] for ln in lines[2:5]] == [["ego", "4"], ["fg", "4"], ["lane", "2"]]
+    assert len({len(ln) for ln in lines[1:5]}) == 1  # numbers right-aligned to the column width
+    assert lines[5] == "(3 rows)"
+
+
+def test_csv_json_and_parquet_outputs_hold_the_same_rows(work, tmp_path, cli):
+    r = cli("--work", str(work), Q, "--format", "csv")
+    rows = list(csv.DictReader(io.StringIO(r.stdout)))
+    assert [(d["kind"], int(d["n"])) for d in rows] == [(w["kind"], w["n"]) for w in WANT]
+    r = cli("--work", str(work), Q, "--format", "json")
+    js = json.loads(r.stdout)
+    assert [(d["kind"], d["n"]) for d in js] == [(w["kind"], w["n"]) for w in WANT]
+    out = tmp_path / "res.parquet"
+    r = cli("--work", str(work), Q, "--format", "parquet", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    t = pq.read_table(out)
+    assert [(d["kind"], d["n"]) for d in t.to_pylist()] == [(w["kind"], w["n"]) for w in WANT]
+    assert [d["max_tokens"] for d in t.to_pylist()] == [d["max_tokens"] for d in js]
+
+
+def test_nested_values_are_written_as_json_in_csv(work, cli):
+    r = cli("--work", str(work), "SELECT token, fut_mask, fut_traj FROM agents WHERE token = 'ped1'", "--format", "csv")
+    row = next(csv.DictReader(io.StringIO(r.stdout)))
+    assert json.loads(row["fut_mask"]) == [True, True, True, False, False, False]
+    assert json.loads(row["fut_traj"])[0] == [4.2, -3.1]  # float32 printed at its own precision
+
+
+def test_parquet_needs_out(work, cli):
+    r = cli("--work", str(work), "SELECT 1", "--format", "parquet")
+    assert r.returncode == 2 and "--out" in r.stderr
+
+
+# ----------------------------------------------------------------------------- read-only guarantee
+
+
+@pytest.mark.parametrize("stmt", [
+    "COPY prompts TO '{w}/tables/samples.parquet' (FORMAT parquet)",
+    "COPY (SELECT * FROM agents) TO '{w}/dump.csv'",
+    "ATTACH '{w}/db.duckdb' AS x",
+    "EXPORT DATABASE '{w}/export'",
+    "SELECT 1; COPY prompts TO '{w}/prompts/prompts.parquet'",
+    "EXPLAIN ANALYZE COPY prompts TO '{w}/dump.csv'",
+    "CREATE TABLE t AS SELECT 1",
+    "SET enable_external_access = true",
+    "INSTALL httpfs",
+])
+def test_statements_that_could_write_are_refused_and_work_is_unchanged(work, stmt, cli):
+    before = tree_digest(work)
+    r = cli("--work", str(work), stmt.format(w=work))
+    assert r.returncode == 2 and r.stderr.startswith("error: ") and "Traceback" not in r.stderr
+    assert tree_digest(work) == before
+
+
+def test_the_locked_connection_refuses_writes_even_past_the_statement_check(work):
+    import duckdb
+
+    before = tree_digest(work)
+    with S.ReadOnlySQL(work) as db:
+        for stmt in (f"COPY prompts TO '{work}/prompts/prompts.parquet'", f"COPY agents TO '{work}/x.csv'",
+                     f"ATTACH '{work}/db.duckdb'", "SET enable_external_access = true",
+                     "SET allowed_directories = ['/']", "SELECT * FROM read_csv('/etc/hostname')"):
+            with pytest.raises(duckdb.Error):
+                db.con.execute(stmt)
+        assert db.query("SELECT count(*) FROM samples").column(0)[0].as_py() == 2  # still reads
+    assert tree_digest(work) == before
+
+
+def test_out_inside_work_is_refused(work, cli):
+    before = tree_digest(work)
+    r = cli("--work", str(work), "SELECT 1", "--format", "csv", "--out", str(work / "tables" / "samples.parquet"))
+    assert r.returncode == 2 and "inside the work folder" in r.stderr
+    assert tree_digest(work) == before
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def test_sql_errors_print_duckdbs_message_and_exit_2(work, cli):
+    r = subprocess.run([sys.executable, "cli.py", "sql", "--work", str(work), "SELECT nope FROM prompts"],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "Binder Error" in r.stderr and "nope" in r.stderr
+    r = cli("--work", str(work), "SELEC 1")
+    assert r.returncode == 2 and "Parser Error" in r.stderr
+
+
+def test_missing_work_tables_or_prompts_say_what_to_run(tmp_path):
+    with pytest.raises(VLPError, match="does not exist"):
+        S.run_query(tmp_path / "nope", "SELECT 1")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(VLPError, match="is empty"):
+        S.run_query(tmp_path / "empty", "SELECT 1")
+    (tmp_path / "w" / "other").mkdir(parents=True)
+    with pytest.raises(VLPError, match="build-tables"):
+        S.run_query(tmp_path / "w", "SELECT 1")
+    write_tables(tmp_path / "w2", *fixture_rows())
+    assert S.run_query(tmp_path / "w2", "SELECT count(*) FROM agents").column(0)[0].as_py() == 5
+    with pytest.raises(VLPError, match="build-prompts"):
+        S.run_query(tmp_path / "w2", "SELECT count(*) FROM prompts")
