@@ -1,0 +1,174 @@
+"""Training: the loss goes down, --resume is exact, the LM is never imported, inference is the
+baseline's model, bad input gives clear errors and loses nothing, DDP runs on 2 CPU processes."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import cli
+from data.errors import VLPError
+from test_data import build_work, write_cache
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    return build_work(tmp_path_factory.mktemp("train-world"))
+
+
+def cfg_for(world, **changes):
+    from vlp import config as C
+
+    cfg = C.build("tiny", {"data": {"dataroot": str(world[0]), "work": str(world[1]), "lm": "fake"}})
+    return C.apply(cfg, changes) if changes else cfg
+
+
+def metrics(run) -> list[dict]:
+    return [json.loads(line) for line in (Path(run) / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_the_loss_decreases_over_twenty_steps(world, tmp_path):
+    from vlp.train import train
+
+    cfg = cfg_for(world, train={"epochs": 5, "lr": 1e-3})  # 8 samples / batch 2 = 4 steps x 5 epochs
+    out = train(cfg, tmp_path / "run", progress=False)
+    rows = metrics(tmp_path / "run")
+    assert out["step"] == 20 and [r["step"] for r in rows] == list(range(1, 21))
+    first = np.mean([r["loss"] for r in rows[:4]])  # one epoch: the same 8 samples
+    last = np.mean([r["loss"] for r in rows[-4:]])
+    assert last < 0.8 * first, (first, last)
+    assert all(k in rows[0] for k in ("loss_plan", "loss_occ", "loss_alp", "loss_slp", "lr", "samples_per_s"))
+    run_cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert run_cfg["train"]["lr"] == 1e-3 and run_cfg["_run"]["text_dim"] == 16 and run_cfg["model"]["bev_channels"] == 32
+    ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+    assert ckpts == ["epoch-001.pt", "epoch-002.pt", "epoch-003.pt", "epoch-004.pt", "epoch-005.pt", "last.pt"]
+    state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    assert {"model", "losses", "optimizer", "scheduler", "rng", "step", "config"} <= set(state) and state["step"] == 20
+
+
+def test_resume_takes_exactly_the_steps_of_an_uninterrupted_run(world, tmp_path):
+    from vlp.train import train
+
+    cfg = cfg_for(world, train={"epochs": 3, "max_steps": 6}, model={"dropout": 0.1})  # dropout: the RNG state matters
+    train(cfg, tmp_path / "a", progress=False)
+    cfg.train.max_steps = 3  # stop mid-epoch (4 steps per epoch) ...
+    train(cfg, tmp_path / "b", progress=False)
+    cfg.train.max_steps = 6  # ... and continue across the epoch boundary
+    train(cfg, tmp_path / "b", resume=True, progress=False)
+    a, b = metrics(tmp_path / "a"), metrics(tmp_path / "b")
+    assert [r["step"] for r in b] == list(range(1, 7))
+    for ra, rb in zip(a, b):
+        assert ra["loss"] == pytest.approx(rb["loss"], rel=1e-6, abs=1e-7), (ra["step"], ra["loss"], rb["loss"])
+        assert ra["lr"] == rb["lr"]
+
+
+def test_a_second_run_into_the_same_folder_needs_resume(world, tmp_path):
+    from vlp.train import train
+
+    cfg = cfg_for(world, train={"max_steps": 1})
+    train(cfg, tmp_path / "run", progress=False)
+    with pytest.raises(VLPError, match="--resume"):
+        train(cfg, tmp_path / "run", progress=False)
+
+
+def test_the_inference_model_has_the_baselines_parameters(world, tmp_path):
+    from vlp.infer import predict
+    from vlp.model import DrivingModel, count_params
+    from vlp.train import TrainModule, train
+
+    cfg_vlp = cfg_for(world, train={"max_steps": 2})
+    cfg_base = cfg_for(world, train={"max_steps": 2}, vlp={"mode": "none"})
+    train(cfg_vlp, tmp_path / "vlp", progress=False)
+    train(cfg_base, tmp_path / "base", progress=False)
+    p_vlp = predict(tmp_path / "vlp", "val", progress=False)
+    p_base = predict(tmp_path / "base", "val", progress=False)
+    assert p_vlp["n_params"] == p_base["n_params"] == count_params(DrivingModel(cfg_base.model))
+    assert count_params(TrainModule(cfg_vlp, 16)) > p_vlp["n_params"]  # the adapters exist only in training
+    n = 4
+    assert p_vlp["sample_token"] == [f"sample-{i:03d}" for i in range(8, 12)]
+    assert p_vlp["traj"].shape == (n, 6, 2) and p_vlp["traj_all"].shape == (n, 3, 6, 2)
+    np.testing.assert_array_equal(p_vlp["traj"], p_vlp["traj_all"][:, 2])  # the GT command (straight) is chosen
+    assert p_vlp["occ_pred"].shape == p_vlp["occ_gt"].shape == (n, 5, 50, 25) and p_vlp["occ_gt"].dtype == bool
+    assert p_vlp["latency_ms"] > 0
+
+
+def test_training_never_imports_transformers(world, tmp_path):
+    code = ("import sys, cli\n"
+            f"rc = cli.main(['train', '--dataroot', {str(world[0])!r}, '--work', {str(world[1])!r}, '--lm', 'fake',"
+            f" '--vlp', 'alp,slp', '--preset', 'tiny', '--out', {str(tmp_path / 'run')!r}, '--max-steps', '3', '--no-progress'])\n"
+            "assert rc == 0, rc\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('transformers', 'sentence_transformers') or m.startswith('pipeline.lm'))\n"
+            "print('IMPORTED', bad)\n")
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "IMPORTED []" in res.stdout
+    assert len(metrics(tmp_path / "run")) == 3
+
+
+def test_a_nan_loss_stops_training_says_the_step_and_keeps_the_last_good_checkpoint(world, tmp_path, monkeypatch):
+    import vlp.train as T
+
+    cfg = cfg_for(world, train={"batch_size": 4, "epochs": 3})  # 2 steps per epoch: a checkpoint at step 2
+    real = T.planning_loss
+    calls = {"n": 0}
+
+    def poisoned(*a):
+        calls["n"] += 1
+        loss = real(*a)
+        return loss * float("nan") if calls["n"] == 3 else loss
+
+    monkeypatch.setattr(T, "planning_loss", poisoned)
+    with pytest.raises(VLPError, match=r"not finite at step 3 .*last good checkpoint .*last\.pt \(step 2\) kept"):
+        T.train(cfg, tmp_path / "run", progress=False)
+    state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    assert state["step"] == 2
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+    assert [r["step"] for r in metrics(tmp_path / "run")] == [1, 2]
+
+
+def train_cli(world, out, *extra):
+    return ["train", "--dataroot", str(world[0]), "--work", str(world[1]), "--preset", "tiny", "--out", str(out),
+            "--no-progress", *extra]
+
+
+def test_resume_with_an_lm_of_another_dim_is_a_clear_error(world, tmp_path, capsys):
+    texts = __import__("pyarrow.parquet").parquet.read_table(world[1] / "prompts" / "prompts.parquet").column("text").to_pylist()
+    write_cache(world[1], "fake8", texts, 8)
+    assert cli.main(train_cli(world, tmp_path / "run", "--lm", "fake", "--max-steps", "1")) == 0
+    before = (tmp_path / "run" / "checkpoints" / "last.pt").read_bytes()
+    assert cli.main(train_cli(world, tmp_path / "run", "--lm", "fake8", "--max-steps", "2", "--resume")) == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "fake8" in err and "8" in err and "16" in err
+    assert (tmp_path / "run" / "checkpoints" / "last.pt").read_bytes() == before  # nothing lost
+
+
+def test_missing_embeddings_and_bad_overrides_reach_the_user_as_one_line(world, tmp_path, capsys):
+    assert cli.main(train_cli(world, tmp_path / "r1", "--lm", "no-such-lm")) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "cli.py embed" in err and "no-such-lm" in err
+    assert cli.main(train_cli(world, tmp_path / "r2", "--lm", "fake", "--set", "model.bev_chanels=3")) == 2
+    assert "unknown config key model.bev_chanels" in capsys.readouterr().err
+    assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()
+
+
+@pytest.mark.slow
+def test_ddp_on_two_cpu_processes(world, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "cli.py",
+           *train_cli(world, out, "--lm", "fake", "--max-steps", "3", "--set", "vlp.gather=true")]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = metrics(out)
+    assert [r["step"] for r in rows] == [1, 2, 3]  # rank 0 logs; 8 samples / (2 ranks x batch 2) = 2 steps per epoch
+    state = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
+    assert state["world_size"] == 2 and state["step"] == 3 and len(state["rng"]) == 2
+    assert json.loads((out / "config.json").read_text())["_run"]["steps_per_epoch"] == 2

@@ -1,0 +1,69 @@
+"""Inference from a trained run: the driving model alone (no bank, no adapters, no LM).
+
+`predict(run_dir, split)` loads `RUN/config.json` and `RUN/checkpoints/last.pt`, builds the
+`DrivingModel` (whose parameters are exactly the baseline's: the VLP adapters and logit
+scales live in the training-only losses and are not loaded), and returns, per sample of
+the split, the GT command's trajectory, all three commands' trajectories and the
+occupancy prediction with its ground truth (see docs/contracts.md).
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def load_model(run_dir: str | os.PathLike, device: str = "cpu"):
+    """(DrivingModel in eval mode, Config) from a run folder."""
+    import torch
+
+    from vlp.model import DrivingModel
+    from vlp.train import ckpt_dir, load_checkpoint, load_run_config
+
+    cfg = load_run_config(run_dir)
+    ckpt = load_checkpoint(ckpt_dir(Path(run_dir)) / "last.pt")
+    model = DrivingModel(cfg.model)
+    model.load_state_dict(ckpt["model"])
+    return model.to(torch.device(device)).eval(), cfg
+
+
+def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, device: str = "cpu",
+            progress: bool = True) -> dict:
+    """Predict over `split`. `latency_ms`: median model forward time per sample (batched), data loading excluded."""
+    import sys
+
+    import torch
+    from tqdm import tqdm
+
+    from vlp.data import DrivingDataset, collate, to_device
+    from vlp.model import count_params, select_command
+
+    model, cfg = load_model(run_dir, device)
+    cfg.data.cache_images = False  # one pass: do not hold the images
+    ds = DrivingDataset(cfg, split, bank=None, use_alp=False, use_slp=False, dataroot=dataroot, work=work)
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate)
+    tokens, traj, traj_all, occ_pred, occ_gt, per_sample_ms = [], [], [], [], [], []
+    with torch.inference_mode():
+        for batch in tqdm(loader, desc=f"predict {split}", unit="batch", file=sys.stderr, disable=not progress):
+            batch = to_device(batch, device)
+            t0 = time.perf_counter()
+            out = model(batch)
+            if device == "cuda":
+                torch.cuda.synchronize()
+            per_sample_ms.append((time.perf_counter() - t0) * 1000 / len(batch["sample_token"]))
+            tokens += batch["sample_token"]
+            traj.append(select_command(out["traj"], batch["command"]).float().cpu().numpy())  # (B, 6, 2)
+            traj_all.append(out["traj"].float().cpu().numpy())  # (B, 3, 6, 2)
+            occ_pred.append((out["occ_logits"] > 0).cpu().numpy())  # (B, K, H, W): sigmoid > 0.5
+            occ_gt.append(batch["occ"].cpu().numpy())
+    return {
+        "sample_token": tokens,
+        "traj": np.concatenate(traj).astype(np.float32),
+        "traj_all": np.concatenate(traj_all).astype(np.float32),
+        "occ_pred": np.concatenate(occ_pred).astype(bool),
+        "occ_gt": np.concatenate(occ_gt).astype(bool),
+        "n_params": count_params(model),
+        "latency_ms": float(np.median(per_sample_ms)),
+    }

@@ -1,0 +1,393 @@
+"""The training loop: planning + occupancy losses, plus ALP / SLP from the embedding cache.
+
+`train(cfg, out_dir, resume=False)` writes
+  RUN/config.json       the full resolved config (+ "_run": LM dim, world size, dataset sizes)
+  RUN/metrics.jsonl     one row per logged step: step, epoch, lr, loss terms, samples/s
+  RUN/checkpoints/last.pt and epoch-NNN.pt (atomic; model/losses/optimizer/scheduler/rng/step/config)
+The LM never runs: `vlp.bank.TextBank` loads the cached embeddings once and each step indexes
+them with the batch's integer rows. Data order is a function of (seed, epoch) only, and the
+checkpoint holds every RNG state, so `resume=True` continues with the very step an
+uninterrupted run would take. Multi-process data parallel: run under
+`torchrun --nproc_per_node=N cli.py train ...` (gloo on CPU, NCCL on CUDA).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from data.errors import VLPError
+from data.io import atomic_path, write_bytes_atomic, write_json_atomic
+from vlp.config import Config, from_dict
+from vlp.model import DrivingModel, count_params, select_command
+
+CKPT_FORMAT = 1
+
+
+# ---------------------------------------------------------------------- distributed
+class Dist:
+    """Rank / world size from torchrun's environment; a no-op single process otherwise."""
+
+    def __init__(self, device: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.enabled = self.world > 1
+        if device == "cuda":
+            if not torch.cuda.is_available():
+                raise VLPError("--device cuda: no CUDA device is available")
+            torch.cuda.set_device(self.local_rank)
+            self.device = torch.device("cuda", self.local_rank)
+        else:
+            self.device = torch.device("cpu")
+        if self.enabled and not torch.distributed.is_initialized():
+            torch.distributed.init_process_group(backend="nccl" if device == "cuda" else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def all_true(self, flag: bool) -> bool:
+        if not self.enabled:
+            return flag
+        t = torch.tensor([1.0 if flag else 0.0], device=self.device)
+        torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MIN)
+        return bool(t.item() > 0)
+
+    def barrier(self):
+        if self.enabled:
+            torch.distributed.barrier()
+
+    def close(self):
+        if self.enabled and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def gather_cat(x: torch.Tensor) -> torch.Tensor:
+    """Concatenate `x` (n_r, ...) over ranks with gradients flowing back (first dims may differ)."""
+    import torch.distributed as dist
+    from torch.distributed.nn.functional import all_gather
+
+    world = dist.get_world_size()
+    n = torch.tensor([x.shape[0]], device=x.device)
+    sizes = [torch.zeros_like(n) for _ in range(world)]
+    dist.all_gather(sizes, n)
+    sizes = [int(s.item()) for s in sizes]
+    pad = max(sizes) - x.shape[0]
+    xp = torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) if pad else x
+    if x.requires_grad:
+        parts = all_gather(xp)
+    else:
+        parts = [torch.zeros_like(xp) for _ in range(world)]
+        dist.all_gather(parts, xp.contiguous())
+    return torch.cat([p[:s] for p, s in zip(parts, sizes)])
+
+
+# ---------------------------------------------------------------------- losses
+def planning_loss(traj_all, command, gt, mask):
+    """L1 on the GT command's 6 waypoints over valid steps. traj_all (B,3,6,2), gt (B,6,2), mask (B,6)."""
+    pred = select_command(traj_all, command)  # (B, 6, 2)
+    m = mask.float()[..., None]  # (B, 6, 1)
+    return ((pred - gt).abs() * m).sum() / (m.sum() * 2).clamp(min=1.0)
+
+
+def occupancy_loss(logits, target, gamma: float, pos_weight: float):
+    """Focal BCE (gamma 0: plain BCE) over (B, K, H, W) occupancy logits, positives up-weighted."""
+    t = target.float()
+    bce = F.binary_cross_entropy_with_logits(logits, t, reduction="none")  # (B, K, H, W)
+    if gamma > 0:
+        p_t = torch.exp(-bce)
+        bce = (1 - p_t) ** gamma * bce
+    w = 1.0 + (pos_weight - 1.0) * t
+    return (w * bce).mean()
+
+
+class TrainModule(nn.Module):
+    """The driving model plus the training-only VLP losses (adapters + logit scales)."""
+
+    def __init__(self, cfg: Config, text_dim: int | None):
+        super().__init__()
+        self.cfg = cfg
+        self.model = DrivingModel(cfg.model)
+        c = cfg.model.bev_channels
+        self.alp = self.slp = None
+        if cfg.use_alp or cfg.use_slp:
+            from vlp.losses import ALPLoss, SLPLoss
+
+            if cfg.use_alp:
+                self.alp = ALPLoss(text_dim, c)
+            if cfg.use_slp:
+                self.slp = SLPLoss(text_dim, c)
+
+    def forward(self, batch: dict, bank_emb: torch.Tensor | None, gather: bool = False) -> dict:
+        cfg = self.cfg
+        out = self.model(batch)
+        losses = {
+            "loss_plan": planning_loss(out["traj"], batch["command"], batch["traj"], batch["traj_mask"]),
+            "loss_occ": occupancy_loss(out["occ_logits"], batch["occ"], cfg.train.focal_gamma, cfg.train.occ_pos_weight),
+        }
+        total = cfg.train.w_plan * losses["loss_plan"] + cfg.train.w_occ * losses["loss_occ"]
+        if self.alp is not None:
+            rows = batch["alp_rows"]  # (M,)
+            text = bank_emb[rows].float()  # (M, D) the cache lookup
+            bev, masks, bidx = out["bev"], batch["alp_masks"], batch["alp_batch"]
+            if gather:
+                rank = torch.distributed.get_rank()
+                bidx = bidx + rank * bev.shape[0]  # equal per-rank batch sizes (drop_last)
+                bev, masks, bidx, text, rows = (gather_cat(t) for t in (bev, masks, bidx, text, rows))
+            la = self.alp(bev, masks, bidx, text, rows)
+            losses["loss_alp"] = la["loss_alp"]
+            losses["alp_acc"] = la.get("alp_acc", torch.tensor(float("nan")))
+            total = total + cfg.vlp.w_alp * la["loss_alp"]
+        if self.slp is not None:
+            rows = batch["slp_rows"]  # (B,)
+            text = bank_emb[rows].float()  # (B, D)
+            ego = out["ego_feat"]
+            if gather:
+                ego, text, rows = (gather_cat(t) for t in (ego, text, rows))
+            ls = self.slp(ego, text, rows)
+            losses["loss_slp"] = ls["loss_slp"]
+            losses["slp_acc"] = ls.get("slp_acc", torch.tensor(float("nan")))
+            total = total + cfg.vlp.w_slp * ls["loss_slp"]
+        losses["loss"] = total
+        return losses
+
+
+# ---------------------------------------------------------------------- schedule / rng
+def cosine_lambda(total: int, warmup: int, min_ratio: float):
+    def f(step: int) -> float:
+        if warmup and step < warmup:
+            return (step + 1) / warmup
+        p = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+
+    return f
+
+
+def rng_state() -> dict:
+    s = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        s["cuda"] = torch.cuda.get_rng_state_all()
+    return s
+
+
+def set_rng_state(s: dict) -> None:
+    random.setstate(s["python"])
+    np.random.set_state(s["numpy"])
+    torch.set_rng_state(s["torch"])
+    if "cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+def seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def epoch_batches(n: int, batch_size: int, epoch: int, seed: int, world: int, rank: int) -> list[list[int]]:
+    """This rank's batches for `epoch`: a (seed, epoch) permutation split across ranks; last partial batch dropped."""
+    g = torch.Generator().manual_seed(seed * 100003 + epoch)
+    perm = torch.randperm(n, generator=g).tolist()
+    per_rank = n // world
+    mine = perm[rank * per_rank : (rank + 1) * per_rank]
+    nb = len(mine) // batch_size
+    return [mine[i * batch_size : (i + 1) * batch_size] for i in range(nb)]
+
+
+# ---------------------------------------------------------------------- checkpoints
+def ckpt_dir(run: Path) -> Path:
+    return Path(run) / "checkpoints"
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path) -> dict:
+    if not path.exists():
+        raise VLPError(f"no checkpoint at {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # a truncated / foreign file
+        raise VLPError(f"cannot read checkpoint {path}: {e}") from None
+
+
+def _trim_metrics(path: Path, step: int) -> None:
+    """On resume, drop metrics rows past the checkpoint's step (they will be redone)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
+    write_bytes_atomic(path, ("\n".join(keep) + "\n").encode() if keep else b"")
+
+
+# ---------------------------------------------------------------------- main loop
+def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict:
+    """Train; return a summary dict (steps, last losses, checkpoint path)."""
+    from torch.utils.data import DataLoader
+
+    from vlp.data import DrivingDataset, collate, to_device
+
+    run = Path(out_dir)
+    dist = Dist(cfg.train.device)
+    ckpt = None
+    if resume:
+        ckpt = load_checkpoint(ckpt_dir(run) / "last.pt")
+    elif (ckpt_dir(run) / "last.pt").exists():
+        raise VLPError(f"{run} already holds a run (checkpoints/last.pt); pass --resume to continue it or choose another --out")
+
+    bank = None
+    text_dim = None
+    if cfg.use_alp or cfg.use_slp:
+        from vlp.bank import TextBank
+
+        bank = TextBank.load(cfg.data.work, cfg.data.lm, variant=cfg.data.variant)
+        text_dim = int(bank.dim)
+    if ckpt is not None:
+        saved_dim, saved_lm = ckpt.get("text_dim"), ckpt["config"]["data"]["lm"]
+        if (saved_dim or None) != (text_dim or None):
+            raise VLPError(f"--resume: LM {cfg.data.lm!r} gives {text_dim}-d embeddings but checkpoint "
+                           f"{ckpt_dir(run) / 'last.pt'} was trained with {saved_lm!r} ({saved_dim}-d)")
+
+    seed_all(cfg.train.seed)
+    dataset = DrivingDataset(cfg, cfg.data.train_split, bank=bank, verbose=dist.main)
+    per_step = cfg.train.batch_size * dist.world
+    spe = len(dataset) // per_step
+    if spe == 0:
+        raise VLPError(f"split {cfg.data.train_split!r} has {len(dataset)} samples, fewer than one step "
+                       f"(batch size {cfg.train.batch_size} x {dist.world} processes)")
+    total_steps = cfg.train.epochs * spe
+    stop_at = min(total_steps, cfg.train.max_steps) if cfg.train.max_steps > 0 else total_steps
+
+    module = TrainModule(cfg, text_dim).to(dist.device)
+    bank_emb = bank.emb.to(dist.device) if bank is not None else None
+    params = [p for p in module.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.train.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.train.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_lambda(total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
+    step = 0
+    if ckpt is not None:
+        module.model.load_state_dict(ckpt["model"])
+        for name in ("alp", "slp"):
+            part = getattr(module, name)
+            if part is not None:
+                part.load_state_dict(ckpt["losses"][name])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        step = int(ckpt["step"])
+        set_rng_state(ckpt["rng"][min(dist.rank, len(ckpt["rng"]) - 1)])
+    net = module
+    if dist.enabled:
+        net = nn.parallel.DistributedDataParallel(module, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
+    gather = bool(cfg.vlp.gather and dist.enabled)
+
+    metrics_path = run / "metrics.jsonl"
+    if dist.main:
+        run.mkdir(parents=True, exist_ok=True)
+        doc = cfg.to_dict()
+        doc["_run"] = {"text_dim": text_dim, "world_size": dist.world, "train_samples": len(dataset),
+                       "steps_per_epoch": spe, "total_steps": total_steps, "n_params": count_params(module.model),
+                       "skipped_missing_images": dataset.n_skipped}
+        write_json_atomic(run / "config.json", doc)
+        if resume:
+            _trim_metrics(metrics_path, step)
+        elif metrics_path.exists():
+            metrics_path.unlink()
+        print(f"train: {len(dataset)} samples ({cfg.data.train_split}), {spe} steps/epoch x {cfg.train.epochs} epochs"
+              f"{f', stopping at step {stop_at}' if stop_at < total_steps else ''}; vlp={cfg.vlp.mode}; "
+              f"{count_params(module.model):,} model params; {dist.world} process(es) on {dist.device}", file=sys.stderr)
+
+    def make_state(epoch_done: bool) -> dict:
+        rngs = [rng_state()]
+        if dist.enabled:
+            allr = [None] * dist.world
+            torch.distributed.all_gather_object(allr, rngs[0])
+            rngs = allr
+        return {"format": CKPT_FORMAT, "model": module.model.state_dict(),
+                "losses": {n: getattr(module, n).state_dict() for n in ("alp", "slp") if getattr(module, n) is not None},
+                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": rngs, "step": step,
+                "config": cfg.to_dict(), "text_dim": text_dim, "lm": cfg.data.lm if bank is not None else None,
+                "world_size": dist.world, "n_params": count_params(module.model)}
+
+    def checkpoint(epoch: int | None) -> None:
+        state = make_state(epoch is not None)
+        if dist.main:
+            d = ckpt_dir(run)
+            if epoch is not None:
+                save_checkpoint(d / f"epoch-{epoch + 1:03d}.pt", state)
+            save_checkpoint(d / "last.pt", state)
+        dist.barrier()
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=stop_at, initial=step, disable=not (progress and dist.main), desc="train", unit="step",
+               file=sys.stderr, dynamic_ncols=True)
+    last_losses: dict = {}
+    t_last = time.perf_counter()
+    module.train()
+    try:
+        while step < stop_at:
+            epoch, start = divmod(step, spe)
+            batches = epoch_batches(len(dataset), cfg.train.batch_size, epoch, cfg.train.seed, dist.world, dist.rank)[start:]
+            # its own generator: creating a DataLoader must not draw from the global RNG (resume exactness)
+            loader = DataLoader(dataset, batch_sampler=batches, collate_fn=collate, num_workers=cfg.train.num_workers,
+                                generator=torch.Generator().manual_seed(cfg.train.seed * 100003 + epoch))
+            for batch in loader:
+                batch = to_device(batch, dist.device)
+                losses = net(batch, bank_emb, gather)
+                loss = losses["loss"]
+                if not dist.all_true(bool(torch.isfinite(loss).item())):
+                    terms = ", ".join(f"{k}={v.item():.4g}" for k, v in losses.items() if k.startswith("loss"))
+                    have = ckpt_dir(run) / "last.pt"
+                    kept = (f"last good checkpoint {have} (step {load_checkpoint(have)['step']}) kept"
+                            if have.exists() else "no checkpoint had been written yet")
+                    raise VLPError(f"loss is not finite at step {step + 1} ({terms}); training stopped, {kept}")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.train.grad_clip)
+                opt.step()
+                sched.step()
+                step += 1
+                now = time.perf_counter()
+                rate = per_step / max(now - t_last, 1e-9)
+                t_last = now
+                last_losses = {k: float(v.detach().item()) for k, v in losses.items()}
+                if dist.main:
+                    bar.update(1)
+                    shown = {k.replace("loss_", ""): f"{v:.3f}" for k, v in last_losses.items() if k.startswith("loss")}
+                    bar.set_postfix(shown | {"smp/s": f"{rate:.1f}"})
+                    if step % cfg.train.log_every == 0 or step == stop_at:
+                        clean = {k: (None if math.isnan(v) else v) for k, v in last_losses.items()}  # strict JSON
+                        row = {"step": step, "epoch": epoch + 1, "lr": sched.get_last_lr()[0], **clean,
+                               "grad_norm": float(gnorm), "samples_per_s": rate}
+                        with open(metrics_path, "a") as f:
+                            f.write(json.dumps(row) + "\n")
+                if step >= stop_at or step % spe == 0:
+                    break
+            if step % spe == 0:
+                checkpoint(step // spe - 1)
+            elif step >= stop_at:
+                checkpoint(None)
+    finally:
+        bar.close()
+        dist.close()
+    return {"step": step, "total_steps": total_steps, "losses": last_losses, "checkpoint": str(ckpt_dir(run) / "last.pt")}
+
+
+def load_run_config(run: str | os.PathLike) -> Config:
+    path = Path(run) / "config.json"
+    if not path.exists():
+        raise VLPError(f"no run at {run} (missing {path})")
+    return from_dict(json.loads(path.read_text()))

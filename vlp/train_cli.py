@@ -1,0 +1,83 @@
+"""`cli.py train`: train the camera-to-BEV driving model, optionally with ALP/SLP from the cache.
+
+    python cli.py train --dataroot D --work W --lm minilm --vlp alp,slp --preset small --out RUN
+    torchrun --nproc_per_node=2 cli.py train ...        (data parallel; gloo on CPU, NCCL on CUDA)
+
+Config precedence: defaults <- --preset file <- these flags <- --set section.key=value.
+With --resume the run's saved config is used; only --epochs/--max-steps/--device and
+--set may change it (and --dataroot/--work/--lm to point at moved files).
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataroot", help="nuScenes-format dataroot (images)")
+    p.add_argument("--work", help="WORK folder with tables/, prompts/, embeddings/")
+    p.add_argument("--lm", help="LM whose embedding cache to use (default minilm)")
+    p.add_argument("--vlp", choices=["none", "slp", "alp", "alp,slp", "slp,alp"], help="VLP losses (default alp,slp)")
+    p.add_argument("--preset", default="small", help="tiny | small | base (vlp/presets/*.json); default small")
+    p.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, checkpoints/")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--max-steps", type=int, help="stop after N optimizer steps (the schedule still spans --epochs)")
+    p.add_argument("--batch-size", type=int, help="samples per process per step")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--train-split", help="split spec, e.g. train, city:boston, train&city:singapore")
+    p.add_argument("--val-split", help="split spec for evaluation (recorded in the config)")
+    p.add_argument("--variant", help="prompt variant (default full)")
+    p.add_argument("--skip-missing", action="store_true", default=None, help="drop samples with a missing image file (counted)")
+    p.add_argument("--resume", action="store_true", help="continue RUN from checkpoints/last.pt exactly")
+    p.add_argument("--device", choices=["cpu", "cuda"])
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config field, e.g. --set model.bev_channels=64 (repeatable)")
+
+
+def _changes(args, resume: bool) -> dict:
+    flags = {
+        "data": {"dataroot": args.dataroot, "work": args.work, "lm": args.lm, "variant": args.variant,
+                 "train_split": args.train_split, "val_split": args.val_split, "skip_missing": args.skip_missing},
+        "vlp": {"mode": {"slp,alp": "alp,slp"}.get(args.vlp, args.vlp)},
+        "train": {"epochs": args.epochs, "max_steps": args.max_steps, "batch_size": args.batch_size,
+                  "seed": args.seed, "device": args.device},
+    }
+    if resume:  # only what may change without changing the run
+        allowed = {"data": {"dataroot", "work", "lm", "skip_missing"}, "train": {"epochs", "max_steps", "device"}}
+        given = {s: [k for k, v in f.items() if v is not None and k not in allowed.get(s, ())] for s, f in flags.items()}
+        bad = [f"{s}.{k}" for s, ks in given.items() for k in ks]
+        if bad:
+            from data.errors import VLPError
+
+            raise VLPError(f"--resume continues the saved config; these options cannot change: {', '.join(bad)}")
+    return {s: {k: v for k, v in f.items() if v is not None} for s, f in flags.items()}
+
+
+def run(args) -> int:
+    import os
+    from pathlib import Path
+
+    from data.errors import VLPError
+    from vlp import config as C
+
+    out = Path(args.out)
+    if args.resume:
+        from vlp.train import load_run_config
+
+        cfg = load_run_config(out)
+        C.apply(cfg, _changes(args, True), source="option")
+        if args.set_items:
+            C.apply(cfg, C.parse_set(args.set_items), source="--set")
+    else:
+        cfg = C.build(args.preset, _changes(args, False), args.set_items)
+    for field in ("dataroot", "work"):
+        if not getattr(cfg.data, field):
+            raise VLPError(f"--{field} is required")
+    from vlp.train import train
+
+    summary = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    if os.environ.get("RANK", "0") != "0":
+        return 0
+    terms = "  ".join(f"{k}={v:.4f}" for k, v in summary["losses"].items() if k.startswith("loss"))
+    print(f"done: step {summary['step']}/{summary['total_steps']}  {terms}\ncheckpoint: {summary['checkpoint']}")
+    return 0
