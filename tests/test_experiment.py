@@ -1,0 +1,88 @@
+"""Experiment runner: the rows of each experiment, aggregation over seeds, resumability."""
+import json
+import math
+
+import pytest
+
+from data.errors import VLPError
+from vlp import experiment as X
+
+
+def _res(l2, col, n=10):
+    return {"L2": {"1s": l2 / 2, "2s": l2, "3s": l2 * 1.5, "avg": l2}, "col": {"1s": 0, "2s": col, "3s": col, "avg": col},
+            "n_evaluated": n}
+
+
+def _setup(tmp_path, seeds=(0, 1)):
+    return X.Setup(dataroot=tmp_path / "d", work=tmp_path / "w", out=tmp_path / "o", seeds=seeds)
+
+
+def test_planning_rows_are_the_papers_table_rows(tmp_path):
+    rows = X.plan_rows("planning", _setup(tmp_path))
+    assert [(r.name, r.vlp) for r in rows] == [("baseline", "none"), ("+SLP", "slp"), ("+ALP", "alp"),
+                                                ("+ALP+SLP (VLP)", "alp,slp")]
+    assert [r.baseline for r in rows] == [True, False, False, False]
+
+
+def test_new_city_trains_on_one_city_and_tests_on_the_other(tmp_path):
+    rows = X.plan_rows("new-city", _setup(tmp_path))
+    assert {(r.train_split, r.eval_split) for r in rows} == {("train&city:boston", "city:singapore"),
+                                                             ("train&city:singapore", "city:boston")}
+    assert sum(r.baseline for r in rows) == 2  # one baseline per direction
+
+
+def test_prompt_fields_has_every_variant(tmp_path):
+    rows = X.plan_rows("prompt-fields", _setup(tmp_path))
+    assert sorted(r.variant for r in rows if not r.baseline) == sorted(X.VARIANTS)
+
+
+def test_lm_experiment_needs_a_cache(tmp_path):
+    with pytest.raises(VLPError, match="embed"):
+        X.plan_rows("lm", _setup(tmp_path))
+    for lm in ("minilm", "gpt2"):
+        (tmp_path / "w" / "embeddings" / lm).mkdir(parents=True)
+        (tmp_path / "w" / "embeddings" / lm / "manifest.json").write_text("{}")
+    assert [r.lm for r in X.plan_rows("lm", _setup(tmp_path)) if not r.baseline] == ["gpt2", "minilm"]
+
+
+def test_unknown_experiment_is_an_error(tmp_path):
+    with pytest.raises(VLPError, match="planning"):
+        X.plan_rows("nope", _setup(tmp_path))
+
+
+def test_summary_mean_std_and_change_vs_baseline(tmp_path):
+    setup = _setup(tmp_path)
+    rows = X.plan_rows("planning", setup)[:2]
+    results = {"baseline": [_res(1.0, 0.4), _res(2.0, 0.6)], "+SLP": [_res(0.5, 0.2), _res(1.0, 0.4)]}
+    s = X.summarise("planning", rows, results, setup)
+    base, slp = s["rows"]
+    assert base["metrics"]["L2 avg"]["mean"] == pytest.approx(1.5)
+    assert base["metrics"]["L2 avg"]["std"] == pytest.approx(math.sqrt(0.5))  # sample std of (1, 2)
+    assert slp["metrics"]["L2 avg"]["change_pct"] == pytest.approx(-50.0)
+    assert slp["metrics"]["Col% avg"]["change_pct"] == pytest.approx(-40.0)
+    md = X.markdown(s, setup, 60.0)
+    assert "| +SLP |" in md and "-50.0 %" in md and "0.750 +- 0.354" in md
+
+
+def test_run_one_skips_a_finished_run_and_resumes_a_started_one(tmp_path, monkeypatch):
+    setup = _setup(tmp_path, seeds=(0,))
+    row = X.plan_rows("planning", setup)[0]
+    calls = []
+
+    def fake_cli(argv, log):
+        calls.append(argv)
+        if argv[0] == "evaluate":
+            run_dir = tmp_path / "o" / "planning" / "baseline" / "seed-0"
+            (run_dir / "eval-val.json").write_text(json.dumps(_res(1.0, 0.1)))
+
+    monkeypatch.setattr(X, "_cli", fake_cli)
+    exp_dir = tmp_path / "o" / "planning"
+    ckpt = exp_dir / "baseline" / "seed-0" / "checkpoints"
+    ckpt.mkdir(parents=True)
+    (ckpt / "last.pt").write_bytes(b"x")
+    res = X.run_one(row, 0, setup, exp_dir)
+    assert res["L2"]["avg"] == 1.0
+    assert [c[0] for c in calls] == ["train", "evaluate"] and "--resume" in calls[0]
+    calls.clear()
+    assert X.run_one(row, 0, setup, exp_dir)["L2"]["avg"] == 1.0
+    assert calls == []  # finished: not retrained, not re-evaluated

@@ -1,0 +1,306 @@
+"""The paper's experiments: train and evaluate several variants over the same data and seeds.
+
+Each (variant, seed) is one run folder `OUT/<experiment>/<variant>/seed-<s>/` produced by the same
+`cli.py train` and `cli.py evaluate` a user runs by hand (each its own process, so training runs
+without the LM code loaded). Resumable: a run whose eval JSON exists is not retrained, a run with a
+checkpoint but no eval is resumed. The summary is `OUT/<experiment>/results.md` (mean +- std over
+seeds and the change vs the baseline row in %), `results.json`, and `results.png`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from data.errors import VLPError
+from data.io import write_bytes_atomic, write_json_atomic
+
+ROOT = Path(__file__).resolve().parent.parent
+EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
+VARIANTS = ("full", "no-label", "no-bbox", "no-traj", "no-command")
+LONG_TAIL_LABELS = ("construction_vehicle", "bus", "motorcycle", "bicycle", "trailer")
+
+
+@dataclass
+class Row:
+    name: str  # the table row / run folder name
+    vlp: str = "alp,slp"  # none | slp | alp | alp,slp
+    lm: str = "minilm"
+    variant: str = "full"
+    train_split: str = "train"
+    eval_split: str = "val"
+    group: str = ""  # rows of one group share a baseline (e.g. one direction of new-city)
+    baseline: bool = False
+
+
+@dataclass
+class Setup:
+    dataroot: Path
+    work: Path
+    out: Path
+    lm: str = "minilm"
+    seeds: tuple = (0, 1, 2)
+    preset: str = "small"
+    epochs: int | None = None
+    max_steps: int | None = None
+    batch_size: int | None = None
+    set_items: list = field(default_factory=list)
+    protocol: str = "stp3"
+
+
+def plan_rows(name: str, setup: Setup) -> list[Row]:
+    lm = setup.lm
+    if name == "planning" or name == "long-tail":
+        return [Row("baseline", vlp="none", lm=lm, baseline=True), Row("+SLP", vlp="slp", lm=lm),
+                Row("+ALP", vlp="alp", lm=lm), Row("+ALP+SLP (VLP)", vlp="alp,slp", lm=lm)]
+    if name == "new-city":
+        rows = []
+        for src, dst in (("boston", "singapore"), ("singapore", "boston")):
+            g = f"{src}->{dst}"
+            for vlp, label in (("none", "baseline"), ("alp,slp", "VLP")):
+                rows.append(Row(f"{g} {label}", vlp=vlp, lm=lm, train_split=f"train&city:{src}",
+                                eval_split=f"city:{dst}", group=g, baseline=vlp == "none"))
+        return rows
+    if name == "prompt-fields":
+        return [Row("baseline", vlp="none", lm=lm, baseline=True)] + [
+            Row(f"VLP {v}", variant=v, lm=lm) for v in VARIANTS]
+    if name == "lm":
+        lms = sorted(p.parent.name for p in (setup.work / "embeddings").glob("*/manifest.json"))
+        if not lms:
+            raise VLPError(f"no embedding cache under {setup.work / 'embeddings'}; run `python cli.py embed --work "
+                           f"{setup.work} --lm minilm` first")
+        return [Row("baseline", vlp="none", lm=lms[0], baseline=True)] + [Row(f"VLP {m}", lm=m) for m in lms]
+    raise VLPError(f"unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}")
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name.replace("+", "plus-")).strip("_")
+
+
+def _cli(argv: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "ab") as f:
+        f.write(f"\n$ python cli.py {' '.join(argv)}\n".encode())
+        f.flush()
+        rc = subprocess.call([sys.executable, str(ROOT / "cli.py"), *argv], cwd=ROOT, stdout=f, stderr=f)
+    if rc != 0:
+        tail = log.read_text(errors="replace").strip().splitlines()[-5:]
+        raise VLPError(f"`python cli.py {' '.join(argv)}` failed (exit {rc}); log {log}:\n  " + "\n  ".join(tail))
+
+
+def _eval_name(split: str, protocol: str) -> str:
+    from vlp.evaluate import EvalConfig, eval_stem
+
+    return eval_stem(split, EvalConfig(protocol=protocol)) + ".json"
+
+
+def run_one(row: Row, seed: int, setup: Setup, exp_dir: Path) -> dict:
+    """Train (or resume) and evaluate one (row, seed); return the eval result."""
+    run_dir = exp_dir / _slug(row.name) / f"seed-{seed}"
+    eval_path = run_dir / _eval_name(row.eval_split, setup.protocol)
+    if eval_path.exists():
+        return json.loads(eval_path.read_text())
+    log = run_dir.parent / f"seed-{seed}.log"
+    t0 = time.perf_counter()
+    train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
+             "--no-progress"]
+    if (run_dir / "checkpoints" / "last.pt").exists():
+        train.append("--resume")
+    else:
+        train += ["--lm", row.lm, "--vlp", row.vlp, "--variant", row.variant, "--preset", setup.preset,
+                  "--seed", str(seed), "--train-split", row.train_split, "--val-split", row.eval_split]
+        if setup.batch_size:
+            train += ["--batch-size", str(setup.batch_size)]
+        for item in setup.set_items:
+            train += ["--set", item]
+    if setup.epochs:
+        train += ["--epochs", str(setup.epochs)]
+    if setup.max_steps:
+        train += ["--max-steps", str(setup.max_steps)]
+    _cli(train, log)
+    t_train = time.perf_counter() - t0
+    _cli(["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
+          "--plots", "0"], log)
+    res = json.loads(eval_path.read_text())
+    times = {"train_s": t_train, "eval_s": time.perf_counter() - t0 - t_train}
+    write_json_atomic(run_dir / "experiment-times.json", times)
+    return res
+
+
+def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
+    """Prompts for every variant the rows use and embeddings for every LM (no-ops when present)."""
+    variants = sorted({r.variant for r in rows} | {"full"})
+    log = exp_dir / "inputs.log"
+    _cli(["build-prompts", "--dataroot", str(setup.dataroot), "--work", str(setup.work),
+          "--variants", ",".join(variants)], log)
+    for lm in sorted({r.lm for r in rows if r.vlp != "none"}):
+        if not (setup.work / "embeddings" / lm / "manifest.json").exists() or len(variants) > 1:
+            _cli(["embed", "--work", str(setup.work), "--lm", lm], log)
+
+
+METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3s")), ("L2 avg", ("L2", "avg")),
+           ("Col% 1s", ("col", "1s")), ("Col% 2s", ("col", "2s")), ("Col% 3s", ("col", "3s")),
+           ("Col% avg", ("col", "avg"))]
+
+
+def _get(res: dict, path: tuple):
+    v = res
+    for k in path:
+        v = v.get(k) if isinstance(v, dict) else None
+    return None if v is None else float(v)
+
+
+def _mean_std(vals: list) -> tuple[float, float]:
+    vals = [v for v in vals if v is not None and math.isfinite(v)]
+    if not vals:
+        return float("nan"), float("nan")
+    m = sum(vals) / len(vals)
+    s = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
+    return m, s
+
+
+def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_metrics=()) -> dict:
+    metrics = METRICS + list(extra_metrics)
+    summary = {"experiment": name, "protocol": setup.protocol, "seeds": list(setup.seeds), "rows": []}
+    base_by_group = {r.group: r.name for r in rows if r.baseline}
+    for r in rows:
+        per_seed = results[r.name]
+        entry = {"name": r.name, "vlp": r.vlp, "lm": r.lm, "variant": r.variant, "train_split": r.train_split,
+                 "eval_split": r.eval_split, "n_evaluated": [x.get("n_evaluated") for x in per_seed], "metrics": {}}
+        for label, path in metrics:
+            m, s = _mean_std([_get(x, path) for x in per_seed])
+            entry["metrics"][label] = {"mean": m, "std": s, "per_seed": [_get(x, path) for x in per_seed]}
+        summary["rows"].append(entry)
+    by_name = {e["name"]: e for e in summary["rows"]}
+    for r, e in zip(rows, summary["rows"]):
+        base = by_name.get(base_by_group.get(r.group, ""))
+        for label, _ in metrics:
+            b = base["metrics"][label]["mean"] if base else float("nan")
+            v = e["metrics"][label]["mean"]
+            e["metrics"][label]["change_pct"] = (100.0 * (v - b) / b) if base and b and math.isfinite(b) else None
+    return summary
+
+
+def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
+    rows = summary["rows"]
+    labels = list(rows[0]["metrics"]) if rows else []
+    head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg"]
+    lines = [f"# Experiment `{summary['experiment']}`", "",
+             f"Protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
+             f"dataroot `{setup.dataroot}`; wall time {wall_s / 60:.1f} min. Values are mean +- std over seeds; "
+             "changes are relative to the group's baseline row (negative is better).", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for e in rows:
+        cells = [e["name"], f"`{e['train_split']}`", f"`{e['eval_split']}`"]
+        for label in labels:
+            m = e["metrics"][label]
+            cells.append("n/a" if not math.isfinite(m["mean"]) else f"{m['mean']:.3f} +- {m['std']:.3f}")
+        for label in ("L2 avg", "Col% avg"):
+            c = e["metrics"].get(label, {}).get("change_pct")
+            cells.append("-" if c is None else f"{c:+.1f} %")
+        lines.append("| " + " | ".join(cells) + " |")
+    n_eval = {e["name"]: e["n_evaluated"] for e in rows}
+    lines += ["", "Samples evaluated per seed: " + "; ".join(f"{k}: {v}" for k, v in n_eval.items()), ""]
+    return "\n".join(lines)
+
+
+def plot(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = summary["rows"]
+    names = [e["name"] for e in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.6 * len(rows)), 4))
+    for ax, label, unit in ((axes[0], "L2 avg", "m"), (axes[1], "Col% avg", "%")):
+        m = [e["metrics"][label]["mean"] for e in rows]
+        s = [e["metrics"][label]["std"] for e in rows]
+        ax.bar(range(len(rows)), m, yerr=s, capsize=4, color=["#888" if "baseline" in n else "#3a7" for n in names])
+        for i, e in enumerate(rows):
+            for v in e["metrics"][label]["per_seed"]:
+                if v is not None:
+                    ax.plot(i, v, "k.", ms=4)
+        ax.set_xticks(range(len(rows)), names, rotation=30, ha="right")
+        ax.set_ylabel(f"{label} ({unit})")
+        ax.set_title(f"{summary['experiment']}: {label} (mean +- std, dots = seeds)")
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
+    """Re-evaluate the planning runs on the val samples that hold an in-range long-tail agent."""
+    import numpy as np
+
+    from data.tables import load_table
+    from vlp import evaluate as ev
+    from vlp.infer import predict
+
+    agents = load_table(setup.work, "agents", columns=["sample_token", "label", "in_range"]).to_pydict()
+    lt = {t for t, lab, r in zip(agents["sample_token"], agents["label"], agents["in_range"])
+          if r and lab in LONG_TAIL_LABELS}
+    samples = ev.load_table(setup.work, "samples")
+    agents_full = ev.load_table(setup.work, "agents")
+    out = {}
+    for r in rows:
+        out[r.name] = []
+        for seed in setup.seeds:
+            run_dir = exp_dir.parent / "planning" / _slug(r.name) / f"seed-{seed}"
+            cache = run_dir / f"eval-long-tail-{_slug(r.eval_split)}.json"
+            if cache.exists():
+                out[r.name].append(json.loads(cache.read_text()))
+                continue
+            if not (run_dir / "checkpoints" / "last.pt").exists():
+                raise VLPError(f"long-tail re-evaluates the planning runs; {run_dir} has no checkpoint: run "
+                               f"`python cli.py experiment planning ...` with the same --out first")
+            pred = predict(run_dir, r.eval_split, dataroot=setup.dataroot, work=setup.work)
+            keep = np.array([t in lt for t in pred["sample_token"]])
+            if not keep.any():
+                raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
+            sub = {k: ([v[i] for i in np.flatnonzero(keep)] if isinstance(v, list) else
+                       v[keep] if isinstance(v, np.ndarray) and len(v) == len(keep) else v) for k, v in pred.items()}
+            res = ev.public(ev.evaluate_predictions(sub, samples, agents_full, ev.EvalConfig(protocol=setup.protocol),
+                                                    split=f"{r.eval_split} (long-tail samples)"))
+            write_json_atomic(cache, res)
+            out[r.name].append(res)
+    return out
+
+
+def run_experiment(name: str, setup: Setup) -> Path:
+    rows = plan_rows(name, setup)
+    exp_dir = setup.out / name
+    exp_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    extra = ()
+    if name == "long-tail":
+        results = long_tail_results(rows, setup, exp_dir)
+        extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian")]
+    else:
+        _ensure_inputs(rows, setup, exp_dir)
+        from tqdm import tqdm
+
+        jobs = [(r, s) for s in setup.seeds for r in rows]
+        results = {r.name: [None] * len(setup.seeds) for r in rows}
+        bar = tqdm(jobs, desc=f"experiment {name}", unit="run", file=sys.stderr)
+        for r, s in bar:
+            bar.set_postfix_str(f"{r.name} seed {s}")
+            results[r.name][setup.seeds.index(s)] = run_one(r, s, setup, exp_dir)
+        if name == "planning":
+            extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian", "divider")]
+    summary = summarise(name, rows, results, setup, extra)
+    wall = time.perf_counter() - t0
+    summary["wall_s"] = wall
+    write_json_atomic(exp_dir / "results.json", summary)
+    md = markdown(summary, setup, wall)
+    write_bytes_atomic(exp_dir / "results.md", md.encode())
+    plot(summary, exp_dir / "results.png")
+    print(md)
+    print(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}", file=sys.stderr)
+    return exp_dir

@@ -1,0 +1,51 @@
+"""`cli.py experiment NAME`: the paper's comparisons, same data and seeds, mean +- std.
+
+    python cli.py experiment planning --dataroot D --work W --out runs/exp --seeds 3
+    python cli.py experiment new-city ...        # train Boston -> test Singapore, and the reverse
+    python cli.py experiment prompt-fields ...   # VLP with each prompt field group dropped
+    python cli.py experiment lm ...              # VLP with every LM present in the cache
+    python cli.py experiment long-tail ...       # the planning runs on samples with long-tail agents
+    python cli.py experiment planning ... --quick  # a smoke run: 1 seed, a few steps
+
+Resumable: rerun the same command and finished runs are not retrained.
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from vlp.experiment import EXPERIMENTS
+
+    p.add_argument("name", choices=EXPERIMENTS)
+    p.add_argument("--dataroot", required=True, help="nuScenes-format dataroot (images)")
+    p.add_argument("--work", required=True, help="WORK folder (tables, prompts, embeddings)")
+    p.add_argument("--out", required=True, help="experiments folder; runs go to OUT/<name>/<row>/seed-<s>/")
+    p.add_argument("--lm", default="minilm", help="LM of the VLP rows (default minilm)")
+    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1); default 3")
+    p.add_argument("--preset", default="small", help="model preset; default small")
+    p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
+    p.add_argument("--max-steps", type=int, help="stop each training after N steps")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--protocol", choices=("stp3", "uniad"), default="stp3")
+    p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override passed to every training run (repeatable)")
+    p.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny preset, 4 steps per run")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from data.errors import VLPError
+    from vlp.experiment import Setup, run_experiment
+
+    if args.seeds < 1:
+        raise VLPError("--seeds must be >= 1")
+    setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=Path(args.out), lm=args.lm,
+                  seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
+                  batch_size=args.batch_size, set_items=args.set_items, protocol=args.protocol)
+    if args.quick:
+        setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1
+        setup.out = setup.out / "quick"
+    run_experiment(args.name, setup)
+    return 0
