@@ -219,3 +219,44 @@ def test_baselines_on_tables_built_from_a_nuscenes_format_dataroot(tmp_path, cap
     assert cli.main(["evaluate", "--baseline", "ego-mlp", "--work", str(work), "--split", "val", "--plots", "0"]) == 0
     cfg = json.loads((work / "baselines" / "ego-mlp" / "config.json").read_text())
     assert cfg["train_info"]["n_train"] == 10
+
+
+@pytest.mark.slow
+def test_evaluate_a_trained_tiny_run_with_the_real_predict(tmp_path, capsys):
+    """Train 2 steps of the tiny preset, then `evaluate --run`: real inference, IoU, the params check."""
+    from test_data import build_work
+
+    from data.io import write_parquet_atomic
+    from vlp import config as C
+    from vlp.train import train
+
+    dataroot, work = build_work(tmp_path / "w")
+    import pyarrow.parquet as pq
+
+    agents = pq.read_table(work / "tables" / "agents.parquet")
+    n = agents.num_rows
+    for name, col in (  # the fixture's agents lack the future columns: parked boxes
+        ("category", pa.array(["vehicle.car"] * n)),
+        ("fut_traj", fsl(np.repeat(np.stack([agents.column("x"), agents.column("y")], 1)[:, None], 6, 1), 6, 2)),
+        ("fut_yaw", fsl(np.repeat(np.asarray(agents.column("yaw"))[:, None], 6, 1), 6)),
+        ("fut_mask", fsl(np.ones((n, 6), bool), 6, kind=pa.bool_())),
+    ):
+        if name not in agents.column_names:
+            agents = agents.append_column(name, col)
+    write_parquet_atomic(work / "tables" / "agents.parquet", agents)
+    cfg = C.build("tiny", {"data": {"dataroot": str(dataroot), "work": str(work), "lm": "fake"},
+                           "train": {"epochs": 1, "max_steps": 2}})
+    train(cfg, tmp_path / "run", progress=False)
+    assert cli.main(["evaluate", "--run", str(tmp_path / "run"), "--split", "val", "--plots", "2"]) == 0
+    res = json.loads((tmp_path / "run" / "eval-val.json").read_text())
+    assert res["n_samples"] == 4 and res["params_equal_baseline"] and res["latency_ms"] > 0
+    assert set(res["iou"]) == {"vehicle", "pedestrian", "divider", "ped_crossing", "boundary", "mean"}
+    assert "equal" in capsys.readouterr().out
+
+
+def test_an_agents_table_without_the_future_columns_is_named(setup, monkeypatch, capsys):
+    tables = world()
+    tables["agents"] = tables["agents"].drop_columns(["fut_yaw"])
+    monkeypatch.setattr(ev, "load_table", lambda work, name: tables[name])
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val"]) == 2
+    assert "agents table has no column 'fut_yaw'" in capsys.readouterr().err

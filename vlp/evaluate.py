@@ -45,6 +45,18 @@ def split_rows(samples, spec: str) -> np.ndarray:
     return resolve_samples(samples, spec)
 
 
+AGENT_COLUMNS = ("sample_token", "category", "l", "w", "fut_traj", "fut_yaw", "fut_mask")
+SAMPLE_COLUMNS = ("sample_token", "ego_fut_traj", "ego_fut_mask")
+
+
+def require_columns(table, name: str, columns) -> None:
+    """VLPError naming the table and the first missing column (docs/contracts.md columns)."""
+    have = set(table.column_names) if hasattr(table, "column_names") else set(table)
+    for c in columns:
+        if c not in have:
+            raise VLPError(f"{name} table has no column {c!r} (needed by the evaluation; rebuild with `cli.py build-tables`)")
+
+
 def _gt_for(samples, tokens: list[str]):
     """GT trajectories `(N, 6, 2)`, masks `(N, 6)` and samples-table rows for the predicted tokens."""
     from vlp.metrics import _column
@@ -83,6 +95,8 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
     if not np.isfinite(traj).all():
         bad = int(np.flatnonzero(~np.isfinite(traj).all(axis=(1, 2)))[0])
         raise VLPError(f"predicted trajectory of sample {tokens[bad]} is not finite")
+    require_columns(samples, "samples", SAMPLE_COLUMNS)
+    require_columns(agents, "agents", AGENT_COLUMNS)
     gt, mask, _ = _gt_for(samples, tokens)
     ccfg = CollisionConfig(rotate_footprint=cfg.rotate_footprint)
     obstacles = obstacles_from_agents(agents, tokens)
