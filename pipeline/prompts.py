@@ -227,7 +227,10 @@ def traj_phrase(off_x: np.ndarray, off_y: np.ndarray, mask: np.ndarray, steps=No
     for k in range(s):
         p = _pair(off_x[:, k], off_y[:, k])
         p = pc.if_else(pa.array(mask[:, k]), p, "?")
-        pts.append(pc.if_else(pa.array(k <= last), p, pa.scalar(None, pa.string())))
+        # (step 0 is '' rather than null when no step is valid: pyarrow's join with
+        # null_handling='skip' drops rows whose inputs are all null)
+        empty = pa.scalar("" if k == 0 else None, pa.string())
+        pts.append(pc.if_else(pa.array(k <= last), p, empty))
     head = ", moves each 1 s " if steps is not None else ", moves "
     out = _join(_const(head, n), _join(*pts, sep=" "), sep="")
     out = pc.if_else(pa.array(static), ", static", out)

@@ -295,6 +295,17 @@ def test_token_count_matches_the_real_clip_tokenizer():
     assert P.estimate_clip_tokens(t.column("text")).tolist() == real
 
 
+def test_an_agent_or_ego_without_any_future_step_says_future_unknown():
+    s = [sample_row("s1", mask=[False] * 6), sample_row("s2")]
+    a = [agent_row("gone", "s1", "car", 5.0, 1.0, mask=[False] * 6), agent_row("here", "s2", "car", 5.0, 1.0)]
+    texts, t = rendered(rows=(s, a, []))
+    assert texts["alp/fg/full/gone"] == "a car at 5.0,1.0, 4.5x1.9x1.7 m, heading 0°, future unknown"
+    assert texts["alp/ego/full/s1"] == "the ego car, 4.1x1.9x1.6 m at the origin, future unknown"
+    assert texts["slp/ego/full/s1"] == "the ego car will go straight, speed 4.3 m/s, future unknown"
+    assert texts["alp/fg/full/here"].endswith(", static")
+    assert t.num_rows == 5 * (2 + 2 + 2)
+
+
 def test_fast_far_agents_fall_back_to_1s_steps_and_fit_the_context():
     s = [sample_row("s1")]
     traj = np.array([-28.7, -14.3]) + np.arange(1, 7)[:, None] * np.array([-9.9, -4.4])
@@ -306,10 +317,16 @@ def test_fast_far_agents_fall_back_to_1s_steps_and_fit_the_context():
     assert max(t.column("n_tokens").to_pylist()) < 77
 
 
-def test_full_prompts_fit_clip_context_on_the_synthetic_dataset(synth_root, tmp_path):
+def test_full_prompts_fit_clip_context_on_the_synthetic_dataset(request, tmp_path):
     from pipeline.tokenizers import load_clip_tokenizer
 
-    root, version = synth_root if isinstance(synth_root, tuple) else (synth_root, "v1.0-synth")
+    try:
+        root = request.getfixturevalue("synth_root")
+    except pytest.FixtureLookupError:  # the shared fixture is not there: a small dataset of our own
+        from data.synth import generate
+
+        root = generate(tmp_path / "synth", scenes=2, images=False, progress=False)["dataroot"]
+    root, version = root if isinstance(root, tuple) else (root, None)
     man = P.build_prompts(tmp_path / "work", P.PromptConfig(variants=("full",)), dataroot=root, version=version,
                           progress=False, log=lambda *a: None)
     t = pq.read_table(tmp_path / "work" / "prompts" / "prompts.parquet", columns=["kind", "text", "n_tokens"])
