@@ -197,3 +197,21 @@ def test_disk_full_commits_nothing(tmp_path, monkeypatch):
         cache.commit(*rows(10, 1))
     assert (root / "manifest.json").read_bytes() == before
     assert sorted(p.name for p in root.glob("part-*")) == ["part-00000.parquet"]
+
+
+def test_concurrent_shard_commits_merge_into_one_manifest(tmp_path):
+    root = tmp_path / "c"
+    code = (
+        "import sys; from tests.test_cache import make_key, rows; from pipeline import cache as C;"
+        "c = C.EmbeddingCache(sys.argv[1], make_key()); i = int(sys.argv[2]); c.acquire((i, 2));"
+        "[c.commit(*rows(7, seed=100 * i + j)) for j in range(15)]; c.release()"
+    )
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(root), str(i)], cwd=os.getcwd(), stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    errs = [p.communicate(timeout=60)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errs
+    cache = C.EmbeddingCache(root, make_key())
+    m = cache.read_manifest()
+    assert len(m["shards"]) == 30 and m["rows"] == 210 and len({s["file"] for s in m["shards"]}) == 30
+    assert cache.verify(m).bad == [] and len(cache.committed_hashes(m)) == 210
+    assert sorted(p.name for p in root.glob("part-*")) == sorted(s["file"] for s in m["shards"])
