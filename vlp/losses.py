@@ -59,7 +59,7 @@ def contrastive_stats(a: torch.Tensor, b: torch.Tensor, logit_scale, ids=None) -
         raise ValueError(f"a and b must both be (N, C), got {tuple(a.shape)} and {tuple(b.shape)}")
     n = len(a)
     if n == 0:
-        return _zero_with_graph(a, b, logit_scale), torch.tensor(float("nan"))
+        return _zero_with_graph(a, b, logit_scale), torch.tensor(float("nan"), device=a.device)
     logits = _similarity_logits(a, b, logit_scale, ids)  # (N, N)
     target = torch.arange(n, device=logits.device)
     loss = (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target)) / 2
@@ -160,7 +160,7 @@ class ALPLoss(_ScaledContrast):
         loss, acc = contrastive_stats(a_bev, a_exp, scale, text_ids)
         if len(a_bev) == 0:
             loss = loss + _zero_with_graph(bev, a_exp, scale)
-        return {"loss_alp": loss, "alp_scale": scale.detach(), "alp_acc": acc, "alp_n": torch.tensor(len(a_bev)), "alp_empty": torch.tensor(n_empty)}
+        return {"loss_alp": loss, "alp_scale": scale.detach(), "alp_acc": acc, "alp_n": torch.tensor(len(a_bev), device=bev.device), "alp_empty": torch.tensor(n_empty, device=bev.device)}
 
 
 class SLPLoss(_ScaledContrast):
@@ -188,4 +188,4 @@ class SLPLoss(_ScaledContrast):
         loss, acc = contrastive_stats(ego_feat, e_exp, scale, text_ids)
         if len(ego_feat) == 0:
             loss = loss + _zero_with_graph(e_exp, scale)
-        return {"loss_slp": loss, "slp_scale": scale.detach(), "slp_acc": acc, "slp_n": torch.tensor(len(ego_feat))}
+        return {"loss_slp": loss, "slp_scale": scale.detach(), "slp_acc": acc, "slp_n": torch.tensor(len(ego_feat), device=ego_feat.device)}
