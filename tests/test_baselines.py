@@ -52,7 +52,7 @@ def synthetic_samples(n, seed=0):
     }
 
 
-FAST = EgoMLPConfig(hidden=64, layers=2, epochs=40, batch_size=64, lr=3e-3)
+FAST = EgoMLPConfig(hidden=64, layers=2, epochs=30, batch_size=100, lr=3e-3)
 
 
 def test_ego_mlp_learns_what_constant_velocity_cannot():

@@ -56,7 +56,8 @@ def const_velocity(ego_status: np.ndarray, use_yaw_rate: bool = False, n_steps: 
 class EgoMLPConfig:
     hidden: int = 256  # width of the hidden layers
     layers: int = 3  # hidden layers (Linear + ReLU each)
-    epochs: int = 150  # passes over the train split
+    epochs: int = 150  # passes over the train split ...
+    max_steps: int = 3000  # ... but at most this many optimizer steps (about 25 epochs of 30k samples)
     batch_size: int = 256  # samples per step
     lr: float = 1e-3  # Adam, cosine-decayed to 1% over all steps
     weight_decay: float = 0.0  # Adam weight decay
@@ -126,32 +127,37 @@ def train_ego_mlp(feats: np.ndarray, traj: np.ndarray, mask: np.ndarray, cfg: Eg
     m = torch.from_numpy(mask.astype(np.float32))[..., None]  # (N, 6, 1)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = (len(x) + cfg.batch_size - 1) // cfg.batch_size
-    total = cfg.epochs * steps_per_epoch
+    total = max(1, min(cfg.epochs * steps_per_epoch, cfg.max_steps))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + np.cos(np.pi * min(s, total) / total)))
     gen = torch.Generator().manual_seed(cfg.seed)
     from tqdm import tqdm
 
     t0 = time.perf_counter()
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # a few-thousand-parameter MLP: threading only adds overhead (and contention)
+    torch.set_num_threads(1)  # a small MLP: threading only adds overhead (and contention)
+    bar = tqdm(total=total, desc="ego-mlp", unit="step", disable=not progress, leave=False)
     try:
-        loss_val = _fit(net, opt, sched, x, y, m, cfg, gen, tqdm(range(cfg.epochs), desc="ego-mlp", unit="epoch",
-                                                                 disable=not progress, leave=False))
+        loss_val = _fit(net, opt, sched, x, y, m, cfg.batch_size, gen, total, bar)
     finally:
+        bar.close()
         torch.set_num_threads(threads)
-    info = {"n_train": int(len(x)), "final_loss_l1": loss_val, "train_s": time.perf_counter() - t0}
+    info = {"n_train": int(len(x)), "steps": total, "final_loss_l1": loss_val, "train_s": time.perf_counter() - t0}
     return EgoMLP(net, mean.astype(np.float32), std, cfg, info)
 
 
-def _fit(net, opt, sched, x, y, m, cfg: EgoMLPConfig, gen, epochs) -> float:
-    """The training loop; returns the last batch's L1 loss."""
+def _fit(net, opt, sched, x, y, m, batch_size: int, gen, total: int, bar) -> float:
+    """The training loop over shuffled epochs for `total` steps; returns the last batch's L1 loss."""
     import torch
 
-    loss_val = float("nan")
-    for _ in epochs:
+    loss_val, step = float("nan"), 0
+    while step < total:
         perm = torch.randperm(len(x), generator=gen)
-        for i in range(0, len(x), cfg.batch_size):
-            b = perm[i : i + cfg.batch_size]
+        for i in range(0, len(x), batch_size):
+            if step >= total:
+                break
+            step += 1
+            bar.update(1)
+            b = perm[i : i + batch_size]
             pred = net(x[b]).reshape(-1, N_STEPS, 2)  # (B, 6, 2)
             loss = ((pred - y[b]).abs() * m[b]).sum() / (m[b].sum() * 2).clamp(min=1)  # mean L1 over valid coords
             opt.zero_grad(set_to_none=True)
