@@ -1,0 +1,518 @@
+"""Traffic simulation of one synthetic scene: the ego's route, lane-following traffic, parked
+vehicles, pedestrians, cyclists and static objects.
+
+Vehicles (the ego among them) follow lanes along routes through the intersection connectors
+with the Intelligent Driver Model: they keep a time gap to their leader (same lane or the
+next two lanes of their route), slow down for curves (lateral acceleration limit), stop at
+red lights (one approach of an intersection is green at a time) when they can do so
+comfortably, and yield to pedestrians on crossings. Pedestrians walk along sidewalks or
+cross at crossings; static objects (barriers, cones, construction zones, parked cars and
+bicycles) stand still. Everything is vectorised over the scene's objects with numpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from data.synth_map import LANE_W, CityMap, polyline_frame
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    duration: float = 20.0      # seconds recorded per scene (nuScenes scenes are ~20 s)
+    warmup: float = 3.0         # seconds simulated before the first keyframe
+    dt: float = 0.1             # seconds per simulation step
+    key_every: int = 5          # simulation steps per keyframe (2 Hz)
+    spawn_radius: float = 95.0  # metres around the ego's route where traffic starts
+    near_radius: float = 60.0   # metres around the ego's route for pedestrians and static objects
+    route_len: float = 430.0    # metres of route planned per vehicle
+
+
+# (w, l, h) mean sizes in metres, nuScenes order (width, length, height)
+SIZES = {
+    "vehicle.car": (1.95, 4.62, 1.73), "vehicle.truck": (2.51, 6.93, 2.84),
+    "vehicle.bus.rigid": (2.94, 11.19, 3.47), "vehicle.bus.bendy": (2.92, 16.9, 3.37),
+    "vehicle.construction": (2.82, 6.37, 3.19), "vehicle.trailer": (2.9, 12.29, 3.87),
+    "vehicle.motorcycle": (0.77, 2.11, 1.47), "vehicle.bicycle": (0.61, 1.7, 1.29),
+    "vehicle.emergency.police": (2.0, 5.05, 1.78), "vehicle.emergency.ambulance": (2.3, 6.3, 2.6),
+    "human.pedestrian.adult": (0.67, 0.73, 1.77), "human.pedestrian.child": (0.52, 0.5, 1.28),
+    "human.pedestrian.construction_worker": (0.72, 0.72, 1.78),
+    "human.pedestrian.police_officer": (0.73, 0.72, 1.79),
+    "human.pedestrian.personal_mobility": (0.62, 1.2, 1.65), "human.pedestrian.stroller": (0.62, 0.95, 1.15),
+    "human.pedestrian.wheelchair": (0.72, 1.15, 1.3),
+    "movable_object.barrier": (2.5, 0.5, 0.98), "movable_object.trafficcone": (0.41, 0.41, 1.07),
+    "movable_object.debris": (0.6, 0.6, 0.35), "movable_object.pushable_pullable": (0.62, 0.78, 1.1),
+    "static_object.bicycle_rack": (0.9, 4.5, 1.1), "animal": (0.36, 0.78, 0.6),
+}
+
+# moving-vehicle mix per city (shares of lane traffic; cyclists ride at the kerb)
+TRAFFIC_MIX = {
+    "boston": {"vehicle.car": 0.80, "vehicle.truck": 0.115, "vehicle.bus.rigid": 0.022, "vehicle.bus.bendy": 0.004,
+               "vehicle.construction": 0.008, "vehicle.motorcycle": 0.012, "vehicle.trailer": 0.006,
+               "vehicle.emergency.police": 0.006, "vehicle.emergency.ambulance": 0.003, "vehicle.bicycle": 0.024},
+    "singapore": {"vehicle.car": 0.74, "vehicle.truck": 0.08, "vehicle.bus.rigid": 0.05, "vehicle.construction": 0.008,
+                  "vehicle.motorcycle": 0.06, "vehicle.trailer": 0.004, "vehicle.emergency.police": 0.004,
+                  "vehicle.emergency.ambulance": 0.002, "vehicle.bicycle": 0.012},
+}
+PARKED_MIX = {
+    "boston": {"vehicle.car": 0.87, "vehicle.truck": 0.08, "vehicle.trailer": 0.025,
+               "vehicle.emergency.police": 0.01, "vehicle.construction": 0.005, "vehicle.motorcycle": 0.01},
+    "singapore": {"vehicle.car": 0.9, "vehicle.truck": 0.04, "vehicle.motorcycle": 0.05, "vehicle.trailer": 0.01},
+}
+PED_MIX = {
+    "human.pedestrian.adult": 0.88, "human.pedestrian.child": 0.05, "human.pedestrian.personal_mobility": 0.015,
+    "human.pedestrian.stroller": 0.02, "human.pedestrian.wheelchair": 0.01, "human.pedestrian.police_officer": 0.025,
+}
+
+
+@dataclass(frozen=True)
+class CityTraffic:
+    v0: float             # m/s desired speed of cars
+    lane_gap: float       # m mean spacing of traffic along a lane at the start
+    n_walkers: float      # mean pedestrians on sidewalks near the route
+    cross_rate: float     # mean pedestrians per crossing near the route per scene
+    park_occupancy: float
+    p_construction: float
+    barrier_rows: float   # mean rows of barriers near the route
+
+
+TRAFFIC = {
+    "boston": CityTraffic(v0=11.0, lane_gap=34.0, n_walkers=12.0, cross_rate=0.45, park_occupancy=0.42,
+                          p_construction=0.45, barrier_rows=1.4),
+    "singapore": CityTraffic(v0=10.0, lane_gap=38.0, n_walkers=9.0, cross_rate=0.35, park_occupancy=0.5,
+                             p_construction=0.35, barrier_rows=1.1),
+}
+
+# ego turn preferences at intersections (turns are what make left/right commands)
+EGO_TURN_W = {"left": 0.4, "right": 0.4, "straight": 0.2}
+TRAFFIC_TURN_W = {"left": 0.2, "right": 0.2, "straight": 0.6}
+
+
+@dataclass
+class SceneSim:
+    """One simulated scene. K keyframes, N annotated-object candidates, S simulation steps."""
+    t: np.ndarray          # (S,) seconds since the first keyframe (negative during warm-up)
+    ego_xy: np.ndarray     # (S, 2) global
+    ego_yaw: np.ndarray    # (S,)
+    ego_v: np.ndarray      # (S,)
+    key_steps: np.ndarray  # (K,) indices into the S steps
+    cat: list              # (N,) category names
+    size: np.ndarray       # (N, 3) w, l, h
+    xy: np.ndarray         # (K, N, 2) global box centres
+    yaw: np.ndarray        # (K, N)
+    speed: np.ndarray      # (K, N)
+    present: np.ndarray    # (K, N) bool: the object exists at that keyframe
+    role: np.ndarray       # (N,) 0 moving vehicle, 1 parked, 2 walker, 3 static, 4 cyclist
+    events: dict           # for the scene description: turns, stops
+
+
+def _pick(rng: np.random.Generator, mix: dict, n: int) -> list:
+    names = list(mix)
+    p = np.array([mix[k] for k in names], float)
+    return [names[i] for i in rng.choice(len(names), size=n, p=p / p.sum())]
+
+
+def _sizes(rng: np.random.Generator, cats: list) -> np.ndarray:
+    base = np.array([SIZES[c] for c in cats], float).reshape(-1, 3)
+    return base * rng.uniform(0.9, 1.1, size=base.shape)
+
+
+class _CityIndex:
+    """Per-city lookup arrays (built once): lane sample points, walkway paths, crossings."""
+
+    def __init__(self, cm: CityMap):
+        self.cm = cm
+        pts, ids = [], []
+        for ln in cm.lanes:
+            if ln.kind == "road":
+                s, _, _ = polyline_frame(ln.pts)
+                q = np.linspace(0, s[-1], max(2, int(s[-1] // 10) + 1))
+                pts.append(np.stack([np.interp(q, s, ln.pts[:, 0]), np.interp(q, s, ln.pts[:, 1])], 1))
+                ids.append(np.full(len(q), ln.idx))
+        self.lane_pts = np.concatenate(pts)
+        self.lane_ids = np.concatenate(ids)
+        self.walk = [(w["path"], polyline_frame(w["path"])) for w in cm.walkways]
+        self.walk_mid = np.array([w["path"][len(w["path"]) // 2] for w in cm.walkways])
+        self.cross_mid = np.array([c["path"].mean(0) for c in cm.crossings])
+        self.seg_mid = np.array([sg["centre"][len(sg["centre"]) // 2] for sg in cm.segments])
+
+
+_INDEX: dict = {}
+
+
+def city_index(cm: CityMap) -> _CityIndex:
+    key = cm.cfg.location
+    if key not in _INDEX or _INDEX[key].cm is not cm:
+        _INDEX[key] = _CityIndex(cm)
+    return _INDEX[key]
+
+
+def _route(cm: CityMap, lane0: int, rng: np.random.Generator, min_len: float, turn_w: dict) -> list:
+    route, total, cur = [lane0], cm.lanes[lane0].length, lane0
+    while total < min_len:
+        outs = cm.lanes[cur].outgoing
+        if not outs:
+            break
+        w = np.array([turn_w[cm.lanes[c].turn] for c in outs])
+        conn = outs[int(rng.choice(len(outs), p=w / w.sum()))]
+        nxt = cm.lanes[conn].outgoing[0]
+        route += [conn, nxt]
+        total += cm.lanes[conn].length + cm.lanes[nxt].length
+        cur = nxt
+    return route
+
+
+def _dist_to(points: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Min distance of each of points (P,2) to any of ref (R,2)."""
+    d = np.linalg.norm(points[:, None, :] - ref[None, :, :], axis=2)  # (P, R)
+    return d.min(1)
+
+
+def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimConfig()) -> SceneSim:
+    city = cm.cfg.city
+    tr = TRAFFIC[city]
+    idx = city_index(cm)
+    kerb = -1.0 if cm.cfg.drive_side == "right" else 1.0  # kerb side as a sign of the left normal
+    n_steps = int(round((cfg.warmup + cfg.duration) / cfg.dt))
+    warm = int(round(cfg.warmup / cfg.dt))
+    K = int(round(cfg.duration / cfg.dt)) // cfg.key_every
+    key_steps = warm + cfg.key_every * np.arange(K)
+    t = (np.arange(n_steps) - warm) * cfg.dt
+
+    # ---- the ego: a random start on a road lane, a route that turns a lot ----
+    long_lanes = [i for i in idx.cm.road_lanes if cm.lanes[i].length > 40]
+    lane0 = int(rng.choice(long_lanes))
+    s0_ego = float(rng.uniform(5.0, cm.lanes[lane0].length - 20.0))
+    routes = [_route(cm, lane0, rng, cfg.route_len + s0_ego, EGO_TURN_W)]
+    s0 = [s0_ego]
+    cats = ["ego"]
+    ego_route_pts = np.concatenate([cm.lanes[i].pts for i in routes[0]])[::3]
+    # the part of the route the ego can reach in the scene (for where traffic goes)
+    reach = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(ego_route_pts, axis=0), axis=1))])
+    ego_route_pts = ego_route_pts[reach <= s0_ego + 320.0]
+
+    # ---- traffic on lanes near the route ----
+    near_lane = np.unique(idx.lane_ids[_dist_to(idx.lane_pts, ego_route_pts) < cfg.spawn_radius])
+    for li in near_lane:
+        L = cm.lanes[li].length
+        pos = 4.0 + np.cumsum(rng.exponential(tr.lane_gap, size=int(L // 8) + 2) + 9.0)
+        pos = pos[pos < L - 6.0]
+        if li == lane0:
+            pos = pos[np.abs(pos - s0_ego) > 14.0]
+        for p in pos:
+            routes.append(_route(cm, int(li), rng, cfg.route_len + p, TRAFFIC_TURN_W))
+            s0.append(float(p))
+    n_mov = len(routes)
+    cats += _pick(rng, TRAFFIC_MIX[city], n_mov - 1)
+    size = np.concatenate([[[1.85, 4.08, 1.56]], _sizes(rng, cats[1:])])  # ego: nuScenes' Renault Zoe
+    is_cyc = np.array([c == "vehicle.bicycle" for c in cats])
+    v0 = tr.v0 * rng.uniform(0.8, 1.15, n_mov)
+    v0[0] = tr.v0 * rng.uniform(0.9, 1.2)
+    for i, c in enumerate(cats):
+        if c in ("vehicle.truck", "vehicle.trailer"):
+            v0[i] *= 0.85
+        elif c.startswith("vehicle.bus") or c == "vehicle.construction":
+            v0[i] *= 0.7
+        elif c == "vehicle.bicycle":
+            v0[i] = rng.uniform(3.5, 5.5)
+        elif c == "vehicle.motorcycle":
+            v0[i] *= 1.1
+    T_gap = rng.uniform(1.0, 1.6, n_mov)
+    a_max = np.where(is_cyc, 1.0, rng.uniform(1.3, 2.0, n_mov))
+    b_cmf = 2.5
+    s_min = 2.0
+    length = size[:, 1]
+
+    # ---- route arrays: concatenated polylines, lanes, stop points ----
+    Kmax = max(len(r) for r in routes) + 2
+    r_lanes = np.full((n_mov, Kmax), -1, int)
+    r_start = np.full((n_mov, Kmax), np.inf)
+    r_len = np.zeros((n_mov, Kmax))
+    r_total = np.zeros(n_mov)
+    P = 2 * Kmax
+    st_s = np.full((n_mov, P), np.inf)  # route arc length of the stop point (front bumper)
+    st_kind = np.zeros((n_mov, P), int)  # 0 light, 1 crossing
+    st_a = np.zeros((n_mov, P), int)     # node | crossing
+    st_b = np.zeros((n_mov, P), int)     # approach
+    GAP = 10000.0
+    all_x, all_y, all_s, all_h, all_vlim = [], [], [], [], []
+    for m, r in enumerate(routes):
+        pts = np.concatenate([cm.lanes[r[0]].pts] + [cm.lanes[i].pts[1:] for i in r[1:]])
+        lens = np.array([cm.lanes[i].length for i in r])
+        starts = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
+        r_lanes[m, :len(r)] = r
+        r_start[m, :len(r)] = starts
+        r_len[m, :len(r)] = lens
+        s, tng, _ = polyline_frame(pts)
+        r_total[m] = s[-1]
+        head = np.unwrap(np.arctan2(tng[:, 1], tng[:, 0]))
+        ds = np.maximum(np.gradient(s), 1e-3)
+        kappa = np.abs(np.gradient(head)) / ds
+        kappa = np.convolve(kappa, np.ones(5) / 5, mode="same")
+        vlim = np.sqrt(2.5 / np.maximum(kappa, 1e-4))
+        all_x.append(pts[:, 0]); all_y.append(pts[:, 1]); all_h.append(head)
+        all_s.append(s + m * GAP); all_vlim.append(vlim)
+        p = 0
+        for j, li in enumerate(r):
+            ln = cm.lanes[li]
+            if ln.kind != "road":
+                continue
+            if j + 1 < len(r):  # stop line at the lane's end
+                st_s[m, p], st_kind[m, p], st_a[m, p], st_b[m, p] = starts[j] + lens[j] - 5.5, 0, ln.node_end, ln.approach
+                p += 1
+                st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + lens[j] - 5.5, 1, ln.cross_end
+                p += 1
+            if j > 0:  # the crossing just after the intersection
+                st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + 0.5, 1, ln.cross_start
+                p += 1
+    ax, ay, as_, ah, avl = map(np.concatenate, (all_x, all_y, all_s, all_h, all_vlim))
+    st_node = np.where(st_kind == 0, st_a, 0)
+
+    # ---- pedestrians crossing: start times, speeds (occupancy of crossings per step) ----
+    near_cross = np.nonzero(_dist_to(idx.cross_mid, ego_route_pts) < cfg.near_radius + 20)[0]
+    n_cp = rng.poisson(tr.cross_rate, size=len(near_cross))
+    cp_cross = np.repeat(near_cross, n_cp)
+    cp_t0 = rng.uniform(-cfg.warmup - 30.0, cfg.duration, len(cp_cross))
+    # pedestrians step out when the road they cross gets red (plus a second), like a walk signal
+    if len(cp_cross):
+        nd = np.array([cm.segments[cm.crossings[c]["segment"]]["nodes"][cm.crossings[c]["end"]] for c in cp_cross])
+        appr = np.array([cm.nodes[n]["approaches"].index((cm.crossings[c]["segment"], cm.crossings[c]["end"]))
+                         for n, c in zip(nd, cp_cross)])
+        cyc = 2 * (cm.GREEN + cm.CLEAR)
+        red_on = (appr % 2) * (cm.GREEN + cm.CLEAR) + cm.GREEN
+        cp_t0 = cp_t0 + np.mod(red_on - (cp_t0 + cm.node_offset[nd]), cyc) + 1.0 + rng.exponential(1.0, len(cp_cross))
+    cp_v = rng.uniform(1.1, 1.6, len(cp_cross))
+    cp_dir = rng.integers(0, 2, len(cp_cross))
+    cp_w = np.array([cm.crossings[c]["width"] for c in cp_cross])
+    sw = cm.cfg.sidewalk_w
+    u_all = np.clip((t[:, None] - cp_t0[None, :]) * cp_v[None, :], 0.0, cp_w[None, :])  # (S, C)
+    on_road = (u_all > sw / 2 - 1.0) & (u_all < cp_w[None, :] - sw / 2 + 1.0)
+    n_cross = len(cm.crossings)
+    occ = np.zeros((n_steps, n_cross + 1), bool)
+    if len(cp_cross):
+        rows = np.nonzero(on_road)
+        occ[rows[0], cp_cross[rows[1]]] = True
+
+    # ---- IDM over all vehicles ----
+    s = np.array(s0, float)
+    v = v0 * rng.uniform(0.3, 0.9, n_mov)
+    ar = np.arange(n_mov)
+    S_rec = np.zeros((n_steps, n_mov))
+    V_rec = np.zeros((n_steps, n_mov))
+    look = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 30.0])
+    eye = np.eye(n_mov, dtype=bool)
+    for k in range(n_steps):
+        active = s < r_total - 0.5
+        j = (s[:, None] >= r_start).sum(1) - 1
+        j = np.clip(j, 0, Kmax - 3)
+        lane = np.where(active, r_lanes[ar, j], -2)
+        s_in = s - r_start[ar, j]
+        L0 = r_len[ar, j]
+        lane1, lane2, L1 = r_lanes[ar, j + 1], r_lanes[ar, j + 2], r_len[ar, j + 1]
+        g = np.where((lane[None, :] == lane[:, None]) & (s_in[None, :] > s_in[:, None]), s_in[None, :] - s_in[:, None], np.inf)
+        g = np.minimum(g, np.where(lane[None, :] == lane1[:, None], (L0 - s_in)[:, None] + s_in[None, :], np.inf))
+        g = np.minimum(g, np.where(lane[None, :] == lane2[:, None], (L0 - s_in + L1)[:, None] + s_in[None, :], np.inf))
+        g[eye] = np.inf
+        gap = g - (length[:, None] + length[None, :]) / 2
+        lead = np.argmin(gap, axis=1)
+        gap_l = gap[ar, lead]
+        dv = v - v[lead]
+        # stop points: red lights and occupied crossings ahead that can still be stopped for
+        red = cm.light_red(st_node, st_b, float(t[k])) & (st_kind == 0)
+        busy = (st_kind == 1) & occ[k, np.where(st_kind == 1, st_a, n_cross)]
+        dist = st_s - (s + length / 2)[:, None]
+        can = (v[:, None] ** 2 <= 2 * 5.0 * np.maximum(dist, 0) + 0.5) & (dist > -0.5)
+        dist = np.where((red | busy) & can, dist, np.inf)
+        gap_o = dist.min(1)
+        # curve speed limit ahead (braking at b_cmf to the lowest limit within 30 m)
+        q = (s + ar * GAP)[:, None] + look[None, :]
+        vl = np.interp(q, as_, avl)
+        vcap = np.sqrt(vl**2 + 2 * b_cmf * look[None, :]).min(1)
+        v0e = np.minimum(v0, vcap)
+        sab = 2 * np.sqrt(a_max * b_cmf)
+        free = 1 - (v / np.maximum(v0e, 0.5)) ** 4
+        sl = s_min + np.maximum(0, v * T_gap + v * dv / sab)
+        so = 0.5 + np.maximum(0, v * 0.8 + v * v / sab)
+        acc_l = a_max * (free - np.where(np.isfinite(gap_l), (sl / np.maximum(gap_l, 0.1)) ** 2, 0))
+        acc_o = a_max * (free - np.where(np.isfinite(gap_o), (so / np.maximum(gap_o, 0.05)) ** 2, 0))
+        acc = np.clip(np.minimum(acc_l, acc_o), -9.0, a_max)
+        v = np.maximum(0.0, v + acc * cfg.dt)
+        s = np.where(active, s + v * cfg.dt, s)
+        S_rec[k], V_rec[k] = s, v
+
+    # positions along the routes (+ kerb offset for cyclists)
+    gs = S_rec + ar[None, :] * GAP  # (S, M)
+    X = np.interp(gs, as_, ax)
+    Y = np.interp(gs, as_, ay)
+    H = np.interp(gs, as_, ah)
+    off = np.where(is_cyc, kerb * (LANE_W / 2 - 0.7), 0.0)
+    X = X - np.sin(H) * off[None, :]
+    Y = Y + np.cos(H) * off[None, :]
+    present_m = S_rec < (r_total - 1.0)[None, :]
+
+    ego_xy = np.stack([X[:, 0], Y[:, 0]], 1)
+    ego_yaw = H[:, 0]
+    ego_v = V_rec[:, 0]
+
+    # ---- collect objects (K keyframes) ----
+    ks = key_steps
+    obj_cat, obj_size, obj_role = list(cats[1:]), [size[1:]], [np.where(is_cyc[1:], 4, 0)]
+    obj_xy = [np.stack([X[ks, 1:], Y[ks, 1:]], 2)]
+    obj_yaw = [H[ks, 1:]]
+    obj_spd = [V_rec[ks, 1:]]
+    obj_pres = [present_m[ks, 1:]]
+    tk = t[ks]
+
+    def add_static(cat_list, xy, yaw, role, sizes=None):
+        n = len(cat_list)
+        if n == 0:
+            return
+        obj_cat.extend(cat_list)
+        obj_size.append(_sizes(rng, cat_list) if sizes is None else sizes)
+        obj_role.append(np.full(n, role))
+        obj_xy.append(np.broadcast_to(np.asarray(xy, float)[None], (K, n, 2)).copy())
+        obj_yaw.append(np.broadcast_to(np.asarray(yaw, float)[None], (K, n)).copy())
+        obj_spd.append(np.zeros((K, n)))
+        obj_pres.append(np.ones((K, n), bool))
+
+    # parked vehicles: kerbside strips (Boston) and carparks (Singapore)
+    spots = [cm.parking_spots[:, :3]] + [cp["spots"][:, :3] for cp in cm.carparks]
+    spots = np.concatenate(spots) if len(spots) else np.zeros((0, 3))
+    if len(spots):
+        near = _dist_to(spots[:, :2], ego_route_pts) < cfg.near_radius
+        take = near & (rng.random(len(spots)) < tr.park_occupancy)
+        sp = spots[take]
+        pc = _pick(rng, PARKED_MIX[city], len(sp))
+        sz = _sizes(rng, pc)
+        jitter = rng.normal(0, 0.15, (len(sp), 2))
+        # long vehicles take a double spot: keep them, drop a neighbour implicitly by spacing
+        add_static(pc, sp[:, :2] + jitter, sp[:, 2] + rng.normal(0, 0.03, len(sp)), 1, sz)
+
+    # walkers on sidewalks
+    near_w = np.nonzero(_dist_to(idx.walk_mid, ego_route_pts) < cfg.near_radius)[0]
+    n_w = rng.poisson(tr.n_walkers) if len(near_w) else 0
+    if n_w:
+        wk = rng.choice(near_w, n_w)
+        wc = _pick(rng, PED_MIX, n_w)
+        vw = np.where(rng.random(n_w) < 0.25, 0.0, rng.uniform(1.0, 1.7, n_w))
+        d_w = rng.choice([-1.0, 1.0], n_w)
+        lat = rng.uniform(-0.7, 0.7, n_w) * (sw / 2.5)
+        wxy = np.zeros((K, n_w, 2))
+        wyaw = np.zeros((K, n_w))
+        wsp = np.zeros((K, n_w))
+        for i, w in enumerate(wk):
+            path, (ps, pt, pn) = idx.walk[w]
+            Lw = ps[-1]
+            u = rng.uniform(0, Lw) + d_w[i] * vw[i] * tk
+            period = 2 * Lw
+            uu = np.mod(u, period)
+            back = uu > Lw
+            su = np.where(back, period - uu, uu)
+            x = np.interp(su, ps, path[:, 0]) + lat[i] * np.interp(su, ps, pn[:, 0])
+            y = np.interp(su, ps, path[:, 1]) + lat[i] * np.interp(su, ps, pn[:, 1])
+            h = np.arctan2(np.interp(su, ps, pt[:, 1]), np.interp(su, ps, pt[:, 0]))
+            moving_fwd = (d_w[i] > 0) != back
+            h = np.where(moving_fwd, h, h + np.pi) if vw[i] > 0 else np.full(K, h[0] + (np.pi if d_w[i] < 0 else 0))
+            wxy[:, i] = np.stack([x, y], 1)
+            wyaw[:, i], wsp[:, i] = h, vw[i]
+        obj_cat.extend(wc)
+        obj_size.append(_sizes(rng, wc))
+        obj_role.append(np.full(n_w, 2))
+        obj_xy.append(wxy); obj_yaw.append(wyaw); obj_spd.append(wsp); obj_pres.append(np.ones((K, n_w), bool))
+
+    # walkers on crossings (they wait at the kerb, cross, then stand on the far side)
+    n_c = len(cp_cross)
+    if n_c:
+        u = u_all[ks]  # (K, C)
+        a = np.array([cm.crossings[c]["path"][0] for c in cp_cross])
+        b = np.array([cm.crossings[c]["path"][1] for c in cp_cross])
+        a2 = np.where(cp_dir[:, None] == 0, a, b)
+        b2 = np.where(cp_dir[:, None] == 0, b, a)
+        f = (u / cp_w[None, :])[..., None]
+        cxy = a2[None] + f * (b2 - a2)[None]
+        hd = np.arctan2(b2[:, 1] - a2[:, 1], b2[:, 0] - a2[:, 0])
+        walking = (u > 0) & (u < cp_w[None, :])
+        cc = _pick(rng, PED_MIX, n_c)
+        obj_cat.extend(cc)
+        obj_size.append(_sizes(rng, cc))
+        obj_role.append(np.full(n_c, 2))
+        obj_xy.append(cxy); obj_yaw.append(np.broadcast_to(hd, (K, n_c)).copy())
+        obj_spd.append(np.where(walking, cp_v[None, :], 0.0)); obj_pres.append(np.ones((K, n_c), bool))
+
+    # static objects near the route: construction zones, barrier rows, racks, debris
+    near_seg = np.nonzero(_dist_to(idx.seg_mid, ego_route_pts) < cfg.near_radius)[0]
+
+    def along(si, a_s, b_s, o, step):
+        c = cm.segments[si]["centre"]
+        cs, ct, cn = polyline_frame(c)
+        q = np.arange(a_s, min(b_s, cs[-1] - 6), step)
+        x = np.interp(q, cs, c[:, 0]) + o * np.interp(q, cs, cn[:, 0])
+        y = np.interp(q, cs, c[:, 1]) + o * np.interp(q, cs, cn[:, 1])
+        h = np.arctan2(np.interp(q, cs, ct[:, 1]), np.interp(q, cs, ct[:, 0]))
+        return np.stack([x, y], 1), h
+
+    if len(near_seg):
+        if rng.random() < tr.p_construction:
+            si = int(rng.choice(near_seg))
+            sg = cm.segments[si]
+            sgn = rng.choice([-1.0, 1.0])
+            a_s = rng.uniform(8, max(9, sg["length"] - 35))
+            kind = "movable_object.trafficcone" if rng.random() < 0.55 else "movable_object.barrier"
+            xy, h = along(si, a_s, a_s + rng.uniform(15, 30), sgn * (sg["hw"] - 0.4), 3.0 if kind.endswith("cone") else 2.6)
+            add_static([kind] * len(xy), xy, h + (np.pi / 2 if kind.endswith("barrier") else 0), 3)
+            if rng.random() < 0.5 and len(xy):
+                xy2, h2 = along(si, a_s + 4, a_s + 5, sgn * (sg["hw"] + 1.6), 5.0)
+                add_static(["vehicle.construction"] * len(xy2), xy2, h2, 1)
+            nwk = int(rng.integers(1, 4))
+            xy3, h3 = along(si, a_s, a_s + 15, sgn * (sg["hw"] + 0.9), 15.0 / nwk)
+            add_static(["human.pedestrian.construction_worker"] * len(xy3), xy3 + rng.normal(0, 0.5, xy3.shape),
+                       rng.uniform(-np.pi, np.pi, len(xy3)), 3)
+        for _ in range(rng.poisson(tr.barrier_rows)):
+            si = int(rng.choice(near_seg))
+            sg = cm.segments[si]
+            sgn = rng.choice([-1.0, 1.0])
+            a_s = rng.uniform(6, max(7, sg["length"] - 30))
+            xy, h = along(si, a_s, a_s + 2.6 * rng.integers(4, 12), sgn * (sg["hw"] + 0.35), 2.6)
+            add_static(["movable_object.barrier"] * len(xy), xy, h + np.pi / 2, 3)
+        if rng.random() < 0.35:
+            si = int(rng.choice(near_seg))
+            sg = cm.segments[si]
+            sgn = rng.choice([-1.0, 1.0])
+            a_s = rng.uniform(6, max(7, sg["length"] - 12))
+            xy, h = along(si, a_s, a_s + 1, sgn * (sg["hw"] + sw - 0.6), 5.0)
+            add_static(["static_object.bicycle_rack"] * len(xy), xy, h, 3)
+            if len(xy):
+                nb = int(rng.integers(1, 5))
+                xb, hb = along(si, a_s - 1.6, a_s + 1.6, sgn * (sg["hw"] + sw - 0.6), 3.2 / nb)
+                add_static(["vehicle.bicycle"] * len(xb), xb, hb + np.pi / 2, 1)
+        for cat, p, n_max in (("movable_object.pushable_pullable", 0.3, 3), ("movable_object.debris", 0.12, 2),
+                              ("animal", 0.06, 1)):
+            if rng.random() < p:
+                n = int(rng.integers(1, n_max + 1))
+                si = rng.choice(near_seg, n)
+                xy = np.zeros((n, 2))
+                hh = np.zeros(n)
+                for i, sj in enumerate(si):
+                    sg = cm.segments[sj]
+                    o = rng.choice([-1.0, 1.0]) * (sg["hw"] + (0.3 if cat.endswith("debris") else sw / 2))
+                    a_s = rng.uniform(6, max(7, sg["length"] - 7))
+                    q, h = along(int(sj), a_s, a_s + 1, o, 5.0)
+                    if len(q):
+                        xy[i], hh[i] = q[0], h[0]
+                add_static([cat] * n, xy, hh + rng.uniform(-0.5, 0.5, n), 3)
+
+    cat = obj_cat
+    xy = np.concatenate(obj_xy, axis=1)
+    events = _ego_events(ego_xy[ks], ego_yaw[ks], ego_v[ks], [cm.lanes[i].turn for i in routes[0]
+                                                             if cm.lanes[i].kind == "connector"])
+    return SceneSim(t=t, ego_xy=ego_xy, ego_yaw=ego_yaw, ego_v=ego_v, key_steps=key_steps, cat=cat,
+                    size=np.concatenate(obj_size), xy=xy, yaw=np.concatenate(obj_yaw, axis=1),
+                    speed=np.concatenate(obj_spd, axis=1), present=np.concatenate(obj_pres, axis=1),
+                    role=np.concatenate(obj_role), events=events)
+
+
+def _ego_events(xy, yaw, v, turns) -> dict:
+    dyaw = float(np.degrees(np.unwrap(yaw)[-1] - np.unwrap(yaw)[0]))
+    return {"heading_change_deg": dyaw, "stopped": bool((v < 0.3).any()), "max_speed": float(v.max()),
+            "min_speed": float(v.min())}
