@@ -54,10 +54,10 @@ def const_velocity(ego_status: np.ndarray, use_yaw_rate: bool = False, n_steps: 
 
 @dataclass
 class EgoMLPConfig:
-    hidden: int = 256  # width of the hidden layers
-    layers: int = 3  # hidden layers (Linear + ReLU each)
+    hidden: int = 128  # width of the hidden layers
+    layers: int = 2  # hidden layers (Linear + ReLU each)
     epochs: int = 150  # passes over the train split ...
-    max_steps: int = 3000  # ... but at most this many optimizer steps (about 25 epochs of 30k samples)
+    max_steps: int = 2000  # ... but at most this many optimizer steps (about 17 epochs of 30k samples)
     batch_size: int = 256  # samples per step
     lr: float = 1e-3  # Adam, cosine-decayed to 1% over all steps
     weight_decay: float = 0.0  # Adam weight decay
