@@ -6,7 +6,6 @@ import pytest
 
 from vlp.metrics import (
     CollisionConfig,
-    Obstacles,
     aggregate_planning,
     bev_iou,
     collisions,
