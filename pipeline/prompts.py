@@ -240,43 +240,64 @@ def traj_phrase(off_x: np.ndarray, off_y: np.ndarray, mask: np.ndarray, steps=No
 # ----------------------------------------------------------------------------- CLIP token count
 
 
+_LUT = None
+
+
+def _byte_classes() -> np.ndarray:
+    """byte -> class: 0 space/ignored, 1 letter, 2 digit, 3 punctuation, 4 single-token char."""
+    global _LUT
+    if _LUT is None:
+        lut = np.full(256, 3, dtype=np.int8)
+        lut[[9, 10, 11, 12, 13, 32]] = 0
+        lut[ord("a") : ord("z") + 1] = 1
+        lut[ord("A") : ord("Z") + 1] = 1
+        lut[ord("0") : ord("9") + 1] = 2
+        lut[0xC2] = 4  # '°' = C2 B0: one token
+        lut[0xB0] = 0
+        _LUT = lut
+    return _LUT
+
+
+def content_tokens(texts) -> np.ndarray:
+    """CLIP BPE ids of each text, without start/end (see `estimate_clip_tokens`)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    arr = texts.combine_chunks() if isinstance(texts, pa.ChunkedArray) else texts
+    if not pa.types.is_large_string(arr.type):
+        arr = arr.cast(pa.large_string())
+    n = len(arr)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.frombuffer(arr.buffers()[1], dtype=np.int64)[arr.offset : arr.offset + n + 1]
+    data = np.frombuffer(arr.buffers()[2], dtype=np.uint8)[offsets[0] : offsets[-1]] if arr.buffers()[2] else \
+        np.zeros(0, dtype=np.uint8)
+    offsets = offsets - offsets[0]
+    cls = _byte_classes()[data]
+    # a token per digit and per '°'; a letter or punctuation run starts a token where the class changes
+    new = np.empty(len(cls), dtype=bool)
+    if len(cls):
+        new[0] = True
+        np.not_equal(cls[1:], cls[:-1], out=new[1:])
+        new[offsets[:-1][np.diff(offsets) > 0]] = True  # each text starts a new run
+    tok = (cls == 2) | (cls == 4) | (new & ((cls == 1) | (cls == 3)))
+    pos = np.flatnonzero(tok)
+    counts = np.diff(np.searchsorted(pos, offsets))
+    if pc.any(pc.match_substring(arr, "divider")).as_py():
+        counts += pc.count_substring(arr, "divider").to_numpy(zero_copy_only=False).astype(np.int64)
+    return counts
+
+
 def estimate_clip_tokens(texts) -> np.ndarray:
     """Exact CLIP BPE id count (incl. start/end) of prompts written by these templates.
 
     CLIP pre-tokenises into letter runs, single digits and punctuation runs; every template
     word is one BPE token except 'divider' (2), and '°' is one token that does not merge with
-    following punctuation. Counted with numpy over the Arrow string buffer (no Python loop).
+    following punctuation. Counted with numpy over the Arrow string buffer (no Python loop);
+    the tests check it against the real CLIP tokenizer. Additive over the pieces of a prompt
+    (every piece boundary is a class change), so pieces are counted once per kind.
     """
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    arr = texts.combine_chunks() if isinstance(texts, pa.ChunkedArray) else texts
-    arr = arr.cast(pa.large_string())
-    n = len(arr)
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    offsets = np.frombuffer(arr.buffers()[1], dtype=np.int64)[arr.offset : arr.offset + n + 1]
-    data = np.frombuffer(arr.buffers()[2], dtype=np.uint8)[offsets[0] : offsets[-1]]
-    offsets = offsets - offsets[0]
-    # byte classes: 0 space/ignored, 1 letter, 2 digit, 3 punctuation, 4 single-token char
-    lut = np.full(256, 3, dtype=np.int8)
-    lut[[9, 10, 11, 12, 13, 32]] = 0
-    lut[ord("a") : ord("z") + 1] = 1
-    lut[ord("A") : ord("Z") + 1] = 1
-    lut[ord("0") : ord("9") + 1] = 2
-    lut[0xC2] = 4  # '°' = C2 B0: one token
-    lut[0xB0] = 0
-    cls = lut[data]
-    prev = np.empty_like(cls)
-    prev[0] = 0
-    prev[1:] = cls[:-1]
-    starts = offsets[:-1][np.diff(offsets) > 0]
-    prev[starts] = 0  # each text starts a new run
-    tok = (cls == 2) | (cls == 4) | (((cls == 1) | (cls == 3)) & (cls != prev))
-    csum = np.concatenate([[0], np.cumsum(tok, dtype=np.int64)])
-    counts = csum[offsets[1:]] - csum[offsets[:-1]]
-    counts += pc.count_substring(arr, "divider").to_numpy(zero_copy_only=False).astype(np.int64)
-    return counts + 2
+    return content_tokens(texts) + 2
 
 
 # ----------------------------------------------------------------------------- per-kind pieces
@@ -284,20 +305,34 @@ def estimate_clip_tokens(texts) -> np.ndarray:
 
 @dataclass
 class Pieces:
-    """Text pieces of one prompt kind: `parts[group]` (None = group absent), composed in order."""
+    """Text pieces of one prompt kind, composed in `order`: [(group or None, piece, dropped)]
+    where `dropped` replaces the piece in the variant that drops its group (None: removed)."""
 
     paradigm: str
     kind: str
     token: object  # pa string array
     sample_token: object
     label: object  # pa string array (class / lane kind / 'ego')
-    order: list  # [(group or None, full piece, dropped piece)]
+    order: list
     extra: dict = field(default_factory=dict)
+    _ntok: dict = field(default_factory=dict)
+
+    def _parts(self, variant: str) -> list:
+        drop = DROPS[variant]
+        return [dropped if g is not None and g == drop else piece for g, piece, dropped in self.order]
 
     def text(self, variant: str):
-        drop = DROPS[variant]
-        parts = [dropped if g is not None and g == drop else piece for g, piece, dropped in self.order]
-        return _join(*[p for p in parts if p is not None], sep="")
+        return _join(*[p for p in self._parts(variant) if p is not None], sep="")
+
+    def n_tokens(self, variant: str) -> np.ndarray:
+        """CLIP ids incl. start/end of the variant's texts: the sum of its pieces' counts."""
+        total = np.full(len(self.token), 2, dtype=np.int64)
+        for p in self._parts(variant):
+            if p is not None:
+                if id(p) not in self._ntok:
+                    self._ntok[id(p)] = (p, content_tokens(p))  # keep p alive so its id stays unique
+                total += self._ntok[id(p)][1]
+        return total
 
 
 def _fit_traj(pieces: Pieces, group_index: int, slow_phrase_fn, budget: int):
@@ -305,16 +340,15 @@ def _fit_traj(pieces: Pieces, group_index: int, slow_phrase_fn, budget: int):
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    n_tok = estimate_clip_tokens(pieces.text("full"))
+    n_tok = pieces.n_tokens("full")
     over = n_tok > budget
     if over.any():
         g, piece, dropped = pieces.order[group_index]
         coarse = slow_phrase_fn(np.flatnonzero(over))
         pieces.order[group_index] = (g, pc.replace_with_mask(piece, pa.array(over), coarse), dropped)
-        n_tok = estimate_clip_tokens(pieces.text("full"))
+        n_tok = pieces.n_tokens("full")
     pieces.extra["coarse"] = int(over.sum())
     pieces.extra["over_budget"] = int((n_tok > budget).sum())
-    pieces.extra["n_tokens"] = n_tok
 
 
 def _const(s: str, n: int):
@@ -489,12 +523,29 @@ def lane_pieces(lanes, cfg: PromptConfig) -> Pieces:
 # ----------------------------------------------------------------------------- hashing, table
 
 
+_HASH_CON = None
+
+
 def text_hashes(texts) -> "pa.Array":
-    """sha256 hex of the UTF-8 text of each string."""
+    """sha256 hex of the UTF-8 text of each string (DuckDB's sha256: C++, all cores; the tests
+    check it against hashlib)."""
+    import duckdb
     import pyarrow as pa
 
-    sha = hashlib.sha256
-    return pa.array([sha(s.encode("utf-8")).hexdigest() for s in texts.to_pylist()], pa.string())
+    global _HASH_CON
+    if _HASH_CON is None:
+        _HASH_CON = duckdb.connect(":memory:")
+        _HASH_CON.execute("SET preserve_insertion_order = true")
+    arr = texts.combine_chunks() if isinstance(texts, pa.ChunkedArray) else texts
+    _HASH_CON.register("vlp_texts", pa.table({"text": arr}))
+    try:
+        out = _HASH_CON.sql("SELECT sha256(text) AS h FROM vlp_texts").to_arrow_table().column("h")
+    finally:
+        _HASH_CON.unregister("vlp_texts")
+    out = out.combine_chunks().cast(pa.string())
+    if len(out) != len(arr):
+        raise VLPError(f"text_hashes: got {len(out)} hashes for {len(arr)} texts")
+    return out
 
 
 PROMPT_COLUMNS = ("key", "paradigm", "kind", "token", "sample_token", "city", "split", "variant",
@@ -526,7 +577,7 @@ def pieces_tables(p: Pieces, variants: tuple, city, split):
             hashes = text_hashes(text)
             if v == "full" or same_as_full:
                 full_text, full_hash = text, hashes
-        n_tok = estimate_clip_tokens(text)
+        n_tok = p.n_tokens(v)
         key = _join(_const(f"{p.paradigm}/{p.kind}/{v}/", n), p.token, sep="")
         yield v, pa.table({
             "key": key, "paradigm": _const(p.paradigm, n), "kind": _const(p.kind, n), "token": p.token,
@@ -655,19 +706,47 @@ def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progres
     stats = []
     bar = tqdm(total=len(KINDS) * len(variants), desc="prompts", unit="part", disable=not progress,
                file=sys.stderr)
+    # Rendering (Python + Arrow kernels) overlaps with Parquet encoding, which releases the GIL:
+    # a writer thread takes finished parts from a small queue.
+    import queue
+    import threading
+
+    parts: queue.Queue = queue.Queue(maxsize=2)
+    errors: list = []
+    low_card = ["paradigm", "kind", "city", "split", "variant", "label", "template_version", "n_tokens",
+                "sample_token"]
     with atomic_path(path) as tmp:
-        with pq.ParquetWriter(tmp, prompt_schema(), compression="zstd") as w:
-            for paradigm, kind, v, t, p in render_prompts(samples, agents, lanes, cfg):
-                w.write_table(t, row_group_size=1 << 20)
-                n_tok = t.column("n_tokens").to_numpy()
-                stats.append({
-                    "kind": f"{paradigm}/{kind}", "variant": v, "rows": t.num_rows,
-                    "distinct": pc.count_distinct(t.column("text_hash")).as_py() if t.num_rows else 0,
-                    "max_tokens": int(n_tok.max()) if len(n_tok) else 0,
-                    "p99_tokens": int(np.percentile(n_tok, 99, method="higher")) if len(n_tok) else 0,
-                    "coarse": p.extra.get("coarse", 0), "over_budget": int((n_tok > cfg.token_budget).sum()),
-                })
-                bar.update(1)
+        with pq.ParquetWriter(tmp, prompt_schema(), compression="zstd", use_dictionary=low_card) as w:
+
+            def writer():
+                while (t := parts.get()) is not None:
+                    if not errors:
+                        try:
+                            w.write_table(t, row_group_size=1 << 20)
+                        except BaseException as e:  # re-raised in the main thread
+                            errors.append(e)
+
+            th = threading.Thread(target=writer, name="prompts-writer", daemon=True)
+            th.start()
+            try:
+                for paradigm, kind, v, t, p in render_prompts(samples, agents, lanes, cfg):
+                    if errors:
+                        break
+                    parts.put(t)
+                    n_tok = t.column("n_tokens").to_numpy()
+                    stats.append({
+                        "kind": f"{paradigm}/{kind}", "variant": v, "rows": t.num_rows,
+                        "distinct": pc.count_distinct(t.column("text_hash")).as_py() if t.num_rows else 0,
+                        "max_tokens": int(n_tok.max()) if len(n_tok) else 0,
+                        "p99_tokens": int(np.percentile(n_tok, 99, method="higher")) if len(n_tok) else 0,
+                        "coarse": p.extra.get("coarse", 0), "over_budget": int((n_tok > cfg.token_budget).sum()),
+                    })
+                    bar.update(1)
+            finally:
+                parts.put(None)
+                th.join()
+            if errors:
+                raise errors[0]
     bar.close()
     return stats
 
