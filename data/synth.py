@@ -372,7 +372,12 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
             lid = ego_xy + LIDAR[0][0] * np.stack([np.cos(eyaw[:, 0]), np.sin(eyaw[:, 0])], 1)
             dist = np.linalg.norm(sim.xy - ego_xy[:, None], axis=2)
             inr = sim.present & (dist < cfg.ann_range)
-            vis, pts, radar = lidar_visibility(lid, sim.xy, sim.yaw, sim.size, inr)
+            cols = np.nonzero(inr.any(0))[0]  # only objects annotated at some keyframe
+            vis = np.zeros(inr.shape)
+            pts = np.zeros(inr.shape, np.int64)
+            radar = np.zeros(inr.shape, np.int64)
+            vis[:, cols], pts[:, cols], radar[:, cols] = lidar_visibility(
+                lid, sim.xy[:, cols], sim.yaw[:, cols], sim.size[cols], inr[:, cols])
             ann_recs, inst_recs = _annotations(sim, inr, vis, pts, radar, sample_t, tok, cat_tok, attr_tok)
             cmds = _commands(ego_xy, eyaw[:, 0])
             for c_ in cmds:
@@ -475,7 +480,7 @@ def _annotations(sim, inr, vis, pts, radar, sample_t, tok, cat_tok, attr_tok):
     qq = np.round(q, 6)
     size = np.round(sim.size, 3)
     for k, n in zip(ks.tolist(), ns.tolist()):
-        a = attr[k][n]
+        a = attr[k, n]
         recs.append({
             "token": atok[k, n], "sample_token": sample_t[k], "instance_token": itok[inst_at[k, n]],
             "visibility_token": str(vis_tok[k, n]), "attribute_tokens": [attr_tok[a]] if a else [],
@@ -493,23 +498,23 @@ def _annotations(sim, inr, vis, pts, radar, sample_t, tok, cat_tok, attr_tok):
     return recs, inst
 
 
-def _attributes(sim) -> list:
+def _attributes(sim) -> np.ndarray:
     """(K, N) attribute names ('' = none) from category, role and speed."""
     K, N = sim.present.shape
-    out = [[""] * N for _ in range(K)]
     moving = sim.speed > 0.4
-    for n, c in enumerate(sim.cat):
-        role = sim.role[n]
-        for k in range(K):
-            if c in ("vehicle.bicycle", "vehicle.motorcycle"):
-                a = "cycle.without_rider" if role == 1 else "cycle.with_rider"
-            elif c.startswith("vehicle."):
-                a = "vehicle.parked" if role == 1 else ("vehicle.moving" if moving[k, n] else "vehicle.stopped")
-            elif c.startswith("human.pedestrian"):
-                a = "pedestrian.moving" if moving[k, n] else "pedestrian.standing"
-            else:
-                a = ""
-            out[k][n] = a
+    cat = np.array(sim.cat, dtype=object)
+    cycle = np.isin(cat, ["vehicle.bicycle", "vehicle.motorcycle"])
+    vehicle = np.array([c.startswith("vehicle.") for c in sim.cat]) & ~cycle
+    ped = np.array([c.startswith("human.pedestrian") for c in sim.cat])
+    parked = sim.role == 1
+    out = np.full((K, N), "", dtype=object)
+    out[:, cycle & parked] = "cycle.without_rider"
+    out[:, cycle & ~parked] = "cycle.with_rider"
+    out[:, vehicle & parked] = "vehicle.parked"
+    mv = np.where(moving, "vehicle.moving", "vehicle.stopped")
+    out[:, vehicle & ~parked] = mv[:, vehicle & ~parked]
+    pm = np.where(moving, "pedestrian.moving", "pedestrian.standing")
+    out[:, ped] = pm[:, ped]
     return out
 
 

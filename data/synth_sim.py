@@ -21,9 +21,9 @@ from data.synth_map import LANE_W, CityMap, polyline_frame
 @dataclass(frozen=True)
 class SimConfig:
     duration: float = 20.0      # seconds recorded per scene (nuScenes scenes are ~20 s)
-    warmup: float = 3.0         # seconds simulated before the first keyframe
-    dt: float = 0.1             # seconds per simulation step
-    key_every: int = 5          # simulation steps per keyframe (2 Hz)
+    warmup: float = 3.0         # seconds simulated before the first keyframe (a multiple of dt)
+    dt: float = 0.25            # seconds per simulation step (IDM is stable at this step)
+    key_every: int = 2          # simulation steps per keyframe (2 Hz)
     spawn_radius: float = 95.0  # metres around the ego's route where traffic starts
     near_radius: float = 60.0   # metres around the ego's route for pedestrians and static objects
     route_len: float = 430.0    # metres of route planned per vehicle
@@ -78,14 +78,14 @@ class CityTraffic:
 
 
 TRAFFIC = {
-    "boston": CityTraffic(v0=11.0, lane_gap=34.0, n_walkers=12.0, cross_rate=0.45, park_occupancy=0.42,
-                          p_construction=0.45, barrier_rows=1.4),
-    "singapore": CityTraffic(v0=10.0, lane_gap=38.0, n_walkers=9.0, cross_rate=0.35, park_occupancy=0.5,
-                             p_construction=0.35, barrier_rows=1.1),
+    "boston": CityTraffic(v0=11.0, lane_gap=27.0, n_walkers=21.0, cross_rate=0.45, park_occupancy=0.5,
+                          p_construction=0.6, barrier_rows=3.4),
+    "singapore": CityTraffic(v0=10.0, lane_gap=29.0, n_walkers=17.0, cross_rate=0.35, park_occupancy=0.6,
+                             p_construction=0.5, barrier_rows=3.0),
 }
 
 # ego turn preferences at intersections (turns are what make left/right commands)
-EGO_TURN_W = {"left": 0.4, "right": 0.4, "straight": 0.2}
+EGO_TURN_W = {"left": 0.42, "right": 0.42, "straight": 0.16}
 TRAFFIC_TURN_W = {"left": 0.2, "right": 0.2, "straight": 0.6}
 
 
@@ -136,6 +136,19 @@ class _CityIndex:
         self.walk_mid = np.array([w["path"][len(w["path"]) // 2] for w in cm.walkways])
         self.cross_mid = np.array([c["path"].mean(0) for c in cm.crossings])
         self.seg_mid = np.array([sg["centre"][len(sg["centre"]) // 2] for sg in cm.segments])
+        # per lane: vertices, arc length, unwrapped heading, curve speed limit (2.5 m/s^2 lateral)
+        self.lane_len = np.array([ln.length for ln in cm.lanes])
+        self.lane_pts_, self.lane_s, self.lane_h, self.lane_vlim = [], [], [], []
+        for ln in cm.lanes:
+            s, tng, _ = polyline_frame(ln.pts)
+            head = np.unwrap(np.arctan2(tng[:, 1], tng[:, 0]))
+            ds = np.maximum(np.gradient(s), 1e-3) if len(s) > 1 else np.ones(1)
+            kappa = np.abs(np.gradient(head)) / ds if len(s) > 1 else np.zeros(1)
+            kappa = np.convolve(kappa, np.ones(3) / 3, mode="same")
+            self.lane_pts_.append(ln.pts)
+            self.lane_s.append(s)
+            self.lane_h.append(head)
+            self.lane_vlim.append(np.sqrt(2.5 / np.maximum(kappa, 1e-4)))
 
 
 _INDEX: dict = {}
@@ -182,8 +195,11 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
 
     # ---- the ego: a random start on a road lane, a route that turns a lot ----
     long_lanes = [i for i in idx.cm.road_lanes if cm.lanes[i].length > 40]
-    lane0 = int(rng.choice(long_lanes))
-    s0_ego = float(rng.uniform(5.0, cm.lanes[lane0].length - 20.0))
+    inner = [i for i in long_lanes if cm.lanes[i].k == 0]
+    # half the scenes start in an innermost lane (the one that may turn across the traffic)
+    lane0 = int(rng.choice(inner if rng.random() < 0.5 else long_lanes))
+    L_0 = cm.lanes[lane0].length
+    s0_ego = float(rng.uniform(max(5.0, L_0 - 75.0), L_0 - 15.0))  # an intersection comes soon
     routes = [_route(cm, lane0, rng, cfg.route_len + s0_ego, EGO_TURN_W)]
     s0 = [s0_ego]
     cats = ["ego"]
@@ -238,21 +254,25 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
     GAP = 10000.0
     all_x, all_y, all_s, all_h, all_vlim = [], [], [], [], []
     for m, r in enumerate(routes):
-        pts = np.concatenate([cm.lanes[r[0]].pts] + [cm.lanes[i].pts[1:] for i in r[1:]])
-        lens = np.array([cm.lanes[i].length for i in r])
+        lens = idx.lane_len[r]
         starts = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
         r_lanes[m, :len(r)] = r
         r_start[m, :len(r)] = starts
         r_len[m, :len(r)] = lens
-        s, tng, _ = polyline_frame(pts)
-        r_total[m] = s[-1]
-        head = np.unwrap(np.arctan2(tng[:, 1], tng[:, 0]))
-        ds = np.maximum(np.gradient(s), 1e-3)
-        kappa = np.abs(np.gradient(head)) / ds
-        kappa = np.convolve(kappa, np.ones(5) / 5, mode="same")
-        vlim = np.sqrt(2.5 / np.maximum(kappa, 1e-4))
-        all_x.append(pts[:, 0]); all_y.append(pts[:, 1]); all_h.append(head)
-        all_s.append(s + m * GAP); all_vlim.append(vlim)
+        r_total[m] = starts[-1] + lens[-1]
+        hs, h_prev = [], None
+        for j, li in enumerate(r):
+            h = idx.lane_h[li] if j == 0 else idx.lane_h[li][1:]
+            if h_prev is not None:
+                h = h + 2 * np.pi * np.round((h_prev - h[0]) / (2 * np.pi))
+            hs.append(h)
+            h_prev = h[-1]
+        all_x.append(np.concatenate([idx.lane_pts_[r[0]][:, 0]] + [idx.lane_pts_[i][1:, 0] for i in r[1:]]))
+        all_y.append(np.concatenate([idx.lane_pts_[r[0]][:, 1]] + [idx.lane_pts_[i][1:, 1] for i in r[1:]]))
+        all_s.append(np.concatenate([idx.lane_s[r[0]]] + [idx.lane_s[i][1:] + st for i, st in zip(r[1:], starts[1:])])
+                     + m * GAP)
+        all_h.append(np.concatenate(hs))
+        all_vlim.append(np.concatenate([idx.lane_vlim[r[0]]] + [idx.lane_vlim[i][1:] for i in r[1:]]))
         p = 0
         for j, li in enumerate(r):
             ln = cm.lanes[li]
@@ -475,6 +495,13 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
             a_s = rng.uniform(6, max(7, sg["length"] - 30))
             xy, h = along(si, a_s, a_s + 2.6 * rng.integers(4, 12), sgn * (sg["hw"] + 0.35), 2.6)
             add_static(["movable_object.barrier"] * len(xy), xy, h + np.pi / 2, 3)
+        for _ in range(rng.poisson(1.3)):  # small groups of cones at the kerb
+            si = int(rng.choice(near_seg))
+            sg = cm.segments[si]
+            sgn = rng.choice([-1.0, 1.0])
+            a_s = rng.uniform(6, max(7, sg["length"] - 20))
+            xy, h = along(si, a_s, a_s + 1.5 * rng.integers(2, 7), sgn * (sg["hw"] - 0.3), 1.5)
+            add_static(["movable_object.trafficcone"] * len(xy), xy, h, 3)
         if rng.random() < 0.35:
             si = int(rng.choice(near_seg))
             sg = cm.segments[si]
