@@ -201,6 +201,18 @@ def test_shard_checksums_are_verified_on_request(tmp_path):
         TextBank.load(work, LM, verify_sha256=True)
 
 
+def test_both_shard_readers_give_the_exact_cached_values(tmp_path):
+    prompts = {f"alp/fg/full/t{i}": f"object {i % 23}" for i in range(120)}
+    work = write_cache(tmp_path / "w", prompts, n_shards=5)
+    a = TextBank.load(work, LM, reader="duckdb")
+    b = TextBank.load(work, LM, reader="pyarrow")
+    assert torch.equal(a.emb, b.emb) and (a.rows(list(prompts)) == b.rows(list(prompts))).all()
+    r = a.rows(["alp/fg/full/t5"])[0]
+    assert torch.equal(a.emb[r], torch.from_numpy(vector_of("object 5").astype(np.float16).astype(np.float32)))
+    with pytest.raises(ValueError):
+        TextBank.load(work, LM, reader="pandas")
+
+
 def test_float32_caches_load_too(tmp_path):
     work = write_cache(tmp_path / "w", PROMPTS, dtype="float32", n_shards=1)
     bank = TextBank.load(work, LM)

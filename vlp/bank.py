@@ -14,9 +14,10 @@ files and row counts, optionally the shards' sha256), and that *every* needed te
 embedding; otherwise a `VLPError` with counts, example keys and the command that makes the
 missing files. Never a zero vector, never a failure mid-epoch.
 
-Only pyarrow, numpy and torch are imported: nothing from `pipeline` and never `transformers`.
-The join is vectorised in Arrow (dictionary encoding + `index_in` hash lookups), so ~1M prompts
-resolve in about a second (see `bench/bench_bank.py`).
+Only pyarrow, duckdb, numpy and torch are imported: nothing from `pipeline` and never
+`transformers`. The join is vectorised in Arrow (dictionary encoding + `index_in` hash lookups),
+so ~1M prompt keys resolve in about a second; the shards are decoded by DuckDB (much faster than
+pyarrow on fixed-size float16 lists), two at a time (see `bench/bench_bank.py`).
 """
 from __future__ import annotations
 
@@ -54,6 +55,51 @@ def _to_string_array(keys):
     if isinstance(keys, np.ndarray):
         keys = keys.tolist()
     return pa.array(list(keys), type=pa.string())
+
+
+def _read_shard(path: Path, dim: int, reader: str):
+    """One shard -> (text_hash pyarrow string array (n,), embeddings numpy (n, D) float16 or float32)."""
+    import pyarrow as pa
+
+    if reader == "duckdb":
+        import duckdb
+
+        con = duckdb.connect()
+        try:
+            con.execute("SET threads = 1")
+            src = str(path).replace("'", "''")
+            # float16 is exact in float32; DuckDB decodes the fixed-size list much faster than pyarrow
+            t = con.sql(f"SELECT text_hash, CAST(embedding AS FLOAT[{dim}]) AS e FROM read_parquet('{src}')").to_arrow_table()
+        finally:
+            con.close()
+        col = t.column("e").combine_chunks()
+    else:
+        import pyarrow.parquet as pq
+
+        t = pq.read_table(path, columns=["text_hash", "embedding"])
+        col = t.column("embedding").combine_chunks()
+    if col.null_count:
+        raise VLPError(f"{path}: column 'embedding' has {col.null_count} null rows")
+    vals = col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), dim)  # (n, D)
+    return t.column("text_hash").combine_chunks().cast(pa.string()), vals
+
+
+def _read_shards(paths: list, dim: int, reader: str, workers: int = 2):
+    """Read shards in order, `workers` at a time (the decoders release the GIL)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if len(paths) <= 1 or workers <= 1:
+        for p in paths:
+            yield _read_shard(p, dim, reader)
+        return
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        futures = [ex.submit(_read_shard, p, dim, reader) for p in paths[:workers]]
+        for i in range(len(paths)):
+            result = futures[i].result()
+            if i + workers < len(paths):
+                futures.append(ex.submit(_read_shard, paths[i + workers], dim, reader))
+            futures[i] = None  # drop the reference: at most `workers` shards in memory
+            yield result
 
 
 class TextBank:
@@ -144,6 +190,7 @@ class TextBank:
         verify_sha256: bool = False,
         expect_dim: int | None = None,
         progress: bool = True,
+        reader: str = "duckdb",
     ) -> "TextBank":
         """Load the embeddings that `variant`'s prompts (or just `keys`) need from `lm`'s cache.
 
@@ -151,8 +198,12 @@ class TextBank:
         variant (`full`, `no-traj`, ...); keys: only these prompt keys (default: every prompt of
         the variant); dtype: torch dtype of `emb` (default float32; float16 halves the memory);
         verify_sha256: also check each shard's checksum against the manifest (reads every byte);
-        expect_dim: fail unless the LM's dim is this (e.g. the checkpoint's text_dim).
+        expect_dim: fail unless the LM's dim is this (e.g. the checkpoint's text_dim);
+        reader: "duckdb" (default: decodes float16 list columns ~4x faster than pyarrow and
+        reads two shards at a time) or "pyarrow"; both give identical banks.
         """
+        if reader not in ("duckdb", "pyarrow"):
+            raise ValueError(f"reader must be 'duckdb' or 'pyarrow', got {reader!r}")
         import pyarrow as pa
         import pyarrow.compute as pc
         import pyarrow.parquet as pq
@@ -230,11 +281,8 @@ class TextBank:
         out = np.empty((M, dim), dtype=np_out)  # (M, D)
         filled = np.zeros(M, dtype=bool)
         shards = manifest["shards"]
-        bar = None
-        if progress and shards:
-            from tqdm import tqdm
-
-            bar = tqdm(total=len(shards), desc=f"text bank {lm}/{variant}", unit="shard", file=sys.stderr, leave=False, disable=len(shards) < 4)
+        # cheap checks of every shard first (existence, checksum on request, row count, column type)
+        paths = []
         for sh in shards:
             path = cache / sh["file"]
             if not path.exists():
@@ -244,21 +292,28 @@ class TextBank:
 
                 if sha256_file(path) != sh["sha256"]:
                     raise VLPError(f"{path}: sha256 does not match the manifest's (corrupt or replaced shard); rerun: {make_emb}")
-            pf = pq.ParquetFile(path)
-            if "rows" in sh and pf.metadata.num_rows != sh["rows"]:
-                raise VLPError(f"{path}: {pf.metadata.num_rows} rows, the manifest says {sh['rows']}; rerun: {make_emb}")
-            t = pf.read(columns=["text_hash", "embedding"])
-            col = t.column("embedding").combine_chunks()  # (n,) fixed_size_list
-            if not pa.types.is_fixed_size_list(col.type) or col.type.list_size != dim or col.type.value_type != value_type:
-                raise VLPError(f"{path}: column 'embedding' is {col.type}, the manifest says fixed_size_list<{cache_dtype}>[{dim}]")
-            if col.null_count:
-                raise VLPError(f"{path}: column 'embedding' has {col.null_count} null rows")
-            pos = pc.index_in(t.column("text_hash").combine_chunks().cast(pa.string()), value_set=hashes)
-            pos = pos.to_numpy(zero_copy_only=False)  # (n,) float with NaN where not needed
-            pos = np.where(np.isnan(pos), -1, pos).astype(np.int64) if pos.dtype.kind == "f" else pos.astype(np.int64)
+            meta = pq.read_metadata(path)
+            if "rows" in sh and meta.num_rows != sh["rows"]:
+                raise VLPError(f"{path}: {meta.num_rows} rows, the manifest says {sh['rows']}; rerun: {make_emb}")
+            schema = meta.schema.to_arrow_schema()
+            for col in ("text_hash", "embedding"):
+                if col not in schema.names:
+                    raise VLPError(f"{path}: shard has no column {col!r}")
+            typ = schema.field("embedding").type
+            if not pa.types.is_fixed_size_list(typ) or typ.list_size != dim or typ.value_type != value_type:
+                raise VLPError(f"{path}: column 'embedding' is {typ}, the manifest says fixed_size_list<{cache_dtype}>[{dim}]")
+            paths.append(path)
+
+        bar = None
+        if progress and len(paths) >= 4:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(paths), desc=f"text bank {lm}/{variant}", unit="shard", file=sys.stderr, leave=False)
+        for path, (shard_hash, vals) in zip(paths, _read_shards(paths, dim, reader)):
+            pos = pc.index_in(shard_hash, value_set=hashes)  # (n,) row in emb, null where this bank does not need it
+            pos = pos.fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
             need = pos >= 0
             if need.any():
-                vals = col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), dim)  # (n, D)
                 out[pos[need]] = vals[need]
                 filled[pos[need]] = True
             if bar is not None:
