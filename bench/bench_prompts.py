@@ -148,13 +148,14 @@ def main(argv=None) -> int:
         print(f"synthetic tables: {sizes} ({time.perf_counter() - t0:.1f} s, not timed); "
               f"cpus: {os.cpu_count()}", flush=True)
         cfg = P.PromptConfig()
-        builds, noops = [], []
+        builds, noops, cpus = [], [], []
         man = None
         for r in range(args.repeats):
             (work / "prompts" / "manifest.json").unlink(missing_ok=True)  # force a rebuild
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             man = P.build_prompts(work, P.PromptConfig(), progress=False, log=lambda *a: None)
             builds.append(time.perf_counter() - t)
+            cpus.append(time.process_time() - c)
             assert not man["noop"]
             t = time.perf_counter()
             again = P.build_prompts(work, P.PromptConfig(), progress=False, log=lambda *a: None)
@@ -162,13 +163,16 @@ def main(argv=None) -> int:
             assert again["noop"]
         rows = man["rows"]
         size_mb = (work / "prompts" / "prompts.parquet").stat().st_size / 1e6
-        b, nb = statistics.median(builds), statistics.median(noops)
+        b, nb, cb = statistics.median(builds), statistics.median(noops), statistics.median(cpus)
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
         print()
-        print(f"{'step':<34} {'median s':>9} {'runs':>18} {'target':>8} {'rows/s':>11}")
-        print(f"{'build (load+render+hash+write)':<34} {b:9.2f} {' '.join(f'{x:.2f}' for x in builds):>18} "
-              f"{'<= 30':>8} {rows / b:11,.0f}")
-        print(f"{'rerun, unchanged inputs (no-op)':<34} {nb:9.3f} {' '.join(f'{x:.3f}' for x in noops):>18} "
-              f"{'< 2':>8} {'':>11}")
+        print(f"{'step':<34} {'median s':>9} {'runs':>20} {'cpu s':>7} {'target':>7} {'rows/s':>10}")
+        print(f"{'build (load+render+hash+write)':<34} {b:9.2f} {' '.join(f'{x:.2f}' for x in builds):>20} "
+              f"{cb:7.1f} {'<= 30':>7} {rows / b:10,.0f}")
+        print(f"{'rerun, unchanged inputs (no-op)':<34} {nb:9.3f} {' '.join(f'{x:.3f}' for x in noops):>20} "
+              f"{'':>7} {'< 2':>7} {'':>10}")
+        print(f"(cpu s: this process's CPU time, all threads; load average at the end {load:.1f} "
+              f"on {os.cpu_count()} cores: wall times above it ~{os.cpu_count()} are inflated by other work)")
         print(f"prompts.parquet: {rows:,} rows ({sizes['in_range_labelled']:,} fg annotations x 5 variants + "
               f"ego + lanes), {size_mb:.0f} MB")
         print()

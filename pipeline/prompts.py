@@ -526,9 +526,9 @@ def lane_pieces(lanes, cfg: PromptConfig) -> Pieces:
 _HASH_CON = None
 
 
-def text_hashes(texts) -> "pa.Array":
+def text_hashes(texts, with_distinct: bool = False):
     """sha256 hex of the UTF-8 text of each string (DuckDB's sha256: C++, all cores; the tests
-    check it against hashlib)."""
+    check it against hashlib). With `with_distinct`: (hashes, number of distinct hashes)."""
     import duckdb
     import pyarrow as pa
 
@@ -545,7 +545,14 @@ def text_hashes(texts) -> "pa.Array":
     out = out.combine_chunks().cast(pa.string())
     if len(out) != len(arr):
         raise VLPError(f"text_hashes: got {len(out)} hashes for {len(arr)} texts")
-    return out
+    if not with_distinct:
+        return out
+    _HASH_CON.register("vlp_hashes", pa.table({"h": out}))
+    try:
+        n = _HASH_CON.execute("SELECT count(DISTINCT h) FROM vlp_hashes").fetchall()[0][0]
+    finally:
+        _HASH_CON.unregister("vlp_hashes")
+    return out, int(n)
 
 
 PROMPT_COLUMNS = ("key", "paradigm", "kind", "token", "sample_token", "city", "split", "variant",
@@ -571,12 +578,13 @@ def pieces_tables(p: Pieces, variants: tuple, city, split):
     for v in variants:
         same_as_full = DROPS[v] not in groups
         if same_as_full and full_text is not None:
-            text, hashes = full_text, full_hash
+            text, (hashes, distinct) = full_text, full_hash
         else:
             text = p.text(v)
-            hashes = text_hashes(text)
+            hashes, distinct = text_hashes(text, with_distinct=True)
             if v == "full" or same_as_full:
-                full_text, full_hash = text, hashes
+                full_text, full_hash = text, (hashes, distinct)
+        p.extra[f"distinct/{v}"] = distinct
         n_tok = p.n_tokens(v)
         key = _join(_const(f"{p.paradigm}/{p.kind}/{v}/", n), p.token, sep="")
         yield v, pa.table({
@@ -736,7 +744,7 @@ def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progres
                     n_tok = t.column("n_tokens").to_numpy()
                     stats.append({
                         "kind": f"{paradigm}/{kind}", "variant": v, "rows": t.num_rows,
-                        "distinct": pc.count_distinct(t.column("text_hash")).as_py() if t.num_rows else 0,
+                        "distinct": p.extra[f"distinct/{v}"],
                         "max_tokens": int(n_tok.max()) if len(n_tok) else 0,
                         "p99_tokens": int(np.percentile(n_tok, 99, method="higher")) if len(n_tok) else 0,
                         "coarse": p.extra.get("coarse", 0), "over_budget": int((n_tok > cfg.token_budget).sum()),
