@@ -41,6 +41,14 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     return r
 
 
+def quat_x_axis(q: np.ndarray) -> np.ndarray:
+    """First column of the rotation matrix (the rotated x axis) of quaternions `(..., 4)` -> `(..., 3)`;
+    all a yaw needs, at a third of `quat_to_matrix`'s cost."""
+    q = normalize_quat(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=-1)
+
+
 def yaw_to_quat(yaw: np.ndarray) -> np.ndarray:
     """Rotation by `yaw` rad about +z -> quaternion (w, x, y, z) `(..., 4)`."""
     yaw = np.asarray(yaw, dtype=np.float64)

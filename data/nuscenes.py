@@ -14,6 +14,7 @@ Nothing here writes files.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import threading
 from dataclasses import dataclass, field
@@ -168,6 +169,19 @@ class NuScenesData:
         except KeyError:
             raise VLPError(f"{self.file(table)}: token {token!r}: no such record in table {table!r}") from None
 
+    def token_array(self, table: str):
+        """The table's tokens as a pyarrow string array (checked for duplicates once)."""
+        import pyarrow as pa
+        import pyarrow.compute as pc
+
+        key = ("pa", table)
+        if key not in self._tokens:
+            arr = pa.array(self.strings(table, "token"), type=pa.string())
+            if pc.count_distinct(arr).as_py() != len(arr):
+                self.index(table)  # raises naming the duplicate
+            self._tokens[key] = arr
+        return self._tokens[key]
+
     # -- validating columnar accessors ------------------------------------------------
     def _bad(self, table: str, i: int, fld: str, problem: str, count: int = 1) -> VLPError:
         rec = self.records[table][i]
@@ -207,7 +221,13 @@ class NuScenesData:
         if not vals:
             return np.zeros((0,) if width is None else (0, width), dtype=np.float64)
         try:
-            arr = np.asarray(vals, dtype=np.float64)
+            if width is None:
+                arr = np.asarray(vals, dtype=np.float64)
+            elif set(map(len, vals)) == {width}:  # then a flat iterator is exact (and 3x faster)
+                arr = np.fromiter(itertools.chain.from_iterable(vals), dtype=np.float64,
+                                  count=len(vals) * width).reshape(len(vals), width)
+            else:
+                arr = np.zeros(0)
             ok_shape = arr.shape == ((len(vals),) if width is None else (len(vals), width))
         except (ValueError, TypeError):
             ok_shape = False
@@ -243,23 +263,34 @@ class NuScenesData:
                             int(badm.sum()))
         return q / n[:, None]
 
-    def refs(self, table: str, fld: str, target: str, allow_empty: bool = False,
+    def refs(self, table: str, fld: str | list[str], target: str, allow_empty: bool = False,
              rows: np.ndarray | None = None, values: list | None = None) -> np.ndarray:
         """Token field referring to `target` -> int64 rows of `target` (-1 for '' when allowed).
 
         A token that does not exist in `target` is an error naming the first such record and the count.
+        With a list of fields the lookups share one pass and the result is their concatenation.
         """
         import pyarrow as pa
         import pyarrow.compute as pc
 
-        vals = values if values is not None else self.values(table, fld, rows)
+        if isinstance(fld, (list, tuple)):  # several fields in one lookup pass: rows are concatenated
+            fields = list(fld)
+            vals = [v for f in fields for v in self.values(table, f, rows)]
+        else:
+            fields = [fld]
+            vals = values if values is not None else self.values(table, fld, rows)
+        m = max(1, len(vals) // len(fields))
+
+        def where(j: int) -> tuple[int, str]:
+            k, r = divmod(j, m)
+            return (r if rows is None else int(rows[r])), fields[min(k, len(fields) - 1)]
+
         if not _all_str(vals):
             j = next(k for k, v in enumerate(vals) if not isinstance(v, str))
-            i = j if rows is None else int(rows[j])
-            raise self._bad(table, i, fld, f"expected a token string, got {vals[j]!r}")
+            i, f = where(j)
+            raise self._bad(table, i, f, f"expected a token string, got {vals[j]!r}")
         arr = pa.array(vals, type=pa.string())
-        keys = pa.array(self.strings(target, "token"), type=pa.string())
-        self.index(target)  # duplicate-token check
+        keys = self.token_array(target)
         idx = pc.index_in(arr, value_set=keys).to_numpy(zero_copy_only=False)
         idx = np.where(np.isnan(idx), -1, idx).astype(np.int64) if idx.dtype.kind == "f" else idx.astype(np.int64)
         missing = idx < 0
@@ -268,13 +299,13 @@ class NuScenesData:
             missing &= ~empty
         if missing.any():
             j = int(np.flatnonzero(missing)[0])
-            i = j if rows is None else int(rows[j])
-            raise self._bad(table, i, fld, f"{target} {vals[j]!r} does not exist", int(missing.sum()))
+            i, f = where(j)
+            raise self._bad(table, i, f, f"{target} {vals[j]!r} does not exist", int(missing.sum()))
         return idx
 
 
 def _all_str(vals: list) -> bool:
-    return all(type(v) is str for v in vals)
+    return not vals or set(map(type, vals)) == {str}
 
 
 def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool = True,

@@ -68,7 +68,9 @@ class _Log:
         self.progress = progress
         self.warnings: list[str] = []
         self.timings: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
         self._t = time.perf_counter()
+        self._c = time.process_time()
 
     def warn(self, msg: str) -> None:
         self.warnings.append(msg)
@@ -79,9 +81,10 @@ class _Log:
             print(msg, file=sys.stderr)
 
     def lap(self, stage: str) -> None:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.process_time()
         self.timings[stage] = round(self.timings.get(stage, 0.0) + now - self._t, 4)
-        self._t = now
+        self.cpu[stage] = round(self.cpu.get(stage, 0.0) + cpu - self._c, 4)
+        self._t, self._c = now, cpu
 
 
 def _fsl(values: np.ndarray, *shape: int):
@@ -107,9 +110,11 @@ def _build_cmd(work: Any, dataroot: Any = None, version: str | None = None) -> s
 # --------------------------------------------------------------------------------------------
 # fingerprint, ensure, load
 
-def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConfig | None = None
-                      ) -> tuple[str, dict[str, str]]:
-    """-> (fingerprint hex, {input file (relative): sha256}). Content only, no file times."""
+def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConfig | None = None,
+                      known: dict[str, str] | None = None) -> tuple[str, dict[str, str]]:
+    """-> (fingerprint hex, {input file (relative): sha256}). Content only, no file times.
+
+    `known` holds hashes already computed from the bytes read (the reader's), reused as is."""
     from data.io import fingerprint, sha256_file
     from data.nuscenes import input_files
     from data.splits import OFFICIAL_SPLITS
@@ -120,7 +125,8 @@ def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConf
     for p in input_files(root, version):
         if not p.is_file():
             continue  # a missing table is reported by the reader with its name
-        files[str(p.relative_to(root))] = sha256_file(p)
+        rel = str(p.relative_to(root))
+        files[rel] = known[rel] if known and rel in known else sha256_file(p)
     if not (root / version / "vlp_splits.json").is_file() and OFFICIAL_SPLITS.is_file():
         files["<toolkit>/data/nuscenes_splits.json"] = sha256_file(OFFICIAL_SPLITS)
     fp = fingerprint({"format": FORMAT_VERSION, "version": version, "config": asdict(cfg), "files": files})
@@ -224,17 +230,14 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     out = _tables_dir(work)
     log = _Log(progress)
     t0 = time.perf_counter()
-    fp, files = input_fingerprint(root, version, cfg)
-    log.lap("fingerprint")
     # A rebuild first withdraws the old commit marker: a crash midway leaves no manifest
     # pointing at a mix of old and new tables.
     (out / "manifest.json").unlink(missing_ok=True)
 
-    db = nuscenes.load(root, version, progress=progress)
-    for rel, h in db.hashes.items():
-        if files.get(rel) != h:
-            raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
+    db = nuscenes.load(root, version, progress=progress)  # hashes the bytes it parses
     log.lap("read")
+    fp, files = input_fingerprint(root, version, cfg, known=db.hashes)
+    log.lap("fingerprint")
 
     scenes = _scene_info(db, log)
     smp = _order_samples(db, scenes, cfg, log)
@@ -276,6 +279,7 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
                   "agents_nan_velocity": nan_v},
         "warnings": log.warnings,
         "timings_s": log.timings,
+        "cpu_s": log.cpu,  # process CPU time per stage (all threads): the load-independent figure
         "total_s": round(time.perf_counter() - t0, 3),
     }
     write_json_atomic(out / "manifest.json", manifest)
@@ -454,7 +458,7 @@ def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesCo
     fut, mask = _future_in_frame(t[smp.nextk.clip(0)], smp.nextk >= 0, R, t)  # (S,K,3), (S,K)
     fut_xy = fut[..., :2]
     n_valid = mask.sum(axis=1)
-    last = np.where(n_valid[:, None] > 0, fut_xy[np.arange(s), np.maximum(n_valid - 1, 0)][:, None, :], 0.0)[:, 0]
+    last = np.where((n_valid > 0)[:, None], fut_xy[np.arange(s), np.maximum(n_valid - 1, 0)], 0.0)  # (S, 2)
     cmd_id = command_ids(last[:, 1], cfg.command_threshold)
     # ego status from neighbouring keyframes (causal where possible)
     yaw = matrix_yaw(R)
@@ -519,9 +523,13 @@ def command_ids(last_y: np.ndarray, threshold: float = 2.0) -> np.ndarray:
 def _future_in_frame(points: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarray):
     """Global points `(N, K, 3)` into frames (R `(N,3,3)`, t `(N,3)`); -> (points `(N,K,3)`, mask `(N,K)`).
     The mask is cumulative: a step is valid only if all steps before it are."""
-    loc = np.einsum("nji,nkj->nki", R, points - t[:, None, :])
+    d = points - t[:, None, :]                                   # (N, K, 3)
+    # R^T d, written out: einsum over (N, 3, 3) x (N, K, 3) is several times slower
+    loc = np.stack([d[..., 0] * R[:, None, 0, i] + d[..., 1] * R[:, None, 1, i] + d[..., 2] * R[:, None, 2, i]
+                    for i in range(3)], axis=-1)                 # (N, K, 3)
     mask = np.cumprod(valid, axis=1).astype(bool)
-    return np.where(mask[..., None], loc, 0.0), mask
+    loc[~mask] = 0.0
+    return loc, mask
 
 
 # -- agents ---------------------------------------------------------------------------------
@@ -550,7 +558,7 @@ def box_velocity_global(trans: np.ndarray, times: np.ndarray, prev: np.ndarray, 
 def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     import pyarrow as pa
 
-    from data.geometry import quat_to_matrix
+    from data.geometry import quat_x_axis
     from data.labels import category_to_detection_name
 
     T = "sample_annotation"
@@ -566,8 +574,8 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
         j = int(np.flatnonzero((size < 0).any(axis=1))[0])
         raise db._bad(T, j, "size", f"negative box size {db.records[T][j]['size']!r}", int((size < 0).any(axis=1).sum()))
     quat = db.quats(T, "rotation")
-    prev = db.refs(T, "prev", T, allow_empty=True)
-    nxt = db.refs(T, "next", T, allow_empty=True)
+    pn_rows = db.refs(T, ["prev", "next"], T, allow_empty=True)  # one lookup pass for both
+    prev, nxt = pn_rows[:n], pn_rows[n:]
     inst = db.refs(T, "instance_token", "instance")
     cat_of_inst = db.refs("instance", "category_token", "category")
     cat_names = db.strings("category", "name")
@@ -577,17 +585,27 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
         else np.zeros(n, dtype=np.int64)
     vis_vals = db.values(T, "visibility_token") if n and "visibility_token" in db.records[T][0] else [""] * n
     vis_names = {r.get("token"): r.get("level", "") for r in db.records["visibility"]}
-    unknown_vis = {v for v in set(vis_vals) if v not in vis_names and v != ""}
+    vis_set = sorted(set(vis_vals), key=str)
+    unknown_vis = {v for v in vis_set if v not in vis_names and v != ""}
     if unknown_vis:
         j = next(i for i, v in enumerate(vis_vals) if v in unknown_vis)
         raise db._bad(T, j, "visibility_token", f"visibility {vis_vals[j]!r} does not exist")
-    vis_int = {v: (int(v) if str(v).isdigit() else -1) for v in set(vis_vals)}
+    vis_code = {v: k for k, v in enumerate(vis_set)}
+    vis_idx = np.fromiter(map(vis_code.__getitem__, vis_vals), dtype=np.int64, count=n)
+    vis_int_u = np.asarray([int(v) if str(v).isdigit() else -1 for v in vis_set], dtype=np.int8)
+    vis_lvl_u = [vis_names.get(v, "") for v in vis_set]
     attr_names = {r.get("token"): r.get("name", "") for r in db.records["attribute"]}
-    try:
-        attrs = [",".join(attr_names[a] for a in r.get("attribute_tokens", ())) for r in db.records[T]]
-    except KeyError as e:
-        j = next(i for i, r in enumerate(db.records[T]) if any(a not in attr_names for a in r.get("attribute_tokens", ())))
-        raise db._bad(T, j, "attribute_tokens", f"attribute {e.args[0]!r} does not exist") from None
+    at_keys = list(map(tuple, db.values(T, "attribute_tokens"))) if n and "attribute_tokens" in db.records[T][0] \
+        else [()] * n
+    at_set = list(set(at_keys))
+    bad_at = [k for k in at_set if any(a not in attr_names for a in k)]
+    if bad_at:
+        j = at_keys.index(bad_at[0])
+        a = next(a for a in bad_at[0] if a not in attr_names)
+        raise db._bad(T, j, "attribute_tokens", f"attribute {a!r} does not exist")
+    at_code = {k: i for i, k in enumerate(at_set)}
+    at_idx = np.fromiter(map(at_code.__getitem__, at_keys), dtype=np.int64, count=n)
+    at_str_u = [",".join(attr_names[a] for a in k) for k in at_set]
 
     # velocity: devkit rule in global coordinates, NaN when undefined
     times = db.floats("sample", "timestamp")[srow] * 1e-6
@@ -603,9 +621,9 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     p = pos[order]
     R = smp.ego_R[p]                     # (A, 3, 3) current ego rotation
     et = smp.ego_t[p]                    # (A, 3)
-    Rb = quat_to_matrix(quat[order])     # (A, 3, 3) box rotation (global)
+    bx = quat_x_axis(quat)               # (n, 3) every box's x axis (global)
     loc = np.einsum("aji,aj->ai", R, trans[order] - et)                   # (A, 3)
-    yaw = _rel_yaw(R, Rb[:, :, 0])
+    yaw = _rel_yaw(R, bx[order])
     v3 = v_g[order].copy()
     v3[:, 2] = 0.0
     v_e = np.einsum("aji,aj->ai", R, v3)                                   # (A, 3), NaN kept
@@ -619,24 +637,22 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     c0 = np.maximum(chain, 0)
     on_time = (chain >= 0) & (pos[c0] == smp.nextk[p]) & (smp.nextk[p] >= 0)
     fut, fmask = _future_in_frame(trans[c0], on_time, R, et)               # (A, K, 3), (A, K)
-    Rf = quat_to_matrix(quat[c0.reshape(-1)])[:, :, 0].reshape(len(order), K, 3)  # future boxes' x axes
-    fyaw = _rel_yaw(np.repeat(R[:, None], K, axis=1).reshape(-1, 3, 3), Rf.reshape(-1, 3)).reshape(len(order), K)
+    fx = bx[c0]                                                            # (A, K, 3) future boxes' x axes
+    fyaw = np.arctan2(np.einsum("aj,akj->ak", R[:, :, 1], fx), np.einsum("aj,akj->ak", R[:, :, 0], fx))
     fyaw = np.where(fmask, fyaw, 0.0)
     in_range = ((loc[:, 0] >= cfg.x_range[0]) & (loc[:, 0] <= cfg.x_range[1])
                 & (loc[:, 1] >= cfg.y_range[0]) & (loc[:, 1] <= cfg.y_range[1])
                 & (n_lidar[order] + n_radar[order] > 0))
-    labels_by_cat = [category_to_detection_name(c) for c in cat_names]
-    tok = db.strings(T, "token")
-    stok = db.strings("sample", "token")
-    itok = db.strings("instance", "token")
-    cat_o = cat[order]
+    labels_by_cat = pa.array([category_to_detection_name(c) for c in cat_names], pa.string())
+    cat_o = pa.array(cat[order])
+    take = lambda arr, idx: arr.take(pa.array(idx))  # noqa: E731  (C-speed gathers)
     return pa.table({
-        "token": pa.array([tok[i] for i in order], pa.string()),
-        "sample_token": pa.array([stok[i] for i in srow[order]], pa.string()),
-        "instance_token": pa.array([itok[i] for i in inst[order]], pa.string()),
-        "category": pa.array([cat_names[i] for i in cat_o], pa.string()),
-        "label": pa.array([labels_by_cat[i] for i in cat_o], pa.string()),
-        "attributes": pa.array([attrs[i] for i in order], pa.string()),
+        "token": take(db.token_array(T), order),
+        "sample_token": take(db.token_array("sample"), srow[order]),
+        "instance_token": take(db.token_array("instance"), inst[order]),
+        "category": pa.array(cat_names, pa.string()).take(cat_o),
+        "label": labels_by_cat.take(cat_o),
+        "attributes": take(pa.array(at_str_u, pa.string()), at_idx[order]),
         "x": pa.array(loc[:, 0].astype(np.float32)),
         "y": pa.array(loc[:, 1].astype(np.float32)),
         "z": pa.array(loc[:, 2].astype(np.float32)),
@@ -648,8 +664,8 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
         "vy": pa.array(v_e[:, 1].astype(np.float32)),
         "num_lidar_pts": pa.array(n_lidar[order].astype(np.int32)),
         "num_radar_pts": pa.array(n_radar[order].astype(np.int32)),
-        "visibility": pa.array(np.asarray([vis_int[vis_vals[i]] for i in order], dtype=np.int8)),
-        "visibility_level": pa.array([vis_names.get(vis_vals[i], "") for i in order], pa.string()),
+        "visibility": pa.array(vis_int_u[vis_idx[order]]),
+        "visibility_level": take(pa.array(vis_lvl_u, pa.string()), vis_idx[order]),
         "fut_traj": _fsl(fut[..., :2].astype(np.float32), K, 2),
         "fut_yaw": _fsl(fyaw.astype(np.float32), K),
         "fut_mask": _fsl(fmask, K),
@@ -844,8 +860,15 @@ def _lanes_for_map(m, stoks: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray
     uk, inv = np.unique(key, return_inverse=True)
     srt = np.argsort(inv, kind="stable")
     part, pidx, inv = part[srt], pidx[srt], inv[srt]
-    multi = shapely.multilinestrings(part, indices=inv)                            # (G,)
-    merged = shapely.line_merge(multi, directed=True)
+    n_parts = np.bincount(inv, minlength=len(uk))
+    merged = np.empty(len(uk), dtype=object)
+    single = n_parts[inv] == 1
+    merged[inv[single]] = part[single]
+    multi_g = np.flatnonzero(n_parts > 1)
+    if len(multi_g):  # groups clipped into several parts: join the parts that touch
+        sel = ~single
+        _, local_idx = np.unique(inv[sel], return_inverse=True)
+        merged[multi_g] = shapely.line_merge(shapely.multilinestrings(part[sel], indices=local_idx), directed=True)
     piece, midx = shapely.get_parts(merged, return_index=True)
     is_line = (shapely.get_type_id(piece) == 1) & (shapely.length(piece) > 1e-6)
     piece, midx = piece[is_line], midx[is_line]

@@ -155,3 +155,20 @@ def test_vlperror_carries_a_single_line():
         from data.nuscenes import load
         load(Path("/nonexistent-root"), "v1.0-x", progress=False)
     assert "\n" not in str(e.value)
+
+
+def test_dangling_next_annotation_names_the_field(tmp_path, capsys):
+    fx, _ = dataset(tmp_path)
+    root = fx.write(tmp_path / "root")
+    edit(root, "sample_annotation", lambda recs: recs[0].update(next="ann-gone"))
+    msg = cli_error(root, tmp_path, capsys)
+    tok = fx.tables["sample_annotation"][0]["token"]
+    assert f"token '{tok}' field 'next': sample_annotation 'ann-gone' does not exist" in msg
+
+
+def test_duplicate_tokens_are_an_error(tmp_path, capsys):
+    fx, _ = dataset(tmp_path)
+    root = fx.write(tmp_path / "root")
+    edit(root, "instance", lambda recs: recs.append(dict(recs[0])))
+    msg = cli_error(root, tmp_path, capsys)
+    assert f"instance.json: token '{fx.tables['instance'][0]['token']}' field 'token': duplicate token" in msg
