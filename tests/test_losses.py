@@ -11,6 +11,15 @@ from vlp.losses import ALPLoss, SLPLoss, contrastive_loss, contrastive_stats, ma
 from vlp.raster import box_masks
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """These tensors are tiny: one intra-op thread is fastest, and immune to a busy machine's OpenMP spin-waits."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_loss_is_lower_for_aligned_than_for_shuffled_pairs():
     g = torch.Generator().manual_seed(0)
     a = torch.randn(16, 32, generator=g)
