@@ -291,6 +291,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
     cat_count: dict = {}
     n_samples = n_anns = 0
     timings = {"sim": 0.0, "tables": 0.0, "render": 0.0}
+    per_scene = []  # seconds per scene (sim + tables + images)
 
     it = range(cfg.scenes)
     if progress:
@@ -408,6 +409,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
             timings["sim"] += t1 - t0
             timings["tables"] += t2 - t1
             timings["render"] += t3 - t2
+            per_scene.append(t3 - t0)
 
         # ---- the small tables, then the streamed ones commit as the stack unwinds ----
         write_json_atomic(vdir / "category.json", [{"token": cat_tok[n], "name": n, "description": d, "index": i}
@@ -444,6 +446,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
                          for k, v in sorted(label_count.items(), key=lambda x: -x[1])},
         "long_tail_share": round(sum(label_count.get(k, 0) for k in LONG_TAIL) / max(total, 1), 4),
         "seconds": {k: round(v, 2) for k, v in timings.items()},
+        "seconds_per_scene_median": round(float(np.median(per_scene)), 4),
     }
     return summary
 

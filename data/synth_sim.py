@@ -78,9 +78,9 @@ class CityTraffic:
 
 
 TRAFFIC = {
-    "boston": CityTraffic(v0=11.0, lane_gap=27.0, n_walkers=21.0, cross_rate=0.45, park_occupancy=0.5,
+    "boston": CityTraffic(v0=11.0, lane_gap=23.0, n_walkers=21.0, cross_rate=0.45, park_occupancy=0.5,
                           p_construction=0.6, barrier_rows=3.4),
-    "singapore": CityTraffic(v0=10.0, lane_gap=29.0, n_walkers=17.0, cross_rate=0.35, park_occupancy=0.6,
+    "singapore": CityTraffic(v0=10.0, lane_gap=25.0, n_walkers=17.0, cross_rate=0.35, park_occupancy=0.6,
                              p_construction=0.5, barrier_rows=3.0),
 }
 
@@ -321,6 +321,7 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
     S_rec = np.zeros((n_steps, n_mov))
     V_rec = np.zeros((n_steps, n_mov))
     look = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 30.0])
+    is_conn = np.array([ln.kind == "connector" for ln in cm.lanes])
     eye = np.eye(n_mov, dtype=bool)
     for k in range(n_steps):
         active = s < r_total - 0.5
@@ -333,6 +334,14 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
         g = np.where((lane[None, :] == lane[:, None]) & (s_in[None, :] > s_in[:, None]), s_in[None, :] - s_in[:, None], np.inf)
         g = np.minimum(g, np.where(lane[None, :] == lane1[:, None], (L0 - s_in)[:, None] + s_in[None, :], np.inf))
         g = np.minimum(g, np.where(lane[None, :] == lane2[:, None], (L0 - s_in + L1)[:, None] + s_in[None, :], np.inf))
+        # merges: vehicles heading for the same road lane from different lanes (e.g. a left turn and
+        # the opposite right turn) queue by their distance to where the paths join
+        on_conn = is_conn[np.maximum(lane, 0)] & (lane >= 0)
+        ml = np.where(on_conn, lane1, r_lanes[ar, np.minimum(j + 2, Kmax - 1)])
+        dm = np.where(on_conn, L0 - s_in, L0 - s_in + L1)
+        ml = np.where(active & (dm < 40.0), ml, -3 - ar)
+        merge = (ml[None, :] == ml[:, None]) & (lane[None, :] != lane[:, None]) & (dm[None, :] < dm[:, None])
+        g = np.minimum(g, np.where(merge, dm[:, None] - dm[None, :], np.inf))
         g[eye] = np.inf
         gap = g - (length[:, None] + length[None, :]) / 2
         lead = np.argmin(gap, axis=1)

@@ -48,15 +48,16 @@ for loc in sorted({l["location"] for l in nusc.log}):
     sizes = {k: len(getattr(m, k)) for k in ("lane", "lane_connector", "road_segment", "ped_crossing",
                                              "walkway", "lane_divider", "road_divider", "stop_line")}
     print(f"map {loc}: version {m.version} canvas {m.canvas_edge} {sizes}")
-    ego_t = nusc.get("ego_pose", cam["ego_pose_token"])["translation"] if loc == log["location"] else None
-    x, y = (ego_t[0], ego_t[1]) if ego_t else (m.node[0]["x"], m.node[0]["y"])
+    sc = next(s for s in nusc.scene if nusc.get("log", s["log_token"])["location"] == loc)
+    first = nusc.get("sample", sc["first_sample_token"])
+    x, y, _ = nusc.get("ego_pose", nusc.get("sample_data", first["data"]["LIDAR_TOP"])["ego_pose_token"])["translation"]
     rec = m.get_records_in_patch((x - 30, y - 30, x + 30, y + 30), ["lane", "ped_crossing", "road_divider"])
-    print(f"  records in a 60 m patch at ({x:.0f}, {y:.0f}):", {k: len(v) for k, v in rec.items()})
+    print(f"  records in a 60 m patch around the ego of {sc['name']} at ({x:.0f}, {y:.0f}):", {k: len(v) for k, v in rec.items()})
     lane = m.lane[0]
     print("  a lane record:", {k: lane[k] for k in ("token", "lane_type", "polygon_token")},
           "length", round(arcline_path_utils.length_of_lane(m.arcline_path_3[lane["token"]]), 1), "m")
     closest = m.get_closest_lane(x, y, radius=5)
-    print("  closest lane to the patch centre:", closest or "(none within 5 m)",
+    print("  closest lane to that ego:", closest or "(none within 5 m)",
           "outgoing", len(m.get_outgoing_lane_ids(closest)) if closest else "-")
     on = m.layers_on_point(x, y)
     print("  layers on that point:", sorted(k for k, v in on.items() if v))

@@ -1,0 +1,93 @@
+"""Benchmark of the synthetic world generator (`data.synth.generate`).
+
+    python bench/bench_synth.py [--scenes 6] [--image-size 400x225] [--trainval] [--out DIR]
+
+Prints a table: median seconds per scene with and without images (same scenes, same seed),
+their ratio, and with --trainval the no-images generation of a trainval-sized dataset
+(850 scenes, ~34k keyframes) in a child process: wall time, CPU time and peak RSS.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def per_scene(scenes: int, images: bool, size: tuple, out: Path) -> dict:
+    from data.synth import generate
+
+    generate(out / "warm", scenes=1, images=False, progress=False)  # maps built and cached once
+    t, c = time.perf_counter(), time.process_time()
+    s = generate(out / ("img" if images else "noimg"), scenes=scenes, images=images, image_size=size,
+                 progress=False)
+    s["wall"] = time.perf_counter() - t
+    s["cpu_per_scene"] = (time.process_time() - c) / scenes
+    return s
+
+
+def trainval(out: Path, scenes: int) -> dict:
+    code = ("import json,sys,time; sys.path.insert(0, %r); from data.synth import generate; t=time.perf_counter(); "
+            "s=generate(%r, scenes=%d, images=False, progress=True); s['wall']=time.perf_counter()-t; "
+            "print(json.dumps(s))" % (str(ROOT), str(out), scenes))
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    if p.returncode:
+        sys.stderr.write(p.stderr)
+        raise SystemExit(p.returncode)
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    s = json.loads(p.stdout.strip().splitlines()[-1])
+    s["cpu"] = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    s["peak_rss_gib"] = r1.ru_maxrss / 2**20  # kilobytes on Linux
+    s["bytes"] = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    return s
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=int, default=6, help="scenes per timing (default 6)")
+    ap.add_argument("--image-size", default="400x225")
+    ap.add_argument("--trainval", action="store_true", help="also generate 850 scenes without images")
+    ap.add_argument("--trainval-scenes", type=int, default=850)
+    ap.add_argument("--out", default=None, help="where to write (default: a temp dir, removed after)")
+    a = ap.parse_args()
+    size = tuple(int(v) for v in a.image_size.split("x"))
+    tmp = tempfile.TemporaryDirectory(prefix="bench_synth_") if a.out is None else None
+    out = Path(a.out or tmp.name)
+    print(f"machine: {os.cpu_count()} cpus, load {os.getloadavg()[0]:.1f}; scenes per timing: {a.scenes}")
+    no = per_scene(a.scenes, False, size, out)
+    im = per_scene(a.scenes, True, size, out)
+    med_no, med_im = no["seconds_per_scene_median"], im["seconds_per_scene_median"]
+    print()
+    print(f"{'':28}{'no images':>12}{'images ' + a.image_size:>18}{'ratio':>8}")
+    print(f"{'median s / scene':28}{med_no:>12.3f}{med_im:>18.3f}{med_im / med_no:>8.1f}")
+    print(f"{'cpu s / scene (mean)':28}{no['cpu_per_scene']:>12.3f}{im['cpu_per_scene']:>18.3f}"
+          f"{im['cpu_per_scene'] / no['cpu_per_scene']:>8.1f}")
+    print(f"{'wall s (all scenes + setup)':28}{no['wall']:>12.2f}{im['wall']:>18.2f}{im['wall'] / no['wall']:>8.1f}")
+    print(f"{'  of which render s':28}{no['seconds']['render']:>12.2f}{im['seconds']['render']:>18.2f}")
+    print(f"{'annotations / keyframe':28}{no['annotations_per_sample']:>12.1f}{im['annotations_per_sample']:>18.1f}")
+    if a.trainval:
+        s = trainval(out / "trainval", a.trainval_scenes)
+        print()
+        print(f"trainval-sized, no images ({a.trainval_scenes} scenes)")
+        print(f"{'scenes':>8}{'keyframes':>11}{'annotations':>13}{'wall s':>9}{'cpu s':>8}{'s/scene':>9}"
+              f"{'peak RSS GiB':>14}{'GB on disk':>12}")
+        print(f"{s['scenes']:>8}{s['samples']:>11}{s['annotations']:>13}{s['wall']:>9.1f}{s['cpu']:>8.1f}"
+              f"{s['wall'] / s['scenes']:>9.3f}{s['peak_rss_gib']:>14.2f}{s['bytes'] / 1e9:>12.2f}")
+        print("command shares:", json.dumps(s["command_shares"]))
+        print("class shares:", json.dumps(s["class_shares"]))
+        print("long-tail share:", s["long_tail_share"])
+    if tmp is not None:
+        tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
