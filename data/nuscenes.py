@@ -309,8 +309,13 @@ def _all_str(vals: list) -> bool:
 
 
 def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool = True,
-         tables: Iterable[str] = TABLES) -> NuScenesData:
-    """Load the tables of `DATAROOT/<version>/` (each must be a JSON list of objects)."""
+         tables: Iterable[str] = TABLES, keyframes_only: bool = False) -> NuScenesData:
+    """Load the tables of `DATAROOT/<version>/` (each must be a JSON list of objects).
+
+    `keyframes_only`: keep only keyframe sample_data (`is_key_frame`) and the ego poses they
+    use, dropping the sweeps right after parsing. On real trainval (2.6M sample_data and
+    ego_pose records, ~93% sweeps) this bounds memory; the derived tables use keyframes only.
+    """
     from tqdm import tqdm
 
     root = Path(dataroot)
@@ -324,15 +329,39 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
                        + "; a nuScenes version folder holds all 13 tables")
     records: dict[str, list[dict]] = {}
     hashes: dict[str, str] = {}
+    if keyframes_only and "sample_data" in tables and "ego_pose" in tables:
+        tables.remove("sample_data")
+        tables.insert(tables.index("ego_pose"), "sample_data")  # parse (and prune) it first
     bar = tqdm(tables, desc="read tables", unit="table", disable=not progress, leave=False)
     for t in bar:
         bar.set_postfix_str(t)
         obj, h = read_json(vdir / f"{t}.json", f"table {t!r}", rel_to=root)
         if not isinstance(obj, list):
             raise VLPError(f"{version}/{t}.json: table {t!r} must be a JSON list of records, got {type(obj).__name__}")
+        if keyframes_only and t == "sample_data" and "ego_pose" in tables:
+            try:
+                obj = [r for r in obj if r["is_key_frame"]]
+                used = {r["ego_pose_token"] for r in obj}
+            except (KeyError, TypeError):
+                bad = next(i for i, r in enumerate(obj) if not isinstance(r, dict) or "is_key_frame" not in r
+                           or "ego_pose_token" not in r)
+                f = "is_key_frame" if isinstance(obj[bad], dict) and "is_key_frame" not in obj[bad] else "ego_pose_token"
+                raise VLPError(f"{version}/sample_data.json: token {_tok(obj[bad], bad)!r} field {f!r}: "
+                               "missing field") from None
+        if keyframes_only and t == "ego_pose" and "sample_data" in records:
+            try:
+                obj = [r for r in obj if r["token"] in used]
+            except (KeyError, TypeError):
+                bad = next(i for i, r in enumerate(obj) if not isinstance(r, dict) or "token" not in r)
+                raise VLPError(f"{version}/ego_pose.json: record #{bad} field 'token': missing field") from None
         records[t] = obj
         hashes[f"{version}/{t}.json"] = h
-    return NuScenesData(dataroot=root, version=version, records=records, hashes=hashes)
+    return NuScenesData(dataroot=root, version=version, records={t: records[t] for t in sorted(records)},
+                        hashes=hashes)
+
+
+def _tok(rec: Any, i: int) -> str:
+    return rec.get("token", f"#{i}") if isinstance(rec, dict) else f"#{i}"
 
 
 # -- map expansion ------------------------------------------------------------------------

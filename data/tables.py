@@ -107,6 +107,22 @@ def _build_cmd(work: Any, dataroot: Any = None, version: str | None = None) -> s
     return f"python cli.py build-tables --dataroot {d}{v} --work {work}"
 
 
+def _stats_columns(table) -> list[str]:
+    """Columns to write Parquet min/max statistics for: all but float columns holding NaN.
+
+    Parquet statistics leave NaN out, and DuckDB (2.0.1) then folds `isnan(vx)` to false from
+    the row group's min/max: without statistics on those columns, SQL sees the NaNs."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    out = []
+    for name, col in zip(table.column_names, table.columns):
+        if pa.types.is_floating(col.type) and len(col) and pc.any(pc.is_nan(col)).as_py():
+            continue
+        out.append(name)
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # fingerprint, ensure, load
 
@@ -234,7 +250,7 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     # pointing at a mix of old and new tables.
     (out / "manifest.json").unlink(missing_ok=True)
 
-    db = nuscenes.load(root, version, progress=progress)  # hashes the bytes it parses
+    db = nuscenes.load(root, version, progress=progress, keyframes_only=True)  # hashes the bytes it parses
     log.lap("read")
     fp, files = input_fingerprint(root, version, cfg, known=db.hashes)
     log.lap("fingerprint")
@@ -263,7 +279,7 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
         md = dict(t.schema.metadata or {})
         md[b"vlp_fingerprint"] = fp.encode()
         t = t.replace_schema_metadata(md)
-        write_parquet_atomic(path, t, row_group_size=1 << 17)
+        write_parquet_atomic(path, t, row_group_size=1 << 17, write_statistics=_stats_columns(t))
         entries[name] = {"file": path.name, "rows": t.num_rows, "sha256": sha256_file(path)}
         log.lap(f"write {name}")
     nan_v = int(np.isnan(agents.column("vx").to_numpy(zero_copy_only=False)).sum()) if agents.num_rows else 0

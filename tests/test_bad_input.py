@@ -136,6 +136,11 @@ def test_nan_velocities_are_counted_in_a_warning(tmp_path):
     man = build_tables(fx.write(tmp_path / "root"), None, tmp_path / "work", progress=False)
     assert any(w.startswith("1 of 3 annotations have no velocity") for w in man["warnings"])
     assert man["stats"]["agents_nan_velocity"] == 1
+    # SQL sees the NaN too (Parquet min/max statistics would hide it from DuckDB's isnan)
+    import duckdb
+
+    f = tmp_path / "work" / "tables" / "agents.parquet"
+    assert duckdb.sql(f"SELECT count(*) FROM '{f}' WHERE isnan(vx) AND isnan(vy)").fetchall() == [(1,)]
 
 
 def test_the_cli_exits_2_with_one_line_and_no_traceback(tmp_path):

@@ -100,3 +100,21 @@ def test_map_with_a_dangling_node_names_layer_token_and_field(root):
     with pytest.raises(VLPError, match=r"boston-seaport.json: layer 'line' token 'line-div' field 'node_tokens': "
                                        r"node 'n-missing' does not exist"):
         load_map(root, "boston-seaport").lines("lane_divider")
+
+
+def test_keyframes_only_drops_sweeps_and_their_ego_poses(root):
+    import json as _json
+
+    p = root / "v1.0-fixture" / "sample_data.json"
+    sd = _json.loads(p.read_text())
+    sweep = dict(sd[0], token="sd-sweep", is_key_frame=False, ego_pose_token="ego-sweep")
+    p.write_text(_json.dumps(sd + [sweep]))
+    q = root / "v1.0-fixture" / "ego_pose.json"
+    ep = _json.loads(q.read_text())
+    q.write_text(_json.dumps(ep + [dict(ep[0], token="ego-sweep")]))
+    full = load(root, progress=False)
+    kf = load(root, progress=False, keyframes_only=True)
+    assert len(full.records["sample_data"]) == len(kf.records["sample_data"]) + 1
+    assert "ego-sweep" in full.index("ego_pose") and "ego-sweep" not in kf.index("ego_pose")
+    assert len(kf.records["ego_pose"]) == len(full.records["ego_pose"]) - 1
+    assert kf.hashes == full.hashes  # hashes are of the files' bytes, not of what was kept
