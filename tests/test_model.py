@@ -65,20 +65,24 @@ def test_select_command_picks_the_gt_commands_waypoints():
 
 
 def test_a_front_camera_point_at_known_depth_lands_in_the_hand_computed_cell():
+    from data.synth import CAMERAS
+
+    # the synthetic front camera: at (1.70079, 0.01594, 1.51095) m in the ego frame, yaw 0,
+    # fx = fy = 1266.42, cx = 816.27, cy = 491.51 at 1600x900
+    t, yaw, fx, fy, cx, cy, _ = CAMERAS["CAM_FRONT"]
+    assert (t, yaw, fx, cx, cy) == ((1.70079, 0.01594, 1.51095), 0.0, 1266.42, 816.27, 491.51)
     cfg = C.build("tiny")  # images 128x72, stride 8 -> features 16x9; depths linspace(1, 45, 24); BEV 50x25 at 1.2 m
     lift = DrivingModel(cfg.model).lift
-    K = torch.tensor(FRONT_K, dtype=torch.float32)
-    K[0] *= 128 / 1600  # fx' = 101.28, cx' = 65.28
-    K[1] *= 72 / 900  # fy' = 101.28, cy' = 39.28
-    T = torch.tensor(front_cam2ego(), dtype=torch.float32)
+    s = 128 / 1600  # = 72 / 900 = 0.08: fx' = 101.3136, cx' = 65.3016, cy' = 39.3208
+    K = torch.tensor([[fx * s, 0, cx * s], [0, fy * s, cy * s], [0, 0, 1]], dtype=torch.float32)
+    T = torch.tensor(front_cam2ego(t), dtype=torch.float32)
     pts = lift.geometry(K.view(1, 1, 3, 3), T.view(1, 1, 4, 4), (9, 16), (72, 128))  # (1, 1, 24, 9, 16, 3)
     assert pts.shape == (1, 1, 24, 9, 16, 3)
     # feature cell (row 4, col 8) sits at pixel (u, v) = (8.5 * 8, 4.5 * 8) = (68, 36); depth bin 12 = 1 + 12 * 44 / 23
-    d = 1 + 12 * 44 / 23  # 23.9565 m along the optical axis
-    x_cam, y_cam = (68 - 65.28) / 101.28 * d, (36 - 39.28) / 101.28 * d  # 0.6434, -0.7758
-    expected = np.array([1.5 + d, -x_cam, 1.5 - y_cam])  # ego: (25.4565, -0.6434, 2.2758)
-    np.testing.assert_allclose(pts[0, 0, 12, 4, 8].numpy(), expected, atol=1e-4)
-    # rows: floor((25.4565 + 30) / 1.2) = 46; cols: floor((-0.6434 + 15) / 1.2) = 11
+    # d = 23.95652 m; camera x = (68 - 65.3016) / 101.3136 * d = 0.63806, camera y = (36 - 39.3208) / 101.3136 * d = -0.78523
+    # ego: x = 1.70079 + d = 25.65731, y = 0.01594 - 0.63806 = -0.62212, z = 1.51095 + 0.78523 = 2.29618
+    np.testing.assert_allclose(pts[0, 0, 12, 4, 8].numpy(), [25.65731, -0.62212, 2.29618], atol=1e-4)
+    # row floor((25.65731 + 30) / 1.2) = floor(46.38) = 46; col floor((-0.62212 + 15) / 1.2) = floor(11.98) = 11
     idx, valid = lift.cell_index(pts)
     assert bool(valid[0, 0, 12, 4, 8]) and int(idx[0, 0, 12, 4, 8]) == 46 * 25 + 11
     # splat: all depth mass of that pixel at bin 12 and a feature only there -> exactly that BEV cell lights up

@@ -128,7 +128,9 @@ class TrainModule(nn.Module):
             if cfg.use_slp:
                 self.slp = SLPLoss(text_dim, c)
 
-    def forward(self, batch: dict, bank_emb: torch.Tensor | None, gather: bool = False) -> dict:
+    def forward(self, batch: dict, bank_emb: torch.Tensor | None, gather: bool = False, text: dict | None = None) -> dict:
+        """Loss dict. Text embeddings are `bank_emb[rows]` (the cache lookup), or given in `text`
+        ({"alp": (M, D), "slp": (B, D)}, e.g. from an LM run live, as bench/bench_train.py does)."""
         cfg = self.cfg
         out = self.model(batch)
         losses = {
@@ -138,23 +140,23 @@ class TrainModule(nn.Module):
         total = cfg.train.w_plan * losses["loss_plan"] + cfg.train.w_occ * losses["loss_occ"]
         if self.alp is not None:
             rows = batch["alp_rows"]  # (M,)
-            text = bank_emb[rows].float()  # (M, D) the cache lookup
+            text_a = bank_emb[rows].float() if text is None else text["alp"]  # (M, D) the cache lookup
             bev, masks, bidx = out["bev"], batch["alp_masks"], batch["alp_batch"]
             if gather:
                 rank = torch.distributed.get_rank()
                 bidx = bidx + rank * bev.shape[0]  # equal per-rank batch sizes (drop_last)
-                bev, masks, bidx, text, rows = (gather_cat(t) for t in (bev, masks, bidx, text, rows))
-            la = self.alp(bev, masks, bidx, text, rows)
+                bev, masks, bidx, text_a, rows = (gather_cat(t) for t in (bev, masks, bidx, text_a, rows))
+            la = self.alp(bev, masks, bidx, text_a, rows)
             losses["loss_alp"] = la["loss_alp"]
             losses["alp_acc"] = la.get("alp_acc", torch.tensor(float("nan")))
             total = total + cfg.vlp.w_alp * la["loss_alp"]
         if self.slp is not None:
             rows = batch["slp_rows"]  # (B,)
-            text = bank_emb[rows].float()  # (B, D)
+            text_s = bank_emb[rows].float() if text is None else text["slp"]  # (B, D)
             ego = out["ego_feat"]
             if gather:
-                ego, text, rows = (gather_cat(t) for t in (ego, text, rows))
-            ls = self.slp(ego, text, rows)
+                ego, text_s, rows = (gather_cat(t) for t in (ego, text_s, rows))
+            ls = self.slp(ego, text_s, rows)
             losses["loss_slp"] = ls["loss_slp"]
             losses["slp_acc"] = ls.get("slp_acc", torch.tensor(float("nan")))
             total = total + cfg.vlp.w_slp * ls["loss_slp"]
@@ -231,6 +233,13 @@ def _trim_metrics(path: Path, step: int) -> None:
     write_bytes_atomic(path, ("\n".join(keep) + "\n").encode() if keep else b"")
 
 
+def kept_note(run: Path) -> str:
+    have = ckpt_dir(run) / "last.pt"
+    if not have.exists():
+        return "no checkpoint had been written yet"
+    return f"last good checkpoint {have} (step {load_checkpoint(have)['step']}) kept; continue with --resume"
+
+
 # ---------------------------------------------------------------------- main loop
 def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict:
     """Train; return a summary dict (steps, last losses, checkpoint path)."""
@@ -251,7 +260,7 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     if cfg.use_alp or cfg.use_slp:
         from vlp.bank import TextBank
 
-        bank = TextBank.load(cfg.data.work, cfg.data.lm, variant=cfg.data.variant)
+        bank = TextBank.load(cfg.data.work, cfg.data.lm, variant=cfg.data.variant, progress=progress and dist.main)
         text_dim = int(bank.dim)
     if ckpt is not None:
         saved_dim, saved_lm = ckpt.get("text_dim"), ckpt["config"]["data"]["lm"]
@@ -350,13 +359,13 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                 loss = losses["loss"]
                 if not dist.all_true(bool(torch.isfinite(loss).item())):
                     terms = ", ".join(f"{k}={v.item():.4g}" for k, v in losses.items() if k.startswith("loss"))
-                    have = ckpt_dir(run) / "last.pt"
-                    kept = (f"last good checkpoint {have} (step {load_checkpoint(have)['step']}) kept"
-                            if have.exists() else "no checkpoint had been written yet")
-                    raise VLPError(f"loss is not finite at step {step + 1} ({terms}); training stopped, {kept}")
+                    raise VLPError(f"loss is not finite at step {step + 1} ({terms}); training stopped, {kept_note(run)}")
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 gnorm = torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.train.grad_clip)
+                if not torch.isfinite(gnorm):  # the same on every rank (gradients are all-reduced)
+                    raise VLPError(f"gradient norm is not finite at step {step + 1} (loss {loss.item():.4g}); "
+                                   f"training stopped before the update, {kept_note(run)}")
                 opt.step()
                 sched.step()
                 step += 1
