@@ -172,3 +172,13 @@ def test_ddp_on_two_cpu_processes(world, tmp_path):
     state = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     assert state["world_size"] == 2 and state["step"] == 3 and len(state["rng"]) == 2
     assert json.loads((out / "config.json").read_text())["_run"]["steps_per_epoch"] == 2
+
+
+def test_cli_resume_accepts_the_runs_own_flags_and_rejects_changed_ones(world, tmp_path, capsys):
+    base = train_cli(world, tmp_path / "run", "--lm", "fake", "--vlp", "alp,slp", "--seed", "0")
+    assert cli.main(base + ["--max-steps", "1"]) == 0
+    assert cli.main(base + ["--max-steps", "2", "--resume"]) == 0  # as the demo reruns its command
+    assert [r["step"] for r in metrics(tmp_path / "run")] == [1, 2]
+    capsys.readouterr()
+    assert cli.main(base + ["--max-steps", "3", "--resume", "--seed", "5"]) == 2
+    assert "--seed 5 (the run has 0)" in capsys.readouterr().err

@@ -34,7 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override any config field, e.g. --set model.bev_channels=64 (repeatable)")
 
 
-def _changes(args, resume: bool) -> dict:
+def _changes(args, saved=None) -> dict:
+    """The flags given, as config changes. With `saved` (resume), a flag may only repeat the saved value,
+    except the ones that do not change the run (paths, the LM id, epochs/max-steps, device)."""
     flags = {
         "data": {"dataroot": args.dataroot, "work": args.work, "lm": args.lm, "variant": args.variant,
                  "train_split": args.train_split, "val_split": args.val_split, "skip_missing": args.skip_missing},
@@ -42,15 +44,17 @@ def _changes(args, resume: bool) -> dict:
         "train": {"epochs": args.epochs, "max_steps": args.max_steps, "batch_size": args.batch_size,
                   "seed": args.seed, "device": args.device},
     }
-    if resume:  # only what may change without changing the run
-        allowed = {"data": {"dataroot", "work", "lm", "skip_missing"}, "train": {"epochs", "max_steps", "device"}}
-        given = {s: [k for k, v in f.items() if v is not None and k not in allowed.get(s, ())] for s, f in flags.items()}
-        bad = [f"{s}.{k}" for s, ks in given.items() for k in ks]
+    changes = {s: {k: v for k, v in f.items() if v is not None} for s, f in flags.items()}
+    if saved is not None:
+        free = {"data": {"dataroot", "work", "lm", "skip_missing"}, "train": {"epochs", "max_steps", "device"}}
+        bad = [f"--{k.replace('_', '-')} {v} (the run has {getattr(getattr(saved, s), k)})"
+               for s, f in changes.items() for k, v in f.items()
+               if k not in free.get(s, ()) and getattr(getattr(saved, s), k) != v]
         if bad:
             from data.errors import VLPError
 
-            raise VLPError(f"--resume continues the saved config; these options cannot change: {', '.join(bad)}")
-    return {s: {k: v for k, v in f.items() if v is not None} for s, f in flags.items()}
+            raise VLPError(f"--resume continues {args.out} with its saved config; these options differ from it: {', '.join(bad)}")
+    return changes
 
 
 def run(args) -> int:
@@ -65,11 +69,11 @@ def run(args) -> int:
         from vlp.train import load_run_config
 
         cfg = load_run_config(out)
-        C.apply(cfg, _changes(args, True), source="option")
+        C.apply(cfg, _changes(args, saved=cfg), source="option")
         if args.set_items:
             C.apply(cfg, C.parse_set(args.set_items), source="--set")
     else:
-        cfg = C.build(args.preset, _changes(args, False), args.set_items)
+        cfg = C.build(args.preset, _changes(args), args.set_items)
     for field in ("dataroot", "work"):
         if not getattr(cfg.data, field):
             raise VLPError(f"--{field} is required")
