@@ -218,7 +218,8 @@ def _cell(v, max_list: int = 8) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
-        return format(v, ".6g")
+        s = format(v, ".6g")
+        return s if any(c in s for c in ".eni") else s + ".0"  # 3.0, not 3
     if isinstance(v, (list, tuple)):
         items = [_cell(x, max_list) for x in v[:max_list]]
         more = f", ... ({len(v)} values)" if len(v) > max_list else ""
