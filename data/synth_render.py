@@ -145,11 +145,16 @@ class SceneRenderer:
 
     def render(self, channel: str, pose: tuple, sim, k: int):
         """The view of `channel` with the ego at `pose` (x, y, yaw) and sim's objects at keyframe k."""
-        ok = sim.present[k]
-        idx = np.nonzero(ok)[0]
-        boxes = [(np.array([*sim.xy[k, n], sim.size[n, 2] / 2]), sim.size[n], float(sim.yaw[k, n]),
-                  self._colour(sim.cat[n], n)) for n in idx]
-        return self.render_view(channel, pose, boxes)
+        key = (id(sim), k)
+        if getattr(self, "_box_key", None) != key:
+            if getattr(self, "_col_key", None) != id(sim):
+                self._cols = np.array([self._colour(c, n) for n, c in enumerate(sim.cat)], float).reshape(-1, 3)
+                self._col_key = id(sim)
+            n = np.nonzero(sim.present[k])[0]
+            centres = np.concatenate([sim.xy[k, n], sim.size[n, 2:3] / 2], axis=1)
+            self._boxes = (centres, sim.size[n], sim.yaw[k, n], self._cols[n])
+            self._box_key = key
+        return self.render_view(channel, pose, self._boxes)
 
     def _colour(self, cat: str, n: int) -> tuple:
         if cat == "vehicle.car":
@@ -202,36 +207,76 @@ class SceneRenderer:
             counts = en - st
             gather = np.repeat(st - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts) + np.arange(counts.sum())
             P_all = (self._verts[gather] - c) @ R  # (V_sel, 3) camera frame
-            o = 0
-            for i, n in zip(sel.tolist(), counts.tolist()):
-                draw_cam(P_all[o:o + n], self.layers[i][0])
-                o += n
+            offs = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            zmin = np.minimum.reduceat(P_all[:, 2], offs)
+            zmax = np.maximum.reduceat(P_all[:, 2], offs)
+            uvw = P_all @ K.T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = uvw[:, :2] / np.maximum(uvw[:, 2:3], 1e-9)
+            umin, umax = np.minimum.reduceat(uv[:, 0], offs), np.maximum.reduceat(uv[:, 0], offs)
+            vmin, vmax = np.minimum.reduceat(uv[:, 1], offs), np.maximum.reduceat(uv[:, 1], offs)
+            front = zmin >= NEAR
+            # fully in front: draw from the projected vertices unless off-screen or under a pixel
+            vis_f = front & (umax >= 0) & (umin <= W) & (vmax >= 0) & (vmin <= H) & (
+                (umax - umin) * (vmax - vmin) > 0.05)
+            crossing = ~front & (zmax >= NEAR)  # straddles the near plane: clip first
+            for q in np.nonzero(vis_f | crossing)[0].tolist():
+                o, n = offs[q], counts[q]
+                fill = self.layers[sel[q]][0]
+                if vis_f[q]:
+                    dr.polygon([tuple(t) for t in uv[o:o + n].tolist()], fill=fill)
+                else:
+                    draw_cam(P_all[o:o + n], fill)
 
         # objects, farthest first; each box's front faces, shaded
-        if not boxes:
+        if isinstance(boxes, list):  # [(centre, size, yaw, rgb)] -> arrays
+            if not boxes:
+                return img
+            boxes = (np.array([b[0] for b in boxes], float), np.array([b[1] for b in boxes], float),
+                     np.array([b[2] for b in boxes], float), np.array([b[3] for b in boxes], float))
+        centres, sizes, yaws, rgbs = boxes
+        if len(centres) == 0:
             return img
+        dist = np.linalg.norm(centres[:, :2] - c[:2], axis=1)
+        radii = 0.5 * np.linalg.norm(sizes, axis=1)
+        keep = np.nonzero((dist < max_range) & in_view(centres[:, :2], radii))[0]
+        if not len(keep):
+            return img
+        keep = keep[np.argsort(-dist[keep], kind="stable")]
+        cs, sn = np.cos(yaws[keep]), np.sin(yaws[keep])
+        w, l, h = sizes[keep, 0], sizes[keep, 1], sizes[keep, 2]
+        loc = _CORNERS[None] * np.stack([l / 2, w / 2, h], axis=1)[:, None, :]  # (B, 8, 3) box frame
+        corners = np.stack([cs[:, None] * loc[..., 0] - sn[:, None] * loc[..., 1],
+                            sn[:, None] * loc[..., 0] + cs[:, None] * loc[..., 1], loc[..., 2]], axis=2)
+        corners = corners + (centres[keep] - np.stack([0 * h, 0 * h, h / 2], axis=1))[:, None, :]
+        Pc = (corners - c) @ R  # (B, 8, 3) camera frame
+        uvw = Pc @ K.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = uvw[..., :2] / np.maximum(uvw[..., 2:3], 1e-9)  # (B, 8, 2)
+        fidx = np.array([f for f, _ in _FACES])  # (6, 4)
+        fn = np.array([n for _, n in _FACES], float)  # (6, 3) box frame
+        n_w = np.stack([cs[:, None] * fn[None, :, 0] - sn[:, None] * fn[None, :, 1],
+                        sn[:, None] * fn[None, :, 0] + cs[:, None] * fn[None, :, 1],
+                        np.broadcast_to(fn[None, :, 2], (len(keep), 6))], axis=2)  # (B, 6, 3) world
+        to_face = corners[:, fidx[:, 0], :] - c  # (B, 6, 3)
+        facing = (n_w * to_face).sum(2) < 0  # (B, 6) front faces
         L = np.array(self.look.light_dir, float)
         L /= np.linalg.norm(L)
-        tint = np.array(self.look.tint)
+        shade = self.look.ambient + self.look.diffuse * np.clip(n_w @ L, 0, None)  # (B, 6)
+        haze = (dist[keep] / (dist[keep] + self.look.haze))[:, None, None]
         hor = np.array(self.look.sky_horizon, float)
-        centres = np.array([b[0][:2] for b in boxes])
-        radii = np.array([0.5 * float(np.linalg.norm(b[1])) for b in boxes])
-        dist = np.linalg.norm(centres - c[:2], axis=1)
-        keep = np.nonzero((dist < max_range) & in_view(centres, radii))[0]
-        for j in keep[np.argsort(-dist[keep], kind="stable")].tolist():
-            centre, size, yaw, rgb = boxes[j]
-            d = float(dist[j])
-            corners = box_corners(centre, size, yaw)
-            Pc = (corners - c) @ R  # (8, 3)
-            cs, sn = np.cos(yaw), np.sin(yaw)
-            haze = d / (d + self.look.haze)
-            for face, nrm in _FACES:
-                n_w = np.array([cs * nrm[0] - sn * nrm[1], sn * nrm[0] + cs * nrm[1], nrm[2]])
-                if np.dot(n_w, corners[face[0]] - c) >= 0:  # back face
+        col = np.clip(rgbs[keep][:, None, :] * np.array(self.look.tint) * shade[..., None], 0, 255)
+        col = (col * (1 - haze) + hor * haze).astype(int)  # (B, 6, 3)
+        zmin_face = Pc[:, :, 2][:, fidx].min(2)  # (B, 6)
+        for b, f in zip(*np.nonzero(facing)):
+            fill = tuple(col[b, f].tolist())
+            if zmin_face[b, f] >= NEAR:
+                q = uv[b, fidx[f]]
+                if q[:, 0].max() < 0 or q[:, 0].min() > W or q[:, 1].max() < 0 or q[:, 1].min() > H:
                     continue
-                shade = self.look.ambient + self.look.diffuse * max(0.0, float(n_w @ L))
-                col = np.clip(np.array(rgb) * tint * shade, 0, 255) * (1 - haze) + hor * haze
-                draw_cam(Pc[face], tuple(int(v) for v in col))
+                dr.polygon([tuple(t) for t in q.tolist()], fill=fill)
+            else:
+                draw_cam(Pc[b, fidx[f]], fill)
         return img
 
 
