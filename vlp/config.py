@@ -91,7 +91,7 @@ class DataConfig:
     train_split: str = "train"  # split spec (data/splits.py): train, val, city:boston, train&city:boston, ...
     val_split: str = "val"
     skip_missing: bool = False  # drop samples with a missing image file (counted) instead of failing
-    cache_images: bool = True  # keep the resized uint8 images in memory after the first epoch
+    cache_images: bool = True  # keep the resized uint8 images + rasterised GT in memory after the first epoch (training process only: off when train.num_workers > 0)
 
 
 @dataclass

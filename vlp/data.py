@@ -120,6 +120,9 @@ class DrivingDataset:
         self.n_skipped = 0
         self.n_empty_alp = 0
         self._cache: dict[int, dict] = {}
+        # keep decoded images + rasterised GT in memory (only useful in the training process:
+        # DataLoader workers are recreated every epoch, so train() turns this off for num_workers > 0)
+        self.cache_enabled = cfg.data.cache_images
         self._build(split, bank, verbose)
 
     # ------------------------------------------------------------------ index
@@ -292,7 +295,7 @@ class DrivingDataset:
         if cached is None:
             item = self.items[i]
             cached = {"images": self.load_images(item), **self.targets(item)}
-            if self.cfg.data.cache_images:
+            if self.cache_enabled:
                 self._cache[i] = cached
         item = self.items[i]
         out = {

@@ -41,8 +41,8 @@ def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, 
     from vlp.model import count_params, select_command
 
     model, cfg = load_model(run_dir, device)
-    cfg.data.cache_images = False  # one pass: do not hold the images
     ds = DrivingDataset(cfg, split, bank=None, use_alp=False, use_slp=False, dataroot=dataroot, work=work)
+    ds.cache_enabled = False  # one pass: do not hold the images
     loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate)
     tokens, traj, traj_all, occ_pred, occ_gt, per_sample_ms = [], [], [], [], [], []
     with torch.inference_mode():

@@ -270,6 +270,7 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
 
     seed_all(cfg.train.seed)
     dataset = DrivingDataset(cfg, cfg.data.train_split, bank=bank, verbose=dist.main)
+    dataset.cache_enabled = cfg.data.cache_images and cfg.train.num_workers == 0
     per_step = cfg.train.batch_size * dist.world
     spe = len(dataset) // per_step
     if spe == 0:
