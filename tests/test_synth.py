@@ -286,6 +286,55 @@ def test_all_three_commands_occur_in_both_cities(world20):
         assert 0.02 < sh["left"] < 0.3 and 0.02 < sh["right"] < 0.3 and sh["straight"] > 0.5
 
 
+def test_the_ego_speeds_up_slows_down_and_stops_in_both_cities(world20):
+    root, _ = world20
+    db = load(root)
+    poses = by_token(db["ego_pose"])
+    logs = by_token(db["log"])
+    samples = by_token(db["sample"])
+    lidar = {sd["sample_token"]: poses[sd["ego_pose_token"]] for sd in db["sample_data"] if sd["fileformat"] == "pcd"}
+    stats = {}
+    for sc in db["scene"]:
+        xy, tok = [], sc["first_sample_token"]
+        while tok:
+            xy.append(lidar[tok]["translation"][:2])
+            tok = samples[tok]["next"]
+        v = np.linalg.norm(np.diff(xy, axis=0), axis=1) / 0.5  # m/s between keyframes
+        a = np.diff(v) / 0.5
+        st = stats.setdefault(logs[sc["log_token"]]["location"], {"vmin": [], "vmax": [], "amin": [], "amax": []})
+        st["vmin"].append(v.min()); st["vmax"].append(v.max()); st["amin"].append(a.min()); st["amax"].append(a.max())
+    for loc, st in stats.items():
+        assert min(st["vmin"]) < 0.3, f"{loc}: the ego never stops"
+        assert 8.0 < max(st["vmax"]) < 16.0, loc
+        assert min(st["amin"]) < -1.0 and max(st["amax"]) > 1.0, loc
+        assert max(st["amax"]) < 4.0 and min(st["amin"]) > -9.5, f"{loc}: implausible accelerations"
+
+
+def test_traffic_keeps_its_distance_and_waits_at_lights(world20):
+    root, _ = world20
+    db = load(root)
+    inst = by_token(db["instance"])
+    cats = {c["token"]: c["name"] for c in db["category"]}
+    attrs = {a["token"]: a["name"] for a in db["attribute"]}
+    per_sample: dict = {}
+    n_stopped = 0
+    for a in db["sample_annotation"]:
+        names = [attrs[t] for t in a["attribute_tokens"]]
+        if cats[inst[a["instance_token"]]["category_token"]] == "vehicle.car" and (
+                "vehicle.moving" in names or "vehicle.stopped" in names):
+            per_sample.setdefault(a["sample_token"], []).append(a["translation"][:2])
+            n_stopped += "vehicle.stopped" in names
+    close = total = 0
+    for pts in per_sample.values():
+        p = np.array(pts)
+        d = np.linalg.norm(p[:, None] - p[None], axis=2)
+        close += int((d[np.triu_indices(len(p), 1)] < 2.0).sum())
+        total += len(p)
+    assert total > 1000
+    assert close <= 0.002 * total, f"{close} pairs of driving cars closer than 2 m"
+    assert n_stopped > 0.05 * total  # queues at red lights and behind leaders
+
+
 def test_class_mix_has_a_plausible_long_tail(world20):
     _, s = world20
     cls = s["class_shares"]
