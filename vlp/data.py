@@ -43,8 +43,8 @@ def load_table(work: str | os.PathLike, name: str):
     return table
 
 
-def _col(table, name: str, shape: tuple = (), dtype=np.float32) -> np.ndarray:
-    """A (fixed-size-list) column as a numpy array of shape (n, *shape)."""
+def _col(table, name: str, shape: tuple = (), dtype=None) -> np.ndarray:
+    """A (fixed-size-list) column as a numpy array of shape (n, *shape) (float32 for list columns)."""
     import pyarrow as pa
 
     if name not in table.column_names:
@@ -54,7 +54,24 @@ def _col(table, name: str, shape: tuple = (), dtype=np.float32) -> np.ndarray:
     while pa.types.is_fixed_size_list(col.type):
         col = col.flatten()
     arr = col.to_numpy(zero_copy_only=False)
-    return np.asarray(arr, dtype=dtype).reshape((n, *shape)) if shape else np.asarray(arr)
+    if shape:
+        return np.asarray(arr, dtype=dtype or np.float32).reshape((n, *shape))
+    return np.asarray(arr, dtype=dtype) if dtype is not None else np.asarray(arr)
+
+
+def _polylines(lanes) -> list:
+    """lanes.points (list<FLOAT[2]>) -> per-row (K, 2) float32 views into one flat array (vectorised)."""
+    import pyarrow as pa
+
+    col = lanes.column("points").combine_chunks()
+    if isinstance(col, pa.ChunkedArray):  # an empty table
+        col = pa.concat_arrays(col.chunks) if col.num_chunks else pa.array([], col.type)
+    offsets = col.offsets.to_numpy()
+    values = col.values
+    while pa.types.is_fixed_size_list(values.type) or pa.types.is_list(values.type):
+        values = values.flatten()
+    flat = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float32).reshape(-1, 2)
+    return [flat[a:b] for a, b in zip(offsets[:-1], offsets[1:])]
 
 
 def _group(keys: np.ndarray) -> dict:
@@ -159,7 +176,7 @@ class DrivingDataset:
         l_tok = _col(lanes, "token").astype(str)
         l_sample = _col(lanes, "sample_token").astype(str)
         l_kind = _col(lanes, "kind").astype(str)
-        l_pts = [np.asarray(p, dtype=np.float32).reshape(-1, 2) for p in lanes.column("points").to_pylist()]
+        l_pts = _polylines(lanes)
         ln_by_sample = _group(l_sample)
 
         empty = np.zeros(0, np.int64)
