@@ -72,7 +72,7 @@ def read_prompt_texts(work: Path) -> dict[str, str]:
 
 def run(args) -> int:
     from pipeline import cache as C
-    from pipeline.lm_loading import load_lm, resolve_weights
+    from pipeline.lm_loading import resolve_weights
     from pipeline.lm_registry import get_spec
 
     t0 = time.perf_counter()

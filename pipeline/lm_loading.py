@@ -213,7 +213,7 @@ def _load_hf_dir(spec: LMSpec, path: Path, source: str):
         raise VLPError(f"{source}/config.json: cannot read it ({type(e).__name__}: {e})") from None
     check_hf_config(spec, cfg, source)
     try:
-        model = cls.from_pretrained(str(path), local_files_only=True, attn_implementation="sdpa")
+        model = cls.from_pretrained(str(path), config=cfg, local_files_only=True, attn_implementation="sdpa")
     except Exception as e:  # noqa: BLE001 - e.g. a tensor whose shape does not match config.json
         msg = str(e).strip().splitlines()
         raise VLPError(f"{source}: cannot load weights ({type(e).__name__}: {msg[0] if msg else ''})") from None

@@ -137,3 +137,27 @@ def test_bad_dtype_and_device():
     if not torch.cuda.is_available():
         with pytest.raises(VLPError, match="no CUDA device"):
             load_lm("minilm", device="cuda")
+
+
+def test_full_clip_model_directory_loads_its_text_tower(tmp_path):
+    from transformers import CLIPConfig, CLIPModel
+
+    spec = dataclasses.replace(TINY_CLIP, id="clip-tiny-full", proj=24, normalize=False)
+    cfg = CLIPConfig(
+        text_config=dict(vocab_size=49408, hidden_size=32, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=2, max_position_embeddings=77, bos_token_id=49406, eos_token_id=49407),
+        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                           image_size=32, patch_size=16),
+        projection_dim=24,
+    )
+    torch.manual_seed(0)
+    full = CLIPModel(cfg).eval()
+    full.save_pretrained(tmp_path / "clip")
+    lm = load_lm(spec, weights=tmp_path / "clip")
+    ours, _, _ = encode_texts(lm, DRIVING)
+    ids, _, _ = lm.tokenizer.encode_batch(DRIVING)
+    with torch.no_grad():
+        for row, seq in zip(ours, ids):
+            ref = full.get_text_features(input_ids=torch.tensor([seq]))
+            ref = getattr(ref, "pooler_output", ref)[0]  # (P,)
+            assert np.abs(row - ref.numpy()).max() <= 1e-5
