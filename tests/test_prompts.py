@@ -290,7 +290,7 @@ def test_token_count_matches_the_real_clip_tokenizer():
     tok = load_clip_tokenizer()
     _, t = rendered(rows=_random_rows(300))
     texts = t.column("text").to_pylist()
-    real = [tok.count_tokens(s) for s in texts]
+    _, real, _ = tok.encode_batch(texts)  # ids incl. start/end, before truncation
     assert t.column("n_tokens").to_pylist() == real
     assert P.estimate_clip_tokens(t.column("text")).tolist() == real
 
@@ -320,9 +320,14 @@ def test_fast_far_agents_fall_back_to_1s_steps_and_fit_the_context():
 def test_full_prompts_fit_clip_context_on_the_synthetic_dataset(request, tmp_path):
     from pipeline.tokenizers import load_clip_tokenizer
 
-    try:
-        root = request.getfixturevalue("synth_root")
-    except pytest.FixtureLookupError:  # the shared fixture is not there: a small dataset of our own
+    root = None
+    for name in ("synth_root_noimg", "synth_root"):  # the shared session fixtures (tests/conftest.py)
+        try:
+            root = request.getfixturevalue(name)
+            break
+        except pytest.FixtureLookupError:
+            pass
+    if root is None:  # no shared fixture: a small dataset of our own
         from data.synth import generate
 
         root = generate(tmp_path / "synth", scenes=2, images=False, progress=False)["dataroot"]
@@ -331,7 +336,7 @@ def test_full_prompts_fit_clip_context_on_the_synthetic_dataset(request, tmp_pat
                           progress=False, log=lambda *a: None)
     t = pq.read_table(tmp_path / "work" / "prompts" / "prompts.parquet", columns=["kind", "text", "n_tokens"])
     tok = load_clip_tokenizer()
-    lengths = [tok.count_tokens(s) for s in t.column("text").to_pylist()]
+    _, lengths, _ = tok.encode_batch(t.column("text").to_pylist())
     assert max(lengths) < 77
     assert lengths == t.column("n_tokens").to_pylist()
     assert {"ego", "fg", "lane"} <= set(t.column("kind").to_pylist())
