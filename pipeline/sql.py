@@ -99,6 +99,42 @@ def find_view_files(work) -> ViewFiles:
     return ViewFiles(tables=tables, prompts=prompts if prompts.is_file() else None, embeddings=embeddings)
 
 
+_DUCK_SCALARS = {"float": "FLOAT", "double": "DOUBLE", "bool": "BOOLEAN", "int8": "TINYINT", "int16": "SMALLINT",
+                 "int32": "INTEGER", "int64": "BIGINT", "uint8": "UTINYINT", "uint16": "USMALLINT",
+                 "uint32": "UINTEGER", "uint64": "UBIGINT", "halffloat": "FLOAT"}
+
+
+def _duck_array_type(t) -> str | None:
+    """Arrow fixed_size_list (nested) -> DuckDB ARRAY type ('FLOAT[2][6]'), else None."""
+    import pyarrow as pa
+
+    if pa.types.is_fixed_size_list(t):
+        inner = t.value_type
+        base = _duck_array_type(inner) if pa.types.is_fixed_size_list(inner) else _DUCK_SCALARS.get(str(inner))
+        return None if base is None else f"{base}[{t.list_size}]"
+    if (pa.types.is_list(t) or pa.types.is_large_list(t)) and pa.types.is_fixed_size_list(t.value_type):
+        inner = _duck_array_type(t.value_type)  # e.g. lanes.points: list<FLOAT[2]> -> FLOAT[2][]
+        return None if inner is None else f"{inner}[]"
+    return None
+
+
+def _select_list(path: Path) -> str:
+    """Columns of a Parquet file; fixed-size arrays (stored as lists) cast back to DuckDB ARRAY
+    types from the file's Arrow schema, so `fut_traj` is FLOAT[2][6] as in docs/contracts.md."""
+    import pyarrow.parquet as pq
+
+    try:
+        schema = pq.read_schema(path)
+    except Exception as e:  # noqa: BLE001 - any unreadable footer
+        raise VLPError(f"{path}: unreadable Parquet file ({e})") from None
+    cols = []
+    for f in schema:
+        name = '"' + f.name.replace('"', '""') + '"'
+        duck = _duck_array_type(f.type)
+        cols.append(f"CAST({name} AS {duck}) AS {name}" if duck else name)
+    return ", ".join(cols) or "*"
+
+
 def _embeddings_sql(embeddings: dict) -> str:
     parts = []
     for lm, paths in embeddings.items():
@@ -129,9 +165,10 @@ class ReadOnlySQL:
         try:
             con = self.con
             for name, p in self.files.tables.items():
-                con.execute(f"CREATE VIEW {name} AS SELECT * FROM read_parquet({_q(p)})")
+                con.execute(f"CREATE VIEW {name} AS SELECT {_select_list(p)} FROM read_parquet({_q(p)})")
             if self.files.prompts is not None:
-                con.execute(f"CREATE VIEW prompts AS SELECT * FROM read_parquet({_q(self.files.prompts)})")
+                p = self.files.prompts
+                con.execute(f"CREATE VIEW prompts AS SELECT {_select_list(p)} FROM read_parquet({_q(p)})")
             con.execute(f"CREATE VIEW embeddings AS {_embeddings_sql(self.files.embeddings)}")
             allowed = ", ".join(_q(p.resolve()) for p in self.files.all_files())
             con.execute(f"SET temp_directory = {_q(self._tmp)}")

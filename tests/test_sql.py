@@ -84,6 +84,17 @@ def test_all_six_views_exist_and_read_the_work_files(work):
     assert t.column("token").to_pylist() == ["car1", "car2"]
 
 
+def test_fixed_size_arrays_keep_their_shapes(work):
+    t = S.run_query(work, "SELECT column_name, column_type FROM (DESCRIBE agents)")
+    types = dict(zip(t.column(0).to_pylist(), t.column(1).to_pylist()))
+    assert types["fut_traj"] == "FLOAT[2][6]" and types["fut_mask"] == "BOOLEAN[6]"
+    t = S.run_query(work, "SELECT column_name, column_type FROM (DESCRIBE lanes)")
+    assert dict(zip(t.column(0).to_pylist(), t.column(1).to_pylist()))["points"] == "FLOAT[2][]"
+    t = S.run_query(work, "SELECT fut_traj[6][1] AS x6, ego_status FROM agents JOIN samples USING (sample_token) "
+                          "WHERE token = 'car1'")
+    assert t.column("x6")[0].as_py() == pytest.approx(15.94)
+
+
 def test_an_absent_embedding_cache_is_an_empty_view_with_the_contract_columns(work):
     t = S.run_query(work, "DESCRIBE embeddings")
     cols = dict(zip(t.column("column_name").to_pylist(), t.column("column_type").to_pylist()))
