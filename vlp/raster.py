@@ -4,9 +4,8 @@ All three rasterisers work row by row ("scanline"): for every grid row (a line `
 through the row's cell centres) the footprint's intersection with that line is an interval of
 `y` (or, for a polygon, a set of edge crossings), computed in closed form and vectorised over
 all shapes x rows; the intervals are then filled into `(N, H, W)` masks with a difference array
-and a cumulative sum. Cost is O(N*H) for the geometry plus one pass over the output masks, so a
-batch of a few hundred agents rasterises in about a millisecond, also on the 100x100 / 200x200
-grids of VAD and UniAD.
+and a cumulative sum. Cost is O(N*H) for the geometry plus a few passes over the output masks:
+a batch of a few hundred agents takes milliseconds, also on VAD's / UniAD's 200 x 200 grids.
 
 Convention (see `vlp/grid.py`): a cell is in a mask when its *centre* is inside the footprint
 (box, capsule around a polyline: boundary included; polygon: even-odd rule). Masks index
@@ -79,12 +78,31 @@ def _fill_intervals(n_shapes: int, grid: BEVGrid, shape_idx: np.ndarray, y_lo: n
     t_hi = np.clip(np.nan_to_num(t_hi, nan=-1, posinf=W - 1, neginf=-1), -1, W - 1)
     j_lo = t_lo.astype(np.int64)  # (S, H)
     j_hi = t_hi.astype(np.int64)  # (S, H)
+    if len(shape_idx) == n_shapes and (shape_idx == np.arange(n_shapes)).all():
+        # one interval per (shape, row), e.g. boxes: compare directly, nothing to accumulate
+        j = np.arange(W)
+        return (j >= j_lo[:, :, None]) & (j <= j_hi[:, :, None])  # (N, H, W)
     s, r = np.nonzero(j_lo <= j_hi)
-    diff = np.zeros((n_shapes, H, W + 1), dtype=np.int32)
     n = shape_idx[s]
-    np.add.at(diff, (n, r, j_lo[s, r]), 1)
-    np.add.at(diff, (n, r, j_hi[s, r] + 1), -1)
-    return np.cumsum(diff[:, :, :W], axis=2) > 0
+    return _from_edges(n_shapes, H, W, n * H + r, j_lo[s, r], n * H + r, j_hi[s, r] + 1) > 0
+
+
+def _from_edges(n_shapes: int, H: int, W: int, on_nr, on_j, off_nr, off_j) -> np.ndarray:
+    """Difference array -> `(N, H, W)` counts: +1 at (shape*row, col) `on`, -1 at `off` (col <= W).
+
+    Laid out column-major, `(W + 1, N * H)` int16, so the running sum over columns is W in-place
+    vector adds of length N*H (numpy's cumsum, along either axis, is ~10x slower here); the
+    edges are counted with a sort (`np.unique`), which beats `np.add.at` and a dense bincount.
+    """
+    NH = n_shapes * H
+    diff = np.zeros((W + 1) * NH, dtype=np.int16)
+    for nr, j, sign in ((on_nr, on_j, 1), (off_nr, off_j, -1)):
+        at, count = np.unique(np.asarray(j, dtype=np.int64) * NH + nr, return_counts=True)
+        diff[at] += (sign * count).astype(np.int16)
+    counts = diff.reshape(W + 1, NH)[:W]  # (W, N*H)
+    for j in range(1, W):
+        counts[j] += counts[j - 1]
+    return np.ascontiguousarray(counts.reshape(W, n_shapes, H).transpose(1, 2, 0))  # (N, H, W)
 
 
 def _mark_points(masks: np.ndarray, grid: BEVGrid, shape_idx: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
@@ -240,11 +258,8 @@ def polygon_masks(polygons: Sequence, grid: BEVGrid, min_one: bool = True) -> np
             k = np.ceil((y_star - grid.y_range[0]) / grid.dy - 0.5)
         k = np.clip(np.nan_to_num(k, nan=0), 0, W).astype(np.int64)
         e, r = np.nonzero(crosses & (k > 0))
-        diff = np.zeros((N, H, W + 1), dtype=np.int32)
-        n = edge_idx[e]
-        np.add.at(diff, (n, r, 0), 1)
-        np.add.at(diff, (n, r, k[e, r]), -1)
-        masks = (np.cumsum(diff[:, :, :W], axis=2) % 2).astype(bool)
+        nr = edge_idx[e] * H + r
+        masks = (_from_edges(N, H, W, nr, np.zeros_like(nr), nr, k[e, r]) % 2).astype(bool)
     if min_one:
         nz = [(n, p) for n, p in enumerate(polys) if len(p)]
         if nz:
