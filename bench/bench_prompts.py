@@ -184,7 +184,7 @@ def main(argv=None) -> int:
 
             tok = load_clip_tokenizer()
             t = pq.read_table(work / "prompts" / "prompts.parquet", columns=["paradigm", "kind", "variant", "text",
-                                                                               "n_tokens"],
+                                                                               "clip_tokens"],
                               filters=[("variant", "=", "full")])
             print()
             print(f"{'kind (full)':<10} {'checked':>8} {'max real':>9} {'p99 real':>9} {'est == real':>12}")
@@ -197,7 +197,7 @@ def main(argv=None) -> int:
                 texts = sub.column("text").to_pylist()
                 _, real, _ = tok.encode_batch(texts)
                 real = np.array(real)
-                est = sub.column("n_tokens").to_numpy()
+                est = sub.column("clip_tokens").to_numpy()
                 print(f"{pk[0] + '/' + pk[1]:<10} {len(idx):8,} {real.max() if len(real) else 0:9} "
                       f"{int(np.percentile(real, 99, method='higher')) if len(real) else 0:9} "
                       f"{'yes' if np.array_equal(est, real) else 'NO':>12}")

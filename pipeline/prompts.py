@@ -1,6 +1,9 @@
 """ALP / SLP prompts: templates, vectorised rendering, and the `prompts.parquet` build.
 
-One row per prompt (docs/contracts.md): `key = <paradigm>/<kind>/<variant>/<token>`.
+One row per prompt (docs/contracts.md): `key = <paradigm>/<kind>/<variant>/<token>`; columns
+key, paradigm, kind, token, sample_token, city, split, variant, text, text_hash (sha256 hex of
+the UTF-8 text), plus label (detection class / lane kind / 'ego'), template_version and
+clip_tokens (CLIP BPE ids incl. start/end, exact).
 
 - `alp/ego`  one per sample: the ego car, its box at the origin, its future trajectory.
 - `alp/fg`   one per agents row with `in_range` and a detection `label`: label, position,
@@ -53,7 +56,7 @@ import numpy as np
 from data.errors import VLPError
 
 TEMPLATE_VERSION = 1
-FORMAT_VERSION = 1  # prompts.parquet layout; bump with the columns
+FORMAT_VERSION = 2  # prompts.parquet layout; bump with the columns (2: n_tokens -> clip_tokens)
 VARIANTS = ("full", "no-label", "no-bbox", "no-traj", "no-command")
 DROPS = {"full": None, "no-label": "label", "no-bbox": "bbox", "no-traj": "traj", "no-command": "command"}
 # field groups each prompt kind holds (a variant dropping any other group equals `full`)
@@ -556,7 +559,7 @@ def text_hashes(texts, with_distinct: bool = False):
 
 
 PROMPT_COLUMNS = ("key", "paradigm", "kind", "token", "sample_token", "city", "split", "variant",
-                  "text", "text_hash", "label", "template_version", "n_tokens")
+                  "text", "text_hash", "label", "template_version", "clip_tokens")
 
 
 def prompt_schema():
@@ -565,7 +568,7 @@ def prompt_schema():
     s = pa.string()
     return pa.schema([("key", s), ("paradigm", s), ("kind", s), ("token", s), ("sample_token", s),
                       ("city", s), ("split", s), ("variant", s), ("text", s), ("text_hash", s),
-                      ("label", s), ("template_version", pa.int32()), ("n_tokens", pa.int32())])
+                      ("label", s), ("template_version", pa.int32()), ("clip_tokens", pa.int32())])
 
 
 def pieces_tables(p: Pieces, variants: tuple, city, split):
@@ -592,7 +595,7 @@ def pieces_tables(p: Pieces, variants: tuple, city, split):
             "sample_token": p.sample_token, "city": city, "split": split, "variant": _const(v, n),
             "text": text, "text_hash": hashes, "label": p.label,
             "template_version": pa.array(np.full(n, TEMPLATE_VERSION, dtype=np.int32)),
-            "n_tokens": pa.array(n_tok.astype(np.int32)),
+            "clip_tokens": pa.array(n_tok.astype(np.int32)),
         }, schema=prompt_schema())
 
 
@@ -721,7 +724,7 @@ def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progres
 
     parts: queue.Queue = queue.Queue(maxsize=2)
     errors: list = []
-    low_card = ["paradigm", "kind", "city", "split", "variant", "label", "template_version", "n_tokens",
+    low_card = ["paradigm", "kind", "city", "split", "variant", "label", "template_version", "clip_tokens",
                 "sample_token"]
     with atomic_path(path) as tmp:
         with pq.ParquetWriter(tmp, prompt_schema(), compression="zstd", use_dictionary=low_card) as w:
@@ -741,7 +744,7 @@ def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progres
                     if errors:
                         break
                     parts.put(t)
-                    n_tok = t.column("n_tokens").to_numpy()
+                    n_tok = t.column("clip_tokens").to_numpy()
                     stats.append({
                         "kind": f"{paradigm}/{kind}", "variant": v, "rows": t.num_rows,
                         "distinct": p.extra[f"distinct/{v}"],

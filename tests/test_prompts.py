@@ -214,7 +214,7 @@ FIELDS = {
 def test_each_variant_drops_exactly_its_field_group(variant):
     texts, t = rendered()
     group = P.DROPS[variant]
-    n_tok = dict(zip(t.column("key").to_pylist(), t.column("n_tokens").to_pylist()))
+    n_tok = dict(zip(t.column("key").to_pylist(), t.column("clip_tokens").to_pylist()))
     for name, fields in FIELDS.items():
         par, kind, tok = name.split("/", 2)
         full, got = texts[f"{par}/{kind}/full/{tok}"], texts[f"{par}/{kind}/{variant}/{tok}"]
@@ -291,7 +291,7 @@ def test_token_count_matches_the_real_clip_tokenizer():
     _, t = rendered(rows=_random_rows(300))
     texts = t.column("text").to_pylist()
     _, real, _ = tok.encode_batch(texts)  # ids incl. start/end, before truncation
-    assert t.column("n_tokens").to_pylist() == real
+    assert t.column("clip_tokens").to_pylist() == real
     assert P.estimate_clip_tokens(t.column("text")).tolist() == real
 
 
@@ -314,7 +314,7 @@ def test_fast_far_agents_fall_back_to_1s_steps_and_fit_the_context():
     full = texts["alp/fg/full/fast"]
     assert ", moves each 1 s -9.9,-4.4 " not in full  # the 0.5 s step is not listed
     assert ", moves each 1 s -19.8,-8.8 -39.6,-17.6 -59.4,-26.4" in full
-    assert max(t.column("n_tokens").to_pylist()) < 77
+    assert max(t.column("clip_tokens").to_pylist()) < 77
 
 
 def test_full_prompts_fit_clip_context_on_the_synthetic_dataset(request, tmp_path):
@@ -334,11 +334,11 @@ def test_full_prompts_fit_clip_context_on_the_synthetic_dataset(request, tmp_pat
     root, version = root if isinstance(root, tuple) else (root, None)
     man = P.build_prompts(tmp_path / "work", P.PromptConfig(variants=("full",)), dataroot=root, version=version,
                           progress=False, log=lambda *a: None)
-    t = pq.read_table(tmp_path / "work" / "prompts" / "prompts.parquet", columns=["kind", "text", "n_tokens"])
+    t = pq.read_table(tmp_path / "work" / "prompts" / "prompts.parquet", columns=["kind", "text", "clip_tokens"])
     tok = load_clip_tokenizer()
     _, lengths, _ = tok.encode_batch(t.column("text").to_pylist())
     assert max(lengths) < 77
-    assert lengths == t.column("n_tokens").to_pylist()
+    assert lengths == t.column("clip_tokens").to_pylist()
     assert {"ego", "fg", "lane"} <= set(t.column("kind").to_pylist())
     assert man["rows"] == t.num_rows
 

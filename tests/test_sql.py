@@ -130,7 +130,7 @@ def test_a_manifest_listing_a_missing_shard_is_an_error(work):
 # ----------------------------------------------------------------------------- output formats
 
 
-Q = "SELECT kind, count(*) AS n, max(n_tokens) AS max_tokens FROM prompts WHERE variant = 'full' GROUP BY kind ORDER BY kind"
+Q = "SELECT kind, count(*) AS n, max(clip_tokens) AS max_tokens FROM prompts WHERE variant = 'full' GROUP BY kind ORDER BY kind"
 WANT = [{"kind": "ego", "n": 4}, {"kind": "fg", "n": 4}, {"kind": "lane", "n": 2}]
 
 
