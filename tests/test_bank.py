@@ -213,6 +213,20 @@ def test_both_shard_readers_give_the_exact_cached_values(tmp_path):
         TextBank.load(work, LM, reader="pandas")
 
 
+def test_a_text_in_two_shards_or_twice_in_one_is_taken_once_first_seen(work):
+    cache = work / "embeddings" / LM
+    t = pq.read_table(cache / "part-00000.parquet")
+    doubled = pa.concat_tables([t, t.set_column(1, "embedding", pa.FixedSizeListArray.from_arrays(
+        pa.array(np.zeros(t.num_rows * DIM, np.float16)), DIM))])  # repeated inside a shard, zeros second
+    write_parquet_atomic(cache / "part-00002.parquet", doubled)
+    m = _edit_manifest(work)
+    _edit_manifest(work, shards=[{"file": "part-00002.parquet", "rows": doubled.num_rows}] + m["shards"])  # read first
+    bank = TextBank.load(work, LM)
+    assert len(bank) == 5 and bank.emb.abs().sum(1).min() > 0  # never the zero copies
+    r = bank.rows(["alp/fg/full/a3"])[0]
+    assert np.allclose(bank.emb[r].numpy(), vector_of("a pedestrian crossing"), atol=2e-3)
+
+
 def test_float32_caches_load_too(tmp_path):
     work = write_cache(tmp_path / "w", PROMPTS, dtype="float32", n_shards=1)
     bank = TextBank.load(work, LM)

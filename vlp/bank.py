@@ -279,7 +279,6 @@ class TextBank:
 
         np_out = np.float16 if dtype == torch.float16 else np.float32
         out = np.empty((M, dim), dtype=np_out)  # (M, D)
-        filled = np.zeros(M, dtype=bool)
         shards = manifest["shards"]
         # cheap checks of every shard first (existence, checksum on request, row count, column type)
         paths = []
@@ -309,27 +308,44 @@ class TextBank:
             from tqdm import tqdm
 
             bar = tqdm(total=len(paths), desc=f"text bank {lm}/{variant}", unit="shard", file=sys.stderr, leave=False)
+        # rows are numbered in shard order, so each shard's needed rows are one sequential block
+        # copy into `out` (a scatter of D-wide rows by text order is several times slower)
+        row_of = np.full(M, -1, dtype=np.int64)  # distinct text (dictionary index) -> row of emb
+        filled = 0
         for path, (shard_hash, vals) in zip(paths, _read_shards(paths, dim, reader)):
-            pos = pc.index_in(shard_hash, value_set=hashes)  # (n,) row in emb, null where this bank does not need it
+            pos = pc.index_in(shard_hash, value_set=hashes)  # (n,) dictionary index, null where not needed
             pos = pos.fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
             need = pos >= 0
-            if need.any():
-                out[pos[need]] = vals[need]
-                filled[pos[need]] = True
+            need[need] = row_of[pos[need]] < 0  # a text already taken from an earlier shard
+            sel = np.flatnonzero(need)
+            if len(sel):
+                _, first = np.unique(pos[sel], return_index=True)  # a text repeated within the shard
+                if len(first) < len(sel):
+                    sel = np.sort(sel[first])
+                k = len(sel)
+                out[filled : filled + k] = vals if k == len(vals) else vals[sel]  # (k, D)
+                row_of[pos[sel]] = np.arange(filled, filled + k)
+                filled += k
+            del vals
             if bar is not None:
                 bar.update(1)
         if bar is not None:
             bar.close()
 
-        if not filled.all():
-            missing_rows = np.flatnonzero(~filled)
-            miss_keys = pc.filter(all_keys, pa.array(np.isin(key_rows, missing_rows))).to_pylist()
+        if filled < M:
+            missing = np.flatnonzero(row_of < 0)
+            miss_keys = pc.filter(all_keys, pa.array(np.isin(key_rows, missing))).to_pylist()
             raise VLPError(
-                f"{len(missing_rows)} of {M} distinct texts ({len(miss_keys)} of {len(all_keys)} prompt keys of variant "
+                f"{len(missing)} of {M} distinct texts ({len(miss_keys)} of {len(all_keys)} prompt keys of variant "
                 f"{variant!r}) have no embedding in {cache} ({manifest.get('rows', '?')} rows in {len(shards)} shards): "
                 f"e.g. {_examples(miss_keys)}; embed them with: {make_emb}"
             )
+        order = np.empty(M, dtype=np.int64)
+        order[row_of] = np.arange(M)
+        hashes = pc.take(hashes, pa.array(order))  # (M,) text_hash of each row
+        key_rows = row_of[key_rows]  # (K,)
         emb = torch.from_numpy(out)
         if emb.dtype != dtype:
             emb = emb.to(dtype)
+        pa.default_memory_pool().release_unused()  # shard buffers go back to the OS, not just the pool
         return cls(emb, all_keys, key_rows, hashes, lm, variant, work, manifest)
