@@ -261,6 +261,8 @@ class _ArrayWriter:
 def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: bool = True,
              image_size=(400, 225), version: str = "v1.0-synth", progress: bool = True) -> dict:
     """Write the synthetic dataset to `out` (a nuScenes dataroot); return a summary dict."""
+    if isinstance(cities, str):
+        cities = [c.strip() for c in cities.split(",") if c.strip()]
     cfg = SynthConfig(scenes=scenes, seed=seed, cities=tuple(cities), images=images,
                       image_size=tuple(image_size), version=version)
     _check_args(cfg)
