@@ -502,3 +502,16 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys, argv, msg):
         from data.synth import generate
 
         generate(tmp_path / "y", scenes=-1, progress=False)
+
+
+def test_the_synth_command_writes_a_dataroot_and_prints_its_summary(tmp_path, capsys):
+    import cli
+
+    rc = cli.main(["synth", "--out", str(tmp_path), "--scenes", "1", "--no-images", "--quiet",
+                   "--cities", "boston-seaport", "--version", "v1.0-mini-synth", "--seed", "2"])
+    assert rc == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["scenes"] == 1 and s["samples"] == 40 and s["annotations"] > 0 and set(s["command_shares"]) == {"boston"}
+    assert sorted(p.name for p in (tmp_path / "v1.0-mini-synth").glob("*.json")) == sorted(
+        [f"{t}.json" for t in TABLES] + ["vlp_splits.json"])
+    assert not (tmp_path / "maps" / "expansion" / "singapore-onenorth.json").exists()
