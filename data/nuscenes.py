@@ -308,6 +308,16 @@ def _all_str(vals: list) -> bool:
     return not vals or set(map(type, vals)) == {str}
 
 
+def require_tables(dataroot: str | os.PathLike, version: str, tables: Iterable[str] = TABLES) -> None:
+    """VLPError naming the first missing table file of `DATAROOT/<version>/`."""
+    vdir = Path(dataroot) / version
+    missing = [t for t in tables if not (vdir / f"{t}.json").is_file()]
+    if missing:
+        raise VLPError(f"{vdir / (missing[0] + '.json')}: missing table {missing[0]!r}"
+                       + (f" (also missing: {', '.join(missing[1:])})" if len(missing) > 1 else "")
+                       + "; a nuScenes version folder holds all 13 tables")
+
+
 def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool = True,
          tables: Iterable[str] = TABLES, keyframes_only: bool = False) -> NuScenesData:
     """Load the tables of `DATAROOT/<version>/` (each must be a JSON list of objects).
@@ -322,11 +332,7 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
     version = resolve_version(root, version)
     vdir = root / version
     tables = list(tables)
-    missing = [t for t in tables if not (vdir / f"{t}.json").is_file()]
-    if missing:
-        raise VLPError(f"{vdir / (missing[0] + '.json')}: missing table {missing[0]!r}"
-                       + (f" (also missing: {', '.join(missing[1:])})" if len(missing) > 1 else "")
-                       + "; a nuScenes version folder holds all 13 tables")
+    require_tables(root, version, tables)
     records: dict[str, list[dict]] = {}
     hashes: dict[str, str] = {}
     if keyframes_only and "sample_data" in tables and "ego_pose" in tables:

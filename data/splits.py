@@ -31,6 +31,8 @@ def _validate_lists(obj: Any, path: str) -> dict[str, list[str]]:
         raise VLPError(f"{path}: split file must be a JSON object {{split name: [scene names]}}")
     out: dict[str, list[str]] = {}
     for name, scenes in obj.items():
+        if str(name).startswith("_"):  # metadata such as "_source"
+            continue
         if not isinstance(scenes, list) or not all(isinstance(s, str) for s in scenes):
             raise VLPError(f"{path}: split {name!r} must be a list of scene-name strings")
         out[str(name)] = scenes

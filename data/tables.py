@@ -64,8 +64,13 @@ class TablesConfig:
 class _Log:
     """Collects warnings (printed to stderr as `warning: ...`) and per-stage wall times."""
 
+    STAGES = 10  # read, fingerprint, samples, agents, cameras, lanes, 4 writes
+
     def __init__(self, progress: bool):
+        from tqdm import tqdm
+
         self.progress = progress
+        self.bar = tqdm(total=self.STAGES, desc="build tables", unit="stage", disable=not progress, leave=False)
         self.warnings: list[str] = []
         self.timings: dict[str, float] = {}
         self.cpu: dict[str, float] = {}
@@ -74,10 +79,11 @@ class _Log:
 
     def warn(self, msg: str) -> None:
         self.warnings.append(msg)
-        print(f"warning: {msg}", file=sys.stderr)
+        self.bar.write(f"warning: {msg}", file=sys.stderr)
 
     def info(self, msg: str) -> None:
         if self.progress:
+            self.bar.close()
             print(msg, file=sys.stderr)
 
     def lap(self, stage: str) -> None:
@@ -85,6 +91,8 @@ class _Log:
         self.timings[stage] = round(self.timings.get(stage, 0.0) + now - self._t, 4)
         self.cpu[stage] = round(self.cpu.get(stage, 0.0) + cpu - self._c, 4)
         self._t, self._c = now, cpu
+        self.bar.set_postfix_str(f"{stage} done")
+        self.bar.update(1)
 
 
 def _fsl(values: np.ndarray, *shape: int):
@@ -180,7 +188,8 @@ def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | 
 
 
 def ensure_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
-                  progress: bool = True, force: bool = False, cfg: TablesConfig | None = None) -> Path:
+                  progress: bool = True, force: bool = False, cfg: TablesConfig | None = None,
+                  jobs: int | None = None) -> Path:
     """Build WORK/tables when missing or stale (or `force`); otherwise a no-op that says so."""
     ok, reason, version, fp = tables_status(dataroot, version, work, cfg)
     out = _tables_dir(work)
@@ -190,7 +199,7 @@ def ensure_tables(dataroot: str | os.PathLike, version: str | None, work: str | 
         return out
     if progress:
         print(f"building tables in {out} ({'forced' if ok else reason})", file=sys.stderr)
-    build_tables(dataroot, version, work, progress=progress, cfg=cfg)
+    build_tables(dataroot, version, work, progress=progress, cfg=cfg, jobs=jobs)
     return out
 
 
@@ -232,17 +241,51 @@ class _Samples:
     lidar_sd: np.ndarray = field(default=None)  # (S,) sample_data row of LIDAR_TOP
 
 
-def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
-                 progress: bool = True, cfg: TablesConfig | None = None) -> dict:
-    """Build all four tables and the manifest (written last). Returns the manifest."""
-    import pyarrow as pa
+AGENT_TABLES = ("attribute", "category", "instance", "sample", "sample_annotation", "visibility")
+PARALLEL_MIN_BYTES = 64 << 20  # auto jobs: the agents worker pays off from a sample_annotation.json this big
 
+
+def _auto_jobs(root: Path, version: str) -> int:
+    p = root / version / "sample_annotation.json"
+    big = p.is_file() and p.stat().st_size >= PARALLEL_MIN_BYTES
+    return 2 if big and (os.cpu_count() or 1) >= 2 else 1
+
+
+def _write_table(out: Path, name: str, t, fp: str) -> dict:
+    from data.io import sha256_file, write_parquet_atomic
+
+    path = out / f"{name}.parquet"
+    md = dict(t.schema.metadata or {})
+    md[b"vlp_fingerprint"] = fp.encode()
+    t = t.replace_schema_metadata(md)
+    write_parquet_atomic(path, t, row_group_size=1 << 17, write_statistics=_stats_columns(t))
+    nan_v = int(pc_nan_count(t.column("vx"))) if name == "agents" else None
+    return {"file": path.name, "rows": t.num_rows, "sha256": sha256_file(path), "nan_velocity": nan_v}
+
+
+def pc_nan_count(col) -> int:
+    import pyarrow.compute as pc
+
+    return int(pc.sum(pc.is_nan(col).cast("int64")).as_py() or 0) if len(col) else 0
+
+
+def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
+                 progress: bool = True, cfg: TablesConfig | None = None, jobs: int | None = None) -> dict:
+    """Build all four tables and the manifest (written last). Returns the manifest.
+
+    `jobs` = 2 builds the agents table (the JSON of ~1.2M annotations and their futures) in a
+    worker process while this one builds samples, cameras and lanes; 1 does all here. Default:
+    2 when sample_annotation.json is large (>= 64 MiB) and there are two cores. The tables are
+    identical either way.
+    """
     from data import nuscenes
-    from data.io import sha256_file, write_json_atomic, write_parquet_atomic
+    from data.io import write_json_atomic
 
     cfg = cfg or TablesConfig()
     root = Path(dataroot)
     version = nuscenes.resolve_version(root, version)
+    nuscenes.require_tables(root, version)
+    jobs = _auto_jobs(root, version) if jobs is None else max(1, int(jobs))
     out = _tables_dir(work)
     log = _Log(progress)
     t0 = time.perf_counter()
@@ -250,7 +293,8 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     # pointing at a mix of old and new tables.
     (out / "manifest.json").unlink(missing_ok=True)
 
-    db = nuscenes.load(root, version, progress=progress, keyframes_only=True)  # hashes the bytes it parses
+    here = [t for t in nuscenes.TABLES if jobs == 1 or t not in AGENT_TABLES or t == "sample"]
+    db = nuscenes.load(root, version, progress=progress, keyframes_only=True, tables=here)  # hashes what it parses
     log.lap("read")
     fp, files = input_fingerprint(root, version, cfg, known=db.hashes)
     log.lap("fingerprint")
@@ -260,29 +304,42 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     sd = _keyframe_sample_data(db, smp, log)
     samples = _samples_table(db, scenes, smp, sd, cfg, log)
     log.lap("samples")
-    agents = _agents_table(db, smp, cfg, log)
-    log.lap("agents")
-    cameras = _cameras_table(db, smp, sd, log)
-    log.lap("cameras")
-    lanes, map_hashes = _lanes_table(root, samples, cfg, log)
-    log.lap("lanes")
-    for rel, h in map_hashes.items():
-        if files.get(rel) != h:
-            raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
-    del db
-
-    tables = {"samples": samples, "agents": agents, "lanes": lanes, "cameras": cameras}
-    entries = {}
-    for name in TABLE_NAMES:
-        path = out / f"{name}.parquet"
-        t = tables[name]
-        md = dict(t.schema.metadata or {})
-        md[b"vlp_fingerprint"] = fp.encode()
-        t = t.replace_schema_metadata(md)
-        write_parquet_atomic(path, t, row_group_size=1 << 17, write_statistics=_stats_columns(t))
-        entries[name] = {"file": path.name, "rows": t.num_rows, "sha256": sha256_file(path)}
-        log.lap(f"write {name}")
-    nan_v = int(np.isnan(agents.column("vx").to_numpy(zero_copy_only=False)).sum()) if agents.num_rows else 0
+    entries: dict[str, dict] = {}
+    worker = None
+    try:
+        if jobs == 1:
+            entries["agents"] = _write_table(out, "agents", _agents_table(db, smp, cfg, log), fp)
+            log.lap("agents")
+        else:
+            worker = _start_agents_worker(root, version, smp, cfg, out, fp, files)
+        cameras = _cameras_table(db, smp, sd, log)
+        log.lap("cameras")
+        lanes, map_hashes = _lanes_table(root, samples, cfg, log)
+        log.lap("lanes")
+        for rel, h in map_hashes.items():
+            if files.get(rel) != h:
+                raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
+        del db
+        for name, t in (("samples", samples), ("lanes", lanes), ("cameras", cameras)):
+            entries[name] = _write_table(out, name, t, fp)
+            log.lap(f"write {name}")
+        if worker is not None:
+            res = _finish_agents_worker(worker)
+            worker = None
+            log.warnings += res["warnings"]
+            for k, v in res["timings"].items():
+                log.timings[f"worker: {k}"] = v
+            for k, v in res["cpu"].items():
+                log.cpu[f"worker: {k}"] = v
+            entries["agents"] = res["entry"]
+            log.lap("wait for agents")
+    finally:
+        if worker is not None:  # an error here: stop the worker, it must not outlive the build
+            worker[0].terminate()
+            worker[0].join()
+    nan_v = entries["agents"].pop("nan_velocity")
+    for e in entries.values():
+        e.pop("nan_velocity", None)
     manifest = {
         "format": FORMAT_VERSION,
         "fingerprint": fp,
@@ -290,18 +347,82 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
         "version": version,
         "config": asdict(cfg),
         "inputs": files,
-        "tables": entries,
+        "tables": {n: entries[n] for n in TABLE_NAMES},
         "stats": {"scenes": len(set(samples.column("scene_token").to_pylist())),
                   "agents_nan_velocity": nan_v},
         "warnings": log.warnings,
+        "jobs": jobs,
         "timings_s": log.timings,
-        "cpu_s": log.cpu,  # process CPU time per stage (all threads): the load-independent figure
+        "cpu_s": log.cpu,  # CPU time per stage (its process, all threads): the load-independent figure
         "total_s": round(time.perf_counter() - t0, 3),
     }
     write_json_atomic(out / "manifest.json", manifest)
-    log.info(f"tables written to {out}: " + ", ".join(f"{n} {e['rows']} rows" for n, e in entries.items())
-             + f" in {manifest['total_s']:.1f} s")
+    log.info(f"tables written to {out}: " + ", ".join(f"{n} {manifest['tables'][n]['rows']} rows"
+                                                      for n in TABLE_NAMES) + f" in {manifest['total_s']:.1f} s")
     return manifest
+
+
+def _start_agents_worker(root: Path, version: str, smp: "_Samples", cfg: TablesConfig, out: Path, fp: str,
+                         files: dict[str, str]):
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")  # a fresh interpreter: forking a process with Arrow threads is unsafe
+    recv, send = ctx.Pipe(duplex=False)
+    payload = {"pos_of_row": smp.pos_of_row, "nextk": smp.nextk, "ego_R": smp.ego_R, "ego_t": smp.ego_t}
+    want = {f"{version}/{t}.json": files.get(f"{version}/{t}.json") for t in AGENT_TABLES}
+    p = ctx.Process(target=_agents_worker, args=(str(root), version, payload, asdict(cfg), str(out), fp, want, send),
+                    name="vlp-agents", daemon=True)
+    p.start()
+    send.close()
+    return p, recv
+
+
+def _finish_agents_worker(worker) -> dict:
+    p, recv = worker
+    try:
+        res = recv.recv()
+    except EOFError:
+        p.join()
+        raise VLPError(f"the agents worker process died (exit code {p.exitcode}; out of memory?); "
+                       "rerun build-tables with --jobs 1") from None
+    p.join()
+    if "error" in res:
+        raise VLPError(res["error"])
+    if "crash" in res:
+        raise RuntimeError(f"agents worker failed:\n{res['crash']}")
+    return res
+
+
+def _agents_worker(root: str, version: str, payload: dict, cfg: dict, out: str, fp: str,
+                   want: dict[str, str], conn) -> None:
+    """Worker process: read the annotation tables, build agents, write agents.parquet atomically."""
+    import traceback
+
+    from data import nuscenes
+
+    try:
+        log = _Log(progress=False)
+        cfg_ = TablesConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
+        db = nuscenes.load(root, version, progress=False, tables=AGENT_TABLES)
+        for rel, h in db.hashes.items():
+            if want.get(rel) != h:
+                raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
+        log.lap("read")
+        smp = _Samples(rows=np.zeros(0, np.int64), scene_of=np.zeros(0, np.int64), frame_idx=np.zeros(0, np.int64),
+                       prev=np.zeros(0, np.int64), nextk=payload["nextk"], pos_of_row=payload["pos_of_row"],
+                       ego_t=payload["ego_t"], ego_R=payload["ego_R"])
+        agents = _agents_table(db, smp, cfg_, log)
+        del db
+        log.lap("agents")
+        entry = _write_table(Path(out), "agents", agents, fp)
+        log.lap("write agents")
+        conn.send({"entry": entry, "warnings": log.warnings, "timings": log.timings, "cpu": log.cpu})
+    except VLPError as e:
+        conn.send({"error": str(e)})
+    except BaseException:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send({"crash": traceback.format_exc()})
+    finally:
+        conn.close()
 
 
 # -- scenes and samples ---------------------------------------------------------------------

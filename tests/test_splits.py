@@ -58,7 +58,7 @@ def test_split_lists_come_from_vlp_splits_json_else_the_official_file(tmp_path, 
     monkeypatch.setattr(splits_mod, "OFFICIAL_SPLITS", official)
     with pytest.raises(VLPError, match="no split lists: neither .*vlp_splits.json nor .*nuscenes_splits.json"):
         load_split_lists(tmp_path, "v")
-    official.write_text(json.dumps({"train": ["o1"], "val": ["o2"]}))
+    official.write_text(json.dumps({"train": ["o1"], "val": ["o2"], "_source": "nuscenes-devkit"}))
     assert load_split_lists(tmp_path, "v")[0] == {"train": ["o1"], "val": ["o2"]}
     (tmp_path / "v" / "vlp_splits.json").write_text(json.dumps({"train": ["s1"], "val": []}))
     lists, src = load_split_lists(tmp_path, "v")
@@ -83,3 +83,9 @@ def test_samples_table_carries_split_city_and_the_split_lists(tmp_path):
     assert resolve_split("train&city:singapore", s) == {"scene-h"}
     assert resolve_split("hard", s) == {"scene-h"}             # lists stored in the table's metadata
     assert resolve_split("val", s.replace_schema_metadata({})) == {"scene-s"}  # fallback: the split column
+
+
+def test_the_official_lists_are_shipped_with_trainval_sizes():
+    lists, src = load_split_lists("/nonexistent", "v1.0-trainval")
+    assert src.endswith("data/nuscenes_splits.json")
+    assert (len(lists["train"]), len(lists["val"])) == (700, 150) and not set(lists["train"]) & set(lists["val"])

@@ -286,3 +286,34 @@ def test_end_to_end_on_the_synthetic_dataset(tmp_path, request):
     assert np.abs(pts.reshape(-1, 2)).max(axis=0).tolist() <= [30.0 + 1e-4, 15.0 + 1e-4]
     assert len(set(lanes.column("token").to_pylist())) == lanes.num_rows
     assert len(set(a.column("token").to_pylist())) == a.num_rows
+
+
+def test_the_agents_worker_process_builds_the_same_tables(tmp_path):
+    fx = NuscFixture()
+    toks = fx.add_scene("scene-0001", "boston-seaport", poses=[(2.0 * i, 0.1 * i * i, 0.05 * i) for i in range(8)])
+    for k in range(3):
+        fx.add_instance("vehicle.car", [(t, (5.0 * k + i, 3.0 - k, 0), 0.1 * i) for i, t in enumerate(toks[k:])])
+    fx.add_instance("animal", [(toks[2], (1, 1, 0), 0.0)])
+    root = fx.write(tmp_path / "root")
+    m1 = build_tables(root, None, tmp_path / "w1", progress=False, jobs=1)
+    m2 = build_tables(root, None, tmp_path / "w2", progress=False, jobs=2)
+    assert m2["jobs"] == 2 and any(k.startswith("worker: ") for k in m2["timings_s"])
+    assert m1["fingerprint"] == m2["fingerprint"] and m1["warnings"] == m2["warnings"]
+    for n in TABLE_NAMES:
+        a, b = load_table(tmp_path / "w1", n), load_table(tmp_path / "w2", n)
+        if n == "agents":  # NaN != NaN: compare the velocities NaN-aware
+            np.testing.assert_array_equal(np.asarray(a.column("vx")), np.asarray(b.column("vx")))
+            a, b = a.drop_columns(["vx", "vy"]), b.drop_columns(["vx", "vy"])
+        assert a.equals(b), n
+        assert m1["tables"][n] == m2["tables"][n]  # byte-identical files
+
+
+def test_an_error_in_the_agents_worker_is_the_same_one_line_error(tmp_path):
+    fx = NuscFixture()
+    toks = fx.add_scene("scene-0001", "boston-seaport", poses=[(0, 0, 0), (5, 0, 0)])
+    (tok,) = fx.add_instance("vehicle.car", [(toks[0], (10, 0, 0), 0.0)])
+    fx.tables["sample_annotation"][0]["sample_token"] = "sample-gone"
+    root = fx.write(tmp_path / "root")
+    with pytest.raises(VLPError, match=f"token '{tok}' field 'sample_token': sample 'sample-gone' does not exist"):
+        build_tables(root, None, tmp_path / "work", progress=False, jobs=2)
+    assert not (tmp_path / "work" / "tables" / "manifest.json").exists()
