@@ -31,11 +31,15 @@ import json, resource, sys, time
 sys.path.insert(0, {repo!r})
 from data.tables import build_tables
 t = time.perf_counter()
-man = build_tables({root!r}, None, {work!r}, progress=False)
+man = build_tables({root!r}, None, {work!r}, progress=False, jobs={jobs!r})
 wall = time.perf_counter() - t
 ru = resource.getrusage(resource.RUSAGE_SELF)
+rc = resource.getrusage(resource.RUSAGE_CHILDREN)  # the agents worker process, when jobs = 2
 rss = ru.ru_maxrss / 2**20  # KiB -> GiB
-print(json.dumps({{"wall": wall, "cpu": ru.ru_utime + ru.ru_stime, "rss_gib": rss, "timings": man["timings_s"],
+rss_w = rc.ru_maxrss / 2**20
+print(json.dumps({{"wall": wall, "cpu": ru.ru_utime + ru.ru_stime + rc.ru_utime + rc.ru_stime,
+                  "rss_gib": rss + rss_w, "rss_main": rss, "rss_worker": rss_w, "jobs": man["jobs"],
+                  "timings": man["timings_s"],
                   "cpu_s": man["cpu_s"],
                   "rows": {{k: v["rows"] for k, v in man["tables"].items()}}}}))
 """
@@ -181,6 +185,7 @@ def main() -> int:
                     help="how to make the dataset when absent (default: synth when importable)")
     ap.add_argument("--scenes", type=int, default=850)
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--jobs", type=int, default=None, help="build_tables jobs (default: its auto choice)")
     args = ap.parse_args()
     import numpy as np
 
@@ -204,7 +209,7 @@ def main() -> int:
     for r in range(args.runs):
         work = Path(tempfile.mkdtemp(prefix="vlp-bench-tables-"))
         try:
-            code = CHILD.format(repo=str(REPO), root=str(root), work=str(work))
+            code = CHILD.format(repo=str(REPO), root=str(root), work=str(work), jobs=args.jobs)
             p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
             if p.returncode != 0:
                 print(p.stderr, file=sys.stderr)
@@ -219,8 +224,9 @@ def main() -> int:
     print(f"\ndataset {root} ({version}): {size:.0f} MiB of JSON; rows: "
           + ", ".join(f"{k} {v:,}" for k, v in rows.items()))
     print(f"cores: {os.cpu_count()}, load avg (1 min) before {load_before[0]:.2f}, after {load_after[0]:.2f}")
-    stages = list(runs[0]["timings"])
-    print("\nwall = elapsed seconds; cpu = process CPU seconds (all threads), which a loaded machine inflates less")
+    stages = list(dict.fromkeys(k for r in runs for k in r["timings"]))
+    print("\nwall = elapsed seconds; cpu = CPU seconds of the stage's process (all threads), which a loaded "
+          "machine inflates less; 'worker:' stages run in the agents process, in parallel with the main one")
     print(f"{'stage':<16}{'wall med':>10}{'min':>8}{'max':>8}{'share':>7}{'cpu med':>10}{'min':>8}{'max':>8}")
     tot = float(np.median([r["wall"] for r in runs]))
     for s in stages:
@@ -231,9 +237,11 @@ def main() -> int:
     w = [r["wall"] for r in runs]
     c = [r["cpu"] for r in runs]
     m = [r["rss_gib"] for r in runs]
-    print(f"{'total (process)':<16}{np.median(w):>10.2f}{min(w):>8.2f}{max(w):>8.2f}{'':>7}"
+    print(f"{'total':<16}{np.median(w):>10.2f}{min(w):>8.2f}{max(w):>8.2f}{'':>7}"
           f"{np.median(c):>10.2f}{min(c):>8.2f}{max(c):>8.2f}")
-    print(f"{'peak RSS GiB':<16}{np.median(m):>10.2f}{min(m):>8.2f}{max(m):>8.2f}")
+    print(f"{'peak RSS GiB':<16}{np.median(m):>10.2f}{min(m):>8.2f}{max(m):>8.2f}   (main + worker peaks summed: "
+          f"main {np.median([r['rss_main'] for r in runs]):.2f}, worker {np.median([r['rss_worker'] for r in runs]):.2f};"
+          f" jobs {runs[0]['jobs']})")
     ok = np.median(w) <= 60 and max(m) <= 6
     print(f"\ntarget <= 60 s and <= 6 GiB: {'met' if ok else 'NOT met'} "
           f"(median {np.median(w):.1f} s = {np.median(w) / 60:.2f}x of budget, peak {max(m):.2f} GiB)")

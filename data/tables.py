@@ -988,7 +988,11 @@ def _lanes_for_map(m, stoks: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray
     bi, gi = tree.query(boxes, predicate="intersects")                             # pairs
     if not len(bi):
         return empty
-    clipped = shapely.intersection(geoms[gi], boxes[bi])                           # (P,)
+    shapely.prepare(boxes)
+    inside = shapely.contains_properly(boxes[bi], geoms[gi])                       # (P,) no clipping needed
+    clipped = geoms[gi].copy()                                                     # (P,)
+    cut = ~inside
+    clipped[cut] = shapely.intersection(geoms[gi[cut]], boxes[bi[cut]])
     # merge the clipped parts of each (sample, group): boundary pieces and crossing outlines
     part, pidx = shapely.get_parts(clipped, return_index=True)
     is_line = shapely.get_type_id(part) == 1
