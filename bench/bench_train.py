@@ -18,7 +18,9 @@ load affects them alike; medians over the rounds.
   BPE and padded to 77 tokens; tokenisation is inside the timed step.
 The cache tensor holds the tower's own embeddings of the rows used, so `cache` and `live`
 train the very same model on the very same numbers; only where the embeddings come from differs.
-`lookup` is `emb[alp_rows]` + `emb[slp_rows]` timed on its own, as a share of the `cache` step.
+`lookup` is `emb[alp_rows]` + `emb[slp_rows]` timed on its own (mean of 100 repeats), as a share
+of the `cache` step. Wall-clock and process CPU time are both reported: on a shared machine
+run with `--threads 1`, where CPU time measures the work itself, unaffected by other load.
 """
 from __future__ import annotations
 
@@ -63,6 +65,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--batches", type=int, default=4, help="distinct real batches cycled")
     ap.add_argument("--scenes", type=int, default=2, help="scenes to synthesise when no --work is given")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); with 1, the CPU-time "
+                    "column is the work done, robust to other processes on the machine")
     args = ap.parse_args()
 
     import numpy as np
@@ -73,6 +77,9 @@ def main() -> None:
     from vlp.bank import TextBank
     from vlp.data import DrivingDataset, collate
     from vlp.train import TrainModule
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     if args.work:
         dataroot, work = Path(args.dataroot), Path(args.work)
@@ -119,9 +126,9 @@ def main() -> None:
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
         modes[name] = (module, opt, sched)
 
-    def step(name: str, batch: dict) -> float:
+    def step(name: str, batch: dict) -> tuple[float, float]:
         module, opt, sched = modes[name]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         text = None
         if name == "live":
             text = {"alp": embed_live(batch["alp_rows"]), "slp": embed_live(batch["slp_rows"])}
@@ -131,38 +138,45 @@ def main() -> None:
         torch.nn.utils.clip_grad_norm_(module.parameters(), 35.0)
         opt.step()
         sched.step()
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
-    def lookup(batch: dict) -> float:
-        t0 = time.perf_counter()
-        a = cache[batch["alp_rows"]]  # (M, 512)
-        s = cache[batch["slp_rows"]]  # (B, 512)
+    def lookup(batch: dict) -> tuple[float, float]:
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(100):
+            a = cache[batch["alp_rows"]]  # (M, 512)
+            s = cache[batch["slp_rows"]]  # (B, 512)
         _ = float(a[0, 0] + s[0, 0])
-        return time.perf_counter() - t0
+        return (time.perf_counter() - t0) / 100, (time.process_time() - c0) / 100
 
-    times: dict[str, list[float]] = {k: [] for k in (*modes, "lookup")}
+    wall: dict[str, list[float]] = {k: [] for k in (*modes, "lookup")}
+    cpu: dict[str, list[float]] = {k: [] for k in (*modes, "lookup")}
     for r in range(args.warmup + args.steps):
         b = batches[r % len(batches)]
-        for name in modes:
-            dt = step(name, b)
+        for name in (*modes, "lookup"):
+            w, c = lookup(b) if name == "lookup" else step(name, b)
             if r >= args.warmup:
-                times[name].append(dt)
-        if r >= args.warmup:
-            times["lookup"].append(min(lookup(b) for _ in range(3)))
-        print(f"round {r + 1}/{args.warmup + args.steps}: " + "  ".join(f"{k} {v[-1] * 1000:.0f} ms" for k, v in times.items() if v),
+                wall[name].append(w)
+                cpu[name].append(c)
+        print(f"round {r + 1}/{args.warmup + args.steps}: " + "  ".join(f"{k} {v[-1] * 1000:.1f} ms" for k, v in wall.items() if v),
               file=sys.stderr, flush=True)
 
-    med = {k: statistics.median(v) for k, v in times.items()}
+    mw = {k: statistics.median(v) for k, v in wall.items()}
+    mc = {k: statistics.median(v) for k, v in cpu.items()}
     agents = statistics.mean(len(b["alp_rows"]) for b in batches)
     print(f"\ntraining step, preset {args.preset}, batch {args.batch_size} x 6 cameras, {agents:.0f} ALP agents + "
-          f"{args.batch_size} SLP prompts per batch; medians of {args.steps} interleaved rounds; data loading not timed; "
-          f"torch threads {torch.get_num_threads()}")
-    print(f"{'mode':<8} {'step ms':>10} {'vs none':>9} {'vs cache':>9}")
+          f"{args.batch_size} SLP prompts per batch (text dim 512); medians of {args.steps} interleaved rounds after "
+          f"{args.warmup} warm-up; data loading not timed; torch threads {torch.get_num_threads()}; load average "
+          f"{' '.join(f'{x:.1f}' for x in __import__('os').getloadavg())}")
+    print(f"{'mode':<8} {'wall ms':>10} {'vs none':>8} {'vs cache':>9} | {'cpu ms':>10} {'vs none':>8} {'vs cache':>9}")
     for name in modes:
-        print(f"{name:<8} {med[name] * 1000:>10.1f} {med[name] / med['none']:>8.3f}x {med[name] / med['cache']:>8.3f}x")
-    print(f"{'lookup':<8} {med['lookup'] * 1e6:>8.1f} us  = {100 * med['lookup'] / med['cache']:.3f} % of the cache step")
-    print(f"\ncache / none = {med['cache'] / med['none']:.3f}x (target <= 1.05x);  live / cache = {med['live'] / med['cache']:.2f}x;  "
-          f"lookup share = {100 * med['lookup'] / med['cache']:.3f} % (target < 1 %)")
+        print(f"{name:<8} {mw[name] * 1000:>10.1f} {mw[name] / mw['none']:>7.3f}x {mw[name] / mw['cache']:>8.3f}x | "
+              f"{mc[name] * 1000:>10.1f} {mc[name] / mc['none']:>7.3f}x {mc[name] / mc['cache']:>8.3f}x")
+    print(f"{'lookup':<8} {mw['lookup'] * 1e3:>10.4f} {'':>8} {100 * mw['lookup'] / mw['cache']:>7.4f} % | "
+          f"{mc['lookup'] * 1e3:>10.4f} {'':>8} {100 * mc['lookup'] / mc['cache']:>7.4f} %   (share of the cache step)")
+    print(f"\nwall: cache / none = {mw['cache'] / mw['none']:.3f}x (target <= 1.05x); live / cache = {mw['live'] / mw['cache']:.2f}x; "
+          f"lookup share = {100 * mw['lookup'] / mw['cache']:.4f} % (target < 1 %)")
+    print(f"cpu:  cache / none = {mc['cache'] / mc['none']:.3f}x; live / cache = {mc['live'] / mc['cache']:.2f}x; "
+          f"lookup share = {100 * mc['lookup'] / mc['cache']:.4f} %")
 
 
 if __name__ == "__main__":

@@ -159,8 +159,7 @@ def test_missing_embeddings_and_bad_overrides_reach_the_user_as_one_line(world, 
     assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()
 
 
-@pytest.mark.slow
-def test_ddp_on_two_cpu_processes(world, tmp_path):
+def test_ddp_on_two_cpu_processes(world, tmp_path):  # ~10 s quiet, ~27 s on a loaded 2-core machine
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "cli.py",
            *train_cli(world, out, "--lm", "fake", "--max-steps", "3", "--set", "vlp.gather=true")]
