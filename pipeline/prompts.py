@@ -11,15 +11,15 @@ clip_tokens (CLIP BPE ids incl. start/end, exact).
 - `alp/lane` one per lanes row: its kind and where it runs (4 points of the polyline).
 - `slp/ego`  one per sample: the high-level command, current speed, future trajectory.
 
-Templates (TEMPLATE_VERSION 1; all geometry in the sample's ego frame, x forward, y left,
+Templates (TEMPLATE_VERSION 2; all geometry in the sample's ego frame, x forward, y left,
 metres; numbers rounded half away from zero to 0.1 m and 1 degree)::
 
-    a car at 12.3,-4.5, 4.6x1.9x1.7 m, heading 12°, moves 0.6,0.1 1.2,0.2 1.8,0.3 ...
+    a car at 12.3,-4.5 size 4.6x1.9x1.7 heading 12° moves 0.6,0.1 1.2,0.2 1.8,0.3 ...
     the ego car, 4.1x1.9x1.6 m at the origin, moves 2.1,0.0 4.3,0.1 ...
     a lane divider through 12.3,-4.5 5.0,-4.4 -2.0,-4.3 -10.0,-4.3
     the ego car will turn left, speed 5.2 m/s, moves 2.1,0.0 4.3,0.3 ...
 
-A trajectory ("moves ...") lists the future positions at 0.5 s steps as offsets from the
+Sizes are length x width x height in metres. A trajectory ("moves ...") lists the future positions at 0.5 s steps as offsets from the
 agent's printed position (for the ego: from the origin): printed position + offset = the
 rounded future position. Trailing invalid steps are left out, an invalid step before a valid
 one is written `?`; no valid step gives "future unknown", all valid offsets 0.0,0.0 give
@@ -55,7 +55,7 @@ import numpy as np
 
 from data.errors import VLPError
 
-TEMPLATE_VERSION = 1
+TEMPLATE_VERSION = 2  # 2: compact foreground template (no commas, no unit on the size)
 FORMAT_VERSION = 2  # prompts.parquet layout; bump with the columns (2: n_tokens -> clip_tokens)
 VARIANTS = ("full", "no-label", "no-bbox", "no-traj", "no-command")
 DROPS = {"full": None, "no-label": "label", "no-bbox": "bbox", "no-traj": "traj", "no-command": "command"}
@@ -212,8 +212,9 @@ def _check_finite(table_name: str, tokens, field_name: str, values: np.ndarray) 
 # ----------------------------------------------------------------------------- trajectories
 
 
-def traj_phrase(off_x: np.ndarray, off_y: np.ndarray, mask: np.ndarray, steps=None):
-    """Offsets in tenths (N, S) + validity (N, S) -> ', moves ...' / ', static' / ', future unknown'.
+def traj_phrase(off_x: np.ndarray, off_y: np.ndarray, mask: np.ndarray, steps=None, lead: str = ","):
+    """Offsets in tenths (N, S) + validity (N, S) -> ', moves ...' / ', static' / ', future unknown'
+    (`lead` before the phrase: ',' or '' for the compact foreground template).
 
     `steps` selects a subset of the S steps (e.g. (1, 3, 5) for 1 s steps)."""
     import pyarrow as pa
@@ -234,10 +235,10 @@ def traj_phrase(off_x: np.ndarray, off_y: np.ndarray, mask: np.ndarray, steps=No
         # null_handling='skip' drops rows whose inputs are all null)
         empty = pa.scalar("" if k == 0 else None, pa.string())
         pts.append(pc.if_else(pa.array(k <= last), p, empty))
-    head = ", moves each 1 s " if steps is not None else ", moves "
+    head = f"{lead} moves each 1 s " if steps is not None else f"{lead} moves "
     out = _join(_const(head, n), _join(*pts, sep=" "), sep="")
-    out = pc.if_else(pa.array(static), ", static", out)
-    return pc.if_else(pa.array(any_valid), out, ", future unknown")
+    out = pc.if_else(pa.array(static), f"{lead} static", out)
+    return pc.if_else(pa.array(any_valid), out, f"{lead} future unknown")
 
 
 # ----------------------------------------------------------------------------- CLIP token count
@@ -435,8 +436,9 @@ def fg_pieces(agents, cfg: PromptConfig) -> Pieces:
     phrases = pa.array(list(LABEL_PHRASES.values()), pa.string())
     label_piece = phrases.take(pc.index_in(labels, value_set=keys))
     xt, yt = _tenths(cols["x"]), _tenths(cols["y"])
-    bbox = _join(_const(" at ", n), _pair(xt, yt), _const(", ", n), fmt1(cols["l"]), _const("x", n),
-                 fmt1(cols["w"]), _const("x", n), fmt1(cols["h"]), _const(" m, heading ", n),
+    # compact (no commas): 3 CLIP tokens fewer, so more trajectories fit at 0.5 s steps
+    bbox = _join(_const(" at ", n), _pair(xt, yt), _const(" size ", n), fmt1(cols["l"]), _const("x", n),
+                 fmt1(cols["w"]), _const("x", n), fmt1(cols["h"]), _const(" heading ", n),
                  fmt_deg(cols["yaw"]), _const("°", n), sep="")
     ft = _tenths(np.where(mask[..., None], fut, 0.0))
     ox = np.where(mask, ft[..., 0] - xt[:, None], 0)
@@ -444,9 +446,10 @@ def fg_pieces(agents, cfg: PromptConfig) -> Pieces:
     p = Pieces("alp", "fg", tok, _str_col(agents, "sample_token"), labels, [
         ("label", label_piece, _const(NO_LABEL_AGENT, n)),
         ("bbox", bbox, None),
-        ("traj", traj_phrase(ox, oy, mask), None),
+        ("traj", traj_phrase(ox, oy, mask, lead=""), None),
     ])
-    _fit_traj(p, 2, lambda idx: traj_phrase(ox[idx], oy[idx], mask[idx], steps=[1, 3, 5]), cfg.token_budget)
+    _fit_traj(p, 2, lambda idx: traj_phrase(ox[idx], oy[idx], mask[idx], steps=[1, 3, 5], lead=""),
+              cfg.token_budget)
     return p
 
 
@@ -770,8 +773,10 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
     -> the manifest dict, with "noop": True when nothing was rebuilt."""
     from data.io import fingerprint, sha256_file, write_json_atomic
 
+    from dataclasses import replace
+
     cfg = cfg or PromptConfig()
-    cfg.variants = parse_variants(cfg.variants)
+    cfg = replace(cfg, variants=parse_variants(cfg.variants))
     work = Path(work)
     t0 = time.perf_counter()
     if dataroot is not None:

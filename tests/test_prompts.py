@@ -147,12 +147,12 @@ GOLDEN = {
     "alp/ego/no-label/s1": "an object, 4.1x1.9x1.6 m at the origin, moves 2.1,0.0 4.3,0.1 6.4,0.3 8.6,0.6 10.7,1.0 12.9,1.5",
     "alp/ego/no-bbox/s1": "the ego car, moves 2.1,0.0 4.3,0.1 6.4,0.3 8.6,0.6 10.7,1.0 12.9,1.5",
     "alp/ego/no-traj/s1": "the ego car, 4.1x1.9x1.6 m at the origin",
-    "alp/fg/full/car1": "a car at 12.3,-4.5, 4.6x1.9x1.7 m, heading 12°, moves 0.6,0.1 1.2,0.2 1.8,0.3 2.4,0.4 3.0,0.5 3.6,0.6",
-    "alp/fg/no-label/car1": "an object at 12.3,-4.5, 4.6x1.9x1.7 m, heading 12°, moves 0.6,0.1 1.2,0.2 1.8,0.3 2.4,0.4 3.0,0.5 3.6,0.6",
-    "alp/fg/no-bbox/car1": "a car, moves 0.6,0.1 1.2,0.2 1.8,0.3 2.4,0.4 3.0,0.5 3.6,0.6",
-    "alp/fg/no-traj/car1": "a car at 12.3,-4.5, 4.6x1.9x1.7 m, heading 12°",
-    "alp/fg/full/ped1": "a pedestrian at 4.2,-3.1, 0.7x0.6x1.8 m, heading -90°, static",
-    "alp/fg/full/cone1": "a traffic cone at -2.0,7.0, 0.4x0.4x1.0 m, heading 0°, moves 0.0,0.1 ? 0.0,0.3",
+    "alp/fg/full/car1": "a car at 12.3,-4.5 size 4.6x1.9x1.7 heading 12° moves 0.6,0.1 1.2,0.2 1.8,0.3 2.4,0.4 3.0,0.5 3.6,0.6",
+    "alp/fg/no-label/car1": "an object at 12.3,-4.5 size 4.6x1.9x1.7 heading 12° moves 0.6,0.1 1.2,0.2 1.8,0.3 2.4,0.4 3.0,0.5 3.6,0.6",
+    "alp/fg/no-bbox/car1": "a car moves 0.6,0.1 1.2,0.2 1.8,0.3 2.4,0.4 3.0,0.5 3.6,0.6",
+    "alp/fg/no-traj/car1": "a car at 12.3,-4.5 size 4.6x1.9x1.7 heading 12°",
+    "alp/fg/full/ped1": "a pedestrian at 4.2,-3.1 size 0.7x0.6x1.8 heading -90° static",
+    "alp/fg/full/cone1": "a traffic cone at -2.0,7.0 size 0.4x0.4x1.0 heading 0° moves 0.0,0.1 ? 0.0,0.3",
     "alp/lane/full/s1/ld1": "a lane divider through -10.0,-4.3 -2.6,-4.3 4.9,-4.4 12.3,-4.5",
     "alp/lane/no-label/s1/ld1": "a map element through -10.0,-4.3 -2.6,-4.3 4.9,-4.4 12.3,-4.5",
     "alp/lane/no-bbox/s1/ld1": "a lane divider",
@@ -196,12 +196,12 @@ EGO_TRAJ_TEXT = ", moves 2.1,0.0 4.3,0.1 6.4,0.3 8.6,0.6 10.7,1.0 12.9,1.5"
 FIELDS = {
     "alp/ego/s1": {"label": ("the ego car", "an object"), "bbox": (", 4.1x1.9x1.6 m at the origin", ""),
                    "traj": (EGO_TRAJ_TEXT, "")},
-    "alp/fg/car1": {"label": ("a car", "an object"), "bbox": (" at 12.3,-4.5, 4.6x1.9x1.7 m, heading 12°", ""),
-                    "traj": (", moves 0.6,0.1 1.2,0.2 1.8,0.3 2.4,0.4 3.0,0.5 3.6,0.6", "")},
-    "alp/fg/ped1": {"label": ("a pedestrian", "an object"), "bbox": (" at 4.2,-3.1, 0.7x0.6x1.8 m, heading -90°", ""),
-                    "traj": (", static", "")},
+    "alp/fg/car1": {"label": ("a car", "an object"), "bbox": (" at 12.3,-4.5 size 4.6x1.9x1.7 heading 12°", ""),
+                    "traj": (" moves 0.6,0.1 1.2,0.2 1.8,0.3 2.4,0.4 3.0,0.5 3.6,0.6", "")},
+    "alp/fg/ped1": {"label": ("a pedestrian", "an object"), "bbox": (" at 4.2,-3.1 size 0.7x0.6x1.8 heading -90°", ""),
+                    "traj": (" static", "")},
     "alp/fg/cone1": {"label": ("a traffic cone", "an object"),
-                     "bbox": (" at -2.0,7.0, 0.4x0.4x1.0 m, heading 0°", ""), "traj": (", moves 0.0,0.1 ? 0.0,0.3", "")},
+                     "bbox": (" at -2.0,7.0 size 0.4x0.4x1.0 heading 0°", ""), "traj": (" moves 0.0,0.1 ? 0.0,0.3", "")},
     "alp/lane/s1/ld1": {"label": ("a lane divider", "a map element"),
                         "bbox": (" through -10.0,-4.3 -2.6,-4.3 4.9,-4.4 12.3,-4.5", "")},
     "alp/lane/s1/pc1": {"label": ("a pedestrian crossing", "a map element"),
@@ -299,10 +299,10 @@ def test_an_agent_or_ego_without_any_future_step_says_future_unknown():
     s = [sample_row("s1", mask=[False] * 6), sample_row("s2")]
     a = [agent_row("gone", "s1", "car", 5.0, 1.0, mask=[False] * 6), agent_row("here", "s2", "car", 5.0, 1.0)]
     texts, t = rendered(rows=(s, a, []))
-    assert texts["alp/fg/full/gone"] == "a car at 5.0,1.0, 4.5x1.9x1.7 m, heading 0°, future unknown"
+    assert texts["alp/fg/full/gone"] == "a car at 5.0,1.0 size 4.5x1.9x1.7 heading 0° future unknown"
     assert texts["alp/ego/full/s1"] == "the ego car, 4.1x1.9x1.6 m at the origin, future unknown"
     assert texts["slp/ego/full/s1"] == "the ego car will go straight, speed 4.3 m/s, future unknown"
-    assert texts["alp/fg/full/here"].endswith(", static")
+    assert texts["alp/fg/full/here"].endswith(" static")
     assert t.num_rows == 5 * (2 + 2 + 2)
 
 
@@ -312,8 +312,8 @@ def test_fast_far_agents_fall_back_to_1s_steps_and_fit_the_context():
     a = [agent_row("fast", "s1", "construction_vehicle", -28.7, -14.3, 11.2, 2.9, 3.8, -3.1, traj=traj)]
     texts, t = rendered(rows=(s, a, []))
     full = texts["alp/fg/full/fast"]
-    assert ", moves each 1 s -9.9,-4.4 " not in full  # the 0.5 s step is not listed
-    assert ", moves each 1 s -19.8,-8.8 -39.6,-17.6 -59.4,-26.4" in full
+    assert " moves each 1 s -9.9,-4.4 " not in full  # the 0.5 s step is not listed
+    assert " moves each 1 s -19.8,-8.8 -39.6,-17.6 -59.4,-26.4" in full
     assert max(t.column("clip_tokens").to_pylist()) < 77
 
 
