@@ -172,14 +172,13 @@ class NuScenesData:
     def token_array(self, table: str):
         """The table's tokens as a pyarrow string array (checked for duplicates once)."""
         import pyarrow as pa
-        import pyarrow.compute as pc
 
         key = ("pa", table)
         if key not in self._tokens:
-            arr = pa.array(self.strings(table, "token"), type=pa.string())
-            if pc.count_distinct(arr).as_py() != len(arr):
+            toks = self.strings(table, "token")
+            if len(set(toks)) != len(toks):  # Python caches str hashes: ~10x cheaper than pc.count_distinct
                 self.index(table)  # raises naming the duplicate
-            self._tokens[key] = arr
+            self._tokens[key] = pa.array(toks, type=pa.string())
         return self._tokens[key]
 
     # -- validating columnar accessors ------------------------------------------------
