@@ -22,6 +22,7 @@ pyarrow on fixed-size float16 lists), two at a time (see `bench/bench_bank.py`).
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -66,7 +67,7 @@ def _read_shard(path: Path, dim: int, reader: str):
 
         con = duckdb.connect()
         try:
-            con.execute("SET threads = 1")
+            con.execute("SET threads = 1")  # one shard per thread; row order is the file's
             src = str(path).replace("'", "''")
             # float16 is exact in float32; DuckDB decodes the fixed-size list much faster than pyarrow
             t = con.sql(f"SELECT text_hash, CAST(embedding AS FLOAT[{dim}]) AS e FROM read_parquet('{src}')").to_arrow_table()
@@ -84,22 +85,37 @@ def _read_shard(path: Path, dim: int, reader: str):
     return t.column("text_hash").combine_chunks().cast(pa.string()), vals
 
 
-def _read_shards(paths: list, dim: int, reader: str, workers: int = 2):
-    """Read shards in order, `workers` at a time (the decoders release the GIL)."""
-    from concurrent.futures import ThreadPoolExecutor
+def _copy_shard(path: Path, dim: int, reader: str, expect_hash, sel: np.ndarray, out: np.ndarray, at: int) -> None:
+    """Read one shard and copy its rows `sel` into `out[at : at + len(sel)]` (runs in a worker thread)."""
+    import pyarrow.compute as pc
 
-    if len(paths) <= 1 or workers <= 1:
-        for p in paths:
-            yield _read_shard(p, dim, reader)
+    shard_hash, vals = _read_shard(path, dim, reader)
+    if len(shard_hash) != len(expect_hash) or not pc.all(pc.equal(shard_hash, expect_hash)).as_py():
+        raise VLPError(f"{path}: shard changed while the text bank was loading; rerun")
+    out[at : at + len(sel)] = vals if len(sel) == len(vals) else vals[sel]  # (k, D)
+
+
+def _run_parallel(jobs: list, workers: int, bar=None) -> None:
+    """Run `(fn, *args)` jobs on `workers` threads (the decoders and numpy copies release the GIL)."""
+    if workers <= 1 or len(jobs) <= 1:
+        for fn, *args in jobs:
+            fn(*args)
+            if bar is not None:
+                bar.update(1)
         return
+    from concurrent.futures import ThreadPoolExecutor, as_completed
+
     with ThreadPoolExecutor(max_workers=workers) as ex:
-        futures = [ex.submit(_read_shard, p, dim, reader) for p in paths[:workers]]
-        for i in range(len(paths)):
-            result = futures[i].result()
-            if i + workers < len(paths):
-                futures.append(ex.submit(_read_shard, paths[i + workers], dim, reader))
-            futures[i] = None  # drop the reference: at most `workers` shards in memory
-            yield result
+        futures = [ex.submit(fn, *args) for fn, *args in jobs]
+        try:
+            for f in as_completed(futures):
+                f.result()
+                if bar is not None:
+                    bar.update(1)
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
 
 
 class TextBank:
@@ -278,7 +294,6 @@ class TextBank:
         value_type = pa.float16() if cache_dtype == "float16" else pa.float32()
 
         np_out = np.float16 if dtype == torch.float16 else np.float32
-        out = np.empty((M, dim), dtype=np_out)  # (M, D)
         shards = manifest["shards"]
         # cheap checks of every shard first (existence, checksum on request, row count, column type)
         paths = []
@@ -303,36 +318,19 @@ class TextBank:
                 raise VLPError(f"{path}: column 'embedding' is {typ}, the manifest says fixed_size_list<{cache_dtype}>[{dim}]")
             paths.append(path)
 
-        bar = None
-        if progress and len(paths) >= 4:
-            from tqdm import tqdm
-
-            bar = tqdm(total=len(paths), desc=f"text bank {lm}/{variant}", unit="shard", file=sys.stderr, leave=False)
-        # rows are numbered in shard order, so each shard's needed rows are one sequential block
-        # copy into `out` (a scatter of D-wide rows by text order is several times slower)
-        row_of = np.full(M, -1, dtype=np.int64)  # distinct text (dictionary index) -> row of emb
-        filled = 0
-        for path, (shard_hash, vals) in zip(paths, _read_shards(paths, dim, reader)):
-            pos = pc.index_in(shard_hash, value_set=hashes)  # (n,) dictionary index, null where not needed
-            pos = pos.fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
-            need = pos >= 0
-            need[need] = row_of[pos[need]] < 0  # a text already taken from an earlier shard
-            sel = np.flatnonzero(need)
-            if len(sel):
-                _, first = np.unique(pos[sel], return_index=True)  # a text repeated within the shard
-                if len(first) < len(sel):
-                    sel = np.sort(sel[first])
-                k = len(sel)
-                out[filled : filled + k] = vals if k == len(vals) else vals[sel]  # (k, D)
-                row_of[pos[sel]] = np.arange(filled, filled + k)
-                filled += k
-            del vals
-            if bar is not None:
-                bar.update(1)
-        if bar is not None:
-            bar.close()
-
-        if filled < M:
+        # the join, on the hashes alone (cheap to read): which shard row gives each needed text.
+        # Rows of emb are numbered in shard order, so each shard fills one contiguous block.
+        shard_hashes = [pq.read_table(p, columns=["text_hash"]).column("text_hash").combine_chunks().cast(pa.string()) for p in paths]
+        sizes = np.array([len(h) for h in shard_hashes], dtype=np.int64)
+        all_shard_hash = pa.chunked_array(shard_hashes, type=pa.string()) if shard_hashes else pa.chunked_array([], type=pa.string())
+        pos = pc.index_in(all_shard_hash, value_set=hashes).combine_chunks() if len(all_shard_hash) else pa.array([], pa.int32())
+        pos = pos.fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)  # (R,) distinct-text index or -1
+        cand = np.flatnonzero(pos >= 0)
+        _, first = np.unique(pos[cand], return_index=True)  # a text in several shards (or twice): first seen wins
+        take = np.sort(cand[first])  # global shard-row indices that become emb rows, in shard order
+        row_of = np.full(M, -1, dtype=np.int64)  # distinct text -> row of emb
+        row_of[pos[take]] = np.arange(len(take))
+        if len(take) < M:  # fail before reading a single embedding
             missing = np.flatnonzero(row_of < 0)
             miss_keys = pc.filter(all_keys, pa.array(np.isin(key_rows, missing))).to_pylist()
             raise VLPError(
@@ -340,6 +338,26 @@ class TextBank:
                 f"{variant!r}) have no embedding in {cache} ({manifest.get('rows', '?')} rows in {len(shards)} shards): "
                 f"e.g. {_examples(miss_keys)}; embed them with: {make_emb}"
             )
+
+        out = np.empty((M, dim), dtype=np_out)  # (M, D)
+        bounds = np.concatenate([[0], np.cumsum(sizes)])
+        starts = np.searchsorted(take, bounds)  # emb rows [starts[i], starts[i+1]) come from shard i
+        jobs = []
+        for i, path in enumerate(paths):
+            sel = take[starts[i] : starts[i + 1]] - bounds[i]  # local rows of shard i, ascending
+            if len(sel):
+                jobs.append((_copy_shard, path, dim, reader, shard_hashes[i], sel, out, int(starts[i])))
+        bar = None
+        if progress and len(jobs) >= 4:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(jobs), desc=f"text bank {lm}/{variant}", unit="shard", file=sys.stderr, leave=False)
+        try:
+            _run_parallel(jobs, workers=min(2, os.cpu_count() or 1), bar=bar)
+        finally:
+            if bar is not None:
+                bar.close()
+
         order = np.empty(M, dtype=np.int64)
         order[row_of] = np.arange(M)
         hashes = pc.take(hashes, pa.array(order))  # (M,) text_hash of each row
