@@ -25,6 +25,17 @@ LANES = (("lane_divider", [[-20.0, 3.0], [20.0, 3.0]]), ("road_divider", [[-25.0
          ("boundary", [[-30.0, -7.0], [30.0, -7.0]]))
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models gain nothing from a second thread, and a busy 2-core machine makes two spin-wait."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def cam2ego(yaw_deg: float) -> np.ndarray:
     """Camera (x right, y down, z forward) -> ego (x forward, y left, z up), 1.5 m ahead, 1.5 m high."""
     y = math.radians(yaw_deg)

@@ -19,6 +19,17 @@ from test_data import build_work, write_cache
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models gain nothing from a second thread, and a busy 2-core machine makes two spin-wait."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     return build_work(tmp_path_factory.mktemp("train-world"))
@@ -107,7 +118,8 @@ def test_training_never_imports_transformers(world, tmp_path):
             "assert rc == 0, rc\n"
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('transformers', 'sentence_transformers') or m.startswith('pipeline.lm'))\n"
             "print('IMPORTED', bad)\n")
-    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120, env=env)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "IMPORTED []" in res.stdout
     assert len(metrics(tmp_path / "run")) == 3
@@ -163,7 +175,7 @@ def test_ddp_on_two_cpu_processes(world, tmp_path):  # ~10 s quiet, ~27 s on a l
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "cli.py",
            *train_cli(world, out, "--lm", "fake", "--max-steps", "3", "--set", "vlp.gather=true")]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # 2 processes on 2 cores
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
     assert res.returncode == 0, res.stderr[-3000:]
     rows = metrics(out)

@@ -78,6 +78,7 @@ class TrainConfig:
     occ_pos_weight: float = 2.0  # extra weight on positive occupancy cells (sparse classes)
     seed: int = 0
     num_workers: int = 0  # DataLoader workers (0: load in the training process)
+    threads: int = 0  # torch intra-op threads (0: torch's default; 1 is often faster on a busy shared machine)
     log_every: int = 1  # write a metrics.jsonl row every N steps
     device: str = "cpu"  # cpu | cuda
 

@@ -248,6 +248,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     from vlp.data import DrivingDataset, collate, to_device
 
     run = Path(out_dir)
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
     dist = Dist(cfg.train.device)
     ckpt = None
     if resume:
