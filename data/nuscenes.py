@@ -181,6 +181,13 @@ class NuScenesData:
             self._tokens[key] = pa.array(toks, type=pa.string())
         return self._tokens[key]
 
+    def release(self, table: str) -> None:
+        """Drop a table's records once its columns are extracted (its token array stays available)."""
+        self.token_array(table)
+        self.records[table] = []
+        self._tokens.pop(table, None)
+        self._index.pop(table, None)
+
     # -- validating columnar accessors ------------------------------------------------
     def _bad(self, table: str, i: int, fld: str, problem: str, count: int = 1) -> VLPError:
         rec = self.records[table][i]

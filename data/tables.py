@@ -153,7 +153,11 @@ def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConf
         files[rel] = known[rel] if known and rel in known else sha256_file(p)
     if not (root / version / "vlp_splits.json").is_file() and OFFICIAL_SPLITS.is_file():
         files["<toolkit>/data/nuscenes_splits.json"] = sha256_file(OFFICIAL_SPLITS)
-    fp = fingerprint({"format": FORMAT_VERSION, "version": version, "config": asdict(cfg), "files": files})
+    import shapely
+
+    # GEOS decides the boundary rings (their order names `boundary-<n>`), so its version is an input
+    fp = fingerprint({"format": FORMAT_VERSION, "version": version, "config": asdict(cfg), "files": files,
+                      "geos": shapely.geos_version_string})
     return fp, files
 
 
@@ -743,6 +747,8 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     at_code = {k: i for i, k in enumerate(at_set)}
     at_idx = np.fromiter(map(at_code.__getitem__, at_keys), dtype=np.int64, count=n)
     at_str_u = [",".join(attr_names[a] for a in k) for k in at_set]
+    del vis_vals, at_keys
+    db.release(T)  # every field is extracted: drop the ~1M record dicts (the largest share of memory)
 
     # velocity: devkit rule in global coordinates, NaN when undefined
     times = db.floats("sample", "timestamp")[srow] * 1e-6
