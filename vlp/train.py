@@ -63,6 +63,15 @@ class Dist:
         torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MIN)
         return bool(t.item() > 0)
 
+    def mean_of(self, values: dict) -> dict:
+        """{name: scalar tensor} -> {name: float}, averaged over ranks (for logging)."""
+        keys = list(values)  # the same order on every rank
+        t = torch.stack([values[k].float().reshape(()) for k in keys]).to(self.device)
+        if self.enabled:
+            torch.distributed.all_reduce(t)
+            t = t / self.world
+        return dict(zip(keys, t.tolist()))
+
     def barrier(self):
         if self.enabled:
             torch.distributed.barrier()
@@ -375,7 +384,7 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                 now = time.perf_counter()
                 rate = per_step / max(now - t_last, 1e-9)
                 t_last = now
-                last_losses = {k: float(v.detach().item()) for k, v in losses.items()}
+                last_losses = dist.mean_of({k: v.detach() for k, v in losses.items()})  # logged: the mean over ranks
                 if dist.main:
                     bar.update(1)
                     shown = {k.replace("loss_", ""): f"{v:.3f}" for k, v in last_losses.items() if k.startswith("loss")}
