@@ -285,8 +285,11 @@ def content_tokens(texts) -> np.ndarray:
         np.not_equal(cls[1:], cls[:-1], out=new[1:])
         new[offsets[:-1][np.diff(offsets) > 0]] = True  # each text starts a new run
     tok = (cls == 2) | (cls == 4) | (new & ((cls == 1) | (cls == 3)))
-    pos = np.flatnonzero(tok)
-    counts = np.diff(np.searchsorted(pos, offsets))
+    lens = np.diff(offsets)
+    counts = np.zeros(n, dtype=np.int64)
+    nonempty = lens > 0
+    if nonempty.any():  # reduceat over each text's bytes (uint8 view, int32 sums: the fast path)
+        counts[nonempty] = np.add.reduceat(tok.view(np.uint8), offsets[:-1][nonempty], dtype=np.int32)
     if pc.any(pc.match_substring(arr, "divider")).as_py():
         counts += pc.count_substring(arr, "divider").to_numpy(zero_copy_only=False).astype(np.int64)
     return counts
