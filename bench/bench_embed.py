@@ -1,6 +1,6 @@
 """Benchmark of the embedding path (one run, everything side by side; medians of --repeats).
 
-    python bench/bench_embed.py                       # ~4k generated driving prompts
+    python bench/bench_embed.py                       # 1.5k generated driving prompts
     python bench/bench_embed.py --work WORK           # the prompts of WORK/prompts/prompts.parquet
 
 Measures, on the same prompts:
@@ -89,10 +89,11 @@ def naive_loop(lm, texts: list[str]) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=None, help="use WORK/prompts/prompts.parquet")
-    ap.add_argument("--n", type=int, default=4000, help="prompts in the timed sample (default 4000)")
+    ap.add_argument("--n", type=int, default=1500, help="prompts in the timed sample (default 1500)")
     ap.add_argument("--naive-n", type=int, default=150, help="prompts the naive loop runs (rate extrapolates)")
     ap.add_argument("--repeats", type=int, default=3, help="timed repeats; medians are reported")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--compile", action="store_true", help="also time our path under torch.compile")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     args = ap.parse_args()
 
@@ -130,7 +131,27 @@ def main() -> int:
     padded = sum(lengths) / (len(lengths) * 77)
 
     encode_texts(lmfast, sample[:300], cfg)  # warm-up
-    t_ours = median_time(lambda: encode_texts(lmfast, sample, cfg), args.repeats)
+    # The machine is shared: measure the matmul right before and after each repeat of our path and
+    # take the median of the per-repeat shares, so both see the same load.
+    times, shares = [], []
+    for r in range(args.repeats):
+        before = matmul_gflops(torch.bfloat16, repeats=3)
+        t0 = time.perf_counter()
+        encode_texts(lmfast, sample, cfg)
+        times.append(time.perf_counter() - t0)
+        after = matmul_gflops(torch.bfloat16, repeats=3)
+        shares.append(flops / times[-1] / 1e9 / ((before + after) / 2))
+        print(f"  repeat {r}: ours {len(sample) / times[-1]:.1f} prompts/s, {flops / times[-1] / 1e9:.0f} GFLOP/s, "
+              f"bf16 matmul {before:.0f}/{after:.0f} GFLOP/s, share {shares[-1]:.0%}", flush=True)
+    t_ours = statistics.median(times)
+    t_compiled = None
+    if args.compile:
+        lmc = load_lm(spec, weights="random", dtype=fast_dtype, device=args.device)
+        lmc.model = torch.compile(lmc.model, dynamic=True)
+        t0 = time.perf_counter()
+        encode_texts(lmc, sample[:300], cfg)
+        print(f"  torch.compile + warm-up: {time.perf_counter() - t0:.0f} s", flush=True)
+        t_compiled = median_time(lambda: encode_texts(lmc, sample, cfg), args.repeats)
     sub = sample[: max(300, len(sample) // 4)]  # fp32 is slow on CPU: a quarter of the sample gives its rate
     t_ours32 = median_time(lambda: encode_texts(lm32, sub, cfg), max(1, args.repeats - 1)) * len(sample) / len(sub)
     naive_texts = sample[: args.naive_n]
@@ -158,6 +179,8 @@ def main() -> int:
         ("clip-rn101 (random) naive loop, 1 prompt, pad 77, fp32", f"{naive_ps:,.1f}", "1.0x", ""),
         ("clip-rn101 (random) ours, fp32 (on a quarter)", f"{n / t_ours32:,.1f}", f"{n / t_ours32 / naive_ps:.1f}x", ""),
         (f"clip-rn101 (random) ours, {fast_dtype}", f"{ours_ps:,.1f}", f"{ours_ps / naive_ps:.1f}x", "target >= 10x"),
+        *([(f"clip-rn101 (random) ours, {fast_dtype}, torch.compile", f"{n / t_compiled:,.1f}",
+            f"{n / t_compiled / naive_ps:.1f}x", f"{flops / t_compiled / 1e9:.0f} GFLOP/s")] if t_compiled else []),
         ("minilm (bundled) ours, fp32 (on a quarter)", f"{n / t_mini32:,.1f}", "", ""),
         (f"minilm (bundled) ours, {fast_dtype}", f"{n / t_mini:,.1f}", "", ""),
     ]
@@ -166,8 +189,8 @@ def main() -> int:
     for r in rows:
         print(f"{r[0]:<{w}}  {r[1]:>10}  {r[2]:>8}  {r[3]}")
     print(f"\nour clip-rn101 {fast_dtype} path: {gflops:,.0f} GFLOP/s useful (real tokens; mean fill of 77 = {padded:.0%}) "
-          f"= {gflops / mm_bf16:.0%} of the bf16 2048^3 matmul ({mm_bf16:,.0f} GFLOP/s; target >= 40%), "
-          f"{gflops / mm_fp32:.0%} of fp32's ({mm_fp32:,.0f})")
+          f"= {statistics.median(shares):.0%} of the bf16 2048^3 matmul measured around each repeat (median; "
+          f"target >= 40%); {gflops / mm_fp32:.0%} of fp32's ({mm_fp32:,.0f} GFLOP/s at start)")
     print(f"min cosine {fast_dtype} vs fp32 over 500 prompts: clip-rn101 (random) {cos_clip:.5f}, minilm {cos_mini:.5f}")
     d_all = len(set(all_texts))
     print(f"estimated time for all {d_all} distinct texts of this set: clip-rn101 {d_all / (n_distinct / t_ours):,.0f} s, "

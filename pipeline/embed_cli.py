@@ -38,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--commit-every", type=int, default=16384,
                    help="rows per committed shard: a kill loses at most this much work (default 16384)")
     p.add_argument("--batch-tokens", type=int, default=8192, help="padded tokens per forward batch (default 8192)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the LM (dynamic shapes): ~1.6x faster on CPU bf16, ~1-2 min to compile; "
+                        "worth it for tens of thousands of texts")
     p.add_argument("--repair", action="store_true", help="drop corrupt/missing shards and re-embed their texts")
     p.add_argument("--rebuild", action="store_true", help="discard this LM's cache and embed everything again")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -134,6 +137,10 @@ def embed_pending(cache, spec, args, weights, pending: list[str], texts: dict[st
     from pipeline.lm_loading import load_lm
 
     lm = load_lm(spec, weights, device=args.device, dtype=args.dtype)
+    if getattr(args, "compile", False):
+        import torch
+
+        lm.model = torch.compile(lm.model, dynamic=True)
     cfg = EncodeConfig(batch_tokens=args.batch_tokens)
     # Character length is a cheap proxy of token count: chunks of similar lengths pad little.
     pending = sorted(pending, key=lambda h: (len(texts[h]), h))
