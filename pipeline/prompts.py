@@ -154,9 +154,12 @@ def fmt_deg(yaw_rad) -> "pa.Array":
 
 
 def _join(*parts, sep=""):
+    """Element-wise concatenation of string arrays / scalars (no nulls: an omitted part is '').
+
+    (pyarrow's null_handling='skip' is avoided: it drops rows whose inputs are all null.)"""
     import pyarrow.compute as pc
 
-    return pc.binary_join_element_wise(*parts, sep, null_handling="skip")
+    return pc.binary_join_element_wise(*parts, sep)
 
 
 def _pair(xt: np.ndarray, yt: np.ndarray):
@@ -228,15 +231,12 @@ def traj_phrase(off_x: np.ndarray, off_y: np.ndarray, mask: np.ndarray, steps=No
     last = np.where(any_valid, s - 1 - np.argmax(mask[:, ::-1], axis=1), -1)
     static = any_valid & ~(mask & ((off_x != 0) | (off_y != 0))).any(axis=1)
     pts = []
-    for k in range(s):
-        p = _pair(off_x[:, k], off_y[:, k])
-        p = pc.if_else(pa.array(mask[:, k]), p, "?")
-        # (step 0 is '' rather than null when no step is valid: pyarrow's join with
-        # null_handling='skip' drops rows whose inputs are all null)
-        empty = pa.scalar("" if k == 0 else None, pa.string())
-        pts.append(pc.if_else(pa.array(k <= last), p, empty))
-    head = f"{lead} moves each 1 s " if steps is not None else f"{lead} moves "
-    out = _join(_const(head, n), _join(*pts, sep=" "), sep="")
+    for k in range(s):  # ' x,y' for a valid step, ' ?' for an invalid one before the last valid, else ''
+        p = _join(_const(" ", n), _pair(off_x[:, k], off_y[:, k]), sep="")
+        p = pc.if_else(pa.array(mask[:, k]), p, " ?")
+        pts.append(pc.if_else(pa.array(k <= last), p, ""))
+    head = f"{lead} moves each 1 s" if steps is not None else f"{lead} moves"
+    out = _join(_const(head, n), *pts, sep="")
     out = pc.if_else(pa.array(static), f"{lead} static", out)
     return pc.if_else(pa.array(any_valid), out, f"{lead} future unknown")
 
@@ -351,8 +351,14 @@ def _fit_traj(pieces: Pieces, group_index: int, slow_phrase_fn, budget: int):
     over = n_tok > budget
     if over.any():
         g, piece, dropped = pieces.order[group_index]
-        coarse = slow_phrase_fn(np.flatnonzero(over))
-        pieces.order[group_index] = (g, pc.replace_with_mask(piece, pa.array(over), coarse), dropped)
+        idx = np.flatnonzero(over)
+        coarse = slow_phrase_fn(idx)
+        # scatter by `take` over [piece, coarse] (pc.replace_with_mask gave misplaced rows on
+        # large string arrays in pyarrow 26)
+        pick = np.arange(len(piece), dtype=np.int64)
+        pick[idx] = len(piece) + np.arange(len(idx), dtype=np.int64)
+        both = pa.concat_arrays([piece.cast(pa.string()), coarse.cast(pa.string())])
+        pieces.order[group_index] = (g, both.take(pa.array(pick)), dropped)
         n_tok = pieces.n_tokens("full")
     pieces.extra["coarse"] = int(over.sum())
     pieces.extra["over_budget"] = int((n_tok > budget).sum())
@@ -513,16 +519,16 @@ def lane_pieces(lanes, cfg: PromptConfig) -> Pieces:
     if n and not np.isfinite(xt.astype(float)).all():
         raise VLPError("table lanes: non-finite points")
     pts = []
-    for k in range(cfg.lane_points):
-        p = _pair(xt[:, k], yt[:, k])
-        if k > 0:  # a repeated point (short or degenerate element) is written once
+    for k in range(cfg.lane_points):  # ' x,y' per point; a repeated point (short element) is written once
+        p = _join(_const(" ", n), _pair(xt[:, k], yt[:, k]), sep="")
+        if k > 0:
             same = (xt[:, k] == xt[:, k - 1]) & (yt[:, k] == yt[:, k - 1])
-            p = pc.if_else(pa.array(same), pa.scalar(None, pa.string()), p)
+            p = pc.if_else(pa.array(same), "", p)
         pts.append(p)
     keys = pa.array(list(LANE_PHRASES), pa.string())
     phrases = pa.array(list(LANE_PHRASES.values()), pa.string())
     label_piece = phrases.take(pc.index_in(kinds, value_set=keys))
-    where = _join(_const(" through ", n), _join(*pts, sep=" "), sep="")
+    where = _join(_const(" through", n), *pts, sep="")
     return Pieces("alp", "lane", tok, _str_col(lanes, "sample_token"), kinds, [
         ("label", label_piece, _const(NO_LABEL_LANE, n)),
         ("bbox", where, None),

@@ -306,6 +306,52 @@ def test_an_agent_or_ego_without_any_future_step_says_future_unknown():
     assert t.num_rows == 5 * (2 + 2 + 2)
 
 
+def _tenths_ref(v) -> int:
+    v = float(np.float32(v))  # the tables hold float32
+    t = int(np.floor(abs(v) * 10 + 0.5))
+    return -t if v < 0 else t
+
+
+def _fmt_ref(t: int) -> str:
+    return f"{'-' if t < 0 else ''}{abs(t) // 10}.{abs(t) % 10}"
+
+
+def _fg_traj_ref(row, steps) -> str:
+    """Reference (plain Python, row by row) of a foreground trajectory phrase."""
+    xt, yt = _tenths_ref(row["x"]), _tenths_ref(row["y"])
+    sel = [(row["fut_traj"][k], row["fut_mask"][k]) for k in steps]
+    valid = [m for _, m in sel]
+    if not any(valid):
+        return " future unknown"
+    last = max(i for i, m in enumerate(valid) if m)
+    offs = [(_tenths_ref(p[0]) - xt, _tenths_ref(p[1]) - yt) if m else None for p, m in sel[: last + 1]]
+    if all(o == (0, 0) for o in offs if o is not None):
+        return " static"
+    head = " moves each 1 s" if len(steps) == 3 else " moves"
+    return head + "".join(" ?" if o is None else f" {_fmt_ref(o[0])},{_fmt_ref(o[1])}" for o in offs)
+
+
+def test_every_foreground_trajectory_matches_a_row_by_row_reference():
+    s, a, ln = _random_rows(3000, seed=3)
+    texts, t = rendered(rows=(s, a, ln), variants=("full", "no-bbox"))
+    n_tok = dict(zip(t.column("key").to_pylist(), t.column("clip_tokens").to_pylist()))
+    n_coarse = 0
+    for row in a:
+        if not row["in_range"] or not row["label"]:
+            continue
+        full = texts[f"alp/fg/full/{row['token']}"]
+        head = full[: full.index(" heading ")]
+        bbox_end = full.index("°") + 1
+        fine, coarse = _fg_traj_ref(row, range(6)), _fg_traj_ref(row, [1, 3, 5])
+        fine_tokens = int(P.estimate_clip_tokens(pa.array([full[:bbox_end] + fine]))[0])
+        want = fine if fine_tokens <= 76 else coarse  # 0.5 s steps unless over budget
+        n_coarse += want is coarse and fine != coarse
+        assert full[bbox_end:] == want, (row["token"], full)
+        assert texts[f"alp/fg/no-bbox/{row['token']}"] == full[: head.index(" at ")] + want
+        assert n_tok[f"alp/fg/full/{row['token']}"] < 77
+    assert n_coarse > 50  # the fallback was exercised
+
+
 def test_fast_far_agents_fall_back_to_1s_steps_and_fit_the_context():
     s = [sample_row("s1")]
     traj = np.array([-28.7, -14.3]) + np.arange(1, 7)[:, None] * np.array([-9.9, -4.4])
