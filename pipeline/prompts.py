@@ -153,6 +153,24 @@ def fmt_deg(yaw_rad) -> "pa.Array":
     return pc.cast(pa.array(d), pa.string())
 
 
+def _index_of(values, keys) -> np.ndarray:
+    """Position of each string of `values` in `keys` (-1 when absent), with a Python dict.
+
+    (Used instead of pc.is_in / pc.index_in, which crashed intermittently on large string
+    arrays with pyarrow 26.0.1.)"""
+    pos = {k: i for i, k in enumerate(keys.to_pylist() if hasattr(keys, "to_pylist") else keys)}
+    vals = values.to_pylist() if hasattr(values, "to_pylist") else values
+    return np.fromiter((pos.get(v, -1) for v in vals), dtype=np.int64, count=len(vals))
+
+
+def _keep_rows(table, mask: np.ndarray):
+    """Rows of `table` where `mask` is true, in order (by `take`: Table.filter crashed
+    intermittently on the nested fixed-size-list columns with pyarrow 26.0.1)."""
+    import pyarrow as pa
+
+    return table.take(pa.array(np.flatnonzero(np.asarray(mask, dtype=bool)), pa.int64()))
+
+
 def _join(*parts, sep=""):
     """Element-wise concatenation of string arrays / scalars (no nulls: an omitted part is '').
 
@@ -443,7 +461,7 @@ def fg_pieces(agents, cfg: PromptConfig) -> Pieces:
 
     keys = pa.array(list(LABEL_PHRASES), pa.string())
     phrases = pa.array(list(LABEL_PHRASES.values()), pa.string())
-    label_piece = phrases.take(pc.index_in(labels, value_set=keys))
+    label_piece = phrases.take(pa.array(_index_of(lab, keys)))
     xt, yt = _tenths(cols["x"]), _tenths(cols["y"])
     # compact (no commas): 3 CLIP tokens fewer, so more trajectories fit at 0.5 s steps
     bbox = _join(_const(" at ", n), _pair(xt, yt), _const(" size ", n), fmt1(cols["l"]), _const("x", n),
@@ -527,7 +545,7 @@ def lane_pieces(lanes, cfg: PromptConfig) -> Pieces:
         pts.append(p)
     keys = pa.array(list(LANE_PHRASES), pa.string())
     phrases = pa.array(list(LANE_PHRASES.values()), pa.string())
-    label_piece = phrases.take(pc.index_in(kinds, value_set=keys))
+    label_piece = phrases.take(pa.array(_index_of(kl, keys)))
     where = _join(_const(" through", n), *pts, sep="")
     return Pieces("alp", "lane", tok, _str_col(lanes, "sample_token"), kinds, [
         ("label", label_piece, _const(NO_LABEL_LANE, n)),
@@ -613,10 +631,12 @@ def pieces_tables(p: Pieces, variants: tuple, city, split):
 
 def _lookup(sample_tokens, samples_tok, values):
     """values[index of sample token] for each sample token (all present: caller filtered)."""
-    import pyarrow.compute as pc
+    import pyarrow as pa
 
-    idx = pc.index_in(sample_tokens, value_set=samples_tok)
-    return values.take(idx)
+    idx = _index_of(sample_tokens, samples_tok)
+    if (idx < 0).any():
+        raise VLPError(f"sample token {sample_tokens[int(np.flatnonzero(idx < 0)[0])]} not in table samples")
+    return values.take(pa.array(idx))
 
 
 def select_rows(samples, agents, lanes, split: str):
@@ -630,14 +650,16 @@ def select_rows(samples, agents, lanes, split: str):
     _require(agents, "agents", ["sample_token", "label", "in_range"])
     _require(lanes, "lanes", ["sample_token"])
     scenes = resolve_split(split, samples)
-    keep = pc.is_in(_str_col(samples, "scene_name"), value_set=pa.array(sorted(scenes), pa.string()))
-    samples = samples.filter(keep)
+    keep = _index_of(_str_col(samples, "scene_name"), sorted(scenes)) >= 0
+    samples = _keep_rows(samples, keep)
     stok = _str_col(samples, "sample_token")
-    a_keep = pc.and_(pc.and_(pc.is_in(_str_col(agents, "sample_token"), value_set=stok),
-                             pc.fill_null(agents.column("in_range"), False)),
-                     pc.not_equal(pc.fill_null(_str_col(agents, "label"), ""), ""))
-    agents = agents.filter(a_keep)
-    lanes = lanes.filter(pc.is_in(_str_col(lanes, "sample_token"), value_set=stok))
+    in_range = agents.column("in_range").to_numpy(zero_copy_only=False)
+    in_range = np.asarray([bool(v) if v is not None else False for v in in_range], dtype=bool) \
+        if in_range.dtype == object else in_range.astype(bool)
+    labelled = np.asarray([bool(v) for v in _str_col(agents, "label").to_pylist()], dtype=bool)
+    a_keep = (_index_of(_str_col(agents, "sample_token"), stok) >= 0) & in_range & labelled
+    agents = _keep_rows(agents, a_keep)
+    lanes = _keep_rows(lanes, _index_of(_str_col(lanes, "sample_token"), stok) >= 0)
     return samples, agents, lanes, scenes
 
 
