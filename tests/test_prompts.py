@@ -91,13 +91,14 @@ def lane_row(sample, element, kind, points):
             "points": [list(map(float, p)) for p in points]}
 
 
-def write_tables(work: Path, samples, agents, lanes, cameras=(), tag="v1"):
+def write_tables(work: Path, samples, agents, lanes, cameras=(), tag="v1", row_group_size=None):
     """Write WORK/tables/*.parquet + manifest.json the way the table builder does."""
     d = Path(work) / "tables"
     d.mkdir(parents=True, exist_ok=True)
     for name, rows, schema in (("samples", samples, SAMPLES_SCHEMA), ("agents", agents, AGENTS_SCHEMA),
                                ("lanes", lanes, LANES_SCHEMA), ("cameras", list(cameras), CAMERAS_SCHEMA)):
-        pq.write_table(pa.Table.from_pylist(list(rows), schema=schema), d / f"{name}.parquet")
+        pq.write_table(pa.Table.from_pylist(list(rows), schema=schema), d / f"{name}.parquet",
+                       row_group_size=row_group_size)
     (d / "manifest.json").write_text(json.dumps({"format": 1, "tag": tag, "tables": ["samples", "agents", "lanes",
                                                                                      "cameras"]}))
     return d
@@ -350,6 +351,19 @@ def test_every_foreground_trajectory_matches_a_row_by_row_reference():
         assert texts[f"alp/fg/no-bbox/{row['token']}"] == full[: head.index(" at ")] + want
         assert n_tok[f"alp/fg/full/{row['token']}"] < 77
     assert n_coarse > 50  # the fallback was exercised
+
+
+def test_a_build_from_multi_chunk_tables_equals_the_in_memory_render(tmp_path):
+    """Tables read back in many chunks (row groups) give the same prompts as one-chunk tables
+    (row selection must not mix up nested columns across chunks)."""
+    rows = _random_rows(2000, seed=7)
+    texts, _ = rendered(rows=rows)
+    work = tmp_path / "w"
+    write_tables(work, *rows, row_group_size=97)
+    assert pq.read_table(work / "tables" / "agents.parquet").column("fut_traj").num_chunks > 10
+    _build(work)
+    t = pq.read_table(work / "prompts" / "prompts.parquet", columns=["key", "text"])
+    assert dict(zip(t.column("key").to_pylist(), t.column("text").to_pylist())) == texts
 
 
 def test_fast_far_agents_fall_back_to_1s_steps_and_fit_the_context():
