@@ -130,71 +130,87 @@ def main() -> int:
     flops = sum(flops_per_text(spec, L) for L in lengths)
     padded = sum(lengths) / (len(lengths) * 77)
 
-    encode_texts(lmfast, sample[:300], cfg)  # warm-up
-    # The machine is shared: measure the matmul right before and after each repeat of our path and
-    # take the median of the per-repeat shares, so both see the same load.
-    times, shares = [], []
-    for r in range(args.repeats):
-        before = matmul_gflops(torch.bfloat16, repeats=3)
-        t0 = time.perf_counter()
-        encode_texts(lmfast, sample, cfg)
-        times.append(time.perf_counter() - t0)
-        after = matmul_gflops(torch.bfloat16, repeats=3)
-        shares.append(flops / times[-1] / 1e9 / ((before + after) / 2))
-        print(f"  repeat {r}: ours {len(sample) / times[-1]:.1f} prompts/s, {flops / times[-1] / 1e9:.0f} GFLOP/s, "
-              f"bf16 matmul {before:.0f}/{after:.0f} GFLOP/s, share {shares[-1]:.0%}", flush=True)
-    t_ours = statistics.median(times)
-    t_compiled = None
+    mini32 = load_lm("minilm", dtype="fp32")
+    minifast = load_lm("minilm", dtype=fast_dtype)
+    lmc = None
     if args.compile:
         lmc = load_lm(spec, weights="random", dtype=fast_dtype, device=args.device)
         lmc.model = torch.compile(lmc.model, dynamic=True)
         t0 = time.perf_counter()
         encode_texts(lmc, sample[:300], cfg)
-        print(f"  torch.compile + warm-up: {time.perf_counter() - t0:.0f} s", flush=True)
-        t_compiled = median_time(lambda: encode_texts(lmc, sample, cfg), args.repeats)
-    sub = sample[: max(300, len(sample) // 4)]  # fp32 is slow on CPU: a quarter of the sample gives its rate
-    t_ours32 = median_time(lambda: encode_texts(lm32, sub, cfg), max(1, args.repeats - 1)) * len(sample) / len(sub)
-    naive_texts = sample[: args.naive_n]
-    naive_loop(lm32, naive_texts[:5])  # warm-up
-    t_naive = median_time(lambda: naive_loop(lm32, naive_texts), args.repeats)
-
-    # cosine of our fast path vs fp32 (same random weights)
-    a, _, _ = encode_texts(lm32, sample[:500], cfg)
-    b, _, _ = encode_texts(lmfast, sample[:500], cfg)
-    cos_clip = float((a * b).sum(1).min())
-
-    mini32 = load_lm("minilm", dtype="fp32")
-    minifast = load_lm("minilm", dtype=fast_dtype)
+        print(f"torch.compile + warm-up: {time.perf_counter() - t0:.0f} s", flush=True)
+    encode_texts(lmfast, sample[:300], cfg)  # warm-ups
     encode_texts(minifast, sample[:300], cfg)
-    t_mini = median_time(lambda: encode_texts(minifast, sample, cfg), args.repeats)
-    t_mini32 = median_time(lambda: encode_texts(mini32, sub, cfg), max(1, args.repeats - 1)) * len(sample) / len(sub)
-    a, _, _ = encode_texts(mini32, sample[:500], cfg)
-    b, _, _ = encode_texts(minifast, sample[:500], cfg)
+    naive_texts = sample[: args.naive_n]
+    naive_loop(lm32, naive_texts[:5])
+    sub = sample[: max(200, len(sample) // 4)]  # fp32 is slow on CPU: a quarter of the sample gives its rate
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        fn()
+        return time.perf_counter() - t0
+
+    # The machine is shared and its load changes by the minute: every repeat times every path and
+    # the bf16 matmul around them, and the table reports medians of the per-repeat numbers.
+    n = len(sample)
+    per = {k: [] for k in ("naive", "ours", "ours32", "comp", "mini", "mini32", "mm", "share", "share_c")}
+    for r in range(args.repeats):
+        mm0 = matmul_gflops(torch.bfloat16, repeats=3)
+        t_ours = timed(lambda: encode_texts(lmfast, sample, cfg))
+        t_comp = timed(lambda: encode_texts(lmc, sample, cfg)) if lmc else None
+        t_naive = timed(lambda: naive_loop(lm32, naive_texts))
+        t_ours32 = timed(lambda: encode_texts(lm32, sub, cfg)) * n / len(sub)
+        t_mini = timed(lambda: encode_texts(minifast, sample, cfg))
+        t_mini32 = timed(lambda: encode_texts(mini32, sub, cfg)) * n / len(sub)
+        mm = (mm0 + matmul_gflops(torch.bfloat16, repeats=3)) / 2
+        naive_ps = len(naive_texts) / t_naive
+        per["naive"].append(naive_ps)
+        per["ours"].append(n / t_ours)
+        per["ours32"].append(n / t_ours32)
+        per["mini"].append(n / t_mini)
+        per["mini32"].append(n / t_mini32)
+        per["mm"].append(mm)
+        per["share"].append(flops / t_ours / 1e9 / mm)
+        if t_comp:
+            per["comp"].append(n / t_comp)
+            per["share_c"].append(flops / t_comp / 1e9 / mm)
+        print(f"  repeat {r}: naive {naive_ps:.2f}, ours {n / t_ours:.1f} ({n / t_ours / naive_ps:.0f}x), "
+              + (f"compiled {n / t_comp:.1f}, " if t_comp else "")
+              + f"minilm {n / t_mini:.1f} prompts/s; bf16 matmul {mm:.0f} GFLOP/s, share {per['share'][-1]:.0%}", flush=True)
+    med = {k: statistics.median(v) for k, v in per.items() if v}
+    ratio = lambda k: statistics.median(a / b for a, b in zip(per[k], per["naive"]))  # noqa: E731
+
+    # cosine of the fast path vs fp32 (same weights)
+    a, _, _ = encode_texts(lm32, sample[:300], cfg)
+    b, _, _ = encode_texts(lmfast, sample[:300], cfg)
+    cos_clip = float((a * b).sum(1).min())
+    a, _, _ = encode_texts(mini32, sample[:300], cfg)
+    b, _, _ = encode_texts(minifast, sample[:300], cfg)
     cos_mini = float((a * b).sum(1).min())
 
-    n = len(sample)
-    ours_ps, naive_ps = n / t_ours, len(naive_texts) / t_naive
-    gflops = flops / t_ours / 1e9
+    gf = lambda ps: flops * ps / n / 1e9  # noqa: E731 - useful GFLOP/s at a prompts/s rate
     rows = [
-        ("clip-rn101 (random) naive loop, 1 prompt, pad 77, fp32", f"{naive_ps:,.1f}", "1.0x", ""),
-        ("clip-rn101 (random) ours, fp32 (on a quarter)", f"{n / t_ours32:,.1f}", f"{n / t_ours32 / naive_ps:.1f}x", ""),
-        (f"clip-rn101 (random) ours, {fast_dtype}", f"{ours_ps:,.1f}", f"{ours_ps / naive_ps:.1f}x", "target >= 10x"),
-        *([(f"clip-rn101 (random) ours, {fast_dtype}, torch.compile", f"{n / t_compiled:,.1f}",
-            f"{n / t_compiled / naive_ps:.1f}x", f"{flops / t_compiled / 1e9:.0f} GFLOP/s")] if t_compiled else []),
-        ("minilm (bundled) ours, fp32 (on a quarter)", f"{n / t_mini32:,.1f}", "", ""),
-        (f"minilm (bundled) ours, {fast_dtype}", f"{n / t_mini:,.1f}", "", ""),
+        ("clip-rn101 (random) naive loop, 1 prompt, pad 77, fp32", med["naive"], "1.0x", ""),
+        ("clip-rn101 (random) ours, fp32", med["ours32"], f"{ratio('ours32'):.1f}x", f"{gf(med['ours32']):.0f} GFLOP/s"),
+        (f"clip-rn101 (random) ours, {fast_dtype}", med["ours"], f"{ratio('ours'):.1f}x",
+         f"{gf(med['ours']):.0f} GFLOP/s = {med['share']:.0%} of bf16 matmul (targets: >= 10x, >= 40%)"),
     ]
+    if "comp" in med:
+        rows.append((f"clip-rn101 (random) ours, {fast_dtype}, torch.compile", med["comp"], f"{ratio('comp'):.1f}x",
+                     f"{gf(med['comp']):.0f} GFLOP/s = {med['share_c']:.0%} of bf16 matmul"))
+    rows += [("minilm (bundled) ours, fp32", med["mini32"], "", ""), (f"minilm (bundled) ours, {fast_dtype}", med["mini"], "", "")]
     w = max(len(r[0]) for r in rows)
-    print(f"\n{'path':<{w}}  {'prompts/s':>10}  {'vs naive':>8}  note")
-    for r in rows:
-        print(f"{r[0]:<{w}}  {r[1]:>10}  {r[2]:>8}  {r[3]}")
-    print(f"\nour clip-rn101 {fast_dtype} path: {gflops:,.0f} GFLOP/s useful (real tokens; mean fill of 77 = {padded:.0%}) "
-          f"= {statistics.median(shares):.0%} of the bf16 2048^3 matmul measured around each repeat (median; "
-          f"target >= 40%); {gflops / mm_fp32:.0%} of fp32's ({mm_fp32:,.0f} GFLOP/s at start)")
-    print(f"min cosine {fast_dtype} vs fp32 over 500 prompts: clip-rn101 (random) {cos_clip:.5f}, minilm {cos_mini:.5f}")
+    print(f"\nmedians of {args.repeats} repeats; bf16 2048^3 matmul {med['mm']:.0f} GFLOP/s (measured around each repeat); "
+          f"useful FLOPs = real tokens only (mean fill of 77: {padded:.0%})")
+    print(f"{'path':<{w}}  {'prompts/s':>10}  {'vs naive':>8}  note")
+    for name, ps, vs, note in rows:
+        print(f"{name:<{w}}  {ps:>10,.1f}  {vs:>8}  {note}")
+    print(f"min cosine {fast_dtype} vs fp32 over 300 prompts: clip-rn101 (random) {cos_clip:.5f}, minilm {cos_mini:.5f}")
     d_all = len(set(all_texts))
-    print(f"estimated time for all {d_all} distinct texts of this set: clip-rn101 {d_all / (n_distinct / t_ours):,.0f} s, "
-          f"minilm {d_all / (n_distinct / t_mini):,.0f} s ({fast_dtype}, tokenising included, cache writes not)")
+    best = med.get("comp", med["ours"])
+    print(f"estimated time for all {d_all} distinct texts of this set: clip-rn101 {d_all / (best * n_distinct / n):,.0f} s"
+          f"{' (compiled)' if 'comp' in med else ''}, minilm {d_all / (med['mini'] * n_distinct / n):,.0f} s "
+          f"({fast_dtype}; tokenising included, cache writes not)")
     return 0
 
 
