@@ -69,6 +69,22 @@ def main() -> None:
                     "column is the work done, robust to other processes on the machine")
     args = ap.parse_args()
 
+    built = None
+    if args.work:
+        dataroot, work = Path(args.dataroot), Path(args.work)
+    else:
+        built = Path(tempfile.mkdtemp(prefix="bench-train-"))
+        dataroot, work = build_world(built, args.scenes)
+    try:
+        run_bench(args, dataroot, work)
+    finally:
+        if built is not None:
+            import shutil
+
+            shutil.rmtree(built, ignore_errors=True)
+
+
+def run_bench(args, dataroot: Path, work: Path) -> None:
     import numpy as np
     import pyarrow.parquet as pq
     import torch
@@ -80,11 +96,6 @@ def main() -> None:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-
-    if args.work:
-        dataroot, work = Path(args.dataroot), Path(args.work)
-    else:
-        dataroot, work = build_world(Path(tempfile.mkdtemp(prefix="bench-train-")), args.scenes)
 
     cfg = C.build(args.preset, {"data": {"dataroot": str(dataroot), "work": str(work), "lm": args.lm, "train_split": "all"},
                                 "train": {"batch_size": args.batch_size}, "vlp": {"mode": "alp,slp"}})
