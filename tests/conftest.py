@@ -30,3 +30,15 @@ def synth_root_noimg(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth_noimg")
     generate(root, scenes=4, seed=0, images=False, version=SYNTH_VERSION, progress=False)
     return root
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny models gain nothing from a second thread, and a busy 2-core machine makes two spin-wait.
+    Use with `pytestmark = pytest.mark.usefixtures("one_thread")`."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -25,15 +25,7 @@ LANES = (("lane_divider", [[-20.0, 3.0], [20.0, 3.0]]), ("road_divider", [[-25.0
          ("boundary", [[-30.0, -7.0], [30.0, -7.0]]))
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models gain nothing from a second thread, and a busy 2-core machine makes two spin-wait."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def cam2ego(yaw_deg: float) -> np.ndarray:

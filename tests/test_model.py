@@ -15,15 +15,7 @@ FRONT_K = np.array([[1266.0, 0, 816], [0, 1266, 491], [0, 0, 1]])
 CAM_TO_EGO_AXES = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # cam z -> ego x, cam x -> -y, cam y -> -z
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models gain nothing from a second thread, and a busy 2-core machine makes two spin-wait."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def front_cam2ego(t=(1.5, 0.0, 1.5)):
