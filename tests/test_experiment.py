@@ -86,3 +86,17 @@ def test_run_one_skips_a_finished_run_and_resumes_a_started_one(tmp_path, monkey
     calls.clear()
     assert X.run_one(row, 0, setup, exp_dir)["L2"]["avg"] == 1.0
     assert calls == []  # finished: not retrained, not re-evaluated
+
+
+def test_inputs_reembed_new_variants_with_the_caches_compute_dtype(tmp_path, monkeypatch):
+    setup = _setup(tmp_path)
+    rows = X.plan_rows("prompt-fields", setup)
+    man = tmp_path / "w" / "embeddings" / "minilm" / "manifest.json"
+    man.parent.mkdir(parents=True)
+    man.write_text(json.dumps({"lm": "minilm", "compute_dtype": "bf16"}))
+    calls = []
+    monkeypatch.setattr(X, "_cli", lambda argv, log: calls.append(argv))
+    X._ensure_inputs(rows, setup, tmp_path / "o")
+    assert calls[0][0] == "build-prompts" and calls[0][-1] == ",".join(sorted(X.VARIANTS))
+    assert calls[1][:5] == ["embed", "--work", str(tmp_path / "w"), "--lm", "minilm"]
+    assert calls[1][5:] == ["--dtype", "bf16"]  # a cache's dtype is part of its key: never mixed

@@ -138,8 +138,12 @@ def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
     _cli(["build-prompts", "--dataroot", str(setup.dataroot), "--work", str(setup.work),
           "--variants", ",".join(variants)], log)
     for lm in sorted({r.lm for r in rows if r.vlp != "none"}):
-        if not (setup.work / "embeddings" / lm / "manifest.json").exists() or len(variants) > 1:
+        manifest = setup.work / "embeddings" / lm / "manifest.json"
+        if not manifest.exists():
             _cli(["embed", "--work", str(setup.work), "--lm", lm], log)
+        elif len(variants) > 1:  # new variants' texts only; keep the cache's compute dtype (part of its key)
+            dtype = json.loads(manifest.read_text()).get("compute_dtype", "fp32")
+            _cli(["embed", "--work", str(setup.work), "--lm", lm, "--dtype", dtype], log)
 
 
 METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3s")), ("L2 avg", ("L2", "avg")),
@@ -191,14 +195,17 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
     head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg"]
     lines = [f"# Experiment `{summary['experiment']}`", "",
              f"Protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
-             f"dataroot `{setup.dataroot}`; wall time {wall_s / 60:.1f} min. Values are mean +- std over seeds; "
+             f"dataroot `{setup.dataroot}`; wall time {wall_s / 60:.1f} min. Values are mean +- std over seeds "
+             "(a single seed shows its value alone); "
              "changes are relative to the group's baseline row (negative is better).", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in rows:
         cells = [e["name"], f"`{e['train_split']}`", f"`{e['eval_split']}`"]
         for label in labels:
             m = e["metrics"][label]
-            cells.append("n/a" if not math.isfinite(m["mean"]) else f"{m['mean']:.3f} +- {m['std']:.3f}")
+            n_ok = sum(v is not None and math.isfinite(v) for v in m["per_seed"])
+            cells.append("n/a" if not math.isfinite(m["mean"]) else
+                         f"{m['mean']:.3f} +- {m['std']:.3f}" if n_ok > 1 else f"{m['mean']:.3f}")
         for label in ("L2 avg", "Col% avg"):
             c = e["metrics"].get(label, {}).get("change_pct")
             cells.append("-" if c is None else f"{c:+.1f} %")
@@ -227,7 +234,8 @@ def plot(summary: dict, path: Path) -> None:
                     ax.plot(i, v, "k.", ms=4)
         ax.set_xticks(range(len(rows)), names, rotation=30, ha="right")
         ax.set_ylabel(f"{label} ({unit})")
-        ax.set_title(f"{summary['experiment']}: {label} (mean +- std, dots = seeds)")
+        ax.set_title(f"{label} (bars: mean +- std; dots: seeds)", fontsize=10)
+    fig.suptitle(f"experiment {summary['experiment']} ({summary['protocol']}, seeds {summary['seeds']})")
     fig.tight_layout()
     tmp = path.with_name(path.name + ".tmp.png")
     fig.savefig(tmp, dpi=110)
