@@ -37,7 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="embed only shard I of N of the distinct texts (by hash); N runs = one run")
     p.add_argument("--commit-every", type=int, default=16384,
                    help="rows per committed shard: a kill loses at most this much work (default 16384)")
-    p.add_argument("--batch-tokens", type=int, default=8192, help="padded tokens per forward batch (default 8192)")
+    p.add_argument("--batch-tokens", type=int, default=None,
+                   help="padded tokens per forward batch (default 2048 on CPU, where it is fastest; 32768 on a GPU)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the LM (dynamic shapes): ~1.6x faster on CPU bf16, ~1-2 min to compile; "
                         "worth it for tens of thousands of texts")
@@ -141,7 +142,9 @@ def embed_pending(cache, spec, args, weights, pending: list[str], texts: dict[st
         import torch
 
         lm.model = torch.compile(lm.model, dynamic=True)
-    cfg = EncodeConfig(batch_tokens=args.batch_tokens)
+    # CPU: small batches keep the activations in cache (fastest); a GPU wants big ones.
+    batch_tokens = args.batch_tokens or (2048 if str(args.device).startswith("cpu") else 32768)
+    cfg = EncodeConfig(batch_tokens=batch_tokens)
     # Character length is a cheap proxy of token count: chunks of similar lengths pad little.
     pending = sorted(pending, key=lambda h: (len(texts[h]), h))
     n_new = n_trunc = 0
