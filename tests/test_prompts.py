@@ -471,12 +471,17 @@ def test_an_interrupted_build_leaves_the_previous_prompts_intact(tmp_path, monke
     assert _build(work)[0]["noop"]  # the manifest still describes the intact file
 
 
-def test_split_filters_samples_and_their_agents(tmp_path):
-    work = tmp_path / "w"
+def write_two_sample_tables(work):
+    """The fixture sample (Singapore) plus a Boston val sample `s2` with one car."""
     s, a, ln = fixture_rows()
     s.append(sample_row("s2", scene="scene-0002", city="boston", split="val", command="right"))
     a.append(agent_row("car2", "s2", "car", 1.0, 1.0))
     write_tables(work, s, a, ln)
+
+
+def test_split_filters_samples_and_their_agents(tmp_path):
+    work = tmp_path / "w"
+    write_two_sample_tables(work)
     _build(work, split="city:boston")
     t = pq.read_table(work / "prompts" / "prompts.parquet")
     assert set(t.column("sample_token").to_pylist()) == {"s2"}

@@ -17,7 +17,7 @@ import pytest
 from data.errors import VLPError
 from pipeline import prompts as P
 from pipeline import sql as S
-from test_prompts import agent_row, fixture_rows, sample_row, write_tables
+from test_prompts import fixture_rows, write_tables, write_two_sample_tables
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,10 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def work(tmp_path):
     """Tables for two samples (Singapore, Boston) and their prompts."""
     w = tmp_path / "work"
-    s, a, ln = fixture_rows()
-    s.append(sample_row("s2", scene="scene-0002", city="boston", split="val", command="right"))
-    a.append(agent_row("car2", "s2", "car", 1.0, 1.0))
-    write_tables(w, s, a, ln)
+    write_two_sample_tables(w)
     P.build_prompts(w, P.PromptConfig(), progress=False, log=lambda *a: None)
     return w
 

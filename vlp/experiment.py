@@ -247,15 +247,14 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     """Re-evaluate the planning runs on the val samples that hold an in-range long-tail agent."""
     import numpy as np
 
-    from data.tables import load_table
     from vlp import evaluate as ev
     from vlp.infer import predict
 
-    agents = load_table(setup.work, "agents", columns=["sample_token", "label", "in_range"]).to_pydict()
-    lt = {t for t, lab, r in zip(agents["sample_token"], agents["label"], agents["in_range"])
-          if r and lab in LONG_TAIL_LABELS}
     samples = ev.load_table(setup.work, "samples")
     agents_full = ev.load_table(setup.work, "agents")
+    cols = agents_full.select(["sample_token", "label", "in_range"]).to_pydict()
+    lt = {t for t, lab, r in zip(cols["sample_token"], cols["label"], cols["in_range"])
+          if r and lab in LONG_TAIL_LABELS}
     out = {}
     for r in rows:
         out[r.name] = []
