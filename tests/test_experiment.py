@@ -67,25 +67,66 @@ def test_summary_mean_std_and_change_vs_baseline(tmp_path):
 def test_run_one_skips_a_finished_run_and_resumes_a_started_one(tmp_path, monkeypatch):
     setup = _setup(tmp_path, seeds=(0,))
     row = X.plan_rows("planning", setup)[0]
+    run_dir = X.run_dir_for(row, 0, setup)
     calls = []
 
-    def fake_cli(argv, log):
+    def fake_cli(argv, log, threads=0):
         calls.append(argv)
         if argv[0] == "evaluate":
-            run_dir = tmp_path / "o" / "planning" / "baseline" / "seed-0"
             (run_dir / "eval-val.json").write_text(json.dumps(_res(1.0, 0.1)))
 
     monkeypatch.setattr(X, "_cli", fake_cli)
-    exp_dir = tmp_path / "o" / "planning"
-    ckpt = exp_dir / "baseline" / "seed-0" / "checkpoints"
+    ckpt = run_dir / "checkpoints"
     ckpt.mkdir(parents=True)
     (ckpt / "last.pt").write_bytes(b"x")
-    res = X.run_one(row, 0, setup, exp_dir)
+    res = X.run_one(row, 0, setup)
     assert res["L2"]["avg"] == 1.0
     assert [c[0] for c in calls] == ["train", "evaluate"] and "--resume" in calls[0]
     calls.clear()
-    assert X.run_one(row, 0, setup, exp_dir)["L2"]["avg"] == 1.0
+    assert X.run_one(row, 0, setup)["L2"]["avg"] == 1.0
     assert calls == []  # finished: not retrained, not re-evaluated
+
+
+def test_identical_runs_are_shared_across_experiments(tmp_path):
+    setup = _setup(tmp_path)
+    planning = {r.name: r for r in X.plan_rows("planning", setup)}
+    fields = {r.name: r for r in X.plan_rows("prompt-fields", setup)}
+    assert X.run_dir_for(planning["baseline"], 0, setup) == X.run_dir_for(fields["baseline"], 0, setup)
+    assert X.run_dir_for(planning["+ALP+SLP (VLP)"], 1, setup) == X.run_dir_for(fields["VLP full"], 1, setup)
+    assert X.run_dir_for(fields["VLP full"], 0, setup) != X.run_dir_for(fields["VLP no-label"], 0, setup)
+    assert X.run_dir_for(planning["baseline"], 0, setup) != X.run_dir_for(planning["baseline"], 1, setup)
+    longer = X.Setup(dataroot=setup.dataroot, work=setup.work, out=setup.out, epochs=20)
+    assert X.run_dir_for(planning["baseline"], 0, setup) != X.run_dir_for(planning["baseline"], 0, longer)
+    # a baseline never reads the LM cache: the LM does not change which run it is
+    other_lm = X.Row("baseline", vlp="none", lm="gpt2", baseline=True)
+    assert X.run_dir_for(other_lm, 0, setup) == X.run_dir_for(planning["baseline"], 0, setup)
+
+
+def test_jobs_run_side_by_side_with_split_threads(tmp_path, monkeypatch):
+    import threading
+
+    setup = _setup(tmp_path, seeds=(0, 1))
+    setup.jobs = 2
+    rows = X.plan_rows("planning", setup)[:2]
+    active, peak, seen_threads = [0], [0], set()
+    gate = threading.Lock()
+
+    def fake_run_one(row, seed, s, threads=0):
+        with gate:
+            active[0] += 1
+            peak[0] = max(peak[0], active[0])
+            seen_threads.add(threads)
+        import time
+        time.sleep(0.05)
+        with gate:
+            active[0] -= 1
+        return _res(1.0 + seed, 0.1)
+
+    monkeypatch.setattr(X, "run_one", fake_run_one)
+    monkeypatch.setattr(X.os, "cpu_count", lambda: 2)
+    res = X.run_all("planning", rows, setup)
+    assert peak[0] == 2 and seen_threads == {1}
+    assert [r["L2"]["avg"] for r in res["baseline"]] == [1.0, 2.0]  # results land in seed order
 
 
 def test_inputs_reembed_new_variants_with_the_caches_compute_dtype(tmp_path, monkeypatch):

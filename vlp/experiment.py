@@ -1,18 +1,25 @@
 """The paper's experiments: train and evaluate several variants over the same data and seeds.
 
-Each (variant, seed) is one run folder `OUT/<experiment>/<variant>/seed-<s>/` produced by the same
-`cli.py train` and `cli.py evaluate` a user runs by hand (each its own process, so training runs
-without the LM code loaded). Resumable: a run whose eval JSON exists is not retrained, a run with a
-checkpoint but no eval is resumed. The summary is `OUT/<experiment>/results.md` (mean +- std over
-seeds and the change vs the baseline row in %), `results.json`, and `results.png`.
+Each (variant, seed) is one run folder `OUT/runs/<key>/seed-<s>/` produced by the same `cli.py train`
+and `cli.py evaluate` a user runs by hand (each its own process, so training runs without the LM code
+loaded). The key is the training command without its seed, so a run two experiments share (the
+baseline, VLP with the full prompts and minilm) is trained once. Resumable: a run whose eval JSON
+exists is not retrained, a run with a checkpoint but no eval is resumed. `jobs` runs that many
+(variant, seed) pairs side by side, each with cpu_count / jobs torch threads. The summary is
+`OUT/<experiment>/results.md` (mean +- std over seeds and the change vs the baseline row in %),
+`results.json` (with each row's run folders), and `results.png`.
 """
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import math
+import os
 import subprocess
 import sys
 import time
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +57,7 @@ class Setup:
     batch_size: int | None = None
     set_items: list = field(default_factory=list)
     protocol: str = "stp3"
+    jobs: int = 1  # (row, seed) runs side by side
 
 
 def plan_rows(name: str, setup: Setup) -> list[Row]:
@@ -81,12 +89,15 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name.replace("+", "plus-")).strip("_")
 
 
-def _cli(argv: list[str], log: Path) -> None:
+def _cli(argv: list[str], log: Path, threads: int = 0) -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if threads > 0:  # torch reads these at start-up for its intra-op pool
+        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
     with open(log, "ab") as f:
         f.write(f"\n$ python cli.py {' '.join(argv)}\n".encode())
         f.flush()
-        rc = subprocess.call([sys.executable, str(ROOT / "cli.py"), *argv], cwd=ROOT, stdout=f, stderr=f)
+        rc = subprocess.call([sys.executable, str(ROOT / "cli.py"), *argv], cwd=ROOT, stdout=f, stderr=f, env=env)
     if rc != 0:
         tail = log.read_text(errors="replace").strip().splitlines()[-5:]
         raise VLPError(f"`python cli.py {' '.join(argv)}` failed (exit {rc}); log {log}:\n  " + "\n  ".join(tail))
@@ -98,37 +109,66 @@ def _eval_name(split: str, protocol: str) -> str:
     return eval_stem(split, EvalConfig(protocol=protocol)) + ".json"
 
 
-def run_one(row: Row, seed: int, setup: Setup, exp_dir: Path) -> dict:
+def train_args(row: Row, setup: Setup) -> list[str]:
+    """The `cli.py train` options that define a run, without its seed and folder (the run's key)."""
+    args = ["--vlp", row.vlp, "--preset", setup.preset, "--train-split", row.train_split,
+            "--val-split", row.eval_split]
+    if row.vlp != "none":  # a baseline never reads the LM cache: one baseline for every LM and variant
+        args += ["--lm", row.lm, "--variant", row.variant]
+    if setup.batch_size:
+        args += ["--batch-size", str(setup.batch_size)]
+    for item in setup.set_items:
+        args += ["--set", item]
+    if setup.epochs:
+        args += ["--epochs", str(setup.epochs)]
+    if setup.max_steps:
+        args += ["--max-steps", str(setup.max_steps)]
+    return args
+
+
+def run_dir_for(row: Row, seed: int, setup: Setup) -> Path:
+    args = train_args(row, setup)
+    key = hashlib.sha256(json.dumps(args).encode()).hexdigest()[:10]
+    name = f"{row.vlp.replace(',', '-')}" + ("" if row.vlp == "none" else f"_{row.lm}_{row.variant}")
+    return setup.out / "runs" / f"{_slug(name + '_' + row.train_split)}-{key}" / f"seed-{seed}"
+
+
+def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
     """Train (or resume) and evaluate one (row, seed); return the eval result."""
-    run_dir = exp_dir / _slug(row.name) / f"seed-{seed}"
+    run_dir = run_dir_for(row, seed, setup)
     eval_path = run_dir / _eval_name(row.eval_split, setup.protocol)
     if eval_path.exists():
         return json.loads(eval_path.read_text())
-    log = run_dir.parent / f"seed-{seed}.log"
-    t0 = time.perf_counter()
-    train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
-             "--no-progress"]
-    if (run_dir / "checkpoints" / "last.pt").exists():
-        train.append("--resume")
-    else:
-        train += ["--lm", row.lm, "--vlp", row.vlp, "--variant", row.variant, "--preset", setup.preset,
-                  "--seed", str(seed), "--train-split", row.train_split, "--val-split", row.eval_split]
-        if setup.batch_size:
-            train += ["--batch-size", str(setup.batch_size)]
-        for item in setup.set_items:
-            train += ["--set", item]
-    if setup.epochs:
-        train += ["--epochs", str(setup.epochs)]
-    if setup.max_steps:
-        train += ["--max-steps", str(setup.max_steps)]
-    _cli(train, log)
-    t_train = time.perf_counter() - t0
-    _cli(["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
-          "--plots", "0"], log)
-    res = json.loads(eval_path.read_text())
-    times = {"train_s": t_train, "eval_s": time.perf_counter() - t0 - t_train}
-    write_json_atomic(run_dir / "experiment-times.json", times)
-    return res
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    lock = run_dir.parent / f"seed-{seed}.lock"
+    with open(lock, "a") as lf:
+        try:  # two experiments started side by side must not train the same run twice
+            fcntl.flock(lf, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"experiment: {run_dir} is being trained by another process; waiting for it", file=sys.stderr)
+            fcntl.flock(lf, fcntl.LOCK_EX)
+        if eval_path.exists():
+            return json.loads(eval_path.read_text())
+        log = run_dir.parent / f"seed-{seed}.log"
+        t0 = time.perf_counter()
+        train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
+                 "--no-progress"]
+        if (run_dir / "checkpoints" / "last.pt").exists():
+            train.append("--resume")
+            if setup.epochs:
+                train += ["--epochs", str(setup.epochs)]
+            if setup.max_steps:
+                train += ["--max-steps", str(setup.max_steps)]
+        else:
+            train += [*train_args(row, setup), "--seed", str(seed)]
+        _cli(train, log, threads)
+        t_train = time.perf_counter() - t0
+        _cli(["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
+              "--plots", "0"], log, threads)
+        res = json.loads(eval_path.read_text())
+        times = {"train_s": t_train, "eval_s": time.perf_counter() - t0 - t_train, "threads": threads}
+        write_json_atomic(run_dir / "experiment-times.json", times)
+        return res
 
 
 def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
@@ -195,7 +235,10 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
     head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg"]
     lines = [f"# Experiment `{summary['experiment']}`", "",
              f"Protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
-             f"dataroot `{setup.dataroot}`; wall time {wall_s / 60:.1f} min. Values are mean +- std over seeds "
+             f"dataroot `{setup.dataroot}`; wall time of this invocation {wall_s / 60:.1f} min "
+             f"(--jobs {summary.get('jobs', 1)}); the runs' own train + eval time, summed over runs (a run shared "
+             f"with another experiment counts here too): {summary.get('run_s', 0.0) / 60:.1f} min. "
+             "Values are mean +- std over seeds "
              "(a single seed shows its value alone); "
              "changes are relative to the group's baseline row (negative is better).", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -259,7 +302,7 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     for r in rows:
         out[r.name] = []
         for seed in setup.seeds:
-            run_dir = exp_dir.parent / "planning" / _slug(r.name) / f"seed-{seed}"
+            run_dir = run_dir_for(r, seed, setup)
             cache = run_dir / f"eval-long-tail-{_slug(r.eval_split)}.json"
             if cache.exists():
                 out[r.name].append(json.loads(cache.read_text()))
@@ -280,6 +323,33 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     return out
 
 
+def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
+    """Every (row, seed), `setup.jobs` at a time; {row name: [eval result per seed]}."""
+    from tqdm import tqdm
+
+    jobs = [(r, s) for s in setup.seeds for r in rows]
+    results = {r.name: [None] * len(setup.seeds) for r in rows}
+    n = max(1, min(setup.jobs, len(jobs)))
+    threads = max(1, (os.cpu_count() or 1) // n) if n > 1 else 0
+    bar = tqdm(total=len(jobs), desc=f"experiment {name}", unit="run", file=sys.stderr)
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        pending = {pool.submit(run_one, r, s, setup, threads): (r, s) for r, s in jobs}
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    r, s = pending.pop(fut)
+                    results[r.name][setup.seeds.index(s)] = fut.result()
+                    bar.set_postfix_str(f"done {r.name} seed {s}")
+                    bar.update(1)
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            raise
+    bar.close()
+    return results
+
+
 def run_experiment(name: str, setup: Setup) -> Path:
     rows = plan_rows(name, setup)
     exp_dir = setup.out / name
@@ -291,17 +361,20 @@ def run_experiment(name: str, setup: Setup) -> Path:
         extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian")]
     else:
         _ensure_inputs(rows, setup, exp_dir)
-        from tqdm import tqdm
-
-        jobs = [(r, s) for s in setup.seeds for r in rows]
-        results = {r.name: [None] * len(setup.seeds) for r in rows}
-        bar = tqdm(jobs, desc=f"experiment {name}", unit="run", file=sys.stderr)
-        for r, s in bar:
-            bar.set_postfix_str(f"{r.name} seed {s}")
-            results[r.name][setup.seeds.index(s)] = run_one(r, s, setup, exp_dir)
+        results = run_all(name, rows, setup)
         if name == "planning":
             extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian", "divider")]
     summary = summarise(name, rows, results, setup, extra)
+    run_s = 0.0
+    for r, e in zip(rows, summary["rows"]):
+        e["run_dirs"] = [str(run_dir_for(r, sd, setup)) for sd in setup.seeds]
+        for d in e["run_dirs"]:
+            t = Path(d) / "experiment-times.json"
+            if t.exists():
+                tt = json.loads(t.read_text())
+                run_s += tt.get("train_s", 0.0) + tt.get("eval_s", 0.0)
+    summary["run_s"] = run_s  # train + eval time of the runs, whichever invocation (or experiment) trained them
+    summary["jobs"] = setup.jobs
     wall = time.perf_counter() - t0
     summary["wall_s"] = wall
     write_json_atomic(exp_dir / "results.json", summary)

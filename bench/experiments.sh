@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# The paper's experiments on the default benchmark dataset, end to end (what docs/results.md reports).
+#
+#   bash bench/experiments.sh [DIR]                 # default DIR=out/bench; ~2 h for `planning` on 2 cores
+#   SCENES=200 PRESET=base JOBS=1 bash bench/experiments.sh out/bench-gpu   # bigger: a flag away
+#   EXPERIMENTS="planning long-tail" bash bench/experiments.sh               # a subset
+#   SEEDS=1 EXPERIMENTS="new-city prompt-fields" bash bench/experiments.sh   # fewer seeds for the rest
+#
+# The default benchmark dataset: `synth --scenes 36 --seed 0` (both cities alternating, 400x225 camera
+# JPEGs): 1,440 keyframes, 28 train scenes (1,120 samples) and 8 val scenes (320 samples). With the
+# `small` preset (8 epochs, batch 4) one run is 2,240 optimizer steps. Every step is resumable: rerun
+# the same command and finished stages and runs are skipped.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DIR=${1:-out/bench}
+SCENES=${SCENES:-36}
+SEEDS=${SEEDS:-3}
+JOBS=${JOBS:-2}
+PRESET=${PRESET:-small}
+LM=${LM:-minilm}
+EXPERIMENTS=${EXPERIMENTS:-planning long-tail lm new-city prompt-fields}
+PY=${PY:-.venv/bin/python}
+[ -x "$PY" ] || PY=python
+
+D=$DIR/dataroot W=$DIR/work
+if [ ! -f "$D/v1.0-synth/scene.json" ]; then
+  "$PY" cli.py synth --out "$D" --scenes "$SCENES" --seed 0
+fi
+"$PY" cli.py build-tables --dataroot "$D" --work "$W"
+"$PY" cli.py build-prompts --dataroot "$D" --work "$W" --variants full,no-label,no-bbox,no-traj,no-command
+DTYPE=fp32
+if grep -qE 'amx_bf16|avx512_bf16' /proc/cpuinfo 2>/dev/null; then DTYPE=bf16; fi
+[ -f "$W/embeddings/$LM/manifest.json" ] || "$PY" cli.py embed --work "$W" --lm "$LM" --dtype "$DTYPE"
+for name in $EXPERIMENTS; do
+  echo "== experiment $name ($(date -u +%H:%M:%S))"
+  "$PY" cli.py experiment "$name" --dataroot "$D" --work "$W" --out "$DIR/exp" --lm "$LM" \
+    --seeds "$SEEDS" --preset "$PRESET" --jobs "$JOBS"
+done
+echo "results: $DIR/exp/<experiment>/results.md"
