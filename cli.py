@@ -67,7 +67,22 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `cli.py sql ... | head`: the reader left; not an error of ours
+        return _broken_pipe()
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        return _broken_pipe()
     return int(rc or 0)
+
+
+def _broken_pipe() -> int:
+    import os
+
+    # Python flushes stdout again at exit; point it at /dev/null so that flush cannot fail too
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 141  # 128 + SIGPIPE, as a shell reports a command killed by the pipe
 
 
 if __name__ == "__main__":

@@ -236,3 +236,15 @@ def test_missing_work_tables_or_prompts_say_what_to_run(tmp_path):
     assert S.run_query(tmp_path / "w2", "SELECT count(*) FROM agents").column(0)[0].as_py() == 5
     with pytest.raises(VLPError, match="build-prompts"):
         S.run_query(tmp_path / "w2", "SELECT count(*) FROM prompts")
+
+
+def test_output_piped_into_a_reader_that_has_left_is_no_traceback(work):
+    # `cli.py sql ... | head -1`: the reader is gone before the output is written (closed at once here:
+    # the child needs far longer than that to start and run the query)
+    proc = subprocess.Popen([sys.executable, "cli.py", "sql", "--work", str(work), "--format", "csv",
+                             "SELECT * FROM range(200000)"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    rc = proc.wait(timeout=120)
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+    assert rc == 141  # 128 + SIGPIPE, what a shell reports for a writer the pipe stopped
