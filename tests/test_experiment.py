@@ -141,3 +141,14 @@ def test_inputs_reembed_new_variants_with_the_caches_compute_dtype(tmp_path, mon
     assert calls[0][0] == "build-prompts" and calls[0][-1] == ",".join(sorted(X.VARIANTS))
     assert calls[1][:5] == ["embed", "--work", str(tmp_path / "w"), "--lm", "minilm"]
     assert calls[1][5:] == ["--dtype", "bf16"]  # a cache's dtype is part of its key: never mixed
+
+
+def test_inputs_keep_the_variants_already_rendered(tmp_path, monkeypatch):
+    setup = _setup(tmp_path)
+    man = tmp_path / "w" / "prompts" / "manifest.json"
+    man.parent.mkdir(parents=True)
+    man.write_text(json.dumps({"inputs": {"variants": ["full", "no-traj"]}}))
+    calls = []
+    monkeypatch.setattr(X, "_cli", lambda argv, log: calls.append(argv))
+    X._ensure_inputs(X.plan_rows("planning", setup), setup, tmp_path / "o")
+    assert calls[0][0] == "build-prompts" and calls[0][-1] == "full,no-traj"  # not a rebuild with `full` alone

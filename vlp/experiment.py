@@ -173,7 +173,14 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
 
 def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
     """Prompts for every variant the rows use and embeddings for every LM (no-ops when present)."""
-    variants = sorted({r.variant for r in rows} | {"full"})
+    variants = {r.variant for r in rows} | {"full"}
+    man = setup.work / "prompts" / "manifest.json"
+    if man.exists():  # keep the variants already rendered (another experiment's): asking for fewer rebuilds
+        try:
+            variants |= set(json.loads(man.read_text()).get("inputs", {}).get("variants", []))
+        except (OSError, ValueError):
+            pass  # unreadable: build-prompts itself says what is wrong with it
+    variants = sorted(variants)
     log = exp_dir / "inputs.log"
     _cli(["build-prompts", "--dataroot", str(setup.dataroot), "--work", str(setup.work),
           "--variants", ",".join(variants)], log)
