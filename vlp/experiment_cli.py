@@ -7,6 +7,10 @@
     python cli.py experiment long-tail ...       # the planning runs on samples with long-tail agents
     python cli.py experiment planning ... --quick  # a smoke run: 1 seed, a few steps
 
+The default benchmark dataset is `python cli.py synth --out D --scenes 36 --seed 0` (both cities,
+400x225 camera JPEGs: 1,440 keyframes, 1,120 train and 320 val samples); `planning` on it takes about
+2 h on 2 cores with --jobs 2. `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
+
 Resumable: rerun the same command and finished runs are not retrained. Runs the experiments share
 (baseline, VLP full/minilm) are trained once. `--jobs 2` runs two trainings side by side.
 """
@@ -18,6 +22,8 @@ import argparse
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from vlp.experiment import EXPERIMENTS
 
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = __doc__.split("\n", 1)[1]
     p.add_argument("name", choices=EXPERIMENTS)
     p.add_argument("--dataroot", required=True, help="nuScenes-format dataroot (images)")
     p.add_argument("--work", required=True, help="WORK folder (tables, prompts, embeddings)")
