@@ -152,3 +152,11 @@ def test_inputs_keep_the_variants_already_rendered(tmp_path, monkeypatch):
     monkeypatch.setattr(X, "_cli", lambda argv, log: calls.append(argv))
     X._ensure_inputs(X.plan_rows("planning", setup), setup, tmp_path / "o")
     assert calls[0][0] == "build-prompts" and calls[0][-1] == "full,no-traj"  # not a rebuild with `full` alone
+
+
+def test_rows_selects_a_subset_and_names_the_rows_it_knows(tmp_path):
+    rows = X.plan_rows("prompt-fields", _setup(tmp_path))
+    assert [r.name for r in X.select_rows(rows, ("VLP no-traj", "baseline"))] == ["baseline", "VLP no-traj"]
+    assert X.select_rows(rows, ()) == rows
+    with pytest.raises(VLPError, match="'VLP no-thing'.*'VLP no-label'"):
+        X.select_rows(rows, ("VLP no-thing",))

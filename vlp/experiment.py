@@ -58,6 +58,7 @@ class Setup:
     set_items: list = field(default_factory=list)
     protocol: str = "stp3"
     jobs: int = 1  # (row, seed) runs side by side
+    rows: tuple = ()  # a subset of the experiment's rows by name (empty: all)
 
 
 def plan_rows(name: str, setup: Setup) -> list[Row]:
@@ -357,8 +358,20 @@ def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
     return results
 
 
+def select_rows(rows: list[Row], names) -> list[Row]:
+    """The rows named (in the experiment's order); an unknown name is an error listing the rows."""
+    if not names:
+        return rows
+    known = [r.name for r in rows]
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise VLPError(f"--rows: no row {', '.join(map(repr, unknown))}; this experiment's rows: "
+                       + ", ".join(map(repr, known)))
+    return [r for r in rows if r.name in set(names)]
+
+
 def run_experiment(name: str, setup: Setup) -> Path:
-    rows = plan_rows(name, setup)
+    rows = select_rows(plan_rows(name, setup), setup.rows)
     exp_dir = setup.out / name
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

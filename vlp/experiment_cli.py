@@ -41,6 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=int, default=1,
                    help="runs side by side, each with cpu_count/JOBS torch threads (default 1; on a 2-core CPU "
                         "--jobs 2 gives ~1.35x the throughput of one 2-thread run)")
+    p.add_argument("--rows", help="only these rows, comma-separated names as in the table (e.g. "
+                   "'baseline,VLP no-traj'); the summary then covers them alone")
     p.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny preset, 4 steps per run")
 
 
@@ -57,7 +59,7 @@ def run(args) -> int:
     setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=Path(args.out), lm=args.lm,
                   seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
                   batch_size=args.batch_size, set_items=args.set_items, protocol=args.protocol,
-                  jobs=args.jobs)
+                  jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()))
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1
         setup.out = setup.out / "quick"
