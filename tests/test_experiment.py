@@ -62,6 +62,10 @@ def test_summary_mean_std_and_change_vs_baseline(tmp_path):
     assert slp["metrics"]["Col% avg"]["change_pct"] == pytest.approx(-40.0)
     md = X.markdown(s, setup, 60.0)
     assert "| +SLP |" in md and "-50.0 %" in md and "0.750 +- 0.354" in md
+    # paired per seed: (0.5 - 1.0, 1.0 - 2.0) = (-0.5, -1.0)
+    assert slp["metrics"]["L2 avg"]["paired_delta"] == pytest.approx({"mean": -0.75, "std": math.sqrt(0.125), "n": 2})
+    assert "-0.750 +- 0.354" in md
+    assert "paired_delta" not in base["metrics"]["L2 avg"]
 
 
 def test_run_one_skips_a_finished_run_and_resumes_a_started_one(tmp_path, monkeypatch):

@@ -234,13 +234,19 @@ def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_met
             b = base["metrics"][label]["mean"] if base else float("nan")
             v = e["metrics"][label]["mean"]
             e["metrics"][label]["change_pct"] = (100.0 * (v - b) / b) if base and b and math.isfinite(b) else None
+            if base and base is not e:  # same seed, same data: the per-seed difference removes the seed's share
+                d = [x - y for x, y in zip(e["metrics"][label]["per_seed"], base["metrics"][label]["per_seed"])
+                     if x is not None and y is not None and math.isfinite(x) and math.isfinite(y)]
+                dm, ds = _mean_std(d)
+                e["metrics"][label]["paired_delta"] = {"mean": dm, "std": ds, "n": len(d)}
     return summary
 
 
 def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
     rows = summary["rows"]
     labels = list(rows[0]["metrics"]) if rows else []
-    head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg"]
+    head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg", "paired d L2 avg (m)",
+            "paired d Col avg (%)"]
     lines = [f"# Experiment `{summary['experiment']}`", "",
              f"Protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
              f"dataroot `{setup.dataroot}`; wall time of this invocation {wall_s / 60:.1f} min "
@@ -248,7 +254,8 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
              f"with another experiment counts here too): {summary.get('run_s', 0.0) / 60:.1f} min. "
              "Values are mean +- std over seeds "
              "(a single seed shows its value alone); "
-             "changes are relative to the group's baseline row (negative is better).", "",
+             "changes are relative to the group's baseline row (negative is better); a paired d is the "
+             "mean +- std over seeds of (row - baseline) with the same seed.", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in rows:
         cells = [e["name"], f"`{e['train_split']}`", f"`{e['eval_split']}`"]
@@ -260,6 +267,10 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
         for label in ("L2 avg", "Col% avg"):
             c = e["metrics"].get(label, {}).get("change_pct")
             cells.append("-" if c is None else f"{c:+.1f} %")
+        for label in ("L2 avg", "Col% avg"):
+            d = e["metrics"].get(label, {}).get("paired_delta")
+            cells.append("-" if not d or not d["n"] else f"{d['mean']:+.3f}" if d["n"] == 1 else
+                         f"{d['mean']:+.3f} +- {d['std']:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
     n_eval = {e["name"]: e["n_evaluated"] for e in rows}
     lines += ["", "Samples evaluated per seed: " + "; ".join(f"{k}: {v}" for k, v in n_eval.items()), ""]
