@@ -262,6 +262,9 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
         for label in labels:
             m = e["metrics"][label]
             n_ok = sum(v is not None and math.isfinite(v) for v in m["per_seed"])
+            if label == "params":  # the inference model's: the same for every seed
+                cells.append("n/a" if not math.isfinite(m["mean"]) else f"{m['mean']:,.0f}")
+                continue
             cells.append("n/a" if not math.isfinite(m["mean"]) else
                          f"{m['mean']:.3f} +- {m['std']:.3f}" if n_ok > 1 else f"{m['mean']:.3f}")
         for label in ("L2 avg", "Col% avg"):
@@ -394,7 +397,8 @@ def run_experiment(name: str, setup: Setup) -> Path:
         _ensure_inputs(rows, setup, exp_dir)
         results = run_all(name, rows, setup)
         if name == "planning":
-            extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian", "divider")]
+            extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian", "divider")] + [
+                ("params", ("n_params",)), ("ms/sample", ("latency_ms",))]
     summary = summarise(name, rows, results, setup, extra)
     run_s = 0.0
     for r, e in zip(rows, summary["rows"]):
