@@ -65,6 +65,7 @@ def test_summary_mean_std_and_change_vs_baseline(tmp_path):
     # paired per seed: (0.5 - 1.0, 1.0 - 2.0) = (-0.5, -1.0)
     assert slp["metrics"]["L2 avg"]["paired_delta"] == pytest.approx({"mean": -0.75, "std": math.sqrt(0.125), "n": 2})
     assert "-0.750 +- 0.354" in md
+    assert "| +SLP | 0.500 | 1.000 | 0.200 | 0.400 |" in md  # the per-seed table: L2 avg s0 s1, Col% avg s0 s1
     assert "paired_delta" not in base["metrics"]["L2 avg"]
 
 

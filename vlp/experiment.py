@@ -277,6 +277,14 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     n_eval = {e["name"]: e["n_evaluated"] for e in rows}
     lines += ["", "Samples evaluated per seed: " + "; ".join(f"{k}: {v}" for k, v in n_eval.items()), ""]
+    if len(summary["seeds"]) > 1:
+        seeds = summary["seeds"]
+        lines += ["Per seed:", "", "| row | " + " | ".join(f"L2 avg s{s}" for s in seeds) + " | "
+                  + " | ".join(f"Col% avg s{s}" for s in seeds) + " |", "|" + "---|" * (1 + 2 * len(seeds))]
+        for e in rows:
+            vals = [v for label in ("L2 avg", "Col% avg") for v in e["metrics"][label]["per_seed"]]
+            lines.append(f"| {e['name']} | " + " | ".join("n/a" if v is None else f"{v:.3f}" for v in vals) + " |")
+        lines.append("")
     return "\n".join(lines)
 
 
