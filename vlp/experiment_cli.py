@@ -8,8 +8,8 @@
     python cli.py experiment planning ... --quick  # a smoke run: 1 seed, a few steps
 
 The default benchmark dataset is `python cli.py synth --out D --scenes 36 --seed 0` (both cities,
-400x225 camera JPEGs: 1,440 keyframes, 1,120 train and 320 val samples); `planning` on it takes about
-2 h on 2 cores with --jobs 2. `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
+400x225 camera JPEGs: 1,440 keyframes, 1,120 train and 320 val samples); `planning` on it took 1 h 41 min
+on 2 cores with --jobs 2 (docs/results.md). `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
 
 Resumable: rerun the same command and finished runs are not retrained. Runs the experiments share
 (baseline, VLP full/minilm) are trained once. `--jobs 2` runs two trainings side by side.
