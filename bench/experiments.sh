@@ -5,6 +5,7 @@
 #   SCENES=200 PRESET=base JOBS=1 bash bench/experiments.sh out/bench-gpu   # bigger: a flag away
 #   EXPERIMENTS="planning long-tail" bash bench/experiments.sh               # a subset
 #   SEEDS=1 EXPERIMENTS="new-city prompt-fields" bash bench/experiments.sh   # fewer seeds for the rest
+#   SCENES=4 EXTRA=--quick bash bench/experiments.sh out/smoke              # a smoke run of the whole sequence
 #
 # The default benchmark dataset: `synth --scenes 36 --seed 0` (both cities alternating, 400x225 camera
 # JPEGs): 1,440 keyframes, 28 train scenes (1,120 samples) and 8 val scenes (320 samples). With the
@@ -19,6 +20,7 @@ JOBS=${JOBS:-2}
 PRESET=${PRESET:-small}
 LM=${LM:-minilm}
 EXPERIMENTS=${EXPERIMENTS:-planning long-tail lm new-city prompt-fields}
+EXTRA=${EXTRA:-}  # more `experiment` options, e.g. --quick or "--set train.lr=1e-4"
 PY=${PY:-.venv/bin/python}
 [ -x "$PY" ] || PY=python
 
@@ -34,6 +36,6 @@ if grep -qE 'amx_bf16|avx512_bf16' /proc/cpuinfo 2>/dev/null; then DTYPE=bf16; f
 for name in $EXPERIMENTS; do
   echo "== experiment $name ($(date -u +%H:%M:%S))"
   "$PY" cli.py experiment "$name" --dataroot "$D" --work "$W" --out "$DIR/exp" --lm "$LM" \
-    --seeds "$SEEDS" --preset "$PRESET" --jobs "$JOBS"
+    --seeds "$SEEDS" --preset "$PRESET" --jobs "$JOBS" $EXTRA
 done
 echo "results: $DIR/exp/<experiment>/results.md"
