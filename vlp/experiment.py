@@ -120,6 +120,12 @@ def train_args(row: Row, setup: Setup) -> list[str]:
         args += ["--batch-size", str(setup.batch_size)]
     for item in setup.set_items:
         args += ["--set", item]
+    return args + _length_args(setup)
+
+
+def _length_args(setup: Setup) -> list[str]:
+    """--epochs / --max-steps: part of a run's key, and passed again on --resume."""
+    args = []
     if setup.epochs:
         args += ["--epochs", str(setup.epochs)]
     if setup.max_steps:
@@ -155,11 +161,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
         train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
                  "--no-progress"]
         if (run_dir / "checkpoints" / "last.pt").exists():
-            train.append("--resume")
-            if setup.epochs:
-                train += ["--epochs", str(setup.epochs)]
-            if setup.max_steps:
-                train += ["--max-steps", str(setup.max_steps)]
+            train += ["--resume", *_length_args(setup)]
         else:
             train += [*train_args(row, setup), "--seed", str(seed)]
         _cli(train, log, threads)
