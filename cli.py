@@ -9,6 +9,7 @@ line (`error: ...`) with exit code 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 
@@ -24,6 +25,47 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("vlp.experiment_cli", "run one of the paper's experiments over several seeds"),
     "demo": ("vlp.demo_cli", "the main job end to end on synthetic data with the embedded default LM"),
 }
+
+# The smallest value of every numeric option (any command): checked as the option is parsed, so
+# `embed --batch-tokens -1` is refused at once. A numeric option missing here is an error of the
+# code (tests/test_cli_options.py checks that every command's numeric options are listed).
+MINIMUM: dict[str, float] = {
+    "--batch-size": 1, "--batch-tokens": 1, "--commit-every": 1, "--epochs": 1, "--jobs": 1,
+    "--limit": 0, "--max-steps": 1, "--plots": 0, "--scenes": 1, "--seed": 0, "--seeds": 1,
+    "--threads": 1, "--timeout": 0.001,
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (`error: vlp embed: argument ...`), exit 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def _ranged(option: str, base):
+    """`base` (int or float) that also refuses values below MINIMUM[option] and non-finite floats."""
+    lo = MINIMUM.get(option, 0)
+
+    def convert(text: str):
+        value = base(text)
+        if value != value or value in (float("inf"), float("-inf")) or value < lo:
+            raise argparse.ArgumentTypeError(f"must be a number >= {lo:g}, got {text!r}")
+        return value
+
+    convert.__name__ = base.__name__  # argparse's "invalid int value" message names the type
+    return convert
+
+
+def check_numeric_options(parser: argparse.ArgumentParser) -> list[str]:
+    """Give every int/float option of `parser` its range check; -> the numeric options' names."""
+    names = []
+    for action in parser._actions:
+        if action.type in (int, float) and action.option_strings:
+            option = max(action.option_strings, key=len)
+            action.type = _ranged(option, action.type)
+            names.append(option)
+    return names
 
 
 def _top_parser() -> argparse.ArgumentParser:
@@ -54,8 +96,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: command {name!r} is not available in this version", file=sys.stderr)
             return 2
         raise
-    parser = argparse.ArgumentParser(prog=f"vlp {name}", description=help_)
+    parser = _Parser(prog=f"vlp {name}", description=help_)
     module.add_arguments(parser)
+    check_numeric_options(parser)
     args = parser.parse_args(rest)
     from data.errors import VLPError
 
@@ -69,11 +112,32 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:  # `cli.py sql ... | head`: the reader left; not an error of ours
         return _broken_pipe()
+    except OSError as e:  # permission denied, read-only or full disk, ...: one line naming the file
+        if e.filename is None and e.errno not in _OS_ERRORS:
+            raise
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
+        return 2
     try:
         sys.stdout.flush()
     except BrokenPipeError:
         return _broken_pipe()
     return int(rc or 0)
+
+
+_OS_ERRORS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ELOOP, errno.EISDIR}
+
+
+def os_error_line(e: OSError) -> str:
+    """`PermissionError(13, 'Permission denied', '/w/x')` -> '/w/x: permission denied (...)'."""
+    what = e.filename if e.filename is not None else "a file"
+    if e.errno in (errno.EACCES, errno.EPERM):
+        return (f"{what}: permission denied; make it readable/writable for this user "
+                f"(e.g. `chmod u+rw {what}`, or a folder you own) and run the command again")
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"{what}: no space left on the device; free some and run the command again (it resumes)"
+    if e.errno == errno.EROFS:
+        return f"{what}: read-only file system; choose a writable folder"
+    return f"{what}: {e.strerror or e}"
 
 
 def _broken_pipe() -> int:

@@ -188,7 +188,7 @@ def test_manifest_is_checked_against_the_request_and_the_shards(work):
         TextBank.load(work, LM)
 
 
-def test_shard_checksums_are_verified_on_request(tmp_path):
+def test_shard_checksums_are_verified_by_default(tmp_path):
     work = write_cache(tmp_path / "w", PROMPTS)
     path = work / "embeddings" / LM / "part-00000.parquet"
     # rewrite shard 0 with different values but the same rows: only the checksum can tell
@@ -196,9 +196,10 @@ def test_shard_checksums_are_verified_on_request(tmp_path):
     vals = np.asarray(t.column("embedding").combine_chunks().flatten()).reshape(-1, DIM)[:, ::-1].copy()
     t = t.set_column(1, "embedding", pa.FixedSizeListArray.from_arrays(pa.array(vals.ravel(), pa.float16()), DIM))
     pq.write_table(t, path)
-    TextBank.load(work, LM)  # not checked by default (it reads every byte)
-    with pytest.raises(VLPError, match="part-00000.parquet: sha256 does not match"):
-        TextBank.load(work, LM, verify_sha256=True)
+    with pytest.raises(VLPError, match=r"part-00000.parquet: sha256 does not match the manifest's .*"
+                                       r"repair the cache with: python cli.py embed --work .* --lm tiny-lm --repair"):
+        TextBank.load(work, LM)
+    TextBank.load(work, LM, verify_sha256=False)  # the opt-out: only the checksum could tell
 
 
 def test_both_shard_readers_give_the_exact_cached_values(tmp_path):
@@ -220,7 +221,8 @@ def test_a_text_in_two_shards_or_twice_in_one_is_taken_once_first_seen(work):
         pa.array(np.zeros(t.num_rows * DIM, np.float16)), DIM))])  # repeated inside a shard, zeros second
     write_parquet_atomic(cache / "part-00002.parquet", doubled)
     m = _edit_manifest(work)
-    _edit_manifest(work, shards=[{"file": "part-00002.parquet", "rows": doubled.num_rows}] + m["shards"])  # read first
+    _edit_manifest(work, shards=[{"file": "part-00002.parquet", "rows": doubled.num_rows,
+                                       "sha256": sha256_file(cache / "part-00002.parquet")}] + m["shards"])  # read first
     bank = TextBank.load(work, LM)
     assert len(bank) == 5 and bank.emb.abs().sum(1).min() > 0  # never the zero copies
     r = bank.rows(["alp/fg/full/a3"])[0]

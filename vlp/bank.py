@@ -10,9 +10,12 @@ Stage two never runs the LM. At start-up `TextBank.load` joins
   index is built and a training step is integer indexing only (`bank.emb[rows]`).
 
 Everything is checked before training starts: the manifest (format, LM id, dim, dtype, shard
-files and row counts, optionally the shards' sha256), and that *every* needed text has an
-embedding; otherwise a `VLPError` with counts, example keys and the command that makes the
-missing files. Never a zero vector, never a failure mid-epoch.
+files and row counts), every shard's sha256 against the manifest's (hashed in the same worker
+thread that decodes the shard, so the bytes come from the page cache; `verify_sha256=False`
+skips it, never the default; cost in `bench/bench_bank.py`), and that *every* needed text has an
+embedding; otherwise a `VLPError` naming the file, with counts, example keys and the command that
+repairs or makes the missing files. Never a zero vector, never a failure mid-epoch, never a bank
+built from a shard whose bytes differ from the ones `embed` committed.
 
 Only pyarrow, duckdb, numpy and torch are imported: nothing from `pipeline` and never
 `transformers`. The join is vectorised in Arrow (dictionary encoding + `index_in` hash lookups),
@@ -85,11 +88,37 @@ def _read_shard(path: Path, dim: int, reader: str):
     return t.column("text_hash").combine_chunks().cast(pa.string()), vals
 
 
-def _copy_shard(path: Path, dim: int, reader: str, expect_hash, sel: np.ndarray, out: np.ndarray, at: int) -> None:
-    """Read one shard and copy its rows `sel` into `out[at : at + len(sel)]` (runs in a worker thread)."""
+def corrupt_shard(path: Path, why: str, repair: str) -> VLPError:
+    """The one message of a shard that does not verify: the file, what is wrong, the repair command."""
+    return VLPError(f"{path}: {why} (corrupt, truncated or replaced shard); repair the cache with: {repair}")
+
+
+def verify_shard(path: Path, entry: dict, repair: str) -> None:
+    """Raise `corrupt_shard` unless `path`'s size and sha256 are the manifest entry's."""
+    from data.io import sha256_file
+
+    if "sha256" not in entry:
+        raise corrupt_shard(path, "the manifest records no sha256 for it", repair)
+    if sha256_file(path) != entry["sha256"]:
+        raise corrupt_shard(path, "sha256 does not match the manifest's", repair)
+
+
+def _copy_shard(path: Path, dim: int, reader: str, expect_hash, sel: np.ndarray, out: np.ndarray, at: int,
+                entry: dict | None = None, repair: str = "") -> None:
+    """Verify one shard (when `entry`, the manifest's record, is given), read it and copy its rows `sel`
+    into `out[at : at + len(sel)]` (runs in a worker thread)."""
     import pyarrow.compute as pc
 
-    shard_hash, vals = _read_shard(path, dim, reader)
+    if entry is not None:
+        verify_shard(path, entry, repair)
+    if not len(sel):
+        return
+    try:
+        shard_hash, vals = _read_shard(path, dim, reader)
+    except VLPError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a damaged file seen only when verification is off
+        raise corrupt_shard(path, f"cannot be decoded ({type(e).__name__}: {str(e).splitlines()[0]})", repair) from None
     if len(shard_hash) != len(expect_hash) or not pc.all(pc.equal(shard_hash, expect_hash)).as_py():
         raise VLPError(f"{path}: shard changed while the text bank was loading; rerun")
     out[at : at + len(sel)] = vals if len(sel) == len(vals) else vals[sel]  # (k, D)
@@ -203,7 +232,7 @@ class TextBank:
         variant: str = "full",
         keys: Iterable[str] | None = None,
         dtype=None,
-        verify_sha256: bool = False,
+        verify_sha256: bool = True,
         expect_dim: int | None = None,
         progress: bool = True,
         reader: str = "duckdb",
@@ -213,7 +242,8 @@ class TextBank:
         work: the WORK folder; lm: the LM id (`WORK/embeddings/<lm>/`); variant: the prompt
         variant (`full`, `no-traj`, ...); keys: only these prompt keys (default: every prompt of
         the variant); dtype: torch dtype of `emb` (default float32; float16 halves the memory);
-        verify_sha256: also check each shard's checksum against the manifest (reads every byte);
+        verify_sha256: check each shard's sha256 against the manifest while it is read (default;
+        False skips it, e.g. for a cache verified moments ago: see `bench/bench_bank.py` for the cost);
         expect_dim: fail unless the LM's dim is this (e.g. the checkpoint's text_dim);
         reader: "duckdb" (default: decodes float16 list columns ~4x faster than pyarrow and
         reads two shards at a time) or "pyarrow"; both give identical banks.
@@ -230,6 +260,7 @@ class TextBank:
         prompts_path = work / "prompts" / "prompts.parquet"
         make_prompts = f"python cli.py build-prompts --dataroot DATAROOT --work {work} --variants {variant}"
         make_emb = f"python cli.py embed --work {work} --lm {lm}"
+        repair = f"{make_emb} --repair"
 
         # ---- prompts of the variant: key -> text_hash
         if not prompts_path.exists():
@@ -295,20 +326,29 @@ class TextBank:
 
         np_out = np.float16 if dtype == torch.float16 else np.float32
         shards = manifest["shards"]
-        # cheap checks of every shard first (existence, checksum on request, row count, column type)
+        # cheap checks of every shard first (existence, footer, row count, column type); the sha256
+        # is checked while the shard is read below, and first wherever a damaged file could mislead
         paths = []
+
+        def verify_all() -> None:  # before blaming a missing text or an undecodable file on anything else
+            if verify_sha256:
+                for sh, path in zip(shards, paths):
+                    verify_shard(path, sh, repair)
+
         for sh in shards:
             path = cache / sh["file"]
             if not path.exists():
-                raise VLPError(f"{manifest_path}: shard {sh['file']} listed in the manifest is missing at {path}; rerun: {make_emb}")
-            if verify_sha256 and "sha256" in sh:
-                from data.io import sha256_file
-
-                if sha256_file(path) != sh["sha256"]:
-                    raise VLPError(f"{path}: sha256 does not match the manifest's (corrupt or replaced shard); rerun: {make_emb}")
-            meta = pq.read_metadata(path)
+                raise VLPError(f"{manifest_path}: shard {sh['file']} listed in the manifest is missing at {path}; repair: {repair}")
+            try:
+                meta = pq.read_metadata(path)
+            except (pa.ArrowException, OSError) as e:
+                if isinstance(e, PermissionError):
+                    raise
+                if verify_sha256:
+                    verify_shard(path, sh, repair)
+                raise corrupt_shard(path, f"unreadable Parquet footer ({str(e).splitlines()[0]})", repair) from None
             if "rows" in sh and meta.num_rows != sh["rows"]:
-                raise VLPError(f"{path}: {meta.num_rows} rows, the manifest says {sh['rows']}; rerun: {make_emb}")
+                raise corrupt_shard(path, f"{meta.num_rows} rows, the manifest says {sh['rows']}", repair)
             schema = meta.schema.to_arrow_schema()
             for col in ("text_hash", "embedding"):
                 if col not in schema.names:
@@ -320,7 +360,15 @@ class TextBank:
 
         # the join, on the hashes alone (cheap to read): which shard row gives each needed text.
         # Rows of emb are numbered in shard order, so each shard fills one contiguous block.
-        shard_hashes = [pq.read_table(p, columns=["text_hash"]).column("text_hash").combine_chunks().cast(pa.string()) for p in paths]
+        shard_hashes = []
+        for sh, p in zip(shards, paths):
+            try:
+                shard_hashes.append(pq.read_table(p, columns=["text_hash"]).column("text_hash").combine_chunks().cast(pa.string()))
+            except (pa.ArrowException, OSError) as e:
+                if isinstance(e, PermissionError):
+                    raise
+                verify_all()
+                raise corrupt_shard(p, f"column 'text_hash' cannot be decoded ({str(e).splitlines()[0]})", repair) from None
         sizes = np.array([len(h) for h in shard_hashes], dtype=np.int64)
         all_shard_hash = pa.chunked_array(shard_hashes, type=pa.string()) if shard_hashes else pa.chunked_array([], type=pa.string())
         pos = pc.index_in(all_shard_hash, value_set=hashes).combine_chunks() if len(all_shard_hash) else pa.array([], pa.int32())
@@ -331,6 +379,7 @@ class TextBank:
         row_of = np.full(M, -1, dtype=np.int64)  # distinct text -> row of emb
         row_of[pos[take]] = np.arange(len(take))
         if len(take) < M:  # fail before reading a single embedding
+            verify_all()  # a damaged text_hash column looks like missing texts: name the shard instead
             missing = np.flatnonzero(row_of < 0)
             miss_keys = pc.filter(all_keys, pa.array(np.isin(key_rows, missing))).to_pylist()
             raise VLPError(
@@ -345,8 +394,9 @@ class TextBank:
         jobs = []
         for i, path in enumerate(paths):
             sel = take[starts[i] : starts[i + 1]] - bounds[i]  # local rows of shard i, ascending
-            if len(sel):
-                jobs.append((_copy_shard, path, dim, reader, shard_hashes[i], sel, out, int(starts[i])))
+            entry = shards[i] if verify_sha256 else None  # every shard is verified, also one we take no row of
+            if len(sel) or entry is not None:
+                jobs.append((_copy_shard, path, dim, reader, shard_hashes[i], sel, out, int(starts[i]), entry, repair))
         bar = None
         if progress and len(jobs) >= 4:
             from tqdm import tqdm
@@ -357,6 +407,12 @@ class TextBank:
         finally:
             if bar is not None:
                 bar.close()
+
+        bad = ~np.isfinite(out).all(axis=1) if M else np.zeros(0, bool)  # (M,) cheap; embed never commits one
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            shard = int(np.searchsorted(bounds, take[i], side="right")) - 1
+            raise corrupt_shard(paths[shard], f"{int(bad.sum())} embedding row(s) hold NaN or inf", repair)
 
         order = np.empty(M, dtype=np.int64)
         order[row_of] = np.arange(M)

@@ -250,8 +250,10 @@ def kept_note(run: Path) -> str:
 
 
 # ---------------------------------------------------------------------- main loop
-def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True) -> dict:
-    """Train; return a summary dict (steps, last losses, checkpoint path)."""
+def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True,
+          verify_cache: bool = True) -> dict:
+    """Train; return a summary dict (steps, last losses, checkpoint path). `verify_cache=False` skips
+    the sha256 check of the embedding shards (never the default)."""
     from torch.utils.data import DataLoader
 
     from vlp.data import DrivingDataset, collate, to_device
@@ -271,7 +273,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     if cfg.use_alp or cfg.use_slp:
         from vlp.bank import TextBank
 
-        bank = TextBank.load(cfg.data.work, cfg.data.lm, variant=cfg.data.variant, progress=progress and dist.main)
+        bank = TextBank.load(cfg.data.work, cfg.data.lm, variant=cfg.data.variant, progress=progress and dist.main,
+                              verify_sha256=verify_cache)
         text_dim = int(bank.dim)
     if ckpt is not None:
         saved_dim, saved_lm = ckpt.get("text_dim"), ckpt["config"]["data"]["lm"]

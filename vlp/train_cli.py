@@ -31,6 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue RUN from checkpoints/last.pt exactly")
     p.add_argument("--device", choices=["cpu", "cuda"], help="default cpu (the base preset: cuda)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-verify", action="store_true",
+                   help="skip the sha256 check of the embedding shards as the text bank reads them (default: checked)")
     p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config field, e.g. --set model.bev_channels=64 (repeatable)")
 
@@ -80,7 +82,7 @@ def run(args) -> int:
             raise VLPError(f"--{field} is required")
     from vlp.train import train
 
-    summary = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    summary = train(cfg, out, resume=args.resume, progress=not args.no_progress, verify_cache=not args.no_verify)
     if os.environ.get("RANK", "0") != "0":
         return 0
     terms = "  ".join(f"{k}={v:.4f}" for k, v in summary["losses"].items() if k.startswith("loss"))
