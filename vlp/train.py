@@ -221,16 +221,40 @@ def ckpt_dir(run: Path) -> Path:
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    """`torch.save(state)`, sealed with its sha256 (vlp/sealed.py), written atomically."""
+    import io
+
+    from vlp.sealed import seal
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    write_bytes_atomic(path, seal(buf.getvalue()))
+
+
+def checkpoint_repair(path: Path) -> str:
+    """What to do about a damaged checkpoint: the newest epoch checkpoint beside it, or retraining."""
+    path = Path(path)
+    older = sorted(p for p in path.parent.glob("epoch-*.pt") if p != path)
+    run = path.parent.parent
+    retrain = f"retrain into a new folder: python cli.py train ... --out NEW_RUN (config: {run / 'config.json'})"
+    if older and path.name == "last.pt":
+        return f"restore an earlier checkpoint (cp {older[-1]} {path}, then train --resume) or {retrain}"
+    return retrain
 
 
 def load_checkpoint(path: Path) -> dict:
+    """A checkpoint, its sha256 checked first (VLPError naming the file and the repair otherwise)."""
+    import io
+
+    from vlp.sealed import unseal
+
+    path = Path(path)
     if not path.exists():
         raise VLPError(f"no checkpoint at {path}")
+    data = unseal(path, checkpoint_repair(path))
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # a truncated / foreign file
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - verified bytes that still do not load: another torch version?
         raise VLPError(f"cannot read checkpoint {path}: {e}") from None
 
 
