@@ -12,16 +12,27 @@ FROM / DESCRIBE / SHOW / SUMMARIZE / EXPLAIN of those) are accepted, as DuckDB's
 classifies them; and before the query runs DuckDB's external file access is switched off
 (`enable_external_access=false`, only the view files readable) and the configuration is
 locked, so COPY ... TO, ATTACH, EXPORT, INSTALL or reading/writing any other file fail even if
-a statement got through. DuckDB may spill to a private temp folder outside WORK.
+a statement got through. DuckDB may spill to a private temp folder outside WORK, removed on
+every exit (an error, Ctrl-C, SIGTERM, --timeout).
+
+Integrity: a query that reads the `embeddings` view first checks each listed shard's sha256
+against its manifest and refuses a cache that does not verify (the message names the shard and
+`cli.py embed --repair`). A shard that verified is remembered by path, size and mtime in
+`$VLP_STATE_DIR/verified-shards.json` (default `~/.cache/vlp/`, never under WORK), so repeated
+queries do not hash it again. `verify=False` (`sql --no-verify`) skips the check with a warning.
+
+Stopping: the query runs in a worker thread while the main thread waits, so Ctrl-C (and
+SIGTERM, and `timeout`) reach DuckDB's `interrupt()` within a fraction of a second.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from data.errors import VLPError
@@ -44,6 +55,7 @@ class ViewFiles:
     tables: dict  # name -> Path
     prompts: Path | None
     embeddings: dict  # lm -> [Path] (shards listed in its manifest)
+    shard_sha256: dict = field(default_factory=dict)  # shard Path -> sha256 its manifest records (None: none)
 
     def all_files(self) -> list[Path]:
         files = list(self.tables.values()) + ([self.prompts] if self.prompts else [])
@@ -54,6 +66,19 @@ class ViewFiles:
 
 def _build_hint(work: Path) -> str:
     return f"python cli.py build-prompts --dataroot DATAROOT --work {work}"
+
+
+def _is_file(p: Path) -> bool:
+    """`p.is_file()`, but a symbolic-link loop or an unreadable path is an error naming it, not "missing"."""
+    try:
+        os.stat(p)
+    except FileNotFoundError:
+        return False
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise VLPError(f"{p}: symbolic link loop (the link points back to itself); replace it with the file") from None
+        raise
+    return p.is_file()
 
 
 def find_view_files(work) -> ViewFiles:
@@ -72,31 +97,93 @@ def find_view_files(work) -> ViewFiles:
     tables = {}
     for name in TABLES:
         p = tdir / f"{name}.parquet"
-        if not p.is_file():
+        if not _is_file(p):
             raise VLPError(f"{p}: table {name!r} missing; rerun `python cli.py build-tables --dataroot DATAROOT "
                            f"--work {work} --force`")
         tables[name] = p
     prompts = work / "prompts" / "prompts.parquet"
     embeddings: dict = {}
+    shard_sha256: dict = {}
     edir = work / "embeddings"
     if edir.is_dir():
         for mpath in sorted(edir.glob("*/manifest.json")):
             try:
                 man = json.loads(mpath.read_text())
                 shards = [s["file"] for s in man.get("shards", [])]
+                sums = [s.get("sha256") for s in man.get("shards", [])]
             except (OSError, ValueError, TypeError, KeyError) as e:
                 raise VLPError(f"{mpath}: unreadable embedding manifest ({e})") from None
             lm = str(man.get("lm") or mpath.parent.name)
             paths = []
-            for f in shards:
+            for f, sha in zip(shards, sums):
                 p = mpath.parent / f
-                if not p.is_file():
-                    raise VLPError(f"{mpath}: lists shard {f} but {p} does not exist (rerun `cli.py embed`)")
+                if not _is_file(p):
+                    raise VLPError(f"{mpath}: lists shard {f} but {p} does not exist; repair the cache with: "
+                                   f"{_repair_hint(work, lm)}")
                 paths.append(p)
+                shard_sha256[p] = sha
             if lm in embeddings:
                 raise VLPError(f"{mpath}: lm {lm!r} also has another manifest under {edir}")
             embeddings[lm] = paths
-    return ViewFiles(tables=tables, prompts=prompts if prompts.is_file() else None, embeddings=embeddings)
+    return ViewFiles(tables=tables, prompts=prompts if _is_file(prompts) else None, embeddings=embeddings,
+                     shard_sha256=shard_sha256)
+
+
+# ----------------------------------------------------------------------------- shard verification
+
+
+def _repair_hint(work: Path, lm: str) -> str:
+    return f"python cli.py embed --work {work} --lm {lm} --repair"
+
+
+def verified_memo_path() -> Path:
+    """Where shards that verified are remembered: `$VLP_STATE_DIR` or `~/.cache/vlp` (never WORK)."""
+    root = os.environ.get("VLP_STATE_DIR") or os.path.join(os.environ.get("XDG_CACHE_HOME") or
+                                                           os.path.expanduser("~/.cache"), "vlp")
+    return Path(root) / "verified-shards.json"
+
+
+def _stamp(p: Path) -> list:
+    st = os.stat(p)
+    return [st.st_size, st.st_mtime_ns]
+
+
+def verify_shards(files: ViewFiles, work, memo: Path | None = None) -> int:
+    """Check every embedding shard's sha256 against its manifest; VLPError naming the first bad one.
+
+    A shard whose (size, mtime) and expected sha256 match an entry of `memo` (default
+    `verified_memo_path()`) is not hashed again; newly verified shards are added to it (atomically;
+    a memo that cannot be written only costs the next query the hashing). -> shards hashed now."""
+    from data.io import sha256_file, write_json_atomic
+
+    memo = verified_memo_path() if memo is None else Path(memo)
+    try:
+        seen = json.loads(memo.read_text())
+        seen = seen if isinstance(seen, dict) else {}
+    except (OSError, ValueError):
+        seen = {}
+    hashed = 0
+    for lm, paths in files.embeddings.items():
+        for p in paths:
+            want = files.shard_sha256.get(p)
+            if not want:
+                raise VLPError(f"{p}: its manifest records no sha256, so the shard cannot be verified; repair the "
+                               f"cache with: {_repair_hint(Path(work), lm)} (or query with --no-verify)")
+            key, stamp = str(p.resolve()), _stamp(p)
+            if seen.get(key) == [*stamp, want]:
+                continue
+            hashed += 1
+            if sha256_file(p) != want:
+                seen.pop(key, None)
+                raise VLPError(f"{p}: sha256 does not match the manifest's (corrupt, truncated or replaced shard); "
+                               f"repair the cache with: {_repair_hint(Path(work), lm)} (or query with --no-verify)")
+            seen[key] = [*stamp, want]
+    if hashed:
+        try:
+            write_json_atomic(memo, seen, indent=None)
+        except OSError:
+            pass
+    return hashed
 
 
 _DUCK_SCALARS = {"float": "FLOAT", "double": "DOUBLE", "bool": "BOOLEAN", "int8": "TINYINT", "int16": "SMALLINT",
@@ -153,12 +240,14 @@ def _embeddings_sql(embeddings: dict) -> str:
 class ReadOnlySQL:
     """An in-memory DuckDB with the WORK views, locked so queries can only read.
 
-    Use as a context manager; `query(sql)` -> pyarrow.Table."""
+    Use as a context manager; `query(sql, timeout=None)` -> pyarrow.Table. `verify=False` skips the
+    sha256 check of the embedding shards (with a warning); `memo` overrides `verified_memo_path()`."""
 
-    def __init__(self, work, threads: int | None = None):
+    def __init__(self, work, threads: int | None = None, verify: bool = True, memo: Path | None = None):
         import duckdb
 
         self.work = Path(work)
+        self.verify, self.memo = verify, memo
         self.files = find_view_files(self.work)
         self._tmp = tempfile.mkdtemp(prefix="vlp-sql-")
         self.con = duckdb.connect(":memory:")
@@ -200,7 +289,7 @@ class ReadOnlySQL:
         try:
             stmts = self.con.extract_statements(sql)
         except duckdb.Error as e:
-            raise VLPError(str(e)) from None
+            raise VLPError(_duck_message(e)) from None
         if len(stmts) != 1:
             raise VLPError(f"sql: give exactly one statement (got {len(stmts)})")
         st = stmts[0]
@@ -216,20 +305,26 @@ class ReadOnlySQL:
             kind = "EXPLAIN " + (inner_st[0].type.name if inner_st else "?")
         elif kind in READ_STATEMENTS:
             return
+        elif kind == "LOAD":  # DuckDB's parser files INSTALL under LOAD too: name the statement given
+            kind = (st.query.split(None, 1) or ["LOAD"])[0].upper()
         raise VLPError(f"sql is read-only: {kind} statements are not allowed (use SELECT, WITH, DESCRIBE, "
                        "SHOW, SUMMARIZE or EXPLAIN)")
 
-    def query(self, sql: str):
+    def query(self, sql: str, timeout: float | None = None):
+        """Run one read statement -> pyarrow.Table; `timeout` seconds at most (VLPError past it)."""
         import duckdb
 
         self.check(sql)
-        try:
-            rel = self.con.sql(sql)
-            if rel is None:  # a statement without a result
-                import pyarrow as pa
+        if self.files.embeddings and re.search(r"embeddings", sql, re.IGNORECASE):  # the view, or a shard's path
+            if self.verify:
+                verify_shards(self.files, self.work, self.memo)
+            else:
+                import sys
 
-                return pa.table({})
-            return rel.to_arrow_table()
+                print(f"warning: the embedding shards of {', '.join(self.files.embeddings)} were not verified "
+                      "(--no-verify): a corrupt shard gives wrong rows", file=sys.stderr)
+        try:
+            return self._execute(sql, timeout)
         except duckdb.CatalogException as e:
             msg = str(e)
             if self.files.prompts is None and re.search(r"\bprompts\b", msg):
@@ -237,13 +332,64 @@ class ReadOnlySQL:
                                f"`{_build_hint(self.work)}` first") from None
             raise VLPError(msg) from None
         except duckdb.Error as e:
-            raise VLPError(str(e)) from None
+            raise VLPError(_duck_message(e)) from None
+
+    def _execute(self, sql: str, timeout: float | None):
+        """The query in a worker thread; the main thread waits in short joins, so Ctrl-C, SIGTERM
+        (a handler that raises) and the timeout reach `interrupt()` at once, not when DuckDB returns."""
+        import threading
+        import time
+
+        box: dict = {}
+
+        def work() -> None:
+            try:
+                rel = self.con.sql(sql)
+                if rel is None:  # a statement without a result
+                    import pyarrow as pa
+
+                    box["table"] = pa.table({})
+                else:
+                    box["table"] = rel.to_arrow_table()
+            except BaseException as e:  # noqa: BLE001 - handed to the main thread
+                box["error"] = e
+            finally:
+                done.set()
+
+        # wait on an Event, not Thread.join: a KeyboardInterrupt inside join() can leave the thread
+        # looking finished while DuckDB still runs, and closing a busy connection aborts the process
+        done = threading.Event()
+        th = threading.Thread(target=work, name="vlp-sql", daemon=True)
+        deadline = None if timeout is None else time.monotonic() + timeout
+        th.start()
+        try:
+            while not done.wait(0.05):
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise VLPError(f"sql: the query ran past --timeout {timeout:g} s and was stopped")
+        except BaseException:
+            while not done.is_set():  # DuckDB checks for the interrupt often; repeat it if it came early
+                self.con.interrupt()
+                done.wait(0.05)
+            raise
+        if "error" in box:
+            raise box["error"]
+        return box["table"]
 
 
-def run_query(work, sql: str, threads: int | None = None):
-    """-> pyarrow.Table of the query's result (read-only)."""
-    with ReadOnlySQL(work, threads=threads) as db:
-        return db.query(sql)
+def _duck_message(e) -> str:
+    """DuckDB's message, except advice that cannot be followed here (SET is locked in sql)."""
+    msg = str(e)
+    if "max_expression_depth" in msg:
+        return (re.sub(r"\s*Use \"?SET max_expression_depth.*$", "", msg)
+                + " Simplify the query (nest fewer expressions); sql's configuration is locked, SET is not available.")
+    return msg
+
+
+def run_query(work, sql: str, threads: int | None = None, timeout: float | None = None, verify: bool = True,
+              memo: Path | None = None):
+    """-> pyarrow.Table of the query's result (read-only; see ReadOnlySQL)."""
+    with ReadOnlySQL(work, threads=threads, verify=verify, memo=memo) as db:
+        return db.query(sql, timeout=timeout)
 
 
 # ----------------------------------------------------------------------------- output formats

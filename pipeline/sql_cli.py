@@ -3,6 +3,8 @@
 Runs one read-only DuckDB query over the views samples, agents, lanes, cameras, prompts and
 embeddings of WORK (pipeline/sql.py). Output: an aligned table by default; csv / json to
 stdout or --out; parquet needs --out. SQL errors print DuckDB's message, exit 2.
+A query over the embeddings is refused while a shard does not verify (`--no-verify` skips the
+check); `--timeout SECONDS` bounds a query, and Ctrl-C / SIGTERM stop it within a second.
 Examples: docs/sql-examples.md.
 """
 from __future__ import annotations
@@ -16,12 +18,29 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, help="write to FILE (atomically) instead of stdout; "
                                                     "not inside WORK")
     parser.add_argument("--threads", type=int, default=None, help="DuckDB threads (default: all cores)")
+    parser.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                        help="stop the query after this many seconds (exit 2); Ctrl-C stops it at any time")
+    parser.add_argument("--no-verify", action="store_true",
+                        help="skip the sha256 check of the embedding shards (a warning says so)")
+
+
+def _exit_on_sigterm() -> None:
+    """SIGTERM unwinds like Ctrl-C (the query is interrupted, the temp folder removed), exit 143."""
+    import signal
+    import threading
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, stop)
 
 
 def run(args) -> int:
     from pipeline.sql import check_out, run_query, write_result
 
     check_out(args.out, args.work)  # refuse a bad --out before running the query
-    table = run_query(args.work, args.query, threads=args.threads)
+    _exit_on_sigterm()
+    table = run_query(args.work, args.query, threads=args.threads, timeout=args.timeout, verify=not args.no_verify)
     write_result(table, args.format, out=args.out, work=args.work)
     return 0
