@@ -129,10 +129,16 @@ _OS_ERRORS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT
 
 def os_error_line(e: OSError) -> str:
     """`PermissionError(13, 'Permission denied', '/w/x')` -> '/w/x: permission denied (...)'."""
+    import os
+
     what = e.filename if e.filename is not None else "a file"
     if e.errno in (errno.EACCES, errno.EPERM):
-        return (f"{what}: permission denied; make it readable/writable for this user "
-                f"(e.g. `chmod u+rw {what}`, or a folder you own) and run the command again")
+        if e.filename is not None and not os.path.lexists(e.filename):  # creating it failed: the folder
+            folder = os.path.dirname(os.path.abspath(e.filename))
+            return (f"{what}: cannot be created, permission denied in the folder {folder}; make the folder "
+                    f"writable for this user (e.g. `chmod u+w {folder}`) or use a folder you own")
+        return (f"{what}: permission denied; make it readable (and writable, where the command writes it) for "
+                f"this user (e.g. `chmod u+rw {what}`) or use a copy you own, and run the command again")
     if e.errno in (errno.ENOSPC, errno.EDQUOT):
         return f"{what}: no space left on the device; free some and run the command again (it resumes)"
     if e.errno == errno.EROFS:

@@ -112,8 +112,7 @@ def run(args) -> int:
             pending = pending[: args.limit]
         scope = f" (shard {i}/{n})" if n > 1 else ""
         if not pending:
-            print(f"{spec.id}: cache {cache.root} is up to date{scope}: {len(done)} texts committed, "
-                  f"{len(texts)} distinct prompt texts")
+            print(f"{spec.id}: cache {cache.root} is up to date: {_cache_counts(done, texts, shard)}")
             return 0
         log(f"{spec.id}: {len(pending)} new of {len(texts)} distinct texts{scope}; weights {weights.source}")
         n_new, n_trunc = embed_pending(cache, spec, args, weights, pending, texts)
@@ -123,10 +122,22 @@ def run(args) -> int:
     if n_trunc:
         C.warn(f"{n_trunc} of {n_new} texts exceed {spec.id}'s context of {spec.max_length} tokens and were "
                "truncated (column `truncated`)")
-    total = (cache.read_manifest() or {}).get("rows", 0)
+    done = cache.committed_hashes(cache.read_manifest())
     print(f"{spec.id}: embedded {n_new} texts{scope} in {dt:.1f} s ({n_new / dt:.0f} texts/s); "
-          f"cache {cache.root} holds {total} rows")
+          f"cache {cache.root}: {_cache_counts(done, texts, shard)}")
     return 0
+
+
+def _cache_counts(done: set, texts: dict, shard: tuple[int, int]) -> str:
+    """What is committed, the shard's own share apart from the whole cache's (other shard runs' rows)."""
+    from pipeline.cache import shard_of
+
+    whole = f"{sum(h in done for h in texts)} of {len(texts)} distinct prompt texts committed"
+    i, n = shard
+    if n == 1:
+        return whole
+    mine = [h for h in texts if shard_of(h, n) == i]
+    return f"shard {i}/{n}: {sum(h in done for h in mine)} of its {len(mine)} texts committed; whole cache: {whole}"
 
 
 def embed_pending(cache, spec, args, weights, pending: list[str], texts: dict[str, str]) -> tuple[int, int]:

@@ -45,7 +45,8 @@ def write_embeddings(work: Path, lm: str, hashes, dim: int, dtype, listed=True, 
     pq.write_table(t, d / "part-00000.parquet")
     if extra_unlisted:  # a shard being written by an interrupted run: not in the manifest
         pq.write_table(t, d / "part-00001.parquet")
-    shards = [{"file": "part-00000.parquet", "rows": len(hashes), "sha256": "x"}] if listed else []
+    shards = [{"file": "part-00000.parquet", "rows": len(hashes),
+                "sha256": hashlib.sha256((d / "part-00000.parquet").read_bytes()).hexdigest()}] if listed else []
     (d / "manifest.json").write_text(json.dumps({"format": 1, "lm": lm, "dim": dim, "rows": len(hashes),
                                                  "dtype": np.dtype(dtype).name, "shards": shards}))
     return emb
