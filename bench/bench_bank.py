@@ -6,7 +6,8 @@
 Writes WORK/prompts/prompts.parquet (key, paradigm, kind, variant, token, text_hash) and
 WORK/embeddings/bench-lm/part-*.parquet + manifest.json in the contract's format into a temp
 folder, then measures, each load in a fresh subprocess (so peak RSS is the bank's own):
-- `TextBank.load` wall time and peak RSS (float32 and float16 banks; DuckDB vs pyarrow shard reader);
+- `TextBank.load` wall time and peak RSS (float32 and float16 banks; DuckDB vs pyarrow shard reader;
+  with the default sha256 verification of every shard vs `verify_sha256=False`: column `...:noverify`);
 - resolving all prompt keys to rows (`bank.rows`, one vectorised call) vs a plain Python dict;
 - the per-step lookup `bank.emb[rows]` for a batch (default 8 samples x 60 agents + 8 SLP rows),
   in microseconds, and its share of a training step of `--step-ms` (a placeholder: pass the
@@ -91,7 +92,7 @@ def _rss_mb(field: str = "VmHWM") -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def child(work: str, dtype_name: str, batch: int, agents: int, reps: int, reader: str) -> None:
+def child(work: str, dtype_name: str, batch: int, agents: int, reps: int, reader: str, verify: bool = True) -> None:
     """One fresh process: load, resolve, look up; print a JSON line."""
     import pyarrow.compute  # noqa: F401  (a training process has pyarrow loaded: time the bank, not the import)
     import pyarrow.parquet as pq
@@ -102,7 +103,7 @@ def child(work: str, dtype_name: str, batch: int, agents: int, reps: int, reader
     torch.set_num_threads(1)
     rss0 = _rss_mb()
     t = time.perf_counter()
-    bank = TextBank.load(work, LM, dtype=getattr(torch, dtype_name), progress=False, reader=reader)
+    bank = TextBank.load(work, LM, dtype=getattr(torch, dtype_name), progress=False, reader=reader, verify_sha256=verify)
     load_s = time.perf_counter() - t
     rss_load, rss_now = _rss_mb(), _rss_mb("VmRSS")
     keys = pq.read_table(Path(work) / "prompts" / "prompts.parquet", columns=["key"]).column("key").to_pylist()
@@ -130,7 +131,7 @@ def child(work: str, dtype_name: str, batch: int, agents: int, reps: int, reader
         times.append(time.perf_counter() - t)
     assert x.shape == (n_look, bank.dim)
     print(json.dumps({
-        "dtype": dtype_name, "reader": reader, "rows": len(bank), "keys": len(bank.keys), "dim": bank.dim, "load_s": load_s,
+        "dtype": dtype_name, "reader": reader, "verify": verify, "rows": len(bank), "keys": len(bank.keys), "dim": bank.dim, "load_s": load_s,
         "rss_start_mb": rss0, "rss_after_load_mb": rss_load, "rss_now_mb": rss_now, "peak_rss_mb": _rss_mb(),
         "emb_mb": bank.emb.element_size() * bank.emb.nelement() / 2**20,
         "resolve_s": statistics.median(res), "dict_build_s": dict_build, "dict_lookup_s": dict_lookup,
@@ -150,12 +151,12 @@ def main() -> None:
     ap.add_argument("--step-ms", type=float, default=250.0, help="placeholder training step time to compare the lookup with")
     ap.add_argument("--repeat", type=int, default=3, help="fresh-process runs per bank dtype (medians)")
     ap.add_argument("--work", default=None, help="reuse / keep this folder instead of a temp one")
-    ap.add_argument("--configs", default="float32:duckdb,float16:duckdb,float32:pyarrow",
-                    help="bank dtype:shard reader columns (the first is the reference for ratios)")
-    ap.add_argument("--child", nargs=3, metavar=("WORK", "DTYPE", "READER"), help=argparse.SUPPRESS)
+    ap.add_argument("--configs", default="float32:duckdb,float32:duckdb:noverify,float16:duckdb,float32:pyarrow",
+                    help="bank dtype:shard reader[:noverify] columns (the first is the reference for ratios)")
+    ap.add_argument("--child", nargs=4, metavar=("WORK", "DTYPE", "READER", "VERIFY"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
-        child(a.child[0], a.child[1], a.batch, a.agents, a.reps, a.child[2])
+        child(a.child[0], a.child[1], a.batch, a.agents, a.reps, a.child[2], a.child[3] == "verify")
         return
     tmp = None
     if a.work:
@@ -172,8 +173,9 @@ def main() -> None:
         runs: dict[str, list[dict]] = {c: [] for c in a.configs.split(",")}
         for _ in range(a.repeat):  # interleaved, each in a fresh process; medians reported
             for conf in runs:
-                dt, reader = conf.split(":")
-                cmd = [sys.executable, __file__, "--child", str(work), dt, reader, "--batch", str(a.batch), "--agents", str(a.agents), "--reps", str(a.reps)]
+                dt, reader, *flag = conf.split(":")
+                verify = "noverify" if flag == ["noverify"] else "verify"
+                cmd = [sys.executable, __file__, "--child", str(work), dt, reader, verify, "--batch", str(a.batch), "--agents", str(a.agents), "--reps", str(a.reps)]
                 out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
                 if out.returncode:
                     sys.exit(out.stderr)
@@ -182,7 +184,7 @@ def main() -> None:
         r0 = results[0]
         print(f"\ntext bank, {r0['keys']:,} prompt keys -> {r0['rows']:,} rows x D={r0['dim']} (cache float16; torch 1 thread; "
               f"medians of {a.repeat} fresh processes per column)")
-        print(f"{'metric':<48}" + "".join(f"{c:>16}" for c in runs))
+        print(f"{'metric':<48}" + "".join(f"{c:>24}" for c in runs))
         rows = [
             ("TextBank.load wall (s)", "load_s", "{:.2f}"),
             ("emb tensor (MiB)", "emb_mb", "{:.0f}"),
@@ -197,10 +199,10 @@ def main() -> None:
             ("  p90 (us)", "lookup_p90_us", "{:.1f}"),
         ]
         for label, k, fmt in rows:
-            print(f"{label:<48}" + "".join(f"{fmt.format(r[k]):>16}" for r in results))
-        print(f"{'load time / first column':<48}" + "".join(f"{r['load_s'] / r0['load_s']:>15.2f}x" for r in results))
-        print(f"{'dict (build+lookup) / Arrow join':<48}" + "".join(f"{(r['dict_build_s'] + r['dict_lookup_s']) / r['resolve_s']:>15.1f}x" for r in results))
-        print(f"{'lookup share of a ' + format(a.step_ms, 'g') + ' ms step (placeholder)':<48}" + "".join(f"{r['lookup_us'] / (a.step_ms * 1e3) * 100:>15.3f}%" for r in results))
+            print(f"{label:<48}" + "".join(f"{fmt.format(r[k]):>24}" for r in results))
+        print(f"{'load time / first column':<48}" + "".join(f"{r['load_s'] / r0['load_s']:>23.2f}x" for r in results))
+        print(f"{'dict (build+lookup) / Arrow join':<48}" + "".join(f"{(r['dict_build_s'] + r['dict_lookup_s']) / r['resolve_s']:>23.1f}x" for r in results))
+        print(f"{'lookup share of a ' + format(a.step_ms, 'g') + ' ms step (placeholder)':<48}" + "".join(f"{r['lookup_us'] / (a.step_ms * 1e3) * 100:>23.3f}%" for r in results))
         print(f"machine load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", file=sys.stderr)
     finally:
         if tmp and not a.work:

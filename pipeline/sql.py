@@ -258,7 +258,12 @@ class ReadOnlySQL:
             if self.files.prompts is not None:
                 p = self.files.prompts
                 con.execute(f"CREATE VIEW prompts AS SELECT {_select_list(p)} FROM read_parquet({_q(p)})")
-            con.execute(f"CREATE VIEW embeddings AS {_embeddings_sql(self.files.embeddings)}")
+            self._embeddings_error = None
+            try:  # DuckDB reads the shards' footers here; a damaged one must not take the other views down
+                con.execute(f"CREATE VIEW embeddings AS {_embeddings_sql(self.files.embeddings)}")
+            except duckdb.Error as e:
+                self._embeddings_error = str(e).splitlines()[0]
+                con.execute(f"CREATE VIEW embeddings AS {_embeddings_sql({})}")
             allowed = ", ".join(_q(p.resolve()) for p in self.files.all_files())
             con.execute(f"SET temp_directory = {_q(self._tmp)}")
             if threads:
@@ -318,7 +323,12 @@ class ReadOnlySQL:
         if self.files.embeddings and re.search(r"embeddings", sql, re.IGNORECASE):  # the view, or a shard's path
             if self.verify:
                 verify_shards(self.files, self.work, self.memo)
-            else:
+            if self._embeddings_error is not None:  # unreadable although verified, or not verified
+                lms = ", ".join(self.files.embeddings)
+                raise VLPError(f"{self.work / 'embeddings'}: the shards of {lms} cannot be read "
+                               f"({self._embeddings_error}); repair the cache with: "
+                               f"{_repair_hint(self.work, lms if len(self.files.embeddings) == 1 else 'LM')}")
+            if not self.verify:
                 import sys
 
                 print(f"warning: the embedding shards of {', '.join(self.files.embeddings)} were not verified "

@@ -1,0 +1,388 @@
+"""Integrity end to end (issue 14): no command uses corrupt data silently, every failure is one line.
+
+One test (or a parametrized family) per probe of docs/reliability.md: damaged shards and
+checkpoints (flipped bytes at several offsets, a truncated file) stop `train`, `train --resume`,
+`evaluate` and `sql` with one line naming the file and the repair; permission errors (run as the
+user `nobody`), an empty annotation table and out-of-range options are one line with exit 2; a
+running `sql` query stops on --timeout, Ctrl-C and SIGTERM and leaves no temp folder.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+import cli
+from test_data import build_work
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """(dataroot, WORK) of tests/test_data.py with lm 'fake', and RUN: a 2-step tiny run on it."""
+    root = tmp_path_factory.mktemp("integrity")
+    dataroot, work = build_work(root)
+    run = root / "run"
+    assert cli.main(["train", "--dataroot", str(dataroot), "--work", str(work), "--lm", "fake", "--preset", "tiny",
+                     "--out", str(run), "--max-steps", "2", "--no-progress"]) == 0
+    return dataroot, work, run
+
+
+def one_error_line(capsys, *must_contain: str) -> str:
+    """stderr holds exactly one `error: ...` line, no traceback, and it contains each of `must_contain`."""
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for s in must_contain:
+        assert s in lines[0], (s, lines[0])
+    return lines[0]
+
+
+def copy_work(work: Path, dst: Path) -> Path:
+    shutil.copytree(work, dst)
+    return dst
+
+
+def flip(path: Path, offset: int, n: int = 16) -> None:
+    """Invert `n` bytes of `path` from `offset` (in place)."""
+    b = bytearray(path.read_bytes())
+    for i in range(offset, min(offset + n, len(b))):
+        b[i] ^= 0xFF
+    path.write_bytes(bytes(b))
+
+
+def column_offset(shard: Path, column: str) -> int:
+    """Byte offset of the middle of `column`'s first column chunk in a Parquet file."""
+    col = pq.ParquetFile(shard).metadata.row_group(0)
+    for i in range(col.num_columns):
+        c = col.column(i)
+        if c.path_in_schema.split(".")[0] == column:
+            start = c.dictionary_page_offset or c.data_page_offset
+            return start + c.total_compressed_size // 2
+    raise KeyError(column)
+
+
+def train_args(dataroot, work, out, *extra):
+    return ["train", "--dataroot", str(dataroot), "--work", str(work), "--lm", "fake", "--preset", "tiny",
+            "--out", str(out), "--max-steps", "1", "--no-progress", *extra]
+
+
+# ----------------------------------------------------------------------------- embedding shards
+
+def shard_offsets(shard: Path) -> dict:
+    size = shard.stat().st_size
+    return {"embedding values": column_offset(shard, "embedding"), "text_hash column": column_offset(shard, "text_hash"),
+            "header": 0, "a tenth in": size // 10, "middle": size // 2, "footer": size - 24}
+
+
+@pytest.mark.parametrize("where", ["embedding values", "text_hash column", "header", "a tenth in", "middle", "footer"])
+def test_a_shard_with_flipped_bytes_stops_train_and_sql_naming_it_and_the_repair(world, tmp_path, capsys, where):
+    dataroot, work, _ = world
+    w = copy_work(work, tmp_path / "work")
+    shard = w / "embeddings" / "fake" / "part-00000.parquet"
+    flip(shard, shard_offsets(shard)[where])
+    repair = f"python cli.py embed --work {w} --lm fake --repair"
+    assert cli.main(train_args(dataroot, w, tmp_path / "run")) == 2
+    one_error_line(capsys, str(shard), "sha256 does not match", repair)
+    assert not (tmp_path / "run" / "checkpoints").exists()
+    assert cli.main(["sql", "--work", str(w), "SELECT count(*), max(list_max(embedding)) FROM embeddings"]) == 2
+    one_error_line(capsys, str(shard), "sha256 does not match", repair)
+    assert cli.main(["sql", "--work", str(w), "SELECT count(*) FROM samples"]) == 0  # other views still answer
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("verify", [True, False])
+def test_a_truncated_shard_is_one_line_naming_it(world, tmp_path, capsys, verify):
+    """Also with `--no-verify` (which trusts the bytes): the unreadable footer names the shard."""
+    dataroot, work, _ = world
+    w = copy_work(work, tmp_path / "work")
+    shard = w / "embeddings" / "fake" / "part-00000.parquet"
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    assert cli.main(train_args(dataroot, w, tmp_path / "run", *([] if verify else ["--no-verify"]))) == 2
+    one_error_line(capsys, str(shard), "--repair")
+    assert cli.main(["sql", "--work", str(w), "SELECT count(*) FROM embeddings"]) == 2
+    one_error_line(capsys, str(shard), "--repair")
+
+
+def test_sql_remembers_verified_shards_by_size_and_mtime(world, tmp_path):
+    from pipeline.sql import find_view_files, verify_shards
+
+    w = copy_work(world[1], tmp_path / "work")
+    memo = tmp_path / "state" / "verified.json"
+    files = find_view_files(w)
+    assert verify_shards(files, w, memo) == 1  # hashed once
+    assert verify_shards(files, w, memo) == 0  # then remembered
+    shard = w / "embeddings" / "fake" / "part-00000.parquet"
+    st = shard.stat()
+    os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns + 10**10))  # same bytes, new time: hashed again
+    assert verify_shards(files, w, memo) == 1
+    flip(shard, shard.stat().st_size // 2)  # same size, a new mtime: hashed, and refused
+    from data.errors import VLPError
+
+    with pytest.raises(VLPError, match="part-00000.parquet: sha256 does not match"):
+        verify_shards(files, w, memo)
+    with pytest.raises(VLPError, match="sha256 does not match"):  # and not remembered as good
+        verify_shards(files, w, memo)
+
+
+def test_sql_no_verify_reads_a_damaged_cache_with_a_warning(world, tmp_path, capsys):
+    w = copy_work(world[1], tmp_path / "work")
+    shard = w / "embeddings" / "fake" / "part-00000.parquet"
+    flip(shard, column_offset(shard, "embedding"), n=4)
+    assert cli.main(["sql", "--work", str(w), "--no-verify", "SELECT count(*) FROM embeddings"]) == 0
+    assert "were not verified (--no-verify)" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- checkpoints
+
+@pytest.mark.parametrize("frac", [0.0, 0.25, 0.5, 0.75, 0.999])
+def test_a_checkpoint_with_flipped_bytes_stops_resume_and_evaluate(world, tmp_path, capsys, frac):
+    dataroot, work, run = world
+    r = tmp_path / "run"
+    shutil.copytree(run, r)
+    ckpt = r / "checkpoints" / "last.pt"
+    flip(ckpt, int(ckpt.stat().st_size * frac), n=64)
+    before = ckpt.read_bytes()
+    assert cli.main(train_args(dataroot, work, r, "--resume", "--max-steps", "3")) == 2
+    one_error_line(capsys, str(ckpt), "python cli.py train")
+    assert cli.main(["evaluate", "--run", str(r), "--split", "val", "--plots", "0"]) == 2
+    one_error_line(capsys, str(ckpt))
+    assert ckpt.read_bytes() == before and not list(r.glob("eval-*.json"))
+
+
+def test_checkpoints_stay_plain_torch_files_and_a_truncated_one_is_refused(world, tmp_path, capsys):
+    import torch
+
+    from vlp.train import load_checkpoint
+
+    dataroot, work, run = world
+    ckpt = run / "checkpoints" / "last.pt"
+    plain = torch.load(ckpt, map_location="cpu", weights_only=False)  # the seal is a zip comment
+    assert plain["step"] == load_checkpoint(ckpt)["step"] == 2
+    r = tmp_path / "run"
+    shutil.copytree(run, r)
+    short = r / "checkpoints" / "last.pt"
+    short.write_bytes(ckpt.read_bytes()[:-100])
+    assert cli.main(["evaluate", "--run", str(r), "--split", "val", "--plots", "0"]) == 2
+    one_error_line(capsys, str(short), "no checksum")
+
+
+# ----------------------------------------------------------------------------- permissions (as a non-root user)
+
+def _nobody():
+    import pwd
+
+    try:
+        return pwd.getpwnam("nobody")
+    except KeyError:
+        return None
+
+
+def as_unprivileged(warm: list[str], probe: list[str]) -> tuple[int, str]:
+    """Run `cli.main(probe)` as a non-root user -> (exit code, stderr).
+
+    As root: fork, drop to `nobody` and run in the child. The interpreter's own files may not be
+    readable by `nobody` (here it lives under /root), so the child is forked after `cli.main(warm)`
+    ran once as root with every module the probe needs already imported."""
+    import tempfile
+
+    if os.geteuid() != 0:  # already unprivileged: the permission bits apply as they are
+        err = tempfile.TemporaryFile(mode="w+")
+        old = os.dup(2)
+        os.dup2(err.fileno(), 2)
+        try:
+            rc = cli.main(probe)
+        finally:
+            sys.stderr.flush()
+            os.dup2(old, 2)
+        err.seek(0)
+        return rc, err.read()
+    user = _nobody()
+    if user is None:
+        pytest.skip("no user 'nobody' to run the permission probe as")
+    assert cli.main(warm) == 0
+    err = tempfile.TemporaryFile(mode="w+")
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 99
+        try:
+            os.dup2(err.fileno(), 2)
+            sys.stderr = os.fdopen(2, "w", closefd=False)
+            os.setgroups([])
+            os.setgid(user.pw_gid)
+            os.setuid(user.pw_uid)
+            code = int(cli.main(probe))
+        except BaseException:  # noqa: BLE001 - a traceback is a failure of the probe
+            import traceback
+
+            traceback.print_exc()
+        finally:
+            sys.stderr.flush()
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    err.seek(0)
+    return os.waitstatus_to_exitcode(status), err.read()
+
+
+def world_readable_copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    for p in [dst, *dst.rglob("*")]:
+        p.chmod(0o777 if p.is_dir() else 0o666)
+    return dst
+
+
+@pytest.fixture
+def shared_tmp():
+    """A folder `nobody` can use (pytest's tmp_path is private to root)."""
+    import tempfile
+
+    d = Path(tempfile.mkdtemp(prefix="vlp-integrity-"))
+    d.chmod(0o777)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def assert_one_line(rc: int, err: str, *must_contain: str) -> None:
+    lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, (rc, err)
+    for s in must_contain:
+        assert s in lines[0], (s, lines[0])
+
+
+def test_an_unreadable_dataset_file_is_one_line_naming_it(synth_root_noimg, shared_tmp):
+    root = world_readable_copy(synth_root_noimg, shared_tmp / "root")
+    bad = root / "v1.0-synth" / "sample_data.json"
+    bad.chmod(0o000)
+    warm = ["build-tables", "--dataroot", str(synth_root_noimg), "--work", str(shared_tmp / "warm"), "--quiet", "--jobs", "1"]
+    rc, err = as_unprivileged(warm, ["build-tables", "--dataroot", str(root), "--work", str(shared_tmp / "w"),
+                                     "--quiet", "--jobs", "1"])
+    assert_one_line(rc, err, str(bad), "permission denied")
+    assert not (shared_tmp / "w" / "tables" / "manifest.json").exists()
+
+
+def test_a_read_only_embeddings_folder_is_one_line_naming_it(world, shared_tmp):
+    _, work, _ = world
+    w = world_readable_copy(work, shared_tmp / "work")
+    (w / "embeddings").chmod(0o555)
+    # the warm-up (as root, on another copy) imports what embed needs up to its first write
+    warm = ["embed", "--work", str(copy_work(work, shared_tmp / "warm")), "--lm", "minilm", "--limit", "0", "--no-progress"]
+    rc, err = as_unprivileged(warm, ["embed", "--work", str(w), "--lm", "minilm", "--no-progress"])
+    assert_one_line(rc, err, str(w / "embeddings"), "permission denied")
+
+
+# ----------------------------------------------------------------------------- tables, options
+
+def test_an_empty_annotation_table_is_refused_at_build_tables(synth_root_noimg, tmp_path, capsys):
+    root = tmp_path / "root"
+    shutil.copytree(synth_root_noimg, root)
+    (root / "v1.0-synth" / "sample_annotation.json").write_text("[]")
+    assert cli.main(["build-tables", "--dataroot", str(root), "--work", str(tmp_path / "w"), "--quiet"]) == 2
+    one_error_line(capsys, "sample_annotation.json", "holds no annotations")
+    assert not (tmp_path / "w" / "tables" / "manifest.json").exists()
+
+
+def numeric_options() -> list[tuple[str, str]]:
+    import importlib
+
+    out = []
+    for name, (module, help_) in cli.COMMANDS.items():
+        parser = cli._Parser(prog=f"vlp {name}")
+        importlib.import_module(module).add_arguments(parser)
+        out += [(name, opt) for opt in cli.check_numeric_options(parser)]
+    return out
+
+
+def test_every_numeric_option_has_a_declared_range():
+    opts = numeric_options()
+    assert ("embed", "--batch-tokens") in opts and ("sql", "--timeout") in opts
+    assert sorted({o for _, o in opts} - set(cli.MINIMUM)) == []
+
+
+@pytest.mark.parametrize("command,option", numeric_options())
+def test_an_out_of_range_numeric_option_is_one_line_exit_2(command, option, capsys):
+    bad = str(cli.MINIMUM[option] - 1) if cli.MINIMUM[option] >= 1 else "-1"
+    with pytest.raises(SystemExit) as e:
+        cli.main([command, option, bad])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"error: vlp {command}: argument {option}"), err
+    assert f"must be a number >= {cli.MINIMUM[option]:g}" in err
+
+
+def test_nan_and_words_are_refused_too(capsys):
+    for argv in (["sql", "--timeout", "nan", "--work", "w", "SELECT 1"], ["embed", "--work", "w", "--batch-tokens", "lots"]):
+        with pytest.raises(SystemExit) as e:
+            cli.main(argv)
+        assert e.value.code == 2 and capsys.readouterr().err.count("\n") == 1
+
+
+# ----------------------------------------------------------------------------- sql: stopping, messages
+
+CROSS = "SELECT count(*) FROM range(100000000) a, range(100000000) b WHERE a.range + b.range = 7"
+
+
+def sql_process(work: Path, tmpdir: Path, *extra) -> subprocess.Popen:
+    env = {**os.environ, "TMPDIR": str(tmpdir), "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, str(REPO / "cli.py"), "sql", "--work", str(work), "--threads", "1",
+                             *extra, CROSS], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a shell's & ignores it
+
+
+def wait_running(p: subprocess.Popen, tmpdir: Path, limit: float = 30.0) -> None:
+    """Until the query runs: its temp folder exists (made when the views open) and a moment more."""
+    t = time.monotonic()
+    while not any(tmpdir.iterdir()):
+        assert p.poll() is None and time.monotonic() - t < limit, p.communicate()
+        time.sleep(0.05)
+    time.sleep(0.5)
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_running_query_stops_within_a_second_on_ctrl_c_and_sigterm_leaving_no_temp_files(world, tmp_path, sig, code):
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    p = sql_process(world[1], tmpdir)
+    wait_running(p, tmpdir)
+    t = time.monotonic()
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=30)
+    # DuckDB stops within ~0.2 s here; the slack is for a busy machine, not for the design
+    assert time.monotonic() - t < 1.5 and p.returncode == code, (p.returncode, err)
+    assert "Traceback" not in err and list(tmpdir.iterdir()) == []
+
+
+def test_sql_timeout_stops_a_query_with_one_line(world, tmp_path):
+    tmpdir = tmp_path / "tmp"
+    tmpdir.mkdir()
+    t = time.monotonic()
+    p = sql_process(world[1], tmpdir, "--timeout", "0.5")
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 2 and err.strip().splitlines() == ["error: sql: the query ran past --timeout 0.5 s and was stopped"]
+    assert time.monotonic() - t < 20 and list(tmpdir.iterdir()) == []
+
+
+def test_sql_messages_name_what_was_given(world, tmp_path, capsys):
+    work = world[1]
+    assert cli.main(["sql", "--work", str(work), "INSTALL httpfs"]) == 2
+    one_error_line(capsys, "INSTALL statements are not allowed")
+    assert cli.main(["sql", "--work", str(work), "SELECT " + "(" * 1200 + "1" + ")" * 1200]) == 2
+    line = one_error_line(capsys, "expression depth")
+    assert "SET max_expression_depth" not in line and "SET is not available" in line
+    w = copy_work(work, tmp_path / "work")
+    lanes = w / "tables" / "lanes.parquet"
+    lanes.unlink()
+    lanes.symlink_to(lanes)
+    assert cli.main(["sql", "--work", str(w), "SELECT 1"]) == 2
+    one_error_line(capsys, str(lanes), "symbolic link loop")
