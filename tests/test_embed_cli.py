@@ -146,9 +146,14 @@ def test_n_shard_runs_equal_one_run(tmp_path, weights, capsys):
     one = write_prompts(tmp_path / "one", rows)
     many = write_prompts(tmp_path / "many", rows)
     assert embed(one, "--weights", weights[0]) == 0
+    from pipeline.cache import shard_of
+
+    mine = [sum(shard_of(h, 3) == i for h in distinct(rows)) for i in range(3)]
     for i in range(3):  # concurrent shard commits merging into one manifest: tests/test_cache.py
         assert embed(many, "--weights", weights[0], "--shard", f"{i}/3", "--commit-every", 25) == 0
-    assert "(shard 2/3)" in capsys.readouterr().out
+        out = capsys.readouterr().out  # the shard's own texts apart from the whole cache's
+        assert f"(shard {i}/3)" in out and f"shard {i}/3: {mine[i]} of its {mine[i]} texts committed; " \
+            f"whole cache: {sum(mine[:i + 1])} of 300 distinct prompt texts committed" in out
     m1, t1 = cache_table(one)
     m3, t3 = cache_table(many)
     assert m3["rows"] == m1["rows"] == 300 and m3["cache_key"] == m1["cache_key"]

@@ -270,7 +270,11 @@ def kept_note(run: Path) -> str:
     have = ckpt_dir(run) / "last.pt"
     if not have.exists():
         return "no checkpoint had been written yet"
-    return f"last good checkpoint {have} (step {load_checkpoint(have)['step']}) kept; continue with --resume"
+    try:
+        step = load_checkpoint(have)["step"]
+    except VLPError as e:
+        return f"the last checkpoint does not load either: {e}"
+    return f"last good checkpoint {have} (step {step}) kept; continue with --resume"
 
 
 # ---------------------------------------------------------------------- main loop
