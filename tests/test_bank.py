@@ -246,3 +246,18 @@ def test_loading_the_bank_never_imports_transformers(work):
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "OK 5", out.stdout
+
+
+def test_a_non_finite_embedding_is_refused_naming_its_shard_even_with_a_matching_checksum(tmp_path):
+    work = write_cache(tmp_path / "w", PROMPTS)
+    path = work / "embeddings" / LM / "part-00001.parquet"
+    t = pq.read_table(path)
+    vals = np.asarray(t.column("embedding").combine_chunks().flatten()).reshape(-1, DIM).copy()
+    vals[:, 3] = np.nan  # every row: whichever the variant uses
+    t = t.set_column(1, "embedding", pa.FixedSizeListArray.from_arrays(pa.array(vals.ravel(), pa.float16()), DIM))
+    pq.write_table(t, path)
+    m = json.loads((work / "embeddings" / LM / "manifest.json").read_text())
+    m["shards"][1]["sha256"] = sha256_file(path)  # a consistent cache that still holds a NaN: never used
+    _edit_manifest(work, shards=m["shards"])
+    with pytest.raises(VLPError, match=r"part-00001.parquet: \d+ embedding row\(s\) hold NaN or inf .*--repair"):
+        TextBank.load(work, LM)

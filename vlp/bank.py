@@ -94,7 +94,7 @@ def corrupt_shard(path: Path, why: str, repair: str) -> VLPError:
 
 
 def verify_shard(path: Path, entry: dict, repair: str) -> None:
-    """Raise `corrupt_shard` unless `path`'s size and sha256 are the manifest entry's."""
+    """Raise `corrupt_shard` unless `path`'s sha256 is the manifest entry's."""
     from data.io import sha256_file
 
     if "sha256" not in entry:
@@ -121,7 +121,16 @@ def _copy_shard(path: Path, dim: int, reader: str, expect_hash, sel: np.ndarray,
         raise corrupt_shard(path, f"cannot be decoded ({type(e).__name__}: {str(e).splitlines()[0]})", repair) from None
     if len(shard_hash) != len(expect_hash) or not pc.all(pc.equal(shard_hash, expect_hash)).as_py():
         raise VLPError(f"{path}: shard changed while the text bank was loading; rerun")
-    out[at : at + len(sel)] = vals if len(sel) == len(vals) else vals[sel]  # (k, D)
+    block = out[at : at + len(sel)]  # (k, D)
+    block[:] = vals if len(sel) == len(vals) else vals[sel]
+    n_bad = _count_nonfinite_rows(block)
+    if n_bad:  # embed never commits one: only damaged bytes (read without verification) give this
+        raise corrupt_shard(path, f"{n_bad} embedding row(s) hold NaN or inf", repair)
+
+
+def _count_nonfinite_rows(a: np.ndarray, rows: int = 8192) -> int:
+    """Rows of `a (n, D)` with a NaN or inf, checked in blocks (no (n, D) temporary)."""
+    return sum(int((~np.isfinite(a[i : i + rows]).all(axis=1)).sum()) for i in range(0, len(a), rows))
 
 
 def _run_parallel(jobs: list, workers: int, bar=None) -> None:
@@ -407,12 +416,6 @@ class TextBank:
         finally:
             if bar is not None:
                 bar.close()
-
-        bad = ~np.isfinite(out).all(axis=1) if M else np.zeros(0, bool)  # (M,) cheap; embed never commits one
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            shard = int(np.searchsorted(bounds, take[i], side="right")) - 1
-            raise corrupt_shard(paths[shard], f"{int(bad.sum())} embedding row(s) hold NaN or inf", repair)
 
         order = np.empty(M, dtype=np.int64)
         order[row_of] = np.arange(M)
