@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 # The smallest value of every numeric option (any command): checked as the option is parsed, so
 # `embed --batch-tokens -1` is refused at once. A numeric option missing here is an error of the
-# code (tests/test_cli_options.py checks that every command's numeric options are listed).
+# code (tests/test_integrity.py checks that every command's numeric options are listed).
 MINIMUM: dict[str, float] = {
     "--batch-size": 1, "--batch-tokens": 1, "--commit-every": 1, "--epochs": 1, "--jobs": 1,
     "--limit": 0, "--max-steps": 1, "--plots": 0, "--scenes": 1, "--seed": 0, "--seeds": 1,

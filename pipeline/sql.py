@@ -179,6 +179,7 @@ def verify_shards(files: ViewFiles, work, memo: Path | None = None) -> int:
                                f"repair the cache with: {_repair_hint(Path(work), lm)} (or query with --no-verify)")
             seen[key] = [*stamp, want]
     if hashed:
+        seen = {k: v for k, v in seen.items() if os.path.exists(k)}  # forget shards that are gone
         try:
             write_json_atomic(memo, seen, indent=None)
         except OSError:
