@@ -696,14 +696,6 @@ def box_velocity_global(trans: np.ndarray, times: np.ndarray, prev: np.ndarray, 
     return np.where(ok[:, None], v, np.nan)
 
 
-def empty_annotations(path: str) -> VLPError:
-    """An annotation table without records (e.g. nuScenes' v1.0-test) cannot make prompts or
-    planning targets: refused here, not as a crash downstream."""
-    return VLPError(f"{path}: table 'sample_annotation' holds no annotations; the tables, prompts and training "
-                    "need annotated samples (a test split without labels cannot be used): point --dataroot/--version "
-                    "at an annotated version")
-
-
 def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     import pyarrow as pa
 
@@ -712,8 +704,9 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
 
     T = "sample_annotation"
     n = len(db.records[T])
-    if n == 0:
-        raise empty_annotations(db.file(T))
+    if n == 0:  # valid (nuScenes' v1.0-test has none): an empty agents table, no ALP object prompts
+        log.warn(f"{db.file(T)} holds no annotations: the agents table is empty, so there are no ALP object "
+                 "prompts, no occupancy of objects and no collisions to count")
     srow = db.refs(T, "sample_token", "sample")
     pos = smp.pos_of_row[srow]
     kept = pos >= 0

@@ -222,8 +222,8 @@ def _require(table, name: str, columns: list[str]) -> None:
 
 def _check_finite(table_name: str, tokens, field_name: str, values: np.ndarray) -> None:
     bad = ~np.isfinite(values)
-    if bad.ndim > 1:
-        bad = bad.reshape(len(bad), -1).any(axis=1)
+    if bad.ndim > 1:  # (N, ...) -> (N,); also for N = 0 (a dataset without annotations)
+        bad = bad.any(axis=tuple(range(1, bad.ndim)))
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise VLPError(f"table {table_name}: {int(bad.sum())} row(s) with non-finite {field_name}, "

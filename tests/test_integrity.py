@@ -284,13 +284,28 @@ def test_a_read_only_embeddings_folder_is_one_line_naming_it(world, shared_tmp):
 
 # ----------------------------------------------------------------------------- tables, options
 
-def test_an_empty_annotation_table_is_refused_at_build_tables(synth_root_noimg, tmp_path, capsys):
+def test_an_empty_annotation_table_is_valid_all_the_way_through(synth_root, tmp_path, capsys):
+    """nuScenes' v1.0-test has no annotations: tables, prompts, training and evaluation all run (with a warning)."""
+    from data.tables import load_table
+    from test_data import write_cache
+
     root = tmp_path / "root"
-    shutil.copytree(synth_root_noimg, root)
+    shutil.copytree(synth_root, root)
     (root / "v1.0-synth" / "sample_annotation.json").write_text("[]")
-    assert cli.main(["build-tables", "--dataroot", str(root), "--work", str(tmp_path / "w"), "--quiet"]) == 2
-    one_error_line(capsys, "sample_annotation.json", "holds no annotations")
-    assert not (tmp_path / "w" / "tables" / "manifest.json").exists()
+    work = tmp_path / "work"
+    assert cli.main(["build-prompts", "--dataroot", str(root), "--work", str(work), "--quiet"]) == 0
+    assert "holds no annotations: the agents table is empty" in capsys.readouterr().err
+    assert load_table(work, "agents").num_rows == 0 and load_table(work, "samples").num_rows > 0
+    prompts = pq.read_table(work / "prompts" / "prompts.parquet", columns=["kind", "text"])
+    assert "fg" not in set(prompts.column("kind").to_pylist())
+    write_cache(work, "fake", prompts.column("text").to_pylist(), 16)
+    run = tmp_path / "run"
+    assert cli.main(["train", "--dataroot", str(root), "--work", str(work), "--lm", "fake", "--preset", "tiny",
+                     "--out", str(run), "--max-steps", "2", "--no-progress"]) == 0
+    assert cli.main(["evaluate", "--run", str(run), "--split", "val", "--plots", "0"]) == 0
+    result = json.loads((run / "eval-val.json").read_text())
+    assert result["n_evaluated"] > 0 and all(0 < v < 100 for v in result["L2"].values())
+    assert set(result["col"].values()) == {0.0}  # nothing to collide with
 
 
 def numeric_options() -> list[tuple[str, str]]:

@@ -487,11 +487,11 @@ def test_no_images_writes_tables_and_maps_only(synth_root_noimg):
 
 @pytest.mark.parametrize("argv, msg", [
     (["--cities", "boston-seaport,atlantis"], "unknown city 'atlantis'"),
-    (["--scenes", "0"], "--scenes must be >= 1"),
     (["--image-size", "400"], "--image-size must look like"),
     (["--image-size", "8x8"], "--image-size must be WxH"),
 ])
 def test_bad_input_is_a_one_line_error(tmp_path, capsys, argv, msg):
+    """(`--scenes 0` is refused as the option is parsed: tests/test_integrity.py, every numeric option.)"""
     import cli
 
     rc = cli.main(["synth", "--out", str(tmp_path / "x"), "--quiet", *argv])
