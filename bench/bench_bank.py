@@ -170,6 +170,16 @@ def main() -> None:
             info = synthesise(work, a.prompts, a.distinct, a.dim, a.shard_rows)
             print(f"synthesised {info['n_prompts']:,} prompts, {info['n_texts']:,} distinct texts x {a.dim} float16 in "
                   f"{info['n_shards']} shards ({info['disk_mb']:.0f} MiB) in {time.perf_counter() - t:.1f} s", file=sys.stderr)
+        from data.io import sha256_file
+
+        shard_files = sorted((work / "embeddings" / LM).glob("part-*.parquet"))
+        hash_s = []
+        for _ in range(3):  # what verification adds at most: hashing every shard (page cache hot), one thread
+            t = time.perf_counter()
+            for f in shard_files:
+                sha256_file(f)
+            hash_s.append(time.perf_counter() - t)
+        shard_mb = sum(f.stat().st_size for f in shard_files) / 2**20
         runs: dict[str, list[dict]] = {c: [] for c in a.configs.split(",")}
         for _ in range(a.repeat):  # interleaved, each in a fresh process; medians reported
             for conf in runs:
@@ -203,6 +213,9 @@ def main() -> None:
         print(f"{'load time / first column':<48}" + "".join(f"{r['load_s'] / r0['load_s']:>23.2f}x" for r in results))
         print(f"{'dict (build+lookup) / Arrow join':<48}" + "".join(f"{(r['dict_build_s'] + r['dict_lookup_s']) / r['resolve_s']:>23.1f}x" for r in results))
         print(f"{'lookup share of a ' + format(a.step_ms, 'g') + ' ms step (placeholder)':<48}" + "".join(f"{r['lookup_us'] / (a.step_ms * 1e3) * 100:>23.3f}%" for r in results))
+        print(f"sha256 of the {len(shard_files)} shards ({shard_mb:.0f} MiB), one thread, page cache hot: "
+              f"{statistics.median(hash_s):.2f} s (median of 3): the most verification adds; the bank hashes "
+              f"two shards at a time, in the threads that decode them")
         print(f"machine load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores", file=sys.stderr)
     finally:
         if tmp and not a.work:
