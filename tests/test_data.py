@@ -270,3 +270,55 @@ def test_missing_embeddings_fail_at_start_up_with_counts_and_the_command(tmp_pat
     write_cache(work, "fake", [t for t in texts if not t.startswith("a car")], 16)  # lose the cars' texts
     with pytest.raises(VLPError, match=r"have no embedding.*cli.py embed --work .* --lm fake"):
         TextBank.load(work, "fake", progress=False)
+
+
+def test_the_image_cache_holds_exactly_the_decoded_pixels_and_is_built_once(tmp_path, monkeypatch):
+    import vlp.image_cache as IC
+
+    dataroot, work = build_work(tmp_path, n_train=4, n_val=0)
+    ds, _ = dataset((dataroot, work), vlp={"mode": "none"})
+    direct = np.stack([ds.load_images(it) for it in ds.items])  # (4, 6, 3, H, W) decoded from the JPEGs
+    cached = np.stack([ds[i]["images"] for i in range(len(ds))])
+    np.testing.assert_array_equal(cached, direct)
+    root = work / "cache" / "images" / f"72x128-v{IC.FORMAT}"
+    m = json.loads((root / "manifest.json").read_text())
+    assert sum(s["rows"] for s in m["shards"]) == len({*ds.image_rows.ravel()}) == 24
+    # a second run (another process would be the same) decodes nothing: every key is committed
+    monkeypatch.setattr(IC, "decode_resized", lambda *a: pytest.fail("decoded again"))
+    ds2, _ = dataset((dataroot, work), vlp={"mode": "none"})
+    np.testing.assert_array_equal(ds2[3]["images"], direct[3])
+    # the images are content-addressed: a copied dataroot reuses the same rows
+    import shutil
+
+    shutil.copytree(dataroot, tmp_path / "copy")
+    ds3, _ = dataset((tmp_path / "copy", work), vlp={"mode": "none"})
+    np.testing.assert_array_equal(ds3.image_rows, ds.image_rows)
+
+
+def test_a_killed_image_cache_build_commits_nothing_and_a_corrupt_shard_is_refused(tmp_path, monkeypatch):
+    import vlp.image_cache as IC
+
+    dataroot, work = build_work(tmp_path, n_train=4, n_val=0)
+    real = IC.decode_resized
+    calls = []
+
+    def dies_on_the_fifth(*a):
+        calls.append(1)
+        if len(calls) == 5:
+            raise KeyboardInterrupt  # as a kill mid-shard
+        return real(*a)
+
+    monkeypatch.setattr(IC, "decode_resized", dies_on_the_fifth)
+    with pytest.raises(KeyboardInterrupt):
+        dataset((dataroot, work), vlp={"mode": "none"})
+    root = work / "cache" / "images" / f"72x128-v{IC.FORMAT}"
+    assert not (root / "manifest.json").exists() and not list(root.glob("part-*"))  # nothing looks complete
+    monkeypatch.setattr(IC, "decode_resized", real)
+    ds, _ = dataset((dataroot, work), vlp={"mode": "none"})
+    assert ds[0]["images"].shape == (6, 3, 72, 128)  # opened and verified once: remembered by size + mtime
+    shard = root / "part-00000.npy"
+    data = bytearray(shard.read_bytes())
+    data[-100] ^= 0xFF  # one flipped pixel byte, same size
+    shard.write_bytes(bytes(data))
+    with pytest.raises(VLPError, match=r"image cache shard .*part-00000\.npy does not match its sha256.*delete"):
+        dataset((dataroot, work), vlp={"mode": "none"})[0][0]

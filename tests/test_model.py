@@ -156,3 +156,64 @@ def test_config_round_trips_through_its_json():
     cfg = C.build("small", set_items=["vlp.w_alp=0.5"])
     again = C.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert again == cfg
+
+
+def _lift_inputs(cfg, seed=0):
+    """Depth probabilities, features and frustum points of the tiny model on the tiny batch."""
+    torch.manual_seed(seed)
+    model = DrivingModel(cfg.model)
+    b = tiny_batch(cfg, B=2, seed=seed)
+    m = cfg.model
+    B, N = 2, 6
+    fH, fW = m.image_h // model.backbone.stride, m.image_w // model.backbone.stride
+    dp = torch.randn(B, N, m.depth_bins, fH, fW).softmax(2).requires_grad_()
+    ft = torch.randn(B, N, m.image_channels, fH, fW).requires_grad_()
+    pts = model.lift.geometry(b["intrinsics"], b["cam2ego"], (fH, fW), (m.image_h, m.image_w))
+    return model.lift, dp, ft, pts
+
+
+def test_the_matmul_splat_sums_exactly_what_the_index_add_reference_sums():
+    cfg = C.build("tiny")
+    lift, dp, ft, pts = _lift_inputs(cfg)
+    ref = lift.splat_index_add(dp, ft, pts)  # (B, C, H, W)
+    g_ref = torch.autograd.grad((ref * torch.arange(ref.numel()).view_as(ref).sin()).sum(), (dp, ft))
+    out = lift.splat_matmul(dp, ft, pts)
+    g_out = torch.autograd.grad((out * torch.arange(out.numel()).view_as(out).sin()).sum(), (dp, ft))
+    assert out.shape == ref.shape == (2, cfg.model.image_channels, cfg.model.bev_h, cfg.model.bev_w)
+    assert ref.abs().sum() > 0 and (ref != 0).float().mean() > 0.05  # the cameras do fill the grid
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(g_out, g_ref):  # the gradients reach depth and features alike
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_channels_last_and_bf16_autocast_keep_the_models_outputs():
+    from vlp import precision as P
+
+    cfg = C.build("tiny")
+    torch.manual_seed(0)
+    model = DrivingModel(cfg.model).eval()
+    b = tiny_batch(cfg)
+    with torch.no_grad():
+        ref = model(b)
+        model.channels_last()
+        cl = model(b)
+        with P.autocast("bf16", "cpu"):
+            half = model(b)
+    assert cl["bev"].is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(cl["traj"], ref["traj"], rtol=1e-4, atol=1e-4)
+    assert half["traj"].dtype == torch.float32  # the waypoint head stays float32 under autocast
+    assert half["bev"].dtype == torch.bfloat16  # ... while the convolutions ran in bf16
+    err = (half["traj"] - ref["traj"]).abs().max() / ref["traj"].abs().max()
+    assert 0 < err < 0.05, err  # bf16 changes the numbers a little, not the model
+
+
+def test_precision_auto_resolves_per_device_and_bad_names_are_refused():
+    from vlp import precision as P
+
+    assert P.resolve("auto", "cpu") == ("bf16" if P.native_bf16("cpu") else "fp32")
+    assert P.resolve("fp32", "cpu") == "fp32" and P.resolve("fp16", "cpu") == "fp16"
+    assert P.grad_scaler("fp16", "cpu").is_enabled() and not P.grad_scaler("bf16", "cpu").is_enabled()
+    with pytest.raises(VLPError, match="train.precision"):
+        C.build("tiny", set_items=["train.precision=fp8"])
+    with pytest.raises(VLPError, match="model.splat"):
+        C.build("tiny", set_items=["model.splat=scatter"])

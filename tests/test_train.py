@@ -185,3 +185,18 @@ def test_cli_resume_accepts_the_runs_own_flags_and_rejects_changed_ones(world, t
     capsys.readouterr()
     assert cli.main(base + ["--max-steps", "3", "--resume", "--seed", "5"]) == 2
     assert "--seed 5 (the run has 0)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("precision", ["fp32", "fp16"])
+def test_each_precision_trains_and_is_recorded_in_the_run(world, tmp_path, precision):
+    """fp32 (no autocast) and fp16 (autocast + GradScaler; on CPU here, the same code as CUDA AMP);
+    bf16 (the CPU default where native) is what the other tests run."""
+    from vlp.train import train
+
+    cfg = cfg_for(world, train={"epochs": 2, "lr": 1e-3, "precision": precision})
+    out = train(cfg, tmp_path / "run", progress=False)
+    assert out["step"] == 8 and np.isfinite(out["losses"]["loss"])
+    state = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
+    assert state["precision"] == precision
+    assert ("scale" in state["scaler"]) == (precision == "fp16")  # the GradScaler's state, resumed with the run
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["_run"]["precision"] == precision

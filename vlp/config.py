@@ -18,6 +18,7 @@ from data.errors import VLPError
 
 PRESET_DIR = Path(__file__).parent / "presets"
 VLP_MODES = ("none", "slp", "alp", "alp,slp")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
 @dataclass
@@ -34,6 +35,7 @@ class ModelConfig:
     depth_max: float = 45.0  # metres, last depth bin centre
     depth_bins: int = 44  # number of discrete depths per pixel
     z_range: tuple = (-4.0, 4.0)  # metres (ego frame, up): frustum points outside are dropped
+    splat: str = "matmul"  # matmul: BEV = S @ features with S the per-batch (cell x pixel) depth-weight matrix (dense, fast on CPU/GPU matmul units); index_add: the outer product summed per cell (the reference; same numbers)
     # BEV grid (vlp/grid.py convention) over VAD's range
     x_range: tuple = (-30.0, 30.0)  # metres, forward
     y_range: tuple = (-15.0, 15.0)  # metres, left
@@ -81,6 +83,9 @@ class TrainConfig:
     threads: int = 0  # torch intra-op threads (0: torch's default; 1 is often faster on a busy shared machine)
     log_every: int = 1  # write a metrics.jsonl row every N steps
     device: str = "cpu"  # cpu | cuda
+    precision: str = "auto"  # auto | fp32 | bf16 | fp16: autocast dtype for forward passes (auto: bf16 where the device runs it natively, else fp32; fp16 uses a GradScaler)
+    channels_last: bool = True  # convolutions in NHWC memory layout (faster with oneDNN on CPU and cuDNN on GPU)
+    compile: bool = False  # torch.compile the driving model (measure first: see bench/bench_train.py)
 
 
 @dataclass
@@ -92,7 +97,8 @@ class DataConfig:
     train_split: str = "train"  # split spec (data/splits.py): train, val, city:boston, train&city:boston, ...
     val_split: str = "val"
     skip_missing: bool = False  # drop samples with a missing image file (counted) instead of failing
-    cache_images: bool = True  # keep the resized uint8 images + rasterised GT in memory after the first epoch (training process only: off when train.num_workers > 0)
+    cache_images: bool = True  # keep the rasterised GT (and, without image_cache, the decoded images) in memory after the first epoch (training process only: off when train.num_workers > 0)
+    image_cache: bool = True  # decode + resize every camera JPEG once into WORK/cache/images/ (content-addressed uint8 .npy shards, memory-mapped by every run and DataLoader worker)
 
 
 @dataclass
@@ -214,5 +220,9 @@ def validate(cfg: Config) -> None:
         raise VLPError("config model.depth_*: need depth_bins >= 1 and depth_max > depth_min")
     if cfg.train.device not in ("cpu", "cuda"):
         raise VLPError(f"config train.device: {cfg.train.device!r} is not cpu or cuda")
+    if cfg.train.precision not in PRECISIONS:
+        raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
+    if m.splat not in ("matmul", "index_add"):
+        raise VLPError(f"config model.splat: {m.splat!r} is not matmul or index_add")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 1:
         raise VLPError("config train.batch_size and train.epochs must be >= 1")

@@ -140,7 +140,16 @@ class DrivingDataset:
         # keep decoded images + rasterised GT in memory (only useful in the training process:
         # DataLoader workers are recreated every epoch, so train() turns this off for num_workers > 0)
         self.cache_enabled = cfg.data.cache_images
+        self.image_cache = None  # vlp.image_cache.ImageCache when cfg.data.image_cache
+        self.image_rows = None  # (n, 6) its rows of each sample's cameras
         self._build(split, bank, verbose)
+        if cfg.data.image_cache:
+            from vlp.image_cache import ImageCache
+
+            mc = cfg.model
+            self.image_cache = ImageCache(self.work, mc.image_h, mc.image_w)
+            files = [f for it in self.items for f in it.files]
+            self.image_rows = self.image_cache.rows(files, progress=verbose).reshape(len(self.items), len(CAMERAS))
 
     # ------------------------------------------------------------------ index
     def _build(self, split: str, bank, verbose: bool) -> None:
@@ -250,20 +259,20 @@ class DrivingDataset:
         return len(self.items)
 
     def load_images(self, item: SampleIndex) -> np.ndarray:
-        """The 6 resized images (6, 3, H, W) uint8."""
-        from PIL import Image
+        """The 6 resized images (6, 3, H, W) uint8, decoded from the JPEGs."""
+        from vlp.image_cache import decode_resized
 
         mc = self.cfg.model
         out = np.empty((len(CAMERAS), 3, mc.image_h, mc.image_w), np.uint8)
         for n, path in enumerate(item.files):
-            try:
-                with Image.open(path) as im:
-                    im.draft("RGB", (mc.image_w, mc.image_h))  # JPEG: decode at a reduced scale (fast)
-                    im = im.convert("RGB").resize((mc.image_w, mc.image_h), Image.BILINEAR)
-                    out[n] = np.asarray(im).transpose(2, 0, 1)
-            except OSError as e:
-                raise VLPError(f"cannot read image file {path}: {e}") from None
+            out[n] = decode_resized(path, mc.image_h, mc.image_w)
         return out
+
+    def images(self, i: int) -> np.ndarray:
+        """Sample i's 6 images (6, 3, H, W) uint8: from the on-disk image cache when it is on."""
+        if self.image_cache is not None:
+            return self.image_cache.get(self.image_rows[i])
+        return self.load_images(self.items[i])
 
     def targets(self, item: SampleIndex) -> dict:
         """Occupancy GT (K, H, W) bool and the ALP masks/rows (rasterised with vlp/raster.py)."""
@@ -311,10 +320,14 @@ class DrivingDataset:
         cached = self._cache.get(i)
         if cached is None:
             item = self.items[i]
-            cached = {"images": self.load_images(item), **self.targets(item)}
+            cached = self.targets(item)
+            if self.image_cache is None:  # without the disk cache, keep the decoded images in memory too
+                cached["images"] = self.load_images(item)
             if self.cache_enabled:
                 self._cache[i] = cached
         item = self.items[i]
+        if "images" not in cached:
+            cached = {"images": self.images(i), **cached}
         out = {
             "index": i, "sample_token": item.token, "intrinsics": item.intrinsics, "cam2ego": item.cam2ego,
             "command": item.command, "ego_status": item.ego_status.astype(np.float32),

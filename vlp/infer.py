@@ -26,21 +26,27 @@ def load_model(run_dir: str | os.PathLike, device: str = "cpu"):
     ckpt = load_checkpoint(ckpt_dir(Path(run_dir)) / "last.pt")
     model = DrivingModel(cfg.model)
     model.load_state_dict(ckpt["model"])
-    return model.to(torch.device(device)).eval(), cfg
+    model = model.to(torch.device(device)).eval()
+    if cfg.train.channels_last:
+        model.channels_last()
+    return model, cfg
 
 
 def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, device: str = "cpu",
-            progress: bool = True) -> dict:
-    """Predict over `split`. `latency_ms`: median model forward time per sample (batched), data loading excluded."""
+            progress: bool = True, precision: str | None = None) -> dict:
+    """Predict over `split`. `latency_ms`: median model forward time per sample (batched), data loading excluded.
+    `precision` (auto | fp32 | bf16 | fp16; default: the run's `train.precision`) is the autocast of the forward."""
     import sys
 
     import torch
     from tqdm import tqdm
 
     from vlp.data import DrivingDataset, collate, to_device
+    from vlp import precision as P
     from vlp.model import count_params, select_command
 
     model, cfg = load_model(run_dir, device)
+    prec = P.resolve(precision or cfg.train.precision, device)
     ds = DrivingDataset(cfg, split, bank=None, use_alp=False, use_slp=False, dataroot=dataroot, work=work)
     ds.cache_enabled = False  # one pass: do not hold the images
     loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate)
@@ -49,7 +55,8 @@ def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, 
         for batch in tqdm(loader, desc=f"predict {split}", unit="batch", file=sys.stderr, disable=not progress):
             batch = to_device(batch, device)
             t0 = time.perf_counter()
-            out = model(batch)
+            with P.autocast(prec, device):
+                out = model(batch)
             if device == "cuda":
                 torch.cuda.synchronize()
             per_sample_ms.append((time.perf_counter() - t0) * 1000 / len(batch["sample_token"]))
@@ -66,4 +73,5 @@ def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, 
         "occ_gt": np.concatenate(occ_gt).astype(bool),
         "n_params": count_params(model),
         "latency_ms": float(np.median(per_sample_ms)),
+        "precision": prec,
     }

@@ -95,10 +95,10 @@ def masked_mean_pool(bev: torch.Tensor, masks, batch_idx) -> tuple[torch.Tensor,
     if len(batch_idx) and (batch_idx.min() < 0 or batch_idx.max() >= B):
         raise ValueError(f"batch_idx out of range for a batch of {B}")
     n, h, w = masks.bool().nonzero(as_tuple=True)  # (nnz,) each
-    feats = bev[batch_idx[n], :, h, w]  # (nnz, C)
-    pooled = torch.zeros(len(masks), C, dtype=bev.dtype, device=bev.device).index_add(0, n, feats)  # (N, C)
+    feats = bev[batch_idx[n], :, h, w].float()  # (nnz, C) summed in float32 (bev may be bf16 under autocast)
+    pooled = torch.zeros(len(masks), C, dtype=torch.float32, device=bev.device).index_add(0, n, feats)  # (N, C)
     counts = torch.bincount(n, minlength=len(masks))  # (N,)
-    return pooled / counts.clamp(min=1).to(bev.dtype)[:, None], counts
+    return pooled / counts.clamp(min=1).float()[:, None], counts
 
 
 class Adapter(nn.Module):

@@ -75,6 +75,7 @@ class LiftSplat(nn.Module):
         self.grid = grid_of(cfg)
         self.z_range = tuple(cfg.z_range)
         self.depth_net = nn.Conv2d(in_channels, self.D + self.C, 1)
+        self.method = cfg.splat
         self.register_buffer("depths", torch.linspace(cfg.depth_min, cfg.depth_max, self.D), persistent=False)
 
     def geometry(self, intrinsics, cam2ego, feat_hw: tuple, image_hw: tuple):
@@ -105,6 +106,12 @@ class LiftSplat(nn.Module):
 
     def splat(self, depth_prob, feats, pts):
         """depth_prob (B, N, D, fH, fW), feats (B, N, C, fH, fW), pts (B, N, D, fH, fW, 3) -> (B, C, H, W)."""
+        if self.method == "index_add":
+            return self.splat_index_add(depth_prob, feats, pts)
+        return self.splat_matmul(depth_prob, feats, pts)
+
+    def splat_index_add(self, depth_prob, feats, pts):
+        """The reference: the (B, N, D, fH, fW, C) outer product, summed into its cells with index_add."""
         B = depth_prob.shape[0]
         g = self.grid
         C = feats.shape[2]
@@ -115,6 +122,24 @@ class LiftSplat(nn.Module):
         out = x.new_zeros(B * g.bev_h * g.bev_w, C)
         out.index_add_(0, idx.reshape(-1)[flat_valid], x.reshape(-1, C)[flat_valid])  # (B*H*W, C)
         return out.view(B, g.bev_h, g.bev_w, C).permute(0, 3, 1, 2).contiguous()  # (B, C, H, W)
+
+    def splat_matmul(self, depth_prob, feats, pts):
+        """The same sum as one batched matmul: BEV (G, C) = S (G, P) @ features (P, C) per sample, where
+        S[cell, pixel] = the pixel's depth probabilities summed over the bins that land in the cell
+        (G = bev_h * bev_w cells, P = N * fH * fW feature pixels). S is built with one scatter_add of
+        B*N*D*fH*fW weights (float32); the matmul runs on the matrix units (bf16 under autocast).
+        Never materialises the (B, N, D, fH, fW, C) outer product, forward or backward."""
+        B, N, D, fH, fW = depth_prob.shape
+        g = self.grid
+        G, P, C = g.bev_h * g.bev_w, N * fH * fW, feats.shape[2]
+        idx, valid = self.cell_index(pts)  # (B, N, D, fH, fW)
+        w = (depth_prob.float() * valid).permute(0, 2, 1, 3, 4).reshape(B, D * P)  # (B, D*P) weights, pixel-major per bin
+        cell = torch.where(valid, idx, 0).permute(0, 2, 1, 3, 4).reshape(B, D, P)  # (B, D, P)
+        flat = (cell * P + torch.arange(P, device=cell.device)).reshape(B, D * P)  # (B, D*P) index into (G, P)
+        S = w.new_zeros(B, G * P).scatter_add_(1, flat, w).view(B, G, P)  # (B, G, P)
+        f = feats.permute(0, 1, 3, 4, 2).reshape(B, P, C)  # (B, P, C)
+        out = torch.bmm(S, f)  # (B, G, C)
+        return out.view(B, g.bev_h, g.bev_w, C).permute(0, 3, 1, 2)  # (B, C, H, W), channels-last memory
 
     def forward(self, img_feats, intrinsics, cam2ego, image_hw):
         B, N = intrinsics.shape[:2]
@@ -187,7 +212,8 @@ class Planner(nn.Module):
         for layer in self.layers:
             q = layer(q, keys, tokens)  # (B, 1, C)
         ego_feat = self.norm(q[:, 0])  # (B, C)
-        deltas = self.head(ego_feat).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
+        with torch.autocast(bev.device.type, enabled=False):  # waypoints in float32: bf16 would round 15 m to 6 cm steps
+            deltas = self.head(ego_feat.float()).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
         return ego_feat, deltas.cumsum(2)  # positions = cumulative per-step displacements
 
 
@@ -204,13 +230,21 @@ class DrivingModel(nn.Module):
         self.planner = Planner(cfg)
         self.register_buffer("mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1) * 255, persistent=False)
         self.register_buffer("std", torch.tensor(IMAGE_STD).view(1, 3, 1, 1) * 255, persistent=False)
+        self.memory_format = torch.contiguous_format  # channels_last(): NHWC activations for the convolutions
+
+    def channels_last(self) -> "DrivingModel":
+        """Convert the convolution weights and the activations to NHWC (oneDNN / cuDNN's fast layout)."""
+        self.memory_format = torch.channels_last
+        return self.to(memory_format=torch.channels_last)
 
     def forward(self, batch: dict) -> dict:
         images = batch["images"]
         B, N, _, H, W = images.shape
         x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
+        x = x.contiguous(memory_format=self.memory_format)
         feats = self.backbone(x)  # (B*N, C_b, fH, fW)
         bev = self.lift(feats, batch["intrinsics"], batch["cam2ego"], (H, W))  # (B, C_img, bev_h, bev_w)
+        bev = bev.contiguous(memory_format=self.memory_format)
         bev = self.bev_encoder(bev)  # (B, C, bev_h, bev_w)
         occ_logits = self.occ_head(bev)  # (B, K, bev_h, bev_w)
         ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"))  # (B, C), (B, 3, 6, 2)

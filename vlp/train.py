@@ -104,7 +104,7 @@ def gather_cat(x: torch.Tensor) -> torch.Tensor:
 # ---------------------------------------------------------------------- losses
 def planning_loss(traj_all, command, gt, mask):
     """L1 on the GT command's 6 waypoints over valid steps. traj_all (B,3,6,2), gt (B,6,2), mask (B,6)."""
-    pred = select_command(traj_all, command)  # (B, 6, 2)
+    pred = select_command(traj_all, command).float()  # (B, 6, 2)
     m = mask.float()[..., None]  # (B, 6, 1)
     return ((pred - gt).abs() * m).sum() / (m.sum() * 2).clamp(min=1.0)
 
@@ -112,7 +112,7 @@ def planning_loss(traj_all, command, gt, mask):
 def occupancy_loss(logits, target, gamma: float, pos_weight: float):
     """Focal BCE (gamma 0: plain BCE) over (B, K, H, W) occupancy logits, positives up-weighted."""
     t = target.float()
-    bce = F.binary_cross_entropy_with_logits(logits, t, reduction="none")  # (B, K, H, W)
+    bce = F.binary_cross_entropy_with_logits(logits.float(), t, reduction="none")  # (B, K, H, W) in float32
     if gamma > 0:
         p_t = torch.exp(-bce)
         bce = (1 - p_t) ** gamma * bce
@@ -290,7 +290,13 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     total_steps = cfg.train.epochs * spe
     stop_at = min(total_steps, cfg.train.max_steps) if cfg.train.max_steps > 0 else total_steps
 
+    from vlp import precision as P
+
     module = TrainModule(cfg, text_dim).to(dist.device)
+    if cfg.train.channels_last:
+        module.model.channels_last()
+    prec = P.resolve(cfg.train.precision, dist.device)
+    scaler = P.grad_scaler(prec, dist.device)
     bank_emb = bank.emb.to(dist.device) if bank is not None else None
     params = [p for p in module.parameters() if p.requires_grad]
     decay = [p for p in params if p.ndim >= 2]
@@ -307,9 +313,13 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                 part.load_state_dict(ckpt["losses"][name])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
+        if "scaler" in ckpt and scaler.is_enabled():
+            scaler.load_state_dict(ckpt["scaler"])
         step = int(ckpt["step"])
         set_rng_state(ckpt["rng"][min(dist.rank, len(ckpt["rng"]) - 1)])
     net = module
+    if cfg.train.compile:
+        net = torch.compile(module)
     if dist.enabled:
         net = nn.parallel.DistributedDataParallel(module, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
     gather = bool(cfg.vlp.gather and dist.enabled)
@@ -320,7 +330,7 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
         doc = cfg.to_dict()
         doc["_run"] = {"text_dim": text_dim, "world_size": dist.world, "train_samples": len(dataset),
                        "steps_per_epoch": spe, "total_steps": total_steps, "n_params": count_params(module.model),
-                       "skipped_missing_images": dataset.n_skipped}
+                       "skipped_missing_images": dataset.n_skipped, "precision": prec}
         write_json_atomic(run / "config.json", doc)
         if resume:
             _trim_metrics(metrics_path, step)
@@ -328,7 +338,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
             metrics_path.unlink()
         print(f"train: {len(dataset)} samples ({cfg.data.train_split}), {spe} steps/epoch x {cfg.train.epochs} epochs"
               f"{f', stopping at step {stop_at}' if stop_at < total_steps else ''}; vlp={cfg.vlp.mode}; "
-              f"{count_params(module.model):,} model params; {dist.world} process(es) on {dist.device}", file=sys.stderr)
+              f"{count_params(module.model):,} model params; {dist.world} process(es) on {dist.device}, precision {prec}"
+              f"{', channels-last' if cfg.train.channels_last else ''}", file=sys.stderr)
 
     def make_state(epoch_done: bool) -> dict:
         rngs = [rng_state()]
@@ -338,7 +349,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
             rngs = allr
         return {"format": CKPT_FORMAT, "model": module.model.state_dict(),
                 "losses": {n: getattr(module, n).state_dict() for n in ("alp", "slp") if getattr(module, n) is not None},
-                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "rng": rngs, "step": step,
+                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
+                "rng": rngs, "step": step, "precision": prec,
                 "config": cfg.to_dict(), "text_dim": text_dim, "lm": cfg.data.lm if bank is not None else None,
                 "world_size": dist.world, "n_params": count_params(module.model)}
 
@@ -364,21 +376,25 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
             batches = epoch_batches(len(dataset), cfg.train.batch_size, epoch, cfg.train.seed, dist.world, dist.rank)[start:]
             # its own generator: creating a DataLoader must not draw from the global RNG (resume exactness)
             loader = DataLoader(dataset, batch_sampler=batches, collate_fn=collate, num_workers=cfg.train.num_workers,
+                                pin_memory=dist.device.type == "cuda",
                                 generator=torch.Generator().manual_seed(cfg.train.seed * 100003 + epoch))
             for batch in loader:
                 batch = to_device(batch, dist.device)
-                losses = net(batch, bank_emb, gather)
+                with P.autocast(prec, dist.device):
+                    losses = net(batch, bank_emb, gather)
                 loss = losses["loss"]
                 if not dist.all_true(bool(torch.isfinite(loss).item())):
                     terms = ", ".join(f"{k}={v.item():.4g}" for k, v in losses.items() if k.startswith("loss"))
                     raise VLPError(f"loss is not finite at step {step + 1} ({terms}); training stopped, {kept_note(run)}")
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
+                scaler.scale(loss).backward()
+                scaler.unscale_(opt)  # fp16: clip and check the true gradients (a no-op otherwise)
                 gnorm = torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.train.grad_clip)
-                if not torch.isfinite(gnorm):  # the same on every rank (gradients are all-reduced)
+                if not torch.isfinite(gnorm) and not scaler.is_enabled():  # the same on every rank (all-reduced)
                     raise VLPError(f"gradient norm is not finite at step {step + 1} (loss {loss.item():.4g}); "
                                    f"training stopped before the update, {kept_note(run)}")
-                opt.step()
+                scaler.step(opt)  # fp16: skips the update (and lowers the scale) on an inf/nan gradient
+                scaler.update()
                 sched.step()
                 step += 1
                 now = time.perf_counter()
