@@ -1,32 +1,30 @@
-"""Benchmark a training step: no VLP vs VLP from the cache vs VLP with the LM run live (not a test).
+"""Training throughput against the machine's limit: each step path side by side in one process (not a test).
 
-    nice .venv/bin/python bench/bench_train.py                     # builds a 2-scene synthetic WORK first
-    nice .venv/bin/python bench/bench_train.py --dataroot D --work W --lm minilm --preset small --steps 20
+    nice .venv/bin/python bench/bench_train.py                          # builds a 2-scene synthetic WORK first
+    nice .venv/bin/python bench/bench_train.py --dataroot D --work W --preset small --threads 1 --steps 10
+    .venv/bin/python bench/bench_train.py --device cuda --preset base   # on a GPU machine
 
-What is timed: one optimizer step on an already-collated batch in memory (forward, losses,
-backward, grad clipping, AdamW + scheduler); data loading (JPEG decoding, rasterising, collate)
-is *not* in the timed step: the same K real batches from the dataset are prepared first and
-cycled through all modes. The modes run interleaved (one step of each per round), so machine
-load affects them alike; medians over the rounds.
+Paths (each a full optimizer step of the VLP model, ALP + SLP from the cache, on the same real
+batches, interleaved round by round so machine load hits all alike; medians):
+- `fp32-before`: the step as it was before mixed precision: fp32, NCHW, the index_add splat.
+- `bf16`:        + bf16 autocast (fp16 + GradScaler on a CUDA GPU without native bf16).
+- `bf16+cl`:     + channels-last convolutions.
+- `default`:     + the matmul splat: what `train` runs by default (`train.precision=auto`).
+- `fp32-fast`:   channels-last + matmul splat in fp32 (`--set train.precision=fp32`).
+- `compiled`:    `default` under torch.compile (only with `--compile`; compile time reported apart).
 
-- `none`:  the driving model alone (planning + occupancy losses).
-- `cache`: + ALP and SLP with the text embeddings looked up from a (M, 512) tensor by the
-  batch's integer rows (as training does with `TextBank.emb`).
-- `live`:  + ALP and SLP with the same texts embedded on every step by a CLIP-RN101-sized text
-  tower (transformers' CLIPTextModelWithProjection: width 512, 12 layers, 8 heads, projection
-  512, random weights, frozen, no_grad, float32), the prompts tokenised with the offline CLIP
-  BPE and padded to 77 tokens; tokenisation is inside the timed step.
-The cache tensor holds the tower's own embeddings of the rows used, so `cache` and `live`
-train the very same model on the very same numbers; only where the embeddings come from differs.
-`lookup` is `emb[alp_rows]` + `emb[slp_rows]` timed on its own (mean of 100 repeats), as a share
-of the `cache` step. Wall-clock and process CPU time are both reported: on a shared machine
-run with `--threads 1`, where CPU time measures the work itself, unaffected by other load.
+Reported per path: ms/step, samples/s, the FLOPs of one step counted by torch's FlopCounterMode
+(matmuls, convolutions, attention; elementwise ops are not counted), achieved FLOP/s, and its share
+of a bf16 (CPU, or the path's dtype on CUDA) 2048^3 matmul measured in the same run with the same
+thread count. "achieved" always divides the *before* path's counted FLOPs (the model's work as
+written) by the path's time: the matmul splat counts extra FLOPs (a dense cell x pixel matmul)
+that would otherwise inflate its share. Then the ratio of samples/s to `fp32-before`.
+The data path is timed apart: one sample's 6 images from the JPEGs vs from the image cache.
 """
 from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,45 +32,59 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
+
+PATHS = {  # name: (precision, channels_last, splat)
+    "fp32-before": ("fp32", False, "index_add"),
+    "bf16": ("auto-low", False, "index_add"),
+    "bf16+cl": ("auto-low", True, "index_add"),
+    "default": ("auto", True, "matmul"),
+    "fp32-fast": ("fp32", True, "matmul"),
+}
 
 
-def build_world(root: Path, scenes: int) -> tuple[Path, Path]:
-    dataroot, work = root / "dataroot", root / "work"
-    for argv in (["synth", "--out", str(dataroot), "--scenes", str(scenes), "--seed", "0"],
-                 ["build-prompts", "--dataroot", str(dataroot), "--work", str(work)],
-                 ["embed", "--work", str(work), "--lm", "minilm"]):
-        print("$ python cli.py " + " ".join(argv), file=sys.stderr, flush=True)
-        subprocess.run([sys.executable, str(REPO / "cli.py"), *argv], check=True, cwd=REPO)
-    return dataroot, work
+def matmul_peak(device, dtype, n: int = 2048, reps: int = 5) -> float:
+    """FLOP/s of an n^3 matmul in `dtype` (median of `reps`)."""
+    import torch
 
-
-def clip_rn101_text_tower():
-    from transformers import CLIPTextConfig, CLIPTextModelWithProjection
-
-    cfg = CLIPTextConfig(hidden_size=512, num_attention_heads=8, num_hidden_layers=12, projection_dim=512,
-                         intermediate_size=2048, max_position_embeddings=77, vocab_size=49408)
-    return CLIPTextModelWithProjection(cfg).eval().requires_grad_(False)
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    ts = []
+    for i in range(reps + 1):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        (a @ b).sum().item()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i:
+            ts.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / statistics.median(ts)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dataroot")
     ap.add_argument("--work")
-    ap.add_argument("--lm", default="minilm", help="the bank whose key->row index and texts are used")
+    ap.add_argument("--lm", default="minilm")
     ap.add_argument("--preset", default="small")
-    ap.add_argument("--batch-size", type=int, default=4)
-    ap.add_argument("--steps", type=int, default=15, help="timed rounds (one step of each mode per round)")
+    ap.add_argument("--batch-size", type=int, default=0, help="samples per step (0: the preset's)")
+    ap.add_argument("--steps", type=int, default=8, help="timed rounds (one step of each path per round)")
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--batches", type=int, default=4, help="distinct real batches cycled")
+    ap.add_argument("--batches", type=int, default=3, help="distinct real batches cycled")
     ap.add_argument("--scenes", type=int, default=2, help="scenes to synthesise when no --work is given")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); with 1, the CPU-time "
-                    "column is the work done, robust to other processes on the machine")
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    ap.add_argument("--compile", action="store_true", help="also time the default path under torch.compile")
+    ap.add_argument("--paths", default=",".join(PATHS), help="comma-separated subset of: " + ", ".join(PATHS))
     args = ap.parse_args()
 
     built = None
     if args.work:
         dataroot, work = Path(args.dataroot), Path(args.work)
     else:
+        from bench_vlp_step import build_world
+
         built = Path(tempfile.mkdtemp(prefix="bench-train-"))
         dataroot, work = build_world(built, args.scenes)
     try:
@@ -86,108 +98,145 @@ def main() -> None:
 
 def run_bench(args, dataroot: Path, work: Path) -> None:
     import numpy as np
-    import pyarrow.parquet as pq
     import torch
+    from torch.utils.flop_counter import FlopCounterMode
 
     from vlp import config as C
+    from vlp import precision as P
     from vlp.bank import TextBank
-    from vlp.data import DrivingDataset, collate
+    from vlp.data import DrivingDataset, collate, to_device
     from vlp.train import TrainModule
 
     if args.threads:
         torch.set_num_threads(args.threads)
-
-    cfg = C.build(args.preset, {"data": {"dataroot": str(dataroot), "work": str(work), "lm": args.lm, "train_split": "all"},
-                                "train": {"batch_size": args.batch_size}, "vlp": {"mode": "alp,slp"}})
+    device = torch.device(args.device)
+    low = P.resolve("auto", device)
+    low = "bf16" if low == "fp32" else low  # the lower precision this device would use (bf16 on any CPU)
+    base = {"data": {"dataroot": str(dataroot), "work": str(work), "lm": args.lm, "train_split": "all"},
+            "vlp": {"mode": "alp,slp"}}
+    if args.batch_size:
+        base["train"] = {"batch_size": args.batch_size}
+    cfg = C.build(args.preset, base)
+    bs = cfg.train.batch_size
     bank = TextBank.load(work, args.lm, progress=False)
-    ds = DrivingDataset(cfg, "all", bank=bank)
+
+    # --- the data path: JPEG decoding vs the image cache (one sample = 6 images)
+    t0 = time.perf_counter()
+    ds = DrivingDataset(cfg, "all", bank=bank, verbose=False)
+    t_index = time.perf_counter() - t0
+    picks = list(range(min(len(ds), 24)))
+    dec, hit = [], []
+    for i in picks:
+        t0 = time.perf_counter()
+        ds.load_images(ds.items[i])
+        dec.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        ds.images(i)
+        hit.append(time.perf_counter() - t0)
+
     rng = np.random.default_rng(0)
-    idx = rng.permutation(len(ds))[: args.batches * args.batch_size]
-    batches = [collate([ds[int(i)] for i in idx[k * args.batch_size:(k + 1) * args.batch_size]]) for k in range(args.batches)]
+    idx = rng.permutation(len(ds))[: args.batches * bs]
+    batches = [to_device(collate([ds[int(i)] for i in idx[k * bs:(k + 1) * bs]]), device) for k in range(args.batches)]
+    emb = bank.emb.to(device)
 
-    # texts of the bank rows the batches use, and the tower's embeddings of them as the "cache"
-    hash_to_text = dict(zip(*pq.read_table(work / "prompts" / "prompts.parquet", columns=["text_hash", "text"]).to_pydict().values()))
-    row_text = bank.hashes.to_pylist()
-    from pipeline.tokenizers import load_clip_tokenizer
-
-    tok = load_clip_tokenizer()
-    tower = clip_rn101_text_tower()
-
-    def embed_live(rows: torch.Tensor) -> torch.Tensor:
-        texts = [hash_to_text[row_text[r]] for r in rows.tolist()]
-        ids, _, _ = tok.encode_batch(texts, max_length=77)
-        eos = ids[0][-1]
-        padded = torch.full((len(ids), 77), eos, dtype=torch.long)  # (N, 77) padded to the context length
-        for i, s in enumerate(ids):
-            padded[i, : len(s)] = torch.tensor(s)
-        with torch.no_grad():
-            return tower(input_ids=padded).text_embeds  # (N, 512)
-
-    used = torch.unique(torch.cat([torch.cat([b["alp_rows"], b["slp_rows"]]) for b in batches]))
-    cache = torch.zeros(len(bank), 512)
-    for chunk in used.split(64):
-        cache[chunk] = embed_live(chunk)
-
-    torch.manual_seed(0)
-    modes = {}
-    for name, vlp in (("none", "none"), ("cache", "alp,slp"), ("live", "alp,slp")):
-        mcfg = C.apply(C.build(args.preset), {"vlp": {"mode": vlp}})
-        module = TrainModule(mcfg, 512)
+    names = [n for n in args.paths.split(",") if n]
+    unknown = [n for n in names if n not in PATHS]
+    if unknown:
+        raise SystemExit(f"unknown path(s) {', '.join(unknown)}; paths: {', '.join(PATHS)}")
+    paths = {}
+    for name in names:
+        prec, cl, splat = PATHS[name]
+        prec = low if prec == "auto-low" else P.resolve(prec, device)
+        torch.manual_seed(0)
+        mcfg = C.apply(C.build(args.preset, base), {"model": {"splat": splat}})
+        module = TrainModule(mcfg, bank.dim).to(device)
+        if cl:
+            module.model.channels_last()
         opt = torch.optim.AdamW(module.parameters(), lr=2e-4, weight_decay=0.01)
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
-        modes[name] = (module, opt, sched)
+        paths[name] = (module, opt, prec, P.grad_scaler(prec, device), module)
+    if args.compile:
+        torch.manual_seed(0)
+        mcfg = C.build(args.preset, base)
+        module = TrainModule(mcfg, bank.dim).to(device)
+        module.model.channels_last()
+        prec = P.resolve("auto", device)
+        paths["compiled"] = (module, torch.optim.AdamW(module.parameters(), lr=2e-4), prec, P.grad_scaler(prec, device),
+                             torch.compile(module))
 
-    def step(name: str, batch: dict) -> tuple[float, float]:
-        module, opt, sched = modes[name]
-        t0, c0 = time.perf_counter(), time.process_time()
-        text = None
-        if name == "live":
-            text = {"alp": embed_live(batch["alp_rows"]), "slp": embed_live(batch["slp_rows"])}
-        losses = module(batch, cache if name != "none" else None, text=text)
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    def step(name: str, batch: dict) -> float:
+        module, opt, prec, scaler, fn = paths[name]
+        sync()
+        t0 = time.perf_counter()
+        with P.autocast(prec, device):
+            loss = fn(batch, emb)["loss"]
         opt.zero_grad(set_to_none=True)
-        losses["loss"].backward()
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
         torch.nn.utils.clip_grad_norm_(module.parameters(), 35.0)
-        opt.step()
-        sched.step()
-        return time.perf_counter() - t0, time.process_time() - c0
+        scaler.step(opt)
+        scaler.update()
+        sync()
+        return time.perf_counter() - t0
 
-    def lookup(batch: dict) -> tuple[float, float]:
-        t0, c0 = time.perf_counter(), time.process_time()
-        for _ in range(100):
-            a = cache[batch["alp_rows"]]  # (M, 512)
-            s = cache[batch["slp_rows"]]  # (B, 512)
-        _ = float(a[0, 0] + s[0, 0])
-        return (time.perf_counter() - t0) / 100, (time.process_time() - c0) / 100
+    flops = {}
+    for name, (module, opt, prec, scaler, fn) in paths.items():
+        with FlopCounterMode(display=False) as fc:
+            with P.autocast(prec, device):
+                loss = module(batches[0], emb)["loss"]
+            loss.backward()
+        opt.zero_grad(set_to_none=True)
+        flops[name] = fc.get_total_flops()
+    compile_s = None
+    if "compiled" in paths:
+        t0 = time.perf_counter()
+        step("compiled", batches[0])
+        compile_s = time.perf_counter() - t0
 
-    wall: dict[str, list[float]] = {k: [] for k in (*modes, "lookup")}
-    cpu: dict[str, list[float]] = {k: [] for k in (*modes, "lookup")}
+    times: dict[str, list[float]] = {k: [] for k in paths}
     for r in range(args.warmup + args.steps):
         b = batches[r % len(batches)]
-        for name in (*modes, "lookup"):
-            w, c = lookup(b) if name == "lookup" else step(name, b)
+        for name in paths:
+            t = step(name, b)
             if r >= args.warmup:
-                wall[name].append(w)
-                cpu[name].append(c)
-        print(f"round {r + 1}/{args.warmup + args.steps}: " + "  ".join(f"{k} {v[-1] * 1000:.1f} ms" for k, v in wall.items() if v),
+                times[name].append(t)
+        print(f"round {r + 1}/{args.warmup + args.steps}: " + "  ".join(f"{k} {v[-1] * 1000:.0f} ms" for k, v in times.items() if v),
               file=sys.stderr, flush=True)
 
-    mw = {k: statistics.median(v) for k, v in wall.items()}
-    mc = {k: statistics.median(v) for k, v in cpu.items()}
+    peak_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(low, torch.bfloat16)
+    peak = matmul_peak(device, peak_dtype)
+    peak32 = matmul_peak(device, torch.float32)
+    ref = "fp32-before" if "fp32-before" in paths else next(iter(paths))
+    work_flops = flops[ref]
+    med = {k: statistics.median(v) for k, v in times.items()}
     agents = statistics.mean(len(b["alp_rows"]) for b in batches)
-    print(f"\ntraining step, preset {args.preset}, batch {args.batch_size} x 6 cameras, {agents:.0f} ALP agents + "
-          f"{args.batch_size} SLP prompts per batch (text dim 512); medians of {args.steps} interleaved rounds after "
-          f"{args.warmup} warm-up; data loading not timed; torch threads {torch.get_num_threads()}; load average "
-          f"{' '.join(f'{x:.1f}' for x in __import__('os').getloadavg())}")
-    print(f"{'mode':<8} {'wall ms':>10} {'vs none':>8} {'vs cache':>9} | {'cpu ms':>10} {'vs none':>8} {'vs cache':>9}")
-    for name in modes:
-        print(f"{name:<8} {mw[name] * 1000:>10.1f} {mw[name] / mw['none']:>7.3f}x {mw[name] / mw['cache']:>8.3f}x | "
-              f"{mc[name] * 1000:>10.1f} {mc[name] / mc['none']:>7.3f}x {mc[name] / mc['cache']:>8.3f}x")
-    print(f"{'lookup':<8} {mw['lookup'] * 1e3:>10.4f} {'':>8} {100 * mw['lookup'] / mw['cache']:>7.4f} % | "
-          f"{mc['lookup'] * 1e3:>10.4f} {'':>8} {100 * mc['lookup'] / mc['cache']:>7.4f} %   (share of the cache step)")
-    print(f"\nwall: cache / none = {mw['cache'] / mw['none']:.3f}x (target <= 1.05x); live / cache = {mw['live'] / mw['cache']:.2f}x; "
-          f"lookup share = {100 * mw['lookup'] / mw['cache']:.4f} % (target < 1 %)")
-    print(f"cpu:  cache / none = {mc['cache'] / mc['none']:.3f}x; live / cache = {mc['live'] / mc['cache']:.2f}x; "
-          f"lookup share = {100 * mc['lookup'] / mc['cache']:.4f} %")
+    import os
+
+    dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
+    print(f"\ntraining step, preset {args.preset}, batch {bs} x 6 cameras ({cfg.model.image_h}x{cfg.model.image_w}), "
+          f"{agents:.0f} ALP agents + {bs} SLP prompts per batch; {dev_name}, torch {torch.__version__}, threads "
+          f"{torch.get_num_threads()}; medians of {args.steps} interleaved rounds after {args.warmup} warm-up; "
+          f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    print(f"matmul 2048^3 in the same run: {str(peak_dtype).split('.')[-1]} {peak / 1e9:,.0f} GFLOP/s, "
+          f"float32 {peak32 / 1e9:,.0f} GFLOP/s; the model's work per step ({ref}, counted): {work_flops / 1e9:.2f} GFLOP")
+    head = f"{'path':<12} {'precision':>9} {'ms/step':>9} {'samples/s':>10} {'counted GFLOP':>14} {'achieved GFLOP/s':>17} {'% of matmul':>12} {'vs ' + ref:>16}"
+    print(head)
+    for name in paths:
+        prec = paths[name][2]
+        achieved = work_flops / med[name]
+        print(f"{name:<12} {prec:>9} {med[name] * 1000:>9.1f} {bs / med[name]:>10.2f} {flops[name] / 1e9:>14.2f} "
+              f"{achieved / 1e9:>17.1f} {100 * achieved / peak:>11.1f}% {med[ref] / med[name]:>15.2f}x")
+    if compile_s is not None:
+        print(f"(compiled: first step incl. compilation {compile_s:.1f} s)")
+    print(f"\ndata: index build {t_index:.2f} s for {len(ds)} samples (image cache checked/built inside); one sample's 6 images: "
+          f"JPEG decode {statistics.median(dec) * 1000:.2f} ms, image cache {statistics.median(hit) * 1000:.3f} ms "
+          f"({statistics.median(dec) / statistics.median(hit):.0f}x)")
+    if "default" in paths:
+        print(f"\ndefault vs {ref}: {med[ref] / med['default']:.2f}x samples/s (target >= 3x); "
+              f"achieved {100 * work_flops / med['default'] / peak:.1f} % of the bf16 matmul (target >= 15 %)")
 
 
 if __name__ == "__main__":

@@ -76,6 +76,38 @@ def parse_shard(s: str | None) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+def launcher_shard(env=None) -> tuple[int, int, str] | None:
+    """`(I, N, source)` from a launcher's environment, or None when not launched as one of many:
+    torchrun (`RANK` / `WORLD_SIZE`), a SLURM job array (`SLURM_ARRAY_TASK_ID` - `SLURM_ARRAY_TASK_MIN`
+    of `SLURM_ARRAY_TASK_COUNT`) or a multi-task SLURM step (`SLURM_PROCID` / `SLURM_NTASKS`, srun)."""
+    env = os.environ if env is None else env
+
+    def num(name):
+        v = env.get(name)
+        if v is None or v == "":
+            return None
+        try:
+            return int(v)
+        except ValueError:
+            raise VLPError(f"launcher environment: {name}={v!r} is not an integer") from None
+
+    for rank, world, source in (("RANK", "WORLD_SIZE", "torchrun"), ("SLURM_PROCID", "SLURM_NTASKS", "srun")):
+        r, w = num(rank), num(world)
+        if w is not None and w > 1:
+            if r is None or not 0 <= r < w:
+                raise VLPError(f"launcher environment: {rank}={env.get(rank)!r} is not in [0, {world}={w})")
+            return r, w, f"{source} {rank}={r} {world}={w}"
+    tid, count = num("SLURM_ARRAY_TASK_ID"), num("SLURM_ARRAY_TASK_COUNT")
+    if tid is not None and count is not None and count > 1:
+        lo = num("SLURM_ARRAY_TASK_MIN") or 0
+        i = tid - lo
+        if not 0 <= i < count:
+            raise VLPError(f"launcher environment: SLURM_ARRAY_TASK_ID={tid} - SLURM_ARRAY_TASK_MIN={lo} "
+                           f"is not in [0, SLURM_ARRAY_TASK_COUNT={count}) (use a contiguous array, e.g. --array=0-{count - 1})")
+        return i, count, f"SLURM array task {i} of {count}"
+    return None
+
+
 @dataclass
 class CacheKey:
     """The explicit inputs of the cache key (stored in the manifest, hashed into `key`)."""

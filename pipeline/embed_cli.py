@@ -3,6 +3,8 @@
     python cli.py embed --work WORK --lm clip-rn101 --weights RN101.pt
     python cli.py embed --work WORK                      # minilm: bundled weights, offline
     python cli.py embed --work WORK --lm minilm --shard 0/4   # one of 4 runs; together = one run
+    torchrun --nproc_per_node=4 cli.py embed --work WORK --lm minilm   # the same 4 runs, shards from RANK/WORLD_SIZE
+    sbatch --array=0-3 --wrap "python cli.py embed --work WORK"        # ... or from SLURM_ARRAY_TASK_ID/_COUNT
 
 Incremental (only texts whose hash is not yet committed are embedded), resumable after a
 kill (a shard + manifest commit every `--commit-every` rows), refused when another run holds
@@ -34,7 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stored embedding dtype (default float16). Part of the cache key")
     p.add_argument("--limit", type=int, default=None, help="embed at most N new texts (to try it out)")
     p.add_argument("--shard", default=None, metavar="I/N",
-                   help="embed only shard I of N of the distinct texts (by hash); N runs = one run")
+                   help="embed only shard I of N of the distinct texts (by hash); N runs = one run. Default: "
+                        "from the launcher (torchrun RANK/WORLD_SIZE, SLURM array or srun task ids), else 0/1")
     p.add_argument("--commit-every", type=int, default=16384,
                    help="rows per committed shard: a kill loses at most this much work (default 16384)")
     p.add_argument("--batch-tokens", type=int, default=None,
@@ -83,6 +86,12 @@ def run(args) -> int:
     spec = get_spec(args.lm)
     work = Path(args.work)
     shard = C.parse_shard(args.shard)
+    launched = C.launcher_shard()
+    if launched is not None:
+        if args.shard:
+            raise VLPError(f"--shard {args.shard} given, but this process was launched as one of many "
+                           f"({launched[2]}); drop --shard and the launcher assigns the shards, or run it alone")
+        shard = launched[:2]
     if args.commit_every < 1 or (args.limit is not None and args.limit < 0):
         raise VLPError("--commit-every must be >= 1 and --limit >= 0")
     texts = read_prompt_texts(work)

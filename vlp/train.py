@@ -139,7 +139,7 @@ class TrainModule(nn.Module):
 
     def forward(self, batch: dict, bank_emb: torch.Tensor | None, gather: bool = False, text: dict | None = None) -> dict:
         """Loss dict. Text embeddings are `bank_emb[rows]` (the cache lookup), or given in `text`
-        ({"alp": (M, D), "slp": (B, D)}, e.g. from an LM run live, as bench/bench_train.py does)."""
+        ({"alp": (M, D), "slp": (B, D)}, e.g. from an LM run live, as bench/bench_vlp_step.py does)."""
         cfg = self.cfg
         out = self.model(batch)
         losses = {
