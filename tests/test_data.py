@@ -83,7 +83,8 @@ def build_work(root: Path, n_train: int = 8, n_val: int = 4, dim: int = 16, seed
     root = Path(root)
     dataroot, work = root / "dataroot", root / "work"
     S: dict = {k: [] for k in ("sample_token", "scene_token", "scene_name", "location", "city", "split", "ego_fut_traj",
-                               "ego_fut_mask", "command", "command_id", "ego_status")}
+                               "ego_fut_mask", "command", "command_id", "ego_status", "prev_sample_token",
+                               "ego_translation", "ego_rotation", "can_bus", "ego_hist_traj", "ego_hist_mask")}
     C: dict = {k: [] for k in ("sample_token", "channel", "filename", "width", "height", "intrinsic", "cam2ego")}
     A: dict = {k: [] for k in ("token", "sample_token", "label", "x", "y", "z", "l", "w", "h", "yaw", "in_range")}
     L: dict = {k: [] for k in ("token", "sample_token", "element_token", "kind", "points")}
@@ -104,6 +105,14 @@ def build_work(root: Path, n_train: int = 8, n_val: int = 4, dim: int = 16, seed
         for k, val in (("sample_token", tok), ("scene_token", scene), ("scene_name", scene), ("location", "boston-seaport"),
                        ("city", "boston"), ("split", split), ("ego_fut_traj", traj.tolist()), ("ego_fut_mask", [True] * 6),
                        ("command", "straight"), ("command_id", 2), ("ego_status", [v, 0, 0, 0, 0, v])):
+            S[k].append(val)
+        # two keyframes per scene, 0.5 s apart, driving along global +x (identity rotation)
+        second = i % 2 == 1
+        hist = [[-v * 0.5, 0.0]] + [[0.0, 0.0]] * 3 if second else [[0.0, 0.0]] * 4
+        for k, val in (("prev_sample_token", f"sample-{i - 1:03d}" if second else ""),
+                       ("ego_translation", [100.0 * i + (v * 0.5 if second else 0.0), 0.0, 0.0]), ("ego_rotation", [1.0, 0, 0, 0]),
+                       ("can_bus", [v, 0, 0, 0, v * 0.5 if second else 0, 0, 0, v, 0]), ("ego_hist_traj", hist),
+                       ("ego_hist_mask", [second, False, False, False])):
             S[k].append(val)
         prompt("alp", "ego", tok, tok, split, f"the ego car drives at {v:.0f} m/s")
         prompt("slp", "ego", tok, tok, split, f"go straight at {v:.0f} m/s, then {traj[-1, 0]:.0f} m ahead")
@@ -138,7 +147,12 @@ def build_work(root: Path, n_train: int = 8, n_val: int = 4, dim: int = 16, seed
     tables = {
         "samples": pa.table({**{k: S[k] for k in ("sample_token", "scene_token", "scene_name", "location", "city", "split", "command")},
                              "ego_fut_traj": fsl(S["ego_fut_traj"], 6, 2), "ego_fut_mask": fsl(S["ego_fut_mask"], 6, t=pa.bool_()),
-                             "command_id": pa.array(S["command_id"], pa.int32()), "ego_status": fsl(S["ego_status"], 6)}),
+                             "command_id": pa.array(S["command_id"], pa.int32()), "ego_status": fsl(S["ego_status"], 6),
+                             "prev_sample_token": S["prev_sample_token"],
+                             "ego_translation": fsl(S["ego_translation"], 3, t=pa.float64()),
+                             "ego_rotation": fsl(S["ego_rotation"], 4, t=pa.float64()), "can_bus": fsl(S["can_bus"], 9),
+                             "ego_hist_traj": fsl(S["ego_hist_traj"], 4, 2),
+                             "ego_hist_mask": fsl(S["ego_hist_mask"], 4, t=pa.bool_())}),
         "cameras": pa.table({**{k: C[k] for k in ("sample_token", "channel", "filename")},
                              "width": pa.array(C["width"], pa.int32()), "height": pa.array(C["height"], pa.int32()),
                              "intrinsic": fsl(C["intrinsic"], 9), "cam2ego": fsl(C["cam2ego"], 16)}),
@@ -322,3 +336,22 @@ def test_a_killed_image_cache_build_commits_nothing_and_a_corrupt_shard_is_refus
     shard.write_bytes(bytes(data))
     with pytest.raises(VLPError, match=r"image cache shard .*part-00000\.npy does not match its sha256.*delete"):
         dataset((dataroot, work), vlp={"mode": "none"})[0][0]
+
+
+def test_history_frames_follow_prev_tokens_repeat_at_a_scene_start_and_carry_the_pose_delta(world):
+    from vlp.data import collate, history_indices
+
+    ds, _ = dataset(world, model={"history": 2})
+    toks = [it.token for it in ds.items]
+    # two keyframes per scene: sample-001's history is [sample-000, sample-000 (repeated: the scene starts)]
+    i0, i1 = toks.index("sample-000"), toks.index("sample-001")
+    assert ds.hist_idx[i1].tolist() == [i0, i0] and ds.hist_idx[i0].tolist() == [i0, i0]  # a first keyframe: itself
+    it = ds[i1]
+    assert it["hist_images"].shape == (2, 6, 3, 72, 128)
+    np.testing.assert_array_equal(it["hist_images"][0], ds[i0]["images"])
+    dx = float(ds.items[i1].pose[0, 3] - ds.items[i0].pose[0, 3])  # the ego drove dx metres along x
+    np.testing.assert_allclose(it["hist_T"][0][:3, 3], [-dx, 0, 0], atol=1e-5)  # the previous frame sits dx behind
+    np.testing.assert_allclose(ds[i0]["hist_T"][0], np.eye(4), atol=1e-6)  # its own frame: identity
+    b = collate([ds[i0], ds[i1]])
+    assert b["hist_T"].shape == (2, 2, 4, 4) and b["hist_cam2ego"].shape == (2, 2, 6, 4, 4)
+    assert history_indices(ds.items, 0).shape == (len(ds), 0)

@@ -217,3 +217,61 @@ def test_precision_auto_resolves_per_device_and_bad_names_are_refused():
         C.build("tiny", set_items=["train.precision=fp8"])
     with pytest.raises(VLPError, match="model.splat"):
         C.build("tiny", set_items=["model.splat=scatter"])
+
+
+def _with_history(cfg, b, K, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    B = b["images"].shape[0]
+    T = torch.eye(4).expand(B, K, 4, 4).clone()
+    T[..., 0, 3] = -torch.arange(1, K + 1, dtype=torch.float32) * 3.0  # history frames 3 m behind per step
+    return dict(b, hist_images=torch.randint(0, 256, (B, K, *b["images"].shape[1:]), generator=g, dtype=torch.uint8),
+                hist_intrinsics=b["intrinsics"][:, None].expand(B, K, 6, 3, 3).clone(),
+                hist_cam2ego=b["cam2ego"][:, None].expand(B, K, 6, 4, 4).clone(), hist_T=T,
+                hist_can_bus=torch.randn(B, K, 9, generator=g), can_bus=torch.randn(B, 9, generator=g),
+                ego_hist=torch.randn(B, 4, 2, generator=g), ego_hist_mask=torch.ones(B, 4, dtype=torch.bool))
+
+
+def test_camera_only_reads_nothing_derived_from_the_ego_poses_and_camera_ego_does():
+    from vlp.config import REGIMES, regime_of
+
+    for regime in ("camera-only", "camera+ego"):
+        cfg = C.build("tiny", {"model": {**REGIMES[regime], "history": 2, "use_ego_hist": regime == "camera+ego"}})
+        assert regime_of(cfg.model) == regime
+        torch.manual_seed(0)
+        model = DrivingModel(cfg.model).eval()
+        b = _with_history(cfg, tiny_batch(cfg), 2)
+        poses_changed = dict(b, hist_T=b["hist_T"] + torch.tensor([[0, 0, 0, 2.0]] + [[0.0] * 4] * 3),
+                             can_bus=b["can_bus"] + 3, hist_can_bus=b["hist_can_bus"] + 3, ego_status=b["ego_status"] + 3,
+                             ego_hist=b["ego_hist"] + 3)
+        with torch.no_grad():
+            same = torch.equal(model(b)["traj"], model(poses_changed)["traj"])
+        assert same == (regime == "camera-only"), regime
+
+
+def test_history_bevs_have_no_gradient_keep_batchnorm_stats_and_are_aligned_by_the_poses(monkeypatch):
+    cfg = C.build("tiny", {"model": {"history": 2, "align_history": True}})
+    torch.manual_seed(0)
+    model = DrivingModel(cfg.model).train()
+    b = _with_history(cfg, tiny_batch(cfg), 2)
+    seen = []
+    real = model.encode
+
+    def spy(images, intrinsics, cam2ego, can_bus=None):
+        seen.append((torch.is_grad_enabled(), model.training, cam2ego.clone()))
+        return real(images, intrinsics, cam2ego, can_bus)
+
+    monkeypatch.setattr(model, "encode", spy)
+    bn = model.bev_encoder[0][1]
+    model(b)  # one pass: the current frame (grad, train mode) then the history (no grad, eval mode)
+    (g0, t0, _), (g1, t1, hist_cam) = seen
+    assert (g0, t0) == (True, True) and (g1, t1) == (False, False) and model.training
+    want = (b["hist_T"][:, :, None] @ b["hist_cam2ego"]).flatten(0, 1)  # (B*K, 6, 4, 4) in the current ego frame
+    torch.testing.assert_close(hist_cam, want)
+    assert hist_cam[:, :, 0, 3].min() < -2.0  # 3 m behind: the cameras moved back
+    before = bn.running_mean.clone()
+    with torch.no_grad():
+        model.history_bev(b)
+    assert torch.equal(bn.running_mean, before)  # eval-mode BN: the no-grad history does not move the stats
+    out = model(b)
+    out["traj"].sum().backward()
+    assert model.temporal[0].weight.grad is not None and model.temporal[0].weight.grad.abs().sum() > 0

@@ -50,9 +50,28 @@ class ModelConfig:
     planner_heads: int = 4  # attention heads (bev_channels must be divisible)
     planner_ffn: int = 256  # hidden width of the decoder FFN
     dropout: float = 0.0  # dropout in the planner decoder
-    use_ego_status: bool = False  # feed ego status (vx, vy, ax, ay, yaw_rate, speed) to the query; off: it alone solves much of open-loop nuScenes
+    # what the model sees besides the current cameras (the hosts' inputs). `regime` (a property) names the
+    # combination: camera-only when nothing derived from the ego poses reaches the model, else camera+ego.
+    history: int = 0  # previous keyframes whose BEVs (computed without gradients, BN in eval mode, as VAD) are fused with the current BEV
+    align_history: bool = False  # splat each history frame into the *current* ego frame using the ego poses (camera+ego); off: each in its own ego frame
+    use_can_bus: bool = False  # CAN-bus MLP (samples.can_bus: speed, accelerations, yaw rate, pose delta; past only) added to every BEV cell (VAD/UniAD)
+    use_ego_status: bool = False  # ego status (vx, vy, ax, ay, yaw_rate, speed; past only) into the planner's ego query
+    use_ego_hist: bool = False  # VAD's optional past ego trajectory (the previous 4 keyframes' positions) into the ego query
+    bev_pos: bool = True  # a learned projection of the cells' sine positional encoding added to the lifted BEV (the features ALP pools know where they are)
     fut_steps: int = 6  # future waypoints per command (3 s at 2 Hz)
     num_commands: int = 3  # right, left, straight (VAD's order)
+
+
+REGIMES = {  # train --regime NAME sets these model fields together
+    "camera-only": {"align_history": False, "use_can_bus": False, "use_ego_status": False, "use_ego_hist": False},
+    "camera+ego": {"align_history": True, "use_can_bus": True, "use_ego_status": True},
+}
+
+
+def regime_of(m: "ModelConfig") -> str:
+    """camera-only when no input derived from the ego poses reaches the model at inference."""
+    posed = m.use_can_bus or m.use_ego_status or m.use_ego_hist or (m.history > 0 and m.align_history)
+    return "camera+ego" if posed else "camera-only"
 
 
 @dataclass
@@ -222,6 +241,8 @@ def validate(cfg: Config) -> None:
         raise VLPError(f"config train.device: {cfg.train.device!r} is not cpu or cuda")
     if cfg.train.precision not in PRECISIONS:
         raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
+    if m.history < 0:
+        raise VLPError(f"config model.history={m.history}: must be >= 0 previous keyframes")
     if m.splat not in ("matmul", "index_add"):
         raise VLPError(f"config model.splat: {m.splat!r} is not matmul or index_add")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 1:

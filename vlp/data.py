@@ -31,6 +31,40 @@ VEHICLE_LABELS = frozenset({"car", "truck", "bus", "trailer", "construction_vehi
 OCC_LINE_WIDTH_M = 1.0  # width of divider / boundary lines in the occupancy GT
 
 
+OPTIONAL_STACKED = ("can_bus", "ego_hist", "ego_hist_mask", "hist_images", "hist_intrinsics", "hist_cam2ego", "hist_T",
+                    "hist_can_bus")
+
+
+def ego_poses(samples) -> np.ndarray:
+    """(S, 4, 4) float64 ego -> global transforms of the samples table's keyframes."""
+    from data.geometry import quat_to_matrix
+
+    t = _col(samples, "ego_translation", (3,), np.float64)
+    q = _col(samples, "ego_rotation", (4,), np.float64)
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, :3, :3] = quat_to_matrix(q)
+    T[:, :3, 3] = t
+    return T
+
+
+def history_indices(items: list, k: int) -> np.ndarray:
+    """(n, k) indices into `items` of each item's k previous keyframes, most recent first, following
+    `prev` tokens. At a scene's start (or past a keyframe not in `items`: another split, a skipped
+    sample) the oldest frame that exists is repeated, down to the item itself for a scene's first
+    keyframe, whose history is then its own frame with the identity pose (BEVFormer likewise uses
+    the current BEV when there is no previous one)."""
+    pos = {it.token: i for i, it in enumerate(items)}
+    out = np.zeros((len(items), k), np.int64)
+    for i, it in enumerate(items):
+        j = i
+        for step in range(k):
+            p = pos.get(items[j].prev, -1) if items[j].prev else -1
+            if p >= 0:
+                j = p
+            out[i, step] = j
+    return out
+
+
 def load_table(work: str | os.PathLike, name: str):
     """A derived table as a pyarrow Table (through `data.tables.load_table`)."""
     from data.tables import load_table as _load
@@ -116,6 +150,11 @@ class SampleIndex:
     lane_rows: np.ndarray  # (L,) bank rows, one per lanes entry
     ego_row: int  # ALP ego bank row (-1 without ALP)
     slp_row: int  # SLP bank row (-1 without SLP)
+    pose: np.ndarray = None  # (4, 4) float64 ego -> global at the keyframe
+    prev: str = ""  # previous keyframe's sample token ("" at a scene's start)
+    can_bus: np.ndarray = None  # (9,) float32, past only (zeros unless the model reads it)
+    ego_hist: np.ndarray = None  # (4, 2) float32 previous keyframes' positions in this ego frame
+    ego_hist_mask: np.ndarray = None  # (4,) bool
 
 
 class DrivingDataset:
@@ -165,6 +204,14 @@ class DrivingDataset:
         s_mask = _col(samples, "ego_fut_mask", (6,), bool)
         s_cmd = _col(samples, "command_id", (), np.int64)
         s_status = _col(samples, "ego_status", (6,))
+        s_pose = ego_poses(samples)  # (S, 4, 4)
+        s_prev = _col(samples, "prev_sample_token").astype(str)
+        n_s = len(s_tok)
+        s_can = _col(samples, "can_bus", (9,)) if mc.use_can_bus else np.zeros((n_s, 9), np.float32)
+        if mc.use_ego_hist:
+            s_hist, s_hmask = _col(samples, "ego_hist_traj", (4, 2)), _col(samples, "ego_hist_mask", (4,), bool)
+        else:
+            s_hist, s_hmask = np.zeros((n_s, 4, 2), np.float32), np.zeros((n_s, 4), bool)
 
         c_tok = _col(cameras, "sample_token").astype(str)
         c_chan = _col(cameras, "channel").astype(str)
@@ -220,6 +267,7 @@ class DrivingDataset:
                 pedestrian_boxes=a_box[ag[labels == "pedestrian"]],
                 lanes=[(l_kind[j], l_pts[j]) for j in ln],
                 fg_boxes=a_box[fg], fg_rows=empty, lane_rows=empty, ego_row=-1, slp_row=-1,
+                pose=s_pose[r], prev=s_prev[r], can_bus=np.nan_to_num(s_can[r]), ego_hist=s_hist[r], ego_hist_mask=s_hmask[r],
             )
             pending.append((item, [a_tok[j] for j in fg], [l_tok[j] for j in ln]))
         self.n_skipped = len(missing)
@@ -230,6 +278,7 @@ class DrivingDataset:
         if bank is not None and (self.use_alp or self.use_slp):
             self._resolve_rows(pending, bank)
         self.items = [p[0] for p in pending]
+        self.hist_idx = history_indices(self.items, self.cfg.model.history)  # (n, K) rows of self.items
 
     def _resolve_rows(self, pending, bank) -> None:
         """All prompt keys -> bank rows in one call (fails with counts and examples if any is missing)."""
@@ -335,6 +384,18 @@ class DrivingDataset:
         }
         if self.use_slp:
             out["slp_row"] = item.slp_row
+        if self.cfg.model.use_can_bus:
+            out["can_bus"] = item.can_bus.astype(np.float32)
+        if self.cfg.model.use_ego_hist:
+            out["ego_hist"], out["ego_hist_mask"] = item.ego_hist.astype(np.float32), item.ego_hist_mask
+        if self.hist_idx.shape[1]:
+            hist = [self.items[j] for j in self.hist_idx[i]]
+            inv = np.linalg.inv(item.pose)
+            out["hist_images"] = np.stack([self.images(j) for j in self.hist_idx[i]])  # (K, 6, 3, H, W)
+            out["hist_intrinsics"] = np.stack([h.intrinsics for h in hist])  # (K, 6, 3, 3)
+            out["hist_cam2ego"] = np.stack([h.cam2ego for h in hist])  # (K, 6, 4, 4) in each frame's own ego frame
+            out["hist_T"] = np.stack([inv @ h.pose for h in hist]).astype(np.float32)  # (K, 4, 4) history ego -> current ego
+            out["hist_can_bus"] = np.stack([h.can_bus for h in hist]).astype(np.float32)  # (K, 9)
         return out
 
 
@@ -361,6 +422,9 @@ def collate(items: list[dict]) -> dict:
         out["alp_rows"] = torch.from_numpy(np.concatenate([it["alp_rows"] for it in items]))  # (M,)
     if "slp_row" in items[0]:
         out["slp_rows"] = torch.tensor([it["slp_row"] for it in items], dtype=torch.long)  # (B,)
+    for k in OPTIONAL_STACKED:  # (B, ...) each
+        if k in items[0]:
+            out[k] = torch.from_numpy(np.stack([it[k] for it in items]))
     assert out["images"].shape[0] == B
     return out
 

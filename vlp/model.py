@@ -6,7 +6,13 @@
   cam2ego    (B, N, 4, 4) float (camera frame: x right, y down, z forward -> current ego frame)
   command    (B,) long (0 right, 1 left, 2 straight)
   ego_status (B, 6) float (only read when `use_ego_status`)
-and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "occ_logits": (B, K, H, W)}`.
+  can_bus    (B, 9) float (only read when `use_can_bus`; added to every BEV cell, as VAD/UniAD)
+  ego_hist   (B, 4, 2) + ego_hist_mask (B, 4) (only read when `use_ego_hist`)
+  hist_images (B, K, N, 3, H, W), hist_intrinsics, hist_cam2ego (each in its own ego frame), hist_T
+             (B, K, 4, 4: history ego frame -> current), hist_can_bus (only when `history` = K > 0)
+and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "occ_logits": (B, K, H, W),
+"depth_logits": (B, N, D, fH, fW)}`. In the camera-only regime (`vlp.config.regime_of`) the model reads
+nothing derived from the ego poses: no status, no CAN bus, and history frames in their own frames.
 The BEV map follows `vlp/grid.py` (rows along x forward from x_min, columns along y left from y_min).
 The model holds no VLP parts: the adapters and logit scales live in the losses, so the
 inference model is the baseline's, parameter for parameter.
@@ -27,6 +33,8 @@ import torch.nn.functional as F
 from vlp.config import ModelConfig
 from vlp.grid import BEVGrid
 
+CAN_BUS_DIM = 9  # samples.can_bus (data/tables.py)
+HIST_STEPS = 4  # samples.ego_hist_traj: the previous 4 keyframes (2 s)
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
 
@@ -142,13 +150,15 @@ class LiftSplat(nn.Module):
         return out.view(B, g.bev_h, g.bev_w, C).permute(0, 3, 1, 2)  # (B, C, H, W), channels-last memory
 
     def forward(self, img_feats, intrinsics, cam2ego, image_hw):
+        """-> BEV (B, C_img, H, W) and the depth logits (B, N, D, fH, fW) (for a depth loss)."""
         B, N = intrinsics.shape[:2]
         fH, fW = img_feats.shape[-2:]
         out = self.depth_net(img_feats).view(B, N, self.D + self.C, fH, fW)
-        depth_prob = out[:, :, : self.D].softmax(2)  # (B, N, D, fH, fW)
+        depth_logits = out[:, :, : self.D]  # (B, N, D, fH, fW)
+        depth_prob = depth_logits.float().softmax(2)  # (B, N, D, fH, fW)
         feats = out[:, :, self.D :]  # (B, N, C_img, fH, fW)
         pts = self.geometry(intrinsics.float(), cam2ego.float(), (fH, fW), image_hw)
-        return self.splat(depth_prob, feats, pts)  # (B, C_img, H, W)
+        return self.splat(depth_prob, feats, pts), depth_logits  # (B, C_img, H, W), (B, N, D, fH, fW)
 
 
 def sine_pos_embed(grid: BEVGrid, dim: int) -> torch.Tensor:
@@ -196,19 +206,24 @@ class Planner(nn.Module):
         self.ego_query = nn.Parameter(torch.randn(1, 1, c) * 0.02)
         self.cmd_embed = nn.Embedding(cfg.num_commands, c)
         self.status_mlp = nn.Sequential(nn.Linear(6, c), nn.ReLU(), nn.Linear(c, c)) if cfg.use_ego_status else None
+        self.hist_mlp = nn.Sequential(nn.Linear(HIST_STEPS * 3, c), nn.ReLU(), nn.Linear(c, c)) if cfg.use_ego_hist else None
         self.register_buffer("pos", sine_pos_embed(grid_of(cfg), c), persistent=False)  # (H*W, C)
         self.pos_proj = nn.Linear(c, c)
         self.layers = nn.ModuleList(DecoderLayer(c, cfg.planner_heads, cfg.planner_ffn, cfg.dropout) for _ in range(cfg.planner_layers))
         self.norm = nn.LayerNorm(c)
         self.head = nn.Sequential(nn.Linear(c, c), nn.ReLU(), nn.Linear(c, cfg.num_commands * cfg.fut_steps * 2))
 
-    def forward(self, bev, command, ego_status=None):
+    def forward(self, bev, command, ego_status=None, ego_hist=None, ego_hist_mask=None):
         B, C = bev.shape[:2]
         tokens = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
         keys = tokens + self.pos_proj(self.pos)[None]  # (B, H*W, C)
         q = self.ego_query.expand(B, -1, -1) + self.cmd_embed(command)[:, None]  # (B, 1, C)
         if self.status_mlp is not None:
             q = q + self.status_mlp(ego_status.float())[:, None]
+        if self.hist_mlp is not None:
+            m = ego_hist_mask.float()[..., None]  # (B, 4, 1)
+            h = torch.cat([ego_hist.float() * m, m], -1).flatten(1)  # (B, 12): masked positions + the mask
+            q = q + self.hist_mlp(h)[:, None]
         for layer in self.layers:
             q = layer(q, keys, tokens)  # (B, 1, C)
         ego_feat = self.norm(q[:, 0])  # (B, C)
@@ -218,14 +233,22 @@ class Planner(nn.Module):
 
 
 class DrivingModel(nn.Module):
+    """Cameras (+ history frames, + ego status in camera+ego) -> BEV -> occupancy + planner (see the module doc)."""
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
         self.grid = grid_of(cfg)
         self.backbone = ImageBackbone(tuple(cfg.backbone_channels), cfg.backbone_blocks)
         self.lift = LiftSplat(cfg, self.backbone.out_channels)
-        c = cfg.bev_channels
-        self.bev_encoder = nn.Sequential(ConvBNReLU(cfg.image_channels, c), *[ResBlock(c) for _ in range(cfg.bev_blocks)])
+        c, ci = cfg.bev_channels, cfg.image_channels
+        if cfg.bev_pos:
+            self.register_buffer("bev_sine", sine_pos_embed(self.grid, ci), persistent=False)  # (H*W, C_img)
+            self.bev_pos = nn.Linear(ci, ci)
+        self.can_mlp = nn.Sequential(nn.Linear(CAN_BUS_DIM, ci), nn.ReLU(), nn.Linear(ci, ci)) if cfg.use_can_bus else None
+        self.bev_encoder = nn.Sequential(ConvBNReLU(ci, c), *[ResBlock(c) for _ in range(cfg.bev_blocks)])
+        # temporal fusion: the current BEV plus a 1x1 mix of [current, history_1..K] (residual)
+        self.temporal = ConvBNReLU(c * (cfg.history + 1), c, k=1) if cfg.history > 0 else None
         self.occ_head = nn.Sequential(ConvBNReLU(c, c), nn.Conv2d(c, cfg.num_classes, 1))
         self.planner = Planner(cfg)
         self.register_buffer("mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1) * 255, persistent=False)
@@ -237,18 +260,50 @@ class DrivingModel(nn.Module):
         self.memory_format = torch.channels_last
         return self.to(memory_format=torch.channels_last)
 
-    def forward(self, batch: dict) -> dict:
-        images = batch["images"]
+    def encode(self, images, intrinsics, cam2ego, can_bus=None):
+        """One keyframe per batch entry -> BEV (B, C, H, W) and depth logits (B, N, D, fH, fW)."""
         B, N, _, H, W = images.shape
         x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
         x = x.contiguous(memory_format=self.memory_format)
         feats = self.backbone(x)  # (B*N, C_b, fH, fW)
-        bev = self.lift(feats, batch["intrinsics"], batch["cam2ego"], (H, W))  # (B, C_img, bev_h, bev_w)
+        bev, depth_logits = self.lift(feats, intrinsics, cam2ego, (H, W))  # (B, C_img, bev_h, bev_w)
+        if self.cfg.bev_pos:
+            g = self.grid
+            bev = bev + self.bev_pos(self.bev_sine).t().reshape(1, -1, g.bev_h, g.bev_w)  # where each cell is
+        if self.can_mlp is not None:
+            bev = bev + self.can_mlp(can_bus.float())[:, :, None, None]  # the ego's motion, in every cell
         bev = bev.contiguous(memory_format=self.memory_format)
-        bev = self.bev_encoder(bev)  # (B, C, bev_h, bev_w)
+        return self.bev_encoder(bev), depth_logits  # (B, C, bev_h, bev_w)
+
+    def history_bev(self, batch: dict) -> torch.Tensor:
+        """The K previous keyframes' BEVs (B, K*C, H, W), without gradients and with BatchNorm in eval
+        mode (VAD's obtain_history_bev). camera+ego (`align_history`): each history frame's cameras are
+        moved into the current ego frame with the ego poses (`hist_T`), so its BEV is splatted aligned;
+        camera-only: in its own ego frame, and no pose reaches the model."""
+        imgs = batch["hist_images"]  # (B, K, N, 3, H, W)
+        B, K = imgs.shape[:2]
+        cam2ego = batch["hist_cam2ego"]  # (B, K, N, 4, 4), each in its own ego frame
+        if self.cfg.align_history:
+            cam2ego = batch["hist_T"][:, :, None].float() @ cam2ego.float()  # -> the current ego frame
+        can = batch["hist_can_bus"].flatten(0, 1) if self.can_mlp is not None else None
+        was = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                h, _ = self.encode(imgs.flatten(0, 1), batch["hist_intrinsics"].flatten(0, 1), cam2ego.flatten(0, 1), can)
+        finally:
+            self.train(was)
+        return h.reshape(B, K * h.shape[1], *h.shape[2:])  # (B, K*C, H, W)
+
+    def forward(self, batch: dict) -> dict:
+        bev, depth_logits = self.encode(batch["images"], batch["intrinsics"], batch["cam2ego"], batch.get("can_bus"))
+        if self.temporal is not None:
+            hist = self.history_bev(batch).to(bev.dtype)
+            bev = bev + self.temporal(torch.cat([bev, hist], 1))  # (B, C, bev_h, bev_w)
         occ_logits = self.occ_head(bev)  # (B, K, bev_h, bev_w)
-        ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"))  # (B, C), (B, 3, 6, 2)
-        return {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits}
+        ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"), batch.get("ego_hist"),
+                                      batch.get("ego_hist_mask"))  # (B, C), (B, 3, 6, 2)
+        return {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits, "depth_logits": depth_logits}
 
 
 def select_command(traj, command):
