@@ -9,8 +9,9 @@ batches, interleaved round by round so machine load hits all alike; medians):
 - `fp32-before`: the step as it was before mixed precision: fp32, NCHW, the index_add splat.
 - `bf16`:        + bf16 autocast (fp16 + GradScaler on a CUDA GPU without native bf16).
 - `bf16+cl`:     + channels-last convolutions.
-- `default`:     + the matmul splat: what `train` runs by default (`train.precision=auto`).
-- `fp32-fast`:   channels-last + matmul splat in fp32 (`--set train.precision=fp32`).
+- `bf16+cl+mm`:  + the matmul splat.
+- `default`:     + fused AdamW: what `train` runs by default (`train.precision=auto`).
+- `fp32-fast`:   channels-last + matmul splat + fused AdamW in fp32 (`--set train.precision=fp32`).
 - `compiled`:    `default` under torch.compile (only with `--compile`; compile time reported apart).
 
 Reported per path: ms/step, samples/s, the FLOPs of one step counted by torch's FlopCounterMode
@@ -34,12 +35,13 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-PATHS = {  # name: (precision, channels_last, splat)
-    "fp32-before": ("fp32", False, "index_add"),
-    "bf16": ("auto-low", False, "index_add"),
-    "bf16+cl": ("auto-low", True, "index_add"),
-    "default": ("auto", True, "matmul"),
-    "fp32-fast": ("fp32", True, "matmul"),
+PATHS = {  # name: (precision, channels_last, splat, fused AdamW)
+    "fp32-before": ("fp32", False, "index_add", False),
+    "bf16": ("auto-low", False, "index_add", False),
+    "bf16+cl": ("auto-low", True, "index_add", False),
+    "bf16+cl+mm": ("auto-low", True, "matmul", False),
+    "default": ("auto", True, "matmul", True),
+    "fp32-fast": ("fp32", True, "matmul", True),
 }
 
 
@@ -67,6 +69,7 @@ def main() -> None:
     ap.add_argument("--dataroot")
     ap.add_argument("--work")
     ap.add_argument("--lm", default="minilm")
+    ap.add_argument("--vlp", default="alp,slp", choices=("alp,slp", "none"), help="none: the driving model alone (no bank needed)")
     ap.add_argument("--preset", default="small")
     ap.add_argument("--batch-size", type=int, default=0, help="samples per step (0: the preset's)")
     ap.add_argument("--steps", type=int, default=8, help="timed rounds (one step of each path per round)")
@@ -105,7 +108,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     from vlp import precision as P
     from vlp.bank import TextBank
     from vlp.data import DrivingDataset, collate, to_device
-    from vlp.train import TrainModule
+    from vlp.train import TrainModule, make_adamw
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -113,12 +116,13 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     low = P.resolve("auto", device)
     low = "bf16" if low == "fp32" else low  # the lower precision this device would use (bf16 on any CPU)
     base = {"data": {"dataroot": str(dataroot), "work": str(work), "lm": args.lm, "train_split": "all"},
-            "vlp": {"mode": "alp,slp"}}
+            "vlp": {"mode": args.vlp}}
     if args.batch_size:
         base["train"] = {"batch_size": args.batch_size}
     cfg = C.build(args.preset, base)
     bs = cfg.train.batch_size
-    bank = TextBank.load(work, args.lm, progress=False)
+    bank = TextBank.load(work, args.lm, progress=False) if args.vlp != "none" else None
+    text_dim = bank.dim if bank is not None else None
 
     # --- the data path: JPEG decoding vs the image cache (one sample = 6 images)
     t0 = time.perf_counter()
@@ -137,7 +141,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     rng = np.random.default_rng(0)
     idx = rng.permutation(len(ds))[: args.batches * bs]
     batches = [to_device(collate([ds[int(i)] for i in idx[k * bs:(k + 1) * bs]]), device) for k in range(args.batches)]
-    emb = bank.emb.to(device)
+    emb = bank.emb.to(device) if bank is not None else None
 
     names = [n for n in args.paths.split(",") if n]
     unknown = [n for n in names if n not in PATHS]
@@ -145,32 +149,32 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
         raise SystemExit(f"unknown path(s) {', '.join(unknown)}; paths: {', '.join(PATHS)}")
     paths = {}
     for name in names:
-        prec, cl, splat = PATHS[name]
+        prec, cl, splat, fused = PATHS[name]
         prec = low if prec == "auto-low" else P.resolve(prec, device)
         torch.manual_seed(0)
         mcfg = C.apply(C.build(args.preset, base), {"model": {"splat": splat}})
-        module = TrainModule(mcfg, bank.dim).to(device)
+        module = TrainModule(mcfg, text_dim).to(device)
         if cl:
             module.model.channels_last()
-        opt = torch.optim.AdamW(module.parameters(), lr=2e-4, weight_decay=0.01)
+        opt = make_adamw(module.parameters(), lr=2e-4, fused=fused)
         paths[name] = (module, opt, prec, P.grad_scaler(prec, device), module)
     if args.compile:
         torch.manual_seed(0)
         mcfg = C.build(args.preset, base)
-        module = TrainModule(mcfg, bank.dim).to(device)
+        module = TrainModule(mcfg, text_dim).to(device)
         module.model.channels_last()
         prec = P.resolve("auto", device)
-        paths["compiled"] = (module, torch.optim.AdamW(module.parameters(), lr=2e-4), prec, P.grad_scaler(prec, device),
+        paths["compiled"] = (module, make_adamw(module.parameters(), lr=2e-4), prec, P.grad_scaler(prec, device),
                              torch.compile(module))
 
     def sync():
         if device.type == "cuda":
             torch.cuda.synchronize()
 
-    def step(name: str, batch: dict) -> float:
+    def step(name: str, batch: dict) -> tuple[float, float]:
         module, opt, prec, scaler, fn = paths[name]
         sync()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with P.autocast(prec, device):
             loss = fn(batch, emb)["loss"]
         opt.zero_grad(set_to_none=True)
@@ -180,7 +184,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
         scaler.step(opt)
         scaler.update()
         sync()
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
     flops = {}
     for name, (module, opt, prec, scaler, fn) in paths.items():
@@ -194,15 +198,18 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     if "compiled" in paths:
         t0 = time.perf_counter()
         step("compiled", batches[0])
+        step("compiled", batches[0])  # recompiles once for the second call's autograd state
         compile_s = time.perf_counter() - t0
 
     times: dict[str, list[float]] = {k: [] for k in paths}
+    cpu: dict[str, list[float]] = {k: [] for k in paths}
     for r in range(args.warmup + args.steps):
         b = batches[r % len(batches)]
         for name in paths:
-            t = step(name, b)
+            t, c = step(name, b)
             if r >= args.warmup:
                 times[name].append(t)
+                cpu[name].append(c)
         print(f"round {r + 1}/{args.warmup + args.steps}: " + "  ".join(f"{k} {v[-1] * 1000:.0f} ms" for k, v in times.items() if v),
               file=sys.stderr, flush=True)
 
@@ -212,7 +219,8 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     ref = "fp32-before" if "fp32-before" in paths else next(iter(paths))
     work_flops = flops[ref]
     med = {k: statistics.median(v) for k, v in times.items()}
-    agents = statistics.mean(len(b["alp_rows"]) for b in batches)
+    mcpu = {k: statistics.median(v) for k, v in cpu.items()}
+    agents = statistics.mean(len(b["alp_rows"]) for b in batches) if bank is not None else 0
     import os
 
     dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
@@ -222,20 +230,23 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
           f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     print(f"matmul 2048^3 in the same run: {str(peak_dtype).split('.')[-1]} {peak / 1e9:,.0f} GFLOP/s, "
           f"float32 {peak32 / 1e9:,.0f} GFLOP/s; the model's work per step ({ref}, counted): {work_flops / 1e9:.2f} GFLOP")
-    head = f"{'path':<12} {'precision':>9} {'ms/step':>9} {'samples/s':>10} {'counted GFLOP':>14} {'achieved GFLOP/s':>17} {'% of matmul':>12} {'vs ' + ref:>16}"
+    head = (f"{'path':<12} {'precision':>9} {'ms/step':>9} {'samples/s':>10} {'counted GFLOP':>14} {'achieved GFLOP/s':>17} "
+            f"{'% of matmul':>12} {'vs ' + ref:>16} | {'cpu ms/step':>11} {'cpu ratio':>9}")
     print(head)
     for name in paths:
         prec = paths[name][2]
         achieved = work_flops / med[name]
         print(f"{name:<12} {prec:>9} {med[name] * 1000:>9.1f} {bs / med[name]:>10.2f} {flops[name] / 1e9:>14.2f} "
-              f"{achieved / 1e9:>17.1f} {100 * achieved / peak:>11.1f}% {med[ref] / med[name]:>15.2f}x")
+              f"{achieved / 1e9:>17.1f} {100 * achieved / peak:>11.1f}% {med[ref] / med[name]:>15.2f}x | "
+              f"{mcpu[name] * 1000:>11.1f} {mcpu[ref] / mcpu[name]:>8.2f}x")
+    print("(cpu: process CPU time per step; with --threads 1 it is the work itself, robust to other load on the machine)")
     if compile_s is not None:
         print(f"(compiled: first step incl. compilation {compile_s:.1f} s)")
     print(f"\ndata: index build {t_index:.2f} s for {len(ds)} samples (image cache checked/built inside); one sample's 6 images: "
           f"JPEG decode {statistics.median(dec) * 1000:.2f} ms, image cache {statistics.median(hit) * 1000:.3f} ms "
           f"({statistics.median(dec) / statistics.median(hit):.0f}x)")
     if "default" in paths:
-        print(f"\ndefault vs {ref}: {med[ref] / med['default']:.2f}x samples/s (target >= 3x); "
+        print(f"\ndefault vs {ref}: {med[ref] / med['default']:.2f}x samples/s wall, {mcpu[ref] / mcpu['default']:.2f}x by CPU time (target >= 3x); "
               f"achieved {100 * work_flops / med['default'] / peak:.1f} % of the bf16 matmul (target >= 15 %)")
 
 

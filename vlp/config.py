@@ -97,6 +97,7 @@ class TrainConfig:
     w_occ: float = 1.0  # weight of the occupancy loss
     focal_gamma: float = 2.0  # focal loss gamma for occupancy (0: plain BCE)
     occ_pos_weight: float = 2.0  # extra weight on positive occupancy cells (sparse classes)
+    w_depth: float = 0.0  # weight of the training-only depth loss on the Lift-Splat bins from LIDAR_TOP points (vlp/depth.py); 0: off
     seed: int = 0
     num_workers: int = 0  # DataLoader workers (0: load in the training process)
     threads: int = 0  # torch intra-op threads (0: torch's default; 1 is often faster on a busy shared machine)

@@ -31,7 +31,7 @@ VEHICLE_LABELS = frozenset({"car", "truck", "bus", "trailer", "construction_vehi
 OCC_LINE_WIDTH_M = 1.0  # width of divider / boundary lines in the occupancy GT
 
 
-OPTIONAL_STACKED = ("can_bus", "ego_hist", "ego_hist_mask", "hist_images", "hist_intrinsics", "hist_cam2ego", "hist_T",
+OPTIONAL_STACKED = ("depth", "can_bus", "ego_hist", "ego_hist_mask", "hist_images", "hist_intrinsics", "hist_cam2ego", "hist_T",
                     "hist_can_bus")
 
 
@@ -155,6 +155,8 @@ class SampleIndex:
     can_bus: np.ndarray = None  # (9,) float32, past only (zeros unless the model reads it)
     ego_hist: np.ndarray = None  # (4, 2) float32 previous keyframes' positions in this ego frame
     ego_hist_mask: np.ndarray = None  # (4,) bool
+    lidar_file: str = ""  # LIDAR_TOP keyframe file (only when the depth loss is on)
+    lidar2ego: np.ndarray = None  # (4, 4) lidar -> current ego frame
 
 
 class DrivingDataset:
@@ -208,6 +210,9 @@ class DrivingDataset:
         s_prev = _col(samples, "prev_sample_token").astype(str)
         n_s = len(s_tok)
         s_can = _col(samples, "can_bus", (9,)) if mc.use_can_bus else np.zeros((n_s, 9), np.float32)
+        depth_on = self.cfg.train.w_depth > 0
+        s_lidar = _col(samples, "lidar_filename").astype(str) if depth_on else np.full(n_s, "", dtype=object)
+        s_l2e = _col(samples, "lidar2ego", (4, 4), np.float64) if depth_on else np.zeros((n_s, 4, 4))
         if mc.use_ego_hist:
             s_hist, s_hmask = _col(samples, "ego_hist_traj", (4, 2)), _col(samples, "ego_hist_mask", (4,), bool)
         else:
@@ -267,6 +272,7 @@ class DrivingDataset:
                 pedestrian_boxes=a_box[ag[labels == "pedestrian"]],
                 lanes=[(l_kind[j], l_pts[j]) for j in ln],
                 fg_boxes=a_box[fg], fg_rows=empty, lane_rows=empty, ego_row=-1, slp_row=-1,
+                lidar_file=str(self.dataroot / s_lidar[r]) if depth_on else "", lidar2ego=s_l2e[r],
                 pose=s_pose[r], prev=s_prev[r], can_bus=np.nan_to_num(s_can[r]), ego_hist=s_hist[r], ego_hist_mask=s_hmask[r],
             )
             pending.append((item, [a_tok[j] for j in fg], [l_tok[j] for j in ln]))
@@ -347,6 +353,8 @@ class DrivingDataset:
         if crossings:
             occ[3] = anymask(polygon_masks(crossings, g))
         out = {"occ": occ}
+        if self.cfg.train.w_depth > 0:
+            out["depth"] = self.depth_target(item)
         if self.use_alp:
             masks = [box_masks(ego_box(), g)]  # the ego footprint at the origin
             if len(item.fg_boxes):
@@ -364,6 +372,21 @@ class DrivingDataset:
             self.n_empty_alp += int((~keep).sum())
             out["alp_masks"], out["alp_rows"] = masks[keep], rows[keep]
         return out
+
+    def depth_target(self, item: SampleIndex) -> np.ndarray:
+        """(6, fH, fW) int16 depth-bin labels from the keyframe's LIDAR_TOP points (vlp/depth.py)."""
+        from data.lidar import read_pcd_bin
+        from vlp.depth import depth_targets, feature_hw
+
+        mc = self.cfg.model
+        try:
+            pts = read_pcd_bin(item.lidar_file)[:, :3].astype(np.float64)  # (P, 3) lidar frame
+        except OSError as e:
+            raise VLPError(f"cannot read lidar file {item.lidar_file} (sample {item.token}): {e}") from None
+        ego = pts @ item.lidar2ego[:3, :3].T + item.lidar2ego[:3, 3]  # (P, 3) current ego frame
+        fhw = feature_hw((mc.image_h, mc.image_w), len(mc.backbone_channels))
+        return depth_targets(ego, item.cam2ego.astype(np.float64), item.intrinsics.astype(np.float64),
+                             (mc.image_h, mc.image_w), fhw, mc.depth_min, mc.depth_max, mc.depth_bins)
 
     def __getitem__(self, i: int) -> dict:
         cached = self._cache.get(i)

@@ -125,6 +125,10 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
     }
     if pred.get("occ_pred") is not None and pred.get("occ_gt") is not None:
         res["iou"] = bev_iou(pred["occ_pred"], pred["occ_gt"], OCC_CLASSES)
+    if pred.get("occ_prob") is not None and pred.get("occ_gt") is not None:
+        from vlp.occupancy import occupancy_metrics
+
+        res["occupancy"] = occupancy_metrics(pred["occ_prob"], pred["occ_gt"], OCC_CLASSES, pred.get("occ_thresholds"))
     res["_arrays"] = {"tokens": tokens, "pred": traj, "gt": gt, "gt_mask": mask, **plan["_arrays"]}
     return res
 
@@ -177,6 +181,11 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
     blocks = [_align(head, lines)]
     if iou_rows:
         blocks.append(_align(ihead, ilines))
+    occ_rows = [(name, r["occupancy"]) for name, r in rows if r.get("occupancy")]
+    if occ_rows:
+        from vlp.occupancy import format_occupancy
+
+        blocks.append(format_occupancy(occ_rows))
     r0 = rows[0][1] if rows else {}
     proto = r0.get("protocol", "")
     note = f"protocol {proto}" + (
@@ -290,6 +299,12 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     from vlp.infer import predict
 
     pred = predict(str(run_dir), split, dataroot=dataroot, work=work, batch_size=batch_size)
+    train_split = config.get("data", {}).get("train_split") or "train"
+    if pred.get("occ_prob") is not None and train_split != split:  # occupancy thresholds chosen on (up to 256 evenly spaced) train samples, never on `split`
+        from vlp.occupancy import best_thresholds
+
+        tr = predict(str(run_dir), train_split, dataroot=dataroot, work=work, batch_size=batch_size, limit=256)
+        pred["occ_thresholds"] = best_thresholds(tr["occ_prob"], tr["occ_gt"]).tolist()
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
     result = evaluate_predictions(pred, samples, agents, cfg, split)
     ref = reference_param_count(config)

@@ -33,7 +33,7 @@ def load_model(run_dir: str | os.PathLike, device: str = "cpu"):
 
 
 def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, device: str = "cpu",
-            progress: bool = True, precision: str | None = None) -> dict:
+            progress: bool = True, precision: str | None = None, limit: int | None = None) -> dict:
     """Predict over `split`. `latency_ms`: median model forward time per sample (batched), data loading excluded.
     `precision` (auto | fp32 | bf16 | fp16; default: the run's `train.precision`) is the autocast of the forward."""
     import sys
@@ -49,8 +49,9 @@ def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, 
     prec = P.resolve(precision or cfg.train.precision, device)
     ds = DrivingDataset(cfg, split, bank=None, use_alp=False, use_slp=False, dataroot=dataroot, work=work)
     ds.cache_enabled = False  # one pass: do not hold the images
-    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate)
-    tokens, traj, traj_all, occ_pred, occ_gt, per_sample_ms = [], [], [], [], [], []
+    subset = ds if not limit or limit >= len(ds) else torch.utils.data.Subset(ds, np.linspace(0, len(ds) - 1, limit).astype(int).tolist())
+    loader = torch.utils.data.DataLoader(subset, batch_size=batch_size, shuffle=False, collate_fn=collate)
+    tokens, traj, traj_all, occ_pred, occ_prob, occ_gt, per_sample_ms = [], [], [], [], [], [], []
     with torch.inference_mode():
         for batch in tqdm(loader, desc=f"predict {split}", unit="batch", file=sys.stderr, disable=not progress):
             batch = to_device(batch, device)
@@ -64,12 +65,14 @@ def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, 
             traj.append(select_command(out["traj"], batch["command"]).float().cpu().numpy())  # (B, 6, 2)
             traj_all.append(out["traj"].float().cpu().numpy())  # (B, 3, 6, 2)
             occ_pred.append((out["occ_logits"] > 0).cpu().numpy())  # (B, K, H, W): sigmoid > 0.5
+            occ_prob.append(out["occ_logits"].float().sigmoid().half().cpu().numpy())  # (B, K, H, W) for AP / thresholds
             occ_gt.append(batch["occ"].cpu().numpy())
     return {
         "sample_token": tokens,
         "traj": np.concatenate(traj).astype(np.float32),
         "traj_all": np.concatenate(traj_all).astype(np.float32),
         "occ_pred": np.concatenate(occ_pred).astype(bool),
+        "occ_prob": np.concatenate(occ_prob),
         "occ_gt": np.concatenate(occ_gt).astype(bool),
         "n_params": count_params(model),
         "latency_ms": float(np.median(per_sample_ms)),

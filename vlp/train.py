@@ -147,6 +147,11 @@ class TrainModule(nn.Module):
             "loss_occ": occupancy_loss(out["occ_logits"], batch["occ"], cfg.train.focal_gamma, cfg.train.occ_pos_weight),
         }
         total = cfg.train.w_plan * losses["loss_plan"] + cfg.train.w_occ * losses["loss_occ"]
+        if cfg.train.w_depth > 0:
+            from vlp.depth import depth_loss
+
+            losses["loss_depth"] = depth_loss(out["depth_logits"], batch["depth"])
+            total = total + cfg.train.w_depth * losses["loss_depth"]
         if self.alp is not None:
             rows = batch["alp_rows"]  # (M,)
             text_a = bank_emb[rows].float() if text is None else text["alp"]  # (M, D) the cache lookup
@@ -171,6 +176,17 @@ class TrainModule(nn.Module):
             total = total + cfg.vlp.w_slp * ls["loss_slp"]
         losses["loss"] = total
         return losses
+
+
+def make_adamw(groups, lr: float, fused: bool = True) -> torch.optim.AdamW:
+    """AdamW, fused into one kernel per step where torch supports it for these parameters (CPU since
+    torch 2.4, CUDA), else the per-parameter loop."""
+    if fused:
+        try:
+            return torch.optim.AdamW(groups, lr=lr, fused=True)
+        except (RuntimeError, TypeError, ValueError):
+            pass
+    return torch.optim.AdamW(groups, lr=lr)
 
 
 # ---------------------------------------------------------------------- schedule / rng
@@ -301,8 +317,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     params = [p for p in module.parameters() if p.requires_grad]
     decay = [p for p in params if p.ndim >= 2]
     no_decay = [p for p in params if p.ndim < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.train.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.train.lr)
+    opt = make_adamw([{"params": decay, "weight_decay": cfg.train.weight_decay},
+                      {"params": no_decay, "weight_decay": 0.0}], lr=cfg.train.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_lambda(total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
     step = 0
     if ckpt is not None:

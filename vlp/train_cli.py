@@ -30,6 +30,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--skip-missing", action="store_true", default=None, help="drop samples with a missing image file (counted)")
     p.add_argument("--resume", action="store_true", help="continue RUN from checkpoints/last.pt exactly")
     p.add_argument("--device", choices=["cpu", "cuda"], help="default cpu (the base preset: cuda)")
+    p.add_argument("--regime", choices=["camera+ego", "camera-only"],
+                   help="camera+ego (default: the hosts' inputs: CAN bus into the BEV, ego status into the planner, "
+                        "history aligned by the ego poses) or camera-only (nothing derived from the ego poses)")
+    p.add_argument("--history", type=int, help="previous keyframes fused into the BEV (model.history)")
+    p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
+                   help="autocast precision (default auto: bf16 where the device runs it natively)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config field, e.g. --set model.bev_channels=64 (repeatable)")
@@ -43,8 +49,14 @@ def _changes(args, saved=None) -> dict:
                  "train_split": args.train_split, "val_split": args.val_split, "skip_missing": args.skip_missing},
         "vlp": {"mode": {"slp,alp": "alp,slp"}.get(args.vlp, args.vlp)},
         "train": {"epochs": args.epochs, "max_steps": args.max_steps, "batch_size": args.batch_size,
-                  "seed": args.seed, "device": args.device},
+                  "seed": args.seed, "device": args.device, "precision": getattr(args, "precision", None)},
+        "model": {"history": getattr(args, "history", None)},
     }
+    regime = getattr(args, "regime", None)
+    if regime:
+        from vlp.config import REGIMES
+
+        flags["model"].update(REGIMES[regime])
     changes = {s: {k: v for k, v in f.items() if v is not None} for s, f in flags.items()}
     if saved is not None:
         free = {"data": {"dataroot", "work", "lm", "skip_missing"}, "train": {"epochs", "max_steps", "device"}}
