@@ -328,9 +328,13 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
          tables: Iterable[str] = TABLES, keyframes_only: bool = False) -> NuScenesData:
     """Load the tables of `DATAROOT/<version>/` (each must be a JSON list of objects).
 
-    `keyframes_only`: keep only keyframe sample_data (`is_key_frame`) and the ego poses they
-    use, dropping the sweeps right after parsing. On real trainval (2.6M sample_data and
-    ego_pose records, ~93% sweeps) this bounds memory; the derived tables use keyframes only.
+    `keyframes_only`: keep only keyframe sample_data (`is_key_frame`), the LIDAR_TOP sweeps
+    (non-keyframe LIDAR_TOP sample_data, 20 Hz on real nuScenes: the derived tables take the
+    past-only ego status from their ego poses) and the ego poses they use, dropping the other
+    sweeps right after parsing. On real trainval (2.6M sample_data and ego_pose records, ~93%
+    sweeps, ~13% of them LIDAR_TOP) this bounds memory. The LIDAR_TOP sweeps are found through
+    calibrated_sensor -> sensor, so both are parsed first when they are loaded; without them
+    every sweep is dropped.
     """
     from tqdm import tqdm
 
@@ -342,8 +346,10 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
     records: dict[str, list[dict]] = {}
     hashes: dict[str, str] = {}
     if keyframes_only and "sample_data" in tables and "ego_pose" in tables:
-        tables.remove("sample_data")
-        tables.insert(tables.index("ego_pose"), "sample_data")  # parse (and prune) it first
+        for t in ("sample_data", "sensor", "calibrated_sensor"):  # the sensors, then sample_data, then ego_pose
+            if t in tables:
+                tables.remove(t)
+                tables.insert(0, t)
     bar = tqdm(tables, desc="read tables", unit="table", disable=not progress, leave=False)
     for t in bar:
         bar.set_postfix_str(t)
@@ -351,8 +357,9 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
         if not isinstance(obj, list):
             raise VLPError(f"{version}/{t}.json: table {t!r} must be a JSON list of records, got {type(obj).__name__}")
         if keyframes_only and t == "sample_data" and "ego_pose" in tables:
+            sweep_cs = _lidar_calibrations(records)
             try:
-                obj = [r for r in obj if r["is_key_frame"]]
+                obj = [r for r in obj if r["is_key_frame"] or r.get("calibrated_sensor_token") in sweep_cs]
                 used = {r["ego_pose_token"] for r in obj}
             except (KeyError, TypeError):
                 bad = next(i for i, r in enumerate(obj) if not isinstance(r, dict) or "is_key_frame" not in r
@@ -370,6 +377,15 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
         hashes[f"{version}/{t}.json"] = h
     return NuScenesData(dataroot=root, version=version, records={t: records[t] for t in sorted(records)},
                         hashes=hashes)
+
+
+def _lidar_calibrations(records: dict[str, list[dict]]) -> set:
+    """Tokens of the LIDAR_TOP calibrated_sensor records among the tables parsed so far (empty
+    when calibrated_sensor or sensor is missing; a malformed record is reported later, by the
+    validating accessors)."""
+    lidar = {s.get("token") for s in records.get("sensor", []) if isinstance(s, dict) and s.get("channel") == LIDAR}
+    return {c.get("token") for c in records.get("calibrated_sensor", [])
+            if isinstance(c, dict) and c.get("sensor_token") in lidar}
 
 
 def _tok(rec: Any, i: int) -> str:

@@ -13,10 +13,15 @@ Frames and rules (docs/contracts.md):
 - Ego future: the ego poses of the next 6 keyframes via `sample.next`; mask 0 past the scene end.
 - Command: VAD's rule on the last valid future point (y >= 2 left, y <= -2 right, else
   straight; no valid point -> straight); command_id in VAD's order (0 right, 1 left, 2 straight).
-- ego_status: (vx, vy, ax, ay, yaw_rate, speed) in the current ego frame from keyframe poses,
-  causal where possible: velocity from the previous keyframe (forward difference at a scene's
-  first keyframe), acceleration from the two previous velocities (0 at the first two
-  keyframes), yaw rate like velocity.
+- Ego motion, past only (data/ego_status.py has the exact rules): `ego_status` (vx, vy, ax, ay,
+  yaw_rate, speed), `can_bus` (speed, ax, ay, yaw_rate, dx, dy, dyaw, vx, vy), `ego_status_valid`,
+  `ego_hist_traj`/`ego_hist_mask` (previous 4 keyframes in the current ego frame) from the
+  keyframe's ego pose and earlier ones of its scene: previous keyframes and LIDAR_TOP sweeps
+  (velocity from the latest pose >= `status_min_gap` back and at most `max_time_diff` back;
+  values 0 and `ego_status_valid` false where none exists).
+- LIDAR_TOP: `lidar_filename` (relative to the dataroot) and `lidar2ego` (row-major 4x4, the
+  LIDAR_TOP calibrated sensor: lidar frame -> the current ego frame, which is the ego pose at
+  the lidar keyframe's own timestamp).
 - Agents: box centre and yaw in the current ego frame; velocity by the devkit's
   `box_velocity` (centred difference over prev/next annotation, `max_time_diff` 1.5 s,
   doubled for the centred case, one-sided at a chain end, NaN when neither or the gap is too
@@ -43,7 +48,7 @@ import numpy as np
 
 from data.errors import VLPError
 
-FORMAT_VERSION = 1  # bump by hand when the tables' content or meaning changes
+FORMAT_VERSION = 2  # bump by hand when the tables' content or meaning changes
 TABLE_NAMES: tuple[str, ...] = ("samples", "agents", "lanes", "cameras")
 COMMANDS: tuple[str, ...] = ("right", "left", "straight")  # index = command_id (VAD's order)
 
@@ -55,6 +60,8 @@ class TablesConfig:
     y_range: tuple = (-15.0, 15.0)         # m, ego frame (left)
     max_time_diff: float = 1.5             # s, devkit box_velocity (doubled for centred differences)
     command_threshold: float = 2.0         # m, |y| of the last valid future point for left/right
+    hist_steps: int = 4                    # previous keyframes in ego_hist_traj (2 s at 2 Hz)
+    status_min_gap: float = 0.1            # s, the past pose a velocity is taken from lies at least this far back
     boundary_chunk: int = 64               # vertices per piece of a boundary ring (clip speed only)
 
 
@@ -590,7 +597,8 @@ def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesCo
 
     import pyarrow as pa
 
-    from data.geometry import matrix_yaw, wrap_angle
+    from data.ego_status import CAN_BUS_FIELDS
+    from data.geometry import make_transform, matrix_yaw
     from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY
 
     s = len(smp.rows)
@@ -601,25 +609,13 @@ def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesCo
     n_valid = mask.sum(axis=1)
     last = np.where((n_valid > 0)[:, None], fut_xy[np.arange(s), np.maximum(n_valid - 1, 0)], 0.0)  # (S, 2)
     cmd_id = command_ids(last[:, 1], cfg.command_threshold)
-    # ego status from neighbouring keyframes (causal where possible)
     yaw = matrix_yaw(R)
-    tsec = ts * 1e-6
     prev, nxt = smp.prev, smp.nextk[:, 0]
     has_p, has_n = prev >= 0, nxt >= 0
-    a_i = np.where(has_p, prev, np.where(has_n, np.arange(s), np.arange(s)))
-    b_i = np.where(has_p, np.arange(s), np.where(has_n, nxt, np.arange(s)))
-    dt = tsec[b_i] - tsec[a_i]
-    good = dt > 0
-    dts = np.where(good, dt, 1.0)
-    v_g = np.where(good[:, None], (t[b_i] - t[a_i]) / dts[:, None], 0.0)  # (S, 3) global
-    yaw_rate = np.where(good, wrap_angle(yaw[b_i] - yaw[a_i]) / dts, 0.0)
-    dtp = np.where(has_p, tsec - tsec[np.maximum(prev, 0)], 1.0)
-    acc_ok = has_p & (dtp > 0)
-    a_g = np.where(acc_ok[:, None], (v_g - v_g[np.maximum(prev, 0)]) / np.where(acc_ok, dtp, 1.0)[:, None], 0.0)
-    v_e = np.einsum("sji,sj->si", R, v_g)
-    a_e = np.einsum("sji,sj->si", R, a_g)
-    speed = np.linalg.norm(v_e[:, :2], axis=1)
-    ego_status = np.stack([v_e[:, 0], v_e[:, 1], a_e[:, 0], a_e[:, 1], yaw_rate, speed], axis=1)
+    ego = _past_ego_motion(db, smp, sd, cfg)
+    lid_rows = sd.rows[smp.lidar_sd]
+    lidar2ego = make_transform(db.quats("calibrated_sensor", "rotation", rows=sd.cs_rows[smp.lidar_sd]),
+                               db.floats("calibrated_sensor", "translation", 3, rows=sd.cs_rows[smp.lidar_sd]))
 
     sample_tok = np.asarray(db.strings("sample", "token"), dtype=object)[smp.rows]
     prev_tok = np.where(has_p, sample_tok[np.maximum(prev, 0)], "")
@@ -643,15 +639,48 @@ def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesCo
         "command": pa.array([COMMANDS[i] for i in cmd_id], pa.string()),
         "command_id": pa.array(cmd_id.astype(np.int8)),
         "fut_valid": pa.array(mask.all(axis=1)),
-        "ego_status": _fsl(ego_status.astype(np.float32), 6),
+        "ego_status": _fsl(ego.ego_status.astype(np.float32), 6),
+        "ego_status_valid": pa.array(ego.valid),
+        "can_bus": _fsl(ego.can_bus.astype(np.float32), len(CAN_BUS_FIELDS)),
+        "ego_hist_traj": _fsl(ego.hist_traj.astype(np.float32), cfg.hist_steps, 2),
+        "ego_hist_mask": _fsl(ego.hist_mask, cfg.hist_steps),
         "prev_sample_token": pa.array(prev_tok.tolist(), pa.string()),
         "next_sample_token": pa.array(next_tok.tolist(), pa.string()),
         "lidar_sample_data_token": pa.array(
             [db.records["sample_data"][sd.rows[i]]["token"] for i in smp.lidar_sd], pa.string()),
+        "lidar_filename": pa.array(db.values("sample_data", "filename", rows=lid_rows), pa.string()),
+        "lidar2ego": _fsl(lidar2ego.reshape(-1, 16).astype(np.float32), 16),
     })
     md = {SPLITS_META_KEY: json.dumps(scenes.lists or {}).encode(),
           SPLITS_SOURCE_META_KEY: scenes.lists_source.encode()}
     return table.replace_schema_metadata(md)
+
+
+def _past_ego_motion(db, smp: _Samples, sd: _KeySD, cfg: TablesConfig):
+    """ego_status / can_bus / history of every keyframe from its own and earlier ego poses:
+    the previous keyframes' and those of the scene's LIDAR_TOP sweeps (data/ego_status.py)."""
+    from data.ego_status import past_ego_motion
+    from data.geometry import quat_to_matrix
+    from data.nuscenes import LIDAR
+
+    key_ts = db.floats("sample_data", "timestamp", rows=sd.rows[smp.lidar_sd]).astype(np.int64)
+    is_key = np.asarray(db.values("sample_data", "is_key_frame"), dtype=bool)
+    rows = np.flatnonzero(~is_key)
+    if len(rows):
+        cs = db.refs("sample_data", "calibrated_sensor_token", "calibrated_sensor", rows=rows)
+        lidar_cs = np.asarray([c == LIDAR for c in db.strings("sensor", "channel")], dtype=bool)[
+            db.refs("calibrated_sensor", "sensor_token", "sensor")]
+        rows = rows[lidar_cs[cs]]
+    pos = smp.pos_of_row[db.refs("sample_data", "sample_token", "sample", rows=rows)] if len(rows) else rows
+    rows = rows[pos >= 0]  # sweeps of dropped samples do not count
+    pos = pos[pos >= 0]
+    ep = db.refs("sample_data", "ego_pose_token", "ego_pose", rows=rows)
+    sw_t = db.floats("ego_pose", "translation", 3, rows=ep)
+    sw_R = quat_to_matrix(db.quats("ego_pose", "rotation", rows=ep)) if len(ep) else np.zeros((0, 3, 3))
+    sw_ts = db.floats("sample_data", "timestamp", rows=rows).astype(np.int64)
+    return past_ego_motion(smp.ego_t, smp.ego_R, key_ts, smp.scene_of, smp.prev, sw_t, sw_R, sw_ts,
+                           smp.scene_of[pos], hist_steps=cfg.hist_steps, min_gap=cfg.status_min_gap,
+                           max_dt=cfg.max_time_diff)
 
 
 def command_ids(last_y: np.ndarray, threshold: float = 2.0) -> np.ndarray:

@@ -111,6 +111,15 @@ class NuscFixture:
             scene["first_sample_token"], scene["last_sample_token"] = toks[0], toks[-1]
         return toks
 
+    def add_sweep(self, sample: str, ts: int, pose: tuple, channel: str = "LIDAR_TOP") -> str:
+        """A non-keyframe sample_data record (a sweep) of `channel` at `ts` (us) with its own ego
+        pose (x, y, yaw), associated with `sample`; -> the sample_data token."""
+        ep = self._pose(pose, ts)
+        ext = "pcd.bin" if channel == "LIDAR_TOP" else "jpg"
+        self._sd(sample, channel, ts, ep, f"sweeps/{channel}/{sample}__{ts}.{ext}", 0 if ext != "jpg" else 1600,
+                 0 if ext != "jpg" else 900, key=False)
+        return self.tables["sample_data"][-1]["token"]
+
     def _pose(self, pose: tuple, ts: int) -> str:
         if len(pose) == 3:
             x, y, yaw = pose
@@ -122,11 +131,12 @@ class NuscFixture:
         self.tables["ego_pose"].append(ep)
         return ep["token"]
 
-    def _sd(self, sample: str, channel: str, ts: int, ego: str, filename: str, w: int, h: int) -> None:
+    def _sd(self, sample: str, channel: str, ts: int, ego: str, filename: str, w: int, h: int,
+            key: bool = True) -> None:
         self.tables["sample_data"].append({
             "token": self.tok("sd"), "sample_token": sample, "ego_pose_token": ego,
             "calibrated_sensor_token": f"cs-{channel}", "timestamp": ts,
-            "fileformat": "jpg" if w else "pcd", "is_key_frame": True, "height": h, "width": w,
+            "fileformat": "jpg" if w else "pcd", "is_key_frame": key, "height": h, "width": w,
             "filename": filename, "prev": "", "next": ""})
 
     def add_instance(self, category: str, boxes: list[tuple], size=(2.0, 4.0, 1.5),

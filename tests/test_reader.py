@@ -102,19 +102,24 @@ def test_map_with_a_dangling_node_names_layer_token_and_field(root):
         load_map(root, "boston-seaport").lines("lane_divider")
 
 
-def test_keyframes_only_drops_sweeps_and_their_ego_poses(root):
+def test_keyframes_only_keeps_lidar_sweeps_and_drops_the_other_sweeps(root):
     import json as _json
 
     p = root / "v1.0-fixture" / "sample_data.json"
     sd = _json.loads(p.read_text())
-    sweep = dict(sd[0], token="sd-sweep", is_key_frame=False, ego_pose_token="ego-sweep")
-    p.write_text(_json.dumps(sd + [sweep]))
+    cam = next(r for r in sd if r["calibrated_sensor_token"] == "cs-CAM_FRONT")
+    lidar = next(r for r in sd if r["calibrated_sensor_token"] == "cs-LIDAR_TOP")
+    sweeps = [dict(cam, token="sd-cam-sweep", is_key_frame=False, ego_pose_token="ego-cam-sweep"),
+              dict(lidar, token="sd-lidar-sweep", is_key_frame=False, ego_pose_token="ego-lidar-sweep")]
+    p.write_text(_json.dumps(sd + sweeps))
     q = root / "v1.0-fixture" / "ego_pose.json"
     ep = _json.loads(q.read_text())
-    q.write_text(_json.dumps(ep + [dict(ep[0], token="ego-sweep")]))
+    q.write_text(_json.dumps(ep + [dict(ep[0], token="ego-cam-sweep"), dict(ep[0], token="ego-lidar-sweep")]))
     full = load(root, progress=False)
     kf = load(root, progress=False, keyframes_only=True)
     assert len(full.records["sample_data"]) == len(kf.records["sample_data"]) + 1
-    assert "ego-sweep" in full.index("ego_pose") and "ego-sweep" not in kf.index("ego_pose")
+    assert "sd-lidar-sweep" in kf.index("sample_data") and "sd-cam-sweep" not in kf.index("sample_data")
+    assert "ego-lidar-sweep" in kf.index("ego_pose") and "ego-cam-sweep" not in kf.index("ego_pose")
+    assert "ego-cam-sweep" in full.index("ego_pose")
     assert len(kf.records["ego_pose"]) == len(full.records["ego_pose"]) - 1
     assert kf.hashes == full.hashes  # hashes are of the files' bytes, not of what was kept

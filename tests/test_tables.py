@@ -67,15 +67,82 @@ def test_command_rule_on_the_last_valid_point():
     assert command_ids(np.array([2.0, 1.99, -2.0, -1.99, 0.0, 15.0, -7.0])).tolist() == [1, 2, 0, 2, 2, 1, 0]
 
 
-def test_ego_status_from_keyframe_poses(tmp_path):
+def test_ego_status_from_past_keyframe_poses_only(tmp_path):
     fx = NuscFixture()
     # 10 m/s then accelerating by 2 m/s^2 along global +y while facing +y
     ys = [0.0, 5.0, 10.0, 15.5]  # velocities 10, 10, 11 m/s -> accelerations 0, 0, 2
     toks = fx.add_scene("scene-0001", "boston-seaport", poses=[(0.0, y, math.pi / 2) for y in ys])
     s = by(build(fx, tmp_path)["samples"], "sample_token")
-    np.testing.assert_allclose(s[toks[0]]["ego_status"], [10, 0, 0, 0, 0, 10], atol=1e-4)  # forward difference
+    first = s[toks[0]]  # no earlier pose: zeros and invalid (was a forward difference: 0.5 s of future)
+    assert first["ego_status"] == [0.0] * 6 and first["can_bus"] == [0.0] * 9 and not first["ego_status_valid"]
+    np.testing.assert_allclose(s[toks[1]]["ego_status"], [10, 0, 0, 0, 0, 10], atol=1e-4)  # one past pose: a = 0
     np.testing.assert_allclose(s[toks[2]]["ego_status"], [10, 0, 0, 0, 0, 10], atol=1e-4)
     np.testing.assert_allclose(s[toks[3]]["ego_status"], [11, 0, 2, 0, 0, 11], atol=1e-4)
+    # can_bus: speed, ax, ay, yaw_rate, dx, dy, dyaw (from the previous keyframe, in its frame), vx, vy
+    np.testing.assert_allclose(s[toks[3]]["can_bus"], [11, 2, 0, 0, 5.5, 0, 0, 11, 0], atol=1e-4)
+    assert all(s[t]["ego_status_valid"] for t in toks[1:])
+
+
+def test_can_bus_pose_delta_is_in_the_previous_ego_frame(tmp_path):
+    fx = NuscFixture()
+    # facing +y, then 5 m further along +y and 1 m towards global -x (the previous ego's left), turned 0.2 rad left
+    toks = fx.add_scene("scene-0001", "boston-seaport", poses=[(0.0, 0.0, math.pi / 2), (-1.0, 5.0, math.pi / 2 + 0.2)])
+    cur = by(build(fx, tmp_path)["samples"], "sample_token")[toks[1]]
+    speed, ax, ay, yaw_rate, dx, dy, dyaw, vx, vy = cur["can_bus"]
+    assert (dx, dy, dyaw) == pytest.approx((5.0, 1.0, 0.2), abs=1e-5)
+    assert yaw_rate == pytest.approx(0.4, abs=1e-5)  # 0.2 rad in 0.5 s
+    # the velocity is in the *current* frame, rotated 0.2 rad left of the previous one
+    c, s_ = math.cos(0.2), math.sin(0.2)
+    assert (vx, vy) == pytest.approx((2 * (5 * c + 1 * s_), 2 * (1 * c - 5 * s_)), abs=1e-4)
+    assert speed == pytest.approx(2 * math.hypot(5, 1), abs=1e-4) and (ax, ay) == (0.0, 0.0)
+    assert cur["ego_status"] == pytest.approx([vx, vy, 0.0, 0.0, yaw_rate, speed], abs=1e-6)
+
+
+def test_ego_history_holds_the_previous_four_keyframes_nearest_first(tmp_path):
+    fx = NuscFixture()
+    toks = fx.add_scene("scene-0001", "boston-seaport", poses=[(5.0 * i, 0.0, 0.0) for i in range(6)])
+    s = by(build(fx, tmp_path)["samples"], "sample_token")
+    assert s[toks[5]]["ego_hist_traj"] == [[-5, 0], [-10, 0], [-15, 0], [-20, 0]]
+    assert s[toks[5]]["ego_hist_mask"] == [True] * 4
+    assert s[toks[2]]["ego_hist_traj"] == [[-5, 0], [-10, 0], [0, 0], [0, 0]]
+    assert s[toks[2]]["ego_hist_mask"] == [True, True, False, False]
+    assert s[toks[0]]["ego_hist_mask"] == [False] * 4
+
+
+def test_changing_the_next_keyframe_leaves_the_current_status_unchanged(tmp_path):
+    def table(poses, sub):
+        fx = NuscFixture()
+        toks = fx.add_scene("scene-0001", "boston-seaport", poses=poses)
+        fx.add_sweep(toks[0], 1_500_000_000_000_000 - 150_000, (-1.5, 0.0, 0.0))
+        rows = by(build(fx, tmp_path / sub)["samples"], "sample_token")
+        return [rows[t] for t in toks]
+
+    poses = [(0.0, 0.0, 0.0), (5.0, 0.2, 0.05), (10.5, 0.6, 0.1), (16.0, 1.5, 0.2), (22.0, 2.0, 0.25)]
+    base = table(poses, "a")
+    for k in range(len(poses) - 1):  # move the (k+1)-th keyframe: samples 0..k must not change
+        moved = list(poses)
+        moved[k + 1] = (poses[k + 1][0] + 3.0, poses[k + 1][1] - 2.0, poses[k + 1][2] + 0.5)
+        other = table(moved, f"b{k}")
+        for i in range(k + 1):
+            for col in ("ego_status", "can_bus", "ego_status_valid", "ego_hist_traj", "ego_hist_mask"):
+                assert other[i][col] == base[i][col], (k, i, col)
+        assert other[k + 1]["can_bus"] != base[k + 1]["can_bus"]  # the test can fail: the moved one changed
+
+
+def test_first_keyframe_uses_earlier_lidar_sweeps_and_ignores_camera_sweeps(tmp_path):
+    fx = NuscFixture()
+    t0 = 1_500_000_000_000_000
+    x = lambda t: 10.0 * t + t * t  # noqa: E731  (m at t s: 10 m/s, 2 m/s^2)
+    toks = fx.add_scene("scene-0001", "boston-seaport", poses=[(x(0.0), 0.0, 0.0), (x(0.5), 0.0, 0.0)], t0_us=t0)
+    for dt in (0.05, 0.1, 0.2):  # the velocity comes from the nearest pose >= 0.1 s back, the acceleration adds 0.2
+        fx.add_sweep(toks[0], t0 - int(dt * 1e6), (x(-dt), 0.0, 0.0))
+    fx.add_sweep(toks[0], t0 - 100_000, (50.0, 50.0, 1.0), channel="CAM_FRONT")  # not a LIDAR_TOP sweep
+    first = by(build(fx, tmp_path)["samples"], "sample_token")[toks[0]]
+    assert first["ego_status_valid"]
+    # v = (0 - x(-0.1)) / 0.1 = 9.9; earlier interval 9.7; a = 0.2 / 0.1 = 2
+    np.testing.assert_allclose(first["ego_status"], [9.9, 0, 2, 0, 0, 9.9], atol=1e-3)
+    assert first["can_bus"][4:7] == [0.0, 0.0, 0.0]  # no previous keyframe: no pose delta
+    assert first["ego_hist_mask"] == [False] * 4
 
 
 def devkit_box_velocity(anns: dict, samples: dict, token: str, max_time_diff: float = 1.5) -> np.ndarray:
