@@ -405,7 +405,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
                 for c, ch in enumerate(CAMERAS, start=1):
                     for k in range(K):
                         pose = (float(ex[k, c]), float(ey[k, c]), float(eyaw[k, c]))
-                        img = r.render(ch, pose, sim, k)
+                        img = r.render(ch, pose, sim, k, t=float(tsec[k, c]))  # lights at the camera time
                         _write_image(out / sd_recs[c * K + k]["filename"], _jpeg(img, cfg.jpeg_quality))
             t3 = time.perf_counter()
             timings["sim"] += t1 - t0

@@ -169,10 +169,51 @@ class CityMap:
     GREEN = 12.0  # seconds of green per phase
     CLEAR = 2.0   # seconds all-red after each green
 
-    def light_red(self, node: np.ndarray, approach: np.ndarray, t: float) -> np.ndarray:
+    RED, AMBER, GREEN_STATE = 0, 1, 2  # light_state values
+
+    def light_state(self, node: np.ndarray, approach: np.ndarray, t: float) -> np.ndarray:
+        """State of the lights of `approach` at `node` at time t (s): GREEN_STATE for GREEN s, then
+        AMBER during the CLEAR s all-red clearance that follows (the other phase is red then), else RED."""
         ph = (t + self.node_offset[node]) % (2 * (self.GREEN + self.CLEAR))
-        start = (approach % 2) * (self.GREEN + self.CLEAR)
-        return ~((ph >= start) & (ph < start + self.GREEN))
+        start = (np.asarray(approach) % 2) * (self.GREEN + self.CLEAR)
+        green = (ph >= start) & (ph < start + self.GREEN)
+        amber = (ph >= start + self.GREEN) & (ph < start + self.GREEN + self.CLEAR)
+        return np.where(green, self.GREEN_STATE, np.where(amber, self.AMBER, self.RED))
+
+    def light_red(self, node: np.ndarray, approach: np.ndarray, t: float) -> np.ndarray:
+        """True where traffic must stop (red or amber): what the simulated drivers obey."""
+        return self.light_state(node, approach, t) != self.GREEN_STATE
+
+    def traffic_lights(self) -> dict:
+        """One signal head per controlled approach (computed once): arrays `node`, `approach` (L,),
+        `xy` (L, 2) the pole's foot, `heading` (L,) the approach's travel direction (the lamps face
+        the other way, towards the approaching traffic).
+
+        The head stands on the far side of the intersection, 1 m beyond its far edge and beside the
+        kerb of the approach's lanes (far-side signals, as in the US): a car waiting at the stop line
+        sees it ahead in CAM_FRONT (one right beside the stop line would be out of its view)."""
+        if getattr(self, "_lights", None) is None:
+            kerb = -1.0 if self.cfg.drive_side == "right" else 1.0  # kerb side, along the left normal
+            node, appr, xy, hd = [], [], [], []
+            seen = set()
+            for sl in self.stop_lines:
+                key = (sl["node"], sl["approach"])
+                if key in seen:
+                    continue
+                seen.add(key)
+                outer = max((self.lanes[i] for i in sl["lanes"]), key=lambda ln: ln.k)  # the kerb lane
+                p = outer.pts[-1]
+                h = _heading(outer.pts, end=True)
+                u, n = np.array([np.cos(h), np.sin(h)]), np.array([-np.sin(h), np.cos(h)])
+                far = float(((self.nodes[sl["node"]]["polygon"] - p) @ u).max())
+                lateral = kerb * (LANE_W / 2 + self.cfg.parking_w + 1.0)
+                node.append(sl["node"])
+                appr.append(sl["approach"])
+                xy.append(p + (max(far, 0.0) + 1.0) * u + lateral * n)
+                hd.append(h)
+            self._lights = {"node": np.array(node, int), "approach": np.array(appr, int),
+                            "xy": np.array(xy, float).reshape(-1, 2), "heading": np.array(hd, float)}
+        return self._lights
 
     def __post_init__(self):
         self.node_cycle = np.array([n["cycle"] for n in self.nodes], dtype=float)
@@ -570,12 +611,14 @@ def _expansion_json(cm: CityMap) -> dict:
         out["carpark_area"].append({"token": tok("carpark_area"), "polygon_token": polygon(cp["polygon"]),
                                     "orientation": 0.0, "road_block_token": block_tok[(cp["segment"], 1)]})
     light_tok = {}
+    lights = cm.traffic_lights()
+    light_at = {(int(nd), int(ap)): i for i, (nd, ap) in enumerate(zip(lights["node"], lights["approach"]))}
     for sl in cm.stop_lines:
         key = (sl["node"], sl["approach"])
         if key not in light_tok:
             ln0 = cm.lanes[sl["lanes"][0]]
-            p = ln0.pts[-1]
-            h = _heading(ln0.pts, end=True)
+            p = lights["xy"][light_at[key]]  # the signal head the renderer draws (far side)
+            h = float(lights["heading"][light_at[key]])
             lt, _ = line(np.stack([p, p + 0.5 * np.array([np.cos(h + np.pi / 2), np.sin(h + np.pi / 2)])]))
             t = tok("traffic_light")
             out["traffic_light"].append({

@@ -2,8 +2,13 @@
 
 A view is drawn back to front: sky (a gradient), the ground plane, walkways, carparks,
 roads and intersections, crossings (zebra stripes), lane and road dividers and stop
-lines (all flat polygons at z = 0), then the objects as shaded 3D boxes coloured by
-class, farthest first (painter's algorithm), back faces culled. Every polygon is
+lines (all flat polygons at z = 0), then the objects and the traffic lights as 3D boxes,
+farthest first (painter's algorithm), back faces culled: objects shaded and coloured by
+class; a traffic light (one per controlled approach, far side of the intersection, see
+`CityMap.traffic_lights`) is a grey pole, a dark housing and one lit (unshaded) lamp facing
+the approaching traffic: red on top, amber in the middle, green at the bottom, the state
+of `CityMap.light_state` at the camera's timestamp. Everything the simulated ego stops for
+is drawn: red lights (these lamps), pedestrians on crossings and lead vehicles (boxes). Every polygon is
 clipped against the near plane in camera coordinates before projection, so a point
 P in the ego frame lands at pixel K @ R^T (P - t) of the calibrated camera (R, t the
 camera-to-ego rotation and translation): the test in tests/test_synth.py checks it.
@@ -66,6 +71,13 @@ CLASS_COLOURS = {
     "static_object.bicycle_rack": (125, 125, 125), "animal": (140, 100, 60),
 }
 
+# traffic lights: (w, l, h) sizes, heights of the centres (m), colours
+LIGHT_POLE = ((0.18, 0.18, 2.7), 1.35, (120, 122, 125))
+LIGHT_HOUSING = ((0.6, 0.35, 1.5), 3.4, (32, 33, 36))
+LIGHT_LAMP = (0.5, 0.06, 0.42)                        # one lit lamp, just in front of the housing
+LAMP_Z = {0: 3.85, 1: 3.4, 2: 2.95}                   # light_state -> lamp centre height: red, amber, green
+LAMP_RGB = {0: (255, 35, 25), 1: (255, 170, 0), 2: (40, 235, 95)}
+
 # box faces as corner indices (corners: x +-l/2, y +-w/2, z 0..h), outward normals in the box frame
 _CORNERS = np.array([[1, 1, 0], [1, -1, 0], [-1, -1, 0], [-1, 1, 0], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]],
                     float)
@@ -115,6 +127,34 @@ class SceneRenderer:
         self._sky = self._sky_image()
         # half-angle tangents of each camera's horizontal field of view (for culling)
         self._tanx = {ch: max(cam["K"][0, 2], self.W - cam["K"][0, 2]) / cam["K"][0, 0] for ch, cam in rig.items()}
+        self._lights = cm.traffic_lights()
+        self._light_static = self._light_boxes_static()
+
+    def _light_boxes_static(self) -> tuple:
+        """Poles and housings of every traffic light: (centres (2L, 3), sizes, yaws, rgbs)."""
+        lt = self._lights
+        face = lt["heading"] + np.pi                                     # the lamps look this way
+        f = np.stack([np.cos(face), np.sin(face)], axis=1)               # (L, 2) towards the traffic
+        n = len(face)
+        (ps, pz, pc), (hs, hz, hc) = LIGHT_POLE, LIGHT_HOUSING
+        centres = np.concatenate([np.c_[lt["xy"] - 0.1 * f, np.full(n, pz)], np.c_[lt["xy"], np.full(n, hz)]])
+        sizes = np.array([ps] * n + [hs] * n, float).reshape(-1, 3)
+        rgbs = np.array([pc] * n + [hc] * n, float).reshape(-1, 3)
+        return centres, sizes, np.concatenate([face, face]), rgbs
+
+    def light_lamps(self, t: float) -> tuple:
+        """The lit lamp of every traffic light at time t (s since the scene's first keyframe):
+        (centres (L, 3) world, sizes, yaws, rgbs, states (L,))."""
+        lt = self._lights
+        state = self.cm.light_state(lt["node"], lt["approach"], float(t))
+        face = lt["heading"] + np.pi
+        f = np.stack([np.cos(face), np.sin(face)], axis=1)
+        d = LIGHT_HOUSING[0][1] / 2 + LIGHT_LAMP[1] / 2 + 0.01
+        z = np.array([LAMP_Z[int(k)] for k in state], float).reshape(-1)
+        centres = np.c_[lt["xy"] + d * f, z]
+        sizes = np.broadcast_to(np.array(LIGHT_LAMP, float), (len(face), 3))
+        rgbs = np.array([LAMP_RGB[int(k)] for k in state], float).reshape(-1, 3)
+        return centres, sizes, face, rgbs, state
 
     def _sky_image(self):
         from PIL import Image
@@ -143,8 +183,9 @@ class SceneRenderer:
         uv = P @ K.T
         return np.concatenate([uv[:, :2] / uv[:, 2:3], P[:, 2:3]], axis=1)
 
-    def render(self, channel: str, pose: tuple, sim, k: int):
-        """The view of `channel` with the ego at `pose` (x, y, yaw) and sim's objects at keyframe k."""
+    def render(self, channel: str, pose: tuple, sim, k: int, t: float | None = None):
+        """The view of `channel` with the ego at `pose` (x, y, yaw), sim's objects at keyframe k and
+        the traffic lights at time t (s since the first keyframe; default: keyframe k's)."""
         key = (id(sim), k)
         if getattr(self, "_box_key", None) != key:
             if getattr(self, "_col_key", None) != id(sim):
@@ -154,7 +195,8 @@ class SceneRenderer:
             centres = np.concatenate([sim.xy[k, n], sim.size[n, 2:3] / 2], axis=1)
             self._boxes = (centres, sim.size[n], sim.yaw[k, n], self._cols[n])
             self._box_key = key
-        return self.render_view(channel, pose, self._boxes)
+        t = float(sim.t[sim.key_steps[k]]) if t is None else float(t)
+        return self.render_view(channel, pose, self._boxes, lights_t=t)
 
     def _colour(self, cat: str, n: int) -> tuple:
         if cat == "vehicle.car":
@@ -164,8 +206,10 @@ class SceneRenderer:
             base = CLASS_COLOURS.get(cat, (160, 160, 160))
         return base
 
-    def render_view(self, channel: str, pose: tuple, boxes: list, max_range: float = 90.0):
-        """boxes: [(centre (3,) world, size (w,l,h), yaw, rgb)]."""
+    def render_view(self, channel: str, pose: tuple, boxes: list, max_range: float = 90.0,
+                    lights_t: float | None = None):
+        """boxes: [(centre (3,) world, size (w,l,h), yaw, rgb)] or the tuple of their arrays;
+        `lights_t`: draw the traffic lights in their state at that time (None: no lights)."""
         from PIL import ImageDraw
 
         img = self._sky.copy()
@@ -228,13 +272,17 @@ class SceneRenderer:
                 else:
                     draw_cam(P_all[o:o + n], fill)
 
-        # objects, farthest first; each box's front faces, shaded
+        # objects and traffic lights, farthest first; each box's front faces, shaded (lamps: lit)
         if isinstance(boxes, list):  # [(centre, size, yaw, rgb)] -> arrays
-            if not boxes:
-                return img
-            boxes = (np.array([b[0] for b in boxes], float), np.array([b[1] for b in boxes], float),
-                     np.array([b[2] for b in boxes], float), np.array([b[3] for b in boxes], float))
+            boxes = (np.array([b[0] for b in boxes], float).reshape(-1, 3), np.array([b[1] for b in boxes], float).reshape(-1, 3),
+                     np.array([b[2] for b in boxes], float), np.array([b[3] for b in boxes], float).reshape(-1, 3))
         centres, sizes, yaws, rgbs = boxes
+        lit = np.zeros(len(centres), bool)
+        if lights_t is not None and len(self._lights["node"]):
+            lamps = self.light_lamps(lights_t)[:4]
+            parts = list(zip(boxes, self._light_static, lamps))
+            centres, sizes, yaws, rgbs = (np.concatenate(p) for p in parts)
+            lit = np.r_[lit, np.zeros(len(self._light_static[0]), bool), np.ones(len(lamps[0]), bool)]
         if len(centres) == 0:
             return img
         dist = np.linalg.norm(centres[:, :2] - c[:2], axis=1)
@@ -265,7 +313,9 @@ class SceneRenderer:
         shade = self.look.ambient + self.look.diffuse * np.clip(n_w @ L, 0, None)  # (B, 6)
         haze = (dist[keep] / (dist[keep] + self.look.haze))[:, None, None]
         hor = np.array(self.look.sky_horizon, float)
-        col = np.clip(rgbs[keep][:, None, :] * np.array(self.look.tint) * shade[..., None], 0, 255)
+        shade = np.where(lit[keep][:, None], 1.0, shade)
+        tint = np.where(lit[keep][:, None], 1.0, np.array(self.look.tint)[None])[:, None, :]  # (B, 1, 3)
+        col = np.clip(rgbs[keep][:, None, :] * tint * shade[..., None], 0, 255)
         col = (col * (1 - haze) + hor * haze).astype(int)  # (B, 6, 3)
         zmin_face = Pc[:, :, 2][:, fidx].min(2)  # (B, 6)
         for b, f in zip(*np.nonzero(facing)):

@@ -464,6 +464,85 @@ def test_a_box_lands_where_the_calibration_says(tmp_path):
     assert ((img[..., 0] > 120) & (img[..., 2] > 120) & (img[..., 1] < 70)).sum() > 100
 
 
+def _waiting_at_a_red_light(max_scenes: int = 16):
+    """The first keyframe (of seed 0's scenes) where the ego stands still, first in line, with the
+    nearest traffic light ahead of its approach red: -> (city map, sim, keyframe, light index)."""
+    from data.synth_map import build_city
+    from data.synth_sim import SimConfig, simulate_scene
+
+    maps = {}
+    for i in range(max_scenes):
+        loc = ("boston-seaport", "singapore-onenorth")[i % 2]
+        cm = maps.setdefault(loc, build_city(loc))
+        sim = simulate_scene(cm, np.random.default_rng([0, i, 0]), SimConfig())
+        lt = cm.traffic_lights()
+        for k, st in enumerate(sim.key_steps):
+            if sim.ego_v[st] > 0.1:
+                continue
+            xy, yaw = sim.ego_xy[st], sim.ego_yaw[st]
+            u, n = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+            fwd, lat = (lt["xy"] - xy) @ u, (lt["xy"] - xy) @ n
+            facing = np.abs((lt["heading"] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.35  # lamps face the ego
+            ahead = np.nonzero(facing & (fwd > 3) & (fwd < 45) & (np.abs(lat) < 15))[0]
+            if not len(ahead):
+                continue
+            j = ahead[np.argmin(fwd[ahead])]
+            red = cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1], float(sim.t[st]))[0] == cm.RED
+            o = sim.xy[k][sim.present[k]] - xy
+            first_in_line = not ((o @ u > 0) & (o @ u < fwd[j]) & (np.abs(o @ n) < 2.5)).any()
+            if red and first_in_line:
+                return cm, sim, k, j
+    pytest.fail(f"no keyframe in {max_scenes} scenes where the ego waits first in line at a red light")
+
+
+def test_an_ego_stopped_at_a_red_light_sees_the_red_lamp_in_cam_front():
+    from data.synth import camera_rig
+    from data.synth_render import SceneRenderer
+
+    W, H = 400, 225
+    cm, sim, k, j = _waiting_at_a_red_light()
+    r = SceneRenderer(cm, camera_rig((W, H)), (W, H))
+    st = sim.key_steps[k]
+    pose = (float(sim.ego_xy[st, 0]), float(sim.ego_xy[st, 1]), float(sim.ego_yaw[st]))
+
+    def lamp_pixels(t):
+        img = np.asarray(r.render(channel="CAM_FRONT", pose=pose, sim=sim, k=k, t=t).convert("RGB")).astype(int)
+        centres, *_, state = r.light_lamps(t)
+        u, v, depth = r.project("CAM_FRONT", pose, centres[j:j + 1])[0]
+        assert depth > 0 and 0 <= u < W and 0 <= v < H, "the light the ego waits at is in CAM_FRONT"
+        win = img[int(v) - 2:int(v) + 3, int(u) - 2:int(u) + 3].reshape(-1, 3)
+        return win, int(state[j])
+
+    win, state = lamp_pixels(float(sim.t[st]))
+    assert state == cm.RED
+    red = (win[:, 0] > 180) & (win[:, 1] < 90) & (win[:, 2] < 90)
+    assert red.sum() >= 4, win
+    # the same view while that light is green: the lit lamp is green, drawn lower (no red there)
+    t_green = next(t for t in float(sim.t[st]) + np.arange(0.0, 40.0, 0.5)
+                   if cm.light_state(cm.traffic_lights()["node"][j:j + 1], cm.traffic_lights()["approach"][j:j + 1],
+                                     t)[0] == cm.GREEN_STATE)
+    win, state = lamp_pixels(t_green)
+    assert state == cm.GREEN_STATE
+    assert ((win[:, 1] > 180) & (win[:, 0] < 120)).sum() >= 4 and not ((win[:, 0] > 180) & (win[:, 1] < 90)).any()
+
+
+def test_light_states_follow_the_signal_plan_the_drivers_obey():
+    from data.synth_map import build_city
+
+    cm = build_city("boston-seaport")
+    lt = cm.traffic_lights()
+    assert len(lt["node"]) == len({(sl["node"], sl["approach"]) for sl in cm.stop_lines})  # one per approach
+    cycle = 2 * (cm.GREEN + cm.CLEAR)
+    t = np.arange(0.0, 2 * cycle, 0.25)  # two whole cycles
+    for nd, ap in list(zip(lt["node"], lt["approach"]))[:8]:
+        s_ = np.array([cm.light_state(np.array([nd]), np.array([ap]), float(x))[0] for x in t])
+        stop = np.array([cm.light_red(np.array([nd]), np.array([ap]), float(x))[0] for x in t])
+        assert ((s_ != cm.GREEN_STATE) == stop).all()  # amber and red: the simulated drivers stop
+        share = np.bincount(s_, minlength=3) / len(t)
+        # per 28 s cycle: 12 s green, 2 s amber (this approach's clearance), 14 s red
+        assert share == pytest.approx([14 / 28, 2 / 28, 12 / 28], abs=0.01)
+
+
 def test_near_plane_clipping_keeps_the_visible_part():
     from data.synth_render import NEAR, clip_near
 
