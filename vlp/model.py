@@ -39,6 +39,13 @@ IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
 
 
+def _autocast_dtype(device: torch.device):
+    """The autocast dtype active for `device`, or None outside autocast."""
+    if not torch.is_autocast_enabled(device.type):
+        return None
+    return torch.get_autocast_dtype(device.type)
+
+
 def grid_of(cfg: ModelConfig) -> BEVGrid:
     return BEVGrid(x_range=tuple(cfg.x_range), y_range=tuple(cfg.y_range), bev_h=cfg.bev_h, bev_w=cfg.bev_w)
 
@@ -135,13 +142,15 @@ class LiftSplat(nn.Module):
         """The same sum as one batched matmul: BEV (G, C) = S (G, P) @ features (P, C) per sample, where
         S[cell, pixel] = the pixel's depth probabilities summed over the bins that land in the cell
         (G = bev_h * bev_w cells, P = N * fH * fW feature pixels). S is built with one scatter_add of
-        B*N*D*fH*fW weights (float32); the matmul runs on the matrix units (bf16 under autocast).
+        B*N*D*fH*fW weights, in the matmul's dtype (float32, or bf16 under autocast: the matmul
+        would round S to it anyway); the matmul runs on the matrix units.
         Never materialises the (B, N, D, fH, fW, C) outer product, forward or backward."""
         B, N, D, fH, fW = depth_prob.shape
         g = self.grid
         G, P, C = g.bev_h * g.bev_w, N * fH * fW, feats.shape[2]
         idx, valid = self.cell_index(pts)  # (B, N, D, fH, fW)
-        w = (depth_prob.float() * valid).permute(0, 2, 1, 3, 4).reshape(B, D * P)  # (B, D*P) weights, pixel-major per bin
+        dt = _autocast_dtype(depth_prob.device) or torch.float32  # S is built in the dtype the matmul runs in
+        w = (depth_prob.float() * valid).permute(0, 2, 1, 3, 4).reshape(B, D * P).to(dt)  # (B, D*P) weights, pixel-major per bin
         cell = torch.where(valid, idx, 0).permute(0, 2, 1, 3, 4).reshape(B, D, P)  # (B, D, P)
         flat = (cell * P + torch.arange(P, device=cell.device)).reshape(B, D * P)  # (B, D*P) index into (G, P)
         S = w.new_zeros(B, G * P).scatter_add_(1, flat, w).view(B, G, P)  # (B, G, P)

@@ -1,0 +1,186 @@
+"""Is the camera baseline a credible planner? Issue 10's targets on the default benchmark dataset (not a test).
+
+    .venv/bin/python bench/bench_planner.py                       # builds the default benchmark world first
+    .venv/bin/python bench/bench_planner.py --data D --work W --jobs 2 --out out/bench-planner
+
+Trains the *baseline* (no VLP) in both regimes, `camera+ego` (the hosts' inputs: CAN bus into the
+BEV, ego status into the planner, history aligned by the ego poses) and `camera-only` (nothing
+derived from the ego poses), with the same preset, seed and schedule; evaluates them on val beside
+the reference baselines (constant velocity, the ego-status MLP) and prints the targets:
+
+- camera+ego L2 avg <= the ego-status MLP's x 1.10, and its collision rate below the MLP's;
+- camera-only L2 avg below constant velocity's;
+- baseline vehicle IoU@0.5 >= 0.30 and pedestrian IoU@0.5 > 0 (camera+ego run);
+- the cost of each history frame per training step (ratio to history 0), measured side by side.
+
+Runs resume (`train --resume` semantics: a finished run is reused), so a rerun only evaluates.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def sh(argv: list[str], log: Path | None = None, env=None) -> None:
+    print("$ python cli.py " + " ".join(argv), file=sys.stderr, flush=True)
+    out = open(log, "a") if log else None
+    try:
+        subprocess.run([sys.executable, str(REPO / "cli.py"), *argv], check=True, cwd=REPO, stdout=out, stderr=out, env=env)
+    finally:
+        if out:
+            out.close()
+
+
+def history_cost(data: Path, work: Path, preset: str, ks: list[int], steps: int, regime: str) -> dict:
+    """Median CPU seconds of one training step (1 thread) per history length, interleaved on the same batches."""
+    import numpy as np
+    import torch
+
+    from vlp import config as C
+    from vlp import precision as P
+    from vlp.data import DrivingDataset, collate
+    from vlp.train import TrainModule, make_adamw
+
+    torch.set_num_threads(1)
+    from vlp.config import REGIMES
+
+    mods = {}
+    for k in ks:
+        cfg = C.build(preset, {"data": {"dataroot": str(data), "work": str(work)}, "vlp": {"mode": "none"},
+                               "model": {**REGIMES[regime], "history": k}})
+        ds = DrivingDataset(cfg, "train", verbose=False)
+        idx = np.random.default_rng(0).permutation(len(ds))[: 3 * cfg.train.batch_size]
+        bs = cfg.train.batch_size
+        batches = [collate([ds[int(i)] for i in idx[j * bs:(j + 1) * bs]]) for j in range(3)]
+        torch.manual_seed(0)
+        m = TrainModule(cfg, None)
+        m.model.channels_last()
+        mods[k] = (m, make_adamw(m.parameters(), lr=2e-4), batches, P.resolve(cfg.train.precision, "cpu"))
+    cpu = {k: [] for k in ks}
+    for r in range(steps + 1):
+        for k, (m, opt, batches, prec) in mods.items():
+            b = batches[r % 3]
+            c0 = time.process_time()
+            with P.autocast(prec, "cpu"):
+                loss = m(b, None)["loss"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if r:
+                cpu[k].append(time.process_time() - c0)
+    return {k: statistics.median(v) for k, v in cpu.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default="out/bench-planner/data", help="dataroot (built with the default benchmark size if missing)")
+    ap.add_argument("--work", default="out/bench-planner/work")
+    ap.add_argument("--out", default="out/bench-planner/runs")
+    ap.add_argument("--scenes", type=int, default=0, help="scenes to synthesise when --data is missing (0: the default benchmark)")
+    ap.add_argument("--preset", default="small")
+    ap.add_argument("--epochs", type=int, default=0, help="0: the preset's")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jobs", type=int, default=2, help="trainings side by side (cpu/jobs threads each)")
+    ap.add_argument("--set", dest="set_items", action="append", default=[], help="extra train --set items for both runs")
+    ap.add_argument("--cost-steps", type=int, default=5, help="timed steps per history length (0: skip)")
+    ap.add_argument("--history-costs", default="0,1,2", help="history lengths whose step cost is measured")
+    args = ap.parse_args()
+
+    data, work, out = Path(args.data), Path(args.work), Path(args.out)
+    if not (data / "v1.0-trainval").exists() and not any(data.glob("v1.0-*")):
+        synth = ["--scenes", "44", "--val-scenes", "16", "--seed", "0"]  # the default benchmark (experiment --help)
+        if args.scenes:
+            synth = ["--scenes", str(args.scenes), "--seed", "0"]
+        sh(["synth", "--out", str(data), *synth])
+    sh(["build-tables", "--dataroot", str(data), "--work", str(work)])
+
+    runs = {}
+    threads = max(1, (os.cpu_count() or 1) // max(1, args.jobs))
+    procs = []
+    for regime in ("camera+ego", "camera-only"):
+        run = out / f"baseline-{regime.replace('+', '-')}-seed{args.seed}"
+        runs[regime] = run
+        if (run / "checkpoints" / "last.pt").exists() and (run / "done").exists():
+            continue
+        argv = ["train", "--dataroot", str(data), "--work", str(work), "--vlp", "none", "--preset", args.preset,
+                "--regime", regime, "--seed", str(args.seed), "--out", str(run), "--no-progress",
+                "--set", f"train.threads={threads}", *[x for s in args.set_items for x in ("--set", s)]]
+        if args.epochs:
+            argv += ["--epochs", str(args.epochs)]
+        if (run / "checkpoints" / "last.pt").exists():
+            argv.append("--resume")
+        run.mkdir(parents=True, exist_ok=True)
+        print("$ python cli.py " + " ".join(argv), file=sys.stderr, flush=True)
+        log = open(run / "train.log", "a")
+        procs.append((run, time.perf_counter(), subprocess.Popen([sys.executable, str(REPO / "cli.py"), *argv], cwd=REPO,
+                                                                stdout=log, stderr=log)))
+        if len(procs) >= args.jobs:
+            _wait(procs.pop(0))
+    for p in procs:
+        _wait(p)
+
+    from vlp.evaluate import evaluate_baseline, evaluate_run, load_result
+
+    res = {}
+    for regime, run in runs.items():
+        res[regime] = evaluate_run(run, "val", work=str(work), dataroot=str(data))
+    for name in ("const-vel", "ego-mlp"):
+        res[name] = evaluate_baseline(name, str(work), "val", out=out / "reference" / name)
+    cfg = json.loads((runs["camera+ego"] / "config.json").read_text())
+
+    def l2(n):
+        return res[n]["L2"]["avg"]
+
+    def col(n):
+        return res[n]["col"]["avg"]
+
+    print(f"\nbaseline (no VLP), preset {args.preset}, seed {args.seed}, history {cfg['model']['history']}, "
+          f"{cfg['_run']['train_samples']} train samples x {cfg['train']['epochs']} epochs, val {res['camera+ego']['n_evaluated']} samples")
+    print(f"{'row':<14} {'regime':<12} {'L2 avg (m)':>10} {'Col avg (%)':>11} {'IoU veh@.5':>10} {'IoU ped@.5':>10} "
+          f"{'veh best/AP':>12}")
+    for n in ("camera+ego", "camera-only", "ego-mlp", "const-vel"):
+        occ = res[n].get("occupancy") or {}
+        veh, ped = occ.get("vehicle", {}), occ.get("pedestrian", {})
+        reg = n if n in runs else ("camera+ego" if n == "ego-mlp" else "ego only")
+        print(f"{n:<14} {reg:<12} {l2(n):>10.3f} {col(n):>11.3f} {veh.get('iou@0.5', float('nan')):>10.3f} "
+              f"{ped.get('iou@0.5', float('nan')):>10.3f} "
+              f"{veh.get('iou@best', float('nan')):>6.3f}/{veh.get('ap', float('nan')):.3f}")
+    occ = res["camera+ego"].get("occupancy", {})
+    checks = [
+        ("camera+ego L2 <= 1.10 x ego-mlp", l2("camera+ego") <= 1.10 * l2("ego-mlp"), f"{l2('camera+ego'):.3f} vs {1.10 * l2('ego-mlp'):.3f}"),
+        ("camera+ego Col < ego-mlp Col", col("camera+ego") < col("ego-mlp"), f"{col('camera+ego'):.3f} vs {col('ego-mlp'):.3f}"),
+        ("camera-only L2 < const-vel L2", l2("camera-only") < l2("const-vel"), f"{l2('camera-only'):.3f} vs {l2('const-vel'):.3f}"),
+        ("vehicle IoU@0.5 >= 0.30", occ.get("vehicle", {}).get("iou@0.5", 0) >= 0.30, f"{occ.get('vehicle', {}).get('iou@0.5', float('nan')):.3f}"),
+        ("pedestrian IoU@0.5 > 0", occ.get("pedestrian", {}).get("iou@0.5", 0) > 0, f"{occ.get('pedestrian', {}).get('iou@0.5', float('nan')):.4f}"),
+    ]
+    print()
+    for name, ok, detail in checks:
+        print(f"{'PASS' if ok else 'FAIL'}  {name}: {detail}")
+    if args.cost_steps:
+        ks = [int(k) for k in args.history_costs.split(",")]
+        cost = history_cost(data, work, args.preset, ks, args.cost_steps, "camera+ego")
+        print(f"\ntraining step CPU time (1 thread, preset {args.preset}, batch from the preset, median of {args.cost_steps}):")
+        for k in ks:
+            print(f"  history {k}: {cost[k] * 1000:7.1f} ms  ({cost[k] / cost[ks[0]]:.2f}x history {ks[0]})")
+
+
+def _wait(p) -> None:
+    run, t0, proc = p
+    rc = proc.wait()
+    if rc != 0:
+        raise SystemExit(f"training {run} failed (exit {rc}); see {run / 'train.log'}")
+    (run / "done").write_text(f"{time.perf_counter() - t0:.1f} s\n")
+    print(f"trained {run} in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":
+    main()
