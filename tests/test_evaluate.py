@@ -140,7 +140,25 @@ def test_uniad_protocol_keeps_all_samples_and_writes_its_own_file(setup):
     # per-step values at steps 2, 4, 6 over 4 samples: only v1 is off (5, 10, 15 m); v2's step 6 is masked
     assert res["L2"]["1s"] == pytest.approx(5 / 4) and res["L2"]["3s"] == pytest.approx(15 / 4)
     assert res["col"] == pytest.approx({"1s": 0.0, "2s": 25.0, "3s": 0.0, "avg": 25 / 3})
-    assert res["files"] == {"json": str(setup["run"] / "eval-val-uniad.json")}
+    assert res["files"] == {"json": str(setup["run"] / "eval-val-uniad.json"),
+                            "samples": str(setup["run"] / "eval-val-uniad.samples.parquet")}
+
+
+def test_per_sample_results_hold_every_step_with_its_scene(setup):
+    import pyarrow.parquet as pq
+
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0"]) == 0
+    t = pq.read_table(setup["run"] / "eval-val.samples.parquet").to_pydict()
+    assert len(t["sample_token"]) == 4 * 6 and set(t["run"]) == {"run"} and set(t["protocol"]) == {"stp3"}
+    v1 = [i for i, tok in enumerate(t["sample_token"]) if tok == "v1"]
+    assert [t["step"][i] for i in v1] == list(range(6)) and t["scene_name"][v1[0]] == "scene-v1"
+    assert [t["l2"][i] for i in v1] == pytest.approx([2.5, 5.0, 7.5, 10.0, 12.5, 15.0])  # GT stops, pred 5 m/s
+    assert [t["col"][i] for i in v1] == [False, False, True, True, True, False]  # the parked car, steps 3..5
+    assert [t["evaluated"][i] for i, tok in enumerate(t["sample_token"]) if tok == "v2"] == [False] * 6
+    # the horizon values are means of these rows: L2 1s over the evaluated samples' first two steps
+    l2_1s = [t["l2"][i] for i in range(len(t["l2"])) if t["evaluated"][i] and t["step"][i] < 2]
+    res = json.loads((setup["run"] / "eval-val.json").read_text())
+    assert np.mean(l2_1s) == pytest.approx(res["L2"]["1s"], abs=1e-6)
 
 
 def test_inference_params_differing_from_the_preset_without_vlp_are_flagged(setup, capsys):

@@ -2,8 +2,10 @@
 
 `evaluate_predictions` turns a predict-style dict (`vlp.infer.predict`, `vlp.baselines`) plus
 the samples and agents tables into a result dict (see `vlp/metrics.py` for the conventions);
-`evaluate_run` / `evaluate_baseline` do the I/O: `OUT/eval-<split>[-uniad][-rotated].json`
-(atomic) and PNG plots under `OUT/plots/`.
+`evaluate_run` / `evaluate_baseline` do the I/O: `OUT/eval-<split>[-uniad|-vad][-rotated].json`
+(atomic), the per-sample results beside it (`<stem>.samples.parquet`: one row per sample and step,
+see `SAMPLE_RESULT_COLUMNS`; `cli.py sql` reads them as the `results` view) and PNG plots under
+`OUT/plots/`.
 """
 from __future__ import annotations
 
@@ -18,12 +20,26 @@ import numpy as np
 from data.errors import VLPError
 from data.io import write_json_atomic
 
-EVAL_FORMAT = 1
+EVAL_FORMAT = 2  # 2: curb collision rate, per-sample results file, protocol vad
+PROTOCOLS = ("stp3", "uniad", "vad")
+# The per-sample results file (`<stem>.samples.parquet`), one row per (sample, step):
+SAMPLE_RESULT_COLUMNS = (
+    "run", "split", "protocol",  # which evaluation (run = the run folder's name or the baseline's)
+    "sample_token", "scene_token", "scene_name", "city",  # the sample ('' where the samples table lacks it)
+    "step", "t_s",  # 0..5 and its time ahead (0.5 .. 3.0 s)
+    "evaluated",  # the sample counts under this protocol (stp3 / vad: a full 6-step GT future)
+    "gt_valid",  # the GT step exists (ego_fut_mask)
+    "l2",  # m, at this step (vad: between lidar positions)
+    "col",  # the counted collision indicator: pred_col and not gt_col
+    "pred_col", "gt_col",  # the predicted / GT footprint meets an obstacle
+    "curb", "gt_curb",  # the predicted / GT footprint crosses a road boundary (null: no lanes table)
+)
 
 
 @dataclass
 class EvalConfig:
     protocol: str = "stp3"  # stp3 (ST-P3 / VAD: horizon means, full futures only) | uniad (per-step, masked)
+    #                        | vad (VAD's code exactly: lidar positions, its grids and obstacle selection)
     rotate_footprint: bool = False  # rotate the ego footprint by the trajectory heading (VAD: axis-aligned)
     plots: int = 6  # BEV pictures of this many samples (0: write no PNGs)
 
@@ -46,6 +62,7 @@ def split_rows(samples, spec: str) -> np.ndarray:
 
 
 AGENT_COLUMNS = ("sample_token", "category", "l", "w", "fut_traj", "fut_yaw", "fut_mask")
+VAD_AGENT_COLUMNS = AGENT_COLUMNS + ("label", "num_lidar_pts", "x", "y")
 SAMPLE_COLUMNS = ("sample_token", "ego_fut_traj", "ego_fut_mask")
 
 
@@ -75,17 +92,37 @@ def _gt_for(samples, tokens: list[str]):
 # --------------------------------------------------------------------------- metrics
 
 
-def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConfig(), split: str = "") -> dict:
-    """Result dict for a predict-style dict. Keeps per-sample arrays under `"_arrays"` (not saved)."""
+def _as_columns(table, names) -> dict:
+    """Columns of a pyarrow Table / mapping as numpy arrays (fixed-size lists flattened per row)."""
+    from vlp.metrics import _column
+
+    out = {}
+    for n in names:
+        arr = _column(table, n)
+        rows = table.num_rows if hasattr(table, "num_rows") else len(table[n])
+        out[n] = arr.reshape(rows, -1) if arr.size != rows and rows else arr
+    return out
+
+
+def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConfig(), split: str = "",
+                         lanes=None) -> dict:
+    """Result dict for a predict-style dict. Keeps per-sample arrays under `"_arrays"` (not saved).
+
+    `lanes` (the lanes table) gives the curb collision rate; without it that metric is n/a."""
+    from vlp.curb import boundary_segments, curb_crossings
     from vlp.metrics import (
         OBSTACLE_CATEGORIES,
         OCC_CLASSES,
         CollisionConfig,
+        aggregate_planning,
         bev_iou,
         obstacles_from_agents,
+        planning_from_arrays,
         planning_metrics,
     )
 
+    if cfg.protocol not in PROTOCOLS:
+        raise VLPError(f"unknown protocol {cfg.protocol!r}; one of {', '.join(PROTOCOLS)}")
     tokens = [str(t) for t in pred["sample_token"]]
     traj = np.asarray(pred["traj"], dtype=np.float64)
     if traj.shape != (len(tokens), 6, 2):
@@ -96,12 +133,33 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
         bad = int(np.flatnonzero(~np.isfinite(traj).all(axis=(1, 2)))[0])
         raise VLPError(f"predicted trajectory of sample {tokens[bad]} is not finite")
     require_columns(samples, "samples", SAMPLE_COLUMNS)
-    require_columns(agents, "agents", AGENT_COLUMNS)
-    gt, mask, _ = _gt_for(samples, tokens)
+    require_columns(agents, "agents", VAD_AGENT_COLUMNS if cfg.protocol == "vad" else AGENT_COLUMNS)
+    gt, mask, rows = _gt_for(samples, tokens)
     ccfg = CollisionConfig(rotate_footprint=cfg.rotate_footprint)
-    obstacles = obstacles_from_agents(agents, tokens)
-    plan = planning_metrics(traj, gt, mask, obstacles, cfg.protocol, ccfg)
-    g = ccfg.grid
+    aggregation = "stp3" if cfg.protocol == "vad" else cfg.protocol
+    if cfg.protocol == "vad":
+        from vlp.vad_metric import NUSCENES_V1_CATEGORIES, VAD_CATEGORY_INDEX, VADConfig, vad_planning_arrays
+
+        vcfg = VADConfig()
+        arr = vad_planning_arrays(traj, gt, mask, _as_columns(agents, VAD_AGENT_COLUMNS), tokens, vcfg)
+        plan = planning_from_arrays(arr["l2"], arr["pred_col"], arr["gt_col"], mask, aggregation)
+        n_box_steps = arr["n_obstacle_box_steps"]
+        setup = {"rule": "VAD metric_stp3 (vlp/vad_metric.py)", "grid": {"x_range": [-vcfg.bound, vcfg.bound],
+                 "y_range": [-vcfg.bound, vcfg.bound], "cells": [vcfg.cells, vcfg.cells]},
+                 "ego_length": vcfg.ego_length, "ego_width": vcfg.ego_width, "lidar_x": vcfg.lidar_x,
+                 "obstacle_categories": [NUSCENES_V1_CATEGORIES[i] for i in sum(VAD_CATEGORY_INDEX.values(), ())
+                                         if i < len(NUSCENES_V1_CATEGORIES)],
+                 "obstacle_window_lidar": list(vcfg.window)}
+    else:
+        obstacles = obstacles_from_agents(agents, tokens)
+        plan = planning_metrics(traj, gt, mask, obstacles, cfg.protocol, ccfg)
+        n_box_steps = len(obstacles)
+        g = ccfg.grid
+        setup = {"rule": "symmetric cell-centre rule (vlp/metrics.py)",
+                 "grid": {"x_range": list(g.x_range), "y_range": list(g.y_range), "cells": [g.bev_h, g.bev_w]},
+                 "ego_length": ccfg.ego_length, "ego_width": ccfg.ego_width, "ego_front_offset": ccfg.ego_front_offset,
+                 "obstacle_categories": list(OBSTACLE_CATEGORIES)}
+    setup["n_obstacle_box_steps"] = n_box_steps
     res = {
         "format": EVAL_FORMAT,
         "split": split,
@@ -115,18 +173,70 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
         "L2": plan["L2"],
         "col": plan["col"],
         "per_step": plan["per_step"],
-        "collision_setup": {
-            "grid": {"x_range": list(g.x_range), "y_range": list(g.y_range), "cells": [g.bev_h, g.bev_w]},
-            "ego_length": ccfg.ego_length, "ego_width": ccfg.ego_width, "ego_front_offset": ccfg.ego_front_offset,
-            "obstacle_categories": list(OBSTACLE_CATEGORIES), "n_obstacle_box_steps": len(obstacles),
-        },
+        "collision_setup": setup,
         "n_params": pred.get("n_params"),
         "latency_ms": pred.get("latency_ms"),
     }
+    curb = gt_curb = None
+    if lanes is not None:
+        require_columns(lanes, "lanes", ("sample_token", "kind", "points"))
+        segs = boundary_segments(lanes, tokens)
+        curb = curb_crossings(traj, segs, ccfg)
+        gt_curb = curb_crossings(gt, segs, ccfg, step_mask=mask)
+        cr = aggregate_planning(plan["_arrays"]["l2"], curb, mask, aggregation)
+        gcr = aggregate_planning(plan["_arrays"]["l2"], gt_curb, mask, aggregation)
+        res["curb"] = cr["col"]
+        res["gt_curb"] = gcr["col"]
+        res["per_step"]["curb"] = cr["per_step"]["col"]
+    else:
+        res["curb"] = {k: float("nan") for k in plan["col"]}
     if pred.get("occ_pred") is not None and pred.get("occ_gt") is not None:
         res["iou"] = bev_iou(pred["occ_pred"], pred["occ_gt"], OCC_CLASSES)
-    res["_arrays"] = {"tokens": tokens, "pred": traj, "gt": gt, "gt_mask": mask, **plan["_arrays"]}
+    res["_arrays"] = {"tokens": tokens, "pred": traj, "gt": gt, "gt_mask": mask, "rows": rows,
+                      "curb": curb, "gt_curb": gt_curb, **plan["_arrays"]}
     return res
+
+
+def sample_results(result: dict, samples, run: str):
+    """The per-sample, per-step results table (`SAMPLE_RESULT_COLUMNS`) of an evaluation result."""
+    import pyarrow as pa
+
+    from vlp.metrics import DT_S, _column
+
+    arr = result["_arrays"]
+    N, T = arr["l2"].shape
+    rows = arr["rows"]
+    have = set(samples.column_names) if hasattr(samples, "column_names") else set(samples)
+
+    def per_sample(name):
+        vals = _column(samples, name).astype(str)[rows] if name in have else np.full(N, "", dtype=object)
+        return np.repeat(np.asarray(vals, dtype=object), T)
+
+    mask = np.asarray(arr["gt_mask"], bool)
+    evaluated = mask.all(1) if result.get("protocol") in ("stp3", "vad") else np.ones(N, bool)
+
+    def flat(a, kind):
+        return pa.array(np.asarray(a, kind).ravel()) if a is not None else pa.nulls(N * T, pa.bool_())
+
+    return pa.table({
+        "run": pa.array([run] * (N * T), pa.string()),
+        "split": pa.array([result.get("split", "")] * (N * T), pa.string()),
+        "protocol": pa.array([result.get("protocol", "")] * (N * T), pa.string()),
+        "sample_token": pa.array(np.repeat(np.asarray(arr["tokens"], dtype=object), T), pa.string()),
+        "scene_token": pa.array(per_sample("scene_token"), pa.string()),
+        "scene_name": pa.array(per_sample("scene_name"), pa.string()),
+        "city": pa.array(per_sample("city"), pa.string()),
+        "step": pa.array(np.tile(np.arange(T, dtype=np.int32), N)),
+        "t_s": pa.array(np.tile(DT_S * np.arange(1, T + 1), N).astype(np.float32)),
+        "evaluated": pa.array(np.repeat(evaluated, T)),
+        "gt_valid": flat(mask, bool),
+        "l2": pa.array(np.asarray(arr["l2"], np.float32).ravel()),
+        "col": flat(arr["col"], bool),
+        "pred_col": flat(arr["pred_col"], bool),
+        "gt_col": flat(arr["gt_col"], bool),
+        "curb": flat(arr.get("curb"), bool),
+        "gt_curb": flat(arr.get("gt_curb"), bool),
+    })
 
 
 def public(result: dict) -> dict:
@@ -162,11 +272,14 @@ def _fmt_params(n) -> str:
 def format_table(rows: list[tuple[str, dict]]) -> str:
     """An aligned text table: one line per (name, result); IoU per class below when present."""
     keys = ("1s", "2s", "3s", "avg")
-    head = ["", *(f"L2 {k}" for k in keys), *(f"Col% {k}" for k in keys), "params", "ms/sample", "n"]
+    head = ["", *(f"L2 {k}" for k in keys), *(f"Col% {k}" for k in keys), *(f"Curb% {k}" for k in keys),
+            "params", "ms/sample", "n"]
     lines = []
     for name, r in rows:
+        curb = r.get("curb") or {}
         lines.append([
             name, *(_fmt(r["L2"][k]) for k in keys), *(_fmt(r["col"][k]) for k in keys),
+            *(_fmt(curb.get(k)) for k in keys),
             _fmt_params(r.get("n_params")), _fmt(r.get("latency_ms"), 3), str(r.get("n_evaluated", "")),
         ])
     iou_rows = [(name, r["iou"]) for name, r in rows if r.get("iou")]
@@ -179,15 +292,18 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
         blocks.append(_align(ihead, ilines))
     r0 = rows[0][1] if rows else {}
     proto = r0.get("protocol", "")
-    note = f"protocol {proto}" + (
-        " (horizon = mean over its steps; samples without a full future excluded)"
-        if proto == "stp3" else " (value at the horizon's step; masked steps count 0)"
-    )
+    note = f"protocol {proto}" + {
+        "stp3": " (horizon = mean over its steps; samples without a full future excluded)",
+        "vad": " (VAD's metric_stp3 code: lidar positions, its two grids and obstacle selection; horizon = mean "
+               "over its steps; samples without a full future excluded)",
+    }.get(proto, " (value at the horizon's step; masked steps count 0)")
+    note += "; Curb% = steps whose footprint crosses a road boundary (BEV-Planner's CCR)"
     if r0.get("rotate_footprint"):
         note += "; footprint rotated by heading"
     notes = [note] + [
         f"{name}: {r.get('n_samples')} samples, {r.get('n_excluded_no_full_future')} excluded without a full "
         f"future, {r.get('n_gt_collision_steps')} step(s) not counted (the GT trajectory collides there)"
+        + (f"; GT Curb% avg {_fmt((r.get('gt_curb') or {}).get('avg'))}" if r.get("gt_curb") else "")
         for name, r in rows
     ]
     return "\n\n".join(blocks) + "\n\n" + "\n".join(notes)
@@ -203,9 +319,16 @@ def _align(head: list[str], lines: list[list[str]]) -> str:
 
 
 def eval_stem(split: str, cfg: EvalConfig) -> str:
-    """`eval-<split>` plus `-uniad` / `-rotated` for non-default settings; split specs slugged."""
+    """`eval-<split>` plus `-uniad` / `-vad` / `-rotated` for non-default settings; split specs slugged."""
     slug = re.sub(r"[^A-Za-z0-9._-]+", "-", split).strip("-") or "split"
-    return f"eval-{slug}" + ("-uniad" if cfg.protocol == "uniad" else "") + ("-rotated" if cfg.rotate_footprint else "")
+    proto = f"-{cfg.protocol}" if cfg.protocol != "stp3" else ""
+    return f"eval-{slug}" + proto + ("-rotated" if cfg.rotate_footprint else "")
+
+
+def samples_path(json_path) -> Path:
+    """The per-sample results file beside an eval JSON: `<stem>.samples.parquet`."""
+    p = Path(json_path)
+    return p.with_name(p.name[: -len(".json")] + ".samples.parquet" if p.name.endswith(".json") else p.name)
 
 
 def load_result(path) -> tuple[str, dict]:
@@ -224,20 +347,23 @@ def load_result(path) -> tuple[str, dict]:
 
 
 def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents, work, cfg: EvalConfig,
-                  compare: list[tuple[str, dict]] = ()) -> dict:
-    """Write `OUT/<stem>.json` and the plots; return the public result (with file paths)."""
+                  compare: list[tuple[str, dict]] = (), lanes=None) -> dict:
+    """Write `OUT/<stem>.json`, `OUT/<stem>.samples.parquet` and the plots; return the public result."""
+    from data.io import write_parquet_atomic
+
     out_dir = Path(out_dir)
     stem = eval_stem(split, cfg)
     pub = public(result)
     pub["name"] = name
-    files = {}
+    files = {"samples": str(samples_path(out_dir / f"{stem}.json"))}
+    write_parquet_atomic(files["samples"], sample_results(result, samples, name))
     if cfg.plots > 0:
         from vlp import plots
 
         pdir = out_dir / "plots"
         files["horizon_png"] = str(pdir / f"{stem}-horizon.png")
         plots.plot_horizon([(name, pub), *compare], files["horizon_png"], title=f"{name} on {split}")
-        lanes = _maybe_table(work, "lanes")
+        lanes = lanes if lanes is not None else _maybe_table(work, "lanes")
         items = plots.bev_items(result, samples, agents, lanes, n=cfg.plots)
         files["bev_png"] = str(pdir / f"{stem}-bev.png")
         plots.plot_bev_grid(items, files["bev_png"], title=f"{name} on {split}: GT (green) vs predicted (red)")
@@ -291,7 +417,8 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
 
     pred = predict(str(run_dir), split, dataroot=dataroot, work=work, batch_size=batch_size)
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
-    result = evaluate_predictions(pred, samples, agents, cfg, split)
+    lanes = _maybe_table(work, "lanes")
+    result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
     ref = reference_param_count(config)
     result["n_params_without_vlp"] = ref
     result["params_equal_baseline"] = bool(pred.get("n_params") == ref)
@@ -299,7 +426,7 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     if not result["params_equal_baseline"]:
         print(f"warning: inference runs {pred.get('n_params')} parameters, the preset without VLP has {ref}",
               file=sys.stderr)
-    return write_outputs(run_dir, run_dir.name, split, result, samples, agents, work, cfg, compare)
+    return write_outputs(run_dir, run_dir.name, split, result, samples, agents, work, cfg, compare, lanes)
 
 
 def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = "train",
@@ -328,6 +455,7 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
 
         with atomic_path(out / "model.pt") as tmp:
             torch.save(model.state(), tmp)
-    result = evaluate_predictions(pred, samples, agents, cfg, split)
+    lanes = _maybe_table(work, "lanes")
+    result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
     result["baseline"] = name
-    return write_outputs(out, name, split, result, samples, agents, work, cfg, compare)
+    return write_outputs(out, name, split, result, samples, agents, work, cfg, compare, lanes)

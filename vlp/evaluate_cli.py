@@ -2,9 +2,13 @@
 
     python cli.py evaluate --run RUN --split val                      # a trained run -> RUN/eval-val.json
     python cli.py evaluate --run RUN --split val --protocol uniad     # -> RUN/eval-val-uniad.json
+    python cli.py evaluate --run RUN --split val --protocol vad       # -> RUN/eval-val-vad.json (VAD's code exactly)
     python cli.py evaluate --baseline const-vel --work WORK --split val   # -> WORK/baselines/const-vel/eval-val.json
     python cli.py evaluate --baseline ego-mlp --work WORK --split val --train-split train
     python cli.py evaluate --run RUN --split val --compare WORK/baselines/ego-mlp/eval-val.json
+
+Beside each JSON: `<stem>.samples.parquet`, one row per sample and step (L2, collision and curb
+indicators, scene and city); `python cli.py sql --work WORK --results RUN "SELECT ... FROM results"`.
 
 `--compare` adds saved eval results (JSON files) to the printed table and the horizon plot,
 e.g. the baseline run's and the reference baselines' (compare like with like: same split and
@@ -22,9 +26,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="a reference planner instead of a run: constant velocity (straight / with yaw rate) "
                           "or the ego-status MLP (AD-MLP style, trained on --train-split)")
     p.add_argument("--split", default="val", help="split spec (val, city:singapore, val&city:boston, ...); default val")
-    p.add_argument("--protocol", choices=("stp3", "uniad"), default="stp3",
-                   help="stp3 (default, ST-P3/VAD: each horizon averages its steps; samples without a full "
-                        "future excluded) or uniad (the value at each horizon's step; masked steps count 0)")
+    p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
+                   help="stp3 (default, ST-P3/VAD averaging with our symmetric collision rule: each horizon averages "
+                        "its steps; samples without a full future excluded), uniad (the value at each horizon's "
+                        "step; masked steps count 0) or vad (VAD's own code reproduced, quirks included: lidar "
+                        "positions, its two grids with truncation, obstacles by nuScenes category index; for "
+                        "numbers that stand beside published ones)")
     p.add_argument("--rotate-footprint", action="store_true",
                    help="rotate the ego footprint by the trajectory heading (VAD keeps it axis-aligned)")
     p.add_argument("--plots", type=int, default=6, metavar="N", help="BEV pictures of N samples (0: no PNGs); default 6")

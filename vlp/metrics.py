@@ -17,7 +17,7 @@ Conventions (see `/work/shared/REFERENCE.md`, "Planning evaluation conventions")
   `cv2.fillPoly` do. Cells outside the grid do not exist (VAD clips indices to the border,
   which folds off-grid footprint cells onto the edge row; we drop them).
 
-Two protocols (`protocol=`):
+Protocols (`protocol=`; `vad` lives in `vlp/vad_metric.py` and aggregates as `stp3`):
 
 * `stp3` (default; ST-P3 / VAD): for horizon k s (k = 1, 2, 3) the per-sample value is the
   mean of the per-step values over the first 2k steps; averaged over the samples whose
@@ -26,6 +26,12 @@ Two protocols (`protocol=`):
   a step whose GT is masked contributes 0 and no sample is dropped (UniAD's PlanningMetric
   divides masked sums by the number of samples). The obstacles are the same as for `stp3`
   (UniAD builds them from vehicle occupancy only), so the protocols differ only in averaging.
+* `vad`: VAD's own code reproduced, quirks included (lidar positions, its two grids and
+  truncation, its obstacle selection by category index); see `vlp/vad_metric.py`. The default
+  stays the symmetric rule above: left and right are treated alike, every vehicle and pedestrian
+  is an obstacle, and the cell tests are exact, so a difference between two planners is not an
+  artefact of where the grid happens to fall; `vad` exists so numbers can stand beside published
+  ones.
 
 The collision computation never rasterises full grids: for each (sample, step) it enumerates
 the at most 11 x 11 cells of the ego footprint and tests them against the obstacle boxes that
@@ -50,10 +56,13 @@ DT_S = 0.5
 # every pedestrian. This is what ST-P3 intended: its index lists `vehicle: 14..23` and
 # `human: 2..8` are indices of the nuScenes-lidarseg category list (14 vehicle.bicycle ...
 # 23 vehicle.truck; 2 human.pedestrian.adult ... 8 human.pedestrian.wheelchair). VAD applies the
-# same lists to its 10 detection-class labels (car, truck, construction_vehicle, bus, trailer,
-# barrier, motorcycle, bicycle, pedestrian, traffic_cone), so there `human` selects
-# construction_vehicle..pedestrian (barrier included) and `vehicle` selects nothing: cars and
-# trucks are never obstacles in VAD's collision numbers. We select by name instead.
+# same lists to nuScenes' *category table*: the position of the annotation's category in v1.0
+# `category.json` (`cat2idx` in its converter; adult, child, wheelchair, stroller, ...), so `human`
+# selects wheelchair .. car (8 is vehicle.car: cars are obstacles in VAD) and `vehicle` selects
+# construction .. bicycle_rack; after its test pipeline's detection-class filter that leaves car,
+# construction vehicle, trailer, police officer, construction worker, barrier and traffic cone,
+# and misses adult / child pedestrians, trucks, buses, motorcycles and bicycles. `--protocol vad`
+# (`vlp/vad_metric.py`) reproduces that selection; the default selects by name instead.
 OBSTACLE_CATEGORIES = (
     "vehicle.bicycle",
     "vehicle.bus.bendy",
@@ -419,11 +428,20 @@ def planning_metrics(
     l2 = l2_per_step(pred, gt)  # (N, T)
     gt_col = collisions(gt, obstacles, cfg, step_mask=gt_mask)  # (N, T)
     pred_col = collisions(pred, obstacles, cfg)  # (N, T)
-    col = pred_col & ~gt_col
+    return planning_from_arrays(l2, pred_col, gt_col, gt_mask, protocol)
+
+
+def planning_from_arrays(l2, pred_col, gt_col, gt_mask, protocol: str = "stp3") -> dict:
+    """Horizon values from per-step L2 and the predicted / GT collision indicators `(N, T)`.
+
+    A step where the GT collides is not counted (`col = pred_col & ~gt_col`)."""
+    gt_mask = np.asarray(gt_mask, dtype=bool)
+    col = np.asarray(pred_col, bool) & ~np.asarray(gt_col, bool)
     res = aggregate_planning(l2, col, gt_mask, protocol)
     considered = gt_mask.all(1)[:, None] if protocol == "stp3" else gt_mask
     res["n_gt_collision_steps"] = int((gt_col & considered).sum())
-    res["_arrays"] = {"l2": l2, "pred_col": pred_col, "gt_col": gt_col, "col": col}
+    res["_arrays"] = {"l2": np.asarray(l2, np.float64), "pred_col": np.asarray(pred_col, bool),
+                      "gt_col": np.asarray(gt_col, bool), "col": col}
     return res
 
 
