@@ -6,6 +6,10 @@ embeddings` (see docs/sql-examples.md for worked examples).
 - `embeddings`: the union over every WORK/embeddings/<lm>/manifest.json of the shards that
   manifest lists (only those: a shard not yet in a manifest is not committed), columns
   `text_hash, embedding (FLOAT[]), n_tokens, truncated, lm`. No cache is an empty view.
+- `results`: every evaluation's per-sample results (`eval-*.samples.parquet`, written by
+  `cli.py evaluate`) found under WORK (the baselines) and under each `results=` folder (run or
+  experiment folders), one row per sample and step (`vlp/evaluate.py: SAMPLE_RESULT_COLUMNS`)
+  plus `file`. None found is an empty view.
 
 Read-only guarantee: the database is in memory; only single read statements (SELECT / WITH /
 FROM / DESCRIBE / SHOW / SUMMARIZE / EXPLAIN of those) are accepted, as DuckDB's own parser
@@ -27,7 +31,11 @@ from pathlib import Path
 from data.errors import VLPError
 
 TABLES = ("samples", "agents", "lanes", "cameras")
-VIEWS = TABLES + ("prompts", "embeddings")
+VIEWS = TABLES + ("prompts", "embeddings", "results")
+RESULT_GLOB = "eval-*.samples.parquet"  # vlp/evaluate.py: samples_path
+RESULT_COLUMNS = ("run VARCHAR, split VARCHAR, protocol VARCHAR, sample_token VARCHAR, scene_token VARCHAR, "
+                  "scene_name VARCHAR, city VARCHAR, step INTEGER, t_s FLOAT, evaluated BOOLEAN, gt_valid BOOLEAN, "
+                  "l2 FLOAT, col BOOLEAN, pred_col BOOLEAN, gt_col BOOLEAN, curb BOOLEAN, gt_curb BOOLEAN, file VARCHAR")
 EMBEDDING_COLUMNS = "text_hash VARCHAR, embedding FLOAT[], n_tokens INTEGER, truncated BOOLEAN, lm VARCHAR"
 READ_STATEMENTS = ("SELECT",)  # StatementType names accepted as they are (DESCRIBE/SHOW/SUMMARIZE parse as SELECT)
 
@@ -150,16 +158,35 @@ def _embeddings_sql(embeddings: dict) -> str:
     return " UNION ALL ".join(parts)
 
 
+def find_result_files(work: Path, folders=()) -> list[Path]:
+    """Per-sample result files under WORK and each folder (recursively), each once; a missing folder is an error."""
+    found = []
+    for d in [Path(work), *map(Path, folders)]:
+        if not d.is_dir():
+            raise VLPError(f"--results {d}: no such folder (a run or experiment folder with eval-*.samples.parquet)")
+        found += sorted(p.resolve() for p in d.rglob(RESULT_GLOB) if p.is_file())
+    return list(dict.fromkeys(found))
+
+
+def _results_sql(files: list[Path]) -> str:
+    if not files:
+        cols = ", ".join(f"NULL::{c.split()[1]} AS {c.split()[0]}" for c in RESULT_COLUMNS.split(", "))
+        return f"SELECT * FROM (SELECT {cols}) WHERE false"
+    return (f"SELECT * EXCLUDE (filename), filename AS file FROM read_parquet([{', '.join(_q(p) for p in files)}], "
+            f"union_by_name = true, filename = true)")
+
+
 class ReadOnlySQL:
     """An in-memory DuckDB with the WORK views, locked so queries can only read.
 
     Use as a context manager; `query(sql)` -> pyarrow.Table."""
 
-    def __init__(self, work, threads: int | None = None):
+    def __init__(self, work, threads: int | None = None, results=()):
         import duckdb
 
         self.work = Path(work)
         self.files = find_view_files(self.work)
+        self.result_files = find_result_files(self.work, results)
         self._tmp = tempfile.mkdtemp(prefix="vlp-sql-")
         self.con = duckdb.connect(":memory:")
         try:
@@ -170,7 +197,8 @@ class ReadOnlySQL:
                 p = self.files.prompts
                 con.execute(f"CREATE VIEW prompts AS SELECT {_select_list(p)} FROM read_parquet({_q(p)})")
             con.execute(f"CREATE VIEW embeddings AS {_embeddings_sql(self.files.embeddings)}")
-            allowed = ", ".join(_q(p.resolve()) for p in self.files.all_files())
+            con.execute(f"CREATE VIEW results AS {_results_sql(self.result_files)}")
+            allowed = ", ".join(_q(p.resolve()) for p in self.files.all_files() + self.result_files)
             con.execute(f"SET temp_directory = {_q(self._tmp)}")
             if threads:
                 con.execute(f"SET threads = {int(threads)}")
@@ -240,9 +268,9 @@ class ReadOnlySQL:
             raise VLPError(str(e)) from None
 
 
-def run_query(work, sql: str, threads: int | None = None):
-    """-> pyarrow.Table of the query's result (read-only)."""
-    with ReadOnlySQL(work, threads=threads) as db:
+def run_query(work, sql: str, threads: int | None = None, results=()):
+    """-> pyarrow.Table of the query's result (read-only); `results`: folders searched for per-sample results."""
+    with ReadOnlySQL(work, threads=threads, results=results) as db:
         return db.query(sql)
 
 

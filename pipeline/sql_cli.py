@@ -1,7 +1,8 @@
 """`python cli.py sql --work WORK "SELECT ..." [--format table|csv|json|parquet] [--out FILE]`
 
-Runs one read-only DuckDB query over the views samples, agents, lanes, cameras, prompts and
-embeddings of WORK (pipeline/sql.py). Output: an aligned table by default; csv / json to
+Runs one read-only DuckDB query over the views samples, agents, lanes, cameras, prompts,
+embeddings and results of WORK (pipeline/sql.py); `results` also reads the per-sample
+evaluation results under each `--results DIR` (run or experiment folders). Output: an aligned table by default; csv / json to
 stdout or --out; parquet needs --out. SQL errors print DuckDB's message, exit 2.
 Examples: docs/sql-examples.md.
 """
@@ -16,12 +17,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, help="write to FILE (atomically) instead of stdout; "
                                                     "not inside WORK")
     parser.add_argument("--threads", type=int, default=None, help="DuckDB threads (default: all cores)")
+    parser.add_argument("--results", action="append", default=[], metavar="DIR",
+                        help="also read eval-*.samples.parquet under DIR into the results view (repeatable; "
+                             "WORK itself is always searched)")
 
 
 def run(args) -> int:
     from pipeline.sql import check_out, run_query, write_result
 
     check_out(args.out, args.work)  # refuse a bad --out before running the query
-    table = run_query(args.work, args.query, threads=args.threads)
+    table = run_query(args.work, args.query, threads=args.threads, results=args.results)
     write_result(table, args.format, out=args.out, work=args.work)
     return 0

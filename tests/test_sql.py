@@ -248,3 +248,38 @@ def test_output_piped_into_a_reader_that_has_left_is_no_traceback(work):
     rc = proc.wait(timeout=120)
     assert "Traceback" not in err and "BrokenPipe" not in err, err
     assert rc == 141  # 128 + SIGPIPE, what a shell reports for a writer the pipe stopped
+
+
+def _write_results(folder: Path, run: str, l2_first: float):
+    """A per-sample results file as `cli.py evaluate` writes it (two samples of two scenes, 6 steps)."""
+    from data.io import write_parquet_atomic
+    from vlp import evaluate as ev
+
+    samples = pa.table({"sample_token": ["s0", "s1"], "scene_token": ["sc0", "sc1"],
+                        "scene_name": ["scene-0", "scene-1"], "city": ["boston", "singapore"]})
+    l2 = np.arange(12, dtype=float).reshape(2, 6)
+    l2[0, 0] = l2_first
+    col = np.zeros((2, 6), bool)
+    col[1, 3] = True
+    result = {"protocol": "stp3", "split": "val", "_arrays": {
+        "tokens": ["s0", "s1"], "rows": np.array([0, 1]), "gt_mask": np.ones((2, 6), bool), "l2": l2,
+        "col": col, "pred_col": col, "gt_col": np.zeros((2, 6), bool), "curb": None, "gt_curb": None}}
+    write_parquet_atomic(ev.samples_path(folder / "eval-val.json"), ev.sample_results(result, samples, run))
+
+
+def test_results_view_reads_per_sample_results_under_work_and_results_folders(work, tmp_path):
+    _write_results(work / "baselines" / "const-vel", "const-vel", 0.5)
+    _write_results(tmp_path / "runs" / "vlp", "vlp", 0.25)
+    q = "SELECT run, city, step, l2, col FROM results WHERE sample_token = 's0' AND step = 0 ORDER BY run"
+    assert S.run_query(work, q).to_pylist() == [
+        {"run": "const-vel", "city": "boston", "step": 0, "l2": 0.5, "col": False}]
+    both = S.run_query(work, q, results=[tmp_path / "runs"]).to_pylist()
+    assert [r["run"] for r in both] == ["const-vel", "vlp"] and both[1]["l2"] == 0.25
+    per_scene = S.run_query(work, "SELECT scene_token, sum(col::INT) AS n FROM results GROUP BY 1 ORDER BY 1")
+    assert per_scene.to_pylist() == [{"scene_token": "sc0", "n": 0}, {"scene_token": "sc1", "n": 1}]
+
+
+def test_results_view_is_empty_without_results_and_a_missing_folder_is_named(work, tmp_path):
+    assert S.run_query(work, "SELECT count(*) AS n FROM results").to_pylist() == [{"n": 0}]
+    with pytest.raises(VLPError, match="nowhere"):
+        S.run_query(work, "SELECT 1", results=[tmp_path / "nowhere"])

@@ -25,6 +25,7 @@ from pathlib import Path
 
 from data.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
+from vlp.stats import N_BOOT
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
@@ -145,7 +146,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
     run_dir = run_dir_for(row, seed, setup)
     eval_path = run_dir / _eval_name(row.eval_split, setup.protocol)
     if eval_path.exists():
-        return json.loads(eval_path.read_text())
+        return _with_samples(json.loads(eval_path.read_text()), eval_path)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     lock = run_dir.parent / f"seed-{seed}.lock"
     with open(lock, "a") as lf:
@@ -155,7 +156,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
             print(f"experiment: {run_dir} is being trained by another process; waiting for it", file=sys.stderr)
             fcntl.flock(lf, fcntl.LOCK_EX)
         if eval_path.exists():
-            return json.loads(eval_path.read_text())
+            return _with_samples(json.loads(eval_path.read_text()), eval_path)
         log = run_dir.parent / f"seed-{seed}.log"
         t0 = time.perf_counter()
         train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
@@ -168,7 +169,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
         t_train = time.perf_counter() - t0
         _cli(["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
               "--plots", "0"], log, threads)
-        res = json.loads(eval_path.read_text())
+        res = _with_samples(json.loads(eval_path.read_text()), eval_path)
         times = {"train_s": t_train, "eval_s": time.perf_counter() - t0 - t_train, "threads": threads}
         write_json_atomic(run_dir / "experiment-times.json", times)
         return res
@@ -198,7 +199,30 @@ def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
 
 METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3s")), ("L2 avg", ("L2", "avg")),
            ("Col% 1s", ("col", "1s")), ("Col% 2s", ("col", "2s")), ("Col% 3s", ("col", "3s")),
-           ("Col% avg", ("col", "avg"))]
+           ("Col% avg", ("col", "avg")),
+           ("Curb% 1s", ("curb", "1s")), ("Curb% 2s", ("curb", "2s")), ("Curb% 3s", ("curb", "3s"))]
+INTERVAL_METRICS = ("L2 avg", "Col% avg", "Curb% avg")  # paired scene-bootstrap intervals (vlp/stats.py)
+
+
+def _with_samples(res: dict, eval_path: Path) -> dict:
+    """An eval result with the path of its per-sample results (absent for results of format 1)."""
+    from vlp.evaluate import samples_path
+
+    p = samples_path(eval_path)
+    if p.exists():
+        res["_samples_file"] = str(p)
+    return res
+
+
+def _per_sample(res: dict | None, protocol: str):
+    """`vlp.stats.per_sample_values` of a result's per-sample file, or None without one."""
+    if not res or not res.get("_samples_file"):
+        return None
+    import pyarrow.parquet as pq
+
+    from vlp.stats import per_sample_values
+
+    return per_sample_values(pq.read_table(res["_samples_file"]).to_pydict(), protocol)
 
 
 def _get(res: dict, path: tuple):
@@ -230,7 +254,14 @@ def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_met
             entry["metrics"][label] = {"mean": m, "std": s, "per_seed": [_get(x, path) for x in per_seed]}
         summary["rows"].append(entry)
     by_name = {e["name"]: e for e in summary["rows"]}
+    per_sample = {r.name: [_per_sample(x, setup.protocol) for x in results[r.name]] for r in rows}
     for r, e in zip(rows, summary["rows"]):
+        base_name = base_by_group.get(r.group, "")
+        if base_name and base_name != r.name:
+            from vlp.stats import paired_interval
+
+            e["paired_ci"] = {m: paired_interval(per_sample[r.name], per_sample[base_name], m)
+                              for m in INTERVAL_METRICS}
         base = by_name.get(base_by_group.get(r.group, ""))
         for label, _ in metrics:
             b = base["metrics"][label]["mean"] if base else float("nan")
@@ -248,7 +279,7 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
     rows = summary["rows"]
     labels = list(rows[0]["metrics"]) if rows else []
     head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg", "paired d L2 avg (m)",
-            "paired d Col avg (%)"]
+            "paired d Col avg (%)", *(h for m in INTERVAL_METRICS for h in (f"d {m} 95% CI", f"p {m}"))]
     lines = [f"# Experiment `{summary['experiment']}`", "",
              f"Protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
              f"dataroot `{setup.dataroot}`; wall time of this invocation {wall_s / 60:.1f} min "
@@ -257,7 +288,14 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
              "Values are mean +- std over seeds "
              "(a single seed shows its value alone); "
              "changes are relative to the group's baseline row (negative is better); a paired d is the "
-             "mean +- std over seeds of (row - baseline) with the same seed.", "",
+             "mean +- std over seeds of (row - baseline) with the same seed. "
+             "A `d ... 95% CI` is the interval of the mean paired difference (row - baseline, the same sample "
+             "and seed) from a scene-clustered bootstrap pooling the seeds: each of "
+             f"{N_BOOT} replicates draws the eval split's scenes with replacement and keeps every frame of a "
+             "drawn scene, for every seed, together (frames of a scene are not independent); the interval is "
+             "the 2.5 / 97.5 percentiles, `p` the two-sided bootstrap p-value of no difference "
+             "(vlp/stats.py). Curb% is the share of planned steps whose ego footprint crosses a road "
+             "boundary (BEV-Planner's curb collision rate; vlp/curb.py).", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in rows:
         cells = [e["name"], f"`{e['train_split']}`", f"`{e['eval_split']}`"]
@@ -276,8 +314,16 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
             d = e["metrics"].get(label, {}).get("paired_delta")
             cells.append("-" if not d or not d["n"] else f"{d['mean']:+.3f}" if d["n"] == 1 else
                          f"{d['mean']:+.3f} +- {d['std']:.3f}")
+        for label in INTERVAL_METRICS:
+            ci = (e.get("paired_ci") or {}).get(label)
+            ok = ci is not None and math.isfinite(ci["lo"])
+            cells += [f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]" if ok else "-",
+                      f"{ci['p']:.3f}" if ok else "-"]
         lines.append("| " + " | ".join(cells) + " |")
     n_eval = {e["name"]: e["n_evaluated"] for e in rows}
+    scenes = {ci["n_clusters"] for e in rows for ci in (e.get("paired_ci") or {}).values() if ci}
+    if scenes:
+        lines += ["", "Scenes resampled by the bootstrap: " + ", ".join(str(n) for n in sorted(scenes)) + "."]
     lines += ["", "Samples evaluated per seed: " + "; ".join(f"{k}: {v}" for k, v in n_eval.items()), ""]
     if len(summary["seeds"]) > 1:
         seeds = summary["seeds"]

@@ -1,0 +1,114 @@
+"""Scene-clustered paired bootstrap: a 95 % interval and a p-value for "row minus baseline".
+
+Frames of one scene are strongly correlated (34-40 consecutive keyframes of the same drive), so
+the effective sample size of a split is near its number of scenes, not its number of samples.
+The unit resampled is therefore the **scene**: each replicate draws the split's scenes with
+replacement and keeps every frame of a drawn scene, for every seed, together. Seeds are pooled:
+the statistic is the mean over all (seed, sample) pairs of the paired difference
+`d = row value - baseline value` (same sample, same seed), i.e. the mean over seeds of the
+table's paired difference. The interval is the 2.5 / 97.5 percentiles of `n_boot` replicates;
+the p-value is two-sided from the same replicates, `min(1, 2 * min(#{d* <= 0}, #{d* >= 0}) + 1) /
+(n_boot + 1))` (a percentile-inversion test of "no difference"). The seed of the resampling is
+fixed, so a table is reproducible.
+
+Per-sample values come from the evaluation's per-sample results (`<stem>.samples.parquet`): a
+sample's `L2 avg` is the mean over the horizons 1, 2, 3 s of its horizon values, so the split's
+`L2 avg` is the mean of these over the evaluated samples (likewise `Col% avg`, `Curb% avg`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+N_BOOT = 2000
+BOOT_SEED = 0
+HORIZON_STEPS = (2, 4, 6)  # 1, 2, 3 s at 2 Hz
+
+
+def cluster_bootstrap(d: np.ndarray, clusters, n_boot: int = N_BOOT, seed: int = BOOT_SEED,
+                      level: float = 0.95) -> dict:
+    """Mean of `d` with a cluster-resampled percentile interval and a two-sided p-value.
+
+    `d (M,)` paired differences (any number per cluster, e.g. every seed's samples of a scene);
+    `clusters (M,)` their cluster ids (scene tokens). Returns `mean, lo, hi, p, n, n_clusters`;
+    NaNs when `d` is empty."""
+    d = np.asarray(d, dtype=np.float64)
+    clusters = np.asarray(clusters)
+    out = {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "p": float("nan"),
+           "n": int(len(d)), "n_clusters": 0, "n_boot": int(n_boot), "level": level}
+    if len(d) == 0:
+        return out
+    ids, inv = np.unique(clusters, return_inverse=True)
+    C = len(ids)
+    sums = np.bincount(inv, weights=d, minlength=C)  # (C,)
+    counts = np.bincount(inv, minlength=C).astype(np.float64)  # (C,)
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, C, size=(n_boot, C))  # (B, C) scenes drawn with replacement
+    w = np.zeros((n_boot, C))
+    np.add.at(w, (np.repeat(np.arange(n_boot), C), draws.ravel()), 1.0)  # (B, C) times each scene is drawn
+    boot = (w @ sums) / (w @ counts)  # (B,)
+    a = (1.0 - level) / 2.0
+    k = min((boot <= 0).sum(), (boot >= 0).sum())
+    out.update(mean=float(sums.sum() / counts.sum()), lo=float(np.quantile(boot, a)),
+               hi=float(np.quantile(boot, 1.0 - a)), p=float(min(1.0, (2 * k + 1) / (n_boot + 1))),
+               n_clusters=int(C))
+    return out
+
+
+def per_sample_values(table: dict, protocol: str) -> dict:
+    """{sample_token: (scene, {"L2 avg": m, "Col% avg": %, "Curb% avg": %})} from per-sample results rows.
+
+    `table`: columns of a `<stem>.samples.parquet` (`sample_token, scene_token, scene_name, step,
+    evaluated, gt_valid, l2, col, curb`). stp3 / vad: mean over each horizon's first steps, only
+    evaluated samples; uniad: the value at each horizon's step, masked steps 0 (as `aggregate_planning`)."""
+    toks = np.asarray(table["sample_token"], dtype=object)
+    order = np.lexsort((np.asarray(table["step"]), toks))
+    toks = toks[order]
+    uniq, start = np.unique(toks, return_index=True)
+    T = int(np.max(table["step"])) + 1 if len(toks) else 6
+    if len(toks) != len(uniq) * T:
+        raise ValueError(f"per-sample results hold {len(toks)} rows for {len(uniq)} samples, expected {T} steps each")
+
+    def grid(name, kind=np.float64):
+        v = table.get(name)
+        if v is None:
+            return None
+        arr = np.array([np.nan if x is None else x for x in np.asarray(v, dtype=object)[order]], dtype=np.float64)
+        return arr.reshape(len(uniq), T)
+
+    scene_col = "scene_token" if any(table.get("scene_token") or []) else "scene_name"
+    scenes = np.asarray(table[scene_col], dtype=object)[order].reshape(len(uniq), T)[:, 0]
+    evaluated = np.asarray(table["evaluated"], dtype=bool)[order].reshape(len(uniq), T)[:, 0]
+    mask = np.asarray(table["gt_valid"], dtype=bool)[order].reshape(len(uniq), T)
+    metrics = {"L2 avg": (grid("l2"), 1.0), "Col% avg": (grid("col"), 100.0), "Curb% avg": (grid("curb"), 100.0)}
+    out_vals = {}
+    for label, (v, scale) in metrics.items():
+        if v is None:
+            continue
+        if protocol == "uniad":
+            per = np.mean([(v * mask)[:, k - 1] for k in HORIZON_STEPS], axis=0)
+        else:
+            per = np.mean([v[:, :k].mean(1) for k in HORIZON_STEPS], axis=0)
+        out_vals[label] = scale * per
+    keep = evaluated if protocol != "uniad" else np.ones(len(uniq), bool)
+    return {str(uniq[i]): (str(scenes[i]), {k: float(v[i]) for k, v in out_vals.items()})
+            for i in np.flatnonzero(keep)}
+
+
+def paired_interval(row_seeds: list, base_seeds: list, metric: str, **kw) -> dict | None:
+    """Scene-clustered bootstrap of `row - baseline` for one metric, seeds pooled.
+
+    `row_seeds`, `base_seeds`: per seed, `per_sample_values(...)` dicts (or None when a seed has
+    no per-sample results: then None). Samples are paired by token within a seed."""
+    if not row_seeds or any(x is None for x in row_seeds + base_seeds):
+        return None
+    d, scenes = [], []
+    for row, base in zip(row_seeds, base_seeds):
+        for tok, (scene, vals) in row.items():
+            if tok in base and metric in vals and metric in base[tok][1]:
+                x, y = vals[metric], base[tok][1][metric]
+                if np.isfinite(x) and np.isfinite(y):
+                    d.append(x - y)
+                    scenes.append(scene)
+    if not d:
+        return None
+    return cluster_bootstrap(np.asarray(d), np.asarray(scenes, dtype=object), **kw)
