@@ -5,16 +5,18 @@
 #   SCENES=200 PRESET=base JOBS=1 bash bench/experiments.sh out/bench-gpu   # bigger: a flag away
 #   EXPERIMENTS="planning long-tail" bash bench/experiments.sh               # a subset
 #   SEEDS=1 EXPERIMENTS="new-city prompt-fields" bash bench/experiments.sh   # fewer seeds for the rest
-#   SCENES=4 EXTRA=--quick bash bench/experiments.sh out/smoke              # a smoke run of the whole sequence
+#   SCENES=4 VAL_SCENES= EXTRA=--quick bash bench/experiments.sh out/smoke  # a smoke run of the whole sequence
 #
-# The default benchmark dataset: `synth --scenes 36 --seed 0` (both cities alternating, 400x225 camera
-# JPEGs): 1,440 keyframes, 28 train scenes (1,120 samples) and 8 val scenes (320 samples). With the
-# `small` preset (8 epochs, batch 4) one run is 2,240 optimizer steps. Every step is resumable: rerun
-# the same command and finished stages and runs are skipped.
+# The default benchmark dataset: `synth --scenes 44 --val-scenes 16 --seed 0` (both cities alternating,
+# 400x225 camera JPEGs): 1,760 keyframes, 28 train scenes (1,120 samples) and 16 val scenes (640 samples),
+# so the tables' scene-clustered intervals resample 16 scenes; training costs what the former 36-scene
+# default (8 val scenes) did. With the `small` preset (8 epochs, batch 4) one run is 2,240 optimizer steps.
+# Every step is resumable: rerun the same command and finished stages and runs are skipped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DIR=${1:-out/bench}
-SCENES=${SCENES:-36}
+SCENES=${SCENES:-44}
+VAL_SCENES=${VAL_SCENES-16}  # of SCENES; set empty (VAL_SCENES=) for 20 % of each city's scenes
 SEEDS=${SEEDS:-3}
 JOBS=${JOBS:-2}
 PRESET=${PRESET:-small}
@@ -26,7 +28,7 @@ PY=${PY:-.venv/bin/python}
 
 D=$DIR/dataroot W=$DIR/work
 if [ ! -f "$D/v1.0-synth/scene.json" ]; then
-  "$PY" cli.py synth --out "$D" --scenes "$SCENES" --seed 0
+  "$PY" cli.py synth --out "$D" --scenes "$SCENES" --seed 0 ${VAL_SCENES:+--val-scenes "$VAL_SCENES"}
 fi
 "$PY" cli.py build-tables --dataroot "$D" --work "$W"
 "$PY" cli.py build-prompts --dataroot "$D" --work "$W" --variants full,no-label,no-bbox,no-traj,no-command

@@ -107,6 +107,7 @@ class SynthConfig:
     version: str = "v1.0-synth"
     ann_range: float = 50.0               # metres from the ego within which objects are annotated
     val_fraction: float = 0.2             # per city
+    val_scenes: int | None = None         # total val scenes, shared evenly by the cities (overrides val_fraction)
     jpeg_quality: int = 88
 
 
@@ -225,6 +226,9 @@ def _check_args(cfg: SynthConfig):
         raise VLPError(f"synth: city listed twice in {','.join(cfg.cities)}")
     if not isinstance(cfg.scenes, int) or cfg.scenes < 1:
         raise VLPError(f"synth: --scenes must be >= 1, got {cfg.scenes!r}")
+    if cfg.val_scenes is not None and not (0 <= cfg.val_scenes <= cfg.scenes - len(cfg.cities)):
+        raise VLPError(f"synth: --val-scenes must be in [0, {cfg.scenes - len(cfg.cities)}] (every city keeps a "
+                       f"train scene) with --scenes {cfg.scenes}, got {cfg.val_scenes}")
     W, H = cfg.image_size
     if not (isinstance(W, int) and isinstance(H, int)) or W < 16 or H < 16 or W > 4096 or H > 4096:
         raise VLPError(f"synth: --image-size must be WxH with 16 <= W, H <= 4096, got {W}x{H}")
@@ -259,12 +263,13 @@ class _ArrayWriter:
 
 
 def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: bool = True,
-             image_size=(400, 225), version: str = "v1.0-synth", progress: bool = True) -> dict:
+             image_size=(400, 225), version: str = "v1.0-synth", progress: bool = True,
+             val_scenes: int | None = None) -> dict:
     """Write the synthetic dataset to `out` (a nuScenes dataroot); return a summary dict."""
     if isinstance(cities, str):
         cities = [c.strip() for c in cities.split(",") if c.strip()]
     cfg = SynthConfig(scenes=scenes, seed=seed, cities=tuple(cities), images=images,
-                      image_size=tuple(image_size), version=version)
+                      image_size=tuple(image_size), version=version, val_scenes=val_scenes)
     _check_args(cfg)
     from data.synth_map import build_city
     from data.synth_sim import SimConfig, simulate_scene
@@ -542,9 +547,12 @@ def _describe(sim, cmds, city, inr) -> str:
 
 def _splits(names: dict, cfg: SynthConfig) -> dict:
     train, val = [], []
-    for loc, lst in names.items():
+    for c, (loc, lst) in enumerate(names.items()):
         n = len(lst)
-        n_val = 0 if n < 2 else max(1, int(round(cfg.val_fraction * n)))
+        if cfg.val_scenes is not None:  # shared evenly, the first cities take the remainder
+            n_val = min(n - 1, cfg.val_scenes // len(names) + (c < cfg.val_scenes % len(names)))
+        else:
+            n_val = 0 if n < 2 else max(1, int(round(cfg.val_fraction * n)))
         perm = np.random.default_rng([cfg.seed, 7, KNOWN_CITIES.index(loc)]).permutation(n)
         vset = set(perm[:n_val].tolist())
         for i, nm in enumerate(lst):

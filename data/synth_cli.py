@@ -19,6 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="dataroot to write (nuScenes layout)")
     p.add_argument("--scenes", type=int, default=20, help="total scenes, alternating over the cities (default 20)")
     p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same bytes")
+    p.add_argument("--val-scenes", type=int, default=None, metavar="N",
+                   help="total val scenes, shared evenly by the cities (default: 20 %% of each city's scenes); "
+                        "a scene's content does not depend on it, only the split")
     p.add_argument("--cities", default="boston-seaport,singapore-onenorth",
                    help="comma-separated locations (boston-seaport, singapore-onenorth)")
     p.add_argument("--no-images", action="store_true", help="tables and maps only (no camera JPEGs)")
@@ -32,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     cities = tuple(c.strip() for c in args.cities.split(",") if c.strip())
     summary = generate(args.out, scenes=args.scenes, seed=args.seed, cities=cities, images=not args.no_images,
-                       image_size=_size(args.image_size), version=args.version, progress=not args.quiet)
+                       image_size=_size(args.image_size), version=args.version, progress=not args.quiet,
+                       val_scenes=args.val_scenes)
     print(json.dumps(summary, indent=2))
     return 0

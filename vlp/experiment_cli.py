@@ -7,9 +7,17 @@
     python cli.py experiment long-tail ...       # the planning runs on samples with long-tail agents
     python cli.py experiment planning ... --quick  # a smoke run: 1 seed, a few steps
 
-The default benchmark dataset is `python cli.py synth --out D --scenes 36 --seed 0` (both cities,
-400x225 camera JPEGs: 1,440 keyframes, 1,120 train and 320 val samples); `planning` on it took 1 h 41 min
-on 2 cores with --jobs 2 (docs/results.md). `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
+The default benchmark dataset is `python cli.py synth --out D --scenes 44 --val-scenes 16 --seed 0`
+(both cities, 400x225 camera JPEGs: 1,760 keyframes; 28 train scenes = 1,120 train samples, 16 val
+scenes = 640 val samples). It is sized for evidence: the tables' 95 % intervals resample val *scenes*
+(frames of a scene are not independent), and 16 scenes (the former 36-scene default had 8) make them
+meaningful at the same training cost (the same 1,120 train samples, so the same optimizer steps; only
+evaluation doubles). `planning` on the former 36-scene dataset took 1 h 41 min on 2 cores with
+--jobs 2 (docs/results.md). `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
+
+Every table gives, per row, the paired difference to its baseline (same sample, same seed) with a
+95 % interval from a scene-clustered bootstrap pooling the seeds and its p-value (vlp/stats.py),
+and the curb collision rate (Curb%) beside L2 and Col%.
 
 Resumable: rerun the same command and finished runs are not retrained. Runs the experiments share
 (baseline, VLP full/minilm) are trained once. `--jobs 2` runs two trainings side by side.
@@ -35,7 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
     p.add_argument("--max-steps", type=int, help="stop each training after N steps")
     p.add_argument("--batch-size", type=int)
-    p.add_argument("--protocol", choices=("stp3", "uniad"), default="stp3")
+    p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
+                   help="evaluation protocol of every run (cli.py evaluate --protocol); default stp3")
     p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
                    help="config override passed to every training run (repeatable)")
     p.add_argument("--jobs", type=int, default=1,
