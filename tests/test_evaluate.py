@@ -54,6 +54,8 @@ def world():
         "token": [f"a{i}" for i in range(len(agents_rows))],
         "sample_token": [r[0] for r in agents_rows],
         "category": [r[1] for r in agents_rows],
+        "label": ["car", "car", "barrier", "pedestrian"],
+        "num_lidar_pts": pa.array([5] * len(agents_rows), pa.int32()),
         "x": pa.array([r[2] for r in agents_rows], pa.float32()),
         "y": pa.array([r[3] for r in agents_rows], pa.float32()),
         "l": pa.array([r[4] for r in agents_rows], pa.float32()),
@@ -142,6 +144,43 @@ def test_uniad_protocol_keeps_all_samples_and_writes_its_own_file(setup):
     assert res["col"] == pytest.approx({"1s": 0.0, "2s": 25.0, "3s": 0.0, "avg": 25 / 3})
     assert res["files"] == {"json": str(setup["run"] / "eval-val-uniad.json"),
                             "samples": str(setup["run"] / "eval-val-uniad.samples.parquet")}
+
+
+def test_vad_protocol_end_to_end_on_the_hand_made_world(setup):
+    """VAD also draws v1's barrier (category index 18, class barrier): 0.5 m deep at x = 5 m, it covers
+    grid rows 91..92, which the footprint reaches at steps 1 and 2 (rows 91-98, 86-93); the parked car
+    (rows 74..82) at steps 3..5 as in the default. v0's car (lidar y 44 m) is outside VAD's window, v3's
+    adult is not in VAD's lists. Headings are 0 throughout, so L2 on lidar positions equals the default's."""
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--protocol", "vad", "--plots", "0"]) == 0
+    res = json.loads((setup["run"] / "eval-val-vad.json").read_text())
+    assert res["protocol"] == "vad" and res["n_evaluated"] == 3
+    assert res["col"] == pytest.approx({"1s": 100 / 3, "2s": 100 / 3, "3s": 100 * (5 / 6) / 3,
+                                        "avg": (200 / 3 + 500 / 18) / 3})
+    for k, v in HAND_STP3_L2.items():
+        assert res["L2"][k] == pytest.approx(v, abs=1e-5)
+    assert (setup["run"] / "eval-val-vad.samples.parquet").exists()
+
+
+def test_vad_protocol_names_the_agents_column_it_needs(setup, monkeypatch, capsys):
+    tables = world()
+    tables["agents"] = tables["agents"].drop(["num_lidar_pts"])
+    monkeypatch.setattr(ev, "load_table", lambda work, name: tables[name])
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--protocol", "vad", "--plots", "0"]) == 2
+    assert "agents table has no column 'num_lidar_pts'" in capsys.readouterr().err
+
+
+def test_curb_rate_counts_steps_whose_footprint_crosses_a_boundary(setup):
+    """v1 has a road boundary along y = -4 (and a lane divider along y = 2, not a boundary). A prediction
+    drifting right, (2.5 k, -k), heads atan2(-1, 2.5) = -21.8 deg; the rotated footprint (centre 1.44 m ahead)
+    spans y in [-k - 2.15, -k + 1.08], so it meets y = -4 at k = 2..5 (at k = 6 it lies wholly beyond)."""
+    traj = setup["fake"]["traj"].copy()
+    traj[1, :, 1] = -np.arange(1, 7)
+    setup["fake"]["traj"] = traj
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0"]) == 0
+    res = json.loads((setup["run"] / "eval-val.json").read_text())
+    assert res["curb"] == pytest.approx({"1s": 100 * (1 / 2) / 3, "2s": 100 * (3 / 4) / 3, "3s": 100 * (4 / 6) / 3,
+                                         "avg": 100 * (1 / 2 + 3 / 4 + 4 / 6) / 9})
+    assert res["gt_curb"]["avg"] == 0.0 and res["per_step"]["curb"][5] == 0.0
 
 
 def test_per_sample_results_hold_every_step_with_its_scene(setup):
