@@ -165,3 +165,51 @@ def test_rows_selects_a_subset_and_names_the_rows_it_knows(tmp_path):
     assert X.select_rows(rows, ()) == rows
     with pytest.raises(VLPError, match="'VLP no-thing'.*'VLP no-label'"):
         X.select_rows(rows, ("VLP no-thing",))
+
+
+def _samples_file(path, l2_per_sample, n_scenes=8, per_scene=5):
+    """A per-sample results file whose samples all have the given L2 at every step (no collisions)."""
+    from data.io import write_parquet_atomic
+    import numpy as np
+    import pyarrow as pa
+
+    n = n_scenes * per_scene
+    toks = [f"s{i}" for i in range(n)]
+    write_parquet_atomic(path, pa.table({
+        "sample_token": np.repeat(toks, 6), "scene_token": np.repeat([f"sc{i // per_scene}" for i in range(n)], 6),
+        "scene_name": [""] * 6 * n, "step": np.tile(np.arange(6), n), "evaluated": [True] * 6 * n,
+        "gt_valid": [True] * 6 * n, "l2": np.repeat(np.asarray(l2_per_sample, float), 6),
+        "col": [False] * 6 * n, "curb": [False] * 6 * n}))
+    return str(path)
+
+
+def test_tables_give_a_scene_bootstrap_interval_of_the_paired_difference(tmp_path):
+    import numpy as np
+
+    setup = _setup(tmp_path)
+    rows = X.plan_rows("planning", setup)[:2]
+    rng = np.random.default_rng(0)
+    base_l2 = [1.0 + rng.normal(0, 0.3, 40) for _ in setup.seeds]  # per seed, 8 scenes x 5 frames
+    results = {"baseline": [], "+SLP": []}
+    for s, b in zip(setup.seeds, base_l2):
+        scene_shift = np.repeat(rng.normal(0, 0.05, 8), 5)
+        results["baseline"].append({**_res(b.mean(), 0.0), "_samples_file": _samples_file(tmp_path / f"b{s}.parquet", b)})
+        results["+SLP"].append({**_res(b.mean() - 0.2, 0.0),
+                                "_samples_file": _samples_file(tmp_path / f"r{s}.parquet", b - 0.2 + scene_shift)})
+    summary = X.summarise("planning", rows, results, setup)
+    ci = summary["rows"][1]["paired_ci"]["L2 avg"]
+    assert ci["lo"] < -0.2 < ci["hi"] < 0 and ci["p"] < 0.01 and ci["n_clusters"] == 8 and ci["n"] == 80
+    assert summary["rows"][1]["paired_ci"]["Col% avg"]["mean"] == 0.0
+    assert "paired_ci" not in summary["rows"][0]
+    md = X.markdown(summary, setup, 1.0)
+    assert "d L2 avg 95% CI" in md and "p L2 avg" in md and "scene-clustered bootstrap" in md
+    assert f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]" in md
+    assert "Scenes resampled by the bootstrap: 8." in md
+
+
+def test_results_without_per_sample_files_show_no_interval(tmp_path):
+    setup = _setup(tmp_path)
+    rows = X.plan_rows("planning", setup)[:2]
+    summary = X.summarise("planning", rows, {"baseline": [_res(1, 0)] * 2, "+SLP": [_res(0.5, 0)] * 2}, setup)
+    assert summary["rows"][1]["paired_ci"]["L2 avg"] is None
+    assert "| - | - |" in X.markdown(summary, setup, 1.0)

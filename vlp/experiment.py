@@ -373,6 +373,7 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
 
     samples = ev.load_table(setup.work, "samples")
     agents_full = ev.load_table(setup.work, "agents")
+    lanes = ev._maybe_table(setup.work, "lanes")
     cols = agents_full.select(["sample_token", "label", "in_range"]).to_pydict()
     lt = {t for t, lab, r in zip(cols["sample_token"], cols["label"], cols["in_range"])
           if r and lab in LONG_TAIL_LABELS}
@@ -381,9 +382,10 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
         out[r.name] = []
         for seed in setup.seeds:
             run_dir = run_dir_for(r, seed, setup)
-            cache = run_dir / f"eval-long-tail-{_slug(r.eval_split)}.json"
+            proto = "" if setup.protocol == "stp3" else f"-{setup.protocol}"
+            cache = run_dir / f"eval-long-tail-{_slug(r.eval_split)}{proto}.json"
             if cache.exists():
-                out[r.name].append(json.loads(cache.read_text()))
+                out[r.name].append(_with_samples(json.loads(cache.read_text()), cache))
                 continue
             if not (run_dir / "checkpoints" / "last.pt").exists():
                 raise VLPError(f"long-tail re-evaluates the planning runs; {run_dir} has no checkpoint: run "
@@ -394,10 +396,14 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
                 raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
             sub = {k: ([v[i] for i in np.flatnonzero(keep)] if isinstance(v, list) else
                        v[keep] if isinstance(v, np.ndarray) and len(v) == len(keep) else v) for k, v in pred.items()}
-            res = ev.public(ev.evaluate_predictions(sub, samples, agents_full, ev.EvalConfig(protocol=setup.protocol),
-                                                    split=f"{r.eval_split} (long-tail samples)"))
+            full = ev.evaluate_predictions(sub, samples, agents_full, ev.EvalConfig(protocol=setup.protocol),
+                                           split=f"{r.eval_split} (long-tail samples)", lanes=lanes)
+            from data.io import write_parquet_atomic
+
+            write_parquet_atomic(ev.samples_path(cache), ev.sample_results(full, samples, run_dir.parent.name))
+            res = ev.public(full)
             write_json_atomic(cache, res)
-            out[r.name].append(res)
+            out[r.name].append(_with_samples(res, cache))
     return out
 
 
