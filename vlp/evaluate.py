@@ -24,7 +24,7 @@ EVAL_FORMAT = 2  # 2: curb collision rate, per-sample results file, protocol vad
 PROTOCOLS = ("stp3", "uniad", "vad")
 # The per-sample results file (`<stem>.samples.parquet`), one row per (sample, step):
 SAMPLE_RESULT_COLUMNS = (
-    "run", "split", "protocol",  # which evaluation (run = the run folder's name or the baseline's)
+    "run", "split", "protocol",  # which evaluation (run: `run_id`, the run folder or `<key>/seed-<s>`; or the baseline)
     "sample_token", "scene_token", "scene_name", "city",  # the sample ('' where the samples table lacks it)
     "step", "t_s",  # 0..5 and its time ahead (0.5 .. 3.0 s)
     "evaluated",  # the sample counts under this protocol (stp3 / vad: a full 6-step GT future)
@@ -356,7 +356,7 @@ def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents,
     pub = public(result)
     pub["name"] = name
     files = {"samples": str(samples_path(out_dir / f"{stem}.json"))}
-    write_parquet_atomic(files["samples"], sample_results(result, samples, name))
+    write_parquet_atomic(files["samples"], sample_results(result, samples, result.get("_run_id", name)))
     if cfg.plots > 0:
         from vlp import plots
 
@@ -405,6 +405,12 @@ def _read_run_config(run_dir: Path) -> dict:
         raise VLPError(f"{path} is not valid JSON: {e}") from None
 
 
+def run_id(run_dir) -> str:
+    """The `run` of per-sample results: the folder's name, with its parent for experiment runs (`<key>/seed-<s>`)."""
+    p = Path(run_dir).resolve()
+    return f"{p.parent.name}/{p.name}" if re.fullmatch(r"seed-\d+", p.name) else p.name
+
+
 def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig = EvalConfig(),
                  batch_size: int = 8, compare: list[tuple[str, dict]] = ()) -> dict:
     """Predict with a trained run (`vlp.infer.predict`) and evaluate; writes into the run folder."""
@@ -419,6 +425,7 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
     lanes = _maybe_table(work, "lanes")
     result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
+    result["_run_id"] = run_id(run_dir)
     ref = reference_param_count(config)
     result["n_params_without_vlp"] = ref
     result["params_equal_baseline"] = bool(pred.get("n_params") == ref)

@@ -323,7 +323,9 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
     n_eval = {e["name"]: e["n_evaluated"] for e in rows}
     scenes = {ci["n_clusters"] for e in rows for ci in (e.get("paired_ci") or {}).values() if ci}
     if scenes:
-        lines += ["", "Scenes resampled by the bootstrap: " + ", ".join(str(n) for n in sorted(scenes)) + "."]
+        lines += ["", "Scenes resampled by the bootstrap: " + ", ".join(str(n) for n in sorted(scenes)) + "."
+                  + (" With fewer than 10 scenes the intervals are too narrow to trust (a bootstrap sees only the "
+                     "scenes it has)." if min(scenes) < 10 else "")]
     lines += ["", "Samples evaluated per seed: " + "; ".join(f"{k}: {v}" for k, v in n_eval.items()), ""]
     if len(summary["seeds"]) > 1:
         seeds = summary["seeds"]
@@ -400,7 +402,7 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
                                            split=f"{r.eval_split} (long-tail samples)", lanes=lanes)
             from data.io import write_parquet_atomic
 
-            write_parquet_atomic(ev.samples_path(cache), ev.sample_results(full, samples, run_dir.parent.name))
+            write_parquet_atomic(ev.samples_path(cache), ev.sample_results(full, samples, ev.run_id(run_dir)))
             res = ev.public(full)
             write_json_atomic(cache, res)
             out[r.name].append(_with_samples(res, cache))
