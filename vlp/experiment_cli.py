@@ -11,7 +11,7 @@ The default benchmark dataset is `python cli.py synth --out D --scenes 44 --val-
 (both cities, 400x225 camera JPEGs: 1,760 keyframes; 28 train scenes = 1,120 train samples, 16 val
 scenes = 640 val samples). It is sized for evidence: the tables' 95 % intervals resample val *scenes*
 (frames of a scene are not independent), and 16 scenes (the former 36-scene default had 8) make them
-meaningful at the same training cost (the same 1,120 train samples, so the same optimizer steps; only
+meaningful at the same training cost (as many train samples, 1,120, so the same optimizer steps; only
 evaluation doubles). `planning` on the former 36-scene dataset took 1 h 41 min on 2 cores with
 --jobs 2 (docs/results.md). `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
 
