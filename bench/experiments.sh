@@ -2,7 +2,7 @@
 # The paper's experiments on the default benchmark dataset, end to end (what docs/results.md reports).
 #
 #   bash bench/experiments.sh [DIR]                 # default DIR=out/bench; ~2 h for `planning` on 2 cores
-#   SCENES=200 PRESET=base JOBS=1 bash bench/experiments.sh out/bench-gpu   # bigger: a flag away
+#   SCENES=200 VAL_SCENES=40 PRESET=base JOBS=1 bash bench/experiments.sh out/bench-gpu   # bigger: a flag away
 #   EXPERIMENTS="planning long-tail" bash bench/experiments.sh               # a subset
 #   SEEDS=1 EXPERIMENTS="new-city prompt-fields" bash bench/experiments.sh   # fewer seeds for the rest
 #   SCENES=4 VAL_SCENES= EXTRA=--quick bash bench/experiments.sh out/smoke  # a smoke run of the whole sequence

@@ -161,6 +161,12 @@ def test_vad_protocol_end_to_end_on_the_hand_made_world(setup):
     assert (setup["run"] / "eval-val-vad.samples.parquet").exists()
 
 
+def test_vad_protocol_refuses_a_rotated_footprint(setup, capsys):
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--protocol", "vad",
+                     "--rotate-footprint", "--plots", "0"]) == 2
+    assert "axis-aligned" in capsys.readouterr().err
+
+
 def test_vad_protocol_names_the_agents_column_it_needs(setup, monkeypatch, capsys):
     tables = world()
     tables["agents"] = tables["agents"].drop(["num_lidar_pts"])

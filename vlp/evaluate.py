@@ -123,6 +123,8 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
 
     if cfg.protocol not in PROTOCOLS:
         raise VLPError(f"unknown protocol {cfg.protocol!r}; one of {', '.join(PROTOCOLS)}")
+    if cfg.protocol == "vad" and cfg.rotate_footprint:
+        raise VLPError("--rotate-footprint does not apply to --protocol vad (VAD's footprint is axis-aligned)")
     tokens = [str(t) for t in pred["sample_token"]]
     traj = np.asarray(pred["traj"], dtype=np.float64)
     if traj.shape != (len(tokens), 6, 2):
