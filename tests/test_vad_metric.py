@@ -55,6 +55,12 @@ def test_fill_poly_draws_opencv_edges_and_scanlines_on_a_hand_traced_triangle():
     rows, cols = V.fill_poly(np.array([[0, 0], [6, 2], [0, 2]]), 10, 10)
     got = sorted(zip(rows.tolist(), cols.tolist()))
     assert got == sorted([(0, 0), (0, 1)] + [(1, x) for x in range(5)] + [(2, x) for x in range(7)])
+    # scanline ends round half up (opencv 4.8): quad (77,69) (70,71) (71,73) (78,71), row 70 spans x 73.5 .. 77.5
+    # -> 74..78; the edges add (72,70) .. (75,70) and (77,70) but not (78,70): that pixel is the rounding's
+    rows, cols = V.fill_poly(np.array([[77, 69], [70, 71], [71, 73], [78, 71]]), 200, 200)
+    assert sorted(c for r, c in zip(rows, cols) if r == 70) == [72, 73, 74, 75, 76, 77, 78]
+    assert [p for p in V._line8((70, 71), (77, 69)) if p[1] == 70] == [(72, 70), (73, 70), (74, 70), (75, 70)]
+    assert V._line8((77, 69), (78, 71)) == [(77, 69), (77, 70), (78, 71)]
     # a diamond: the digital diamond, 13 pixels; an axis-aligned rectangle includes its boundary
     assert len(V.fill_poly(np.array([[2, 0], [4, 2], [2, 4], [0, 2]]), 10, 10)[0]) == 13
     assert len(V.fill_poly(np.array([[0, 0], [4, 0], [4, 2], [0, 2]]), 10, 10)[0]) == 15
@@ -127,3 +133,16 @@ def test_vad_l2_is_between_lidar_positions_moved_along_the_heading():
 def test_off_grid_footprint_cells_fold_onto_the_border_as_vad_clips_them():
     r, c = V.footprint_cells(np.array([[[-60.0, 0.0]]], np.float32))  # 60 m to the left of the grid
     assert (c == 0).all() and set(r.ravel().tolist()) == set(range(96, 104))
+
+
+def test_fill_poly_matches_opencv_pixel_for_pixel_where_cv2_is_installed():
+    """Not a dependency: runs where opencv-python is installed (checked with 4.8.1: no difference)."""
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        poly = V.obstacle_polygon(*rng.uniform(-20, 20, 2), rng.uniform(-np.pi, np.pi), rng.uniform(0.2, 12),
+                                  rng.uniform(0.2, 3))
+        img = np.zeros((200, 200))
+        cv2.fillPoly(img, [poly], 1.0)
+        rows, cols = V.fill_poly(poly, 200, 200)
+        assert set(zip(*np.nonzero(img))) == set(zip(rows.tolist(), cols.tolist())), poly.tolist()

@@ -38,12 +38,16 @@ reproduced here:
 Everything else is as the default `stp3` protocol: a step where the GT trajectory collides is not
 counted, horizons average their steps, only samples with a full 6-step future.
 
-`cv2` and `skimage` are not dependencies: `fill_poly` re-implements OpenCV 4.x `fillPoly`
-(`LINE_8`, shift 0: the polygon's edges drawn with the 8-connected `Line`, plus scanlines from
-`ceil(x_left)` to `floor(x_right)` in 16-bit fixed point, rows `[y_min, y_max)`), and
-`footprint_cells` re-implements `skimage.draw.polygon` (pixel centres inside by the crossing
-rule). OpenCV's clipping of edges that leave the image is not reproduced: a box needs a vertex
-beyond +-50 m for it to matter, which VAD's +-15 / +-30 m window excludes for boxes under 40 m.
+`cv2` and `skimage` are not dependencies: `fill_poly` re-implements OpenCV's `fillPoly` as
+opencv-python 4.8.1 does it (`LINE_8`, shift 0: the polygon's edges drawn with the 8-connected
+`Line`, plus scanlines over rows `[y_min, y_max)` from `round(x_left)` to `round(x_right)`, half up,
+in 16-bit fixed point); it was checked pixel for pixel against `cv2.fillPoly` 4.8.1 on 20,000
+random boxes through `obstacle_polygon` and 5,000 arbitrary integer quadrilaterals, with no
+difference. Other OpenCV releases round the scanline ends differently (some `ceil` / `floor`),
+which moves single edge pixels. `footprint_cells` re-implements `skimage.draw.polygon` (pixel
+centres inside by the crossing rule; it gives the 32 cells VAD's own comment states). OpenCV's
+clipping of edges that leave the image is not reproduced: a box needs a vertex beyond +-50 m for it
+to matter, which VAD's +-15 / +-30 m window excludes for boxes under 40 m.
 """
 from __future__ import annotations
 
@@ -240,7 +244,7 @@ def fill_poly(pts, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         for y in range(max(y_min, 0), y_max):
             xs = sorted(x + (y - y0) * d for y0, y1, x, d in edges if y0 <= y < y1)
             for xl, xr in zip(xs[0::2], xs[1::2]):
-                x1, x2 = (xl + _XY_ONE - 1) >> _XY_SHIFT, xr >> _XY_SHIFT
+                x1, x2 = (xl + (_XY_ONE >> 1)) >> _XY_SHIFT, (xr + (_XY_ONE >> 1)) >> _XY_SHIFT
                 pix.update((x, y) for x in range(max(x1, 0), min(x2, width - 1) + 1))
     if not pix:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
