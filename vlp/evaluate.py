@@ -194,8 +194,8 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
         res["curb"] = {k: float("nan") for k in plan["col"]}
     if pred.get("occ_pred") is not None and pred.get("occ_gt") is not None:
         res["iou"] = bev_iou(pred["occ_pred"], pred["occ_gt"], OCC_CLASSES)
-    res["_arrays"] = {"tokens": tokens, "pred": traj, "gt": gt, "gt_mask": mask, "rows": rows,
-                      "curb": curb, "gt_curb": gt_curb, **plan["_arrays"]}
+    res["_arrays"] = {"tokens": tokens, "pred": traj, "gt": gt, "gt_mask": mask, **plan["_arrays"]}
+    res["_arrays"].update(rows=rows, curb=curb, gt_curb=gt_curb)  # samples-table rows; curb indicators (or None)
     return res
 
 
