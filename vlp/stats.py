@@ -7,8 +7,10 @@ replacement and keeps every frame of a drawn scene, for every seed, together. Se
 the statistic is the mean over all (seed, sample) pairs of the paired difference
 `d = row value - baseline value` (same sample, same seed), i.e. the mean over seeds of the
 table's paired difference. The interval is the 2.5 / 97.5 percentiles of `n_boot` replicates;
-the p-value is two-sided from the same replicates, `min(1, 2 * min(#{d* <= 0}, #{d* >= 0}) + 1) /
-(n_boot + 1))` (a percentile-inversion test of "no difference"). The seed of the resampling is
+the p-value is two-sided from the same replicates, `min(1, (2 * min(#{d* <= 0}, #{d* >= 0}) + 1) /
+(n_boot + 1))` (a percentile-inversion test of "no difference": below 0.05 about when 0 is outside
+the interval; at best 1 / (n_boot + 1)). With few scenes (under ~10) the interval is too narrow: a
+bootstrap only sees the scenes it has. The seed of the resampling is
 fixed, so a table is reproducible.
 
 Per-sample values come from the evaluation's per-sample results (`<stem>.samples.parquet`): a
