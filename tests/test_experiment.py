@@ -77,8 +77,9 @@ def test_run_one_skips_a_finished_run_and_resumes_a_started_one(tmp_path, monkey
 
     def fake_cli(argv, log, threads=0):
         calls.append(argv)
-        if argv[0] == "evaluate":
+        if argv[0] == "evaluate":  # as cli.py evaluate: the JSON and the per-sample results beside it
             (run_dir / "eval-val.json").write_text(json.dumps(_res(1.0, 0.1)))
+            (run_dir / "eval-val.samples.parquet").write_bytes(b"x")
 
     monkeypatch.setattr(X, "_cli", fake_cli)
     ckpt = run_dir / "checkpoints"
@@ -90,6 +91,9 @@ def test_run_one_skips_a_finished_run_and_resumes_a_started_one(tmp_path, monkey
     calls.clear()
     assert X.run_one(row, 0, setup)["L2"]["avg"] == 1.0
     assert calls == []  # finished: not retrained, not re-evaluated
+    (run_dir / "eval-val.samples.parquet").unlink()  # an eval from before per-sample results existed
+    assert X.run_one(row, 0, setup)["_samples_file"].endswith("eval-val.samples.parquet")
+    assert [c[0] for c in calls] == ["evaluate"]  # evaluated again, not retrained
 
 
 def test_identical_runs_are_shared_across_experiments(tmp_path):

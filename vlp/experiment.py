@@ -145,7 +145,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
     """Train (or resume) and evaluate one (row, seed); return the eval result."""
     run_dir = run_dir_for(row, seed, setup)
     eval_path = run_dir / _eval_name(row.eval_split, setup.protocol)
-    if eval_path.exists():
+    if _evaluated(eval_path, run_dir):
         return _with_samples(json.loads(eval_path.read_text()), eval_path)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     lock = run_dir.parent / f"seed-{seed}.lock"
@@ -155,9 +155,14 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
         except BlockingIOError:
             print(f"experiment: {run_dir} is being trained by another process; waiting for it", file=sys.stderr)
             fcntl.flock(lf, fcntl.LOCK_EX)
-        if eval_path.exists():
+        if _evaluated(eval_path, run_dir):
             return _with_samples(json.loads(eval_path.read_text()), eval_path)
         log = run_dir.parent / f"seed-{seed}.log"
+        evaluate = ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
+                    "--plots", "0"]
+        if eval_path.exists():  # evaluated before per-sample results existed: evaluate the checkpoint again
+            _cli(evaluate, log, threads)
+            return _with_samples(json.loads(eval_path.read_text()), eval_path)
         t0 = time.perf_counter()
         train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
                  "--no-progress"]
@@ -167,8 +172,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
             train += [*train_args(row, setup), "--seed", str(seed)]
         _cli(train, log, threads)
         t_train = time.perf_counter() - t0
-        _cli(["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
-              "--plots", "0"], log, threads)
+        _cli(evaluate, log, threads)
         res = _with_samples(json.loads(eval_path.read_text()), eval_path)
         times = {"train_s": t_train, "eval_s": time.perf_counter() - t0 - t_train, "threads": threads}
         write_json_atomic(run_dir / "experiment-times.json", times)
@@ -202,6 +206,14 @@ METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3
            ("Col% avg", ("col", "avg")),
            ("Curb% 1s", ("curb", "1s")), ("Curb% 2s", ("curb", "2s")), ("Curb% 3s", ("curb", "3s"))]
 INTERVAL_METRICS = ("L2 avg", "Col% avg", "Curb% avg")  # paired scene-bootstrap intervals (vlp/stats.py)
+
+
+def _evaluated(eval_path: Path, run_dir: Path) -> bool:
+    """The run's eval is there with its per-sample results (or cannot be redone: no checkpoint)."""
+    from vlp.evaluate import samples_path
+
+    return eval_path.exists() and (samples_path(eval_path).exists()
+                                   or not (run_dir / "checkpoints" / "last.pt").exists())
 
 
 def _with_samples(res: dict, eval_path: Path) -> dict:
