@@ -4,9 +4,11 @@ Each (variant, seed) is one run folder `OUT/runs/<key>/seed-<s>/` produced by th
 and `cli.py evaluate` a user runs by hand (each its own process, so training runs without the LM code
 loaded). The key is the training command without its seed, so a run two experiments share (the
 baseline, VLP with the full prompts and minilm) is trained once. Resumable: a run whose eval JSON
-exists is not retrained, a run with a checkpoint but no eval is resumed. `jobs` runs that many
+exists is not retrained (one without its per-sample results, from before they existed, is evaluated
+again), a run with a checkpoint but no eval is resumed. `jobs` runs that many
 (variant, seed) pairs side by side, each with cpu_count / jobs torch threads. The summary is
-`OUT/<experiment>/results.md` (mean +- std over seeds and the change vs the baseline row in %),
+`OUT/<experiment>/results.md` (mean +- std over seeds, the change vs the baseline row in %, and the
+paired difference's 95 % scene-bootstrap interval and p-value, `vlp/stats.py`),
 `results.json` (with each row's run folders), and `results.png`.
 """
 from __future__ import annotations
