@@ -4,9 +4,11 @@ Each (variant, seed) is one run folder `OUT/runs/<key>/seed-<s>/` produced by th
 and `cli.py evaluate` a user runs by hand (each its own process, so training runs without the LM code
 loaded). The key is the training command without its seed, so a run two experiments share (the
 baseline, VLP with the full prompts and minilm) is trained once. Resumable: a run whose eval JSON
-exists is not retrained, a run with a checkpoint but no eval is resumed. `jobs` runs that many
+exists is not retrained (one without its per-sample results, from before they existed, is evaluated
+again), a run with a checkpoint but no eval is resumed. `jobs` runs that many
 (variant, seed) pairs side by side, each with cpu_count / jobs torch threads. The summary is
-`OUT/<experiment>/results.md` (mean +- std over seeds and the change vs the baseline row in %),
+`OUT/<experiment>/results.md` (mean +- std over seeds, the change vs the baseline row in %, and the
+paired difference's 95 % scene-bootstrap interval and p-value, `vlp/stats.py`),
 `results.json` (with each row's run folders), and `results.png`.
 """
 from __future__ import annotations
@@ -25,6 +27,7 @@ from pathlib import Path
 
 from data.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
+from vlp.stats import N_BOOT
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
@@ -144,8 +147,8 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
     """Train (or resume) and evaluate one (row, seed); return the eval result."""
     run_dir = run_dir_for(row, seed, setup)
     eval_path = run_dir / _eval_name(row.eval_split, setup.protocol)
-    if eval_path.exists():
-        return json.loads(eval_path.read_text())
+    if _evaluated(eval_path, run_dir):
+        return _with_samples(json.loads(eval_path.read_text()), eval_path)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     lock = run_dir.parent / f"seed-{seed}.lock"
     with open(lock, "a") as lf:
@@ -154,9 +157,14 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
         except BlockingIOError:
             print(f"experiment: {run_dir} is being trained by another process; waiting for it", file=sys.stderr)
             fcntl.flock(lf, fcntl.LOCK_EX)
-        if eval_path.exists():
-            return json.loads(eval_path.read_text())
+        if _evaluated(eval_path, run_dir):
+            return _with_samples(json.loads(eval_path.read_text()), eval_path)
         log = run_dir.parent / f"seed-{seed}.log"
+        evaluate = ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
+                    "--plots", "0"]
+        if eval_path.exists():  # evaluated before per-sample results existed: evaluate the checkpoint again
+            _cli(evaluate, log, threads)
+            return _with_samples(json.loads(eval_path.read_text()), eval_path)
         t0 = time.perf_counter()
         train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
                  "--no-progress"]
@@ -166,9 +174,8 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
             train += [*train_args(row, setup), "--seed", str(seed)]
         _cli(train, log, threads)
         t_train = time.perf_counter() - t0
-        _cli(["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
-              "--plots", "0"], log, threads)
-        res = json.loads(eval_path.read_text())
+        _cli(evaluate, log, threads)
+        res = _with_samples(json.loads(eval_path.read_text()), eval_path)
         times = {"train_s": t_train, "eval_s": time.perf_counter() - t0 - t_train, "threads": threads}
         write_json_atomic(run_dir / "experiment-times.json", times)
         return res
@@ -198,7 +205,38 @@ def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
 
 METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3s")), ("L2 avg", ("L2", "avg")),
            ("Col% 1s", ("col", "1s")), ("Col% 2s", ("col", "2s")), ("Col% 3s", ("col", "3s")),
-           ("Col% avg", ("col", "avg"))]
+           ("Col% avg", ("col", "avg")),
+           ("Curb% 1s", ("curb", "1s")), ("Curb% 2s", ("curb", "2s")), ("Curb% 3s", ("curb", "3s"))]
+INTERVAL_METRICS = ("L2 avg", "Col% avg", "Curb% avg")  # paired scene-bootstrap intervals (vlp/stats.py)
+
+
+def _evaluated(eval_path: Path, run_dir: Path) -> bool:
+    """The run's eval is there with its per-sample results (or cannot be redone: no checkpoint)."""
+    from vlp.evaluate import samples_path
+
+    return eval_path.exists() and (samples_path(eval_path).exists()
+                                   or not (run_dir / "checkpoints" / "last.pt").exists())
+
+
+def _with_samples(res: dict, eval_path: Path) -> dict:
+    """An eval result with the path of its per-sample results (absent for results of format 1)."""
+    from vlp.evaluate import samples_path
+
+    p = samples_path(eval_path)
+    if p.exists():
+        res["_samples_file"] = str(p)
+    return res
+
+
+def _per_sample(res: dict | None, protocol: str):
+    """`vlp.stats.per_sample_values` of a result's per-sample file, or None without one."""
+    if not res or not res.get("_samples_file"):
+        return None
+    import pyarrow.parquet as pq
+
+    from vlp.stats import per_sample_values
+
+    return per_sample_values(pq.read_table(res["_samples_file"]).to_pydict(), protocol)
 
 
 def _get(res: dict, path: tuple):
@@ -230,7 +268,14 @@ def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_met
             entry["metrics"][label] = {"mean": m, "std": s, "per_seed": [_get(x, path) for x in per_seed]}
         summary["rows"].append(entry)
     by_name = {e["name"]: e for e in summary["rows"]}
+    per_sample = {r.name: [_per_sample(x, setup.protocol) for x in results[r.name]] for r in rows}
     for r, e in zip(rows, summary["rows"]):
+        base_name = base_by_group.get(r.group, "")
+        if base_name and base_name != r.name:
+            from vlp.stats import paired_interval
+
+            e["paired_ci"] = {m: paired_interval(per_sample[r.name], per_sample[base_name], m)
+                              for m in INTERVAL_METRICS}
         base = by_name.get(base_by_group.get(r.group, ""))
         for label, _ in metrics:
             b = base["metrics"][label]["mean"] if base else float("nan")
@@ -248,7 +293,7 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
     rows = summary["rows"]
     labels = list(rows[0]["metrics"]) if rows else []
     head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg", "paired d L2 avg (m)",
-            "paired d Col avg (%)"]
+            "paired d Col avg (%)", *(h for m in INTERVAL_METRICS for h in (f"d {m} 95% CI", f"p {m}"))]
     lines = [f"# Experiment `{summary['experiment']}`", "",
              f"Protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
              f"dataroot `{setup.dataroot}`; wall time of this invocation {wall_s / 60:.1f} min "
@@ -257,7 +302,14 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
              "Values are mean +- std over seeds "
              "(a single seed shows its value alone); "
              "changes are relative to the group's baseline row (negative is better); a paired d is the "
-             "mean +- std over seeds of (row - baseline) with the same seed.", "",
+             "mean +- std over seeds of (row - baseline) with the same seed. "
+             "A `d ... 95% CI` is the interval of the mean paired difference (row - baseline, the same sample "
+             "and seed) from a scene-clustered bootstrap pooling the seeds: each of "
+             f"{N_BOOT} replicates draws the eval split's scenes with replacement and keeps every frame of a "
+             "drawn scene, for every seed, together (frames of a scene are not independent); the interval is "
+             "the 2.5 / 97.5 percentiles, `p` the two-sided bootstrap p-value of no difference "
+             "(vlp/stats.py). Curb% is the share of planned steps whose ego footprint crosses a road "
+             "boundary (BEV-Planner's curb collision rate; vlp/curb.py).", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in rows:
         cells = [e["name"], f"`{e['train_split']}`", f"`{e['eval_split']}`"]
@@ -276,8 +328,18 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
             d = e["metrics"].get(label, {}).get("paired_delta")
             cells.append("-" if not d or not d["n"] else f"{d['mean']:+.3f}" if d["n"] == 1 else
                          f"{d['mean']:+.3f} +- {d['std']:.3f}")
+        for label in INTERVAL_METRICS:
+            ci = (e.get("paired_ci") or {}).get(label)
+            ok = ci is not None and math.isfinite(ci["lo"])
+            cells += [f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]" if ok else "-",
+                      f"{ci['p']:.3f}" if ok else "-"]
         lines.append("| " + " | ".join(cells) + " |")
     n_eval = {e["name"]: e["n_evaluated"] for e in rows}
+    scenes = {ci["n_clusters"] for e in rows for ci in (e.get("paired_ci") or {}).values() if ci}
+    if scenes:
+        lines += ["", "Scenes resampled by the bootstrap: " + ", ".join(str(n) for n in sorted(scenes)) + "."
+                  + (" With fewer than 10 scenes the intervals are too narrow to trust (a bootstrap sees only the "
+                     "scenes it has)." if min(scenes) < 10 else "")]
     lines += ["", "Samples evaluated per seed: " + "; ".join(f"{k}: {v}" for k, v in n_eval.items()), ""]
     if len(summary["seeds"]) > 1:
         seeds = summary["seeds"]
@@ -327,6 +389,7 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
 
     samples = ev.load_table(setup.work, "samples")
     agents_full = ev.load_table(setup.work, "agents")
+    lanes = ev._maybe_table(setup.work, "lanes")
     cols = agents_full.select(["sample_token", "label", "in_range"]).to_pydict()
     lt = {t for t, lab, r in zip(cols["sample_token"], cols["label"], cols["in_range"])
           if r and lab in LONG_TAIL_LABELS}
@@ -335,9 +398,10 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
         out[r.name] = []
         for seed in setup.seeds:
             run_dir = run_dir_for(r, seed, setup)
-            cache = run_dir / f"eval-long-tail-{_slug(r.eval_split)}.json"
+            proto = "" if setup.protocol == "stp3" else f"-{setup.protocol}"
+            cache = run_dir / f"eval-long-tail-{_slug(r.eval_split)}{proto}.json"
             if cache.exists():
-                out[r.name].append(json.loads(cache.read_text()))
+                out[r.name].append(_with_samples(json.loads(cache.read_text()), cache))
                 continue
             if not (run_dir / "checkpoints" / "last.pt").exists():
                 raise VLPError(f"long-tail re-evaluates the planning runs; {run_dir} has no checkpoint: run "
@@ -348,10 +412,14 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
                 raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
             sub = {k: ([v[i] for i in np.flatnonzero(keep)] if isinstance(v, list) else
                        v[keep] if isinstance(v, np.ndarray) and len(v) == len(keep) else v) for k, v in pred.items()}
-            res = ev.public(ev.evaluate_predictions(sub, samples, agents_full, ev.EvalConfig(protocol=setup.protocol),
-                                                    split=f"{r.eval_split} (long-tail samples)"))
+            full = ev.evaluate_predictions(sub, samples, agents_full, ev.EvalConfig(protocol=setup.protocol),
+                                           split=f"{r.eval_split} (long-tail samples)", lanes=lanes)
+            from data.io import write_parquet_atomic
+
+            write_parquet_atomic(ev.samples_path(cache), ev.sample_results(full, samples, ev.run_id(run_dir)))
+            res = ev.public(full)
             write_json_atomic(cache, res)
-            out[r.name].append(res)
+            out[r.name].append(_with_samples(res, cache))
     return out
 
 
