@@ -41,13 +41,15 @@ def tiny_batch(cfg, B=2, seed=0):
     K[1] *= m.image_h / 900
     yaws = (0, -55, 55, 180, 110, -110)
     T = torch.tensor(np.stack([yaw_cam2ego(y) for y in yaws]), dtype=torch.float32)
-    return {
+    b = {
         "images": torch.randint(0, 256, (B, 6, 3, m.image_h, m.image_w), generator=g, dtype=torch.uint8),
         "intrinsics": K.expand(B, 6, 3, 3).clone(),
         "cam2ego": T.expand(B, 6, 4, 4).clone(),
         "command": torch.tensor([2, 0][:B] + [1] * max(0, B - 2)),
         "ego_status": torch.randn(B, 6, generator=g),
+        "can_bus": torch.randn(B, 9, generator=g),
     }
+    return _with_history(cfg, b, m.history, seed=seed + 1) if m.history else b
 
 
 def test_forward_returns_the_contract_shapes():
@@ -109,7 +111,7 @@ def test_points_behind_the_range_or_above_the_height_limit_are_dropped():
 
 
 def test_ego_status_is_ignored_unless_the_flag_is_on():
-    cfg = C.build("tiny")
+    cfg = C.build("tiny", {"model": {"use_ego_status": False}})
     torch.manual_seed(0)
     off = DrivingModel(cfg.model).eval()
     b = tiny_batch(cfg)
@@ -220,6 +222,7 @@ def test_precision_auto_resolves_per_device_and_bad_names_are_refused():
 
 
 def _with_history(cfg, b, K, seed=1):
+    """`b` plus K history frames (random images, the same rig, 3 m behind per step), CAN bus and past trajectory."""
     g = torch.Generator().manual_seed(seed)
     B = b["images"].shape[0]
     T = torch.eye(4).expand(B, K, 4, 4).clone()

@@ -50,12 +50,13 @@ class ModelConfig:
     planner_heads: int = 4  # attention heads (bev_channels must be divisible)
     planner_ffn: int = 256  # hidden width of the decoder FFN
     dropout: float = 0.0  # dropout in the planner decoder
-    # what the model sees besides the current cameras (the hosts' inputs). `regime` (a property) names the
-    # combination: camera-only when nothing derived from the ego poses reaches the model, else camera+ego.
-    history: int = 0  # previous keyframes whose BEVs (computed without gradients, BN in eval mode, as VAD) are fused with the current BEV
-    align_history: bool = False  # splat each history frame into the *current* ego frame using the ego poses (camera+ego); off: each in its own ego frame
-    use_can_bus: bool = False  # CAN-bus MLP (samples.can_bus: speed, accelerations, yaw rate, pose delta; past only) added to every BEV cell (VAD/UniAD)
-    use_ego_status: bool = False  # ego status (vx, vy, ax, ay, yaw_rate, speed; past only) into the planner's ego query
+    # what the model sees besides the current cameras (the hosts' inputs). `regime_of` names the combination:
+    # camera-only when nothing derived from the ego poses reaches the model, else camera+ego (the default,
+    # as VAD / UniAD); `train --regime camera-only` turns the pose-derived inputs off together.
+    history: int = 1  # previous keyframes whose BEVs (computed without gradients, BN in eval mode, as VAD) are fused with the current BEV
+    align_history: bool = True  # splat each history frame into the *current* ego frame using the ego poses (camera+ego); off: each in its own ego frame
+    use_can_bus: bool = True  # CAN-bus MLP (samples.can_bus: speed, accelerations, yaw rate, pose delta; past only) added to every BEV cell (VAD/UniAD)
+    use_ego_status: bool = True  # ego status (vx, vy, ax, ay, yaw_rate, speed; past only) into the planner's ego query
     use_ego_hist: bool = False  # VAD's optional past ego trajectory (the previous 4 keyframes' positions) into the ego query
     bev_pos: bool = True  # a learned projection of the cells' sine positional encoding added to the lifted BEV (the features ALP pools know where they are)
     fut_steps: int = 6  # future waypoints per command (3 s at 2 Hz)

@@ -311,7 +311,8 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
     note += "; Curb% = steps whose footprint crosses a road boundary (BEV-Planner's CCR)"
     if r0.get("rotate_footprint"):
         note += "; footprint rotated by heading"
-    notes = [note] + [
+    regimes = [f"{name}: regime {r['regime']}" for name, r in rows if r.get("regime")]
+    notes = [note] + regimes + [
         f"{name}: {r.get('n_samples')} samples, {r.get('n_excluded_no_full_future')} excluded without a full "
         f"future, {r.get('n_gt_collision_steps')} step(s) not counted (the GT trajectory collides there)"
         + (f"; GT Curb% avg {_fmt((r.get('gt_curb') or {}).get('avg'))}" if r.get("gt_curb") else "")
@@ -422,6 +423,13 @@ def run_id(run_dir) -> str:
     return f"{p.parent.name}/{p.name}" if re.fullmatch(r"seed-\d+", p.name) else p.name
 
 
+def _regime(config: dict) -> str:
+    """camera-only | camera+ego of a run's saved config (vlp.config.regime_of)."""
+    from vlp.config import from_dict, regime_of
+
+    return regime_of(from_dict({k: v for k, v in config.items() if not k.startswith("_")}).model)
+
+
 def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig = EvalConfig(),
                  batch_size: int = 8, compare: list[tuple[str, dict]] = ()) -> dict:
     """Predict with a trained run (`vlp.infer.predict`) and evaluate; writes into the run folder."""
@@ -447,6 +455,7 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     result["n_params_without_vlp"] = ref
     result["params_equal_baseline"] = bool(pred.get("n_params") == ref)
     result["vlp_mode"] = config.get("vlp", {}).get("mode")
+    result["regime"] = _regime(config)
     if not result["params_equal_baseline"]:
         print(f"warning: inference runs {pred.get('n_params')} parameters, the preset without VLP has {ref}",
               file=sys.stderr)
@@ -482,4 +491,5 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
     lanes = _maybe_table(work, "lanes")
     result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
     result["baseline"] = name
+    result["regime"] = "ego status only"  # no camera: the reference baselines read the (past-only) ego status
     return write_outputs(out, name, split, result, samples, agents, work, cfg, compare, lanes)

@@ -258,6 +258,8 @@ def _mean_std(vals: list) -> tuple[float, float]:
 def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_metrics=()) -> dict:
     metrics = METRICS + list(extra_metrics)
     summary = {"experiment": name, "protocol": setup.protocol, "seeds": list(setup.seeds), "rows": []}
+    regimes = sorted({x.get("regime") for r in rows for x in results[r.name] if x.get("regime")})
+    summary["regime"] = " / ".join(regimes) or "unknown"
     base_by_group = {r.group: r.name for r in rows if r.baseline}
     for r in rows:
         per_seed = results[r.name]
@@ -295,7 +297,8 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
     head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg", "paired d L2 avg (m)",
             "paired d Col avg (%)", *(h for m in INTERVAL_METRICS for h in (f"d {m} 95% CI", f"p {m}"))]
     lines = [f"# Experiment `{summary['experiment']}`", "",
-             f"Protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
+             f"Regime {summary.get('regime', 'unknown')} (vlp.config.regime_of); "
+             f"protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
              f"dataroot `{setup.dataroot}`; wall time of this invocation {wall_s / 60:.1f} min "
              f"(--jobs {summary.get('jobs', 1)}); the runs' own train + eval time, summed over runs (a run shared "
              f"with another experiment counts here too): {summary.get('run_s', 0.0) / 60:.1f} min. "

@@ -27,6 +27,15 @@ from __future__ import annotations
 import argparse
 
 
+def _regime_items(args) -> list[str]:
+    """--regime NAME as `--set model.*` items (vlp.config.REGIMES)."""
+    if not getattr(args, "regime", None):
+        return []
+    from vlp.config import REGIMES
+
+    return [f"model.{k}={str(v).lower()}" for k, v in REGIMES[args.regime].items()]
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from vlp.experiment import EXPERIMENTS
 
@@ -45,6 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
                    help="evaluation protocol of every run (cli.py evaluate --protocol); default stp3")
+    p.add_argument("--regime", choices=["camera+ego", "camera-only"],
+                   help="the model's inputs for every run (default: the preset's, camera+ego); part of the runs' keys")
     p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
                    help="config override passed to every training run (repeatable)")
     p.add_argument("--jobs", type=int, default=1,
@@ -67,7 +78,7 @@ def run(args) -> int:
         raise VLPError("--jobs must be >= 1")
     setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=Path(args.out), lm=args.lm,
                   seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
-                  batch_size=args.batch_size, set_items=args.set_items, protocol=args.protocol,
+                  batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
                   jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()))
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1

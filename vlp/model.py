@@ -254,7 +254,9 @@ class DrivingModel(nn.Module):
         if cfg.bev_pos:
             self.register_buffer("bev_sine", sine_pos_embed(self.grid, ci), persistent=False)  # (H*W, C_img)
             self.bev_pos = nn.Linear(ci, ci)
-        self.can_mlp = nn.Sequential(nn.Linear(CAN_BUS_DIM, ci), nn.ReLU(), nn.Linear(ci, ci)) if cfg.use_can_bus else None
+        # VAD's can_bus_mlp (Linear, ReLU, Linear, ReLU, LayerNorm: can_bus_norm=True): raw metres, m/s and rad in
+        self.can_mlp = nn.Sequential(nn.Linear(CAN_BUS_DIM, ci), nn.ReLU(), nn.Linear(ci, ci), nn.ReLU(),
+                                     nn.LayerNorm(ci)) if cfg.use_can_bus else None
         self.bev_encoder = nn.Sequential(ConvBNReLU(ci, c), *[ResBlock(c) for _ in range(cfg.bev_blocks)])
         # temporal fusion: the current BEV plus a 1x1 mix of [current, history_1..K] (residual)
         self.temporal = ConvBNReLU(c * (cfg.history + 1), c, k=1) if cfg.history > 0 else None
