@@ -2,8 +2,8 @@
 
     python bench/bench_synth.py [--scenes 6] [--image-size 400x225] [--trainval] [--out DIR]
 
-Prints a table: median seconds per scene with and without images (same scenes, same seed),
-their ratio, and with --trainval the no-images generation of a trainval-sized dataset
+Prints a table: median seconds per scene without images, with images, and with images and the
+ray-cast LIDAR_TOP point clouds (same scenes, same seed, one run), their ratios, and with --trainval the no-images generation of a trainval-sized dataset
 (850 scenes, ~34k keyframes) in a child process: wall time, CPU time and peak RSS.
 """
 from __future__ import annotations
@@ -22,15 +22,18 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def per_scene(scenes: int, images: bool, size: tuple, out: Path) -> dict:
+def per_scene(scenes: int, images: bool, size: tuple, out: Path, lidar: bool = False) -> dict:
     from data.synth import generate
 
     generate(out / "warm", scenes=1, images=False, progress=False)  # maps built and cached once
+    d = out / ("noimg" if not images else "img+lidar" if lidar else "img")
     t, c = time.perf_counter(), time.process_time()
-    s = generate(out / ("img" if images else "noimg"), scenes=scenes, images=images, image_size=size,
-                 progress=False)
+    s = generate(d, scenes=scenes, images=images, image_size=size, progress=False, lidar=lidar)
     s["wall"] = time.perf_counter() - t
     s["cpu_per_scene"] = (time.process_time() - c) / scenes
+    lid = d / "samples" / "LIDAR_TOP"
+    s["lidar_kb_per_keyframe"] = (sum(f.stat().st_size for f in lid.iterdir()) / 1e3 / s["samples"]
+                                  if lid.is_dir() else 0.0)
     return s
 
 
@@ -65,15 +68,25 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cpus, load {os.getloadavg()[0]:.1f}; scenes per timing: {a.scenes}")
     no = per_scene(a.scenes, False, size, out)
     im = per_scene(a.scenes, True, size, out)
-    med_no, med_im = no["seconds_per_scene_median"], im["seconds_per_scene_median"]
+    li = per_scene(a.scenes, True, size, out, lidar=True)
     print()
-    print(f"{'':28}{'no images':>12}{'images ' + a.image_size:>18}{'ratio':>8}")
-    print(f"{'median s / scene':28}{med_no:>12.3f}{med_im:>18.3f}{med_im / med_no:>8.1f}")
-    print(f"{'cpu s / scene (mean)':28}{no['cpu_per_scene']:>12.3f}{im['cpu_per_scene']:>18.3f}"
-          f"{im['cpu_per_scene'] / no['cpu_per_scene']:>8.1f}")
-    print(f"{'wall s (all scenes + setup)':28}{no['wall']:>12.2f}{im['wall']:>18.2f}{im['wall'] / no['wall']:>8.1f}")
-    print(f"{'  of which render s':28}{no['seconds']['render']:>12.2f}{im['seconds']['render']:>18.2f}")
-    print(f"{'annotations / keyframe':28}{no['annotations_per_sample']:>12.1f}{im['annotations_per_sample']:>18.1f}")
+    print(f"{'':28}{'no images':>12}{'images ' + a.image_size:>18}{'+ lidar':>10}{'img/no':>8}{'lidar/img':>10}")
+
+    def row(name, key, fmt):
+        x, y, z = (key(r) for r in (no, im, li))
+        ratios = f"{y / x:>8.1f}{z / y:>10.2f}" if x and y else ""
+        print(f"{name:28}{x:>12{fmt}}{y:>18{fmt}}{z:>10{fmt}}{ratios}")
+
+    row("median s / scene", lambda r: r["seconds_per_scene_median"], ".3f")
+    row("cpu s / scene (mean)", lambda r: r["cpu_per_scene"], ".3f")
+    row("wall s (all scenes + setup)", lambda r: r["wall"], ".2f")
+    print(f"{'  of which render s':28}{no['seconds']['render']:>12.2f}{im['seconds']['render']:>18.2f}"
+          f"{li['seconds']['render']:>10.2f}")
+    print(f"{'  of which lidar s':28}{no['seconds']['lidar']:>12.2f}{im['seconds']['lidar']:>18.2f}"
+          f"{li['seconds']['lidar']:>10.2f}")
+    print(f"{'lidar kB / keyframe':28}{0:>12.0f}{0:>18.0f}{li['lidar_kb_per_keyframe']:>10.0f}")
+    print(f"{'annotations / keyframe':28}{no['annotations_per_sample']:>12.1f}{im['annotations_per_sample']:>18.1f}"
+          f"{li['annotations_per_sample']:>10.1f}")
     if a.trainval:
         s = trainval(out / "trainval", a.trainval_scenes)
         print()

@@ -8,6 +8,7 @@
     out/maps/expansion/<location>.json     map expansion v1.3 (see data/synth_map.py)
     out/maps/<token>.png                   map.json's semantic-prior masks (drivable area, 0.5 m/px)
     out/samples/CAM_*/<log>__<CAM>__<timestamp>.jpg   (unless images=False)
+    out/samples/LIDAR_TOP/<log>__LIDAR_TOP__<timestamp>.pcd.bin   (unless lidar=False; default: as images)
 
 Scene i uses city `cities[i % len(cities)]` and its own random streams seeded by
 (seed, i), so a scene's content does not depend on how many scenes are written, and
@@ -15,7 +16,8 @@ the same seed gives the same bytes. Keyframes are at 2 Hz (40 per 20 s scene); e
 keyframe has a LIDAR_TOP and six camera sample_data records, each with the ego pose at
 its own timestamp (cameras fire a few ms after the lidar, as in nuScenes). Annotations
 cover objects within `ann_range` metres of the ego; `num_lidar_pts` comes from a
-32-beam visibility model (range, apparent size, occlusion by nearer objects). An
+32-beam visibility model (range, apparent size, occlusion by nearer objects); the LIDAR_TOP
+files are a ray-cast 32-beam sweep per keyframe (data/synth_lidar.py) of the same world. An
 instance is one object's contiguous run of annotated keyframes (prev/next chains never
 skip a keyframe). The scene tables are written last: a crash leaves no tables.
 """
@@ -103,6 +105,7 @@ class SynthConfig:
     seed: int = 0
     cities: tuple = KNOWN_CITIES
     images: bool = True                   # render the six camera JPEGs per keyframe
+    lidar: bool = True                    # ray-cast the LIDAR_TOP point cloud per keyframe
     image_size: tuple = (400, 225)        # (W, H) pixels; intrinsics scale from nuScenes' 1600x900
     version: str = "v1.0-synth"
     ann_range: float = 50.0               # metres from the ego within which objects are annotated
@@ -259,11 +262,14 @@ class _ArrayWriter:
 
 
 def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: bool = True,
-             image_size=(400, 225), version: str = "v1.0-synth", progress: bool = True) -> dict:
-    """Write the synthetic dataset to `out` (a nuScenes dataroot); return a summary dict."""
+             image_size=(400, 225), version: str = "v1.0-synth", progress: bool = True,
+             lidar: bool | None = None) -> dict:
+    """Write the synthetic dataset to `out` (a nuScenes dataroot); return a summary dict.
+    `lidar` (default: `images`): write the LIDAR_TOP point clouds."""
     if isinstance(cities, str):
         cities = [c.strip() for c in cities.split(",") if c.strip()]
     cfg = SynthConfig(scenes=scenes, seed=seed, cities=tuple(cities), images=images,
+                      lidar=images if lidar is None else bool(lidar),
                       image_size=tuple(image_size), version=version)
     _check_args(cfg)
     from data.synth_map import build_city
@@ -292,7 +298,10 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
     cmd_count = {maps[loc].cfg.city: {"left": 0, "right": 0, "straight": 0} for loc in cfg.cities}
     cat_count: dict = {}
     n_samples = n_anns = 0
-    timings = {"sim": 0.0, "tables": 0.0, "render": 0.0}
+    timings = {"sim": 0.0, "tables": 0.0, "render": 0.0, "lidar": 0.0}
+    if cfg.lidar:
+        from data.synth_render import light_boxes
+        solid = {loc: light_boxes(cm)[:3] for loc, cm in maps.items()}  # what the lidar sees besides the objects
     per_scene = []  # seconds per scene (sim + tables + images)
 
     it = range(cfg.scenes)
@@ -408,10 +417,15 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
                         img = r.render(ch, pose, sim, k, t=float(tsec[k, c]))  # lights at the camera time
                         _write_image(out / sd_recs[c * K + k]["filename"], _jpeg(img, cfg.jpeg_quality))
             t3 = time.perf_counter()
+            if cfg.lidar:
+                _write_lidar(out, sim, solid[loc], [sd_recs[k]["filename"] for k in range(K)],
+                             [(round(float(ex[k, 0]), 4), round(float(ey[k, 0]), 4), float(eyaw[k, 0])) for k in range(K)])
+            t4 = time.perf_counter()
+            timings["lidar"] += t4 - t3
             timings["sim"] += t1 - t0
             timings["tables"] += t2 - t1
             timings["render"] += t3 - t2
-            per_scene.append(t3 - t0)
+            per_scene.append(t4 - t0)
 
         # ---- the small tables, then the streamed ones commit as the stack unwinds ----
         write_json_atomic(vdir / "category.json", [{"token": cat_tok[n], "name": n, "description": d, "index": i}
@@ -451,6 +465,23 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
         "seconds_per_scene_median": round(float(np.median(per_scene)), 4),
     }
     return summary
+
+
+def _write_lidar(out: Path, sim, solid: tuple, files: list, poses: list) -> None:
+    """One ray-cast LIDAR_TOP sweep per keyframe: the objects present then and the static solids."""
+    from data.lidar import pcd_bin_bytes
+    from data.synth_lidar import cast
+    from data.synth_render import sim_boxes
+
+    (lt, lyaw), (s_c, s_s, s_y) = LIDAR, solid
+    for k, (fn, (x, y, yaw)) in enumerate(zip(files, poses)):
+        c, s = math.cos(yaw), math.sin(yaw)
+        origin = np.array([x + c * lt[0] - s * lt[1], y + s * lt[0] + c * lt[1], lt[2]])
+        a = yaw + math.radians(lyaw)
+        R = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        _, centres, sizes, yaws = sim_boxes(sim, k)
+        pts = cast(origin, R, np.concatenate([centres, s_c]), np.concatenate([sizes, s_s]), np.concatenate([yaws, s_y]))
+        write_bytes_atomic(out / fn, pcd_bin_bytes(pts))
 
 
 def _annotations(sim, inr, vis, pts, radar, sample_t, tok, cat_tok, attr_tok):

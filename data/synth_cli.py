@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cities", default="boston-seaport,singapore-onenorth",
                    help="comma-separated locations (boston-seaport, singapore-onenorth)")
     p.add_argument("--no-images", action="store_true", help="tables and maps only (no camera JPEGs)")
+    p.add_argument("--no-lidar", action="store_true",
+                   help="no LIDAR_TOP point clouds (written by default unless --no-images)")
     p.add_argument("--image-size", default="400x225", help="camera image size WxH (default 400x225)")
     p.add_argument("--version", default="v1.0-synth", help="table folder name (default v1.0-synth)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -32,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
 
     cities = tuple(c.strip() for c in args.cities.split(",") if c.strip())
     summary = generate(args.out, scenes=args.scenes, seed=args.seed, cities=cities, images=not args.no_images,
+                       lidar=not (args.no_images or args.no_lidar),
                        image_size=_size(args.image_size), version=args.version, progress=not args.quiet)
     print(json.dumps(summary, indent=2))
     return 0

@@ -109,6 +109,28 @@ def box_corners(centre: np.ndarray, size_wlh: np.ndarray, yaw: float) -> np.ndar
     return c @ R.T + np.asarray(centre) - [0, 0, h / 2]
 
 
+def light_boxes(cm: CityMap) -> tuple:
+    """Poles and housings of every traffic light of a city, the solid part a lidar also sees:
+    (centres (2L, 3) world, box centre at half height; sizes (2L, 3) w, l, h; yaws (2L,); rgbs (2L, 3))."""
+    lt = cm.traffic_lights()
+    face = lt["heading"] + np.pi                                     # the lamps look this way
+    f = np.stack([np.cos(face), np.sin(face)], axis=1)               # (L, 2) towards the traffic
+    n = len(face)
+    (ps, pz, pc), (hs, hz, hc) = LIGHT_POLE, LIGHT_HOUSING
+    centres = np.concatenate([np.c_[lt["xy"] - 0.1 * f, np.full(n, pz)], np.c_[lt["xy"], np.full(n, hz)]])
+    sizes = np.array([ps] * n + [hs] * n, float).reshape(-1, 3)
+    rgbs = np.array([pc] * n + [hc] * n, float).reshape(-1, 3)
+    return centres.reshape(-1, 3), sizes, np.concatenate([face, face]), rgbs
+
+
+def sim_boxes(sim, k: int) -> tuple:
+    """The objects present at keyframe k: (indices (n,), centres (n, 3) world at half height,
+    sizes (n, 3) w, l, h, yaws (n,)), standing on the ground z = 0."""
+    n = np.nonzero(sim.present[k])[0]
+    centres = np.concatenate([sim.xy[k, n], sim.size[n, 2:3] / 2], axis=1)
+    return n, centres, sim.size[n], sim.yaw[k, n]
+
+
 class SceneRenderer:
     """Renders the six camera views of a city map plus one scene's objects."""
 
@@ -128,19 +150,7 @@ class SceneRenderer:
         # half-angle tangents of each camera's horizontal field of view (for culling)
         self._tanx = {ch: max(cam["K"][0, 2], self.W - cam["K"][0, 2]) / cam["K"][0, 0] for ch, cam in rig.items()}
         self._lights = cm.traffic_lights()
-        self._light_static = self._light_boxes_static()
-
-    def _light_boxes_static(self) -> tuple:
-        """Poles and housings of every traffic light: (centres (2L, 3), sizes, yaws, rgbs)."""
-        lt = self._lights
-        face = lt["heading"] + np.pi                                     # the lamps look this way
-        f = np.stack([np.cos(face), np.sin(face)], axis=1)               # (L, 2) towards the traffic
-        n = len(face)
-        (ps, pz, pc), (hs, hz, hc) = LIGHT_POLE, LIGHT_HOUSING
-        centres = np.concatenate([np.c_[lt["xy"] - 0.1 * f, np.full(n, pz)], np.c_[lt["xy"], np.full(n, hz)]])
-        sizes = np.array([ps] * n + [hs] * n, float).reshape(-1, 3)
-        rgbs = np.array([pc] * n + [hc] * n, float).reshape(-1, 3)
-        return centres, sizes, np.concatenate([face, face]), rgbs
+        self._light_static = light_boxes(cm)
 
     def light_lamps(self, t: float) -> tuple:
         """The lit lamp of every traffic light at time t (s since the scene's first keyframe):
@@ -191,9 +201,8 @@ class SceneRenderer:
             if getattr(self, "_col_key", None) != id(sim):
                 self._cols = np.array([self._colour(c, n) for n, c in enumerate(sim.cat)], float).reshape(-1, 3)
                 self._col_key = id(sim)
-            n = np.nonzero(sim.present[k])[0]
-            centres = np.concatenate([sim.xy[k, n], sim.size[n, 2:3] / 2], axis=1)
-            self._boxes = (centres, sim.size[n], sim.yaw[k, n], self._cols[n])
+            n, centres, sizes, yaws = sim_boxes(sim, k)
+            self._boxes = (centres, sizes, yaws, self._cols[n])
             self._box_key = key
         t = float(sim.t[sim.key_steps[k]]) if t is None else float(t)
         return self.render_view(channel, pose, self._boxes, lights_t=t)

@@ -1,8 +1,8 @@
 """Shared fixtures: tiny synthetic nuScenes-format datasets, generated once per test session.
 
 - `synth_root`: 4 scenes (2 per city: boston-seaport, singapore-onenorth), camera JPEGs at
-  160x90, seed 0, version `v1.0-synth`. Returns the dataroot (pathlib.Path).
-- `synth_root_noimg`: the same 4 scenes without images (tables, maps, splits only).
+  160x90 and LIDAR_TOP point clouds, seed 0, version `v1.0-synth`. Returns the dataroot (pathlib.Path).
+- `synth_root_noimg`: the same 4 scenes without images or lidar (tables, maps, splits only).
 
 Each scene is 20 s with 40 keyframes at 2 Hz; `vlp_splits.json` puts one scene per city in
 train and one in val. Treat the folders as read-only: copy them before changing anything.

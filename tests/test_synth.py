@@ -98,6 +98,10 @@ def test_all_tables_maps_and_images_exist(synth_root, db):
         im = Image.open(synth_root / sd["filename"])
         assert im.size == (sd["width"], sd["height"]) == (160, 90)
     assert all((synth_root / sd["filename"]).is_file() for sd in cams)
+    lidar = [sd for sd in db["sample_data"] if sd["fileformat"] == "pcd"]
+    assert len(lidar) == len(db["sample"])
+    sizes = [(synth_root / sd["filename"]).stat().st_size for sd in lidar]  # float32 x 5 per point
+    assert all(n > 0 and n % 20 == 0 for n in sizes)
 
 
 def test_every_token_resolves(db):
