@@ -110,19 +110,24 @@ def test_ego_history_holds_the_previous_four_keyframes_nearest_first(tmp_path):
 
 
 def test_changing_the_next_keyframe_leaves_the_current_status_unchanged(tmp_path):
-    def table(poses, sub):
+    t0 = 1_500_000_000_000_000
+
+    def table(poses, sweeps, sub):
         fx = NuscFixture()
-        toks = fx.add_scene("scene-0001", "boston-seaport", poses=poses)
-        fx.add_sweep(toks[0], 1_500_000_000_000_000 - 150_000, (-1.5, 0.0, 0.0))
+        toks = fx.add_scene("scene-0001", "boston-seaport", poses=poses, t0_us=t0)
+        for i, pose in enumerate(sweeps):  # LIDAR_TOP sweeps 0.25 s after each keyframe (one before the first)
+            fx.add_sweep(toks[max(i - 1, 0)], t0 + (i - 1) * 500_000 + 250_000, pose)
         rows = by(build(fx, tmp_path / sub)["samples"], "sample_token")
         return [rows[t] for t in toks]
 
     poses = [(0.0, 0.0, 0.0), (5.0, 0.2, 0.05), (10.5, 0.6, 0.1), (16.0, 1.5, 0.2), (22.0, 2.0, 0.25)]
-    base = table(poses, "a")
-    for k in range(len(poses) - 1):  # move the (k+1)-th keyframe: samples 0..k must not change
-        moved = list(poses)
-        moved[k + 1] = (poses[k + 1][0] + 3.0, poses[k + 1][1] - 2.0, poses[k + 1][2] + 0.5)
-        other = table(moved, f"b{k}")
+    sweeps = [(-2.5, 0.0, 0.0), (2.5, 0.1, 0.02), (7.7, 0.4, 0.07), (13.2, 1.0, 0.15), (19.0, 1.7, 0.22)]
+    base = table(poses, sweeps, "a")
+    shift = lambda p: (p[0] + 3.0, p[1] - 2.0, p[2] + 0.5)  # noqa: E731
+    for k in range(len(poses) - 1):  # move everything after keyframe k: samples 0..k must not change
+        moved = poses[:k + 1] + [shift(p) for p in poses[k + 1:]]
+        moved_sw = sweeps[:k + 1] + [shift(p) for p in sweeps[k + 1:]]  # sweeps[k + 1] lies 0.25 s after keyframe k
+        other = table(moved, moved_sw, f"b{k}")
         for i in range(k + 1):
             for col in ("ego_status", "can_bus", "ego_status_valid", "ego_hist_traj", "ego_hist_mask"):
                 assert other[i][col] == base[i][col], (k, i, col)
