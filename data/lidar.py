@@ -64,11 +64,12 @@ def points_to_ego(points: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
 def project_to_cameras(points_ego: np.ndarray, cam2ego: np.ndarray, intrinsics: np.ndarray,
                        image_hw) -> list[np.ndarray]:
     """Ego-frame points `(P, 3)` into N cameras -> a list of N `(M_i, 3)` float32 arrays of
-    (u, v, depth): pixel column, pixel row (pixel centres at +0.5, so a point in pixel (r, c)
-    has c <= u < c + 1) and depth along the camera's optical axis (its z), in metres.
+    (u, v, depth): column and row in the intrinsics' pixel coordinates (K @ p / z) and the
+    depth along the camera's optical axis (its z), in metres.
 
     Only points in front of the camera (depth > NEAR_DEPTH) that land inside the image
-    (0 <= u < W, 0 <= v < H) are kept, in the input order. `cam2ego (N, 4, 4)` maps camera
+    (0 <= u < W, 0 <= v < H, so `int(v), int(u)` index an H x W image or a depth map) are
+    kept, in the input order. For a resized image, scale K's first two rows and image_hw alike. `cam2ego (N, 4, 4)` maps camera
     coordinates (x right, y down, z forward) into the ego frame; `intrinsics (N, 3, 3)`;
     `image_hw` is one (H, W) for every camera or `(N, 2)` per camera.
     """
