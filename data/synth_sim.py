@@ -3,7 +3,8 @@ vehicles, pedestrians, cyclists and static objects.
 
 Vehicles (the ego among them) follow lanes along routes through the intersection connectors
 with the Intelligent Driver Model: they keep a time gap to their leader (same lane or the
-next two lanes of their route), slow down for curves (lateral acceleration limit), stop at
+next two lanes of their route, or a vehicle already in the intersection that merges into the
+lane they are heading for), slow down for curves (lateral acceleration limit), stop at
 red lights (one approach of an intersection is green at a time) when they can do so
 comfortably, and yield to pedestrians on crossings. Pedestrians walk along sidewalks or
 cross at crossings; static objects (barriers, cones, construction zones, parked cars and
@@ -335,12 +336,15 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
         g = np.minimum(g, np.where(lane[None, :] == lane1[:, None], (L0 - s_in)[:, None] + s_in[None, :], np.inf))
         g = np.minimum(g, np.where(lane[None, :] == lane2[:, None], (L0 - s_in + L1)[:, None] + s_in[None, :], np.inf))
         # merges: vehicles heading for the same road lane from different lanes (e.g. a left turn and
-        # the opposite right turn) queue by their distance to where the paths join
+        # the opposite right turn) queue by their distance to where the paths join; the leader must
+        # already be on its connector: one still waiting at its own (red) light leads nobody, else
+        # the ego would wait at a green light for a bus stopped at the cross street's red one
         on_conn = is_conn[np.maximum(lane, 0)] & (lane >= 0)
         ml = np.where(on_conn, lane1, r_lanes[ar, np.minimum(j + 2, Kmax - 1)])
         dm = np.where(on_conn, L0 - s_in, L0 - s_in + L1)
         ml = np.where(active & (dm < 40.0), ml, -3 - ar)
         merge = (ml[None, :] == ml[:, None]) & (lane[None, :] != lane[:, None]) & (dm[None, :] < dm[:, None])
+        merge &= on_conn[None, :]  # a merge leader is already in the intersection (one waiting at its own light is not)
         g = np.minimum(g, np.where(merge, dm[:, None] - dm[None, :], np.inf))
         g[eye] = np.inf
         gap = g - (length[:, None] + length[None, :]) / 2

@@ -530,6 +530,55 @@ def test_an_ego_stopped_at_a_red_light_sees_the_red_lamp_in_cam_front():
     assert ((win[:, 1] > 180) & (win[:, 0] < 120)).sum() >= 4 and not ((win[:, 0] > 180) & (win[:, 1] < 90)).any()
 
 
+def _stop_causes(n_scenes: int) -> dict:
+    """Every keyframe where the ego stands still, by what the cameras show ahead of it: a vehicle or
+    object in its lane within 15 m, a pedestrian on a crossing within 25 m, a red or amber lamp
+    facing it within 45 m; else "none"."""
+    import collections
+
+    import shapely
+
+    from data.synth_map import build_city
+    from data.synth_sim import SimConfig, simulate_scene
+
+    maps, out = {}, collections.Counter()
+    for i in range(n_scenes):
+        loc = ("boston-seaport", "singapore-onenorth")[i % 2]
+        cm = maps.setdefault(loc, build_city(loc))
+        crossings = shapely.STRtree(shapely.buffer(shapely.polygons([c["polygon"] for c in cm.crossings]), 1.0))
+        sim = simulate_scene(cm, np.random.default_rng([0, i, 0]), SimConfig())
+        lt = cm.traffic_lights()
+        for k, st in enumerate(sim.key_steps):
+            if sim.ego_v[st] > 0.1:
+                continue
+            xy, yaw = sim.ego_xy[st], sim.ego_yaw[st]
+            u, n = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+            f, lat = (sim.xy[k] - xy) @ u, (sim.xy[k] - xy) @ n
+            here = sim.present[k] & (f > 0)
+            walker = here & (sim.role == 2) & (f < 25)
+            on_crossing = len(crossings.query(shapely.points(sim.xy[k, walker]), predicate="intersects")[0]) > 0
+            fw, la = (lt["xy"] - xy) @ u, (lt["xy"] - xy) @ n
+            facing = np.abs((lt["heading"] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.6
+            ahead = np.nonzero(facing & (fw > 3) & (fw < 45) & (np.abs(la) < 15))[0]
+            j = ahead[np.argmin(fw[ahead])] if len(ahead) else None
+            if (here & (sim.role != 2) & (f < 15) & (np.abs(lat) < 2.0)).any():
+                out["lead object"] += 1
+            elif on_crossing:
+                out["pedestrian on a crossing"] += 1
+            elif j is not None and cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1],
+                                                  float(sim.t[st]))[0] != cm.GREEN_STATE:
+                out["red or amber light"] += 1
+            else:
+                out["none"] += 1
+    return dict(out)
+
+
+def test_every_stop_of_the_ego_has_a_cause_drawn_in_front_of_it():
+    causes = _stop_causes(16)
+    assert sum(causes.values()) > 50 and causes.get("red or amber light", 0) > 10, causes
+    assert causes.get("none", 0) == 0, causes
+
+
 def test_light_states_follow_the_signal_plan_the_drivers_obey():
     from data.synth_map import build_city
 
