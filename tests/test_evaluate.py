@@ -207,15 +207,16 @@ def test_baselines_on_tables_built_from_a_nuscenes_format_dataroot(tmp_path, cap
 
     assert cli.main(["evaluate", "--baseline", "const-vel", "--work", str(work), "--split", "val", "--plots", "1"]) == 0
     res = json.loads((work / "baselines" / "const-vel" / "eval-val.json").read_text())
-    # 8 val keyframes, only the first two have 6 future keyframes. The ego status is past-only:
-    # sample 0 (the scene's first keyframe) has no past pose, velocity 0, so constant velocity
-    # stays put: errors 2.5, 5, 5, 5, 5, 5; sample 1 moves at 5 m/s: errors 0, 2.5, 5, 7.5, 10, 12.5.
+    # 8 val keyframes, only the first two have 6 future keyframes. The ego status is past-only: the
+    # scene's first keyframe has no earlier pose, so its speed is 0 (no peeking at the next keyframe),
+    # and constant velocity stays put: errors 2.5, 5, 5, 5, 5, 5. Sample 1 (5 m/s from the pose 0.5 s
+    # before) errors 0, 2.5, 5, 7.5, 10, 12.5.
     assert (res["n_samples"], res["n_evaluated"], res["n_excluded_no_full_future"]) == (8, 2, 6)
     assert res["L2"]["1s"] == pytest.approx((3.75 + 1.25) / 2, abs=1e-4)
     assert res["L2"]["3s"] == pytest.approx((27.5 / 6 + 37.5 / 6) / 2, abs=1e-4)
-    # footprints reach the car at steps 3-5 of sample 1 only (sample 0 stands still at x = 0)
-    assert res["col"]["2s"] == pytest.approx(100 * (0 / 4 + 2 / 4) / 2)
-    assert res["col"]["3s"] == pytest.approx(100 * (0 / 6 + 3 / 6) / 2)
+    # sample 0 never moves (no collision); sample 1's footprints reach the car at steps 3-5
+    assert res["col"]["2s"] == pytest.approx(100 * (0 + 2 / 4) / 2)
+    assert res["col"]["3s"] == pytest.approx(100 * (0 + 3 / 6) / 2)
     assert res["files"]["bev_png"].endswith("eval-val-bev.png")
     assert cli.main(["evaluate", "--baseline", "ego-mlp", "--work", str(work), "--split", "val", "--plots", "0"]) == 0
     cfg = json.loads((work / "baselines" / "ego-mlp" / "config.json").read_text())
