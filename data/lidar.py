@@ -5,7 +5,7 @@ files), so depth targets (BEVDepth-style supervision of the depth bins) are buil
 
     pts = read_pcd_bin(dataroot / samples_row["lidar_filename"])            # (P, 5) lidar frame
     ego = points_to_ego(pts, np.reshape(samples_row["lidar2ego"], (4, 4)))   # (P, 3) current ego frame
-    per_cam = project_to_cameras(ego, cam2ego (N, 4, 4), intrinsics (N, 3, 3), (H, W))
+    for u, v, depth in project_to_cameras(ego, cam2ego (N, 4, 4), intrinsics (N, 3, 3), (H, W)): ...
 
 File format (`samples/LIDAR_TOP/*.pcd.bin`, as the devkit's `LidarPointCloud.from_file`):
 little-endian float32, 5 values per point: x, y, z (metres, LIDAR_TOP sensor frame: on
@@ -62,9 +62,9 @@ def points_to_ego(points: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
 
 
 def project_to_cameras(points_ego: np.ndarray, cam2ego: np.ndarray, intrinsics: np.ndarray,
-                       image_hw) -> list[np.ndarray]:
-    """Ego-frame points `(P, 3)` into N cameras -> a list of N `(M_i, 3)` float32 arrays of
-    (u, v, depth): column and row in the intrinsics' pixel coordinates (K @ p / z) and the
+                       image_hw) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Ego-frame points `(P, 3)` into N cameras -> a list of N tuples `(u, v, depth)` of `(M_i,)`
+    float32 arrays: column and row in the intrinsics' pixel coordinates (K @ p / z) and the
     depth along the camera's optical axis (its z), in metres.
 
     Only points in front of the camera (depth > NEAR_DEPTH) that land inside the image
@@ -89,5 +89,5 @@ def project_to_cameras(points_ego: np.ndarray, cam2ego: np.ndarray, intrinsics: 
         u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
         H, W = hw[n]
         inside = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        out.append(np.stack([u[inside], v[inside], z[front][inside]], axis=1).astype(np.float32))
+        out.append((u[inside].astype(np.float32), v[inside].astype(np.float32), z[front][inside].astype(np.float32)))
     return out

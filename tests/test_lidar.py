@@ -56,13 +56,16 @@ def test_projection_keeps_points_in_front_and_inside_the_image_with_optical_axis
                     [11.0, -1.0, 1.0],   # 1 m right, 0.5 m down
                     [-9.0, 0.0, 1.5],    # behind the camera
                     [11.0, 20.0, 1.5]])  # far outside the field of view
-    (uvd,) = project_to_cameras(pts, transform(R, [1.0, 0.0, 1.5])[None], K[None], (900, 1600))
-    np.testing.assert_allclose(uvd, [[816.0, 491.0, 10.0], [816.0 + 126.6, 491.0 + 63.3, 10.0]], atol=1e-3)
+    ((u, v, depth),) = project_to_cameras(pts, transform(R, [1.0, 0.0, 1.5])[None], K[None], (900, 1600))
+    assert u.dtype == v.dtype == depth.dtype == np.float32
+    np.testing.assert_allclose(np.stack([u, v, depth], 1), [[816.0, 491.0, 10.0], [816.0 + 126.6, 491.0 + 63.3, 10.0]],
+                               atol=1e-3)
     # the same points seen by a camera turned 90 degrees left: the "far left" point is now ahead
     R_left = yaw_matrix(math.pi / 2) @ R
     a, b = project_to_cameras(pts, np.stack([transform(R, [1, 0, 1.5]), transform(R_left, [1, 0, 1.5])]),
                               np.stack([K, K]), np.array([[900, 1600], [900, 1600]]))
-    assert len(a) == 2 and len(b) == 1 and b[0] == pytest.approx([816 + 1266 * 10 / 20, 491.0, 20.0], abs=1e-3)
+    assert len(a[0]) == 2 and len(b[0]) == 1
+    assert np.concatenate(b) == pytest.approx([816 + 1266 * 10 / 20, 491.0, 20.0], abs=1e-3)
 
 
 def test_lidar_points_on_a_box_ahead_have_the_hand_computed_camera_depth():
@@ -78,9 +81,9 @@ def test_lidar_points_on_a_box_ahead_have_the_hand_computed_camera_depth():
     assert np.abs(face[:, 1]).max() <= 1.0 + 1e-6 and face[:, 2].max() <= 3.0 + 1e-6
     assert set(np.unique(pts[on_box, 4]).astype(int)) <= set(range(32))      # ring index per point
     cam2ego, K, hw = front_camera()
-    (uvd,) = project_to_cameras(face, cam2ego[None], K[None], hw)
-    assert len(uvd) == len(face)                                              # the face is in CAM_FRONT
-    np.testing.assert_allclose(uvd[:, 2], 10.0 - cam2ego[0, 3], atol=1e-4)   # depth = 10 - camera x (1.70079)
+    ((u, v, depth),) = project_to_cameras(face, cam2ego[None], K[None], hw)
+    assert len(depth) == len(face)                                            # the face is in CAM_FRONT
+    np.testing.assert_allclose(depth, 10.0 - cam2ego[0, 3], atol=1e-4)       # depth = 10 - camera x (1.70079)
 
 
 def test_ground_points_depth_follows_the_plane_geometry():
@@ -90,9 +93,8 @@ def test_ground_points_depth_follows_the_plane_geometry():
     r = np.hypot(ego[:, 0] - LIDAR_T[0], ego[:, 1] - LIDAR_T[1])
     assert r.max() <= 70.0 and r.min() == pytest.approx(1.84023 / math.tan(math.radians(30)), rel=1e-4)
     cam2ego, K, hw = front_camera()
-    (uvd,) = project_to_cameras(ego, cam2ego[None], K[None], hw)
-    u, v, depth = uvd.T
-    assert len(uvd) > 500
+    ((u, v, depth),) = project_to_cameras(ego, cam2ego[None], K[None], hw)
+    assert len(depth) > 500
     # a level camera h above the ground: the ray through row v meets z = 0 at depth h * fy / (v - cy)
     h, fy, cy = cam2ego[2, 3], K[1, 1], K[1, 2]
     np.testing.assert_allclose(depth, h * fy / (v - cy), rtol=1e-4)
@@ -156,8 +158,7 @@ def test_synthetic_lidar_files_sit_in_the_ego_frame_of_the_samples_table(synth_r
         np.testing.assert_allclose(T[:3, 3], LIDAR_T, atol=1e-5)
         pts = read_pcd_bin(synth_root / r["lidar_filename"])
         ego = points_to_ego(pts, T)
-        ground = np.abs(ego[:, 2]) < 1e-3
-        assert ground.mean() > 0.5
+        assert ego[:, 2].min() > -1e-3 and (np.abs(ego[:, 2]) < 1e-3).sum() > 1000  # on or above the ground z = 0
         # every point off the ground lies on an object box or a traffic light: check the annotated boxes
         for a in by_sample.get(r["sample_token"], []):
             if not (4 < math.hypot(a["x"], a["y"]) < 30) or a["num_lidar_pts"] == 0:
