@@ -375,15 +375,11 @@ class DrivingDataset:
 
     def depth_target(self, item: SampleIndex) -> np.ndarray:
         """(6, fH, fW) int16 depth-bin labels from the keyframe's LIDAR_TOP points (vlp/depth.py)."""
-        from data.lidar import read_pcd_bin
+        from data.lidar import points_to_ego, read_pcd_bin
         from vlp.depth import depth_targets, feature_hw
 
         mc = self.cfg.model
-        try:
-            pts = read_pcd_bin(item.lidar_file)[:, :3].astype(np.float64)  # (P, 3) lidar frame
-        except OSError as e:
-            raise VLPError(f"cannot read lidar file {item.lidar_file} (sample {item.token}): {e}") from None
-        ego = pts @ item.lidar2ego[:3, :3].T + item.lidar2ego[:3, 3]  # (P, 3) current ego frame
+        ego = points_to_ego(read_pcd_bin(item.lidar_file), item.lidar2ego).astype(np.float64)  # (P, 3) current ego frame
         fhw = feature_hw((mc.image_h, mc.image_w), len(mc.backbone_channels))
         return depth_targets(ego, item.cam2ego.astype(np.float64), item.intrinsics.astype(np.float64),
                              (mc.image_h, mc.image_w), fhw, mc.depth_min, mc.depth_max, mc.depth_bins)
