@@ -3,6 +3,7 @@
     python cli.py embed --work WORK --lm clip-rn101 --weights RN101.pt
     python cli.py embed --work WORK                      # minilm: bundled weights, offline
     python cli.py embed --work WORK --lm minilm --shard 0/4   # one of 4 runs; together = one run
+    python cli.py embed --work WORK --lm random --dim 384      # controls (no LM): random, shuffled:minilm, fields
 
 Incremental (only texts whose hash is not yet committed are embedded), resumable after a
 kill (a shard + manifest commit every `--commit-every` rows), refused when another run holds
@@ -20,10 +21,13 @@ from data.errors import VLPError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from pipeline.lm_registry import DEFAULT_LM, SPECS
+    from pipeline.lm_registry import DEFAULT_LM, known_lms
 
     p.add_argument("--work", required=True, help="work folder holding prompts/prompts.parquet")
-    p.add_argument("--lm", default=DEFAULT_LM, help=f"LM id (default {DEFAULT_LM}); one of: {', '.join(SPECS)}")
+    p.add_argument("--lm", default=DEFAULT_LM, help=f"LM id (default {DEFAULT_LM}); one of: {known_lms()} "
+                   "(the last three are controls without an LM: pipeline/controls.py)")
+    p.add_argument("--dim", type=int, default=None, help="--lm random: vector dimension (default minilm's, 384)")
+    p.add_argument("--seed", type=int, default=0, help="--lm random / shuffled:<lm>: the seed (default 0). Part of the cache key")
     p.add_argument("--weights", default=None,
                    help="HF-format model directory, or an OpenAI/open_clip checkpoint (.pt TorchScript or state dict); "
                         "default: $VLP_MODELS_DIR/<lm>/ or the LM's bundled package")
@@ -77,7 +81,7 @@ def read_prompt_texts(work: Path) -> dict[str, str]:
 def run(args) -> int:
     from pipeline import cache as C
     from pipeline.lm_loading import resolve_weights
-    from pipeline.lm_registry import get_spec
+    from pipeline.lm_registry import get_spec, is_control
 
     t0 = time.perf_counter()
     spec = get_spec(args.lm)
@@ -86,7 +90,18 @@ def run(args) -> int:
     if args.commit_every < 1 or (args.limit is not None and args.limit < 0):
         raise VLPError("--commit-every must be >= 1 and --limit >= 0")
     texts = read_prompt_texts(work)
-    weights = resolve_weights(spec, args.weights)
+    control = None
+    if is_control(spec):  # no LM, no weights: pipeline/controls.py
+        from pipeline.controls import resolve
+
+        if args.weights:
+            raise VLPError(f"--weights: --lm {args.lm} is a control and reads no weights")
+        control = resolve(args.lm, work, dim=getattr(args, "dim", None), seed=getattr(args, "seed", 0))
+        spec, weights = control.spec, control.weights
+    elif getattr(args, "dim", None) is not None:
+        raise VLPError(f"--dim applies to --lm random only; {spec.id} has {spec.dim} dims")
+    else:
+        weights = resolve_weights(spec, args.weights)
     key = C.CacheKey(lm=spec.id, spec=spec.to_dict(), weights=weights.to_dict(), dtype=args.store, compute_dtype=args.dtype)
     cache = C.EmbeddingCache(work / "embeddings" / spec.id, key)
     log = lambda msg: print(msg, file=sys.stderr)  # noqa: E731
@@ -116,7 +131,12 @@ def run(args) -> int:
                   f"{len(texts)} distinct prompt texts")
             return 0
         log(f"{spec.id}: {len(pending)} new of {len(texts)} distinct texts{scope}; weights {weights.source}")
-        n_new, n_trunc = embed_pending(cache, spec, args, weights, pending, texts)
+        if control is not None:
+            from pipeline.controls import embed_control
+
+            n_new, n_trunc = embed_control(cache, control, pending, args.commit_every, not args.no_progress), 0
+        else:
+            n_new, n_trunc = embed_pending(cache, spec, args, weights, pending, texts)
     finally:
         cache.release()
     dt = time.perf_counter() - t0

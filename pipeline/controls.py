@@ -1,0 +1,423 @@
+"""Control "LMs": targets for the VLP losses that are not a language model's, in the same cache.
+
+Does the language matter? Each control is one more cache under `WORK/embeddings/<id>/`, written
+by `cli.py embed --lm <id>` with the same shards, manifest, resume and SQL view as an LM, read by
+the same TextBank and trained by the same `train --lm <id>`. No model and no weights are loaded.
+
+- `random`: a fixed Gaussian direction per distinct text (unit length, like the LMs' vectors),
+  generated from the text's `text_hash` and `--seed` by a counter-based generator (splitmix64 +
+  Box-Muller), so a text always gets the same vector, in any process, shard or chunk. The same
+  identities as an LM's targets (identical texts share a row), no semantics. Dimension `--dim`
+  (default: minilm's 384).
+- `shuffled:<lm>`: `<lm>`'s cached vectors (embed `<lm>` first) permuted among the texts of the
+  same prompt kind (alp/ego, alp/fg, alp/lane, slp/ego): texts are ordered by sha256 of
+  `<seed>:<text_hash>` and each takes the vector of the next one (cyclically), so no text keeps
+  its own vector. The same distribution of targets, wrong meaning. The permutation is over the
+  prompt texts present when it is built; its cache key holds the text set, so prompts that change
+  later are refused (`--rebuild`) rather than mixed.
+- `fields`: no language at all: the prompt's structured fields read from `WORK/tables` as numbers
+  (`FIELDS_LAYOUT`): kind, label (detection class / lane kind / ego), box (position, l w h,
+  heading as sin/cos), lane points, future trajectory (as the text writes it: offsets from the
+  agent's printed position, the ego's from the origin) with its mask, the ego's speed and the
+  command. Values are rounded as the text prints them (0.1 m, 1 degree), and the groups a variant
+  drops (`no-traj`, ...) are zero, so the loss sees the same ground truth as from the text. A text
+  shared by several prompts takes the fields of the first of them by key. Not normalised.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from data.errors import VLPError
+from data.io import fingerprint
+
+CONTROL_FORMAT = 1  # bump by hand when a control's vectors change for the same inputs
+# fields vector layout: (slot, width, the prompt field group that fills it or None)
+FIELDS_LAYOUT = (
+    ("kind", 4, None),  # one-hot alp/ego, alp/fg, alp/lane, slp/ego
+    ("label", 15, "label"),  # one-hot: 10 detection classes, 4 lane kinds, ego
+    ("box", 7, "bbox"),  # x/30, y/15, l/10, w/10, h/10, sin(heading), cos(heading)
+    ("lane", 8, "bbox"),  # 4 polyline points (x/30, y/15)
+    ("traj", 12, "traj"),  # 6 future offsets (x, y) / 10
+    ("traj_mask", 6, "traj"),  # validity of the 6 steps
+    ("speed", 1, "traj"),  # ego speed / 10 (slp)
+    ("command", 3, "command"),  # one-hot right, left, straight (slp)
+)
+FIELDS_DIM = sum(w for _, w, _ in FIELDS_LAYOUT)
+_KINDS = (("alp", "ego"), ("alp", "fg"), ("alp", "lane"), ("slp", "ego"))
+_COMMANDS = ("right", "left", "straight")  # VAD's order (vlp/model.py)
+_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _slots() -> dict:
+    out, at = {}, 0
+    for name, width, group in FIELDS_LAYOUT:
+        out[name] = (at, at + width, group)
+        at += width
+    return out
+
+
+@dataclass(frozen=True)
+class Control:
+    """What `cli.py embed` needs of a control: its spec, weights stand-in and a vector function."""
+
+    spec: object  # LMSpec (arch "control")
+    weights: object  # lm_loading.WeightsInfo (kind "control"): identifies the control's inputs
+    vectors: object  # callable(hashes: list[str]) -> (n, D) float32
+
+
+# ----------------------------------------------------------------------------- specs
+
+
+def control_spec(lm: str, dim: int | None = None):
+    """The LMSpec of a control id (`random`, `fields`, `shuffled:<lm>`); `dim` only for random."""
+    from pipeline.lm_registry import DEFAULT_LM, LMSpec, get_spec
+
+    base = dict(layers=0, heads=0, vocab=0, max_length=0, tokenizer="none", act="none", mlp_ratio=0)
+    if lm == "random":
+        d = dim or get_spec(DEFAULT_LM).dim
+        if d < 1:
+            raise VLPError(f"--dim {d}: must be >= 1")
+        return LMSpec(id="random", arch="control", width=d, pooling="random", normalize=True, **base,
+                      description=f"control: a fixed random unit vector per distinct text ({d} dims), no LM")
+    if dim is not None:
+        raise VLPError(f"--dim applies to --lm random only, not {lm!r}")
+    if lm == "fields":
+        return LMSpec(id="fields", arch="control", width=FIELDS_DIM, pooling="fields", normalize=False, **base,
+                      description=f"control: the prompt's structured fields from the tables ({FIELDS_DIM} numbers), no LM")
+    if lm.startswith("shuffled:"):
+        src = lm.split(":", 1)[1]
+        if not src or src.startswith("shuffled:"):
+            raise VLPError(f"--lm {lm!r}: expected shuffled:<lm> with a non-shuffled LM id, e.g. shuffled:minilm")
+        s = get_spec(src)
+        return LMSpec(id=lm, arch="control", width=s.dim, pooling="shuffled", normalize=s.normalize, **base,
+                      description=f"control: {src}'s cached vectors permuted among texts of the same prompt kind")
+    raise VLPError(f"{lm!r} is not a control; controls: random, shuffled:<lm>, fields")
+
+
+def resolve(lm: str, work: Path, dim: int | None = None, seed: int = 0) -> Control:
+    """The control for `cli.py embed --lm <lm>` over WORK (reads tables / the source cache lazily)."""
+    from pipeline.lm_loading import WeightsInfo
+
+    spec = control_spec(lm, dim)
+    work = Path(work)
+    inputs = {"control": spec.pooling, "format": CONTROL_FORMAT, "seed": seed, "dim": spec.dim}
+    if spec.pooling == "random":
+        w = WeightsInfo("control", f"{spec.description}; seed {seed}", None, fingerprint(inputs))
+        return Control(spec, w, lambda hashes: random_vectors(hashes, spec.dim, seed))
+    if spec.pooling == "fields":
+        inputs = {**inputs, "layout": [list(x) for x in FIELDS_LAYOUT]}
+        w = WeightsInfo("control", f"{spec.description}; read from {work / 'tables'}", None, fingerprint(inputs))
+        state = {}
+
+        def fields(hashes):
+            if "table" not in state:
+                state["table"] = fields_table(work)
+            return lookup(state["table"], hashes, "fields (WORK/tables)")
+
+        return Control(spec, w, fields)
+    # shuffled:<src>
+    src = lm.split(":", 1)[1]
+    src_root = work / "embeddings" / src
+    src_man = read_source_manifest(src_root, src, work)
+    spec = replace(spec, width=int(src_man["dim"]), normalize=bool(src_man.get("normalize", True)))
+    kinds = prompt_kinds(work)
+    texts = fingerprint({k: hashlib.sha256("\n".join(sorted(h)).encode()).hexdigest() for k, h in kinds.items()})
+    inputs = {**inputs, "dim": spec.dim, "source": src, "source_cache_key": src_man.get("cache_key"), "texts": texts}
+    w = WeightsInfo("control", f"{spec.description}; source {src_root}, seed {seed}", None, fingerprint(inputs))
+    state = {}
+
+    def shuffled(hashes):
+        if "table" not in state:
+            state["table"] = shuffled_table(src_root, kinds, seed)
+        return lookup(state["table"], hashes, f"shuffled:{src}")
+
+    return Control(spec, w, shuffled)
+
+
+# ----------------------------------------------------------------------------- random
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser on uint64 (wrapping arithmetic)."""
+    x = x ^ (x >> np.uint64(30))
+    x = x * np.uint64(0xBF58476D1CE4E5B9)
+    x = x ^ (x >> np.uint64(27))
+    x = x * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+def hash_keys(hashes, seed: int = 0) -> np.ndarray:
+    """(n,) uint64 keys: the first 64 bits of each sha256 hex text_hash, mixed with `seed`."""
+    if len(hashes) == 0:
+        return np.zeros(0, dtype=np.uint64)
+    try:
+        raw = bytes.fromhex("".join(h[:16] for h in hashes))
+    except (ValueError, TypeError):
+        bad = next(h for h in hashes if not (isinstance(h, str) and len(h) >= 16))
+        raise VLPError(f"text_hash {bad!r} is not a sha256 hex digest") from None
+    if len(raw) != 8 * len(hashes):
+        bad = next(h for h in hashes if len(h) < 16)
+        raise VLPError(f"text_hash {bad!r} is not a sha256 hex digest")
+    keys = np.frombuffer(raw, dtype=">u8").astype(np.uint64)
+    return keys ^ _splitmix64(np.array([seed], dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15))
+
+
+def random_vectors(hashes, dim: int, seed: int = 0, chunk: int = 16384) -> np.ndarray:
+    """(n, dim) float32 unit vectors, each a function of (its text_hash, seed, dim) alone."""
+    keys = hash_keys(hashes, seed)
+    out = np.empty((len(keys), dim), dtype=np.float32)
+    half = (dim + 1) // 2
+    ctr = (np.arange(1, 2 * half + 1, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15))[None, :]  # (1, 2h)
+    with np.errstate(over="ignore"):
+        for s in range(0, len(keys), chunk):
+            bits = _splitmix64(keys[s : s + chunk, None] + ctr)  # (c, 2h) uint64
+            u = ((bits >> np.uint64(11)).astype(np.float64) + 0.5) * (1.0 / (1 << 53))  # (c, 2h) in (0, 1)
+            r = np.sqrt(-2.0 * np.log(u[:, :half]))  # (c, h) Box-Muller
+            t = 2.0 * np.pi * u[:, half:]
+            g = np.concatenate([r * np.cos(t), r * np.sin(t)], axis=1)[:, :dim]  # (c, dim) N(0, 1)
+            g /= np.linalg.norm(g, axis=1, keepdims=True)
+            out[s : s + chunk] = g
+    return out
+
+
+# ----------------------------------------------------------------------------- shared lookups
+
+
+@dataclass
+class VectorTable:
+    hashes: dict  # text_hash -> row
+    vectors: np.ndarray  # (n, D) float32
+
+
+def lookup(table: VectorTable, hashes, what: str) -> np.ndarray:
+    rows = np.fromiter((table.hashes.get(h, -1) for h in hashes), dtype=np.int64, count=len(hashes))
+    if (rows < 0).any():
+        bad = [h for h, r in zip(hashes, rows) if r < 0]
+        raise VLPError(f"control {what}: {len(bad)} text_hash(es) are not prompt texts, e.g. {bad[0]}")
+    return table.vectors[rows]
+
+
+def _prompts(work: Path, columns: list[str]):
+    import pyarrow.parquet as pq
+
+    path = work / "prompts" / "prompts.parquet"
+    if not path.is_file():
+        raise VLPError(f"no prompts table {path}; run `python cli.py build-prompts --dataroot DATAROOT --work {work}` first")
+    names = pq.read_schema(path).names
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise VLPError(f"{path}: prompts table has no column(s) {', '.join(missing)} (rebuild it with build-prompts)")
+    return pq.read_table(path, columns=columns)
+
+
+def prompt_kinds(work: Path) -> dict:
+    """{"alp/fg": set of text_hash, ...}: the distinct texts of each prompt kind (a text in two
+    kinds counts for the first in build order)."""
+    t = _prompts(work, ["paradigm", "kind", "text_hash"]).to_pydict()
+    out: dict = {f"{p}/{k}": set() for p, k in _KINDS}
+    seen: set = set()
+    for order in _KINDS:
+        name = "/".join(order)
+        for p, k, h in zip(t["paradigm"], t["kind"], t["text_hash"]):
+            if (p, k) == order and h not in seen:
+                out[name].add(h)
+                seen.add(h)
+    other = {f"{p}/{k}" for p, k in zip(t["paradigm"], t["kind"])} - set(out)
+    if other:
+        raise VLPError(f"{work / 'prompts' / 'prompts.parquet'}: unknown prompt kind(s) {sorted(other)}")
+    return {k: v for k, v in out.items() if v}
+
+
+# ----------------------------------------------------------------------------- shuffled
+
+
+def read_source_manifest(root: Path, src: str, work: Path) -> dict:
+    import json
+
+    m = root / "manifest.json"
+    if not m.is_file():
+        raise VLPError(f"--lm shuffled:{src} permutes {src}'s cache, but {m} is missing; run "
+                       f"`python cli.py embed --work {work} --lm {src}` first")
+    try:
+        man = json.loads(m.read_text())
+    except ValueError as e:
+        raise VLPError(f"{m}: not valid JSON ({e}); rerun `python cli.py embed --work {work} --lm {src}`") from None
+    for f in ("dim", "shards", "cache_key"):
+        if f not in man:
+            raise VLPError(f"{m}: manifest has no field {f!r}")
+    return man
+
+
+def _read_cache(root: Path, manifest: dict) -> tuple[list, np.ndarray]:
+    """Every committed (text_hash, vector) of a cache, shards checked against their sha256."""
+    import pyarrow.parquet as pq
+
+    from data.io import sha256_file
+
+    hashes, parts = [], []
+    for s in manifest["shards"]:
+        p = root / s["file"]
+        if not p.is_file() or sha256_file(p) != s.get("sha256"):
+            raise VLPError(f"{p}: shard listed in {root / 'manifest.json'} is missing or does not match its sha256; "
+                           f"run `python cli.py embed --repair` for that LM")
+        t = pq.read_table(p, columns=["text_hash", "embedding"])
+        hashes += t.column("text_hash").to_pylist()
+        col = t.column("embedding").combine_chunks()
+        parts.append(col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(col), manifest["dim"]))
+    vecs = np.concatenate(parts) if parts else np.zeros((0, manifest["dim"]), np.float32)
+    return hashes, vecs
+
+
+def derangement_order(hashes, seed: int) -> list:
+    """`hashes` ordered by sha256 of `<seed>:<hash>`: text i takes the vector of text i+1 (cyclic)."""
+    return sorted(hashes, key=lambda h: hashlib.sha256(f"{seed}:{h}".encode()).digest())
+
+
+def shuffled_table(src_root: Path, kinds: dict, seed: int) -> VectorTable:
+    man = read_source_manifest(src_root, src_root.name, src_root.parent.parent)
+    src_hashes, src_vecs = _read_cache(src_root, man)
+    row = {h: i for i, h in enumerate(src_hashes)}
+    need = [h for hs in kinds.values() for h in hs if h not in row]
+    if need:
+        raise VLPError(f"{len(need)} prompt texts have no vector in {src_root} (e.g. text_hash {need[0]}); run "
+                       f"`python cli.py embed --work {src_root.parent.parent} --lm {src_root.name}` first")
+    out_hash, out_rows = {}, []
+    for hs in kinds.values():
+        order = derangement_order(hs, seed)
+        for i, h in enumerate(order):
+            out_hash[h] = len(out_rows)
+            out_rows.append(row[order[(i + 1) % len(order)]])  # a kind with one text keeps it (nothing to swap)
+    return VectorTable(out_hash, src_vecs[np.asarray(out_rows, dtype=np.int64)])
+
+
+# ----------------------------------------------------------------------------- fields
+
+
+def fields_table(work: Path) -> VectorTable:
+    """The fields vector of every distinct prompt text of WORK (first prompt by key per text)."""
+    import pyarrow.parquet as pq
+
+    cols = ["key", "paradigm", "kind", "token", "variant", "text_hash"]
+    t = _prompts(work, cols).to_pydict()
+    order = np.argsort(np.asarray(t["key"], dtype=object), kind="stable")
+    hashes = np.asarray(t["text_hash"], dtype=object)[order]
+    _, first = np.unique(hashes, return_index=True)
+    pick = order[np.sort(first)]  # one prompt per distinct text
+    sel = {c: [t[c][i] for i in pick] for c in cols}
+    tables = {}
+    for name in ("samples", "agents", "lanes"):
+        p = work / "tables" / f"{name}.parquet"
+        if not p.is_file():
+            raise VLPError(f"--lm fields reads {p}, which is missing; run `python cli.py build-tables --dataroot "
+                           f"DATAROOT --work {work}`")
+        tables[name] = pq.read_table(p)
+    vecs = fields_vectors(sel["paradigm"], sel["kind"], sel["token"], sel["variant"], tables["samples"],
+                          tables["agents"], tables["lanes"])
+    return VectorTable({h: i for i, h in enumerate(sel["text_hash"])}, vecs)
+
+
+def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np.ndarray:
+    """(n, FIELDS_DIM) float32 for prompts given by (paradigm, kind, token, variant) columns, from the
+    samples / agents / lanes pyarrow tables (docs/contracts.md columns)."""
+    from pipeline import prompts as P
+
+    n = len(token)
+    out = np.zeros((n, FIELDS_DIM), dtype=np.float32)
+    slot = _slots()
+    pk = np.array([f"{p}/{k}" for p, k in zip(paradigm, kind)], dtype=object)
+    token = np.asarray(token, dtype=object)
+    labels = list(P.LABEL_PHRASES) + list(P.LANE_PHRASES) + ["ego"]
+
+    def rows_of(table, col, name, idx):
+        pos = P._index_of(list(token[idx]), P._str_col(table, col))
+        if (pos < 0).any():
+            raise VLPError(f"prompt token {token[idx][int(np.flatnonzero(pos < 0)[0])]} is not a {col} of table {name}")
+        return table.take(pos)
+
+    def put(name, idx, values):
+        a, b, _ = slot[name]
+        out[idx, a:b] = values
+
+    for ki, name in enumerate("/".join(k) for k in _KINDS):
+        idx = np.flatnonzero(pk == name)
+        if len(idx):
+            put("kind", idx, np.eye(4, dtype=np.float32)[ki])
+    tenths = lambda v: P._tenths(v) / 10.0  # noqa: E731 - as the text prints it
+
+    ego = np.flatnonzero((pk == "alp/ego") | (pk == "slp/ego"))
+    if len(ego):
+        s = rows_of(samples, "sample_token", "samples", ego)
+        mask = P._fixed(s.column("ego_fut_mask"), (6,)).astype(bool)
+        fut = np.where(mask[..., None], tenths(np.nan_to_num(P._fixed(s.column("ego_fut_traj"), (6, 2)))), 0.0)
+        put("traj", ego, fut.reshape(len(ego), 12) / 10)
+        put("traj_mask", ego, mask)
+        alp = pk[ego] == "alp/ego"
+        l, w, h = P.PromptConfig().ego_size
+        put("label", ego[alp], np.eye(15, dtype=np.float32)[labels.index("ego")])
+        put("box", ego[alp], [0, 0, tenths(l) / 10, tenths(w) / 10, tenths(h) / 10, 0, 1])
+        slp = ego[~alp]
+        speed = tenths(P._fixed(s.column("ego_status"), (6,))[~alp, 5])
+        put("speed", slp, speed[:, None] / 10)
+        cmd = P._str_col(s, "command").to_pylist()
+        put("command", slp, np.eye(3, dtype=np.float32)[[_COMMANDS.index(c) for c, a in zip(cmd, alp) if not a]])
+    fg = np.flatnonzero(pk == "alp/fg")
+    if len(fg):
+        a = rows_of(agents, "token", "agents", fg)
+        col = {c: a.column(c).to_numpy().astype(np.float64) for c in ("x", "y", "l", "w", "h", "yaw")}
+        put("label", fg, np.eye(15, dtype=np.float32)[[labels.index(v) for v in P._str_col(a, "label").to_pylist()]])
+        deg = np.radians(np.sign(np.degrees(col["yaw"])) * np.floor(np.abs(np.degrees(col["yaw"])) + 0.5))
+        x, y = tenths(col["x"]), tenths(col["y"])
+        put("box", fg, np.stack([x / 30, y / 15, tenths(col["l"]) / 10, tenths(col["w"]) / 10,
+                                 tenths(col["h"]) / 10, np.sin(deg), np.cos(deg)], 1))
+        mask = P._fixed(a.column("fut_mask"), (6,)).astype(bool)
+        fut = tenths(np.nan_to_num(P._fixed(a.column("fut_traj"), (6, 2)))) - np.stack([x, y], 1)[:, None]
+        put("traj", fg, np.where(mask[..., None], fut, 0.0).reshape(len(fg), 12) / 10)
+        put("traj_mask", fg, mask)
+    ln = np.flatnonzero(pk == "alp/lane")
+    if len(ln):
+        r = rows_of(lanes, "token", "lanes", ln)
+        kinds = P._str_col(r, "kind").to_pylist()
+        xt, yt = P.lane_points(r.column("points"), kinds, 4)
+        put("label", ln, np.eye(15, dtype=np.float32)[[labels.index(k) for k in kinds]])
+        put("lane", ln, np.stack([xt / 300, yt / 150], 2).reshape(len(ln), 8))
+    for v in set(variant):  # a variant's dropped group is zero, as it is absent from its text
+        drop = P.DROPS.get(v)
+        if v not in P.DROPS:
+            raise VLPError(f"prompts: unknown variant {v!r}")
+        rows = np.flatnonzero(np.asarray(variant, dtype=object) == v)
+        for a, b, g in slot.values():
+            if g is not None and g == drop:
+                out[rows, a:b] = 0.0
+    return out
+
+
+# ----------------------------------------------------------------------------- embedding
+
+
+def embed_control(cache, control: Control, pending: list, commit_every: int, progress: bool = True) -> int:
+    """Commit the control's vectors of `pending` text hashes, `commit_every` rows per shard (the
+    embed run's resume unit). Returns the number of rows committed."""
+    import sys
+
+    from tqdm import tqdm
+
+    n = 0
+    bar = tqdm(total=len(pending), unit="rows", desc=f"embed {control.spec.id}", file=sys.stderr,
+               disable=not progress, dynamic_ncols=True)
+    try:
+        for start in range(0, len(pending), commit_every):
+            chunk = pending[start : start + commit_every]
+            emb = control.vectors(chunk)  # (n, D) float32
+            if not np.isfinite(emb).all():
+                raise VLPError(f"{control.spec.id}: non-finite vector for text_hash "
+                               f"{chunk[int(np.flatnonzero(~np.isfinite(emb).all(1))[0])]}; nothing committed")
+            cache.commit(chunk, emb, np.zeros(len(chunk), np.int32), np.zeros(len(chunk), bool))
+            n += len(chunk)
+            bar.update(len(chunk))
+    finally:
+        bar.close()
+    return n
