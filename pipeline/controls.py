@@ -78,7 +78,7 @@ def control_spec(lm: str, dim: int | None = None):
 
     base = dict(layers=0, heads=0, vocab=0, max_length=0, tokenizer="none", act="none", mlp_ratio=0)
     if lm == "random":
-        d = dim or get_spec(DEFAULT_LM).dim
+        d = get_spec(DEFAULT_LM).dim if dim is None else dim
         if d < 1:
             raise VLPError(f"--dim {d}: must be >= 1")
         return LMSpec(id="random", arch="control", width=d, pooling="random", normalize=True, **base,
@@ -151,19 +151,22 @@ def _splitmix64(x: np.ndarray) -> np.ndarray:
 
 
 def hash_keys(hashes, seed: int = 0) -> np.ndarray:
-    """(n,) uint64 keys: the first 64 bits of each sha256 hex text_hash, mixed with `seed`."""
+    """(n,) uint64 keys: all 256 bits of each sha256 hex text_hash folded with splitmix64, and `seed`."""
     if len(hashes) == 0:
         return np.zeros(0, dtype=np.uint64)
+    bad = next((h for h in hashes if not (isinstance(h, str) and len(h) == 64)), None)
     try:
-        raw = bytes.fromhex("".join(h[:16] for h in hashes))
-    except (ValueError, TypeError):
-        bad = next(h for h in hashes if not (isinstance(h, str) and len(h) >= 16))
-        raise VLPError(f"text_hash {bad!r} is not a sha256 hex digest") from None
-    if len(raw) != 8 * len(hashes):
-        bad = next(h for h in hashes if len(h) < 16)
+        raw = bytes.fromhex("".join(hashes)) if bad is None else b""
+    except ValueError:
+        bad = next(h for h in hashes if not all(c in "0123456789abcdefABCDEF" for c in h))
+    if bad is not None:
         raise VLPError(f"text_hash {bad!r} is not a sha256 hex digest")
-    keys = np.frombuffer(raw, dtype=">u8").astype(np.uint64)
-    return keys ^ _splitmix64(np.array([seed], dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15))
+    words = np.frombuffer(raw, dtype=">u8").astype(np.uint64).reshape(len(hashes), 4)  # (n, 4)
+    with np.errstate(over="ignore"):
+        key = _splitmix64(np.full(len(hashes), seed, dtype=np.uint64) + np.uint64(0x9E3779B97F4A7C15))
+        for j in range(4):
+            key = _splitmix64(key ^ words[:, j])
+    return key
 
 
 def random_vectors(hashes, dim: int, seed: int = 0, chunk: int = 16384) -> np.ndarray:
