@@ -118,6 +118,22 @@ def _run_parallel(jobs: list, workers: int, bar=None) -> None:
             raise
 
 
+def sample_negatives(pool, exclude, k: int, generator=None):
+    """`k` rows drawn uniformly without replacement from `pool (R,)` minus `exclude` (torch int64
+    tensors, e.g. a paradigm's bank rows and the batch's positive rows): extra negatives for the VLP
+    losses. Rows are per distinct text, so no drawn row is a text identical to a positive. Fewer
+    than `k` candidates: all of them. Returns `(K,) int64` on the pool's device."""
+    import torch
+
+    if k < 0:
+        raise ValueError(f"k must be >= 0, got {k}")
+    cand = pool[~torch.isin(pool, exclude.to(pool.device))] if len(exclude) else pool  # (R',)
+    if len(cand) <= k:
+        return cand
+    pick = torch.randperm(len(cand), generator=generator, device="cpu")[:k].to(pool.device)
+    return cand[pick]  # (k,)
+
+
 class TextBank:
     """Embeddings of one LM and prompt variant: `emb (M, D)`, `dim`, `rows(keys)`.
 
@@ -150,6 +166,14 @@ class TextBank:
         """Move `emb` to a device (in place; returns self)."""
         self.emb = self.emb.to(device)
         return self
+
+    def paradigm_rows(self, paradigm: str) -> np.ndarray:
+        """`(R,) int64` distinct rows of `emb` holding texts of `paradigm` (`alp` | `slp`): the pool
+        extra negatives of that loss are drawn from (`sample_negatives`)."""
+        import pyarrow.compute as pc
+
+        mask = pc.starts_with(self.keys, f"{paradigm}/").to_numpy(zero_copy_only=False)
+        return np.unique(self.key_rows[mask])
 
     def key(self, paradigm: str, kind: str, token: str) -> str:
         """The key of a prompt of this bank's variant, e.g. `bank.key("alp", "fg", ann_token)`."""

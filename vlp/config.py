@@ -60,6 +60,7 @@ class VLPConfig:
     w_slp: float = 1.0  # weight of L_slp
     lane_width_m: float = 1.0  # width of a lane element's thin polyline mask for ALP
     gather: bool = False  # all-gather contrastive features across DDP ranks for more negatives
+    negatives: int = 0  # K texts drawn from the text bank per step as extra ALP / SLP negatives (0: in-batch only)
 
 
 @dataclass
@@ -214,5 +215,7 @@ def validate(cfg: Config) -> None:
         raise VLPError("config model.depth_*: need depth_bins >= 1 and depth_max > depth_min")
     if cfg.train.device not in ("cpu", "cuda"):
         raise VLPError(f"config train.device: {cfg.train.device!r} is not cpu or cuda")
+    if cfg.vlp.negatives < 0:
+        raise VLPError(f"config vlp.negatives: {cfg.vlp.negatives} must be >= 0")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 1:
         raise VLPError("config train.batch_size and train.epochs must be >= 1")

@@ -11,13 +11,19 @@ symmetric cross-entropy against the identity. Pairs `j != i` whose texts are ide
 (`ids[j] == ids[i]`, e.g. the text bank's row, which is per distinct text) are removed from the
 negatives (logit -inf): two parked cars with the same prompt are not pushed apart.
 
-Small batches: with N = 1 the loss is exactly 0 (one class); with N = 0 (no agents) the loss is
+Extra negatives (memory-bank style): `neg_b (K, C)` with their ids `neg_ids (K,)`, e.g. K texts of
+the text bank not in the batch, adapted like the positives. They add K columns to the
+feature -> text direction only (`(N, N + K)` logits; the text -> feature direction has no extra
+features to rank), so with a batch of 4 SLP is no longer capped at log 4. A negative whose id
+equals row i's positive is masked for that row (logit -inf): a positive is never a negative.
+
+Small batches: with N = 1 and no extra negatives the loss is exactly 0 (one class); with N = 0 (no agents) the loss is
 a 0 that still depends on the inputs and the module's parameters, so `loss.backward()` works
 and DDP sees every parameter used. Accuracy is NaN for N = 0.
 
 Returned dicts (every tensor but the loss is detached, for logging):
-- ALPLoss:  {"loss_alp", "alp_scale", "alp_acc", "alp_n", "alp_empty"}
-- SLPLoss:  {"loss_slp", "slp_scale", "slp_acc", "slp_n"}
+- ALPLoss:  {"loss_alp", "alp_scale", "alp_acc", "alp_n", "alp_empty"} (+ "alp_negatives": K when given)
+- SLPLoss:  {"loss_slp", "slp_scale", "slp_acc", "slp_n"} (+ "slp_negatives": K when given)
 Keys starting with "loss" are the ones to sum (mmdet's `_parse_losses` does exactly that).
 """
 from __future__ import annotations
@@ -53,18 +59,48 @@ def _zero_with_graph(*tensors) -> torch.Tensor:
     return out if out is not None else torch.zeros(())
 
 
-def contrastive_stats(a: torch.Tensor, b: torch.Tensor, logit_scale, ids=None) -> tuple[torch.Tensor, torch.Tensor]:
+def negative_logits(a: torch.Tensor, neg_b: torch.Tensor, logit_scale, ids, neg_ids) -> torch.Tensor:
+    """`(N, K)` logits of features `a (N, C)` against extra negatives `neg_b (K, C)`; entries whose
+    `neg_ids[k] == ids[i]` (the row's own positive text) are -inf."""
+    a = F.normalize(a.float(), dim=-1)  # (N, C)
+    nb = F.normalize(neg_b.float(), dim=-1)  # (K, C)
+    logits = logit_scale * a @ nb.T  # (N, K)
+    if neg_ids is not None:
+        if ids is None:
+            raise ValueError("neg_ids need the positives' ids")
+        ids = torch.as_tensor(ids, device=logits.device)
+        neg_ids = torch.as_tensor(neg_ids, device=logits.device)
+        if neg_ids.shape != (len(neg_b),):
+            raise ValueError(f"neg_ids must have shape ({len(neg_b)},), got {tuple(neg_ids.shape)}")
+        logits = logits.masked_fill(ids[:, None] == neg_ids[None, :], float("-inf"))  # (N, K)
+    return logits
+
+
+def contrastive_logits(a, b, logit_scale, ids=None, neg_b=None, neg_ids=None) -> torch.Tensor:
+    """The feature -> text logits `(N, N + K)`: in-batch texts first (column i is row i's positive),
+    then the K extra negatives (K = 0 without `neg_b`)."""
+    logits = _similarity_logits(a, b, logit_scale, ids)  # (N, N)
+    if neg_b is None:
+        return logits
+    if neg_b.dim() != 2 or neg_b.shape[1] != a.shape[1]:
+        raise ValueError(f"neg_b must be (K, {a.shape[1]}), got {tuple(neg_b.shape)}")
+    return torch.cat([logits, negative_logits(a, neg_b, logit_scale, ids, neg_ids)], dim=1)  # (N, N + K)
+
+
+def contrastive_stats(a: torch.Tensor, b: torch.Tensor, logit_scale, ids=None, neg_b=None,
+                      neg_ids=None) -> tuple[torch.Tensor, torch.Tensor]:
     """`(loss, acc)`: the symmetric loss and the detached top-1 matching accuracy (both directions)."""
     if a.shape != b.shape or a.dim() != 2:
         raise ValueError(f"a and b must both be (N, C), got {tuple(a.shape)} and {tuple(b.shape)}")
     n = len(a)
     if n == 0:
-        return _zero_with_graph(a, b, logit_scale), torch.tensor(float("nan"), device=a.device)
-    logits = _similarity_logits(a, b, logit_scale, ids)  # (N, N)
+        extra = () if neg_b is None else (neg_b,)
+        return _zero_with_graph(a, b, logit_scale, *extra), torch.tensor(float("nan"), device=a.device)
+    logits = contrastive_logits(a, b, logit_scale, ids, neg_b, neg_ids)  # (N, N + K)
     target = torch.arange(n, device=logits.device)
-    loss = (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target)) / 2
+    loss = (F.cross_entropy(logits, target) + F.cross_entropy(logits[:, :n].T, target)) / 2
     with torch.no_grad():
-        acc = ((logits.argmax(1) == target).float().mean() + (logits.argmax(0) == target).float().mean()) / 2
+        acc = ((logits.argmax(1) == target).float().mean() + (logits[:, :n].argmax(0) == target).float().mean()) / 2
     return loss, acc
 
 
@@ -141,8 +177,9 @@ class ALPLoss(_ScaledContrast):
         super().__init__(init_scale, max_scale)
         self.F_bev = Adapter(text_dim, bev_dim, hidden)
 
-    def forward(self, bev, masks, batch_idx, text_emb, text_ids=None) -> dict:
-        """bev `(B, C, H, W)`, masks `(N, H, W)` bool, batch_idx `(N,)`, text_emb `(N, D)`, text_ids `(N,)`.
+    def forward(self, bev, masks, batch_idx, text_emb, text_ids=None, neg_emb=None, neg_ids=None) -> dict:
+        """bev `(B, C, H, W)`, masks `(N, H, W)` bool, batch_idx `(N,)`, text_emb `(N, D)`, text_ids `(N,)`;
+        optional extra negatives: neg_emb `(K, D)` text embeddings, neg_ids `(K,)` their ids.
 
         Agents with an empty mask are left out of the loss and counted in `alp_empty`.
         """
@@ -156,11 +193,15 @@ class ALPLoss(_ScaledContrast):
             a_bev, text_emb = a_bev[keep], text_emb[keep]
             text_ids = None if text_ids is None else torch.as_tensor(text_ids, device=bev.device)[keep]
         a_exp = self.F_bev(text_emb)  # (N', C)
+        neg_exp = None if neg_emb is None else self.F_bev(torch.as_tensor(neg_emb, device=bev.device))  # (K, C)
         scale = self.scale()
-        loss, acc = contrastive_stats(a_bev, a_exp, scale, text_ids)
+        loss, acc = contrastive_stats(a_bev, a_exp, scale, text_ids, neg_exp, neg_ids)
         if len(a_bev) == 0:
             loss = loss + _zero_with_graph(bev, a_exp, scale)
-        return {"loss_alp": loss, "alp_scale": scale.detach(), "alp_acc": acc, "alp_n": torch.tensor(len(a_bev), device=bev.device), "alp_empty": torch.tensor(n_empty, device=bev.device)}
+        out = {"loss_alp": loss, "alp_scale": scale.detach(), "alp_acc": acc, "alp_n": torch.tensor(len(a_bev), device=bev.device), "alp_empty": torch.tensor(n_empty, device=bev.device)}
+        if neg_exp is not None:
+            out["alp_negatives"] = torch.tensor(len(neg_exp), device=bev.device)
+        return out
 
 
 class SLPLoss(_ScaledContrast):
@@ -176,16 +217,20 @@ class SLPLoss(_ScaledContrast):
         super().__init__(init_scale, max_scale)
         self.F_ego = Adapter(text_dim, query_dim, hidden)
 
-    def forward(self, ego_feat, text_emb, text_ids=None) -> dict:
-        """ego_feat `(B, C)`, text_emb `(B, D)`, text_ids `(B,)` -> dict."""
+    def forward(self, ego_feat, text_emb, text_ids=None, neg_emb=None, neg_ids=None) -> dict:
+        """ego_feat `(B, C)`, text_emb `(B, D)`, text_ids `(B,)`; optional neg_emb `(K, D)`, neg_ids `(K,)` -> dict."""
         if ego_feat.dim() == 3 and ego_feat.shape[1] == 1:  # VAD-style (B, 1, C)
             ego_feat = ego_feat[:, 0]
         text_emb = torch.as_tensor(text_emb, device=ego_feat.device)
         if len(text_emb) != len(ego_feat):
             raise ValueError(f"text_emb has {len(text_emb)} rows for a batch of {len(ego_feat)}")
         e_exp = self.F_ego(text_emb)  # (B, C)
+        neg_exp = None if neg_emb is None else self.F_ego(torch.as_tensor(neg_emb, device=ego_feat.device))  # (K, C)
         scale = self.scale()
-        loss, acc = contrastive_stats(ego_feat, e_exp, scale, text_ids)
+        loss, acc = contrastive_stats(ego_feat, e_exp, scale, text_ids, neg_exp, neg_ids)
         if len(ego_feat) == 0:
             loss = loss + _zero_with_graph(e_exp, scale)
-        return {"loss_slp": loss, "slp_scale": scale.detach(), "slp_acc": acc, "slp_n": torch.tensor(len(ego_feat), device=ego_feat.device)}
+        out = {"loss_slp": loss, "slp_scale": scale.detach(), "slp_acc": acc, "slp_n": torch.tensor(len(ego_feat), device=ego_feat.device)}
+        if neg_exp is not None:
+            out["slp_negatives"] = torch.tensor(len(neg_exp), device=ego_feat.device)
+        return out

@@ -129,6 +129,7 @@ class TrainModule(nn.Module):
         self.model = DrivingModel(cfg.model)
         c = cfg.model.bev_channels
         self.alp = self.slp = None
+        self.neg_pools: dict = {}  # {"alp" | "slp": (R,) bank rows} for vlp.negatives (set by train())
         if cfg.use_alp or cfg.use_slp:
             from vlp.losses import ALPLoss, SLPLoss
 
@@ -151,11 +152,13 @@ class TrainModule(nn.Module):
             rows = batch["alp_rows"]  # (M,)
             text_a = bank_emb[rows].float() if text is None else text["alp"]  # (M, D) the cache lookup
             bev, masks, bidx = out["bev"], batch["alp_masks"], batch["alp_batch"]
+            neg = self._negatives("alp", rows, bank_emb)  # (K,) bank rows or None
             if gather:
                 rank = torch.distributed.get_rank()
                 bidx = bidx + rank * bev.shape[0]  # equal per-rank batch sizes (drop_last)
                 bev, masks, bidx, text_a, rows = (gather_cat(t) for t in (bev, masks, bidx, text_a, rows))
-            la = self.alp(bev, masks, bidx, text_a, rows)
+                neg = None if neg is None else gather_cat(neg)
+            la = self.alp(bev, masks, bidx, text_a, rows, *(() if neg is None else (bank_emb[neg].float(), neg)))
             losses["loss_alp"] = la["loss_alp"]
             losses["alp_acc"] = la.get("alp_acc", torch.tensor(float("nan")))
             total = total + cfg.vlp.w_alp * la["loss_alp"]
@@ -163,14 +166,25 @@ class TrainModule(nn.Module):
             rows = batch["slp_rows"]  # (B,)
             text_s = bank_emb[rows].float() if text is None else text["slp"]  # (B, D)
             ego = out["ego_feat"]
+            neg = self._negatives("slp", rows, bank_emb)  # (K,) bank rows or None
             if gather:
                 ego, text_s, rows = (gather_cat(t) for t in (ego, text_s, rows))
-            ls = self.slp(ego, text_s, rows)
+                neg = None if neg is None else gather_cat(neg)
+            ls = self.slp(ego, text_s, rows, *(() if neg is None else (bank_emb[neg].float(), neg)))
             losses["loss_slp"] = ls["loss_slp"]
             losses["slp_acc"] = ls.get("slp_acc", torch.tensor(float("nan")))
             total = total + cfg.vlp.w_slp * ls["loss_slp"]
         losses["loss"] = total
         return losses
+
+    def _negatives(self, paradigm: str, rows, bank_emb):
+        """vlp.negatives bank rows of `paradigm` not among the batch's `rows` (None when off)."""
+        k = self.cfg.vlp.negatives
+        if not k or bank_emb is None:
+            return None
+        from vlp.bank import sample_negatives
+
+        return sample_negatives(self.neg_pools[paradigm], rows, k)
 
 
 # ---------------------------------------------------------------------- schedule / rng
@@ -292,6 +306,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
 
     module = TrainModule(cfg, text_dim).to(dist.device)
     bank_emb = bank.emb.to(dist.device) if bank is not None else None
+    if bank is not None and cfg.vlp.negatives:
+        module.neg_pools = {p: torch.from_numpy(bank.paradigm_rows(p)).to(dist.device) for p in ("alp", "slp")}
     params = [p for p in module.parameters() if p.requires_grad]
     decay = [p for p in params if p.ndim >= 2]
     no_decay = [p for p in params if p.ndim < 2]
