@@ -36,13 +36,23 @@ def test_prompt_fields_has_every_variant(tmp_path):
     assert sorted(r.variant for r in rows if not r.baseline) == sorted(X.VARIANTS)
 
 
-def test_lm_experiment_needs_a_cache(tmp_path):
-    with pytest.raises(VLPError, match="embed"):
-        X.plan_rows("lm", _setup(tmp_path))
-    for lm in ("minilm", "gpt2"):
-        (tmp_path / "w" / "embeddings" / lm).mkdir(parents=True)
-        (tmp_path / "w" / "embeddings" / lm / "manifest.json").write_text("{}")
-    assert [r.lm for r in X.plan_rows("lm", _setup(tmp_path)) if not r.baseline] == ["gpt2", "minilm"]
+def test_lm_experiment_rows_are_two_lms_and_the_controls_plus_any_other_cache(tmp_path):
+    rows = X.plan_rows("lm", _setup(tmp_path))
+    vlp = [r for r in rows if not r.baseline]
+    assert [r.lm for r in vlp] == ["minilm", "mpnet", "random", "shuffled:minilm", "fields"]
+    assert [r.kind for r in vlp][:2] == ["pretrained LM"] * 2 and all(r.kind.startswith("control") for r in vlp[2:])
+    (tmp_path / "w" / "embeddings" / "gpt2").mkdir(parents=True)
+    (tmp_path / "w" / "embeddings" / "gpt2" / "manifest.json").write_text("{}")
+    assert [r.lm for r in X.plan_rows("lm", _setup(tmp_path)) if not r.baseline][-1] == "gpt2"
+
+
+def test_lm_inputs_embed_an_lm_before_its_shuffled_control(tmp_path, monkeypatch):
+    setup = _setup(tmp_path)
+    calls = []
+    monkeypatch.setattr(X, "_cli", lambda argv, log: calls.append(argv))
+    X._ensure_inputs(X.plan_rows("lm", setup), setup, tmp_path / "o")
+    lms = [c[c.index("--lm") + 1] for c in calls if c[0] == "embed"]
+    assert sorted(lms) == sorted(X.LM_ROWS) and lms.index("minilm") < lms.index("shuffled:minilm")
 
 
 def test_unknown_experiment_is_an_error(tmp_path):

@@ -30,6 +30,19 @@ ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
 VARIANTS = ("full", "no-label", "no-bbox", "no-traj", "no-command")
 LONG_TAIL_LABELS = ("construction_vehicle", "bus", "motorcycle", "bicycle", "trailer")
+# `lm`: two pretrained LMs and the controls (pipeline/controls.py); any other cache in WORK adds a row
+LM_ROWS = ("minilm", "mpnet", "random", "shuffled:minilm", "fields")
+
+
+def lm_kind(lm: str) -> str:
+    """What an `lm` row's targets are, as its table row names it."""
+    if lm == "random":
+        return "control: random vector per text"
+    if lm.startswith("shuffled:"):
+        return f"control: {lm.split(':', 1)[1]} vectors shuffled within kind"
+    if lm == "fields":
+        return "control: prompt fields, no LM"
+    return "pretrained LM"
 
 
 @dataclass
@@ -42,6 +55,7 @@ class Row:
     eval_split: str = "val"
     group: str = ""  # rows of one group share a baseline (e.g. one direction of new-city)
     baseline: bool = False
+    kind: str = ""  # what the row's targets are (experiment lm: pretrained LM or which control)
 
 
 @dataclass
@@ -78,11 +92,10 @@ def plan_rows(name: str, setup: Setup) -> list[Row]:
         return [Row("baseline", vlp="none", lm=lm, baseline=True)] + [
             Row(f"VLP {v}", variant=v, lm=lm) for v in VARIANTS]
     if name == "lm":
-        lms = sorted(p.parent.name for p in (setup.work / "embeddings").glob("*/manifest.json"))
-        if not lms:
-            raise VLPError(f"no embedding cache under {setup.work / 'embeddings'}; run `python cli.py embed --work "
-                           f"{setup.work} --lm minilm` first")
-        return [Row("baseline", vlp="none", lm=lms[0], baseline=True)] + [Row(f"VLP {m}", lm=m) for m in lms]
+        found = sorted(p.parent.name for p in (setup.work / "embeddings").glob("*/manifest.json"))
+        lms = list(LM_ROWS) + [m for m in found if m not in LM_ROWS]
+        return [Row("baseline", vlp="none", lm=lm, baseline=True)] + [
+            Row(f"VLP {m}", lm=m, kind=lm_kind(m)) for m in lms]
     raise VLPError(f"unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}")
 
 
@@ -187,7 +200,8 @@ def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
     log = exp_dir / "inputs.log"
     _cli(["build-prompts", "--dataroot", str(setup.dataroot), "--work", str(setup.work),
           "--variants", ",".join(variants)], log)
-    for lm in sorted({r.lm for r in rows if r.vlp != "none"}):
+    # a shuffled:<lm> control permutes <lm>'s cache: embed the LMs first
+    for lm in sorted({r.lm for r in rows if r.vlp != "none"}, key=lambda m: (m.startswith("shuffled:"), m)):
         manifest = setup.work / "embeddings" / lm / "manifest.json"
         if not manifest.exists():
             _cli(["embed", "--work", str(setup.work), "--lm", lm], log)
@@ -223,7 +237,7 @@ def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_met
     base_by_group = {r.group: r.name for r in rows if r.baseline}
     for r in rows:
         per_seed = results[r.name]
-        entry = {"name": r.name, "vlp": r.vlp, "lm": r.lm, "variant": r.variant, "train_split": r.train_split,
+        entry = {"name": r.name, "kind": r.kind, "vlp": r.vlp, "lm": r.lm, "variant": r.variant, "train_split": r.train_split,
                  "eval_split": r.eval_split, "n_evaluated": [x.get("n_evaluated") for x in per_seed], "metrics": {}}
         for label, path in metrics:
             m, s = _mean_std([_get(x, path) for x in per_seed])
@@ -260,7 +274,7 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
              "mean +- std over seeds of (row - baseline) with the same seed.", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in rows:
-        cells = [e["name"], f"`{e['train_split']}`", f"`{e['eval_split']}`"]
+        cells = [e["name"] + (f" ({e['kind']})" if e.get("kind") else ""), f"`{e['train_split']}`", f"`{e['eval_split']}`"]
         for label in labels:
             m = e["metrics"][label]
             n_ok = sum(v is not None and math.isfinite(v) for v in m["per_seed"])
