@@ -169,8 +169,11 @@ def hash_keys(hashes, seed: int = 0) -> np.ndarray:
     return key
 
 
-def random_vectors(hashes, dim: int, seed: int = 0, chunk: int = 16384) -> np.ndarray:
-    """(n, dim) float32 unit vectors, each a function of (its text_hash, seed, dim) alone."""
+def random_vectors(hashes, dim: int, seed: int = 0, chunk: int = 4096) -> np.ndarray:
+    """(n, dim) float32 unit vectors, each a function of (its text_hash, seed, dim) alone.
+
+    Coordinates are N(0, 1) by Box-Muller on 24-bit uniforms from splitmix64(key + counter)
+    (float32 throughout: the vector is a direction, float16-stored)."""
     keys = hash_keys(hashes, seed)
     out = np.empty((len(keys), dim), dtype=np.float32)
     half = (dim + 1) // 2
@@ -178,12 +181,15 @@ def random_vectors(hashes, dim: int, seed: int = 0, chunk: int = 16384) -> np.nd
     with np.errstate(over="ignore"):
         for s in range(0, len(keys), chunk):
             bits = _splitmix64(keys[s : s + chunk, None] + ctr)  # (c, 2h) uint64
-            u = ((bits >> np.uint64(11)).astype(np.float64) + 0.5) * (1.0 / (1 << 53))  # (c, 2h) in (0, 1)
-            r = np.sqrt(-2.0 * np.log(u[:, :half]))  # (c, h) Box-Muller
-            t = 2.0 * np.pi * u[:, half:]
-            g = np.concatenate([r * np.cos(t), r * np.sin(t)], axis=1)[:, :dim]  # (c, dim) N(0, 1)
-            g /= np.linalg.norm(g, axis=1, keepdims=True)
-            out[s : s + chunk] = g
+            u = (bits >> np.uint64(40)).astype(np.float32)  # (c, 2h) 24-bit integers
+            u += np.float32(0.5)
+            u *= np.float32(1.0 / (1 << 24))  # in (0, 1)
+            r = np.sqrt(np.float32(-2.0) * np.log(u[:, :half]))  # (c, h) Box-Muller radius
+            t = np.float32(2.0 * np.pi) * u[:, half:]  # (c, h) angle
+            g = out[s : s + chunk]  # (c, dim) view
+            g[:, :half] = r * np.cos(t)
+            g[:, half:] = (r * np.sin(t))[:, : dim - half]
+            g /= np.sqrt(np.einsum("ij,ij->i", g, g))[:, None]
     return out
 
 
