@@ -3,7 +3,7 @@
     python cli.py experiment planning --dataroot D --work W --out runs/exp --seeds 3
     python cli.py experiment new-city ...        # train Boston -> test Singapore, and the reverse
     python cli.py experiment prompt-fields ...   # VLP with each prompt field group dropped
-    python cli.py experiment lm ...              # VLP with every LM present in the cache
+    python cli.py experiment lm ...              # VLP with minilm, mpnet, random, shuffled:minilm, fields (+ other caches)
     python cli.py experiment long-tail ...       # the planning runs on samples with long-tail agents
     python cli.py experiment planning ... --quick  # a smoke run: 1 seed, a few steps
 

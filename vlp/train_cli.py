@@ -15,7 +15,8 @@ import argparse
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataroot", help="nuScenes-format dataroot (images)")
     p.add_argument("--work", help="WORK folder with tables/, prompts/, embeddings/")
-    p.add_argument("--lm", help="LM whose embedding cache to use (default minilm)")
+    p.add_argument("--lm", help="LM whose embedding cache to use (default minilm), or a control: random, "
+                   "shuffled:<lm>, fields (made by `cli.py embed --lm ...`)")
     p.add_argument("--vlp", choices=["none", "slp", "alp", "alp,slp", "slp,alp"], metavar="none|slp|alp|alp,slp",
                    help="VLP losses (default alp,slp)")
     p.add_argument("--preset", default="small", help="tiny | small | base (vlp/presets/*.json); default small")
