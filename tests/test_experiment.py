@@ -46,6 +46,17 @@ def test_lm_experiment_rows_are_two_lms_and_the_controls_plus_any_other_cache(tm
     assert [r.lm for r in X.plan_rows("lm", _setup(tmp_path)) if not r.baseline][-1] == "gpt2"
 
 
+def test_lm_table_names_each_rows_kind(tmp_path):
+    setup = _setup(tmp_path, seeds=(0,))
+    rows = X.plan_rows("lm", setup)
+    s = X.summarise("lm", rows, {r.name: [_res(1.0, 0.1)] for r in rows}, setup)
+    md = X.markdown(s, setup, 1.0)
+    assert "| VLP minilm (pretrained LM) |" in md and "| VLP mpnet (pretrained LM) |" in md
+    assert "| VLP random (control: random vector per text) |" in md and "| VLP fields (control: prompt fields, no LM) |" in md
+    assert "| VLP shuffled:minilm (control: minilm vectors shuffled within kind) |" in md and "| baseline |" in md
+    assert [e["kind"] for e in s["rows"]][:2] == ["", "pretrained LM"]
+
+
 def test_lm_inputs_embed_an_lm_before_its_shuffled_control(tmp_path, monkeypatch):
     setup = _setup(tmp_path)
     calls = []
