@@ -118,3 +118,26 @@ def test_training_draws_k_bank_negatives_of_the_right_paradigm(tmp_path, monkeyp
     for name, shape, pos, neg in seen:
         assert shape == (min(6, len(pools[name] - pos)), bank.dim)
         assert neg <= pools[name] and not neg & pos  # from its own paradigm, never a positive of the batch
+
+
+def test_ddp_gathers_the_negatives_with_the_batch(tmp_path):  # ~30 s on a loaded 2-core machine
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from test_data import build_work
+    from test_train import REPO, train_cli
+
+    world = build_work(tmp_path / "world")
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "cli.py",
+           *train_cli(world, out, "--lm", "fake", "--max-steps", "2", "--set", "vlp.gather=true",
+                      "--set", "vlp.negatives=5")]
+    res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert all(math.isfinite(r["loss_alp"]) and math.isfinite(r["loss_slp"]) for r in rows)
+    assert json.loads((out / "config.json").read_text())["vlp"]["negatives"] == 5
