@@ -12,6 +12,8 @@ with `--n` distinct texts, then times, side by side in one run:
 - the vector generation alone (`random_vectors`, `fields_table`);
 - `minilm` (the bundled LM, bf16, batched as `cli.py embed` does) on `--lm-sample` realistic
   prompt texts, and its rate extrapolated to `--n` texts.
+Each row shows wall time and the process's CPU time (all threads): on a shared machine the CPU
+time is the steadier of the two.
 """
 from __future__ import annotations
 
@@ -98,17 +100,16 @@ def main() -> None:
         import pyarrow.parquet as pq
 
         hashes = pq.read_table(work / "prompts" / "prompts.parquet", columns=["text_hash"]).column(0).to_pylist()
-        t = time.perf_counter()
-        random_vectors(hashes, 384)
-        rows.append(("random: vectors only (384-d)", time.perf_counter() - t, n))
-        t = time.perf_counter()
-        fields_table(work)
-        rows.append(("fields: vectors only (56-d, tables joined)", time.perf_counter() - t, n))
+        def timed(name, fn, k=n, scale=1.0):
+            t, c = time.perf_counter(), time.process_time()
+            fn()
+            rows.append((name, (time.perf_counter() - t) * scale, (time.process_time() - c) * scale, k))
+
+        timed("random: vectors only (384-d)", lambda: random_vectors(hashes, 384))
+        timed("fields: vectors only (56-d, tables joined)", lambda: fields_table(work))
         for lm in ("random", "fields"):
-            t = time.perf_counter()
-            rc = cli.main(["embed", "--work", str(work), "--lm", lm, "--no-progress", "--commit-every", "65536"])
-            assert rc == 0, f"embed --lm {lm} failed"
-            rows.append((f"cli.py embed --lm {lm} (end to end, float16 shards)", time.perf_counter() - t, n))
+            argv = ["embed", "--work", str(work), "--lm", lm, "--no-progress", "--commit-every", "65536"]
+            timed(f"cli.py embed --lm {lm} (end to end, float16 shards)", lambda: cli.main(argv) == 0 or sys.exit(1))
         lm_modules = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "transformers"))
         print(f"modules of an LM imported after the controls: {lm_modules or 'none'}", file=sys.stderr)
         from pipeline.embed import EncodeConfig, encode_texts
@@ -117,17 +118,16 @@ def main() -> None:
         lm = load_lm("minilm", dtype="bf16")
         texts = realistic_texts(args.lm_sample)
         encode_texts(lm, texts[:32])  # warm-up
-        t = time.perf_counter()
-        encode_texts(lm, texts, EncodeConfig(batch_tokens=2048))
-        dt = time.perf_counter() - t
-        rows.append((f"minilm bf16 ({args.lm_sample} texts measured, extrapolated)", dt * n / args.lm_sample, n))
+        timed(f"minilm bf16 ({args.lm_sample} texts measured, extrapolated)",
+              lambda: encode_texts(lm, texts, EncodeConfig(batch_tokens=2048)), scale=n / args.lm_sample)
     finally:
         if not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
-    lm_s = rows[-1][1]
-    print(f"\n| path | texts | time (s) | texts/s | LM time / this |\n|---|---|---|---|---|")
-    for name, s, k in rows:
-        print(f"| {name} | {k:,} | {s:.1f} | {k / s:,.0f} | {lm_s / s:,.0f}x |")
+    lm_s, lm_c = rows[-1][1], rows[-1][2]
+    print("\n| path | texts | wall (s) | CPU (s) | texts/s (wall) | LM / this (wall) | LM / this (CPU) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, s, c, k in rows:
+        print(f"| {name} | {k:,} | {s:.1f} | {c:.1f} | {k / s:,.0f} | {lm_s / s:,.0f}x | {lm_c / c:,.0f}x |")
     print(f"\nload average after: {os.getloadavg()[0]:.1f} (2 cores)")
 
 
