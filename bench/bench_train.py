@@ -79,6 +79,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     ap.add_argument("--compile", action="store_true", help="also time the default path under torch.compile")
+    ap.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
+                    help="config overrides for every path, e.g. model.history=0 (the model before issue 10)")
     ap.add_argument("--paths", default=",".join(PATHS), help="comma-separated subset of: " + ", ".join(PATHS))
     args = ap.parse_args()
 
@@ -119,7 +121,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
             "vlp": {"mode": args.vlp}}
     if args.batch_size:
         base["train"] = {"batch_size": args.batch_size}
-    cfg = C.build(args.preset, base)
+    cfg = C.build(args.preset, base, args.set_items)
     bs = cfg.train.batch_size
     bank = TextBank.load(work, args.lm, progress=False) if args.vlp != "none" else None
     text_dim = bank.dim if bank is not None else None
@@ -152,7 +154,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
         prec, cl, splat, fused = PATHS[name]
         prec = low if prec == "auto-low" else P.resolve(prec, device)
         torch.manual_seed(0)
-        mcfg = C.apply(C.build(args.preset, base), {"model": {"splat": splat}})
+        mcfg = C.apply(C.build(args.preset, base, args.set_items), {"model": {"splat": splat}})
         module = TrainModule(mcfg, text_dim).to(device)
         if cl:
             module.model.channels_last()
@@ -160,7 +162,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
         paths[name] = (module, opt, prec, P.grad_scaler(prec, device), module)
     if args.compile:
         torch.manual_seed(0)
-        mcfg = C.build(args.preset, base)
+        mcfg = C.build(args.preset, base, args.set_items)
         module = TrainModule(mcfg, text_dim).to(device)
         module.model.channels_last()
         prec = P.resolve("auto", device)
@@ -224,7 +226,11 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     import os
 
     dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
-    print(f"\ntraining step, preset {args.preset}, batch {bs} x 6 cameras ({cfg.model.image_h}x{cfg.model.image_w}), "
+    from vlp.config import regime_of
+
+    print(f"\ntraining step, preset {args.preset} ({regime_of(cfg.model)}, history {cfg.model.history}"
+          f"{', overrides ' + ' '.join(args.set_items) if args.set_items else ''}), "
+          f"batch {bs} x 6 cameras ({cfg.model.image_h}x{cfg.model.image_w}), "
           f"{agents:.0f} ALP agents + {bs} SLP prompts per batch; {dev_name}, torch {torch.__version__}, threads "
           f"{torch.get_num_threads()}; medians of {args.steps} interleaved rounds after {args.warmup} warm-up; "
           f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
