@@ -200,3 +200,21 @@ def test_each_precision_trains_and_is_recorded_in_the_run(world, tmp_path, preci
     assert state["precision"] == precision
     assert ("scale" in state["scaler"]) == (precision == "fp16")  # the GradScaler's state, resumed with the run
     assert json.loads((tmp_path / "run" / "config.json").read_text())["_run"]["precision"] == precision
+
+
+@pytest.mark.slow  # ~2 min of compilation on 2 cores (4.7 min under load): run with -m slow
+def test_a_compiled_training_step_matches_the_eager_loss_and_resumes(world, tmp_path):
+    """train.compile (on in the small / base presets): the same losses as eager to bf16 rounding, and
+    --resume works from the checkpoint of the compiled run (the weights are the eager module's)."""
+    from vlp.train import train
+
+    cfg = cfg_for(world, train={"epochs": 1, "max_steps": 2, "compile": True})
+    train(cfg, tmp_path / "compiled", progress=False)
+    eager = cfg_for(world, train={"epochs": 1, "max_steps": 2})
+    train(eager, tmp_path / "eager", progress=False)
+    a, b = metrics(tmp_path / "compiled"), metrics(tmp_path / "eager")
+    assert [r["step"] for r in a] == [1, 2]
+    assert a[0]["loss"] == pytest.approx(b[0]["loss"], rel=0.02)  # step 1: the same weights and batch
+    cfg.train.max_steps = 3
+    out = train(cfg, tmp_path / "compiled", resume=True, progress=False)
+    assert out["step"] == 3

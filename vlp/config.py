@@ -107,7 +107,7 @@ class TrainConfig:
     device: str = "cpu"  # cpu | cuda
     precision: str = "auto"  # auto | fp32 | bf16 | fp16: autocast dtype for forward passes (auto: bf16 where the device runs it natively, else fp32; fp16 uses a GradScaler)
     channels_last: bool = True  # convolutions in NHWC memory layout (faster with oneDNN on CPU and cuDNN on GPU)
-    compile: bool = False  # torch.compile the driving model (measure first: see bench/bench_train.py)
+    compile: bool = False  # torch.compile the training step's forward (the small and base presets: on; ~25 % faster steps on CPU for a one-off ~20-90 s compile, cached on disk across runs; see docs/benchmarks.md)
 
 
 @dataclass

@@ -25,7 +25,10 @@ def native_bf16(device: torch.device | str) -> bool:
     """True when `device` has hardware bf16 matmul (so bf16 autocast is faster, not emulated)."""
     dev = torch.device(device)
     if dev.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
+        if not torch.cuda.is_available():
+            return False
+        major, _ = torch.cuda.get_device_capability(dev)
+        return major >= 8  # Ampere and later have bf16 tensor cores (torch's is_bf16_supported may say yes by emulation)
     cpu = getattr(torch, "cpu", None)
     for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
         fn = getattr(cpu, probe, None)

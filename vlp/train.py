@@ -350,10 +350,10 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
         step = int(ckpt["step"])
         set_rng_state(ckpt["rng"][min(dist.rank, len(ckpt["rng"]) - 1)])
     net = module
-    if cfg.train.compile:
-        net = torch.compile(module)
     if dist.enabled:
         net = nn.parallel.DistributedDataParallel(module, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
+    if cfg.train.compile:  # after DDP, as torch recommends; the weights stay `module`'s (checkpoints unchanged)
+        net = torch.compile(net)
     gather = bool(cfg.vlp.gather and dist.enabled)
 
     metrics_path = run / "metrics.jsonl"
