@@ -1,7 +1,8 @@
 """`python cli.py sql --work WORK "SELECT ..." [--format table|csv|json|parquet] [--out FILE]`
 
-Runs one read-only DuckDB query over the views samples, agents, lanes, cameras, prompts and
-embeddings of WORK (pipeline/sql.py). Output: an aligned table by default; csv / json to
+Runs one read-only DuckDB query over the views samples, agents, lanes, cameras, prompts,
+embeddings and results of WORK (pipeline/sql.py); `results` also reads the per-sample
+evaluation results under each `--results DIR` (run or experiment folders). Output: an aligned table by default; csv / json to
 stdout or --out; parquet needs --out. SQL errors print DuckDB's message, exit 2.
 A query over the embeddings is refused while a shard does not verify (`--no-verify` skips the
 check); `--timeout SECONDS` bounds a query, and Ctrl-C / SIGTERM stop it within a second.
@@ -18,6 +19,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default=None, help="write to FILE (atomically) instead of stdout; "
                                                     "not inside WORK")
     parser.add_argument("--threads", type=int, default=None, help="DuckDB threads (default: all cores)")
+    parser.add_argument("--results", action="append", default=[], metavar="DIR",
+                        help="also read eval-*.samples.parquet under DIR into the results view (repeatable; "
+                             "WORK itself is always searched)")
     parser.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
                         help="stop the query after this many seconds (exit 2); Ctrl-C stops it at any time")
     parser.add_argument("--no-verify", action="store_true",
@@ -41,6 +45,7 @@ def run(args) -> int:
 
     check_out(args.out, args.work)  # refuse a bad --out before running the query
     _exit_on_sigterm()
-    table = run_query(args.work, args.query, threads=args.threads, timeout=args.timeout, verify=not args.no_verify)
+    table = run_query(args.work, args.query, threads=args.threads, timeout=args.timeout, verify=not args.no_verify,
+                      results=args.results)
     write_result(table, args.format, out=args.out, work=args.work)
     return 0

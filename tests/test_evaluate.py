@@ -54,6 +54,8 @@ def world():
         "token": [f"a{i}" for i in range(len(agents_rows))],
         "sample_token": [r[0] for r in agents_rows],
         "category": [r[1] for r in agents_rows],
+        "label": ["car", "car", "barrier", "pedestrian"],
+        "num_lidar_pts": pa.array([5] * len(agents_rows), pa.int32()),
         "x": pa.array([r[2] for r in agents_rows], pa.float32()),
         "y": pa.array([r[3] for r in agents_rows], pa.float32()),
         "l": pa.array([r[4] for r in agents_rows], pa.float32()),
@@ -140,7 +142,68 @@ def test_uniad_protocol_keeps_all_samples_and_writes_its_own_file(setup):
     # per-step values at steps 2, 4, 6 over 4 samples: only v1 is off (5, 10, 15 m); v2's step 6 is masked
     assert res["L2"]["1s"] == pytest.approx(5 / 4) and res["L2"]["3s"] == pytest.approx(15 / 4)
     assert res["col"] == pytest.approx({"1s": 0.0, "2s": 25.0, "3s": 0.0, "avg": 25 / 3})
-    assert res["files"] == {"json": str(setup["run"] / "eval-val-uniad.json")}
+    assert res["files"] == {"json": str(setup["run"] / "eval-val-uniad.json"),
+                            "samples": str(setup["run"] / "eval-val-uniad.samples.parquet")}
+
+
+def test_vad_protocol_end_to_end_on_the_hand_made_world(setup):
+    """VAD also draws v1's barrier (category index 18, class barrier): 0.5 m deep at x = 5 m, it covers
+    grid rows 91..92, which the footprint reaches at steps 1 and 2 (rows 91-98, 86-93); the parked car
+    (rows 74..82) at steps 3..5 as in the default. v0's car (lidar y 44 m) is outside VAD's window, v3's
+    adult is not in VAD's lists. Headings are 0 throughout, so L2 on lidar positions equals the default's."""
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--protocol", "vad", "--plots", "0"]) == 0
+    res = json.loads((setup["run"] / "eval-val-vad.json").read_text())
+    assert res["protocol"] == "vad" and res["n_evaluated"] == 3
+    assert res["col"] == pytest.approx({"1s": 100 / 3, "2s": 100 / 3, "3s": 100 * (5 / 6) / 3,
+                                        "avg": (200 / 3 + 500 / 18) / 3})
+    for k, v in HAND_STP3_L2.items():
+        assert res["L2"][k] == pytest.approx(v, abs=1e-5)
+    assert (setup["run"] / "eval-val-vad.samples.parquet").exists()
+
+
+def test_vad_protocol_refuses_a_rotated_footprint(setup, capsys):
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--protocol", "vad",
+                     "--rotate-footprint", "--plots", "0"]) == 2
+    assert "axis-aligned" in capsys.readouterr().err
+
+
+def test_vad_protocol_names_the_agents_column_it_needs(setup, monkeypatch, capsys):
+    tables = world()
+    tables["agents"] = tables["agents"].drop(["num_lidar_pts"])
+    monkeypatch.setattr(ev, "load_table", lambda work, name: tables[name])
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--protocol", "vad", "--plots", "0"]) == 2
+    assert "agents table has no column 'num_lidar_pts'" in capsys.readouterr().err
+
+
+def test_curb_rate_counts_steps_whose_footprint_crosses_a_boundary(setup):
+    """v1 has a road boundary along y = -4 (and a lane divider along y = 2, not a boundary). A prediction
+    drifting right, (2.5 k, -k), heads atan2(-1, 2.5) = -21.8 deg; the rotated footprint (centre 1.44 m ahead)
+    spans y in [-k - 2.15, -k + 1.08], so it meets y = -4 at k = 2..5 (at k = 6 it lies wholly beyond)."""
+    traj = setup["fake"]["traj"].copy()
+    traj[1, :, 1] = -np.arange(1, 7)
+    setup["fake"]["traj"] = traj
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0"]) == 0
+    res = json.loads((setup["run"] / "eval-val.json").read_text())
+    assert res["curb"] == pytest.approx({"1s": 100 * (1 / 2) / 3, "2s": 100 * (3 / 4) / 3, "3s": 100 * (4 / 6) / 3,
+                                         "avg": 100 * (1 / 2 + 3 / 4 + 4 / 6) / 9})
+    assert res["gt_curb"]["avg"] == 0.0 and res["per_step"]["curb"][5] == 0.0
+
+
+def test_per_sample_results_hold_every_step_with_its_scene(setup):
+    import pyarrow.parquet as pq
+
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0"]) == 0
+    t = pq.read_table(setup["run"] / "eval-val.samples.parquet").to_pydict()
+    assert len(t["sample_token"]) == 4 * 6 and set(t["run"]) == {"run"} and set(t["protocol"]) == {"stp3"}
+    v1 = [i for i, tok in enumerate(t["sample_token"]) if tok == "v1"]
+    assert [t["step"][i] for i in v1] == list(range(6)) and t["scene_name"][v1[0]] == "scene-v1"
+    assert [t["l2"][i] for i in v1] == pytest.approx([2.5, 5.0, 7.5, 10.0, 12.5, 15.0])  # GT stops, pred 5 m/s
+    assert [t["col"][i] for i in v1] == [False, False, True, True, True, False]  # the parked car, steps 3..5
+    assert [t["evaluated"][i] for i, tok in enumerate(t["sample_token"]) if tok == "v2"] == [False] * 6
+    # the horizon values are means of these rows: L2 1s over the evaluated samples' first two steps
+    l2_1s = [t["l2"][i] for i in range(len(t["l2"])) if t["evaluated"][i] and t["step"][i] < 2]
+    res = json.loads((setup["run"] / "eval-val.json").read_text())
+    assert np.mean(l2_1s) == pytest.approx(res["L2"]["1s"], abs=1e-6)
 
 
 def test_inference_params_differing_from_the_preset_without_vlp_are_flagged(setup, capsys):
@@ -207,14 +270,16 @@ def test_baselines_on_tables_built_from_a_nuscenes_format_dataroot(tmp_path, cap
 
     assert cli.main(["evaluate", "--baseline", "const-vel", "--work", str(work), "--split", "val", "--plots", "1"]) == 0
     res = json.loads((work / "baselines" / "const-vel" / "eval-val.json").read_text())
-    # 8 val keyframes, only the first two have 6 future keyframes. Constant velocity (5 m/s) vs GT:
-    # sample 0 errors 0, 0, 2.5, 5, 7.5, 10; sample 1 errors 0, 2.5, 5, 7.5, 10, 12.5.
+    # 8 val keyframes, only the first two have 6 future keyframes. The ego status is past-only: the
+    # scene's first keyframe has no earlier pose, so its speed is 0 (no peeking at the next keyframe),
+    # and constant velocity stays put: errors 2.5, 5, 5, 5, 5, 5. Sample 1 (5 m/s from the pose 0.5 s
+    # before) errors 0, 2.5, 5, 7.5, 10, 12.5.
     assert (res["n_samples"], res["n_evaluated"], res["n_excluded_no_full_future"]) == (8, 2, 6)
-    assert res["L2"]["1s"] == pytest.approx(0.625, abs=1e-4)
-    assert res["L2"]["3s"] == pytest.approx((25 / 6 + 37.5 / 6) / 2, abs=1e-4)
-    # footprints reach the car at steps 4-6 (sample 0) and 3-5 (sample 1)
-    assert res["col"]["2s"] == pytest.approx(100 * (1 / 4 + 2 / 4) / 2)
-    assert res["col"]["3s"] == pytest.approx(50.0)
+    assert res["L2"]["1s"] == pytest.approx((3.75 + 1.25) / 2, abs=1e-4)
+    assert res["L2"]["3s"] == pytest.approx((27.5 / 6 + 37.5 / 6) / 2, abs=1e-4)
+    # sample 0 never moves (no collision); sample 1's footprints reach the car at steps 3-5
+    assert res["col"]["2s"] == pytest.approx(100 * (0 + 2 / 4) / 2)
+    assert res["col"]["3s"] == pytest.approx(100 * (0 + 3 / 6) / 2)
     assert res["files"]["bev_png"].endswith("eval-val-bev.png")
     assert cli.main(["evaluate", "--baseline", "ego-mlp", "--work", str(work), "--split", "val", "--plots", "0"]) == 0
     cfg = json.loads((work / "baselines" / "ego-mlp" / "config.json").read_text())

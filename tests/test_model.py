@@ -41,13 +41,15 @@ def tiny_batch(cfg, B=2, seed=0):
     K[1] *= m.image_h / 900
     yaws = (0, -55, 55, 180, 110, -110)
     T = torch.tensor(np.stack([yaw_cam2ego(y) for y in yaws]), dtype=torch.float32)
-    return {
+    b = {
         "images": torch.randint(0, 256, (B, 6, 3, m.image_h, m.image_w), generator=g, dtype=torch.uint8),
         "intrinsics": K.expand(B, 6, 3, 3).clone(),
         "cam2ego": T.expand(B, 6, 4, 4).clone(),
         "command": torch.tensor([2, 0][:B] + [1] * max(0, B - 2)),
         "ego_status": torch.randn(B, 6, generator=g),
+        "can_bus": torch.randn(B, 9, generator=g),
     }
+    return _with_history(cfg, b, m.history, seed=seed + 1) if m.history else b
 
 
 def test_forward_returns_the_contract_shapes():
@@ -109,7 +111,7 @@ def test_points_behind_the_range_or_above_the_height_limit_are_dropped():
 
 
 def test_ego_status_is_ignored_unless_the_flag_is_on():
-    cfg = C.build("tiny")
+    cfg = C.build("tiny", {"model": {"use_ego_status": False}})
     torch.manual_seed(0)
     off = DrivingModel(cfg.model).eval()
     b = tiny_batch(cfg)
@@ -156,3 +158,123 @@ def test_config_round_trips_through_its_json():
     cfg = C.build("small", set_items=["vlp.w_alp=0.5"])
     again = C.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert again == cfg
+
+
+def _lift_inputs(cfg, seed=0):
+    """Depth probabilities, features and frustum points of the tiny model on the tiny batch."""
+    torch.manual_seed(seed)
+    model = DrivingModel(cfg.model)
+    b = tiny_batch(cfg, B=2, seed=seed)
+    m = cfg.model
+    B, N = 2, 6
+    fH, fW = m.image_h // model.backbone.stride, m.image_w // model.backbone.stride
+    dp = torch.randn(B, N, m.depth_bins, fH, fW).softmax(2).requires_grad_()
+    ft = torch.randn(B, N, m.image_channels, fH, fW).requires_grad_()
+    pts = model.lift.geometry(b["intrinsics"], b["cam2ego"], (fH, fW), (m.image_h, m.image_w))
+    return model.lift, dp, ft, pts
+
+
+def test_the_matmul_splat_sums_exactly_what_the_index_add_reference_sums():
+    cfg = C.build("tiny")
+    lift, dp, ft, pts = _lift_inputs(cfg)
+    ref = lift.splat_index_add(dp, ft, pts)  # (B, C, H, W)
+    g_ref = torch.autograd.grad((ref * torch.arange(ref.numel()).view_as(ref).sin()).sum(), (dp, ft))
+    out = lift.splat_matmul(dp, ft, pts)
+    g_out = torch.autograd.grad((out * torch.arange(out.numel()).view_as(out).sin()).sum(), (dp, ft))
+    assert out.shape == ref.shape == (2, cfg.model.image_channels, cfg.model.bev_h, cfg.model.bev_w)
+    assert ref.abs().sum() > 0 and (ref != 0).float().mean() > 0.05  # the cameras do fill the grid
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(g_out, g_ref):  # the gradients reach depth and features alike
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_channels_last_and_bf16_autocast_keep_the_models_outputs():
+    from vlp import precision as P
+
+    cfg = C.build("tiny")
+    torch.manual_seed(0)
+    model = DrivingModel(cfg.model).eval()
+    b = tiny_batch(cfg)
+    with torch.no_grad():
+        ref = model(b)
+        model.channels_last()
+        cl = model(b)
+        with P.autocast("bf16", "cpu"):
+            half = model(b)
+    assert cl["bev"].is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(cl["traj"], ref["traj"], rtol=1e-4, atol=1e-4)
+    assert half["traj"].dtype == torch.float32  # the waypoint head stays float32 under autocast
+    assert half["bev"].dtype == torch.bfloat16  # ... while the convolutions ran in bf16
+    err = (half["traj"] - ref["traj"]).abs().max() / ref["traj"].abs().max()
+    assert 0 < err < 0.05, err  # bf16 changes the numbers a little, not the model
+
+
+def test_precision_auto_resolves_per_device_and_bad_names_are_refused():
+    from vlp import precision as P
+
+    assert P.resolve("auto", "cpu") == ("bf16" if P.native_bf16("cpu") else "fp32")
+    assert P.resolve("fp32", "cpu") == "fp32" and P.resolve("fp16", "cpu") == "fp16"
+    assert P.grad_scaler("fp16", "cpu").is_enabled() and not P.grad_scaler("bf16", "cpu").is_enabled()
+    with pytest.raises(VLPError, match="train.precision"):
+        C.build("tiny", set_items=["train.precision=fp8"])
+    with pytest.raises(VLPError, match="model.splat"):
+        C.build("tiny", set_items=["model.splat=scatter"])
+
+
+def _with_history(cfg, b, K, seed=1):
+    """`b` plus K history frames (random images, the same rig, 3 m behind per step), CAN bus and past trajectory."""
+    g = torch.Generator().manual_seed(seed)
+    B = b["images"].shape[0]
+    T = torch.eye(4).expand(B, K, 4, 4).clone()
+    T[..., 0, 3] = -torch.arange(1, K + 1, dtype=torch.float32) * 3.0  # history frames 3 m behind per step
+    return dict(b, hist_images=torch.randint(0, 256, (B, K, *b["images"].shape[1:]), generator=g, dtype=torch.uint8),
+                hist_intrinsics=b["intrinsics"][:, None].expand(B, K, 6, 3, 3).clone(),
+                hist_cam2ego=b["cam2ego"][:, None].expand(B, K, 6, 4, 4).clone(), hist_T=T,
+                hist_can_bus=torch.randn(B, K, 9, generator=g), can_bus=torch.randn(B, 9, generator=g),
+                ego_hist=torch.randn(B, 4, 2, generator=g), ego_hist_mask=torch.ones(B, 4, dtype=torch.bool))
+
+
+def test_camera_only_reads_nothing_derived_from_the_ego_poses_and_camera_ego_does():
+    from vlp.config import REGIMES, regime_of
+
+    for regime in ("camera-only", "camera+ego"):
+        cfg = C.build("tiny", {"model": {**REGIMES[regime], "history": 2, "use_ego_hist": regime == "camera+ego"}})
+        assert regime_of(cfg.model) == regime
+        torch.manual_seed(0)
+        model = DrivingModel(cfg.model).eval()
+        b = _with_history(cfg, tiny_batch(cfg), 2)
+        poses_changed = dict(b, hist_T=b["hist_T"] + torch.tensor([[0, 0, 0, 2.0]] + [[0.0] * 4] * 3),
+                             can_bus=b["can_bus"] + 3, hist_can_bus=b["hist_can_bus"] + 3, ego_status=b["ego_status"] + 3,
+                             ego_hist=b["ego_hist"] + 3)
+        with torch.no_grad():
+            same = torch.equal(model(b)["traj"], model(poses_changed)["traj"])
+        assert same == (regime == "camera-only"), regime
+
+
+def test_history_bevs_have_no_gradient_keep_batchnorm_stats_and_are_aligned_by_the_poses(monkeypatch):
+    cfg = C.build("tiny", {"model": {"history": 2, "align_history": True}})
+    torch.manual_seed(0)
+    model = DrivingModel(cfg.model).train()
+    b = _with_history(cfg, tiny_batch(cfg), 2)
+    seen = []
+    real = model.encode
+
+    def spy(images, intrinsics, cam2ego, can_bus=None):
+        seen.append((torch.is_grad_enabled(), model.training, cam2ego.clone()))
+        return real(images, intrinsics, cam2ego, can_bus)
+
+    monkeypatch.setattr(model, "encode", spy)
+    bn = model.bev_encoder[0][1]
+    model(b)  # one pass: the current frame (grad, train mode) then the history (no grad, eval mode)
+    (g0, t0, _), (g1, t1, hist_cam) = seen
+    assert (g0, t0) == (True, True) and (g1, t1) == (False, False) and model.training
+    want = (b["hist_T"][:, :, None] @ b["hist_cam2ego"]).flatten(0, 1)  # (B*K, 6, 4, 4) in the current ego frame
+    torch.testing.assert_close(hist_cam, want)
+    assert hist_cam[:, :, 0, 3].min() < -2.0  # 3 m behind: the cameras moved back
+    before = bn.running_mean.clone()
+    with torch.no_grad():
+        model.history_bev(b)
+    assert torch.equal(bn.running_mean, before)  # eval-mode BN: the no-grad history does not move the stats
+    out = model(b)
+    out["traj"].sum().backward()
+    assert model.temporal[0].weight.grad is not None and model.temporal[0].weight.grad.abs().sum() > 0

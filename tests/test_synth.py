@@ -98,6 +98,10 @@ def test_all_tables_maps_and_images_exist(synth_root, db):
         im = Image.open(synth_root / sd["filename"])
         assert im.size == (sd["width"], sd["height"]) == (160, 90)
     assert all((synth_root / sd["filename"]).is_file() for sd in cams)
+    lidar = [sd for sd in db["sample_data"] if sd["fileformat"] == "pcd"]
+    assert len(lidar) == len(db["sample"])
+    sizes = [(synth_root / sd["filename"]).stat().st_size for sd in lidar]  # float32 x 5 per point
+    assert all(n > 0 and n % 20 == 0 for n in sizes)
 
 
 def test_every_token_resolves(db):
@@ -404,6 +408,21 @@ def test_vlp_splits_cover_every_scene_once_per_city(db, synth_root):
     assert {loc[n] for n in sp["val"]} == {loc[n] for n in sp["train"]} == {"boston-seaport", "singapore-onenorth"}
 
 
+def test_val_scenes_sets_the_split_sizes_of_the_default_benchmark():
+    """`synth --scenes 44 --val-scenes 16`: 16 val scenes (8 a city) and the 28 train scenes of `--scenes 36`."""
+    from data.synth import SynthConfig, _check_args, _splits
+
+    names = {loc: [f"{loc}-{i}" for i in range(22)] for loc in ("boston-seaport", "singapore-onenorth")}
+    sp = _splits(names, SynthConfig(scenes=44, val_scenes=16))
+    assert len(sp["val"]) == 16 and len(sp["train"]) == 28
+    assert sum(n.startswith("boston") for n in sp["val"]) == 8
+    old = _splits({loc: v[:18] for loc, v in names.items()}, SynthConfig(scenes=36))  # the former default
+    assert (len(old["train"]), len(old["val"])) == (28, 8)
+    for bad in (-1, 43):
+        with pytest.raises(VLPError, match="--val-scenes"):
+            _check_args(SynthConfig(scenes=44, val_scenes=bad))
+
+
 # ----------------------------------------------------------------------------- cameras and rendering
 
 
@@ -462,6 +481,134 @@ def test_a_box_lands_where_the_calibration_says(tmp_path):
     assert not ((img[..., 0] > 120) & (img[..., 2] > 120) & (img[..., 1] < 70)).any()
     img = np.asarray(r.render_view("CAM_BACK", ego, [(back, size, ego[2], (255, 0, 255))]).convert("RGB"))
     assert ((img[..., 0] > 120) & (img[..., 2] > 120) & (img[..., 1] < 70)).sum() > 100
+
+
+def _waiting_at_a_red_light(max_scenes: int = 16):
+    """The first keyframe (of seed 0's scenes) where the ego stands still, first in line, with the
+    nearest traffic light ahead of its approach red: -> (city map, sim, keyframe, light index)."""
+    from data.synth_map import build_city
+    from data.synth_sim import SimConfig, simulate_scene
+
+    maps = {}
+    for i in range(max_scenes):
+        loc = ("boston-seaport", "singapore-onenorth")[i % 2]
+        cm = maps.setdefault(loc, build_city(loc))
+        sim = simulate_scene(cm, np.random.default_rng([0, i, 0]), SimConfig())
+        lt = cm.traffic_lights()
+        for k, st in enumerate(sim.key_steps):
+            if sim.ego_v[st] > 0.1:
+                continue
+            xy, yaw = sim.ego_xy[st], sim.ego_yaw[st]
+            u, n = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+            fwd, lat = (lt["xy"] - xy) @ u, (lt["xy"] - xy) @ n
+            facing = np.abs((lt["heading"] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.35  # lamps face the ego
+            ahead = np.nonzero(facing & (fwd > 3) & (fwd < 45) & (np.abs(lat) < 15))[0]
+            if not len(ahead):
+                continue
+            j = ahead[np.argmin(fwd[ahead])]
+            red = cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1], float(sim.t[st]))[0] == cm.RED
+            o = sim.xy[k][sim.present[k]] - xy
+            first_in_line = not ((o @ u > 0) & (o @ u < fwd[j]) & (np.abs(o @ n) < 2.5)).any()
+            if red and first_in_line:
+                return cm, sim, k, j
+    pytest.fail(f"no keyframe in {max_scenes} scenes where the ego waits first in line at a red light")
+
+
+def test_an_ego_stopped_at_a_red_light_sees_the_red_lamp_in_cam_front():
+    from data.synth import camera_rig
+    from data.synth_render import SceneRenderer
+
+    W, H = 400, 225
+    cm, sim, k, j = _waiting_at_a_red_light()
+    r = SceneRenderer(cm, camera_rig((W, H)), (W, H))
+    st = sim.key_steps[k]
+    pose = (float(sim.ego_xy[st, 0]), float(sim.ego_xy[st, 1]), float(sim.ego_yaw[st]))
+
+    def lamp_pixels(t):
+        img = np.asarray(r.render(channel="CAM_FRONT", pose=pose, sim=sim, k=k, t=t).convert("RGB")).astype(int)
+        centres, *_, state = r.light_lamps(t)
+        u, v, depth = r.project("CAM_FRONT", pose, centres[j:j + 1])[0]
+        assert depth > 0 and 0 <= u < W and 0 <= v < H, "the light the ego waits at is in CAM_FRONT"
+        win = img[int(v) - 2:int(v) + 3, int(u) - 2:int(u) + 3].reshape(-1, 3)
+        return win, int(state[j])
+
+    win, state = lamp_pixels(float(sim.t[st]))
+    assert state == cm.RED
+    red = (win[:, 0] > 180) & (win[:, 1] < 90) & (win[:, 2] < 90)
+    assert red.sum() >= 4, win
+    # the same view while that light is green: the lit lamp is green, drawn lower (no red there)
+    t_green = next(t for t in float(sim.t[st]) + np.arange(0.0, 40.0, 0.5)
+                   if cm.light_state(cm.traffic_lights()["node"][j:j + 1], cm.traffic_lights()["approach"][j:j + 1],
+                                     t)[0] == cm.GREEN_STATE)
+    win, state = lamp_pixels(t_green)
+    assert state == cm.GREEN_STATE
+    assert ((win[:, 1] > 180) & (win[:, 0] < 120)).sum() >= 4 and not ((win[:, 0] > 180) & (win[:, 1] < 90)).any()
+
+
+def _stop_causes(n_scenes: int) -> dict:
+    """Every keyframe where the ego stands still, by what the cameras show ahead of it: a vehicle or
+    object in its lane within 15 m, a pedestrian on a crossing within 25 m, a red or amber lamp
+    facing it within 45 m; else "none"."""
+    import collections
+
+    import shapely
+
+    from data.synth_map import build_city
+    from data.synth_sim import SimConfig, simulate_scene
+
+    maps, out = {}, collections.Counter()
+    for i in range(n_scenes):
+        loc = ("boston-seaport", "singapore-onenorth")[i % 2]
+        cm = maps.setdefault(loc, build_city(loc))
+        crossings = shapely.STRtree(shapely.buffer(shapely.polygons([c["polygon"] for c in cm.crossings]), 1.0))
+        sim = simulate_scene(cm, np.random.default_rng([0, i, 0]), SimConfig())
+        lt = cm.traffic_lights()
+        for k, st in enumerate(sim.key_steps):
+            if sim.ego_v[st] > 0.1:
+                continue
+            xy, yaw = sim.ego_xy[st], sim.ego_yaw[st]
+            u, n = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+            f, lat = (sim.xy[k] - xy) @ u, (sim.xy[k] - xy) @ n
+            here = sim.present[k] & (f > 0)
+            walker = here & (sim.role == 2) & (f < 25)
+            on_crossing = len(crossings.query(shapely.points(sim.xy[k, walker]), predicate="intersects")[0]) > 0
+            fw, la = (lt["xy"] - xy) @ u, (lt["xy"] - xy) @ n
+            facing = np.abs((lt["heading"] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.6
+            ahead = np.nonzero(facing & (fw > 3) & (fw < 45) & (np.abs(la) < 15))[0]
+            j = ahead[np.argmin(fw[ahead])] if len(ahead) else None
+            if (here & (sim.role != 2) & (f < 15) & (np.abs(lat) < 2.0)).any():
+                out["lead object"] += 1
+            elif on_crossing:
+                out["pedestrian on a crossing"] += 1
+            elif j is not None and cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1],
+                                                  float(sim.t[st]))[0] != cm.GREEN_STATE:
+                out["red or amber light"] += 1
+            else:
+                out["none"] += 1
+    return dict(out)
+
+
+def test_every_stop_of_the_ego_has_a_cause_drawn_in_front_of_it():
+    causes = _stop_causes(16)
+    assert sum(causes.values()) > 50 and causes.get("red or amber light", 0) > 10, causes
+    assert causes.get("none", 0) == 0, causes
+
+
+def test_light_states_follow_the_signal_plan_the_drivers_obey():
+    from data.synth_map import build_city
+
+    cm = build_city("boston-seaport")
+    lt = cm.traffic_lights()
+    assert len(lt["node"]) == len({(sl["node"], sl["approach"]) for sl in cm.stop_lines})  # one per approach
+    cycle = 2 * (cm.GREEN + cm.CLEAR)
+    t = np.arange(0.0, 2 * cycle, 0.25)  # two whole cycles
+    for nd, ap in list(zip(lt["node"], lt["approach"]))[:8]:
+        s_ = np.array([cm.light_state(np.array([nd]), np.array([ap]), float(x))[0] for x in t])
+        stop = np.array([cm.light_red(np.array([nd]), np.array([ap]), float(x))[0] for x in t])
+        assert ((s_ != cm.GREEN_STATE) == stop).all()  # amber and red: the simulated drivers stop
+        share = np.bincount(s_, minlength=3) / len(t)
+        # per 28 s cycle: 12 s green, 2 s amber (this approach's clearance), 14 s red
+        assert share == pytest.approx([14 / 28, 2 / 28, 12 / 28], abs=0.01)
 
 
 def test_near_plane_clipping_keeps_the_visible_part():

@@ -18,6 +18,7 @@ from data.errors import VLPError
 
 PRESET_DIR = Path(__file__).parent / "presets"
 VLP_MODES = ("none", "slp", "alp", "alp,slp")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
 @dataclass
@@ -34,6 +35,7 @@ class ModelConfig:
     depth_max: float = 45.0  # metres, last depth bin centre
     depth_bins: int = 44  # number of discrete depths per pixel
     z_range: tuple = (-4.0, 4.0)  # metres (ego frame, up): frustum points outside are dropped
+    splat: str = "matmul"  # matmul: BEV = S @ features with S the per-batch (cell x pixel) depth-weight matrix (dense, fast on CPU/GPU matmul units); index_add: the outer product summed per cell (the reference; same numbers)
     # BEV grid (vlp/grid.py convention) over VAD's range
     x_range: tuple = (-30.0, 30.0)  # metres, forward
     y_range: tuple = (-15.0, 15.0)  # metres, left
@@ -48,9 +50,29 @@ class ModelConfig:
     planner_heads: int = 4  # attention heads (bev_channels must be divisible)
     planner_ffn: int = 256  # hidden width of the decoder FFN
     dropout: float = 0.0  # dropout in the planner decoder
-    use_ego_status: bool = False  # feed ego status (vx, vy, ax, ay, yaw_rate, speed) to the query; off: it alone solves much of open-loop nuScenes
+    # what the model sees besides the current cameras (the hosts' inputs). `regime_of` names the combination:
+    # camera-only when nothing derived from the ego poses reaches the model, else camera+ego (the default,
+    # as VAD / UniAD); `train --regime camera-only` turns the pose-derived inputs off together.
+    history: int = 1  # previous keyframes whose BEVs (computed without gradients, BN in eval mode, as VAD) are fused with the current BEV
+    align_history: bool = True  # splat each history frame into the *current* ego frame using the ego poses (camera+ego); off: each in its own ego frame
+    use_can_bus: bool = True  # CAN-bus MLP (samples.can_bus: speed, accelerations, yaw rate, pose delta; past only) added to every BEV cell (VAD/UniAD)
+    use_ego_status: bool = True  # ego status (vx, vy, ax, ay, yaw_rate, speed; past only) into the planner's ego query
+    use_ego_hist: bool = False  # VAD's optional past ego trajectory (the previous 4 keyframes' positions) into the ego query
+    bev_pos: bool = True  # a learned projection of the cells' sine positional encoding added to the lifted BEV (the features ALP pools know where they are)
     fut_steps: int = 6  # future waypoints per command (3 s at 2 Hz)
     num_commands: int = 3  # right, left, straight (VAD's order)
+
+
+REGIMES = {  # train --regime NAME sets these model fields together
+    "camera-only": {"align_history": False, "use_can_bus": False, "use_ego_status": False, "use_ego_hist": False},
+    "camera+ego": {"align_history": True, "use_can_bus": True, "use_ego_status": True},
+}
+
+
+def regime_of(m: "ModelConfig") -> str:
+    """camera-only when no input derived from the ego poses reaches the model at inference."""
+    posed = m.use_can_bus or m.use_ego_status or m.use_ego_hist or (m.history > 0 and m.align_history)
+    return "camera+ego" if posed else "camera-only"
 
 
 @dataclass
@@ -60,6 +82,7 @@ class VLPConfig:
     w_slp: float = 1.0  # weight of L_slp
     lane_width_m: float = 1.0  # width of a lane element's thin polyline mask for ALP
     gather: bool = False  # all-gather contrastive features across DDP ranks for more negatives
+    negatives: int = 0  # K texts drawn from the text bank per step as extra ALP / SLP negatives (0: in-batch only)
 
 
 @dataclass
@@ -76,11 +99,15 @@ class TrainConfig:
     w_occ: float = 1.0  # weight of the occupancy loss
     focal_gamma: float = 2.0  # focal loss gamma for occupancy (0: plain BCE)
     occ_pos_weight: float = 2.0  # extra weight on positive occupancy cells (sparse classes)
+    w_depth: float = 0.0  # weight of the training-only depth loss on the Lift-Splat bins from LIDAR_TOP points (vlp/depth.py); 0: off
     seed: int = 0
     num_workers: int = 0  # DataLoader workers (0: load in the training process)
     threads: int = 0  # torch intra-op threads (0: torch's default; 1 is often faster on a busy shared machine)
     log_every: int = 1  # write a metrics.jsonl row every N steps
     device: str = "cpu"  # cpu | cuda
+    precision: str = "auto"  # auto | fp32 | bf16 | fp16: autocast dtype for forward passes (auto: bf16 where the device runs it natively, else fp32; fp16 uses a GradScaler)
+    channels_last: bool = True  # convolutions in NHWC memory layout (faster with oneDNN on CPU and cuDNN on GPU)
+    compile: bool = False  # torch.compile the training step's forward (the small and base presets: on; ~25 % faster steps on CPU for a one-off ~20-90 s compile, cached on disk across runs; see docs/benchmarks.md)
 
 
 @dataclass
@@ -92,7 +119,8 @@ class DataConfig:
     train_split: str = "train"  # split spec (data/splits.py): train, val, city:boston, train&city:boston, ...
     val_split: str = "val"
     skip_missing: bool = False  # drop samples with a missing image file (counted) instead of failing
-    cache_images: bool = True  # keep the resized uint8 images + rasterised GT in memory after the first epoch (training process only: off when train.num_workers > 0)
+    cache_images: bool = True  # keep the rasterised GT (and, without image_cache, the decoded images) in memory after the first epoch (training process only: off when train.num_workers > 0)
+    image_cache: bool = True  # decode + resize every camera JPEG once into WORK/cache/images/ (content-addressed uint8 .npy shards, memory-mapped by every run and DataLoader worker)
 
 
 @dataclass
@@ -214,5 +242,13 @@ def validate(cfg: Config) -> None:
         raise VLPError("config model.depth_*: need depth_bins >= 1 and depth_max > depth_min")
     if cfg.train.device not in ("cpu", "cuda"):
         raise VLPError(f"config train.device: {cfg.train.device!r} is not cpu or cuda")
+    if cfg.train.precision not in PRECISIONS:
+        raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
+    if m.history < 0:
+        raise VLPError(f"config model.history={m.history}: must be >= 0 previous keyframes")
+    if m.splat not in ("matmul", "index_add"):
+        raise VLPError(f"config model.splat: {m.splat!r} is not matmul or index_add")
+    if cfg.vlp.negatives < 0:
+        raise VLPError(f"config vlp.negatives: {cfg.vlp.negatives} must be >= 0")
     if cfg.train.batch_size < 1 or cfg.train.epochs < 1:
         raise VLPError("config train.batch_size and train.epochs must be >= 1")

@@ -3,13 +3,21 @@
     python cli.py experiment planning --dataroot D --work W --out runs/exp --seeds 3
     python cli.py experiment new-city ...        # train Boston -> test Singapore, and the reverse
     python cli.py experiment prompt-fields ...   # VLP with each prompt field group dropped
-    python cli.py experiment lm ...              # VLP with every LM present in the cache
+    python cli.py experiment lm ...              # VLP with minilm, mpnet, random, shuffled:minilm, fields (+ other caches)
     python cli.py experiment long-tail ...       # the planning runs on samples with long-tail agents
     python cli.py experiment planning ... --quick  # a smoke run: 1 seed, a few steps
 
-The default benchmark dataset is `python cli.py synth --out D --scenes 36 --seed 0` (both cities,
-400x225 camera JPEGs: 1,440 keyframes, 1,120 train and 320 val samples); `planning` on it took 1 h 41 min
-on 2 cores with --jobs 2 (docs/results.md). `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
+The default benchmark dataset is `python cli.py synth --out D --scenes 44 --val-scenes 16 --seed 0`
+(both cities, 400x225 camera JPEGs: 1,760 keyframes; 28 train scenes = 1,120 train samples, 16 val
+scenes = 640 val samples). It is sized for evidence: the tables' 95 % intervals resample val *scenes*
+(frames of a scene are not independent), and 16 scenes (the former 36-scene default had 8) make them
+meaningful at the same training cost (as many train samples, 1,120, so the same optimizer steps; only
+evaluation doubles). `planning` on the former 36-scene dataset took 1 h 41 min on 2 cores with
+--jobs 2 (docs/results.md). `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
+
+Every table gives, per row, the paired difference to its baseline (same sample, same seed) with a
+95 % interval from a scene-clustered bootstrap pooling the seeds and its p-value (vlp/stats.py),
+and the curb collision rate (Curb%) beside L2 and Col%.
 
 Resumable: rerun the same command and finished runs are not retrained. Runs the experiments share
 (baseline, VLP full/minilm) are trained once. `--jobs 2` runs two trainings side by side.
@@ -17,6 +25,15 @@ Resumable: rerun the same command and finished runs are not retrained. Runs the 
 from __future__ import annotations
 
 import argparse
+
+
+def _regime_items(args) -> list[str]:
+    """--regime NAME as `--set model.*` items (vlp.config.REGIMES)."""
+    if not getattr(args, "regime", None):
+        return []
+    from vlp.config import REGIMES
+
+    return [f"model.{k}={str(v).lower()}" for k, v in REGIMES[args.regime].items()]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,7 +52,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
     p.add_argument("--max-steps", type=int, help="stop each training after N steps")
     p.add_argument("--batch-size", type=int)
-    p.add_argument("--protocol", choices=("stp3", "uniad"), default="stp3")
+    p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
+                   help="evaluation protocol of every run (cli.py evaluate --protocol); default stp3")
+    p.add_argument("--regime", choices=["camera+ego", "camera-only"],
+                   help="the model's inputs for every run (default: the preset's, camera+ego); part of the runs' keys")
     p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
                    help="config override passed to every training run (repeatable)")
     p.add_argument("--jobs", type=int, default=1,
@@ -58,7 +78,7 @@ def run(args) -> int:
         raise VLPError("--jobs must be >= 1")
     setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=Path(args.out), lm=args.lm,
                   seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
-                  batch_size=args.batch_size, set_items=args.set_items, protocol=args.protocol,
+                  batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
                   jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()))
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1

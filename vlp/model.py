@@ -6,7 +6,13 @@
   cam2ego    (B, N, 4, 4) float (camera frame: x right, y down, z forward -> current ego frame)
   command    (B,) long (0 right, 1 left, 2 straight)
   ego_status (B, 6) float (only read when `use_ego_status`)
-and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "occ_logits": (B, K, H, W)}`.
+  can_bus    (B, 9) float (only read when `use_can_bus`; added to every BEV cell, as VAD/UniAD)
+  ego_hist   (B, 4, 2) + ego_hist_mask (B, 4) (only read when `use_ego_hist`)
+  hist_images (B, K, N, 3, H, W), hist_intrinsics, hist_cam2ego (each in its own ego frame), hist_T
+             (B, K, 4, 4: history ego frame -> current), hist_can_bus (only when `history` = K > 0)
+and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "occ_logits": (B, K, H, W),
+"depth_logits": (B, N, D, fH, fW)}`. In the camera-only regime (`vlp.config.regime_of`) the model reads
+nothing derived from the ego poses: no status, no CAN bus, and history frames in their own frames.
 The BEV map follows `vlp/grid.py` (rows along x forward from x_min, columns along y left from y_min).
 The model holds no VLP parts: the adapters and logit scales live in the losses, so the
 inference model is the baseline's, parameter for parameter.
@@ -27,8 +33,17 @@ import torch.nn.functional as F
 from vlp.config import ModelConfig
 from vlp.grid import BEVGrid
 
+CAN_BUS_DIM = 9  # samples.can_bus (data/tables.py)
+HIST_STEPS = 4  # samples.ego_hist_traj: the previous 4 keyframes (2 s)
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
+
+
+def _autocast_dtype(device: torch.device):
+    """The autocast dtype active for `device`, or None outside autocast."""
+    if not torch.is_autocast_enabled(device.type):
+        return None
+    return torch.get_autocast_dtype(device.type)
 
 
 def grid_of(cfg: ModelConfig) -> BEVGrid:
@@ -75,6 +90,7 @@ class LiftSplat(nn.Module):
         self.grid = grid_of(cfg)
         self.z_range = tuple(cfg.z_range)
         self.depth_net = nn.Conv2d(in_channels, self.D + self.C, 1)
+        self.method = cfg.splat
         self.register_buffer("depths", torch.linspace(cfg.depth_min, cfg.depth_max, self.D), persistent=False)
 
     def geometry(self, intrinsics, cam2ego, feat_hw: tuple, image_hw: tuple):
@@ -105,6 +121,12 @@ class LiftSplat(nn.Module):
 
     def splat(self, depth_prob, feats, pts):
         """depth_prob (B, N, D, fH, fW), feats (B, N, C, fH, fW), pts (B, N, D, fH, fW, 3) -> (B, C, H, W)."""
+        if self.method == "index_add":
+            return self.splat_index_add(depth_prob, feats, pts)
+        return self.splat_matmul(depth_prob, feats, pts)
+
+    def splat_index_add(self, depth_prob, feats, pts):
+        """The reference: the (B, N, D, fH, fW, C) outer product, summed into its cells with index_add."""
         B = depth_prob.shape[0]
         g = self.grid
         C = feats.shape[2]
@@ -116,14 +138,36 @@ class LiftSplat(nn.Module):
         out.index_add_(0, idx.reshape(-1)[flat_valid], x.reshape(-1, C)[flat_valid])  # (B*H*W, C)
         return out.view(B, g.bev_h, g.bev_w, C).permute(0, 3, 1, 2).contiguous()  # (B, C, H, W)
 
+    def splat_matmul(self, depth_prob, feats, pts):
+        """The same sum as one batched matmul: BEV (G, C) = S (G, P) @ features (P, C) per sample, where
+        S[cell, pixel] = the pixel's depth probabilities summed over the bins that land in the cell
+        (G = bev_h * bev_w cells, P = N * fH * fW feature pixels). S is built with one scatter_add of
+        B*N*D*fH*fW weights, in the matmul's dtype (float32, or bf16 under autocast: the matmul
+        would round S to it anyway); the matmul runs on the matrix units.
+        Never materialises the (B, N, D, fH, fW, C) outer product, forward or backward."""
+        B, N, D, fH, fW = depth_prob.shape
+        g = self.grid
+        G, P, C = g.bev_h * g.bev_w, N * fH * fW, feats.shape[2]
+        idx, valid = self.cell_index(pts)  # (B, N, D, fH, fW)
+        dt = _autocast_dtype(depth_prob.device) or torch.float32  # S is built in the dtype the matmul runs in
+        w = (depth_prob.float() * valid).permute(0, 2, 1, 3, 4).reshape(B, D * P).to(dt)  # (B, D*P) weights, pixel-major per bin
+        cell = torch.where(valid, idx, 0).permute(0, 2, 1, 3, 4).reshape(B, D, P)  # (B, D, P)
+        flat = (cell * P + torch.arange(P, device=cell.device)).reshape(B, D * P)  # (B, D*P) index into (G, P)
+        S = w.new_zeros(B, G * P).scatter_add_(1, flat, w).view(B, G, P)  # (B, G, P)
+        f = feats.permute(0, 1, 3, 4, 2).reshape(B, P, C)  # (B, P, C)
+        out = torch.bmm(S, f)  # (B, G, C)
+        return out.view(B, g.bev_h, g.bev_w, C).permute(0, 3, 1, 2)  # (B, C, H, W), channels-last memory
+
     def forward(self, img_feats, intrinsics, cam2ego, image_hw):
+        """-> BEV (B, C_img, H, W) and the depth logits (B, N, D, fH, fW) (for a depth loss)."""
         B, N = intrinsics.shape[:2]
         fH, fW = img_feats.shape[-2:]
         out = self.depth_net(img_feats).view(B, N, self.D + self.C, fH, fW)
-        depth_prob = out[:, :, : self.D].softmax(2)  # (B, N, D, fH, fW)
+        depth_logits = out[:, :, : self.D]  # (B, N, D, fH, fW)
+        depth_prob = depth_logits.float().softmax(2)  # (B, N, D, fH, fW)
         feats = out[:, :, self.D :]  # (B, N, C_img, fH, fW)
         pts = self.geometry(intrinsics.float(), cam2ego.float(), (fH, fW), image_hw)
-        return self.splat(depth_prob, feats, pts)  # (B, C_img, H, W)
+        return self.splat(depth_prob, feats, pts), depth_logits  # (B, C_img, H, W), (B, N, D, fH, fW)
 
 
 def sine_pos_embed(grid: BEVGrid, dim: int) -> torch.Tensor:
@@ -171,50 +215,106 @@ class Planner(nn.Module):
         self.ego_query = nn.Parameter(torch.randn(1, 1, c) * 0.02)
         self.cmd_embed = nn.Embedding(cfg.num_commands, c)
         self.status_mlp = nn.Sequential(nn.Linear(6, c), nn.ReLU(), nn.Linear(c, c)) if cfg.use_ego_status else None
+        self.hist_mlp = nn.Sequential(nn.Linear(HIST_STEPS * 3, c), nn.ReLU(), nn.Linear(c, c)) if cfg.use_ego_hist else None
         self.register_buffer("pos", sine_pos_embed(grid_of(cfg), c), persistent=False)  # (H*W, C)
         self.pos_proj = nn.Linear(c, c)
         self.layers = nn.ModuleList(DecoderLayer(c, cfg.planner_heads, cfg.planner_ffn, cfg.dropout) for _ in range(cfg.planner_layers))
         self.norm = nn.LayerNorm(c)
         self.head = nn.Sequential(nn.Linear(c, c), nn.ReLU(), nn.Linear(c, cfg.num_commands * cfg.fut_steps * 2))
 
-    def forward(self, bev, command, ego_status=None):
+    def forward(self, bev, command, ego_status=None, ego_hist=None, ego_hist_mask=None):
         B, C = bev.shape[:2]
         tokens = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
         keys = tokens + self.pos_proj(self.pos)[None]  # (B, H*W, C)
         q = self.ego_query.expand(B, -1, -1) + self.cmd_embed(command)[:, None]  # (B, 1, C)
         if self.status_mlp is not None:
             q = q + self.status_mlp(ego_status.float())[:, None]
+        if self.hist_mlp is not None:
+            m = ego_hist_mask.float()[..., None]  # (B, 4, 1)
+            h = torch.cat([ego_hist.float() * m, m], -1).flatten(1)  # (B, 12): masked positions + the mask
+            q = q + self.hist_mlp(h)[:, None]
         for layer in self.layers:
             q = layer(q, keys, tokens)  # (B, 1, C)
         ego_feat = self.norm(q[:, 0])  # (B, C)
-        deltas = self.head(ego_feat).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
+        with torch.autocast(bev.device.type, enabled=False):  # waypoints in float32: bf16 would round 15 m to 6 cm steps
+            deltas = self.head(ego_feat.float()).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
         return ego_feat, deltas.cumsum(2)  # positions = cumulative per-step displacements
 
 
 class DrivingModel(nn.Module):
+    """Cameras (+ history frames, + ego status in camera+ego) -> BEV -> occupancy + planner (see the module doc)."""
+
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
         self.grid = grid_of(cfg)
         self.backbone = ImageBackbone(tuple(cfg.backbone_channels), cfg.backbone_blocks)
         self.lift = LiftSplat(cfg, self.backbone.out_channels)
-        c = cfg.bev_channels
-        self.bev_encoder = nn.Sequential(ConvBNReLU(cfg.image_channels, c), *[ResBlock(c) for _ in range(cfg.bev_blocks)])
+        c, ci = cfg.bev_channels, cfg.image_channels
+        if cfg.bev_pos:
+            self.register_buffer("bev_sine", sine_pos_embed(self.grid, ci), persistent=False)  # (H*W, C_img)
+            self.bev_pos = nn.Linear(ci, ci)
+        # VAD's can_bus_mlp (Linear, ReLU, Linear, ReLU, LayerNorm: can_bus_norm=True): raw metres, m/s and rad in
+        self.can_mlp = nn.Sequential(nn.Linear(CAN_BUS_DIM, ci), nn.ReLU(), nn.Linear(ci, ci), nn.ReLU(),
+                                     nn.LayerNorm(ci)) if cfg.use_can_bus else None
+        self.bev_encoder = nn.Sequential(ConvBNReLU(ci, c), *[ResBlock(c) for _ in range(cfg.bev_blocks)])
+        # temporal fusion: the current BEV plus a 1x1 mix of [current, history_1..K] (residual)
+        self.temporal = ConvBNReLU(c * (cfg.history + 1), c, k=1) if cfg.history > 0 else None
         self.occ_head = nn.Sequential(ConvBNReLU(c, c), nn.Conv2d(c, cfg.num_classes, 1))
         self.planner = Planner(cfg)
         self.register_buffer("mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1) * 255, persistent=False)
         self.register_buffer("std", torch.tensor(IMAGE_STD).view(1, 3, 1, 1) * 255, persistent=False)
+        self.memory_format = torch.contiguous_format  # channels_last(): NHWC activations for the convolutions
 
-    def forward(self, batch: dict) -> dict:
-        images = batch["images"]
+    def channels_last(self) -> "DrivingModel":
+        """Convert the convolution weights and the activations to NHWC (oneDNN / cuDNN's fast layout)."""
+        self.memory_format = torch.channels_last
+        return self.to(memory_format=torch.channels_last)
+
+    def encode(self, images, intrinsics, cam2ego, can_bus=None):
+        """One keyframe per batch entry -> BEV (B, C, H, W) and depth logits (B, N, D, fH, fW)."""
         B, N, _, H, W = images.shape
         x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
+        x = x.contiguous(memory_format=self.memory_format)
         feats = self.backbone(x)  # (B*N, C_b, fH, fW)
-        bev = self.lift(feats, batch["intrinsics"], batch["cam2ego"], (H, W))  # (B, C_img, bev_h, bev_w)
-        bev = self.bev_encoder(bev)  # (B, C, bev_h, bev_w)
+        bev, depth_logits = self.lift(feats, intrinsics, cam2ego, (H, W))  # (B, C_img, bev_h, bev_w)
+        if self.cfg.bev_pos:
+            g = self.grid
+            bev = bev + self.bev_pos(self.bev_sine).t().reshape(1, -1, g.bev_h, g.bev_w)  # where each cell is
+        if self.can_mlp is not None:
+            bev = bev + self.can_mlp(can_bus.float())[:, :, None, None]  # the ego's motion, in every cell
+        bev = bev.contiguous(memory_format=self.memory_format)
+        return self.bev_encoder(bev), depth_logits  # (B, C, bev_h, bev_w)
+
+    def history_bev(self, batch: dict) -> torch.Tensor:
+        """The K previous keyframes' BEVs (B, K*C, H, W), without gradients and with BatchNorm in eval
+        mode (VAD's obtain_history_bev). camera+ego (`align_history`): each history frame's cameras are
+        moved into the current ego frame with the ego poses (`hist_T`), so its BEV is splatted aligned;
+        camera-only: in its own ego frame, and no pose reaches the model."""
+        imgs = batch["hist_images"]  # (B, K, N, 3, H, W)
+        B, K = imgs.shape[:2]
+        cam2ego = batch["hist_cam2ego"]  # (B, K, N, 4, 4), each in its own ego frame
+        if self.cfg.align_history:
+            cam2ego = batch["hist_T"][:, :, None].float() @ cam2ego.float()  # -> the current ego frame
+        can = batch["hist_can_bus"].flatten(0, 1) if self.can_mlp is not None else None
+        was = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                h, _ = self.encode(imgs.flatten(0, 1), batch["hist_intrinsics"].flatten(0, 1), cam2ego.flatten(0, 1), can)
+        finally:
+            self.train(was)
+        return h.reshape(B, K * h.shape[1], *h.shape[2:])  # (B, K*C, H, W)
+
+    def forward(self, batch: dict) -> dict:
+        bev, depth_logits = self.encode(batch["images"], batch["intrinsics"], batch["cam2ego"], batch.get("can_bus"))
+        if self.temporal is not None:
+            hist = self.history_bev(batch).to(bev.dtype)
+            bev = bev + self.temporal(torch.cat([bev, hist], 1))  # (B, C, bev_h, bev_w)
         occ_logits = self.occ_head(bev)  # (B, K, bev_h, bev_w)
-        ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"))  # (B, C), (B, 3, 6, 2)
-        return {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits}
+        ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"), batch.get("ego_hist"),
+                                      batch.get("ego_hist_mask"))  # (B, C), (B, 3, 6, 2)
+        return {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits, "depth_logits": depth_logits}
 
 
 def select_command(traj, command):
