@@ -118,13 +118,16 @@ def resolve_weights(spec: LMSpec, weights: str | os.PathLike | None = None) -> W
         return _from_path(spec, p, str(p))
     looked = ["--weights PATH (not given)"]
     d = models_dir() / spec.id
-    if (d / "config.json").is_file():
-        return _from_path(spec, d, str(d))
-    for name in spec.checkpoint_names:
-        if (d / name).is_file():
-            return _from_path(spec, d / name, str(d / name))
     where = "$VLP_MODELS_DIR" if os.environ.get("VLP_MODELS_DIR") else f"{DEFAULT_MODELS_DIR} (VLP_MODELS_DIR not set)"
-    looked.append(f"{d}/ in {where} (config.json" + "".join(f" or {n}" for n in spec.checkpoint_names) + ": not found)")
+    try:
+        if (d / "config.json").is_file():
+            return _from_path(spec, d, str(d))
+        for name in spec.checkpoint_names:
+            if (d / name).is_file():
+                return _from_path(spec, d / name, str(d / name))
+        looked.append(f"{d}/ in {where} (config.json" + "".join(f" or {n}" for n in spec.checkpoint_names) + ": not found)")
+    except PermissionError:  # e.g. another user's home: not a place this user keeps weights
+        looked.append(f"{d}/ in {where} (not readable by this user)")
     if spec.package:
         d = _package_dir(spec.package)
         if d is not None:

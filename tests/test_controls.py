@@ -228,12 +228,15 @@ def test_control_bad_input_is_one_line_exit_2(work, tmp_path, capsys):
         (["minilm", "--dim", "8"], "--dim applies to --lm random only"),
         (["fields", "--dim", "8"], "--dim applies to --lm random only"),
         (["random", "--weights", str(tmp_path)], "reads no weights"),
-        (["random", "--dim", "0"], "--dim 0"),
     ]:
         capsys.readouterr()
         assert embed(w, *args) == 2, args
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and msg in err and len(err.splitlines()) == 1, (args, err)
+    with pytest.raises(SystemExit) as e:  # an out-of-range number is argparse's usage error: exit 2, one line
+        embed(w, "random", "--dim", "0")
+    err = capsys.readouterr().err.strip()
+    assert e.value.code == 2 and "--dim: must be a number >= 1" in err and len(err.splitlines()) == 1
     (w / "tables" / "agents.parquet").unlink()
     assert embed(w, "fields") == 2
     assert "agents.parquet" in capsys.readouterr().err

@@ -27,3 +27,17 @@ def test_iou_at_a_threshold_and_the_train_chosen_threshold():
     m = occupancy_metrics(prob, gt, ("vehicle", "pedestrian"), thr)
     assert m["pedestrian"]["iou@0.5"] == 0.0 and m["pedestrian"]["iou@best"] == pytest.approx(1.0)
     assert m["pedestrian"]["ap"] == pytest.approx(1.0) and m["mean"]["iou@best"] == pytest.approx(1.0)
+
+
+def test_the_table_shows_a_class_without_positives_as_a_dash_also_after_json():
+    import json
+
+    from vlp.occupancy import format_occupancy
+
+    gt = np.zeros((2, 2, 4, 4), bool)
+    gt[:, 0, :2] = True  # class 1 has no positive cell: AP and IoU are NaN
+    m = occupancy_metrics(np.full(gt.shape, 0.7, np.float32), gt, ("vehicle", "pedestrian"))
+    cleaned = json.loads(json.dumps(m).replace("NaN", "null"))  # as vlp.evaluate.public writes it
+    for occ in (m, cleaned):
+        row = format_occupancy([("run", occ)]).splitlines()[2]
+        assert row.split()[-1] == "-" and "0.500@0.50/" in row.split()[1]

@@ -92,9 +92,9 @@ def format_occupancy(rows: list[tuple[str, dict]]) -> str:
     for name, occ in rows:
         cells = []
         for c in classes:
-            m = occ[c]
-            cells.append(f"{m['iou@0.5']:.3f}/{m['iou@best']:.3f}@{m['threshold']:.2f}/{m['ap']:.3f}"
-                         if np.isfinite(m["ap"]) else "-")
+            m = occ[c]  # NaN (no positive cell) is None once the result went through JSON
+            ok = all(isinstance(m.get(k), (int, float)) and np.isfinite(m[k]) for k in ("iou@0.5", "iou@best", "ap"))
+            cells.append(f"{m['iou@0.5']:.3f}/{m['iou@best']:.3f}@{m['threshold']:.2f}/{m['ap']:.3f}" if ok else "-")
         lines.append([name, *cells])
     widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
     fmt = lambda row: "  ".join(str(x).ljust(w) if i == 0 else str(x).rjust(w) for i, (x, w) in enumerate(zip(row, widths)))  # noqa: E731
