@@ -150,7 +150,7 @@ def main() -> None:
     for n in ("camera+ego", "camera-only", "ego-mlp", "const-vel"):
         occ = res[n].get("occupancy") or {}
         veh, ped = occ.get("vehicle", {}), occ.get("pedestrian", {})
-        reg = n if n in runs else ("camera+ego" if n == "ego-mlp" else "ego only")
+        reg = n if n in runs else "ego only"  # the reference baselines read the ego status, no camera
         print(f"{n:<14} {reg:<12} {l2(n):>10.3f} {col(n):>11.3f} {veh.get('iou@0.5', float('nan')):>10.3f} "
               f"{ped.get('iou@0.5', float('nan')):>10.3f} "
               f"{veh.get('iou@best', float('nan')):>6.3f}/{veh.get('ap', float('nan')):.3f}")
