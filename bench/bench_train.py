@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -83,22 +82,9 @@ def main() -> None:
                     help="config overrides for every path, e.g. model.history=0 (the model before issue 10)")
     ap.add_argument("--paths", default=",".join(PATHS), help="comma-separated subset of: " + ", ".join(PATHS))
     args = ap.parse_args()
+    from bench_vlp_step import in_world
 
-    built = None
-    if args.work:
-        dataroot, work = Path(args.dataroot), Path(args.work)
-    else:
-        from bench_vlp_step import build_world
-
-        built = Path(tempfile.mkdtemp(prefix="bench-train-"))
-        dataroot, work = build_world(built, args.scenes)
-    try:
-        run_bench(args, dataroot, work)
-    finally:
-        if built is not None:
-            import shutil
-
-            shutil.rmtree(built, ignore_errors=True)
+    in_world(args, run_bench)
 
 
 def run_bench(args, dataroot: Path, work: Path) -> None:

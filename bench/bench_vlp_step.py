@@ -68,7 +68,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); with 1, the CPU-time "
                     "column is the work done, robust to other processes on the machine")
     args = ap.parse_args()
+    in_world(args, run_bench)
 
+
+def in_world(args, fn) -> None:
+    """fn(args, dataroot, work) on --dataroot/--work, or on a `--scenes` world built (and removed) here."""
     built = None
     if args.work:
         dataroot, work = Path(args.dataroot), Path(args.work)
@@ -76,7 +80,7 @@ def main() -> None:
         built = Path(tempfile.mkdtemp(prefix="bench-train-"))
         dataroot, work = build_world(built, args.scenes)
     try:
-        run_bench(args, dataroot, work)
+        fn(args, dataroot, work)
     finally:
         if built is not None:
             import shutil

@@ -483,34 +483,41 @@ def test_a_box_lands_where_the_calibration_says(tmp_path):
     assert ((img[..., 0] > 120) & (img[..., 2] > 120) & (img[..., 1] < 70)).sum() > 100
 
 
-def _waiting_at_a_red_light(max_scenes: int = 16):
-    """The first keyframe (of seed 0's scenes) where the ego stands still, first in line, with the
-    nearest traffic light ahead of its approach red: -> (city map, sim, keyframe, light index)."""
+def _ego_stops(n_scenes: int):
+    """Seed 0's scenes' keyframes where the ego stands still: yields (city map, sim, keyframe k, step st,
+    ego xy, unit forward u, unit left n) for the first `n_scenes` scenes."""
     from data.synth_map import build_city
     from data.synth_sim import SimConfig, simulate_scene
 
     maps = {}
-    for i in range(max_scenes):
+    for i in range(n_scenes):
         loc = ("boston-seaport", "singapore-onenorth")[i % 2]
         cm = maps.setdefault(loc, build_city(loc))
         sim = simulate_scene(cm, np.random.default_rng([0, i, 0]), SimConfig())
-        lt = cm.traffic_lights()
         for k, st in enumerate(sim.key_steps):
             if sim.ego_v[st] > 0.1:
                 continue
             xy, yaw = sim.ego_xy[st], sim.ego_yaw[st]
-            u, n = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
-            fwd, lat = (lt["xy"] - xy) @ u, (lt["xy"] - xy) @ n
-            facing = np.abs((lt["heading"] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.35  # lamps face the ego
-            ahead = np.nonzero(facing & (fwd > 3) & (fwd < 45) & (np.abs(lat) < 15))[0]
-            if not len(ahead):
-                continue
-            j = ahead[np.argmin(fwd[ahead])]
-            red = cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1], float(sim.t[st]))[0] == cm.RED
-            o = sim.xy[k][sim.present[k]] - xy
-            first_in_line = not ((o @ u > 0) & (o @ u < fwd[j]) & (np.abs(o @ n) < 2.5)).any()
-            if red and first_in_line:
-                return cm, sim, k, j
+            yield cm, sim, k, st, xy, np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
+
+
+def _waiting_at_a_red_light(max_scenes: int = 16):
+    """The first keyframe (of seed 0's scenes) where the ego stands still, first in line, with the
+    nearest traffic light ahead of its approach red: -> (city map, sim, keyframe, light index)."""
+    for cm, sim, k, st, xy, u, n in _ego_stops(max_scenes):
+        lt = cm.traffic_lights()
+        yaw = sim.ego_yaw[st]
+        fwd, lat = (lt["xy"] - xy) @ u, (lt["xy"] - xy) @ n
+        facing = np.abs((lt["heading"] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.35  # lamps face the ego
+        ahead = np.nonzero(facing & (fwd > 3) & (fwd < 45) & (np.abs(lat) < 15))[0]
+        if not len(ahead):
+            continue
+        j = ahead[np.argmin(fwd[ahead])]
+        red = cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1], float(sim.t[st]))[0] == cm.RED
+        o = sim.xy[k][sim.present[k]] - xy
+        first_in_line = not ((o @ u > 0) & (o @ u < fwd[j]) & (np.abs(o @ n) < 2.5)).any()
+        if red and first_in_line:
+            return cm, sim, k, j
     pytest.fail(f"no keyframe in {max_scenes} scenes where the ego waits first in line at a red light")
 
 
@@ -553,38 +560,28 @@ def _stop_causes(n_scenes: int) -> dict:
 
     import shapely
 
-    from data.synth_map import build_city
-    from data.synth_sim import SimConfig, simulate_scene
-
-    maps, out = {}, collections.Counter()
-    for i in range(n_scenes):
-        loc = ("boston-seaport", "singapore-onenorth")[i % 2]
-        cm = maps.setdefault(loc, build_city(loc))
-        crossings = shapely.STRtree(shapely.buffer(shapely.polygons([c["polygon"] for c in cm.crossings]), 1.0))
-        sim = simulate_scene(cm, np.random.default_rng([0, i, 0]), SimConfig())
-        lt = cm.traffic_lights()
-        for k, st in enumerate(sim.key_steps):
-            if sim.ego_v[st] > 0.1:
-                continue
-            xy, yaw = sim.ego_xy[st], sim.ego_yaw[st]
-            u, n = np.array([math.cos(yaw), math.sin(yaw)]), np.array([-math.sin(yaw), math.cos(yaw)])
-            f, lat = (sim.xy[k] - xy) @ u, (sim.xy[k] - xy) @ n
-            here = sim.present[k] & (f > 0)
-            walker = here & (sim.role == 2) & (f < 25)
-            on_crossing = len(crossings.query(shapely.points(sim.xy[k, walker]), predicate="intersects")[0]) > 0
-            fw, la = (lt["xy"] - xy) @ u, (lt["xy"] - xy) @ n
-            facing = np.abs((lt["heading"] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.6
-            ahead = np.nonzero(facing & (fw > 3) & (fw < 45) & (np.abs(la) < 15))[0]
-            j = ahead[np.argmin(fw[ahead])] if len(ahead) else None
-            if (here & (sim.role != 2) & (f < 15) & (np.abs(lat) < 2.0)).any():
-                out["lead object"] += 1
-            elif on_crossing:
-                out["pedestrian on a crossing"] += 1
-            elif j is not None and cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1],
-                                                  float(sim.t[st]))[0] != cm.GREEN_STATE:
-                out["red or amber light"] += 1
-            else:
-                out["none"] += 1
+    out, trees = collections.Counter(), {}
+    for cm, sim, k, st, xy, u, n in _ego_stops(n_scenes):
+        if id(cm) not in trees:
+            trees[id(cm)] = shapely.STRtree(shapely.buffer(shapely.polygons([c["polygon"] for c in cm.crossings]), 1.0))
+        crossings, lt, yaw = trees[id(cm)], cm.traffic_lights(), sim.ego_yaw[st]
+        f, lat = (sim.xy[k] - xy) @ u, (sim.xy[k] - xy) @ n
+        here = sim.present[k] & (f > 0)
+        walker = here & (sim.role == 2) & (f < 25)
+        on_crossing = len(crossings.query(shapely.points(sim.xy[k, walker]), predicate="intersects")[0]) > 0
+        fw, la = (lt["xy"] - xy) @ u, (lt["xy"] - xy) @ n
+        facing = np.abs((lt["heading"] - yaw + np.pi) % (2 * np.pi) - np.pi) < 0.6
+        ahead = np.nonzero(facing & (fw > 3) & (fw < 45) & (np.abs(la) < 15))[0]
+        j = ahead[np.argmin(fw[ahead])] if len(ahead) else None
+        if (here & (sim.role != 2) & (f < 15) & (np.abs(lat) < 2.0)).any():
+            out["lead object"] += 1
+        elif on_crossing:
+            out["pedestrian on a crossing"] += 1
+        elif j is not None and cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1],
+                                              float(sim.t[st]))[0] != cm.GREEN_STATE:
+            out["red or amber light"] += 1
+        else:
+            out["none"] += 1
     return dict(out)
 
 
