@@ -2,8 +2,9 @@
 
     .venv/bin/python bench/bench_precision.py --data D --work W --max-steps 400 --out out/bench-precision
 
-Three trainings of the same preset and schedule (VLP off, so no embedding cache is needed):
-fp32 seed 0, bf16 seed 0 (the precision effect) and fp32 seed 1 (the seed effect, the yardstick).
+Trainings of the same preset and schedule (VLP off, so no embedding cache is needed), fp32 and
+bf16 for each of `--seeds` seeds: bf16 - fp32 with the same seed is the precision effect, fp32 seed
+s - fp32 seed 0 the seed effect (the yardstick).
 Printed: the loss curves' mean absolute difference (per logged step, smoothed over 20 steps), the
 final smoothed loss, and val L2 avg / collision avg / vehicle IoU of each run. bf16 "does not
 change results beyond seed noise" when |bf16 - fp32| (same seed) is within |fp32 seed 1 - fp32 seed 0|.
@@ -36,11 +37,12 @@ def main() -> None:
     ap.add_argument("--max-steps", type=int, default=400)
     ap.add_argument("--epochs", type=int, default=0, help="0: the preset's (the cosine spans them; --max-steps stops early)")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=2, help="seeds, each trained in fp32 and bf16")
     ap.add_argument("--set", dest="set_items", action="append", default=[])
     args = ap.parse_args()
 
     out = Path(args.out)
-    runs = {"fp32 s0": ("fp32", 0), "bf16 s0": ("bf16", 0), "fp32 s1": ("fp32", 1)}
+    runs = {f"{p} s{s}": (p, s) for s in range(args.seeds) for p in ("fp32", "bf16")}
     threads = max(1, (os.cpu_count() or 1) // args.jobs)
     pending = []
     for name, (prec, seed) in runs.items():
@@ -88,13 +90,19 @@ def main() -> None:
         prec = json.loads((out / name.replace(" ", "-") / "config.json").read_text())["_run"].get("precision")
         print(f"{name:<8} {sm[name][-1]:>10.4f} {e['L2']['avg']:>10.3f} {e['col']['avg']:>11.3f} "
               f"{veh if veh is not None else float('nan'):>10.3f} {prec:>9}")
-    dl2_p = evals["bf16 s0"]["L2"]["avg"] - evals["fp32 s0"]["L2"]["avg"]
-    dl2_s = evals["fp32 s1"]["L2"]["avg"] - evals["fp32 s0"]["L2"]["avg"]
-    print(f"\nloss curves, mean |difference|: bf16 vs fp32 (same seed) {gap('bf16 s0', 'fp32 s0'):.4f}; "
-          f"fp32 seed 1 vs seed 0 {gap('fp32 s1', 'fp32 s0'):.4f}")
-    print(f"val L2 avg difference: bf16 - fp32 (same seed) {dl2_p:+.3f} m; fp32 seed 1 - seed 0 {dl2_s:+.3f} m")
-    within = abs(dl2_p) <= abs(dl2_s) and gap("bf16 s0", "fp32 s0") <= gap("fp32 s1", "fp32 s0")
-    print(f"bf16 within seed noise on both: {'yes' if within else 'no'} (one seed pair: a yardstick, not a test)")
+    seeds = range(args.seeds)
+    l2 = {k: e["L2"]["avg"] for k, e in evals.items()}
+    prec_gap = [gap(f"bf16 s{s}", f"fp32 s{s}") for s in seeds]
+    seed_gap = [gap(f"fp32 s{s}", "fp32 s0") for s in seeds if s]
+    prec_l2 = [l2[f"bf16 s{s}"] - l2[f"fp32 s{s}"] for s in seeds]
+    seed_l2 = [l2[f"fp32 s{s}"] - l2["fp32 s0"] for s in seeds if s] + [l2[f"bf16 s{s}"] - l2["bf16 s0"] for s in seeds if s]
+    print("\nloss curves, mean |difference|: bf16 vs fp32, same seed: " + ", ".join(f"{x:.4f}" for x in prec_gap)
+          + "; fp32 seed s vs seed 0: " + ", ".join(f"{x:.4f}" for x in seed_gap))
+    print("val L2 avg difference: bf16 - fp32, same seed: " + ", ".join(f"{x:+.3f}" for x in prec_l2)
+          + " m; seed s - seed 0 (fp32, bf16): " + ", ".join(f"{x:+.3f}" for x in seed_l2) + " m")
+    if seed_l2:
+        within = max(map(abs, prec_l2)) <= max(map(abs, seed_l2)) and max(prec_gap) <= max(seed_gap)
+        print(f"bf16 within seed noise on both: {'yes' if within else 'no'} ({args.seeds} seeds: a yardstick, not a test)")
 
 
 if __name__ == "__main__":
