@@ -56,9 +56,9 @@ def pcd_bin_bytes(points: np.ndarray) -> bytes:
 
 def points_to_ego(points: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
     """Lidar-frame points `(P, >=3)` -> `(P, 3)` in the ego frame of the row-major 4x4 `lidar2ego`."""
-    T = np.asarray(lidar2ego, dtype=np.float64).reshape(4, 4)
-    xyz = np.asarray(points, dtype=np.float64)[:, :3]
-    return xyz @ T[:3, :3].T + T[:3, 3]
+    from data.geometry import apply_transform
+
+    return apply_transform(np.asarray(lidar2ego, dtype=np.float64).reshape(4, 4), np.asarray(points)[:, :3])
 
 
 def project_to_cameras(points_ego: np.ndarray, cam2ego: np.ndarray, intrinsics: np.ndarray,

@@ -37,14 +37,9 @@ OPTIONAL_STACKED = ("depth", "can_bus", "ego_hist", "ego_hist_mask", "hist_image
 
 def ego_poses(samples) -> np.ndarray:
     """(S, 4, 4) float64 ego -> global transforms of the samples table's keyframes."""
-    from data.geometry import quat_to_matrix
+    from data.geometry import make_transform
 
-    t = _col(samples, "ego_translation", (3,), np.float64)
-    q = _col(samples, "ego_rotation", (4,), np.float64)
-    T = np.tile(np.eye(4), (len(t), 1, 1))
-    T[:, :3, :3] = quat_to_matrix(q)
-    T[:, :3, 3] = t
-    return T
+    return make_transform(_col(samples, "ego_rotation", (4,), np.float64), _col(samples, "ego_translation", (3,), np.float64))
 
 
 def history_indices(items: list, k: int) -> np.ndarray:
@@ -379,7 +374,7 @@ class DrivingDataset:
         from vlp.depth import depth_targets, feature_hw
 
         mc = self.cfg.model
-        ego = points_to_ego(read_pcd_bin(item.lidar_file), item.lidar2ego).astype(np.float64)  # (P, 3) current ego frame
+        ego = points_to_ego(read_pcd_bin(item.lidar_file), item.lidar2ego)  # (P, 3) float64, current ego frame
         fhw = feature_hw((mc.image_h, mc.image_w), len(mc.backbone_channels))
         return depth_targets(ego, item.cam2ego.astype(np.float64), item.intrinsics.astype(np.float64),
                              (mc.image_h, mc.image_w), fhw, mc.depth_min, mc.depth_max, mc.depth_bins)
@@ -408,8 +403,10 @@ class DrivingDataset:
         if self.cfg.model.use_ego_hist:
             out["ego_hist"], out["ego_hist_mask"] = item.ego_hist.astype(np.float32), item.ego_hist_mask
         if self.hist_idx.shape[1]:
+            from data.geometry import invert_transform
+
             hist = [self.items[j] for j in self.hist_idx[i]]
-            inv = np.linalg.inv(item.pose)
+            inv = invert_transform(item.pose)
             out["hist_images"] = np.stack([self.images(j) for j in self.hist_idx[i]])  # (K, 6, 3, H, W)
             out["hist_intrinsics"] = np.stack([h.intrinsics for h in hist])  # (K, 6, 3, 3)
             out["hist_cam2ego"] = np.stack([h.cam2ego for h in hist])  # (K, 6, 4, 4) in each frame's own ego frame

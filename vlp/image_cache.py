@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import os
 import sys
@@ -32,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from data.errors import VLPError
-from data.io import atomic_path, write_json_atomic
+from data.io import atomic_path, sha256_file, write_json_atomic
 
 FORMAT = 1  # bump when decode_resized changes the pixels it returns
 SHARD_ROWS = 2048  # images per shard (at 144x256: 226 MB)
@@ -52,22 +51,11 @@ def decode_resized(path: str, image_h: int, image_w: int) -> np.ndarray:
 
 
 def file_key(path: str) -> str:
-    h = hashlib.sha256()
+    """An image's cache key: the first 32 hex digits of the sha256 of its file bytes."""
     try:
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
+        return sha256_file(path)[:32]
     except OSError as e:
         raise VLPError(f"cannot read image file {path}: {e}") from None
-    return h.hexdigest()[:32]
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 22), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 class ImageCache:
@@ -182,7 +170,7 @@ class ImageCache:
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
                 np.save(f, arr, allow_pickle=False)
-        m["shards"].append({"file": name, "rows": len(keys), "bytes": path.stat().st_size, "sha256": _sha256(path), "keys": keys})
+        m["shards"].append({"file": name, "rows": len(keys), "bytes": path.stat().st_size, "sha256": sha256_file(path), "keys": keys})
         write_json_atomic(self.root / "manifest.json", m, indent=None)  # the commit marker, last
 
     # ------------------------------------------------------------------ read
@@ -205,7 +193,7 @@ class ImageCache:
             if st.st_size != s["bytes"]:
                 raise VLPError(f"image cache shard {path} has {st.st_size} bytes, the manifest says {s['bytes']}; {fix}")
             if verified.get(s["file"]) != stamp:
-                if _sha256(path) != s["sha256"]:
+                if sha256_file(path) != s["sha256"]:
                     raise VLPError(f"image cache shard {path} does not match its sha256 in the manifest (corrupt); {fix}")
                 verified[s["file"]] = stamp
                 newly = True

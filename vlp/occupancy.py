@@ -96,7 +96,6 @@ def format_occupancy(rows: list[tuple[str, dict]]) -> str:
             ok = all(isinstance(m.get(k), (int, float)) and np.isfinite(m[k]) for k in ("iou@0.5", "iou@best", "ap"))
             cells.append(f"{m['iou@0.5']:.3f}/{m['iou@best']:.3f}@{m['threshold']:.2f}/{m['ap']:.3f}" if ok else "-")
         lines.append([name, *cells])
-    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
-    fmt = lambda row: "  ".join(str(x).ljust(w) if i == 0 else str(x).rjust(w) for i, (x, w) in enumerate(zip(row, widths)))  # noqa: E731
-    return "\n".join([fmt(head), "  ".join("-" * w for w in widths), *(fmt(r) for r in lines),
-                      "(IoU@best: at the per-class threshold chosen on train predictions; AP over all BEV cells)"])
+    from vlp.evaluate import _align
+
+    return _align(head, lines) + "\n(IoU@best: at the per-class threshold chosen on train predictions; AP over all BEV cells)"
