@@ -3,7 +3,7 @@
 Each command lives in its own module, imported only when that command runs, so
 `cli.py --help` and `cli.py sql` start fast and `train` never imports the LM code.
 A command module provides `add_arguments(parser)` and `run(args) -> int | None`.
-Errors meant for the user are raised as `data.errors.VLPError`: printed as one
+Errors meant for the user are raised as `vlp.errors.VLPError`: printed as one
 line (`error: ...`) with exit code 2, never a traceback.
 """
 from __future__ import annotations
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     module.add_arguments(parser)
     check_numeric_options(parser)
     args = parser.parse_args(rest)
-    from data.errors import VLPError
+    from vlp.errors import VLPError
 
     try:
         rc = module.run(args)

@@ -23,7 +23,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 # The 13 tables of a nuScenes release (docs/schema_nuscenes.md).
 TABLES: tuple[str, ...] = (

@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 
 def _size(text: str) -> tuple:

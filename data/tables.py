@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 FORMAT_VERSION = 2  # bump by hand when the tables' content or meaning changes
 TABLE_NAMES: tuple[str, ...] = ("samples", "agents", "lanes", "cameras")

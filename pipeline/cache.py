@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.io import fingerprint, sha256_file, write_json_atomic, write_parquet_atomic
 
 FORMAT = 1  # bump by hand when the meaning of stored rows changes

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.io import fingerprint
 
 CONTROL_FORMAT = 1  # bump by hand when a control's vectors change for the same inputs

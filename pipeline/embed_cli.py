@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -21,7 +21,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.io import fingerprint, sha256_file
 from pipeline.lm_registry import LMSpec, get_spec
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 
 @dataclass(frozen=True)

@@ -53,7 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 TEMPLATE_VERSION = 2  # 2: compact foreground template (no commas, no unit on the size)
 FORMAT_VERSION = 2  # prompts.parquet layout; bump with the columns (2: n_tokens -> clip_tokens)

@@ -39,7 +39,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 TABLES = ("samples", "agents", "lanes", "cameras")
 VIEWS = TABLES + ("prompts", "embeddings", "results")

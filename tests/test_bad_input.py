@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cli import main
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.tables import build_tables, load_table
 from nusc_fixture import NuscFixture
 

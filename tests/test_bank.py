@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.io import sha256_file, write_json_atomic, write_parquet_atomic
 from vlp.bank import TextBank, prompt_key
 

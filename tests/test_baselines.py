@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from vlp.baselines import EgoMLPConfig, baseline_predict, const_velocity, ego_mlp_features, train_ego_mlp
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 CAMS = (("CAM_FRONT", 0), ("CAM_FRONT_RIGHT", -55), ("CAM_FRONT_LEFT", 55), ("CAM_BACK", 180),
         ("CAM_BACK_LEFT", 110), ("CAM_BACK_RIGHT", -110))

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from vlp import experiment as X
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from vlp import config as C
 from vlp.model import DrivingModel, count_params, select_command
 

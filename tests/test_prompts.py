@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from pipeline import prompts as P
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from pipeline import prompts as P
 from pipeline import sql as S
 from test_prompts import fixture_rows, write_tables, write_two_sample_tables

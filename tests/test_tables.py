@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.tables import TABLE_NAMES, build_tables, command_ids, ensure_tables, load_table
 from nusc_fixture import NuscFixture
 

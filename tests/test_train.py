@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import cli
-from data.errors import VLPError
+from vlp.errors import VLPError
 from test_data import build_work, write_cache
 
 REPO = Path(__file__).resolve().parents[1]

@@ -32,16 +32,12 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.contracts import prompt_key  # noqa: F401  (re-exported: `from vlp.bank import prompt_key`)
+from vlp.errors import VLPError
 
 MANIFEST_FORMAT = 1
 _DTYPES = {"float16": np.float16, "float32": np.float32}
 _N_EXAMPLES = 5  # example keys shown in an error message
-
-
-def prompt_key(paradigm: str, kind: str, variant: str, token: str) -> str:
-    """The lookup key of a prompt (docs/contracts.md): `<paradigm>/<kind>/<variant>/<token>`."""
-    return f"{paradigm}/{kind}/{variant}/{token}"
 
 
 def _examples(values: Sequence[str]) -> str:

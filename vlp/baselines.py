@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 BASELINES = ("const-vel", "const-vel-yaw", "ego-mlp")
 N_STEPS = 6

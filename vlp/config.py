@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 PRESET_DIR = Path(__file__).parent / "presets"
 VLP_MODES = ("none", "slp", "alp", "alp,slp")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from vlp.config import Config
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")

@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.io import write_json_atomic
 
 EVAL_FORMAT = 2  # 2: curb collision rate, per-sample results file, protocol vad

@@ -46,7 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from data.errors import VLPError
+    from vlp.errors import VLPError
     from vlp import evaluate as ev
 
     if args.plots < 0:

@@ -25,7 +25,7 @@ from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
 from vlp.stats import N_BOOT
 

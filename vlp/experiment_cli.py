@@ -69,7 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from data.errors import VLPError
+    from vlp.errors import VLPError
     from vlp.experiment import Setup, run_experiment
 
     if args.seeds < 1:

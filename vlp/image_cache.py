@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.io import atomic_path, sha256_file, write_json_atomic
 
 FORMAT = 1  # bump when decode_resized changes the pixels it returns

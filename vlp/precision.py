@@ -16,7 +16,7 @@ import contextlib
 
 import torch
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": None}
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 
 _EOCD = b"PK\x05\x06"  # zip end-of-central-directory signature; the record is 22 bytes + comment
 _TAG = b"vlp-sha256:"

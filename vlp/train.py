@@ -25,7 +25,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from data.errors import VLPError
+from vlp.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
 from vlp.config import Config, from_dict
 from vlp.model import DrivingModel, count_params, select_command

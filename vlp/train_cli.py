@@ -67,7 +67,7 @@ def _changes(args, saved=None) -> dict:
                for s, f in changes.items() for k, v in f.items()
                if k not in free.get(s, ()) and getattr(getattr(saved, s), k) != v]
         if bad:
-            from data.errors import VLPError
+            from vlp.errors import VLPError
 
             raise VLPError(f"--resume continues {args.out} with its saved config; these options differ from it: {', '.join(bad)}")
     return changes
@@ -77,7 +77,7 @@ def run(args) -> int:
     import os
     from pathlib import Path
 
-    from data.errors import VLPError
+    from vlp.errors import VLPError
     from vlp import config as C
 
     out = Path(args.out)
