@@ -91,7 +91,7 @@ def corrupt_shard(path: Path, why: str, repair: str) -> VLPError:
 
 def verify_shard(path: Path, entry: dict, repair: str) -> None:
     """Raise `corrupt_shard` unless `path`'s sha256 is the manifest entry's."""
-    from data.io import sha256_file
+    from vlp.fileio import sha256_file
 
     if "sha256" not in entry:
         raise corrupt_shard(path, "the manifest records no sha256 for it", repair)

@@ -25,6 +25,16 @@ Returned dicts (every tensor but the loss is detached, for logging):
 - ALPLoss:  {"loss_alp", "alp_scale", "alp_acc", "alp_n", "alp_empty"} (+ "alp_negatives": K when given)
 - SLPLoss:  {"loss_slp", "slp_scale", "slp_acc", "slp_n"} (+ "slp_negatives": K when given)
 Keys starting with "loss" are the ones to sum (mmdet's `_parse_losses` does exactly that).
+
+Data parallel (`gather=True`, open_clip's `ClipLoss` with `gather_with_grad`): when
+`torch.distributed` is initialised with more than one rank, each forward all-gathers the pairs of
+every rank (`vlp.dist.gather_cat`, per-rank counts may differ) and every rank computes the loss
+over the global batch: ALP pools each agent on its own rank, then gathers the pooled features,
+the adapted texts and the text ids (a batch index never crosses ranks, so the BEV maps and masks
+stay where they are); SLP gathers the ego features, the adapted texts and the ids; the extra
+negatives are gathered too. Gradients flow back to each rank's own inputs; with DDP's averaging
+the result equals one process over the concatenated batch. Without a process group (or with one
+rank) `gather` is a no-op. The stats (`alp_n`, `alp_empty`, ...) are then global counts.
 """
 from __future__ import annotations
 
@@ -33,6 +43,8 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from vlp.dist import gather_cat, gather_sizes, world_size
 
 
 def _similarity_logits(a: torch.Tensor, b: torch.Tensor, logit_scale, ids) -> torch.Tensor:
@@ -150,16 +162,35 @@ class Adapter(nn.Module):
 
 
 class _ScaledContrast(nn.Module):
-    def __init__(self, init_scale: float, max_scale: float):
+    def __init__(self, init_scale: float, max_scale: float, gather: bool = False):
         super().__init__()
         if not 0 < init_scale <= max_scale:
             raise ValueError(f"need 0 < init_scale <= max_scale, got {init_scale}, {max_scale}")
         self.max_scale = float(max_scale)
+        self.gather = bool(gather)
         self.log_scale = nn.Parameter(torch.tensor(math.log(init_scale)))  # CLIP: log(1/0.07)
 
     def scale(self) -> torch.Tensor:
         """The logit multiplier, `exp(log_scale)` clamped at `max_scale` (no gradient past the clamp)."""
         return self.log_scale.clamp(max=math.log(self.max_scale)).exp()
+
+    def _gathering(self, gather: bool | None) -> bool:
+        """Whether this forward all-gathers: the call's `gather` (else the module's) and > 1 rank."""
+        return (self.gather if gather is None else bool(gather)) and world_size() > 1
+
+
+def _gather_pairs(device, feat, text, ids, neg, neg_ids, *extra_counts):
+    """All ranks' `(feat (n_r, C), text (n_r, C), ids (n_r,) | None, neg (k_r, C) | None, neg_ids | None)`
+    concatenated in rank order, and the global sums of `extra_counts`."""
+    counts = gather_sizes(len(feat), 0 if neg is None else len(neg), *extra_counts, device=device)  # (world, 2 + e)
+    n_sizes, k_sizes = [c[0] for c in counts], [c[1] for c in counts]
+    feat, text = gather_cat(feat, n_sizes), gather_cat(text, n_sizes)
+    ids = None if ids is None else gather_cat(torch.as_tensor(ids, device=device), n_sizes)
+    if neg is not None:
+        neg = gather_cat(neg, k_sizes)
+        neg_ids = None if neg_ids is None else gather_cat(torch.as_tensor(neg_ids, device=device), k_sizes)
+    totals = [sum(c[2 + i] for c in counts) for i in range(len(extra_counts))]
+    return feat, text, ids, neg, neg_ids, totals
 
 
 class ALPLoss(_ScaledContrast):
@@ -171,15 +202,20 @@ class ALPLoss(_ScaledContrast):
         hidden: the adapter's hidden width (default max(D, C)).
         init_scale: initial logit scale (CLIP's 1/0.07).
         max_scale: the logit scale is clamped at this (CLIP's 100).
+        gather: all-gather the pairs over data-parallel ranks (see the module doc; a no-op
+            without torch.distributed).
     """
 
-    def __init__(self, text_dim: int, bev_dim: int, hidden: int | None = None, init_scale: float = 1 / 0.07, max_scale: float = 100.0):
-        super().__init__(init_scale, max_scale)
+    def __init__(self, text_dim: int, bev_dim: int, hidden: int | None = None, init_scale: float = 1 / 0.07,
+                 max_scale: float = 100.0, gather: bool = False):
+        super().__init__(init_scale, max_scale, gather)
         self.F_bev = Adapter(text_dim, bev_dim, hidden)
 
-    def forward(self, bev, masks, batch_idx, text_emb, text_ids=None, neg_emb=None, neg_ids=None) -> dict:
-        """bev `(B, C, H, W)`, masks `(N, H, W)` bool, batch_idx `(N,)`, text_emb `(N, D)`, text_ids `(N,)`;
-        optional extra negatives: neg_emb `(K, D)` text embeddings, neg_ids `(K,)` their ids.
+    def forward(self, bev, masks, batch_idx, text_emb, text_ids=None, neg_emb=None, neg_ids=None,
+                gather: bool | None = None) -> dict:
+        """bev `(B, C, H, W)`, masks `(N, H, W)` bool, batch_idx `(N,)` (into this rank's bev),
+        text_emb `(N, D)`, text_ids `(N,)`; optional extra negatives: neg_emb `(K, D)` text
+        embeddings, neg_ids `(K,)` their ids; `gather` overrides the module's switch for this call.
 
         Agents with an empty mask are left out of the loss and counted in `alp_empty`.
         """
@@ -194,6 +230,9 @@ class ALPLoss(_ScaledContrast):
             text_ids = None if text_ids is None else torch.as_tensor(text_ids, device=bev.device)[keep]
         a_exp = self.F_bev(text_emb)  # (N', C)
         neg_exp = None if neg_emb is None else self.F_bev(torch.as_tensor(neg_emb, device=bev.device))  # (K, C)
+        if self._gathering(gather):  # -> the global batch: (sum N', C) etc.
+            a_bev, a_exp, text_ids, neg_exp, neg_ids, (n_empty,) = _gather_pairs(
+                bev.device, a_bev, a_exp, text_ids, neg_exp, neg_ids, n_empty)
         scale = self.scale()
         loss, acc = contrastive_stats(a_bev, a_exp, scale, text_ids, neg_exp, neg_ids)
         if len(a_bev) == 0:
@@ -210,15 +249,17 @@ class SLPLoss(_ScaledContrast):
     Args:
         text_dim: the LM's embedding width D.
         query_dim: the ego feature's width C.
-        hidden, init_scale, max_scale: as `ALPLoss`.
+        hidden, init_scale, max_scale, gather: as `ALPLoss`.
     """
 
-    def __init__(self, text_dim: int, query_dim: int, hidden: int | None = None, init_scale: float = 1 / 0.07, max_scale: float = 100.0):
-        super().__init__(init_scale, max_scale)
+    def __init__(self, text_dim: int, query_dim: int, hidden: int | None = None, init_scale: float = 1 / 0.07,
+                 max_scale: float = 100.0, gather: bool = False):
+        super().__init__(init_scale, max_scale, gather)
         self.F_ego = Adapter(text_dim, query_dim, hidden)
 
-    def forward(self, ego_feat, text_emb, text_ids=None, neg_emb=None, neg_ids=None) -> dict:
-        """ego_feat `(B, C)`, text_emb `(B, D)`, text_ids `(B,)`; optional neg_emb `(K, D)`, neg_ids `(K,)` -> dict."""
+    def forward(self, ego_feat, text_emb, text_ids=None, neg_emb=None, neg_ids=None, gather: bool | None = None) -> dict:
+        """ego_feat `(B, C)` (or VAD's `(B, 1, C)`), text_emb `(B, D)`, text_ids `(B,)`; optional
+        neg_emb `(K, D)`, neg_ids `(K,)`; `gather` overrides the module's switch -> dict."""
         if ego_feat.dim() == 3 and ego_feat.shape[1] == 1:  # VAD-style (B, 1, C)
             ego_feat = ego_feat[:, 0]
         text_emb = torch.as_tensor(text_emb, device=ego_feat.device)
@@ -226,6 +267,8 @@ class SLPLoss(_ScaledContrast):
             raise ValueError(f"text_emb has {len(text_emb)} rows for a batch of {len(ego_feat)}")
         e_exp = self.F_ego(text_emb)  # (B, C)
         neg_exp = None if neg_emb is None else self.F_ego(torch.as_tensor(neg_emb, device=ego_feat.device))  # (K, C)
+        if self._gathering(gather):  # -> the global batch: (sum B, C) etc.
+            ego_feat, e_exp, text_ids, neg_exp, neg_ids, _ = _gather_pairs(ego_feat.device, ego_feat, e_exp, text_ids, neg_exp, neg_ids)
         scale = self.scale()
         loss, acc = contrastive_stats(ego_feat, e_exp, scale, text_ids, neg_exp, neg_ids)
         if len(ego_feat) == 0:

@@ -81,26 +81,6 @@ class Dist:
             torch.distributed.destroy_process_group()
 
 
-def gather_cat(x: torch.Tensor) -> torch.Tensor:
-    """Concatenate `x` (n_r, ...) over ranks with gradients flowing back (first dims may differ)."""
-    import torch.distributed as dist
-    from torch.distributed.nn.functional import all_gather
-
-    world = dist.get_world_size()
-    n = torch.tensor([x.shape[0]], device=x.device)
-    sizes = [torch.zeros_like(n) for _ in range(world)]
-    dist.all_gather(sizes, n)
-    sizes = [int(s.item()) for s in sizes]
-    pad = max(sizes) - x.shape[0]
-    xp = torch.cat([x, x.new_zeros((pad, *x.shape[1:]))]) if pad else x
-    if x.requires_grad:
-        parts = all_gather(xp)
-    else:
-        parts = [torch.zeros_like(xp) for _ in range(world)]
-        dist.all_gather(parts, xp.contiguous())
-    return torch.cat([p[:s] for p, s in zip(parts, sizes)])
-
-
 # ---------------------------------------------------------------------- losses
 def planning_loss(traj_all, command, gt, mask):
     """L1 on the GT command's 6 waypoints over valid steps. traj_all (B,3,6,2), gt (B,6,2), mask (B,6)."""
@@ -158,12 +138,8 @@ class TrainModule(nn.Module):
             text_a = bank_emb[rows].float() if text is None else text["alp"]  # (M, D) the cache lookup
             bev, masks, bidx = out["bev"], batch["alp_masks"], batch["alp_batch"]
             neg = self._negatives("alp", rows, bank_emb)  # (K,) bank rows or None
-            if gather:
-                rank = torch.distributed.get_rank()
-                bidx = bidx + rank * bev.shape[0]  # equal per-rank batch sizes (drop_last)
-                bev, masks, bidx, text_a, rows = (gather_cat(t) for t in (bev, masks, bidx, text_a, rows))
-                neg = None if neg is None else gather_cat(neg)
-            la = self.alp(bev, masks, bidx, text_a, rows, *(() if neg is None else (bank_emb[neg].float(), neg)))
+            # the loss all-gathers over the ranks itself when `gather` (vlp.losses)
+            la = self.alp(bev, masks, bidx, text_a, rows, *(() if neg is None else (bank_emb[neg].float(), neg)), gather=gather)
             losses["loss_alp"] = la["loss_alp"]
             losses["alp_acc"] = la.get("alp_acc", torch.tensor(float("nan")))
             total = total + cfg.vlp.w_alp * la["loss_alp"]
@@ -172,10 +148,7 @@ class TrainModule(nn.Module):
             text_s = bank_emb[rows].float() if text is None else text["slp"]  # (B, D)
             ego = out["ego_feat"]
             neg = self._negatives("slp", rows, bank_emb)  # (K,) bank rows or None
-            if gather:
-                ego, text_s, rows = (gather_cat(t) for t in (ego, text_s, rows))
-                neg = None if neg is None else gather_cat(neg)
-            ls = self.slp(ego, text_s, rows, *(() if neg is None else (bank_emb[neg].float(), neg)))
+            ls = self.slp(ego, text_s, rows, *(() if neg is None else (bank_emb[neg].float(), neg)), gather=gather)
             losses["loss_slp"] = ls["loss_slp"]
             losses["slp_acc"] = ls.get("slp_acc", torch.tensor(float("nan")))
             total = total + cfg.vlp.w_slp * ls["loss_slp"]
