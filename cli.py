@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "build-prompts": ("pipeline.prompts_cli", "render ALP/SLP prompts from the derived tables"),
     "embed": ("pipeline.embed_cli", "embed the prompts once with a frozen LM into the Parquet cache"),
     "sql": ("pipeline.sql_cli", "run DuckDB SQL over tables, prompts and embeddings (read-only)"),
+    "export-bank": ("vlp.export_cli", "write one split's text bank as a single .safetensors/.npz file for another codebase"),
     "train": ("vlp.train_cli", "train the camera-to-BEV driving model, optionally with ALP/SLP"),
     "evaluate": ("vlp.evaluate_cli", "evaluate a trained run: L2 / collision / BEV IoU"),
     "experiment": ("vlp.experiment_cli", "run one of the paper's experiments over several seeds"),

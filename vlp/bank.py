@@ -17,16 +17,19 @@ embedding; otherwise a `VLPError` naming the file, with counts, example keys and
 repairs or makes the missing files. Never a zero vector, never a failure mid-epoch, never a bank
 built from a shard whose bytes differ from the ones `embed` committed.
 
-Only pyarrow, duckdb, numpy and torch are imported: nothing from `pipeline` and never
-`transformers`. The join is vectorised in Arrow (dictionary encoding + `index_in` hash lookups),
-so ~1M prompt keys resolve in about a second; the shards are decoded by DuckDB (much faster than
-pyarrow on fixed-size float16 lists), two at a time (see `bench/bench_bank.py`).
+Only numpy and torch are imported at module level, and pyarrow (plus duckdb when it is
+installed) inside `TextBank.load`: nothing from `data` or `pipeline`, never `transformers`. The
+join is vectorised in Arrow (dictionary encoding + `index_in` hash lookups), so ~1M prompt keys
+resolve in about a second; the shards are decoded by DuckDB when it is importable (much faster
+than pyarrow on fixed-size float16 lists), else by pyarrow, two at a time (`bench/bench_bank.py`).
+
+A bank exported to one file (`cli.py export-bank`, `vlp/bank_file.py`) loads with
+`TextBank.from_file(path)`: numpy and torch only, its keys a numpy string array.
 """
 from __future__ import annotations
 
 import json
 import os
-import sys
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -55,6 +58,15 @@ def _to_string_array(keys):
     if isinstance(keys, np.ndarray):
         keys = keys.tolist()
     return pa.array(list(keys), type=pa.string())
+
+
+def default_reader() -> str:
+    """The shard decoder `TextBank.load` uses by default: "duckdb" when it is importable, else "pyarrow"."""
+    try:
+        import duckdb  # noqa: F401
+    except ImportError:
+        return "pyarrow"
+    return "duckdb"
 
 
 def _read_shard(path: Path, dim: int, reader: str):
@@ -171,19 +183,31 @@ def sample_negatives(pool, exclude, k: int, generator=None):
 class TextBank:
     """Embeddings of one LM and prompt variant: `emb (M, D)`, `dim`, `rows(keys)`.
 
-    Build it with `TextBank.load(...)`. Attributes: `emb` (torch tensor `(M, D)`), `dim`,
-    `lm`, `variant`, `work`, `manifest` (the parsed manifest.json), `keys` (pyarrow string
-    array of the prompt keys it holds), `key_rows (K,) int64` (their rows), `hashes` (pyarrow
-    string array `(M,)`: the text_hash of each row).
+    Build it with `TextBank.load(work, lm, ...)` (the embedding cache) or `TextBank.from_file(path)`
+    (an exported bank file). Attributes: `emb` (torch tensor `(M, D)`), `dim`, `lm`, `variant`,
+    `work` (None for a file), `source` (the bank file, None for a cache), `manifest` (the cache's
+    parsed manifest.json; a file's provenance metadata), `keys` (the prompt keys it holds: a
+    pyarrow string array from a cache, a numpy str array from a file), `key_rows (K,) int64`
+    (their rows), `hashes` (`(M,)` the text_hash of each row, pyarrow or numpy like `keys`).
     """
 
-    def __init__(self, emb, keys, key_rows: np.ndarray, hashes, lm: str, variant: str, work: Path, manifest: dict):
+    def __init__(self, emb, keys, key_rows: np.ndarray, hashes, lm: str, variant: str, work, manifest: dict,
+                 source=None):
         self.emb = emb  # (M, D)
-        self.keys = keys  # (K,) pyarrow string
+        self.keys = keys  # (K,) pyarrow string or numpy str
         self.key_rows = key_rows  # (K,) int64 into emb
-        self.hashes = hashes  # (M,) pyarrow string
-        self.lm, self.variant, self.work, self.manifest = lm, variant, Path(work), manifest
+        self.hashes = hashes  # (M,) pyarrow string or numpy str
+        self.lm, self.variant, self.manifest = lm, variant, manifest
+        self.work = None if work is None else Path(work)
+        self.source = None if source is None else Path(source)
         self._dict: dict[str, int] | None = None  # built on the first small lookup
+
+    @classmethod
+    def from_file(cls, path, dtype=None, expect_dim: int | None = None) -> "TextBank":
+        """A bank exported by `cli.py export-bank` (`.safetensors` or `.npz`): `vlp.bank_file.load_bank_file`."""
+        from vlp.bank_file import load_bank_file
+
+        return load_bank_file(path, dtype=dtype, expect_dim=expect_dim)
 
     # ------------------------------------------------------------------ properties
     @property
@@ -204,9 +228,12 @@ class TextBank:
     def paradigm_rows(self, paradigm: str) -> np.ndarray:
         """`(R,) int64` distinct rows of `emb` holding texts of `paradigm` (`alp` | `slp`): the pool
         extra negatives of that loss are drawn from (`sample_negatives`)."""
-        import pyarrow.compute as pc
+        if isinstance(self.keys, np.ndarray):
+            mask = np.char.startswith(self.keys, f"{paradigm}/")
+        else:
+            import pyarrow.compute as pc
 
-        mask = pc.starts_with(self.keys, f"{paradigm}/").to_numpy(zero_copy_only=False)
+            mask = pc.starts_with(self.keys, f"{paradigm}/").to_numpy(zero_copy_only=False)
         return np.unique(self.key_rows[mask])
 
     def key(self, paradigm: str, kind: str, token: str) -> str:
@@ -220,6 +247,9 @@ class TextBank:
         Resolve all of a dataset's keys in one call: large queries are one vectorised Arrow hash
         join (O(K + Q)); small ones use a key -> row dict built once on first use.
         """
+        if isinstance(self.keys, np.ndarray):  # a bank file: numpy only, a key -> row dict
+            ql = keys.to_pylist() if hasattr(keys, "to_pylist") else [str(k) for k in keys]
+            return self._rows_by_dict(ql)
         import pyarrow.compute as pc
 
         q = _to_string_array(keys)
@@ -233,18 +263,29 @@ class TextBank:
             if n_missing:
                 self._raise_unknown(q.filter(missing_mask).to_pylist(), n)
             return self.key_rows[pos.to_numpy(zero_copy_only=False).astype(np.int64)]
+        return self._rows_by_dict(q.to_pylist())
+
+    def _rows_by_dict(self, ql: list) -> np.ndarray:
         if self._dict is None:
-            self._dict = dict(zip(self.keys.to_pylist(), self.key_rows.tolist()))
+            self._dict = dict(zip(self.keys.tolist() if isinstance(self.keys, np.ndarray) else self.keys.to_pylist(),
+                                  self.key_rows.tolist()))
         d = self._dict
-        ql = q.to_pylist()
-        out = np.fromiter((d.get(k, -1) for k in ql), dtype=np.int64, count=n)
+        out = np.fromiter((d.get(k, -1) for k in ql), dtype=np.int64, count=len(ql))
         if (out < 0).any():
-            self._raise_unknown([k for k, r in zip(ql, out) if r < 0], n)
+            self._raise_unknown([k for k, r in zip(ql, out) if r < 0], len(ql))
         return out
 
     def _raise_unknown(self, missing: list, n: int) -> None:
         other = sorted({str(k).split("/")[2] for k in missing if isinstance(k, str) and k.count("/") >= 3} - {self.variant})
         hint = f"; some are keys of variant(s) {other}, this bank holds variant {self.variant!r}" if other else ""
+        if self.source is not None:
+            split = self.manifest.get("split", "?") if isinstance(self.manifest, dict) else "?"
+            raise VLPError(
+                f"{len(missing)} of {n} prompt keys are not in the bank file {self.source} ({len(self.keys)} keys of "
+                f"variant {self.variant!r}, split {split!r}, lm {self.lm!r}){hint}: e.g. {_examples(missing)}; "
+                f"export the split and variant you train on (python cli.py export-bank --work WORK --lm {self.lm} "
+                f"--variant {self.variant} --split SPEC --out FILE)"
+            )
         raise VLPError(
             f"{len(missing)} of {n} prompt keys are not in the text bank ({len(self.keys)} keys of variant "
             f"{self.variant!r} from {self.work / 'prompts' / 'prompts.parquet'}, lm {self.lm!r}){hint}: "
@@ -264,7 +305,7 @@ class TextBank:
         verify_sha256: bool = True,
         expect_dim: int | None = None,
         progress: bool = True,
-        reader: str = "duckdb",
+        reader: str | None = None,
     ) -> "TextBank":
         """Load the embeddings that `variant`'s prompts (or just `keys`) need from `lm`'s cache.
 
@@ -274,9 +315,11 @@ class TextBank:
         verify_sha256: check each shard's sha256 against the manifest while it is read (default;
         False skips it, e.g. for a cache verified moments ago: see `bench/bench_bank.py` for the cost);
         expect_dim: fail unless the LM's dim is this (e.g. the checkpoint's text_dim);
-        reader: "duckdb" (default: decodes float16 list columns ~4x faster than pyarrow and
-        reads two shards at a time) or "pyarrow"; both give identical banks.
+        reader: "duckdb" (the default when duckdb is importable: decodes float16 list columns ~4x
+        faster than pyarrow) or "pyarrow" (the default without duckdb); both give identical banks,
+        two shards at a time.
         """
+        reader = default_reader() if reader is None else reader
         if reader not in ("duckdb", "pyarrow"):
             raise ValueError(f"reader must be 'duckdb' or 'pyarrow', got {reader!r}")
         import pyarrow as pa
@@ -428,9 +471,9 @@ class TextBank:
                 jobs.append((_copy_shard, path, dim, reader, shard_hashes[i], sel, out, int(starts[i]), entry, repair))
         bar = None
         if progress and len(jobs) >= 4:
-            from tqdm import tqdm
+            from vlp.log import progress as progress_bar
 
-            bar = tqdm(total=len(jobs), desc=f"text bank {lm}/{variant}", unit="shard", file=sys.stderr, leave=False)
+            bar = progress_bar(total=len(jobs), desc=f"text bank {lm}/{variant}", unit="shard", leave=False)
         try:
             _run_parallel(jobs, workers=min(2, os.cpu_count() or 1), bar=bar)
         finally:
