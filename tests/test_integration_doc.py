@@ -1,95 +1,92 @@
-"""docs/integration.md's python blocks run, top to bottom, on fake tensors and a tiny fake WORK."""
+"""docs/integration.md's python blocks run, top to bottom, against a small exported bank file,
+and its shell lines name real commands: the doc cannot drift from the code."""
 import math
 import re
+import shlex
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pytest
+import torch
 
-from data.io import write_parquet_atomic
 from test_bank import write_cache
+from vlp.bank import TextBank
+from vlp.bank_file import save_bank_file
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "integration.md"
+LM = "tiny-lm"
 
 
-def python_blocks(text: str) -> list[str]:
-    return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
+def blocks(text: str, lang: str) -> list[str]:
+    return re.findall(rf"^```{lang}\n(.*?)^```", text, flags=re.S | re.M)
 
 
-def write_tables(work: Path) -> dict:
-    """samples / agents / lanes tables for 3 samples, and the prompts the doc's code must find."""
-    samples = ["s0", "s1", "s2"]
-    agents = [  # sample, token, label, in_range, x, y, l, w, yaw
-        ("s0", "a0", "car", True, 10.0, 2.0, 4.5, 1.9, 0.1),
-        ("s0", "a1", "car", True, -8.0, -3.0, 4.5, 1.9, 3.0),
-        ("s0", "a2", "pedestrian", True, 5.0, -6.0, 0.6, 0.6, 0.0),
-        ("s0", "a3", "", True, 3.0, 3.0, 1.0, 1.0, 0.0),  # no detection class: no prompt, must be skipped
-        ("s1", "a4", "truck", True, 20.0, 0.0, 8.0, 2.5, 0.0),
-        ("s1", "a5", "car", False, 40.0, 0.0, 4.5, 1.9, 0.0),  # out of range: no prompt, must be skipped
-    ]
-    cols = list(zip(*agents))
-    write_parquet_atomic(work / "tables" / "samples.parquet", pa.table({"sample_token": samples}))
-    write_parquet_atomic(work / "tables" / "agents.parquet", pa.table({
-        "token": list(cols[1]), "sample_token": list(cols[0]), "label": list(cols[2]), "in_range": list(cols[3]),
-        **{name: pa.array(cols[4 + k], pa.float32()) for k, name in enumerate(["x", "y", "l", "w", "yaw"])},
-    }))
-    lanes = [  # sample, element, kind, points
-        ("s0", "e0", "lane_divider", [[-20.0, 1.8], [0.0, 1.7], [25.0, 2.5]]),
-        ("s0", "e1", "ped_crossing", [[12.0, -5.0], [15.0, -5.0], [15.0, 5.0], [12.0, 5.0], [12.0, -5.0]]),
-        ("s1", "e0", "boundary", [[-30.0, -7.0], [30.0, -7.5]]),
-    ]
-    pt = pa.list_(pa.list_(pa.float32(), 2))
-    write_parquet_atomic(work / "tables" / "lanes.parquet", pa.table({
-        "token": [f"{s}/{e}" for s, e, _, _ in lanes], "sample_token": [s for s, *_ in lanes],
-        "element_token": [e for _, e, _, _ in lanes], "kind": [k for _, _, k, _ in lanes],
-        "points": pa.array([p for *_, p in lanes], pt),
-    }))
-    prompts = {}
-    for s in samples:
-        prompts[f"alp/ego/full/{s}"] = f"the ego car of {s}"
-        prompts[f"slp/ego/full/{s}"] = f"plan of {s}: go straight"
-    for s, t, label, in_range, *_ in agents:
-        if label and in_range:
-            prompts[f"alp/fg/full/{t}"] = f"a {label}"  # a0 and a1 share a text
-    for s, e, kind, _ in lanes:
-        prompts[f"alp/lane/full/{s}/{e}"] = f"a {kind.replace('_', ' ')}"
-    return prompts
+# the prompts behind the doc's stand-in samples (s0: ego, a0, a1, a lane divider and a crossing; s1: ego, a4)
+PROMPTS = {
+    "alp/ego/full/s0": "the ego car of s0", "alp/ego/full/s1": "the ego car of s1",
+    "alp/fg/full/a0": "a car", "alp/fg/full/a1": "a car",  # one text -> one bank row
+    "alp/fg/full/a4": "a truck",
+    "alp/lane/full/s0/e0": "a lane divider", "alp/lane/full/s0/e1": "a ped crossing",
+    "slp/ego/full/s0": "plan of s0: go straight", "slp/ego/full/s1": "plan of s1: turn left",
+}
 
 
 @pytest.fixture
-def fake_work(tmp_path, monkeypatch):
-    work = tmp_path / "work"
-    write_cache(work, write_tables(work), lm="tiny-lm", dim=16)
-    monkeypatch.setenv("VLP_WORK", str(work))
-    monkeypatch.setenv("VLP_LM", "tiny-lm")
-    return work
+def bank_file(tmp_path, monkeypatch):
+    work = write_cache(tmp_path / "work", PROMPTS, lm=LM, dim=16)
+    path = tmp_path / "bank-train.safetensors"
+    save_bank_file(TextBank.load(work, LM, progress=False), path, {"lm": LM, "variant": "full", "split": "train"})
+    monkeypatch.setenv("VLP_BANK", str(path))
+    return path
 
 
 def test_the_doc_has_the_promised_sections_and_code():
     text = DOC.read_text()
-    for needle in ("x right, y forward", "x forward, y left", "nothing changes", "_parse_losses", "bev_embed", "UniAD"):
-        assert needle in text
-    assert len(python_blocks(text)) >= 4
+    for needle in ("x right, y forward", "x forward, y left", "nothing changes", "_parse_losses", "bev_embed",
+                   "UniAD", "get_reference_points", "-rots - np.pi / 2", "gather=True", "export-bank"):
+        assert needle in text, needle
+    assert len(blocks(text, "python")) >= 5
+    assert "from vlp." not in text and "import pyarrow" not in text  # the public API only, the core only
 
 
-def test_the_doc_code_runs_on_fake_tensors(fake_work, capsys):
+def test_the_doc_commands_exist():
+    import cli
+
+    lines = [l for b in blocks(DOC.read_text(), "text") for l in b.splitlines() if l.startswith("python cli.py")]
+    assert len(lines) >= 3
+    for line in lines:
+        cmd = shlex.split(line)[2]
+        assert cmd in cli.COMMANDS, line
+
+
+def test_the_doc_code_runs_against_an_exported_bank(bank_file, capsys):
     ns: dict = {"__name__": "integration_doc"}
-    for block in python_blocks(DOC.read_text()):
+    for block in blocks(DOC.read_text(), "python"):
         exec(compile(block, str(DOC), "exec"), ns)
     losses = ns["losses"]
     assert set(losses) >= {"loss_plan_reg", "loss_alp", "loss_slp", "alp_scale", "alp_acc", "alp_n", "slp_acc"}
-    # s0: ego + a0, a1, a2 + 2 lanes = 6 agents; s1: ego + a4 + 1 lane = 3 -> 9, none empty
-    assert losses["alp_n"].item() == 9 and losses["alp_empty"].item() == 0
+    # s0: ego + a0, a1 + 2 lanes = 5 agents; s1: ego + a4 = 2 -> 7, none empty
+    assert losses["alp_n"].item() == 7 and losses["alp_empty"].item() == 0
     assert math.isfinite(losses["loss_alp"].item()) and losses["loss_alp"].item() > 0
-    assert losses["slp_n"].item() == 2 and losses["loss_slp"].item() > 0  # single process: the batch's 2 samples
-    assert losses["alp_scale"].item() == pytest.approx(1 / 0.07)
+    assert losses["slp_n"].item() == 2 and losses["loss_slp"].item() > 0  # one process: gather is a no-op
+    assert ns["outs"]["bev_embed"].grad.abs().sum() > 0 and ns["alp"].F_bev.net[0].weight.grad is not None
     assert "loss_alp" in capsys.readouterr().out
-    # the masks the doc builds sit where VAD expects them: agent a0 (ego x=10, y=2) -> lidar (x=-2, y=9.06)
-    masks, bidx, rows = ns["alp_inputs"](["s0"], [ns["NOMINAL_LIDAR"]])
-    m = masks[1].cpu().numpy()  # [ego, a0, ...]
-    r, c = np.nonzero(m)
-    lidar_y = -30 + (r + 0.5) * 0.3
-    lidar_x = -15 + (c + 0.5) * 0.15
+    assert ns["bank"].manifest["split"] == "train"
+
+
+def test_the_doc_masks_sit_where_vad_expects_them(bank_file):
+    ns: dict = {"__name__": "integration_doc"}
+    for block in blocks(DOC.read_text(), "python")[:3]:
+        exec(compile(block, str(DOC), "exec"), ns)
+    sample = {"sample_token": "s0", "lidar2ego": ns["vlp"].lidar2ego_matrix([0.943713, 0.0, 1.84023], [0.7071068, 0.0, 0.0, -0.7071068]),
+              "ann_tokens": ["a0"], "boxes": np.array([[10.0, 2.0, 4.5, 1.9, 0.1]]),
+              "lane_elements": [], "lane_kinds": [], "lanes": []}
+    masks, rows = ns["alp_targets"](sample)
+    # agent a0 at ego (10, 2) is lidar (x=-2, y=9.06): find it in VAD's own query order
+    host = ns["layout"].from_bchw(masks[None].float())[0]  # (H*W, N) in VAD's bev_embed order
+    n = torch.nonzero(host[:, 1]).flatten().numpy()
+    h, w = n // 200, n % 200  # BEVFormer: query = h * bev_w + w
+    lidar_x = -15 + (w + 0.5) * 30 / 200
+    lidar_y = -30 + (h + 0.5) * 60 / 200
     assert abs(lidar_y.mean() - (10 - 0.943713)) < 0.2 and abs(lidar_x.mean() - (-2.0)) < 0.2
-    assert rows[1].item() == rows[2].item()  # a0 and a1 share a text -> one bank row
+    assert rows.tolist() == ns["bank"].rows(["alp/ego/full/s0", "alp/fg/full/a0"]).tolist()
