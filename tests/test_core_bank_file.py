@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 import torch
 
@@ -26,7 +27,7 @@ SAMPLE_OF = {"s1": "s1", "a1": "s1", "a2": "s1", "a3": "s1", "s1/e1": "s1", "s2"
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
     work = write_cache(tmp_path_factory.mktemp("bankfile") / "work", SPLIT_PROMPTS)
-    prompts = pa.parquet.read_table(work / "prompts" / "prompts.parquet")
+    prompts = pq.read_table(work / "prompts" / "prompts.parquet")
     tokens = [SAMPLE_OF[t] for t in prompts.column("token").to_pylist()]
     write_parquet_atomic(work / "prompts" / "prompts.parquet", prompts.append_column("sample_token", pa.array(tokens)))
     write_parquet_atomic(work / "tables" / "samples.parquet", pa.table({
