@@ -25,13 +25,13 @@ import errno
 import fcntl
 import os
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from vlp.errors import VLPError
+from vlp.log import get_logger
 from data.io import fingerprint, sha256_file, write_json_atomic, write_parquet_atomic
 
 FORMAT = 1  # bump by hand when the meaning of stored rows changes
@@ -117,11 +117,15 @@ class CacheKey:
     weights: dict  # {"kind", "source", "sha256"}
     dtype: str  # stored: float16 | float32
     compute_dtype: str  # fp32 | bf16 | fp16
+    tokenizer: dict | None = None  # lm_loading.tokenizer_info (None: controls); recorded in the manifest
 
     def inputs(self) -> dict:
         # The source path is not part of the key: the same bytes elsewhere are the same weights.
-        return {"format": FORMAT, "lm": self.lm, "spec": self.spec, "weights_sha256": self.weights["sha256"],
-                "dtype": self.dtype, "compute_dtype": self.compute_dtype}
+        out = {"format": FORMAT, "lm": self.lm, "spec": self.spec, "weights_sha256": self.weights["sha256"],
+               "dtype": self.dtype, "compute_dtype": self.compute_dtype}
+        if self.tokenizer and "replaces" in self.tokenizer:  # a weights directory's own tokenizer instead of ours
+            out["tokenizer_sha256"] = self.tokenizer["sha256"]
+        return out
 
     @property
     def key(self) -> str:
@@ -165,7 +169,7 @@ class EmbeddingCache:
             return None
         return int(txt) if txt.isdigit() else None
 
-    def acquire(self, shard: tuple[int, int] = (0, 1), exclusive: bool = False, log=print) -> None:
+    def acquire(self, shard: tuple[int, int] = (0, 1), exclusive: bool = False, log=None) -> None:
         """Take this run's lock; refuse (VLPError) when a conflicting run is alive.
 
         `exclusive` (rebuild / repair): no other run of any shard may be alive."""
@@ -197,7 +201,7 @@ class EmbeddingCache:
                 ) from None
             old = self._lock_pid(path)
             if old and old != os.getpid():
-                log(f"taking over stale lock {path.name} of pid {old} (not running)")
+                (log or get_logger(__name__).info)(f"taking over stale lock {path.name} of pid {old} (not running)")
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
             os.fsync(fd)
@@ -254,7 +258,7 @@ class EmbeddingCache:
             "format": FORMAT, "lm": k.lm, "cache_key": k.key, "spec": k.spec, "weights": k.weights,
             "dim": dim, "dtype": k.dtype, "compute_dtype": k.compute_dtype, "pooling": k.spec["pooling"],
             "normalize": k.spec["normalize"], "max_length": k.spec["max_length"], "software": software_version(),
-            "rows": 0, "shards": [],
+            "rows": 0, "shards": [], **({"tokenizer": k.tokenizer} if k.tokenizer is not None else {}),
         }
 
     def check_key(self, manifest: dict | None) -> None:
@@ -269,6 +273,11 @@ class EmbeddingCache:
         for f in sorted(set(manifest.get("spec", {})) | set(ours.spec)):
             if manifest.get("spec", {}).get(f) != ours.spec.get(f):
                 diffs.append(f"spec.{f} {manifest.get('spec', {}).get(f)!r} vs {ours.spec.get(f)!r}")
+        theirs_tok, ours_tok = manifest.get("tokenizer") or {}, ours.tokenizer or {}
+        if theirs_tok.get("sha256") != ours_tok.get("sha256") and ("replaces" in theirs_tok or "replaces" in ours_tok):
+            said = lambda t: (f"{t['name']} of {t['source']}" if t.get("kind") == "hf-dir"  # noqa: E731
+                              else f"built-in {t.get('name', '')}".strip())
+            diffs.append(f"tokenizer {said(theirs_tok)} vs {said(ours_tok)}")
         for f in ("dtype", "compute_dtype"):
             if manifest.get(f) != getattr(ours, f):
                 diffs.append(f"{f} {manifest.get(f)!r} vs {getattr(ours, f)!r}")
@@ -407,4 +416,5 @@ def fingerprint_inputs_json(inputs: dict) -> str:
 
 
 def warn(msg: str) -> None:
-    print(f"warning: {msg}", file=sys.stderr)
+    """A warning of an embed run (`warning: <msg>` on stderr under the CLI's logging)."""
+    get_logger(__name__).warning(msg)

@@ -1,7 +1,8 @@
 """Control "LMs": targets for the VLP losses that are not a language model's, in the same cache.
 
 Does the language matter? Each control is one more cache under `WORK/embeddings/<id>/`, written
-by `cli.py embed --lm <id>` with the same shards, manifest, resume and SQL view as an LM, read by
+by `cli.py embed --lm <id>` (from Python: `pipeline.embed.embed_prompts(work, "random", dim=384)`,
+or `embed_controls(work, ["random", "shuffled:minilm", "fields"])` below) with the same shards, manifest, resume and SQL view as an LM, read by
 the same TextBank and trained by the same `train --lm <id>`. No model and no weights are loaded.
 
 - `random`: a fixed Gaussian direction per distinct text (unit length, like the LMs' vectors),
@@ -410,14 +411,10 @@ def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np
 def embed_control(cache, control: Control, pending: list, commit_every: int, progress: bool = True) -> int:
     """Commit the control's vectors of `pending` text hashes, `commit_every` rows per shard (the
     embed run's resume unit). Returns the number of rows committed."""
-    import sys
-
-    from tqdm import tqdm
+    from vlp.log import progress as progress_bar
 
     n = 0
-    bar = tqdm(total=len(pending), unit="rows", desc=f"embed {control.spec.id}", file=sys.stderr,
-               disable=not progress, dynamic_ncols=True)
-    try:
+    with progress_bar(total=len(pending), unit="rows", desc=f"embed {control.spec.id}", disable=not progress) as bar:
         for start in range(0, len(pending), commit_every):
             chunk = pending[start : start + commit_every]
             emb = control.vectors(chunk)  # (n, D) float32
@@ -427,6 +424,20 @@ def embed_control(cache, control: Control, pending: list, commit_every: int, pro
             cache.commit(chunk, emb, np.zeros(len(chunk), np.int32), np.zeros(len(chunk), bool))
             n += len(chunk)
             bar.update(len(chunk))
-    finally:
-        bar.close()
     return n
+
+
+def embed_controls(work, lms=("random", "shuffled:minilm", "fields"), *, dim: int | None = None, seed: int = 0,
+                   progress: bool = True, **kw) -> list:
+    """Write the caches of several controls (Python API; `cli.py embed --lm <id>` each):
+    -> one `pipeline.embed.EmbedSummary` per control, in order. `dim` goes to `random` only;
+    `kw` (commit_every, limit, shard, repair, rebuild, store) to every one."""
+    from pipeline.embed import embed_prompts
+    from pipeline.lm_registry import get_spec, is_control
+
+    out = []
+    for lm in lms:
+        if not is_control(get_spec(lm)):
+            raise VLPError(f"embed_controls: {lm!r} is an LM, not a control; use pipeline.embed.embed_prompts")
+        out.append(embed_prompts(work, lm, dim=dim if lm == "random" else None, seed=seed, progress=progress, **kw))
+    return out

@@ -1,4 +1,16 @@
-"""The encoder: texts -> pooled, normalised vectors with a frozen LM, fast.
+"""Embedding: the Python API of `cli.py embed` (`embed_prompts`) and the encoder under it.
+
+    from pipeline.embed import embed_prompts
+    s = embed_prompts("WORK", "minilm")                    # bundled weights, offline
+    s = embed_prompts("WORK", "clip-rn101", weights="RN101.pt", device="cuda", dtype="bf16")
+    s = embed_prompts("WORK", "random", dim=384)           # a control (pipeline/controls.py)
+    print(s.embedded, s.seconds, s.manifest)
+
+`embed_prompts` is what the command runs (the command only parses options and prints the
+summary): the same files, the same refusals, resume, `repair` / `rebuild`, and the shard of a
+torchrun / SLURM launch taken from the environment (`pipeline/cache.py: launcher_shard`).
+
+The encoder (texts -> pooled, normalised vectors with a frozen LM), fast:
 
 What makes it fast (see `bench/bench_embed.py`):
 - dedup: identical texts are tokenised and run once;
@@ -11,9 +23,18 @@ What makes it fast (see `bench/bench_embed.py`):
 """
 from __future__ import annotations
 
+import hashlib
+import os
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from vlp.errors import VLPError
+from vlp.log import get_logger, progress as progress_bar
+
+log = get_logger(__name__)
 
 
 @dataclass
@@ -120,3 +141,209 @@ def flops_per_text(spec, n_tokens: int) -> float:
     W, T = spec.width, n_tokens
     per_layer = 2 * T * (4 * W * W + 2 * spec.mlp_ratio * W * W) + 2 * 2 * T * T * W
     return spec.layers * per_layer + 2 * W * (spec.proj or 0)
+
+
+# ----------------------------------------------------------------------------- the embedding run
+
+
+@dataclass(frozen=True)
+class EmbedSummary:
+    """What one `embed_prompts` run did (counts are distinct prompt texts, i.e. cache rows)."""
+
+    lm: str  # the LM (or control) id
+    cache: Path  # WORK/embeddings/<lm>/
+    manifest: Path  # its manifest.json (the commit marker)
+    weights: str  # where the weights came from (a path, package:<...>, or what a control's vectors are)
+    shard: tuple[int, int]  # (I, N): this run embedded the texts of shard I of N
+    texts: int  # distinct texts in WORK/prompts/prompts.parquet
+    pending: int  # of them, not yet committed and in this shard (after `limit`) when the run began
+    embedded: int  # rows this run committed
+    truncated: int  # of them, texts longer than the LM's context (column `truncated`)
+    committed: int  # distinct prompt texts committed in the cache after the run (every shard's)
+    shard_texts: int  # distinct texts of this shard (= texts when N = 1)
+    shard_committed: int  # of them, committed after the run
+    seconds: float  # wall time of the run
+
+    @property
+    def up_to_date(self) -> bool:
+        """Nothing was left to embed (for this shard)."""
+        return self.pending == 0
+
+    def counts(self) -> str:
+        """What is committed, the shard's own share apart from the whole cache's."""
+        whole = f"{self.committed} of {self.texts} distinct prompt texts committed"
+        i, n = self.shard
+        if n == 1:
+            return whole
+        return f"shard {i}/{n}: {self.shard_committed} of its {self.shard_texts} texts committed; whole cache: {whole}"
+
+
+def read_prompt_texts(work: Path) -> dict[str, str]:
+    """Distinct texts of WORK/prompts/prompts.parquet: {text_hash: text}, hashes checked."""
+    import pyarrow.parquet as pq
+
+    path = Path(work) / "prompts" / "prompts.parquet"
+    if not path.is_file():
+        raise VLPError(
+            f"no prompts table {path}; run `python cli.py build-prompts --dataroot DATAROOT --work {work}` first"
+        )
+    try:
+        t = pq.read_table(path, columns=["key", "text", "text_hash"])
+    except Exception as e:  # noqa: BLE001
+        raise VLPError(f"{path}: cannot read columns key, text, text_hash ({type(e).__name__}: {e})") from None
+    if t.num_rows == 0:
+        raise VLPError(f"prompts table {path} is empty: nothing to embed (check the build-prompts split/options)")
+    keys, texts, hashes = (t.column(c).to_pylist() for c in ("key", "text", "text_hash"))
+    out: dict[str, str] = {}
+    for k, x, h in zip(keys, texts, hashes):
+        if x is None or h is None:
+            raise VLPError(f"{path}: prompt {k!r} has a null text or text_hash")
+        if h not in out:
+            if hashlib.sha256(x.encode("utf-8")).hexdigest() != h:
+                raise VLPError(f"{path}: prompt {k!r}: text_hash is not sha256 of its text")
+            out[h] = x
+    return out
+
+
+def resolve_shard(shard: str | tuple[int, int] | None, env=None) -> tuple[int, int]:
+    """This run's `(I, N)`: `shard` ("I/N" or a tuple), else the launcher's (torchrun RANK/WORLD_SIZE,
+    SLURM array or srun task ids), else (0, 1). Both at once is refused."""
+    from pipeline import cache as C
+
+    given = None if shard is None or shard == "" else shard if isinstance(shard, tuple) else C.parse_shard(shard)
+    if isinstance(given, tuple) and not (len(given) == 2 and 0 <= given[0] < given[1]):
+        raise VLPError(f"shard {given!r}: expected (I, N) with 0 <= I < N, e.g. (0, 4)")
+    launched = C.launcher_shard(env)
+    if launched is not None:
+        if given:
+            shown = shard if isinstance(shard, str) else f"{given[0]}/{given[1]}"
+            raise VLPError(f"--shard {shown} given, but this process was launched as one of many "
+                           f"({launched[2]}); drop --shard and the launcher assigns the shards, or run it alone")
+        return launched[:2]
+    return given or (0, 1)
+
+
+def embed_prompts(work: str | os.PathLike, lm: str | None = None, *, weights: str | os.PathLike | None = None,
+                  device: str = "cpu", dtype: str = "fp32", store: str = "float16", batch_tokens: int | None = None,
+                  commit_every: int = 16384, limit: int | None = None, shard: str | tuple[int, int] | None = None,
+                  compile: bool = False, repair: bool = False, rebuild: bool = False, dim: int | None = None,
+                  seed: int = 0, progress: bool = True) -> EmbedSummary:
+    """Embed the distinct prompt texts of WORK not yet in `WORK/embeddings/<lm>/` (`cli.py embed`).
+
+    lm: an LM id of `pipeline/lm_registry.py` (default minilm) or a control (`random`, `shuffled:<lm>`,
+    `fields`; `dim` / `seed` apply to them). weights: an HF directory or a CLIP checkpoint file
+    (default: $VLP_MODELS_DIR/<lm>/ or the bundled package). dtype: compute dtype fp32 | bf16 | fp16;
+    store: stored dtype float16 | float32 (both part of the cache key). batch_tokens: padded tokens per
+    forward batch (default 2048 on CPU, 32768 on a GPU). commit_every: rows per committed shard (a kill
+    loses at most this much). limit: embed at most this many new texts. shard: "I/N" (default: from a
+    torchrun / SLURM launch, else the whole set). repair: drop corrupt shards and redo their texts;
+    rebuild: discard the cache first. progress: a bar on a terminal, throttled log lines otherwise
+    (`vlp.log.progress`). Raises VLPError for bad input or a cache built from other inputs.
+    """
+    from pipeline import cache as C
+    from pipeline.lm_loading import resolve_weights, tokenizer_info
+    from pipeline.lm_registry import DEFAULT_LM, get_spec, is_control
+
+    t0 = time.perf_counter()
+    spec = get_spec(lm or DEFAULT_LM)
+    work = Path(work)
+    shard = resolve_shard(shard)
+    if commit_every < 1 or (limit is not None and limit < 0):
+        raise VLPError("--commit-every must be >= 1 and --limit >= 0")
+    texts = read_prompt_texts(work)
+    control = None
+    if is_control(spec):  # no LM, no weights: pipeline/controls.py
+        from pipeline.controls import resolve
+
+        if weights:
+            raise VLPError(f"--weights: --lm {spec.id} is a control and reads no weights")
+        control = resolve(spec.id, work, dim=dim, seed=seed)
+        spec, winfo, tok = control.spec, control.weights, None
+    elif dim is not None:
+        raise VLPError(f"--dim applies to --lm random only; {spec.id} has {spec.dim} dims")
+    else:
+        winfo = resolve_weights(spec, weights)
+        tok = tokenizer_info(spec, winfo)
+    key = C.CacheKey(lm=spec.id, spec=spec.to_dict(), weights=winfo.to_dict(), dtype=store, compute_dtype=dtype,
+                     tokenizer=tok)
+    cache = C.EmbeddingCache(work / "embeddings" / spec.id, key)
+    cache.acquire(shard, exclusive=repair or rebuild, log=log.info)
+    n_new = n_trunc = 0
+    try:
+        if rebuild:
+            cache.rebuild()
+            log.info(f"discarded cache {cache.root}")
+        cache.clean_leftovers()
+        manifest = cache.read_manifest()
+        cache.check_key(manifest)
+        v = cache.verify(manifest)
+        if v.bad:
+            listing = "; ".join(f"{f}: {why} ({n} rows)" for f, why, n in v.bad)
+            if not repair:
+                raise VLPError(f"cache {cache.root}: {len(v.bad)} bad shard(s): {listing}; run with --repair to re-embed them")
+            manifest = cache.drop_shards([f for f, _, _ in v.bad])
+            log.info(f"repair: dropped {len(v.bad)} shard(s) ({sum(n for *_, n in v.bad)} rows): {listing}")
+        done = cache.committed_hashes(manifest)
+        i, n = shard
+        pending = sorted(h for h in texts if h not in done and (n == 1 or C.shard_of(h, n) == i))
+        if limit is not None:
+            pending = pending[:limit]
+        if pending:
+            scope = f" (shard {i}/{n})" if n > 1 else ""
+            log.info(f"{spec.id}: {len(pending)} new of {len(texts)} distinct texts{scope}; weights {winfo.source}")
+            if control is not None:
+                from pipeline.controls import embed_control
+
+                n_new = embed_control(cache, control, pending, commit_every, progress)
+            else:
+                n_new, n_trunc = embed_pending(cache, spec, winfo, pending, texts, device=device, dtype=dtype,
+                                               batch_tokens=batch_tokens, commit_every=commit_every,
+                                               compile=compile, progress=progress)
+    finally:
+        cache.release()
+    if n_trunc:
+        C.warn(f"{n_trunc} of {n_new} texts exceed {spec.id}'s context of {spec.max_length} tokens and were "
+               "truncated (column `truncated`)")
+    if pending:
+        done = cache.committed_hashes(cache.read_manifest())
+    mine = list(texts) if shard[1] == 1 else [h for h in texts if C.shard_of(h, shard[1]) == shard[0]]
+    return EmbedSummary(
+        lm=spec.id, cache=cache.root, manifest=cache.manifest_path, weights=winfo.source, shard=shard,
+        texts=len(texts), pending=len(pending), embedded=n_new, truncated=n_trunc,
+        committed=sum(h in done for h in texts), shard_texts=len(mine), shard_committed=sum(h in done for h in mine),
+        seconds=time.perf_counter() - t0,
+    )
+
+
+def embed_pending(cache, spec, weights, pending: list[str], texts: dict[str, str], *, device: str = "cpu",
+                  dtype: str = "fp32", batch_tokens: int | None = None, commit_every: int = 16384,
+                  compile: bool = False, progress: bool = True) -> tuple[int, int]:
+    """Embed `pending` hashes with the LM in length-sorted chunks of `commit_every` rows, committing
+    each. Returns (rows committed, of them truncated)."""
+    from pipeline.lm_loading import load_lm
+
+    lm = load_lm(spec, weights, device=device, dtype=dtype)
+    if compile:
+        import torch
+
+        lm.model = torch.compile(lm.model, dynamic=True)
+    # CPU: small batches keep the activations in cache (fastest); a GPU wants big ones.
+    cfg = EncodeConfig(batch_tokens=batch_tokens or (2048 if str(device).startswith("cpu") else 32768))
+    # Character length is a cheap proxy of token count: chunks of similar lengths pad little.
+    pending = sorted(pending, key=lambda h: (len(texts[h]), h))
+    n_new = n_trunc = 0
+    with progress_bar(total=len(pending), unit="rows", desc=f"embed {spec.id}", disable=not progress,
+                      smoothing=0.1) as bar:
+        for start in range(0, len(pending), commit_every):
+            chunk = pending[start:start + commit_every]
+            tok = tokenize(lm, [texts[h] for h in chunk])
+            emb = encode_tokenized(lm, tok, cfg, progress=bar)  # (n, D) float32
+            if not np.isfinite(emb).all():
+                bad = chunk[int(np.where(~np.isfinite(emb).all(1))[0][0])]
+                raise VLPError(f"{spec.id}: non-finite embedding for text_hash {bad} ({texts[bad][:60]!r}); nothing committed")
+            cache.commit(chunk, emb, tok.n_tokens, tok.truncated)
+            n_new += len(chunk)
+            n_trunc += int(tok.truncated.sum())
+            if n_trunc:
+                bar.set_postfix(truncated=n_trunc)
+    return n_new, n_trunc

@@ -302,3 +302,57 @@ def load_hf_dir_tokenizer(path: str | os.PathLike, max_length: int = 512) -> BPE
         clean=None,
         model_max_length=max_length,
     )
+
+
+class _TransformersBackend:
+    """The part of `tokenizers.Tokenizer` that `BPETokenizer` uses, over a transformers tokenizer
+    (an HF model directory's own: `AutoTokenizer.from_pretrained(dir, local_files_only=True)`)."""
+
+    def __init__(self, tok):
+        self.tok = tok
+        tok.model_max_length = 1 << 30  # we count and truncate ourselves: no "longer than" warning
+
+    def encode_batch(self, texts: list[str], add_special_tokens: bool = False) -> list:
+        from types import SimpleNamespace
+
+        ids = self.tok(list(texts), add_special_tokens=add_special_tokens, truncation=False)["input_ids"]
+        return [SimpleNamespace(ids=list(x)) for x in ids]
+
+    def encode(self, text: str, add_special_tokens: bool = False):
+        return self.encode_batch([text], add_special_tokens)[0]
+
+    def get_vocab_size(self, with_added_tokens: bool = True) -> int:
+        return len(self.tok)
+
+    def token_to_id(self, token: str):
+        return self.tok.convert_tokens_to_ids(token)
+
+    def decode(self, ids: list[int], skip_special_tokens: bool = False) -> str:
+        return self.tok.decode(ids, skip_special_tokens=skip_special_tokens)
+
+
+def load_transformers_tokenizer(path: str | os.PathLike, max_length: int = 512) -> BPETokenizer:
+    """An HF model directory's own tokenizer (tokenizer.json, vocab.json + merges.txt or vocab.txt,
+    with tokenizer_config.json), loaded by `transformers.AutoTokenizer` from local files only.
+
+    The start/end tokens it adds are found by encoding a word with and without special tokens
+    (at most one before and one after the content), so truncation keeps its end token."""
+    from transformers import AutoTokenizer
+
+    try:
+        tok = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
+    except Exception as e:  # noqa: BLE001 - a broken or unsupported tokenizer directory
+        msg = str(e).strip().splitlines()
+        raise VLPError(f"{path}: cannot load its tokenizer ({type(e).__name__}: {msg[0] if msg else ''})") from None
+    backend = _TransformersBackend(tok)
+    content = backend.encode("a car", add_special_tokens=False).ids
+    full = backend.encode("a car", add_special_tokens=True).ids
+    at = next((i for i in range(len(full) - len(content) + 1) if full[i:i + len(content)] == content), None)
+    if not content or at is None or at > 1 or len(full) - len(content) - at > 1:
+        raise VLPError(f"{path}: its tokenizer adds {full} around the content ids {content} of 'a car'; "
+                       "expected at most one start and one end token")
+    bos = full[0] if at == 1 else None
+    eos = full[-1] if len(full) - len(content) - at == 1 else None
+    pad = tok.pad_token_id if tok.pad_token_id is not None else (eos if eos is not None else 0)
+    return BPETokenizer(name=f"hf:{Path(path).name}", backend=backend, bos_id=bos, eos_id=eos, pad_id=int(pad),
+                        clean=None, model_max_length=max_length)

@@ -37,11 +37,48 @@ def get_logger(name: str) -> logging.Logger:
     return logging.getLogger(name)
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A StreamHandler on whatever `sys.stderr` is when a record is emitted (as logging's own
+    `lastResort`), so a replaced stderr (pytest's capture, a notebook's) still gets the lines."""
+
+    def __init__(self, level=logging.NOTSET):
+        logging.Handler.__init__(self, level)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+
+class _CLIFormatter(logging.Formatter):
+    """`message` for info and debug, `warning: message` / `error: message` above (the CLI's style)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        msg = super().format(record)
+        if record.levelno >= logging.ERROR:
+            return f"error: {msg}"
+        if record.levelno >= logging.WARNING:
+            return f"warning: {msg}"
+        return msg
+
+
+def is_configured() -> bool:
+    """Whether `setup_logging` has put its handler on the toolkit's logger."""
+    return any(getattr(h, "_vlp_handler", False) for h in logging.getLogger(_LIBRARY_ROOT).handlers)
+
+
+def ensure_logging() -> None:
+    """`setup_logging()` unless it was called already (a command's `run` calls this, so a command
+    run through `cli.main` or on its own shows its info lines; an earlier `-q` / `-v` stays)."""
+    if not is_configured():
+        setup_logging(0)
+
+
 def setup_logging(verbosity: int = 0, stream=None) -> None:
     """Configure the toolkit's root logger for an application run (idempotent).
 
     verbosity: -1 warnings only (`-q`), 0 info (default), 1+ debug with time and module (`-v`).
-    `VLP_LOG_LEVEL` (a logging level name) overrides it."""
+    `VLP_LOG_LEVEL` (a logging level name) overrides it. Lines go to `stream`, by default to
+    whatever `sys.stderr` is at the time; warnings read `warning: ...` (debug: time, level, module)."""
     level = {-1: logging.WARNING, 0: logging.INFO}.get(verbosity, logging.DEBUG if verbosity > 0 else logging.WARNING)
     env = os.environ.get("VLP_LOG_LEVEL")
     if env:
@@ -55,8 +92,8 @@ def setup_logging(verbosity: int = 0, stream=None) -> None:
     for h in list(root.handlers):
         if getattr(h, "_vlp_handler", False):
             root.removeHandler(h)
-    handler = logging.StreamHandler(stream if stream is not None else sys.stderr)
-    handler.setFormatter(logging.Formatter(_VERBOSE_FORMAT if level <= logging.DEBUG else _FORMAT))
+    handler = logging.StreamHandler(stream) if stream is not None else _StderrHandler()
+    handler.setFormatter(logging.Formatter(_VERBOSE_FORMAT) if level <= logging.DEBUG else _CLIFormatter(_FORMAT))
     handler._vlp_handler = True  # type: ignore[attr-defined]
     root.addHandler(handler)
     root.propagate = False
@@ -170,7 +207,8 @@ def progress(iterable=None, *, total=None, desc: str = "", unit: str = "it", ini
     if mode == "bar":
         from tqdm import tqdm
 
+        tqdm_kw.setdefault("dynamic_ncols", True)
         return tqdm(iterable, total=total, desc=desc, unit=unit, initial=initial, leave=leave,
-                    file=sys.stderr, dynamic_ncols=True, **tqdm_kw)
+                    file=sys.stderr, **tqdm_kw)
     return _LogProgress(iterable, total=total, desc=desc, unit=unit, initial=initial, logger=logger,
                         enabled=(mode == "log"))
