@@ -336,7 +336,7 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
     calibrated_sensor -> sensor, so both are parsed first when they are loaded; without them
     every sweep is dropped.
     """
-    from tqdm import tqdm
+    from vlp.log import progress as progress_bar
 
     root = Path(dataroot)
     version = resolve_version(root, version)
@@ -350,7 +350,7 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
             if t in tables:
                 tables.remove(t)
                 tables.insert(0, t)
-    bar = tqdm(tables, desc="read tables", unit="table", disable=not progress, leave=False)
+    bar = progress_bar(tables, desc="read tables", unit="table", disable=not progress, leave=False)
     for t in bar:
         bar.set_postfix_str(t)
         obj, h = read_json(vdir / f"{t}.json", f"table {t!r}", rel_to=root)

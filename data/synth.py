@@ -308,10 +308,9 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
         solid = {loc: light_boxes(cm)[:3] for loc, cm in maps.items()}  # what the lidar sees besides the objects
     per_scene = []  # seconds per scene (sim + tables + images)
 
-    it = range(cfg.scenes)
-    if progress:
-        from tqdm import tqdm
-        it = tqdm(it, desc="synth scenes", unit="scene", file=__import__("sys").stderr)
+    from vlp.log import progress as progress_bar
+
+    it = progress_bar(range(cfg.scenes), desc="synth scenes", unit="scene", disable=not progress)
     import time
 
     with contextlib.ExitStack() as stack:

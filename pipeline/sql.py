@@ -358,10 +358,10 @@ class ReadOnlySQL:
                                f"({self._embeddings_error}); repair the cache with: "
                                f"{_repair_hint(self.work, lms if len(self.files.embeddings) == 1 else 'LM')}")
             if not self.verify:
-                import sys
+                from vlp.log import get_logger
 
-                print(f"warning: the embedding shards of {', '.join(self.files.embeddings)} were not verified "
-                      "(--no-verify): a corrupt shard gives wrong rows", file=sys.stderr)
+                get_logger(__name__).warning(f"the embedding shards of {', '.join(self.files.embeddings)} were not "
+                                             "verified (--no-verify): a corrupt shard gives wrong rows")
         try:
             return self._execute(sql, timeout)
         except duckdb.CatalogException as e:

@@ -8,7 +8,8 @@ imports our core keeps its own logging configuration.
 Progress bars:
 - on a terminal (stderr is a TTY): a tqdm bar, as before;
 - otherwise (CI logs, `nohup`, SLURM output files): no bar, but a throttled log line at most every
-  `VLP_PROGRESS_INTERVAL` seconds (default 30) and one at the end, so a log stays readable;
+  `VLP_PROGRESS_INTERVAL` seconds (default 30) and one at the end (for `leave=False`, a transient
+  bar, only when it wrote lines before), so a log stays readable;
 - `set_progress(False)` / `VLP_PROGRESS=0` turns both off, `VLP_PROGRESS=1` forces the bar, and
   `auto` (the default) chooses by the TTY test. `disable=True` at a call site (`--no-progress`,
   non-zero ranks) always wins.
@@ -132,7 +133,8 @@ class _LogProgress:
     """tqdm's interface, reporting through a logger at most every `interval` seconds."""
 
     def __init__(self, iterable=None, total=None, desc: str = "", unit: str = "it", initial: int = 0,
-                 logger: logging.Logger | None = None, interval: float | None = None, enabled: bool = True):
+                 logger: logging.Logger | None = None, interval: float | None = None, enabled: bool = True,
+                 leave: bool = True):
         self.iterable = iterable
         if total is None and iterable is not None:
             try:
@@ -146,6 +148,7 @@ class _LogProgress:
         self.t0 = self.last = time.monotonic()
         self.postfix = ""
         self.closed = False
+        self.leave, self.lines = leave, 0  # leave=False: a final line only if progress lines were written
 
     def __iter__(self):
         for x in self.iterable:
@@ -174,6 +177,7 @@ class _LogProgress:
         now = time.monotonic()
         if self.enabled and now - self.last >= self.interval and not self.closed:
             self.last = now
+            self.lines += 1
             self.log.info(self._line())
 
     def set_postfix(self, ordered_dict=None, refresh: bool = True, **kw) -> None:
@@ -195,7 +199,7 @@ class _LogProgress:
     def close(self) -> None:
         if not self.closed:
             self.closed = True
-            if self.enabled and self.n:
+            if self.enabled and self.n and (self.leave or self.lines):
                 self.log.info(self._line())
 
 
@@ -211,4 +215,4 @@ def progress(iterable=None, *, total=None, desc: str = "", unit: str = "it", ini
         return tqdm(iterable, total=total, desc=desc, unit=unit, initial=initial, leave=leave,
                     file=sys.stderr, **tqdm_kw)
     return _LogProgress(iterable, total=total, desc=desc, unit=unit, initial=initial, logger=logger,
-                        enabled=(mode == "log"))
+                        enabled=(mode == "log"), leave=leave)
