@@ -9,7 +9,8 @@ Layout and guarantees:
   (temp name, then `os.replace`) and then rewrites the manifest (also atomically), every
   `commit_every` rows, so `kill -9` loses at most one uncommitted shard and a rerun redoes only that.
   Files named `part-*` that the manifest does not list are leftovers of a killed run and are removed.
-- The cache key is `fingerprint(format, lm, spec, weights sha256, stored dtype, compute dtype)`.
+- The cache key is `fingerprint(format, lm, spec, weights sha256, stored dtype, compute dtype)`, plus
+  the tokenizer's sha256 when an HF directory's own tokenizer replaces the built-in one.
   A run whose key differs from the manifest's is refused (never mixed); `--rebuild` discards the cache.
 - Locking: a run holds `run-<I>of<N>.lock` (an `fcntl.flock`, with its pid written inside) for its
   whole life; shard runs `I/N` of the same `N` may run side by side, anything else is refused.

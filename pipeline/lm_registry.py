@@ -44,7 +44,7 @@ class LMSpec:
     heads: int  # attention heads
     vocab: int  # token embedding rows
     max_length: int  # context in tokens (incl. special tokens); longer texts are truncated and counted
-    tokenizer: str  # "clip-bpe" | "gpt2-bpe" | "hf-dir" (tokenizer.json next to the weights)
+    tokenizer: str  # "clip-bpe" | "gpt2-bpe" (built in; an HF weights dir's own tokenizer files win) | "hf-dir" (tokenizer.json next to the weights)
     pooling: str  # "eot" | "last" | "mean"; controls: "random" | "shuffled" | "fields" (see module docstring)
     proj: int | None = None  # output projection dim (CLIP text_projection); None = no projection
     normalize: bool = True  # L2-normalise the pooled vector
