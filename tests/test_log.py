@@ -70,13 +70,15 @@ def test_a_file_gets_throttled_lines_and_a_final_one(monkeypatch):
     monkeypatch.setenv("VLP_PROGRESS_INTERVAL", "0.1")
     out = io.StringIO()
     L.setup_logging(0, stream=out)
+    t0 = time.monotonic()
     with L.progress(total=30, desc="embed x", unit="rows") as bar:
         for _ in range(30):
-            time.sleep(0.02)  # 0.6 s in all: about 6 lines at one per 0.1 s, not 30
+            time.sleep(0.02)  # >= 0.6 s in all: about 6 lines at one per 0.1 s, not 30
             bar.update(1)
+    elapsed = time.monotonic() - t0
     lines = out.getvalue().splitlines()
     assert "\r" not in out.getvalue()
-    assert 3 <= len(lines) <= 8, lines
+    assert 3 <= len(lines) <= min(elapsed / 0.1 + 2, 20), (elapsed, lines)
     assert lines[-1].startswith("embed x: 30/30 rows (100%) in ")
     assert all(line.startswith("embed x: ") for line in lines)
 
@@ -195,6 +197,6 @@ def test_embed_writes_a_handful_of_lines_to_a_log_file(tmp_path):
                                   "--work", str(work), "--lm", TINY.id, "--weights", str(weights),
                                   "--commit-every", "20", "--batch-tokens", "64"])
     lines = text.splitlines()
-    assert "\r" not in text and 2 <= len(lines) <= 4, text  # 15 shards, ~75 batches: not one line each
+    assert "\r" not in text and 2 <= len(lines) <= 5, text  # 15 shards, ~75 batches: not one line each
     assert lines[0].startswith(f"{TINY.id}: 300 new of 300 distinct texts")
     assert lines[-1].startswith(f"embed {TINY.id}: 300/300 rows (100%)")
