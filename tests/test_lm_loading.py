@@ -287,3 +287,24 @@ def test_loading_changes_no_environment_and_fetches_nothing(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out == {"changed": [], "info": True, "bars": True, "net": [], "tok": "hf:own"}
+
+
+def test_a_gpt2_directory_with_vocab_json_and_merges_txt_uses_them(tmp_path):
+    import json
+
+    from pipeline import tokenizers as T
+    from pipeline.lm_loading import tokenizer_info
+
+    d = save_random_model(TINY_GPT2, tmp_path / "gpt2", seed=1)
+    vocab = {c: i for i, c in enumerate(T.bytes_to_unicode().values())}
+    vocab.update({"\u0120c": 256, "ar": 257, "<|endoftext|>": 258})  # Ġc: " c"
+    (d / "vocab.json").write_text(json.dumps(vocab))
+    (d / "merges.txt").write_text("#version: 0.2\n\u0120 c\na r\n")
+    lm = load_lm(TINY_GPT2, weights=d)
+    ids, n, _ = lm.tokenizer.encode_batch(["a car"])
+    assert ids == [[vocab["a"], 256, 257]] and n == [3]  # a, " c", "ar": no start/end tokens, as GPT-2
+    assert ids[0] != T.load_gpt2_tokenizer().encode("a car")
+    info = tokenizer_info(TINY_GPT2, lm.weights)
+    assert info["name"] == "vocab.json+merges.txt" and info["replaces"] == "gpt2-bpe"
+    emb, _, _ = encode_texts(lm, ["a car", "a car ahead"])
+    assert emb.shape == (2, 32) and np.isfinite(emb).all()
