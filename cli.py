@@ -5,6 +5,12 @@ Each command lives in its own module, imported only when that command runs, so
 A command module provides `add_arguments(parser)` and `run(args) -> int | None`.
 Errors meant for the user are raised as `vlp.errors.VLPError`: printed as one
 line (`error: ...`) with exit code 2, never a traceback.
+
+Logging: the toolkit logs through `vlp.log` (stderr; `vlp.log.setup_logging`, called here once
+per command); a command's result (tables, SQL output) goes to stdout. `-v/--verbose` (debug, with
+time and module) and `-q/--quiet` (warnings only) go before the command (`vlp -q train ...`) or
+after it, where the command has no option of that name. Progress: a bar on a terminal,
+throttled log lines otherwise (`VLP_PROGRESS=0|1|auto`).
 """
 from __future__ import annotations
 
@@ -68,19 +74,45 @@ def check_numeric_options(parser: argparse.ArgumentParser) -> list[str]:
     return names
 
 
+_VERBOSITY_FLAGS = {"-v": 1, "--verbose": 1, "-vv": 2, "-q": -1, "--quiet": -1}
+
+
+class _StderrNow:
+    """`sys.stderr` as it is at each write (a redirected or captured stream): the log handler's stream."""
+
+    def write(self, text: str) -> int:
+        return sys.stderr.write(text)
+
+    def flush(self) -> None:
+        sys.stderr.flush()
+
+
+def add_verbosity_options(parser: argparse.ArgumentParser) -> None:
+    """`-v/--verbose` and `-q/--quiet` (counted) on a command's parser, unless the command defines one
+    of those names itself (`build-tables --quiet` keeps its own meaning; `vlp -q build-tables` works)."""
+    taken = parser._option_string_actions
+    for flags, dest, help_ in ((("-v", "--verbose"), "_verbose", "more log output (debug, with time and module)"),
+                               (("-q", "--quiet"), "_quiet", "log warnings and errors only")):
+        if not any(f in taken for f in flags):
+            parser.add_argument(*flags, dest=dest, action="count", default=0, help=help_)
+
+
 def _top_parser() -> argparse.ArgumentParser:
     lines = "\n".join(f"  {name:<14} {help_}" for name, (_, help_) in COMMANDS.items())
     return argparse.ArgumentParser(
         prog="vlp",
         description="VLP: Vision Language Planning toolkit",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        usage="%(prog)s COMMAND [options]  (%(prog)s COMMAND --help for a command's options)",
-        epilog="commands:\n" + lines,
+        usage="%(prog)s [-v | -q] COMMAND [options]  (%(prog)s COMMAND --help for a command's options)",
+        epilog="commands:\n" + lines + "\n\n-v/--verbose: debug log lines; -q/--quiet: warnings only (log on stderr, results on stdout)",
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    verbosity = 0
+    while argv and argv[0] in _VERBOSITY_FLAGS:
+        verbosity += _VERBOSITY_FLAGS[argv.pop(0)]
     if not argv or argv[0] in ("-h", "--help"):
         _top_parser().print_help()
         return 0 if argv else 2
@@ -98,11 +130,15 @@ def main(argv: list[str] | None = None) -> int:
         raise
     parser = _Parser(prog=f"vlp {name}", description=help_)
     module.add_arguments(parser)
+    add_verbosity_options(parser)
     check_numeric_options(parser)
     args = parser.parse_args(rest)
+    verbosity += getattr(args, "_verbose", 0) - getattr(args, "_quiet", 0)
     from vlp.errors import VLPError
+    from vlp.log import setup_logging
 
     try:
+        setup_logging(max(-1, verbosity), stream=_StderrNow())
         rc = module.run(args)
     except VLPError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -2,9 +2,12 @@
 
 A resolved config is `Config(model=..., vlp=..., train=..., data=...)`. Presets
 (`vlp/presets/<name>.json`) list only the fields they change, nested by section:
-`{"model": {"bev_channels": 32}, "train": {"batch_size": 2}}`. Command-line overrides
+`{"model": {"bev_channels": 32}, "train": {"batch_size": 2}}`; a `train --config FILE` is any
+JSON file of the same shape, read by the same code (`read_config_file`). Command-line overrides
 are `section.field=value` strings (`--set model.bev_channels=64`), parsed as JSON when
-possible and type-checked against the field's default; an unknown key is a `VLPError`.
+possible. Every value, whatever set it, is type-checked against the field's default and
+range-checked (`RANGES`); an unknown key or a bad value is a one-line `VLPError` naming its
+source (the preset, the file, `--set`) and the key.
 """
 from __future__ import annotations
 
@@ -104,6 +107,9 @@ class TrainConfig:
     num_workers: int = 0  # DataLoader workers (0: load in the training process)
     threads: int = 0  # torch intra-op threads (0: torch's default; 1 is often faster on a busy shared machine)
     log_every: int = 1  # write a metrics.jsonl row every N steps
+    val_every: int = 0  # a validation pass every N optimizer steps (0: off; the small / base presets: on): planning L2 and the losses over `val_samples` samples of data.val_split, no gradients, rows with "split": "val" in metrics.jsonl, the best val L2's checkpoint kept as checkpoints/best.pt
+    val_samples: int = 32  # the fixed val subset: this many samples of data.val_split, evenly spaced (all when the split has fewer)
+    tensorboard: bool = True  # also write every metrics.jsonl scalar (and the step time) to RUN/tb/ for TensorBoard (needs the tensorboard package; without it: one warning, metrics.jsonl only)
     device: str = "cpu"  # cpu | cuda
     precision: str = "auto"  # auto | fp32 | bf16 | fp16: autocast dtype for forward passes (auto: bf16 where the device runs it natively, else fp32; fp16 uses a GradScaler)
     channels_last: bool = True  # convolutions in NHWC memory layout (faster with oneDNN on CPU and cuDNN on GPU)
@@ -145,6 +151,36 @@ class Config:
 SECTIONS = {"model": ModelConfig, "vlp": VLPConfig, "train": TrainConfig, "data": DataConfig}
 
 
+# The allowed range of every numeric field: (lowest, highest or None, lowest excluded). Checked by
+# `validate` whatever set the value (preset, --config file, flag, --set, a saved config.json), as
+# cli.py's MINIMUM checks the options. A numeric field missing here is an error of the code
+# (tests/test_config.py checks that every one is listed).
+RANGES: dict[str, tuple[float, float | None, bool]] = {
+    "model.image_h": (1, None, False), "model.image_w": (1, None, False), "model.backbone_blocks": (0, None, False),
+    "model.image_channels": (1, None, False), "model.depth_min": (0, None, True), "model.depth_max": (0, None, True),
+    "model.depth_bins": (1, None, False), "model.bev_h": (1, None, False), "model.bev_w": (1, None, False),
+    "model.bev_channels": (1, None, False), "model.bev_blocks": (0, None, False), "model.num_classes": (1, None, False),
+    "model.planner_layers": (1, None, False), "model.planner_heads": (1, None, False), "model.planner_ffn": (1, None, False),
+    "model.dropout": (0, 1, False), "model.history": (0, None, False), "model.fut_steps": (1, None, False),
+    "model.num_commands": (1, None, False),
+    "vlp.w_alp": (0, None, False), "vlp.w_slp": (0, None, False), "vlp.lane_width_m": (0, None, True),
+    "vlp.negatives": (0, None, False),
+    "train.epochs": (1, None, False), "train.max_steps": (0, None, False), "train.batch_size": (1, None, False),
+    "train.lr": (0, None, True), "train.weight_decay": (0, None, False), "train.warmup_steps": (0, None, False),
+    "train.min_lr_ratio": (0, 1, False), "train.grad_clip": (0, None, True), "train.w_plan": (0, None, False),
+    "train.w_occ": (0, None, False), "train.focal_gamma": (0, None, False), "train.occ_pos_weight": (0, None, False),
+    "train.w_depth": (0, None, False), "train.seed": (0, None, False), "train.num_workers": (0, None, False),
+    "train.threads": (0, None, False), "train.log_every": (1, None, False), "train.val_every": (0, None, False),
+    "train.val_samples": (1, None, False),
+}
+
+
+def _range_text(lo: float, hi: float | None, open_lo: bool) -> str:
+    if hi is not None:
+        return f"in [{lo:g}, {hi:g}]"
+    return f"{'>' if open_lo else '>='} {lo:g}"
+
+
 def _coerce(key: str, value: Any, default: Any) -> Any:
     """Type-check `value` against the field's default; tuples accept JSON lists."""
     if isinstance(default, bool):
@@ -171,8 +207,22 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
     raise VLPError(f"config {key}: unsupported type")
 
 
+def _check_range(key: str, value: Any) -> None:
+    """A numeric field's value against RANGES (and finite): VLPError naming the key otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return
+    if value != value or value in (float("inf"), float("-inf")):
+        raise VLPError(f"config {key}: must be a finite number, got {value!r}")
+    if key not in RANGES:
+        return
+    lo, hi, open_lo = RANGES[key]
+    if value < lo or (open_lo and value == lo) or (hi is not None and value > hi):
+        raise VLPError(f"config {key}: must be {_range_text(lo, hi, open_lo)}, got {value!r}")
+
+
 def apply(cfg: Config, changes: dict, source: str = "override") -> Config:
-    """Apply nested `{"section": {"field": value}}` changes in place (type-checked); return cfg."""
+    """Apply nested `{"section": {"field": value}}` changes in place (type- and range-checked); return cfg.
+    `source` (a preset, a config file, `--set`, ...) starts every error message."""
     for section, fields in changes.items():
         if section not in SECTIONS:
             raise VLPError(f"{source}: unknown config section {section!r}; sections: {', '.join(SECTIONS)}")
@@ -183,8 +233,17 @@ def apply(cfg: Config, changes: dict, source: str = "override") -> Config:
         for name, value in fields.items():
             if name not in names:
                 raise VLPError(f"{source}: unknown config key {section}.{name}; keys of {section}: {', '.join(sorted(names))}")
-            setattr(obj, name, _coerce(f"{section}.{name}", value, getattr(obj, name)))
-    validate(cfg)
+            key = f"{section}.{name}"
+            try:
+                value = _coerce(key, value, getattr(obj, name))
+                _check_range(key, value)
+            except VLPError as e:
+                raise VLPError(f"{source}: {e}") from None
+            setattr(obj, name, value)
+    try:
+        validate(cfg)
+    except VLPError as e:
+        raise VLPError(f"{source}: {e}") from None
     return cfg
 
 
@@ -206,20 +265,53 @@ def parse_set(items: list[str]) -> dict:
     return out
 
 
+def read_config_file(path: str | Path) -> dict:
+    """A JSON file of config changes, nested as the presets are (`{"model": {...}, "train": {...}}`,
+    listing only what it changes; `_`-prefixed keys such as `"_comment"` are notes). The one reader of
+    presets and `train --config` files: keys and types are checked when the changes are applied."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise VLPError(f"config file {path} does not exist") from None
+    except IsADirectoryError:
+        raise VLPError(f"config file {path} is a folder, not a JSON file") from None
+    except UnicodeDecodeError:
+        raise VLPError(f"config file {path} is not UTF-8 text") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise VLPError(f"config file {path} is not valid JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise VLPError(f"config file {path}: expected a JSON object of sections (model, vlp, train, data), "
+                       f"got {type(data).__name__}")
+    return {k: v for k, v in data.items() if not k.startswith("_")}
+
+
 def load_preset(name: str) -> dict:
     path = PRESET_DIR / f"{name}.json"
     if not path.exists():
         known = sorted(p.stem for p in PRESET_DIR.glob("*.json"))
         raise VLPError(f"unknown preset {name!r} (no {path}); presets: {', '.join(known)}")
-    data = json.loads(path.read_text())
-    return {k: v for k, v in data.items() if not k.startswith("_")}  # "_comment" keys are notes
+    return read_config_file(path)
 
 
-def build(preset: str | None = None, changes: dict | None = None, set_items: list[str] | None = None) -> Config:
-    """Defaults <- preset file <- explicit changes (CLI flags) <- `--set` items."""
+def config_file_source(path: str | Path) -> dict:
+    """What a run records about its `--config` file: `{"path": absolute path, "sha256": hex}`."""
+    from data.io import sha256_file
+
+    p = Path(path).resolve()
+    return {"path": str(p), "sha256": sha256_file(p)}
+
+
+def build(preset: str | None = None, changes: dict | None = None, set_items: list[str] | None = None,
+          config_file: str | Path | None = None) -> Config:
+    """Defaults <- preset file <- `config_file` (train --config) <- explicit changes (CLI flags) <- `--set` items."""
     cfg = Config()
     if preset:
         apply(cfg, load_preset(preset), source=f"preset {preset}")
+    if config_file:
+        apply(cfg, read_config_file(config_file), source=f"config file {config_file}")
     if changes:
         apply(cfg, changes, source="option")
     if set_items:
@@ -244,11 +336,8 @@ def validate(cfg: Config) -> None:
         raise VLPError(f"config train.device: {cfg.train.device!r} is not cpu or cuda")
     if cfg.train.precision not in PRECISIONS:
         raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
-    if m.history < 0:
-        raise VLPError(f"config model.history={m.history}: must be >= 0 previous keyframes")
     if m.splat not in ("matmul", "index_add"):
         raise VLPError(f"config model.splat: {m.splat!r} is not matmul or index_add")
-    if cfg.vlp.negatives < 0:
-        raise VLPError(f"config vlp.negatives: {cfg.vlp.negatives} must be >= 0")
-    if cfg.train.batch_size < 1 or cfg.train.epochs < 1:
-        raise VLPError("config train.batch_size and train.epochs must be >= 1")
+    for section in SECTIONS:  # every numeric field in its range (RANGES), whoever set it
+        for f in dataclasses.fields(getattr(cfg, section)):
+            _check_range(f"{section}.{f.name}", getattr(getattr(cfg, section), f.name))

@@ -1,9 +1,14 @@
 """The training loop: planning + occupancy losses, plus ALP / SLP from the embedding cache.
 
 `train(cfg, out_dir, resume=False)` writes
-  RUN/config.json       the full resolved config (+ "_run": LM dim, world size, dataset sizes)
-  RUN/metrics.jsonl     one row per logged step: step, epoch, lr, loss terms, samples/s
-  RUN/checkpoints/last.pt and epoch-NNN.pt (atomic; model/losses/optimizer/scheduler/rng/step/config)
+  RUN/config.json       the full resolved config (+ "_run": LM dim, world size, dataset sizes, and where
+                        the config came from: preset, --config file path + sha256, --set items)
+  RUN/metrics.jsonl     one row per logged step: step, epoch, lr, loss terms, samples/s; with
+                        train.val_every > 0 also one row per validation pass, marked "split": "val"
+                        (planning L2 and the losses over a fixed subset of data.val_split)
+  RUN/tb/               the same scalars (and the step time) as TensorBoard events (train.tensorboard)
+  RUN/checkpoints/last.pt and epoch-NNN.pt (atomic; model/losses/optimizer/scheduler/rng/step/config),
+                        best.pt: the step with the lowest val L2 so far (train.val_every > 0)
 The LM never runs: `vlp.bank.TextBank` loads the cached embeddings once and each step indexes
 them with the batch's integer rows. Data order is a function of (seed, epoch) only, and the
 checkpoint holds every RNG state, so `resume=True` continues with the very step an
@@ -16,8 +21,10 @@ import json
 import math
 import os
 import random
+import shutil
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +35,12 @@ import torch.nn.functional as F
 from vlp.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
 from vlp.config import Config, from_dict
+from vlp.log import get_logger
+from vlp.log import progress as progress_bar
 from vlp.model import DrivingModel, count_params, select_command
 
 CKPT_FORMAT = 1
+log = get_logger(__name__)
 
 
 # ---------------------------------------------------------------------- distributed
@@ -235,6 +245,19 @@ def seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+@contextmanager
+def rng_preserved(seed: int | None = None):
+    """Run a block without touching the global RNGs: their states are saved and restored (the block
+    starts from `seed` when given, so it draws the same numbers every time). Resume stays exact."""
+    saved = rng_state()
+    try:
+        if seed is not None:
+            seed_all(seed)
+        yield
+    finally:
+        set_rng_state(saved)
+
+
 def epoch_batches(n: int, batch_size: int, epoch: int, seed: int, world: int, rank: int) -> list[list[int]]:
     """This rank's batches for `epoch`: a (seed, epoch) permutation split across ranks; last partial batch dropped."""
     g = torch.Generator().manual_seed(seed * 100003 + epoch)
@@ -243,6 +266,93 @@ def epoch_batches(n: int, batch_size: int, epoch: int, seed: int, world: int, ra
     mine = perm[rank * per_rank : (rank + 1) * per_rank]
     nb = len(mine) // batch_size
     return [mine[i * batch_size : (i + 1) * batch_size] for i in range(nb)]
+
+
+# ---------------------------------------------------------------------- validation
+VAL_SEED_OFFSET = 7919  # the val pass's own RNG seed is train.seed + this (bank negatives, dropout: none in eval)
+
+
+def val_subset(cfg: Config, bank) -> tuple:
+    """(dataset of data.val_split, the fixed indices: train.val_samples evenly spaced) for the val pass."""
+    from vlp.data import DrivingDataset
+
+    spec = cfg.data.val_split
+    fix = f"choose another with --val-split, or turn the pass off with --set train.val_every=0"
+    try:
+        with rng_preserved():  # building the dataset must not move the training RNG
+            ds = DrivingDataset(cfg, spec, bank=bank, verbose=False)
+    except VLPError as e:
+        raise VLPError(f"train.val_every={cfg.train.val_every}: the val split {spec!r} cannot be read ({e}); {fix}") from None
+    if len(ds) == 0:
+        raise VLPError(f"train.val_every={cfg.train.val_every}: the val split {spec!r} has no samples; {fix}")
+    n = min(len(ds), cfg.train.val_samples)
+    idx = np.unique(np.linspace(0, len(ds) - 1, n).round().astype(np.int64)).tolist()
+    ds.cache_enabled = cfg.data.cache_images and cfg.train.num_workers == 0  # the same samples every pass
+    return ds, idx
+
+
+def planning_l2(traj_all, command, gt, mask) -> tuple[torch.Tensor, torch.Tensor]:
+    """(sum of L2 errors (m) of the GT command's waypoints over valid steps, number of valid steps)."""
+    pred = select_command(traj_all, command).float()  # (B, 6, 2)
+    d = (pred - gt.float()).norm(dim=-1)  # (B, 6)
+    m = mask.float()  # (B, 6)
+    return (d * m).sum(), m.sum()
+
+
+def val_pass(module: "TrainModule", dataset, indices: list[int], batch_size: int, bank_emb, prec, device,
+             seed: int) -> dict:
+    """Mean losses and planning L2 (m, over valid future steps) on the fixed val subset: eval mode, no
+    gradients, the module back in its former mode afterwards, the global RNG states untouched."""
+    from vlp import precision as P
+    from vlp.data import collate, to_device
+
+    outputs: dict = {}
+    hook = module.model.register_forward_hook(lambda _m, _i, out: outputs.update(out))  # the traj, unchanged forward
+    was_training = module.training
+    sums: dict = {}
+    l2_sum = l2_n = 0.0
+    module.eval()
+    try:
+        with rng_preserved(seed), torch.no_grad():
+            for i in range(0, len(indices), batch_size):
+                batch = to_device(collate([dataset[j] for j in indices[i:i + batch_size]]), device)
+                with P.autocast(prec, device):
+                    losses = module(batch, bank_emb)
+                b = len(batch["sample_token"])
+                for k, v in losses.items():
+                    if k.startswith("loss"):
+                        sums[k] = sums.get(k, 0.0) + float(v) * b
+                s, n = planning_l2(outputs["traj"], batch["command"], batch["traj"], batch["traj_mask"])
+                l2_sum, l2_n = l2_sum + float(s), l2_n + float(n)
+    finally:
+        hook.remove()
+        module.train(was_training)
+    out = {k: v / len(indices) for k, v in sums.items()}
+    out["l2"] = l2_sum / l2_n if l2_n else float("nan")
+    return out
+
+
+# ---------------------------------------------------------------------- tensorboard
+def open_tensorboard(run: Path, purge_step: int | None):
+    """A SummaryWriter on RUN/tb/ (`purge_step` on resume: events past the checkpoint are dropped), or
+    None with one warning when the tensorboard package is missing."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as e:
+        log.warning("train.tensorboard: %s; writing metrics.jsonl only (pip install tensorboard, or "
+                    "--set train.tensorboard=false to silence this)", e)
+        return None
+    return SummaryWriter(log_dir=str(run / "tb"), purge_step=purge_step)
+
+
+def tb_scalars(writer, prefix: str, row: dict, step: int, skip=("step", "epoch", "split", "samples", "best")) -> None:
+    """Every numeric field of a metrics.jsonl row as `<prefix>/<field>` at `step` (None / NaN skipped)."""
+    if writer is None:
+        return
+    for k, v in row.items():
+        if k in skip or isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
+            continue
+        writer.add_scalar(f"{prefix}/{k}", v, step)
 
 
 # ---------------------------------------------------------------------- checkpoints
@@ -309,9 +419,11 @@ def kept_note(run: Path) -> str:
 
 # ---------------------------------------------------------------------- main loop
 def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True,
-          verify_cache: bool = True) -> dict:
-    """Train; return a summary dict (steps, last losses, checkpoint path). `verify_cache=False` skips
-    the sha256 check of the embedding shards (never the default)."""
+          verify_cache: bool = True, source: dict | None = None) -> dict:
+    """Train; return a summary dict (steps, last losses, checkpoint path, best val). `verify_cache=False`
+    skips the sha256 check of the embedding shards (never the default). `source`: where the config came
+    from (`{"preset", "config_file": {"path", "sha256"} | None, "set"}`), recorded in config.json's
+    `_run` (on resume, the saved one is kept)."""
     from torch.utils.data import DataLoader
 
     from vlp.data import DrivingDataset, collate, to_device
@@ -350,6 +462,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                        f"(batch size {cfg.train.batch_size} x {dist.world} processes)")
     total_steps = cfg.train.epochs * spe
     stop_at = min(total_steps, cfg.train.max_steps) if cfg.train.max_steps > 0 else total_steps
+    val_every = cfg.train.val_every
+    val_ds, val_idx = val_subset(cfg, bank) if val_every > 0 else (None, [])
 
     from vlp import precision as P
 
@@ -368,6 +482,7 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                       {"params": no_decay, "weight_decay": 0.0}], lr=cfg.train.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_lambda(total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
     step = 0
+    best_val = None  # {"step", "l2"} of checkpoints/best.pt
     if ckpt is not None:
         module.model.load_state_dict(ckpt["model"])
         for name in ("alp", "slp"):
@@ -379,6 +494,7 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
         if "scaler" in ckpt and scaler.is_enabled():
             scaler.load_state_dict(ckpt["scaler"])
         step = int(ckpt["step"])
+        best_val = ckpt.get("best_val")
         set_rng_state(ckpt["rng"][min(dist.rank, len(ckpt["rng"]) - 1)])
     net = module
     if dist.enabled:
@@ -388,21 +504,30 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     gather = bool(cfg.vlp.gather and dist.enabled)
 
     metrics_path = run / "metrics.jsonl"
+    writer = None
     if dist.main:
         run.mkdir(parents=True, exist_ok=True)
+        if source is None and resume:  # keep where the run's config came from
+            source = {k: v for k, v in _saved_run_info(run).items() if k in ("preset", "config_file", "set")}
         doc = cfg.to_dict()
         doc["_run"] = {"text_dim": text_dim, "world_size": dist.world, "train_samples": len(dataset),
                        "steps_per_epoch": spe, "total_steps": total_steps, "n_params": count_params(module.model),
-                       "skipped_missing_images": dataset.n_skipped, "precision": prec}
+                       "skipped_missing_images": dataset.n_skipped, "precision": prec,
+                       "val_samples": len(val_idx), **(source or {})}
         write_json_atomic(run / "config.json", doc)
         if resume:
             _trim_metrics(metrics_path, step)
         elif metrics_path.exists():
             metrics_path.unlink()
-        print(f"train: {len(dataset)} samples ({cfg.data.train_split}), {spe} steps/epoch x {cfg.train.epochs} epochs"
-              f"{f', stopping at step {stop_at}' if stop_at < total_steps else ''}; vlp={cfg.vlp.mode}; "
-              f"{count_params(module.model):,} model params; {dist.world} process(es) on {dist.device}, precision {prec}"
-              f"{', channels-last' if cfg.train.channels_last else ''}", file=sys.stderr)
+        if not resume and (run / "tb").exists():  # a killed earlier attempt's events
+            shutil.rmtree(run / "tb")
+        if cfg.train.tensorboard:
+            writer = open_tensorboard(run, purge_step=step if resume else None)
+        log.info(f"train: {len(dataset)} samples ({cfg.data.train_split}), {spe} steps/epoch x {cfg.train.epochs} epochs"
+                 f"{f', stopping at step {stop_at}' if stop_at < total_steps else ''}; vlp={cfg.vlp.mode}; "
+                 f"{count_params(module.model):,} model params; {dist.world} process(es) on {dist.device}, precision {prec}"
+                 f"{', channels-last' if cfg.train.channels_last else ''}"
+                 f"{f'; val pass every {val_every} steps on {len(val_idx)} samples ({cfg.data.val_split})' if val_every else ''}")
 
     def make_state(epoch_done: bool) -> dict:
         rngs = [rng_state()]
@@ -413,9 +538,33 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
         return {"format": CKPT_FORMAT, "model": module.model.state_dict(),
                 "losses": {n: getattr(module, n).state_dict() for n in ("alp", "slp") if getattr(module, n) is not None},
                 "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
-                "rng": rngs, "step": step, "precision": prec,
+                "rng": rngs, "step": step, "precision": prec, "best_val": best_val,
                 "config": cfg.to_dict(), "text_dim": text_dim, "lm": cfg.data.lm if bank is not None else None,
                 "world_size": dist.world, "n_params": count_params(module.model)}
+
+    def validate_now(epoch: int) -> None:
+        """The val pass (on every rank: the same subset and weights, so the same numbers and no collective
+        of one rank alone); rank 0 writes the row and, on a new best val L2, checkpoints/best.pt."""
+        nonlocal best_val
+        t0 = time.perf_counter()
+        vals = val_pass(module, val_ds, val_idx, cfg.train.batch_size, bank_emb, prec, dist.device,
+                        seed=cfg.train.seed + VAL_SEED_OFFSET)
+        better = best_val is None or (vals["l2"] == vals["l2"] and vals["l2"] < best_val["l2"])
+        if better:
+            best_val = {"step": step, "l2": vals["l2"]}
+        state = make_state(False) if better else None  # all ranks: make_state gathers the RNG states
+        if dist.main:
+            clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in vals.items()}
+            row = {"step": step, "epoch": epoch + 1, "split": "val", "samples": len(val_idx), **clean,
+                   "best": better, "val_s": time.perf_counter() - t0}
+            with open(metrics_path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            tb_scalars(writer, "val", row, step)
+            if better:
+                save_checkpoint(ckpt_dir(run) / "best.pt", state)
+            bar.write(f"val step {step}: l2 {vals['l2']:.3f} m, loss {vals.get('loss', float('nan')):.3f}"
+                      f"{' (best)' if better else ''}", file=sys.stderr)
+        dist.barrier()
 
     def checkpoint(epoch: int | None) -> None:
         state = make_state(epoch is not None)
@@ -426,10 +575,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
             save_checkpoint(d / "last.pt", state)
         dist.barrier()
 
-    from tqdm import tqdm
-
-    bar = tqdm(total=stop_at, initial=step, disable=not (progress and dist.main), desc="train", unit="step",
-               file=sys.stderr, dynamic_ncols=True)
+    bar = progress_bar(total=stop_at, initial=step, disable=not (progress and dist.main), desc="train", unit="step",
+                       logger=log)
     last_losses: dict = {}
     t_last = time.perf_counter()
     module.train()
@@ -461,7 +608,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                 sched.step()
                 step += 1
                 now = time.perf_counter()
-                rate = per_step / max(now - t_last, 1e-9)
+                step_s = now - t_last
+                rate = per_step / max(step_s, 1e-9)
                 t_last = now
                 last_losses = dist.mean_of({k: v.detach() for k, v in losses.items()})  # logged: the mean over ranks
                 if dist.main:
@@ -474,16 +622,33 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                                "grad_norm": float(gnorm), "samples_per_s": rate}
                         with open(metrics_path, "a") as f:
                             f.write(json.dumps(row) + "\n")
+                        tb_scalars(writer, "train", row | {"step_time_s": step_s}, step)
+                if val_every and step % val_every == 0:
+                    validate_now(epoch)
+                    t_last = time.perf_counter()  # the next step's time and samples/s exclude the val pass
                 if step >= stop_at or step % spe == 0:
                     break
             if step % spe == 0:
                 checkpoint(step // spe - 1)
             elif step >= stop_at:
                 checkpoint(None)
+            if writer is not None:
+                writer.flush()
     finally:
         bar.close()
+        if writer is not None:
+            writer.close()
         dist.close()
-    return {"step": step, "total_steps": total_steps, "losses": last_losses, "checkpoint": str(ckpt_dir(run) / "last.pt")}
+    return {"step": step, "total_steps": total_steps, "losses": last_losses, "checkpoint": str(ckpt_dir(run) / "last.pt"),
+            "best_val": best_val}
+
+
+def _saved_run_info(run: Path) -> dict:
+    """The `_run` block of an existing RUN/config.json ({} when there is none or it does not parse)."""
+    try:
+        return json.loads((Path(run) / "config.json").read_text()).get("_run") or {}
+    except (OSError, ValueError, AttributeError):
+        return {}
 
 
 def load_run_config(run: str | os.PathLike) -> Config:

@@ -3,7 +3,11 @@
     python cli.py train --dataroot D --work W --lm minilm --vlp alp,slp --preset small --out RUN
     torchrun --nproc_per_node=2 cli.py train ...        (data parallel; gloo on CPU, NCCL on CUDA)
 
-Config precedence: defaults <- --preset file <- these flags <- --set section.key=value.
+    python cli.py train --config my_run.json --dataroot D --work W --out RUN   (as VAD's tools/train.py CONFIG)
+
+Config precedence: defaults <- --preset file <- --config file <- these flags <- --set section.key=value.
+A --config file is JSON nested as the presets are (`{"model": {...}, "train": {...}, "vlp": {...}}`),
+listing only what it changes; RUN/config.json records its path and sha256 (`_run.config_file`).
 With --resume the run's saved config is used; only --epochs/--max-steps/--device and
 --set may change it (and --dataroot/--work/--lm to point at moved files).
 """
@@ -20,6 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vlp", choices=["none", "slp", "alp", "alp,slp", "slp,alp"], metavar="none|slp|alp|alp,slp",
                    help="VLP losses (default alp,slp)")
     p.add_argument("--preset", default="small", help="tiny | small | base (vlp/presets/*.json); default small")
+    p.add_argument("--config", metavar="PATH",
+                   help="a JSON file of config changes over the preset, nested as the presets are "
+                        "({\"model\": {...}, \"train\": {...}, \"vlp\": {...}}); flags and --set override it")
     p.add_argument("--out", required=True, help="run folder: config.json, metrics.jsonl, checkpoints/")
     p.add_argument("--epochs", type=int, help="epochs the cosine schedule spans (default from the preset)")
     p.add_argument("--max-steps", type=int, help="stop after N optimizer steps (the schedule still spans --epochs)")
@@ -81,21 +88,29 @@ def run(args) -> int:
     from vlp import config as C
 
     out = Path(args.out)
+    source = None
     if args.resume:
         from vlp.train import load_run_config
 
+        if args.config:
+            raise VLPError(f"--config applies to a new run; --resume continues {out} with its saved config "
+                           f"(change it with --set)")
         cfg = load_run_config(out)
         C.apply(cfg, _changes(args, saved=cfg), source="option")
         if args.set_items:
             C.apply(cfg, C.parse_set(args.set_items), source="--set")
     else:
-        cfg = C.build(args.preset, _changes(args), args.set_items)
+        cfg = C.build(args.preset, _changes(args), args.set_items, config_file=args.config)
+        source = {"preset": args.preset,
+                  "config_file": C.config_file_source(args.config) if args.config else None,
+                  "set": list(args.set_items)}
     for field in ("dataroot", "work"):
         if not getattr(cfg.data, field):
             raise VLPError(f"--{field} is required")
     from vlp.train import train
 
-    summary = train(cfg, out, resume=args.resume, progress=not args.no_progress, verify_cache=not args.no_verify)
+    summary = train(cfg, out, resume=args.resume, progress=not args.no_progress, verify_cache=not args.no_verify,
+                    source=source)
     if os.environ.get("RANK", "0") != "0":
         return 0
     terms = "  ".join(f"{k}={v:.4f}" for k, v in summary["losses"].items() if k.startswith("loss"))
