@@ -130,12 +130,12 @@ def train_ego_mlp(feats: np.ndarray, traj: np.ndarray, mask: np.ndarray, cfg: Eg
     total = max(1, min(cfg.epochs * steps_per_epoch, cfg.max_steps))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + np.cos(np.pi * min(s, total) / total)))
     gen = torch.Generator().manual_seed(cfg.seed)
-    from tqdm import tqdm
+    from vlp.log import progress as progress_bar
 
     t0 = time.perf_counter()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a small MLP: threading only adds overhead (and contention)
-    bar = tqdm(total=total, desc="ego-mlp", unit="step", disable=not progress, leave=False)
+    bar = progress_bar(total=total, desc="ego-mlp", unit="step", disable=not progress, leave=False)
     try:
         loss_val = _fit(net, opt, sched, x, y, m, cfg.batch_size, gen, total, bar)
     finally:

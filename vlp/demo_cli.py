@@ -9,7 +9,9 @@ import time
 from pathlib import Path
 
 from vlp.errors import VLPError
+from vlp.log import get_logger
 
+log = get_logger(__name__)
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -25,7 +27,7 @@ def add_arguments(p):
 
 
 def _stage(title: str, argv: list[str]) -> float:
-    print(f"\n== {title}: python cli.py {' '.join(argv)}", file=sys.stderr, flush=True)
+    log.info(f"\n== {title}: python cli.py {' '.join(argv)}")  # a StreamHandler flushes each line: ours comes before the stage's
     t0 = time.perf_counter()
     rc = subprocess.call([sys.executable, str(ROOT / "cli.py"), *argv], cwd=ROOT)
     if rc != 0:
@@ -71,8 +73,8 @@ def run(args) -> int:
         compare.insert(0, str(runs[0][1] / "eval-val.json"))
     times[f"evaluate {args.vlp}"] = _stage("evaluate (VLP), side by side",
                                            ["evaluate", "--run", str(runs[-1][1]), "--split", "val", "--compare", *compare])
-    print("\nOne seed on a small synthetic dataset: differences between the rows are not evidence of an effect; "
-          "`python cli.py experiment planning` compares over seeds. The ego-status baselines (const-vel, ego-mlp) "
-          "use no camera at all and are the open-loop sanity anchor (AD-MLP's point).", file=sys.stderr)
-    print("stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()), file=sys.stderr)
+    log.info("\nOne seed on a small synthetic dataset: differences between the rows are not evidence of an effect; "
+             "`python cli.py experiment planning` compares over seeds. The ego-status baselines (const-vel, ego-mlp) "
+             "use no camera at all and are the open-loop sanity anchor (AD-MLP's point).")
+    log.info("stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
     return 0

@@ -3,7 +3,8 @@
 `evaluate_predictions` turns a predict-style dict (`vlp.infer.predict`, `vlp.baselines`) plus
 the samples and agents tables into a result dict (see `vlp/metrics.py` for the conventions);
 `evaluate_run` / `evaluate_baseline` do the I/O: `OUT/eval-<split>[-uniad|-vad][-rotated].json`
-(atomic), the per-sample results beside it (`<stem>.samples.parquet`: one row per sample and step,
+(atomic; `evaluate_run(checkpoint=PATH)` adds `-<checkpoint stem>`, e.g. `eval-val-best.json`, so the
+eval of the run's final checkpoint is not overwritten), the per-sample results beside it (`<stem>.samples.parquet`: one row per sample and step,
 see `SAMPLE_RESULT_COLUMNS`; `cli.py sql` reads them as the `results` view) and PNG plots under
 `OUT/plots/`.
 """
@@ -11,14 +12,16 @@ from __future__ import annotations
 
 import json
 import re
-import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from vlp.errors import VLPError
+from vlp.log import get_logger
 from data.io import write_json_atomic
+
+log = get_logger(__name__)
 
 EVAL_FORMAT = 2  # 2: curb collision rate, per-sample results file, protocol vad
 PROTOCOLS = ("stp3", "uniad", "vad")
@@ -330,11 +333,16 @@ def _align(head: list[str], lines: list[list[str]]) -> str:
 # --------------------------------------------------------------------------- outputs
 
 
-def eval_stem(split: str, cfg: EvalConfig) -> str:
-    """`eval-<split>` plus `-uniad` / `-vad` / `-rotated` for non-default settings; split specs slugged."""
-    slug = re.sub(r"[^A-Za-z0-9._-]+", "-", split).strip("-") or "split"
+def _slug(text: str, empty: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-") or empty
+
+
+def eval_stem(split: str, cfg: EvalConfig, checkpoint: str | None = None) -> str:
+    """`eval-<split>` plus `-uniad` / `-vad` / `-rotated` for non-default settings, plus `-<checkpoint
+    stem>` when a given checkpoint (not the run's final one by default) was evaluated; split specs slugged."""
     proto = f"-{cfg.protocol}" if cfg.protocol != "stp3" else ""
-    return f"eval-{slug}" + proto + ("-rotated" if cfg.rotate_footprint else "")
+    tag = f"-{_slug(Path(checkpoint).stem, 'checkpoint')}" if checkpoint else ""
+    return f"eval-{_slug(split, 'split')}" + proto + ("-rotated" if cfg.rotate_footprint else "") + tag
 
 
 def samples_path(json_path) -> Path:
@@ -359,12 +367,12 @@ def load_result(path) -> tuple[str, dict]:
 
 
 def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents, work, cfg: EvalConfig,
-                  compare: list[tuple[str, dict]] = (), lanes=None) -> dict:
+                  compare: list[tuple[str, dict]] = (), lanes=None, checkpoint=None) -> dict:
     """Write `OUT/<stem>.json`, `OUT/<stem>.samples.parquet` and the plots; return the public result."""
     from data.io import write_parquet_atomic
 
     out_dir = Path(out_dir)
-    stem = eval_stem(split, cfg)
+    stem = eval_stem(split, cfg, checkpoint)
     pub = public(result)
     pub["name"] = name
     files = {"samples": str(samples_path(out_dir / f"{stem}.json"))}
@@ -390,7 +398,7 @@ def _maybe_table(work, name):
     try:
         return load_table(work, name)
     except VLPError as e:
-        print(f"warning: {e}; plots without {name}", file=sys.stderr)
+        log.warning(f"warning: {e}; plots without {name}")
         return None
 
 
@@ -430,36 +438,52 @@ def _regime(config: dict) -> str:
     return regime_of(from_dict({k: v for k, v in config.items() if not k.startswith("_")}).model)
 
 
+def checkpoint_run_dir(checkpoint) -> Path:
+    """The run folder of a checkpoint file: `RUN/checkpoints/<name>.pt` -> RUN (VLPError when it is not one)."""
+    p = Path(checkpoint)
+    if not p.is_file():
+        raise VLPError(f"--checkpoint {p}: no such file")
+    run = p.resolve().parent.parent
+    if not (run / "config.json").is_file():
+        raise VLPError(f"--checkpoint {p}: {run} is not its run folder (no config.json); pass --run RUN")
+    return run
+
+
 def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig = EvalConfig(),
-                 batch_size: int = 8, compare: list[tuple[str, dict]] = ()) -> dict:
-    """Predict with a trained run (`vlp.infer.predict`) and evaluate; writes into the run folder."""
-    run_dir = Path(run_dir)
+                 batch_size: int = 8, compare: list[tuple[str, dict]] = (), checkpoint=None) -> dict:
+    """Predict with a trained run (`vlp.infer.predict`) and evaluate; writes into the run folder.
+    `checkpoint`: a sealed checkpoint file to evaluate instead of RUN/checkpoints/last.pt (e.g. best.pt);
+    the outputs are then named after it (`eval-<split>...-<stem>`) and the result records its path."""
+    run_dir = Path(run_dir) if run_dir is not None else checkpoint_run_dir(checkpoint)
     config = _read_run_config(run_dir)
     work = work or config.get("data", {}).get("work") or None
     if not work:
         raise VLPError(f"{run_dir}/config.json has no data.work; pass --work")
     from vlp.infer import predict
 
-    pred = predict(str(run_dir), split, dataroot=dataroot, work=work, batch_size=batch_size)
+    pred = predict(str(run_dir), split, dataroot=dataroot, work=work, batch_size=batch_size, checkpoint=checkpoint)
     train_split = config.get("data", {}).get("train_split") or "train"
     if pred.get("occ_prob") is not None and train_split != split:  # occupancy thresholds chosen on (up to 256 evenly spaced) train samples, never on `split`
         from vlp.occupancy import best_thresholds
 
-        tr = predict(str(run_dir), train_split, dataroot=dataroot, work=work, batch_size=batch_size, limit=256)
+        tr = predict(str(run_dir), train_split, dataroot=dataroot, work=work, batch_size=batch_size, limit=256,
+                     checkpoint=checkpoint)
         pred["occ_thresholds"] = best_thresholds(tr["occ_prob"], tr["occ_gt"]).tolist()
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
     lanes = _maybe_table(work, "lanes")
     result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
-    result["_run_id"] = run_id(run_dir)
+    tag = Path(checkpoint).stem if checkpoint else None
+    result["_run_id"] = run_id(run_dir) + (f"@{tag}" if tag else "")
+    result["checkpoint"] = str(Path(checkpoint).resolve()) if checkpoint else str(run_dir.resolve() / "checkpoints" / "last.pt")
     ref = reference_param_count(config)
     result["n_params_without_vlp"] = ref
     result["params_equal_baseline"] = bool(pred.get("n_params") == ref)
     result["vlp_mode"] = config.get("vlp", {}).get("mode")
     result["regime"] = _regime(config)
     if not result["params_equal_baseline"]:
-        print(f"warning: inference runs {pred.get('n_params')} parameters, the preset without VLP has {ref}",
-              file=sys.stderr)
-    return write_outputs(run_dir, run_dir.name, split, result, samples, agents, work, cfg, compare, lanes)
+        log.warning(f"warning: inference runs {pred.get('n_params')} parameters, the preset without VLP has {ref}")
+    name = run_dir.name + (f"@{tag}" if tag else "")
+    return write_outputs(run_dir, name, split, result, samples, agents, work, cfg, compare, lanes, checkpoint=checkpoint)
 
 
 def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = "train",
@@ -475,8 +499,8 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
     eval_rows = split_rows(samples, split)
     train_rows = split_rows(samples, train_split) if name == "ego-mlp" else None
     if train_rows is not None and len(np.intersect1d(train_rows, eval_rows)):
-        print(f"warning: train split {train_split!r} and eval split {split!r} share "
-              f"{len(np.intersect1d(train_rows, eval_rows))} samples", file=sys.stderr)
+        log.warning(f"warning: train split {train_split!r} and eval split {split!r} share "
+                    f"{len(np.intersect1d(train_rows, eval_rows))} samples")
     pred, model = baselines.baseline_predict(name, samples, train_rows, eval_rows, mlp_cfg, progress=True)
     config = {"baseline": name, "work": str(work), "train_split": train_split if model else None,
               "ego_mlp": asdict(mlp_cfg) if model else None, "train_info": model.info if model else None}

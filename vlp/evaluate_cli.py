@@ -3,6 +3,7 @@
     python cli.py evaluate --run RUN --split val                      # a trained run -> RUN/eval-val.json
     python cli.py evaluate --run RUN --split val --protocol uniad     # -> RUN/eval-val-uniad.json
     python cli.py evaluate --run RUN --split val --protocol vad       # -> RUN/eval-val-vad.json (VAD's code exactly)
+    python cli.py evaluate --checkpoint RUN/checkpoints/best.pt --split val   # -> RUN/eval-val-best.json
     python cli.py evaluate --baseline const-vel --work WORK --split val   # -> WORK/baselines/const-vel/eval-val.json
     python cli.py evaluate --baseline ego-mlp --work WORK --split val --train-split train
     python cli.py evaluate --run RUN --split val --compare WORK/baselines/ego-mlp/eval-val.json
@@ -20,11 +21,16 @@ import argparse
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--run", help="a trained run folder (RUN/config.json, RUN/checkpoints/)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--run", help="a trained run folder (RUN/config.json, RUN/checkpoints/); its checkpoints/last.pt "
+                                   "unless --checkpoint names another")
     src.add_argument("--baseline", choices=("const-vel", "const-vel-yaw", "ego-mlp"),
                      help="a reference planner instead of a run: constant velocity (straight / with yaw rate) "
                           "or the ego-status MLP (AD-MLP style, trained on --train-split)")
+    p.add_argument("--checkpoint", metavar="PATH",
+                   help="a checkpoint file to evaluate (e.g. RUN/checkpoints/best.pt or epoch-003.pt; sealed, checked "
+                        "before use); its run is the folder above checkpoints/ unless --run says otherwise; outputs "
+                        "are named after it (eval-<split>...-<name>.json), so the final checkpoint's eval stays")
     p.add_argument("--split", default="val", help="split spec (val, city:singapore, val&city:boston, ...); default val")
     p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
                    help="stp3 (default, ST-P3/VAD averaging with our symmetric collision rule: each horizon averages "
@@ -49,6 +55,10 @@ def run(args: argparse.Namespace) -> int:
     from vlp.errors import VLPError
     from vlp import evaluate as ev
 
+    if args.checkpoint and args.baseline:
+        raise VLPError("--checkpoint evaluates a trained run's checkpoint; it does not go with --baseline")
+    if not (args.run or args.checkpoint or args.baseline):
+        raise VLPError("evaluate needs --run RUN, --checkpoint PATH or --baseline NAME")
     if args.plots < 0:
         raise VLPError("--plots must be >= 0")
     cfg = ev.EvalConfig(protocol=args.protocol, rotate_footprint=args.rotate_footprint, plots=args.plots)
@@ -59,9 +69,9 @@ def run(args: argparse.Namespace) -> int:
                            f"differs from this evaluation's ({cfg.protocol}, rotate_footprint={cfg.rotate_footprint})")
         if r.get("split") != args.split:
             raise VLPError(f"--compare {path}: split {r.get('split')!r} differs from --split {args.split!r}")
-    if args.run:
+    if args.run or args.checkpoint:
         res = ev.evaluate_run(args.run, args.split, work=args.work, dataroot=args.dataroot, cfg=cfg,
-                              batch_size=args.batch_size, compare=compare)
+                              batch_size=args.batch_size, compare=compare, checkpoint=args.checkpoint)
     else:
         if not args.work:
             raise VLPError("--baseline needs --work (the folder with tables/)")

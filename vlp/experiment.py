@@ -27,7 +27,10 @@ from pathlib import Path
 
 from vlp.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
+from vlp.log import get_logger
 from vlp.stats import N_BOOT
+
+log = get_logger(__name__)
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
@@ -168,7 +171,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
         try:  # two experiments started side by side must not train the same run twice
             fcntl.flock(lf, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            print(f"experiment: {run_dir} is being trained by another process; waiting for it", file=sys.stderr)
+            log.info(f"experiment: {run_dir} is being trained by another process; waiting for it")
             fcntl.flock(lf, fcntl.LOCK_EX)
         if _evaluated(eval_path, run_dir):
             return _with_samples(json.loads(eval_path.read_text()), eval_path)
@@ -442,13 +445,13 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
 
 def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
     """Every (row, seed), `setup.jobs` at a time; {row name: [eval result per seed]}."""
-    from tqdm import tqdm
+    from vlp.log import progress
 
     jobs = [(r, s) for s in setup.seeds for r in rows]
     results = {r.name: [None] * len(setup.seeds) for r in rows}
     n = max(1, min(setup.jobs, len(jobs)))
     threads = max(1, (os.cpu_count() or 1) // n) if n > 1 else 0
-    bar = tqdm(total=len(jobs), desc=f"experiment {name}", unit="run", file=sys.stderr)
+    bar = progress(total=len(jobs), desc=f"experiment {name}", unit="run", logger=log)
     with ThreadPoolExecutor(max_workers=n) as pool:
         pending = {pool.submit(run_one, r, s, setup, threads): (r, s) for r, s in jobs}
         try:
@@ -511,6 +514,5 @@ def run_experiment(name: str, setup: Setup) -> Path:
     md = markdown(summary, setup, wall)
     write_bytes_atomic(exp_dir / "results.md", md.encode())
     plot(summary, exp_dir / "results.png")
-    print(md)
-    print(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}", file=sys.stderr)
+    log.info(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}")
     return exp_dir

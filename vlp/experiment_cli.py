@@ -83,5 +83,6 @@ def run(args) -> int:
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1
         setup.out = setup.out / "quick"
-    run_experiment(args.name, setup)
+    exp_dir = run_experiment(args.name, setup)
+    print((exp_dir / "results.md").read_text(), end="")  # the result table, on stdout
     return 0

@@ -25,7 +25,6 @@ import contextlib
 import fcntl
 import json
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -147,10 +146,10 @@ class ImageCache:
         return np.array([have[k] for k in keys], dtype=np.int64)
 
     def _build(self, todo: list[tuple[str, str]], progress: bool) -> None:
-        from tqdm import tqdm
+        from vlp.log import progress as progress_bar
 
-        bar = tqdm(total=len(todo), desc=f"image cache {self.image_h}x{self.image_w}", unit="img", file=sys.stderr,
-                   disable=not progress, mininterval=2.0)
+        bar = progress_bar(total=len(todo), desc=f"image cache {self.image_h}x{self.image_w}", unit="img",
+                           disable=not progress, mininterval=2.0)
         try:
             for start in range(0, len(todo), SHARD_ROWS):
                 chunk = todo[start:start + SHARD_ROWS]

@@ -1,6 +1,7 @@
 """Inference from a trained run: the driving model alone (no bank, no adapters, no LM).
 
-`predict(run_dir, split)` loads `RUN/config.json` and `RUN/checkpoints/last.pt`, builds the
+`predict(run_dir, split)` loads `RUN/config.json` and `RUN/checkpoints/last.pt` (or the sealed
+`checkpoint=` file given, e.g. `RUN/checkpoints/best.pt`), builds the
 `DrivingModel` (whose parameters are exactly the baseline's: the VLP adapters and logit
 scales live in the training-only losses and are not loaded), and returns, per sample of
 the split, the GT command's trajectory, all three commands' trajectories and the
@@ -15,17 +16,25 @@ from pathlib import Path
 import numpy as np
 
 
-def load_model(run_dir: str | os.PathLike, device: str = "cpu"):
-    """(DrivingModel in eval mode, Config) from a run folder."""
+def load_model(run_dir: str | os.PathLike, device: str = "cpu", checkpoint: str | os.PathLike | None = None):
+    """(DrivingModel in eval mode, Config) from a run folder: its checkpoints/last.pt, or `checkpoint`
+    (a sealed checkpoint file of that run; one whose weights do not fit the run's model is refused)."""
     import torch
 
+    from vlp.errors import VLPError
     from vlp.model import DrivingModel
     from vlp.train import ckpt_dir, load_checkpoint, load_run_config
 
     cfg = load_run_config(run_dir)
-    ckpt = load_checkpoint(ckpt_dir(Path(run_dir)) / "last.pt")
+    path = Path(checkpoint) if checkpoint else ckpt_dir(Path(run_dir)) / "last.pt"
+    ckpt = load_checkpoint(path)
     model = DrivingModel(cfg.model)
-    model.load_state_dict(ckpt["model"])
+    try:
+        model.load_state_dict(ckpt["model"])
+    except (RuntimeError, KeyError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise VLPError(f"checkpoint {path} does not fit the model of {Path(run_dir) / 'config.json'} ({first}); "
+                       f"pass --run with the checkpoint's own run folder") from None
     model = model.to(torch.device(device)).eval()
     if cfg.train.channels_last:
         model.channels_last()
@@ -33,19 +42,18 @@ def load_model(run_dir: str | os.PathLike, device: str = "cpu"):
 
 
 def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, device: str = "cpu",
-            progress: bool = True, precision: str | None = None, limit: int | None = None) -> dict:
+            progress: bool = True, precision: str | None = None, limit: int | None = None,
+            checkpoint=None) -> dict:
     """Predict over `split`. `latency_ms`: median model forward time per sample (batched), data loading excluded.
     `precision` (auto | fp32 | bf16 | fp16; default: the run's `train.precision`) is the autocast of the forward."""
-    import sys
-
     import torch
-    from tqdm import tqdm
 
     from vlp.data import DrivingDataset, collate, to_device
     from vlp import precision as P
+    from vlp.log import progress as progress_bar
     from vlp.model import count_params, select_command
 
-    model, cfg = load_model(run_dir, device)
+    model, cfg = load_model(run_dir, device, checkpoint=checkpoint)
     prec = P.resolve(precision or cfg.train.precision, device)
     ds = DrivingDataset(cfg, split, bank=None, use_alp=False, use_slp=False, dataroot=dataroot, work=work)
     ds.cache_enabled = False  # one pass: do not hold the images
@@ -53,7 +61,7 @@ def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, 
     loader = torch.utils.data.DataLoader(subset, batch_size=batch_size, shuffle=False, collate_fn=collate)
     tokens, traj, traj_all, occ_pred, occ_prob, occ_gt, per_sample_ms = [], [], [], [], [], [], []
     with torch.inference_mode():
-        for batch in tqdm(loader, desc=f"predict {split}", unit="batch", file=sys.stderr, disable=not progress):
+        for batch in progress_bar(loader, desc=f"predict {split}", unit="batch", disable=not progress):
             batch = to_device(batch, device)
             t0 = time.perf_counter()
             with P.autocast(prec, device):
