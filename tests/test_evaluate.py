@@ -91,17 +91,18 @@ def setup(tmp_path, monkeypatch):
         "traj_all": np.stack([np.stack([STRAIGHT] * 3)] * 4).astype(np.float32),
         "occ_pred": occ, "occ_gt": occ.copy(), "n_params": 1234, "latency_ms": 12.5,
     }
-    calls = []
+    calls, checkpoints = [], []
 
-    def predict(run_dir, split, dataroot=None, work=None, batch_size=8):
+    def predict(run_dir, split, dataroot=None, work=None, batch_size=8, checkpoint=None):
         calls.append((split, work))
+        checkpoints.append((str(run_dir), checkpoint))
         return dict(fake)
 
     monkeypatch.setattr("vlp.infer.predict", predict)
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"data": {"work": str(tmp_path / "work")}, "vlp": {"mode": "alp,slp"}}))
-    return {"run": run, "work": tmp_path / "work", "fake": fake, "calls": calls}
+    return {"run": run, "work": tmp_path / "work", "fake": fake, "calls": calls, "checkpoints": checkpoints}
 
 
 # hand values over v0, v1, v3 (v2 excluded): only v1 is off (GT stops: L2 2.5, 5, ..., 15 m) and collides
@@ -325,3 +326,39 @@ def test_an_agents_table_without_the_future_columns_is_named(setup, monkeypatch,
     monkeypatch.setattr(ev, "load_table", lambda work, name: tables[name])
     assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val"]) == 2
     assert "agents table has no column 'fut_yaw'" in capsys.readouterr().err
+
+
+def test_evaluate_checkpoint_finds_its_run_and_names_the_outputs_after_it(setup, capsys):
+    """`evaluate --checkpoint RUN/checkpoints/best.pt`: the run is the folder above checkpoints/, the
+    outputs are eval-val-best.*, and the eval of the run's final checkpoint (eval-val.json) stays."""
+    run = setup["run"]
+    assert cli.main(["evaluate", "--run", str(run), "--split", "val", "--plots", "0"]) == 0
+    final = (run / "eval-val.json").read_text()
+    (run / "checkpoints").mkdir()
+    best = run / "checkpoints" / "best.pt"
+    best.write_bytes(b"predict is faked here; tests/test_train.py evaluates a real sealed one")
+    assert cli.main(["evaluate", "--checkpoint", str(best), "--split", "val", "--plots", "0"]) == 0
+    assert setup["checkpoints"][-1] == (str(run.resolve()), str(best))
+    res = json.loads((run / "eval-val-best.json").read_text())
+    assert res["checkpoint"] == str(best.resolve()) and res["name"] == "run@best"
+    assert (run / "eval-val-best.samples.parquet").exists()
+    assert (run / "eval-val.json").read_text() == final  # not overwritten
+    assert json.loads(final)["checkpoint"] == str(run.resolve() / "checkpoints" / "last.pt")
+    assert "run@best" in capsys.readouterr().out
+
+
+def test_evaluate_checkpoint_outside_a_run_needs_run_and_refuses_a_baseline(setup, tmp_path, capsys):
+    loose = tmp_path / "elsewhere" / "ckpts" / "epoch-002.pt"
+    loose.parent.mkdir(parents=True)
+    loose.write_bytes(b"x")
+    assert cli.main(["evaluate", "--checkpoint", str(loose), "--split", "val", "--plots", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no config.json" in err and "--run RUN" in err
+    assert cli.main(["evaluate", "--checkpoint", str(loose), "--run", str(setup["run"]), "--split", "val",
+                     "--plots", "0"]) == 0  # --run says where the run is
+    assert setup["checkpoints"][-1] == (str(setup["run"]), str(loose))
+    assert (setup["run"] / "eval-val-epoch-002.json").exists()
+    assert cli.main(["evaluate", "--checkpoint", str(loose), "--baseline", "const-vel", "--work", "w"]) == 2
+    assert "does not go with --baseline" in capsys.readouterr().err
+    assert cli.main(["evaluate", "--checkpoint", str(tmp_path / "nope.pt"), "--split", "val"]) == 2
+    assert "no such file" in capsys.readouterr().err
