@@ -73,7 +73,8 @@ def main() -> None:
     curves, evals = {}, {}
     for name in runs:
         run = out / name.replace(" ", "-")
-        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+        rows = [r for r in (json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip())
+                if r.get("split", "train") == "train"]  # not the val pass's rows
         curves[name] = np.array([r["loss"] for r in rows])
         evals[name] = json.loads((run / "eval-val.json").read_text())
     n = min(len(c) for c in curves.values())

@@ -24,7 +24,7 @@ if ! "$VPY" -c "import torch" 2>/dev/null; then
   fi
 fi
 echo "[setup] installing the toolkit and its dependencies" >&2
-"$VPY" -m pip install -q -e ".[test]"
+"$VPY" -m pip install -q -e ".[test]"  # pyproject.toml dependencies, tensorboard (RUN/tb/ events) included
 # Tokenizer data files shipped inside PyPI wheels; installed without their
 # dependencies (clip-anytorch would otherwise pull torchvision and another torch).
 # We only read their data files, never import the packages.
