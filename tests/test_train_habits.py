@@ -16,23 +16,11 @@ import pytest
 import torch
 
 import cli
-from test_data import build_work
+from test_train import cfg_for, world  # noqa: F401 (world: the module's tiny dataset fixture)
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
 TIMING = ("samples_per_s", "val_s")  # wall-clock fields: the only ones that may differ between equal runs
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    return build_work(tmp_path_factory.mktemp("habits-world"))
-
-
-def cfg_for(world, **changes):
-    from vlp import config as C
-
-    cfg = C.build("tiny", {"data": {"dataroot": str(world[0]), "work": str(world[1]), "lm": "fake"}})
-    return C.apply(cfg, changes) if changes else cfg
 
 
 def rows(run, split=None) -> list[dict]:
