@@ -166,12 +166,15 @@ def test_missing_embeddings_and_bad_overrides_reach_the_user_as_one_line(world, 
 def test_ddp_on_two_cpu_processes(world, tmp_path):  # ~10 s quiet, ~27 s on a loaded 2-core machine
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "cli.py",
-           *train_cli(world, out, "--lm", "fake", "--max-steps", "3", "--set", "vlp.gather=true")]
+           *train_cli(world, out, "--lm", "fake", "--max-steps", "3", "--set", "vlp.gather=true",
+                      "--set", "train.val_every=2", "--set", "train.val_samples=2")]
     env = dict(os.environ, OMP_NUM_THREADS="1")  # 2 processes on 2 cores
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env=env)
     assert res.returncode == 0, res.stderr[-3000:]
     rows = metrics(out)
-    assert [r["step"] for r in rows] == [1, 2, 3]  # rank 0 logs; 8 samples / (2 ranks x batch 2) = 2 steps per epoch
+    assert [(r["step"], r.get("split")) for r in rows] == [(1, None), (2, None), (2, "val"), (3, None)]  # rank 0 logs;
+    # 8 samples / (2 ranks x batch 2) = 2 steps per epoch; the val pass runs on every rank, rank 0 writes
+    assert len(list((out / "tb").glob("events.out.tfevents.*"))) == 1 and (out / "checkpoints" / "best.pt").exists()
     state = torch.load(out / "checkpoints" / "last.pt", weights_only=False)
     assert state["world_size"] == 2 and state["step"] == 3 and len(state["rng"]) == 2
     assert json.loads((out / "config.json").read_text())["_run"]["steps_per_epoch"] == 2
