@@ -238,3 +238,44 @@ def test_results_without_per_sample_files_show_no_interval(tmp_path):
     summary = X.summarise("planning", rows, {"baseline": [_res(1, 0)] * 2, "+SLP": [_res(0.5, 0)] * 2}, setup)
     assert summary["rows"][1]["paired_ci"]["L2 avg"] is None
     assert "| - | - |" in X.markdown(summary, setup, 1.0)
+
+
+def test_a_run_that_another_process_is_training_is_waited_for_said_and_then_read(tmp_path):
+    import fcntl
+    import logging
+    import threading
+    import time
+
+    setup = _setup(tmp_path, seeds=(0,))
+    row = X.plan_rows("planning", setup)[0]
+    run_dir = X.run_dir_for(row, 0, setup)
+    run_dir.mkdir(parents=True)
+    eval_path = run_dir / X._eval_name(row.eval_split, setup.protocol)
+    said: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            said.append(record.getMessage())
+
+    logger, keep = logging.getLogger("vlp.experiment"), Keep()
+    logger.addHandler(keep)
+    old = logger.level
+    logger.setLevel(logging.INFO)
+    with open(run_dir.parent / "seed-0.lock", "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # "another process" holds the run
+
+        def other_process_finishes():
+            time.sleep(0.3)
+            eval_path.write_text(json.dumps(_res(1.0, 0.1)))  # its eval (no checkpoint left to redo it from)
+            fcntl.flock(held, fcntl.LOCK_UN)
+
+        t = threading.Thread(target=other_process_finishes)
+        t.start()
+        try:
+            res = X.run_one(row, 0, setup)
+        finally:
+            t.join()
+            logger.removeHandler(keep)
+            logger.setLevel(old)
+    assert res["L2"]["avg"] == 1.0
+    assert any("is being trained by another process; waiting for it" in m for m in said)

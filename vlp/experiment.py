@@ -30,7 +30,7 @@ from data.io import write_bytes_atomic, write_json_atomic
 from vlp.log import get_logger
 from vlp.stats import N_BOOT
 
-log = get_logger(__name__)
+logger = get_logger(__name__)
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
@@ -171,7 +171,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
         try:  # two experiments started side by side must not train the same run twice
             fcntl.flock(lf, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            log.info(f"experiment: {run_dir} is being trained by another process; waiting for it")
+            logger.info(f"experiment: {run_dir} is being trained by another process; waiting for it")
             fcntl.flock(lf, fcntl.LOCK_EX)
         if _evaluated(eval_path, run_dir):
             return _with_samples(json.loads(eval_path.read_text()), eval_path)
@@ -451,7 +451,7 @@ def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
     results = {r.name: [None] * len(setup.seeds) for r in rows}
     n = max(1, min(setup.jobs, len(jobs)))
     threads = max(1, (os.cpu_count() or 1) // n) if n > 1 else 0
-    bar = progress(total=len(jobs), desc=f"experiment {name}", unit="run", logger=log)
+    bar = progress(total=len(jobs), desc=f"experiment {name}", unit="run", logger=logger)
     with ThreadPoolExecutor(max_workers=n) as pool:
         pending = {pool.submit(run_one, r, s, setup, threads): (r, s) for r, s in jobs}
         try:
@@ -514,5 +514,5 @@ def run_experiment(name: str, setup: Setup) -> Path:
     md = markdown(summary, setup, wall)
     write_bytes_atomic(exp_dir / "results.md", md.encode())
     plot(summary, exp_dir / "results.png")
-    log.info(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}")
+    logger.info(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}")
     return exp_dir
