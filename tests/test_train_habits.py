@@ -86,7 +86,8 @@ def test_the_val_pass_writes_val_rows_keeps_the_best_and_leaves_training_untouch
 
 def test_val_pass_restores_train_mode_and_the_rng(world):
     from vlp.bank import TextBank
-    from vlp.train import TrainModule, val_pass, val_subset
+    from vlp.monitor import val_pass, val_subset
+    from vlp.train import TrainModule
 
     cfg = cfg_for(world, train={"val_every": 1, "val_samples": 2})
     bank = TextBank.load(cfg.data.work, "fake")
