@@ -449,9 +449,10 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
         t0 = time.perf_counter()
         vals = val_pass(module, val_ds, val_idx, cfg.train.batch_size, bank_emb, prec, dist.device,
                         seed=cfg.train.seed + VAL_SEED_OFFSET)
-        better = best_val is None or (vals["l2"] == vals["l2"] and vals["l2"] < best_val["l2"])
+        l2 = vals["l2"]  # NaN when the subset has no valid future step: never the best
+        better = dist.all_true(l2 == l2 and (best_val is None or l2 < best_val["l2"]))  # one decision on all ranks
         if better:
-            best_val = {"step": step, "l2": vals["l2"]}
+            best_val = {"step": step, "l2": l2}
         state = make_state(False) if better else None  # all ranks: make_state gathers the RNG states
         if dist.main:
             clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in vals.items()}
