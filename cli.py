@@ -78,16 +78,6 @@ def check_numeric_options(parser: argparse.ArgumentParser) -> list[str]:
 _VERBOSITY_FLAGS = {"-v": 1, "--verbose": 1, "-vv": 2, "-q": -1, "--quiet": -1}
 
 
-class _StderrNow:
-    """`sys.stderr` as it is at each write (a redirected or captured stream): the log handler's stream."""
-
-    def write(self, text: str) -> int:
-        return sys.stderr.write(text)
-
-    def flush(self) -> None:
-        sys.stderr.flush()
-
-
 def add_verbosity_options(parser: argparse.ArgumentParser) -> None:
     """`-v/--verbose` and `-q/--quiet` (counted) on a command's parser, unless the command defines one
     of those names itself (`build-tables --quiet` keeps its own meaning; `vlp -q build-tables` works)."""
@@ -139,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     from vlp.log import setup_logging
 
     try:
-        setup_logging(max(-1, verbosity), stream=_StderrNow())
+        setup_logging(max(-1, verbosity))  # to sys.stderr as it is at each write
         rc = module.run(args)
     except VLPError as e:
         print(f"error: {e}", file=sys.stderr)
