@@ -38,7 +38,6 @@ Frames and rules (docs/contracts.md):
 from __future__ import annotations
 
 import os
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -46,7 +45,11 @@ from typing import Any
 
 import numpy as np
 
+from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
 from vlp.errors import VLPError
+from vlp.log import get_logger, progress as progress_bar
+
+logger = get_logger(__name__)
 
 FORMAT_VERSION = 2  # bump by hand when the tables' content or meaning changes
 TABLE_NAMES: tuple[str, ...] = ("samples", "agents", "lanes", "cameras")
@@ -56,8 +59,8 @@ COMMANDS: tuple[str, ...] = ("right", "left", "straight")  # index = command_id 
 @dataclass
 class TablesConfig:
     fut_steps: int = 6                     # future keyframes (3 s at 2 Hz)
-    x_range: tuple = (-30.0, 30.0)         # m, ego frame, VAD's perception/map range (forward)
-    y_range: tuple = (-15.0, 15.0)         # m, ego frame (left)
+    x_range: tuple = AGENT_X_RANGE_M       # m, ego frame, forward: agents' in_range, lanes clipped (vlp/contracts.py)
+    y_range: tuple = AGENT_Y_RANGE_M       # m, ego frame, left
     max_time_diff: float = 1.5             # s, devkit box_velocity (doubled for centred differences)
     command_threshold: float = 2.0         # m, |y| of the last valid future point for left/right
     hist_steps: int = 4                    # previous keyframes in ego_hist_traj (2 s at 2 Hz)
@@ -69,15 +72,13 @@ class TablesConfig:
 # small helpers
 
 class _Log:
-    """Collects warnings (printed to stderr as `warning: ...`) and per-stage wall times."""
+    """Collects warnings (logged as `warning: ...`) and per-stage wall times."""
 
     STAGES = 10  # read, fingerprint, samples, agents, cameras, lanes, 4 writes
 
     def __init__(self, progress: bool):
-        from tqdm import tqdm
-
         self.progress = progress
-        self.bar = tqdm(total=self.STAGES, desc="build tables", unit="stage", disable=not progress, leave=False)
+        self.bar = progress_bar(total=self.STAGES, desc="build tables", unit="stage", disable=not progress, leave=False)
         self.warnings: list[str] = []
         self.timings: dict[str, float] = {}
         self.cpu: dict[str, float] = {}
@@ -86,12 +87,12 @@ class _Log:
 
     def warn(self, msg: str) -> None:
         self.warnings.append(msg)
-        self.bar.write(f"warning: {msg}", file=sys.stderr)
+        logger.warning("warning: %s", msg)
 
     def info(self, msg: str) -> None:
         if self.progress:
             self.bar.close()
-            print(msg, file=sys.stderr)
+            logger.info(msg)
 
     def lap(self, stage: str) -> None:
         now, cpu = time.perf_counter(), time.process_time()
@@ -168,16 +169,26 @@ def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConf
     return fp, files
 
 
-def read_manifest(work: str | os.PathLike) -> dict | None:
-    import json
+def read_manifest(work: str | os.PathLike, dataroot: Any = None, version: str | None = None) -> dict | None:
+    """WORK/tables/manifest.json (None when absent); VLPError naming it and the rebuild when it is
+    unreadable, another kind, or of a format this version does not read."""
+    from vlp.manifest import read_manifest as _read
 
-    p = _tables_dir(work) / "manifest.json"
-    if not p.is_file():
-        return None
-    try:
-        return json.loads(p.read_text())
-    except ValueError:
-        return None
+    return _read(_tables_dir(work) / "manifest.json", "tables", FORMAT_VERSION,
+                 f"rebuild with `{_build_cmd(work, dataroot, version)} --force`", required=False)
+
+
+def tables_range(work: str | os.PathLike) -> tuple[tuple[float, float], tuple[float, float], Path]:
+    """-> (x_range, y_range, manifest path): the range the tables were built with (agents'
+    `in_range`, lanes clipped to it). A manifest that records none holds the default range."""
+    from vlp.manifest import read_manifest as _read
+
+    path = _tables_dir(work) / "manifest.json"
+    man = _read(path, "tables", FORMAT_VERSION, f"rebuild with `{_build_cmd(work)} --force`",
+                missing=f"missing, the tables in {path.parent} are incomplete; run `{_build_cmd(work)}` first")
+    cfg = man.get("config") or {}
+    x, y = cfg.get("x_range", AGENT_X_RANGE_M), cfg.get("y_range", AGENT_Y_RANGE_M)
+    return (float(x[0]), float(x[1])), (float(y[0]), float(y[1])), path
 
 
 def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
@@ -187,7 +198,10 @@ def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | 
 
     version = resolve_version(dataroot, version)
     fp, _ = input_fingerprint(dataroot, version, cfg)
-    man = read_manifest(work)
+    try:
+        man = read_manifest(work)
+    except VLPError as e:  # a damaged or foreign manifest: stale, rebuilt
+        return False, str(e), version, fp
     if man is None:
         return False, "no manifest.json", version, fp
     if man.get("fingerprint") != fp:
@@ -206,10 +220,10 @@ def ensure_tables(dataroot: str | os.PathLike, version: str | None, work: str | 
     out = _tables_dir(work)
     if ok and not force:
         if progress:
-            print(f"tables in {out} are up to date (fingerprint {fp[:12]}); nothing to do", file=sys.stderr)
+            logger.info(f"tables in {out} are up to date (fingerprint {fp[:12]}); nothing to do")
         return out
     if progress:
-        print(f"building tables in {out} ({'forced' if ok else reason})", file=sys.stderr)
+        logger.info(f"building tables in {out} ({'forced' if ok else reason})")
     build_tables(dataroot, version, work, progress=progress, cfg=cfg, jobs=jobs)
     return out
 
@@ -290,7 +304,7 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     identical either way.
     """
     from data import nuscenes
-    from data.io import write_json_atomic
+    from vlp.manifest import write_manifest
 
     cfg = cfg or TablesConfig()
     root = Path(dataroot)
@@ -367,7 +381,7 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
         "cpu_s": log.cpu,  # CPU time per stage (its process, all threads): the load-independent figure
         "total_s": round(time.perf_counter() - t0, 3),
     }
-    write_json_atomic(out / "manifest.json", manifest)
+    manifest = write_manifest(out / "manifest.json", manifest, "tables")
     log.info(f"tables written to {out}: " + ", ".join(f"{n} {manifest['tables'][n]['rows']} rows"
                                                       for n in TABLE_NAMES) + f" in {manifest['total_s']:.1f} s")
     return manifest
@@ -730,6 +744,7 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
 
     from data.geometry import quat_x_axis
     from data.labels import category_to_detection_name
+    from vlp.contracts import in_range as agent_in_range
 
     T = "sample_annotation"
     n = len(db.records[T])
@@ -815,9 +830,7 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     fx = bx[c0]                                                            # (A, K, 3) future boxes' x axes
     fyaw = np.arctan2(np.einsum("aj,akj->ak", R[:, :, 1], fx), np.einsum("aj,akj->ak", R[:, :, 0], fx))
     fyaw = np.where(fmask, fyaw, 0.0)
-    in_range = ((loc[:, 0] >= cfg.x_range[0]) & (loc[:, 0] <= cfg.x_range[1])
-                & (loc[:, 1] >= cfg.y_range[0]) & (loc[:, 1] <= cfg.y_range[1])
-                & (n_lidar[order] + n_radar[order] > 0))
+    in_range = agent_in_range(loc[:, 0], loc[:, 1], n_lidar[order] + n_radar[order], cfg.x_range, cfg.y_range)
     labels_by_cat = pa.array([category_to_detection_name(c) for c in cat_names], pa.string())
     cat_o = pa.array(cat[order])
     take = lambda arr, idx: arr.take(pa.array(idx))  # noqa: E731  (C-speed gathers)

@@ -32,9 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from vlp.errors import VLPError
-from data.io import fingerprint, sha256_file, write_json_atomic, write_parquet_atomic
+from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest, write_manifest
+from data.io import fingerprint, sha256_file, write_parquet_atomic
 
-FORMAT = 1  # bump by hand when the meaning of stored rows changes
+FORMAT = EMBEDDINGS_FORMAT  # vlp/manifest.py: bump it there when the meaning of stored rows changes
 ROW_GROUP = 65536
 MANIFEST = "manifest.json"
 _PART = re.compile(r"^part-(\d{5,})\.parquet$")
@@ -233,19 +234,7 @@ class EmbeddingCache:
         return self.root / MANIFEST
 
     def read_manifest(self) -> dict | None:
-        import json
-
-        try:
-            text = self.manifest_path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            return None
-        try:
-            m = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise VLPError(f"{self.manifest_path}: not valid JSON ({e}); run with --rebuild") from None
-        if m.get("format") != FORMAT:
-            raise VLPError(f"{self.manifest_path}: format {m.get('format')!r}, this version writes {FORMAT}; run with --rebuild")
-        return m
+        return read_manifest(self.manifest_path, "embeddings", FORMAT, "run with --rebuild", required=False)
 
     def new_manifest(self) -> dict:
         k = self.key
@@ -305,7 +294,7 @@ class EmbeddingCache:
             m = self.read_manifest()
             m["shards"] = [s for s in m["shards"] if s["file"] not in set(files)]
             m["rows"] = sum(s["rows"] for s in m["shards"])
-            write_json_atomic(self.manifest_path, m)
+            write_manifest(self.manifest_path, m, "embeddings")
             for f in files:
                 with contextlib.suppress(FileNotFoundError):
                     (self.root / f).unlink()
@@ -390,7 +379,7 @@ class EmbeddingCache:
                 m["shards"].append(entry)
                 m["rows"] = sum(s["rows"] for s in m["shards"])
                 m["software"] = software_version()
-                write_json_atomic(self.manifest_path, m)
+                write_manifest(self.manifest_path, m, "embeddings")
             except OSError as e:
                 with contextlib.suppress(FileNotFoundError):
                     if name not in {s["file"] for s in (self.read_manifest() or {"shards": []})["shards"]}:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vlp.contracts import PROMPT_KINDS
 from vlp.errors import VLPError
 from data.io import fingerprint
 
@@ -47,7 +48,7 @@ FIELDS_LAYOUT = (
     ("command", 3, "command"),  # one-hot right, left, straight (slp)
 )
 FIELDS_DIM = sum(w for _, w, _ in FIELDS_LAYOUT)
-_KINDS = (("alp", "ego"), ("alp", "fg"), ("alp", "lane"), ("slp", "ego"))
+_KINDS = PROMPT_KINDS  # build order (vlp/contracts.py)
 _COMMANDS = ("right", "left", "straight")  # VAD's order (vlp/model.py)
 _M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
@@ -245,16 +246,11 @@ def prompt_kinds(work: Path) -> dict:
 
 
 def read_source_manifest(root: Path, src: str, work: Path) -> dict:
-    import json
+    from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
 
     m = root / "manifest.json"
-    if not m.is_file():
-        raise VLPError(f"--lm shuffled:{src} permutes {src}'s cache, but {m} is missing; run "
-                       f"`python cli.py embed --work {work} --lm {src}` first")
-    try:
-        man = json.loads(m.read_text())
-    except ValueError as e:
-        raise VLPError(f"{m}: not valid JSON ({e}); rerun `python cli.py embed --work {work} --lm {src}`") from None
+    man = read_manifest(m, "embeddings", EMBEDDINGS_FORMAT, f"run `python cli.py embed --work {work} --lm {src}` first",
+                        missing=f"--lm shuffled:{src} permutes {src}'s cache, but it is missing")
     for f in ("dim", "shards", "cache_key"):
         if f not in man:
             raise VLPError(f"{m}: manifest has no field {f!r}")

@@ -43,21 +43,20 @@ Changing any template string must bump TEMPLATE_VERSION (the rebuild fingerprint
 """
 from __future__ import annotations
 
-import hashlib
-import json
-import os
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from vlp.contracts import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M, PROMPT_KINDS, VARIANTS, gets_prompt, prompt_key
 from vlp.errors import VLPError
+from vlp.log import get_logger, progress as progress_bar
+
+logger = get_logger(__name__)
 
 TEMPLATE_VERSION = 2  # 2: compact foreground template (no commas, no unit on the size)
 FORMAT_VERSION = 2  # prompts.parquet layout; bump with the columns (2: n_tokens -> clip_tokens)
-VARIANTS = ("full", "no-label", "no-bbox", "no-traj", "no-command")
 DROPS = {"full": None, "no-label": "label", "no-bbox": "bbox", "no-traj": "traj", "no-command": "command"}
 # field groups each prompt kind holds (a variant dropping any other group equals `full`)
 GROUPS = {
@@ -66,7 +65,8 @@ GROUPS = {
     ("alp", "lane"): ("label", "bbox"),
     ("slp", "ego"): ("command", "traj"),
 }
-KINDS = tuple(GROUPS)  # build order: alp/ego, alp/fg, alp/lane, slp/ego
+KINDS = PROMPT_KINDS  # build order: alp/ego, alp/fg, alp/lane, slp/ego (vlp/contracts.py)
+assert tuple(GROUPS) == KINDS and tuple(DROPS) == VARIANTS  # one list each, in vlp/contracts.py
 
 LABEL_PHRASES = {  # detection class -> noun phrase
     "barrier": "a barrier",
@@ -99,7 +99,7 @@ class PromptConfig:
     split: str = "all"                  # split spec (data/splits.py): train, val, city:boston, a&b, all
     token_budget: int = 76              # max CLIP ids (incl. start/end) of a full-variant prompt; < 77
     lane_points: int = 4                # points written per map element (by arc length)
-    ego_size: tuple = (4.084, 1.85, 1.56)  # ego box l, w, h in m (nuScenes' Renault Zoe; VAD's footprint)
+    ego_size: tuple = (EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M)  # ego box l, w, h in m (vlp/contracts.py)
 
 
 def parse_variants(spec: str | list | tuple | None) -> tuple:
@@ -619,7 +619,7 @@ def pieces_tables(p: Pieces, variants: tuple, city, split):
                 full_text, full_hash = text, (hashes, distinct)
         p.extra[f"distinct/{v}"] = distinct
         n_tok = p.n_tokens(v)
-        key = _join(_const(f"{p.paradigm}/{p.kind}/{v}/", n), p.token, sep="")
+        key = _join(_const(prompt_key(p.paradigm, p.kind, v, ""), n), p.token, sep="")  # + token
         yield v, pa.table({
             "key": key, "paradigm": _const(p.paradigm, n), "kind": _const(p.kind, n), "token": p.token,
             "sample_token": p.sample_token, "city": city, "split": split, "variant": _const(v, n),
@@ -640,7 +640,8 @@ def _lookup(sample_tokens, samples_tok, values):
 
 
 def select_rows(samples, agents, lanes, split: str):
-    """Filter to the split; agents to in_range & labelled. -> (samples, agents, lanes, scenes)."""
+    """Filter to the split; agents to those that get prompts (`vlp.contracts.gets_prompt`: in_range
+    and labelled). -> (samples, agents, lanes, scenes)."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -654,10 +655,8 @@ def select_rows(samples, agents, lanes, split: str):
     samples = _keep_rows(samples, keep)
     stok = _str_col(samples, "sample_token")
     in_range = agents.column("in_range").to_numpy(zero_copy_only=False)
-    in_range = np.asarray([bool(v) if v is not None else False for v in in_range], dtype=bool) \
-        if in_range.dtype == object else in_range.astype(bool)
-    labelled = np.asarray([bool(v) for v in _str_col(agents, "label").to_pylist()], dtype=bool)
-    a_keep = (_index_of(_str_col(agents, "sample_token"), stok) >= 0) & in_range & labelled
+    a_keep = (_index_of(_str_col(agents, "sample_token"), stok) >= 0) & \
+        gets_prompt(np.asarray(_str_col(agents, "label").to_pylist(), dtype=object), in_range)
     agents = _keep_rows(agents, a_keep)
     lanes = _keep_rows(lanes, _index_of(_str_col(lanes, "sample_token"), stok) >= 0)
     return samples, agents, lanes, scenes
@@ -712,14 +711,15 @@ def prompts_fingerprint(work: Path, cfg: PromptConfig) -> dict:
 def prompts_up_to_date(work: Path, cfg: PromptConfig) -> dict | None:
     """The stored manifest when prompts.parquet matches the inputs, else None."""
     from data.io import fingerprint
+    from vlp.manifest import read_manifest
 
     out = Path(work) / "prompts"
     mpath, ppath = out / "manifest.json", out / "prompts.parquet"
     if not (mpath.is_file() and ppath.is_file()):
         return None
     try:
-        man = json.loads(mpath.read_text())
-    except (OSError, ValueError):
+        man = read_manifest(mpath, "prompts", FORMAT_VERSION, "rebuilt")
+    except VLPError:  # damaged, foreign or an older format: rebuilt
         return None
     if man.get("fingerprint") != fingerprint(prompts_fingerprint(work, cfg)):
         return None
@@ -743,14 +743,11 @@ def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progres
     """Render and write prompts.parquet atomically; -> per kind/variant stats."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
-    from tqdm import tqdm
-
     from data.io import atomic_path
 
     variants = parse_variants(cfg.variants)
     stats = []
-    bar = tqdm(total=len(KINDS) * len(variants), desc="prompts", unit="part", disable=not progress,
-               file=sys.stderr)
+    bar = progress_bar(total=len(KINDS) * len(variants), desc="prompts", unit="part", disable=not progress)
     # Rendering (Python + Arrow kernels) overlaps with Parquet encoding, which releases the GIL:
     # a writer thread takes finished parts from a small queue.
     import queue
@@ -797,12 +794,17 @@ def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progres
 
 
 def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=None, progress: bool = True,
-                  log=print) -> dict:
+                  log=None, tables_cfg=None) -> dict:
     """Build WORK/prompts/prompts.parquet (+ manifest.json, written last). A rerun with unchanged
     inputs (tables manifest, template version, variants, split, config) is a no-op.
 
-    -> the manifest dict, with "noop": True when nothing was rebuilt."""
-    from data.io import fingerprint, sha256_file, write_json_atomic
+    `log` (default: this module's logger at INFO) gets the summary lines; `tables_cfg` (a
+    `data.tables.TablesConfig`, e.g. a wider range) is used when the tables are (re)built from
+    `dataroot`. -> the manifest dict, with "noop": True when nothing was rebuilt."""
+    from data.io import fingerprint, sha256_file
+    from vlp.manifest import write_manifest
+
+    log = log or logger.info
 
     from dataclasses import replace
 
@@ -813,7 +815,7 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
     if dataroot is not None:
         from data.tables import ensure_tables
 
-        ensure_tables(dataroot, version, work, progress=progress)
+        ensure_tables(dataroot, version, work, progress=progress, cfg=tables_cfg)
     elif not (work / "tables" / "manifest.json").is_file():
         raise VLPError(f"{work / 'tables'}: no derived tables; pass --dataroot/--version "
                        "(or run `cli.py build-tables` first)")
@@ -838,7 +840,7 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
         "rows": int(sum(d["rows"] for d in stats)), "bytes": out.stat().st_size,
         "sha256": sha256_file(out), "scenes": len(scenes), "samples": samples.num_rows, "stats": stats,
     }
-    write_json_atomic(work / "prompts" / "manifest.json", man)
+    man = write_manifest(work / "prompts" / "manifest.json", man, "prompts")
     log(f"wrote {out} ({man['rows']:,} rows, {len(scenes)} scenes, {samples.num_rows:,} samples) "
         f"in {time.perf_counter() - t0:.1f} s")
     log(format_stats(stats))

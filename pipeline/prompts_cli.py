@@ -1,4 +1,4 @@
-"""`python cli.py build-prompts --dataroot D [--version V] --work W [--variants ...] [--split ...]`
+"""`python cli.py build-prompts --dataroot D [--version V] --work W [--variants ...] [--split ...] [--x-range=A,B ...]`
 
 Derives the tables when missing or stale (`build-tables`), then renders the ALP/SLP prompts
 into WORK/prompts/prompts.parquet (+ manifest.json, written last) and prints, per kind and
@@ -9,7 +9,8 @@ from __future__ import annotations
 
 
 def add_arguments(parser) -> None:
-    from pipeline.prompts import VARIANTS
+    from data.tables_cli import add_range_arguments
+    from vlp.contracts import VARIANTS
 
     parser.add_argument("--dataroot", default=None,
                         help="nuScenes-format dataroot; tables are (re)built from it when missing or stale "
@@ -22,12 +23,19 @@ def add_arguments(parser) -> None:
     parser.add_argument("--split", default="all",
                         help="scenes to render: a split name, city:<name>, location:<name>, all, or terms "
                              "joined by & (default: all)")
+    add_range_arguments(parser)  # passed to build-tables (needs --dataroot)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def run(args) -> int:
+    from data.tables_cli import tables_config
     from pipeline.prompts import PromptConfig, build_prompts, parse_variants
+    from vlp.errors import VLPError
 
+    if (args.x_range or args.y_range) and args.dataroot is None:
+        raise VLPError("--x-range / --y-range set the range the tables are built with: pass --dataroot too")
     cfg = PromptConfig(variants=parse_variants(args.variants), split=args.split)
-    build_prompts(args.work, cfg, dataroot=args.dataroot, version=args.version, progress=not args.quiet)
+    # the summary (rows, distinct share, token lengths per kind and variant) is the command's result: stdout
+    build_prompts(args.work, cfg, dataroot=args.dataroot, version=args.version, progress=not args.quiet,
+                  tables_cfg=tables_config(args), log=print)
     return 0

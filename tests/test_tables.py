@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 
 import numpy as np
@@ -279,25 +280,28 @@ def _fixture_root(tmp_path):
     return fx.write(tmp_path / "root")
 
 
-def test_ensure_tables_is_a_no_op_until_the_content_changes(tmp_path, capsys):
+def test_ensure_tables_is_a_no_op_until_the_content_changes(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="vlp")  # the build says what it did through vlp.log
     root, work = _fixture_root(tmp_path), tmp_path / "work"
     ensure_tables(root, None, work)
     man = json.loads((work / "tables" / "manifest.json").read_text())
     assert set(man["tables"]) == set(TABLE_NAMES) and man["tables"]["agents"]["rows"] == 1
-    capsys.readouterr()
+    caplog.clear()
     ensure_tables(root, None, work)
-    assert "up to date" in capsys.readouterr().err
+    assert "up to date" in caplog.text
+    caplog.clear()
     # same content, new file time: still up to date (no file times in the key)
     p = root / "v1.0-fixture" / "sample_annotation.json"
     p.write_bytes(p.read_bytes())
     ensure_tables(root, None, work)
-    assert "up to date" in capsys.readouterr().err
+    assert "up to date" in caplog.text
+    caplog.clear()
     # new content: rebuilt
     anns = json.loads(p.read_text())
     anns[0]["translation"] = [11.0, 0.0, 0.0]
     p.write_text(json.dumps(anns))
     ensure_tables(root, None, work)
-    assert "inputs changed" in capsys.readouterr().err
+    assert "inputs changed" in caplog.text
     assert load_table(work, "agents", columns=["x"]).column("x").to_pylist() == [11.0]
     assert json.loads((work / "tables" / "manifest.json").read_text())["fingerprint"] != man["fingerprint"]
 

@@ -24,7 +24,6 @@ pyarrow on fixed-size float16 lists), two at a time (see `bench/bench_bank.py`).
 """
 from __future__ import annotations
 
-import json
 import os
 import sys
 from pathlib import Path
@@ -34,8 +33,8 @@ import numpy as np
 
 from vlp.contracts import prompt_key  # noqa: F401  (re-exported: `from vlp.bank import prompt_key`)
 from vlp.errors import VLPError
+from vlp.manifest import EMBEDDINGS_FORMAT as MANIFEST_FORMAT, read_manifest
 
-MANIFEST_FORMAT = 1
 _DTYPES = {"float16": np.float16, "float32": np.float32}
 _N_EXAMPLES = 5  # example keys shown in an error message
 
@@ -330,18 +329,12 @@ class TextBank:
         # ---- the embedding cache of the LM
         cache = work / "embeddings" / lm
         manifest_path = cache / "manifest.json"
-        if not manifest_path.exists():
-            what = "an unfinished embedding run (no manifest yet)" if cache.exists() else "no embedding cache"
-            raise VLPError(f"{what} for lm {lm!r}: {manifest_path} is missing; make it with: {make_emb}")
-        try:
-            manifest = json.loads(manifest_path.read_text())
-        except json.JSONDecodeError as e:
-            raise VLPError(f"{manifest_path}: not valid JSON ({e}); rerun: {make_emb}") from None
+        what = "an unfinished embedding run (no manifest yet)" if cache.exists() else "no embedding cache"
+        manifest = read_manifest(manifest_path, "embeddings", MANIFEST_FORMAT, f"make it with: {make_emb}",
+                                 missing=f"{what} for lm {lm!r}")
         for field in ("format", "lm", "dim", "dtype", "shards"):
             if field not in manifest:
                 raise VLPError(f"{manifest_path}: manifest has no field {field!r}")
-        if manifest["format"] != MANIFEST_FORMAT:
-            raise VLPError(f"{manifest_path}: manifest format {manifest['format']!r}, this version reads format {MANIFEST_FORMAT}; rerun: {make_emb}")
         if manifest["lm"] != lm:
             raise VLPError(f"{manifest_path}: field 'lm' is {manifest['lm']!r}, expected {lm!r}")
         dim, cache_dtype = manifest["dim"], manifest["dtype"]
