@@ -162,7 +162,12 @@ def build_work(root: Path, n_train: int = 8, n_val: int = 4, dim: int = 16, seed
     }
     for name, table in tables.items():
         write_parquet_atomic(work / "tables" / f"{name}.parquet", table)
-    write_json_atomic(work / "tables" / "manifest.json", {"format": 1, "tables": list(tables), "source": "tests/test_data.py"})
+    from data.tables import FORMAT_VERSION, TablesConfig
+    from vlp.manifest import write_manifest
+
+    cfg = TablesConfig()  # the range the dataset checks the model grid against
+    write_manifest(work / "tables" / "manifest.json", {"format": FORMAT_VERSION, "tables": list(tables), "source": "tests/test_data.py",
+                                                       "config": {"x_range": list(cfg.x_range), "y_range": list(cfg.y_range)}}, "tables")
     write_parquet_atomic(work / "prompts" / "prompts.parquet", pa.table(P))
     write_cache(work, lm, P["text"], dim)
     return dataroot, work
@@ -244,6 +249,25 @@ def test_alp_and_slp_keys_resolve_to_bank_rows_at_index_build(world):
     # -0.6, 0.6, 1.8, 3.0 (rows 24..27); y in [-0.925, 0.925] m only the column centre 0.0 (col 12)
     ego = it["alp_masks"][0]
     assert ego[24:28, 12].all() and ego.sum() == 4
+
+
+def test_a_smaller_model_grid_keeps_the_prompted_agents_inside_it(world):
+    full, _ = dataset(world)
+    small, _ = dataset(world, model={"x_range": [-15.0, 15.0], "y_range": [-6.0, 6.0]})
+    kept = total = 0
+    for a, b in zip(full.items, small.items):
+        inside = (np.abs(a.fg_boxes[:, 0]) <= 15) & (np.abs(a.fg_boxes[:, 1]) <= 6)
+        np.testing.assert_array_equal(b.fg_boxes, a.fg_boxes[inside])
+        assert len(b.fg_rows) == len(b.fg_boxes)  # their keys resolved to bank rows, one each
+        kept, total = kept + int(inside.sum()), total + len(a.fg_boxes)
+    assert 0 < kept < total
+
+
+def test_a_model_grid_beyond_the_tables_range_is_an_error_naming_both_ranges_and_the_fix(world):
+    with pytest.raises(VLPError, match=r"model grid x_range \[-40.0, 40.0\] y_range \[-15.0, 15.0\] reaches beyond .*"
+                                       r"x_range \[-30.0, 30.0\] y_range \[-15.0, 15.0\], .*tables/manifest.json.*"
+                                       r"build-prompts .*--x-range=-40,40 --y-range=-15,15"):
+        dataset(world, model={"x_range": [-40.0, 40.0]})
 
 
 def test_collate_concatenates_agents_with_their_batch_index(world):

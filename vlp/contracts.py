@@ -120,3 +120,5 @@ EGO_LENGTH_M = 4.084  # along x
 EGO_WIDTH_M = 1.85  # along y
 EGO_HEIGHT_M = 1.56  # the Zoe's height (prompts' ego box only)
 EGO_CENTRE_X_M = 1.44  # footprint centre ahead of the ego pose
+EGO_AHEAD_OF_LIDAR_M = 0.5  # ST-P3 / VAD: footprint centre ahead of the lidar (PlanningMetric)
+LIDAR_X_M = 0.943713  # nuScenes' LIDAR_TOP ahead of the ego pose (calibrated_sensor); VAD's lidar positions

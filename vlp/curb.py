@@ -4,8 +4,8 @@ crosses a road boundary.
 The boundaries are the lanes table's `kind == 'boundary'` polylines (the contour of the union of
 road segments and lanes, as VAD's map class; ego frame of the sample, clipped to VAD's range
 x in [-30, 30] m, y in [-15, 15] m: a waypoint beyond it is tested against no boundary). The
-footprint is the ego rectangle of the collision metric (`CollisionConfig`: 4.084 m x 1.85 m
-centred 1.44 m ahead of the rear axle) *rotated* by the heading from consecutive waypoints
+footprint is the ego rectangle of the collision metric (`CollisionConfig`, defaults
+`vlp.contracts.EGO_*`: 4.084 m x 1.85 m centred 1.44 m ahead of the rear axle) *rotated* by the heading from consecutive waypoints
 (`trajectory_headings`), as BEV-Planner rotates its ego box by the planned yaw. A step counts when
 any boundary segment meets the rectangle (boundary included), exact geometry, no grid. Horizons
 aggregate like the collision rate (`aggregate_planning`); the GT trajectory's own rate is

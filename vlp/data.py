@@ -9,21 +9,28 @@ training step only indexes `bank.emb` with the batch's rows.
 Occupancy GT (K = 5, in order): vehicle (car, truck, bus, trailer, construction_vehicle,
 motorcycle, bicycle boxes), pedestrian boxes, divider (lane_divider + road_divider polylines),
 ped_crossing (polygons), boundary (polylines), rasterised with `vlp/raster.py` into the BEVGrid.
-ALP agents of a sample, in order: the ego box at the origin, each foreground agent (agents with
-`in_range` and a non-empty label: its rotated box), each lanes row (a thin polyline mask; a ped
-crossing is filled). Agents whose mask has no cell in the grid are dropped (counted).
+ALP agents of a sample, in order: the ego box at the origin, each foreground agent (the agents
+rows that get prompts, `vlp.contracts.gets_prompt`: `in_range` and a non-empty label; of those,
+the ones whose centre lies inside the model's grid range: its rotated box), each lanes row (a thin
+polyline mask; a ped crossing is filled). Agents whose mask has no cell in the grid are dropped
+(counted). The model's grid range (`model.x_range`, `model.y_range`) may be smaller than the range
+the tables were built with (recorded in WORK/tables/manifest.json), never larger: that is a
+VLPError naming both ranges and the `build-prompts --x-range/--y-range` command that widens them.
 """
 from __future__ import annotations
 
 import os
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from vlp.errors import VLPError
 from vlp.config import Config
+from vlp.contracts import check_grid_within_tables, gets_prompt, in_box, prompt_key
+from vlp.errors import VLPError
+from vlp.log import get_logger
+
+logger = get_logger(__name__)
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 OCC_CLASSES = ("vehicle", "pedestrian", "divider", "ped_crossing", "boundary")
@@ -195,6 +202,10 @@ class DrivingDataset:
         lanes = load_table(self.work, "lanes")
         rows = resolve_samples(samples, split)
         mc, dc = self.cfg.model, self.cfg.data
+        from data.tables import tables_range
+
+        tx, ty, tables_manifest = tables_range(self.work)
+        check_grid_within_tables(mc.x_range, mc.y_range, tx, ty, str(tables_manifest))
 
         s_tok = _col(samples, "sample_token").astype(str)
         s_traj = _col(samples, "ego_fut_traj", (6, 2))
@@ -226,7 +237,8 @@ class DrivingDataset:
         a_sample = _col(agents, "sample_token").astype(str)
         a_label = _col(agents, "label").astype(str)
         a_box = np.stack([_col(agents, k) for k in ("x", "y", "l", "w", "yaw")], -1).astype(np.float32) if len(a_tok) else np.zeros((0, 5), np.float32)
-        a_inr = _col(agents, "in_range", (), bool)
+        # the agents that get prompts, inside the model's grid (a no-op where it equals the tables' range)
+        a_alp = gets_prompt(a_label, _col(agents, "in_range", (), bool)) & in_box(a_box[:, 0], a_box[:, 1], mc.x_range, mc.y_range)
         ag_by_sample = _group(a_sample)
 
         l_tok = _col(lanes, "token").astype(str)
@@ -258,7 +270,7 @@ class DrivingDataset:
             K[:, 1] *= (mc.image_h / c_h[js])[:, None]  # row 1 (fy, cy) with the height
             ag = ag_by_sample.get(tok, empty)
             labels = a_label[ag]
-            fg = ag[(labels != "") & a_inr[ag]]
+            fg = ag[a_alp[ag]]
             ln = ln_by_sample.get(tok, empty)
             item = SampleIndex(
                 token=tok, files=files, intrinsics=K.astype(np.float32), cam2ego=c_T[js].astype(np.float32),
@@ -273,7 +285,7 @@ class DrivingDataset:
             pending.append((item, [a_tok[j] for j in fg], [l_tok[j] for j in ln]))
         self.n_skipped = len(missing)
         if missing and verbose:
-            print(f"skipped {len(missing)} samples with missing image files (first: {missing[0]})", file=sys.stderr)
+            logger.warning(f"skipped {len(missing)} samples with missing image files (first: {missing[0]})")
         if not pending:
             raise VLPError(f"split {split!r}: no samples left (skipped {len(missing)} with missing images)")
         if bank is not None and (self.use_alp or self.use_slp):
@@ -287,11 +299,11 @@ class DrivingDataset:
         keys: list[str] = []
         for item, fg_keys, lane_keys in pending:
             if self.use_alp:
-                keys.append(f"alp/ego/{v}/{item.token}")
-                keys += [f"alp/fg/{v}/{t}" for t in fg_keys]
-                keys += [f"alp/lane/{v}/{t}" for t in lane_keys]
+                keys.append(prompt_key("alp", "ego", v, item.token))
+                keys += [prompt_key("alp", "fg", v, t) for t in fg_keys]
+                keys += [prompt_key("alp", "lane", v, t) for t in lane_keys]
             if self.use_slp:
-                keys.append(f"slp/ego/{v}/{item.token}")
+                keys.append(prompt_key("slp", "ego", v, item.token))
         rows = np.asarray(bank.rows(keys), dtype=np.int64)
         at = 0
         for item, fg_keys, lane_keys in pending:

@@ -25,13 +25,13 @@ from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vlp.contracts import VARIANTS, gets_prompt
 from vlp.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
 from vlp.stats import N_BOOT
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
-VARIANTS = ("full", "no-label", "no-bbox", "no-traj", "no-command")
 LONG_TAIL_LABELS = ("construction_vehicle", "bus", "motorcycle", "bicycle", "trailer")
 # `lm`: two pretrained LMs and the controls (pipeline/controls.py); any other cache in WORK adds a row
 LM_ROWS = ("minilm", "mpnet", "random", "shuffled:minilm", "fields")
@@ -408,8 +408,9 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     agents_full = ev.load_table(setup.work, "agents")
     lanes = ev._maybe_table(setup.work, "lanes")
     cols = agents_full.select(["sample_token", "label", "in_range"]).to_pydict()
-    lt = {t for t, lab, r in zip(cols["sample_token"], cols["label"], cols["in_range"])
-          if r and lab in LONG_TAIL_LABELS}
+    label = np.asarray(cols["label"], dtype=object)
+    alp = gets_prompt(label, np.asarray(cols["in_range"], dtype=object)) & np.isin(label, LONG_TAIL_LABELS)
+    lt = set(np.asarray(cols["sample_token"], dtype=object)[alp].tolist())
     out = {}
     for r in rows:
         out[r.name] = []

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from vlp.errors import VLPError
+from vlp.manifest import read_manifest, write_manifest
 from data.io import atomic_path, sha256_file, write_json_atomic
 
 FORMAT = 1  # bump when decode_resized changes the pixels it returns
@@ -71,14 +72,11 @@ class ImageCache:
     # ------------------------------------------------------------------ manifest
     def read_manifest(self) -> dict:
         path = self.root / "manifest.json"
-        if not path.exists():
+        m = read_manifest(path, "images", FORMAT, f"delete {self.root} to rebuild it", required=False)
+        if m is None:
             return {"format": FORMAT, "image_h": self.image_h, "image_w": self.image_w, "shards": []}
-        try:
-            m = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise VLPError(f"image cache manifest {path} is unreadable ({e}); delete {self.root} to rebuild it") from None
-        if m.get("format") != FORMAT or (m.get("image_h"), m.get("image_w")) != (self.image_h, self.image_w):
-            raise VLPError(f"image cache manifest {path} is for another format or size; delete {self.root} to rebuild it")
+        if (m.get("image_h"), m.get("image_w")) != (self.image_h, self.image_w):
+            raise VLPError(f"image cache manifest {path} is for another size; delete {self.root} to rebuild it")
         return m
 
     @contextlib.contextmanager
@@ -171,7 +169,7 @@ class ImageCache:
             with open(tmp, "wb") as f:
                 np.save(f, arr, allow_pickle=False)
         m["shards"].append({"file": name, "rows": len(keys), "bytes": path.stat().st_size, "sha256": sha256_file(path), "keys": keys})
-        write_json_atomic(self.root / "manifest.json", m, indent=None)  # the commit marker, last
+        write_manifest(self.root / "manifest.json", m, "images", indent=None)  # the commit marker, last
 
     # ------------------------------------------------------------------ read
     def _open(self) -> None:

@@ -1,6 +1,6 @@
 """Open-loop planning metrics (L2, collision rate) and BEV occupancy IoU: pure numpy.
 
-Conventions (see `/work/shared/REFERENCE.md`, "Planning evaluation conventions"):
+Conventions (docs/metrics.md, "Planning evaluation conventions"):
 
 * Trajectories are `(N, T=6, 2)` cumulative positions of the next 6 keyframes (0.5 s apart)
   in each sample's current **ego frame** (x forward, y left, metres; origin = the nuScenes
@@ -8,7 +8,7 @@ Conventions (see `/work/shared/REFERENCE.md`, "Planning evaluation conventions")
 * Collision is measured on an occupancy grid of 200 x 200 cells of 0.5 m covering
   x, y in [-50, 50] m (ST-P3 / VAD). Obstacles are the ground-truth boxes drawn rotated at
   their GT future position and yaw for that step, only where their future mask is set. The ego
-  footprint (4.084 m x 1.85 m) is placed at each predicted waypoint; a step collides when a
+  footprint (`vlp.contracts.EGO_*`: 4.084 m x 1.85 m) is placed at each predicted waypoint; a step collides when a
   cell is covered by both. A step where the **GT** trajectory itself collides is not counted
   (its indicator is 0, the denominator is unchanged: VAD's `evaluate_coll`).
 * A cell is covered by a rectangle when its centre lies inside the rectangle; the cell that
@@ -46,6 +46,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from vlp.contracts import EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M
 from vlp.grid import BEVGrid
 
 # Horizons reported (seconds) and the keyframe period.
@@ -95,13 +96,13 @@ class CollisionConfig:
     grid: BEVGrid = field(
         default_factory=lambda: BEVGrid(x_range=(-50.0, 50.0), y_range=(-50.0, 50.0), bev_h=200, bev_w=200)
     )  # ST-P3 / VAD collision grid: 200 x 200 cells of 0.5 m over x, y in [-50, 50] m
-    ego_length: float = 4.084  # m, along x (nuScenes Renault Zoe, as ST-P3 / VAD)
-    ego_width: float = 1.85  # m, along y
+    ego_length: float = EGO_LENGTH_M  # m, along x (nuScenes Renault Zoe, as ST-P3 / VAD)
+    ego_width: float = EGO_WIDTH_M  # m, along y
     # Footprint centre ahead of the trajectory point, metres. VAD's trajectories are lidar
     # positions and its footprint is centred 0.5 m ahead of the lidar; our trajectories are ego
     # pose positions (rear axle), about 0.94 m (LIDAR_TOP's x offset) behind the lidar, so the
-    # same footprint is centred 0.5 + 0.94 = 1.44 m ahead of our trajectory point.
-    ego_front_offset: float = 1.44
+    # same footprint is centred 0.5 + 0.94 = 1.44 m ahead of our trajectory point (docs/metrics.md).
+    ego_front_offset: float = EGO_CENTRE_X_M
     rotate_footprint: bool = False  # False: axis-aligned as VAD (heading ignored); True: heading from waypoints (GT and predicted)
     min_heading_step: float = 0.1  # m; a shorter step keeps the previous heading (stopped car)
 

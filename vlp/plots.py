@@ -11,6 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from data.io import atomic_path
+from vlp.contracts import EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M
+
+EGO_BOX = (EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0)  # (x, y, l, w, yaw): the ego footprint
 
 DT_S = 0.5
 LANE_STYLE = {  # kind -> (colour, linestyle, linewidth)
@@ -121,7 +124,7 @@ def _draw(ax, xy, *args, **kw):
 
 
 def plot_bev_grid(items: list[dict], path, title: str = "", cols: int = 3,
-                  x_range=(-20.0, 40.0), y_range=(-15.0, 15.0), ego_box=(1.44, 0.0, 4.084, 1.85, 0.0)) -> None:
+                  x_range=(-20.0, 40.0), y_range=(-15.0, 15.0), ego_box=EGO_BOX) -> None:
     """A grid of BEV panels: lanes, GT boxes (obstacles coloured), the ego footprint, GT and predicted waypoints.
 
     Predicted waypoints whose footprint collides (and counts) are marked with a black x.

@@ -24,18 +24,15 @@ from typing import Sequence
 
 import numpy as np
 
+from vlp.contracts import EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M
 from vlp.grid import BEVGrid
 
 # Relative tolerance on the boundary tests: a centre lying exactly on a box edge (or at exactly
 # width_m / 2 from a polyline) counts as inside even after floating-point rounding.
 _EPS = 1e-9
 
-# Ego footprint in our ego frame (x forward, y left; origin at the rear axle): the ST-P3 / VAD
-# footprint (4.084 m x 1.85 m, centred 0.5 m ahead of the lidar) moved by the lidar's x offset
-# (about 0.94 m), see /work/shared/REFERENCE.md "Planning evaluation conventions".
-EGO_LENGTH_M = 4.084
-EGO_WIDTH_M = 1.85
-EGO_CENTRE_X_M = 1.44
+# The ego footprint in our ego frame (x forward, y left; origin at the rear axle) is the ST-P3 /
+# VAD box moved by the lidar's x offset: vlp/contracts.py, docs/metrics.md "The ego footprint".
 
 
 def ego_box(length: float = EGO_LENGTH_M, width: float = EGO_WIDTH_M, centre_x: float = EGO_CENTRE_X_M) -> np.ndarray:

@@ -56,6 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from data.labels import DETECTION_CLASSES
+from vlp.contracts import EGO_AHEAD_OF_LIDAR_M, EGO_LENGTH_M, EGO_WIDTH_M, LIDAR_X_M
 
 # nuScenes v1.0 (trainval / mini / test) `category.json`, in file order: VAD's category index is a
 # position in this list (`cat2idx[name] = idx` over `nusc.category`).
@@ -89,10 +90,10 @@ VAD_CATEGORY_INDEX = {"human": tuple(range(2, 9)), "vehicle": tuple(range(14, 24
 
 @dataclass(frozen=True)
 class VADConfig:
-    lidar_x: float = 0.943713  # m, LIDAR_TOP ahead of the rear axle (nuScenes' calibration; the synth rig's)
-    ego_length: float = 4.084  # m (PlanningMetric.H)
-    ego_width: float = 1.85  # m (PlanningMetric.W)
-    ego_front: float = 0.5  # m, footprint centre ahead of the lidar
+    lidar_x: float = LIDAR_X_M  # m, LIDAR_TOP ahead of the rear axle (nuScenes' calibration; the synth rig's)
+    ego_length: float = EGO_LENGTH_M  # m (PlanningMetric.H)
+    ego_width: float = EGO_WIDTH_M  # m (PlanningMetric.W)
+    ego_front: float = EGO_AHEAD_OF_LIDAR_M  # m, footprint centre ahead of the lidar
     bound: float = 50.0  # X_BOUND = Y_BOUND = [-50, 50, 0.5]
     res: float = 0.5
     window: tuple = (-15.0, -30.0, 15.0, 30.0)  # point_cloud_range [x_min, y_min, x_max, y_max], lidar frame
