@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vlp.errors import VLPError
+from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
 
 TABLES = ("samples", "agents", "lanes", "cameras")
 VIEWS = TABLES + ("prompts", "embeddings", "results")
@@ -116,7 +117,8 @@ def find_view_files(work) -> ViewFiles:
     if edir.is_dir():
         for mpath in sorted(edir.glob("*/manifest.json")):
             try:
-                man = json.loads(mpath.read_text())
+                man = read_manifest(mpath, "embeddings", EMBEDDINGS_FORMAT,
+                                    f"repair the cache with: {_repair_hint(work, mpath.parent.name)}")
                 shards = [s["file"] for s in man.get("shards", [])]
                 sums = [s.get("sha256") for s in man.get("shards", [])]
             except (OSError, ValueError, TypeError, KeyError) as e:

@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from vlp.contracts import prompt_key
 from vlp.errors import VLPError
 from pipeline import prompts as P
 
@@ -187,7 +188,7 @@ def test_every_prompt_exists_for_every_variant_and_only_for_wanted_agents():
     kinds = {("alp", "ego"): 1, ("alp", "fg"): 3, ("alp", "lane"): 2, ("slp", "ego"): 1}
     for v in P.VARIANTS:
         for (par, kind), n in kinds.items():
-            assert sum(k.startswith(f"{par}/{kind}/{v}/") for k in texts) == n
+            assert sum(k.startswith(prompt_key(par, kind, v, "")) for k in texts) == n
     assert len(set(t.column("key").to_pylist())) == t.num_rows
     assert set(t.column("city").to_pylist()) == {"singapore"} and set(t.column("split").to_pylist()) == {"train"}
 
@@ -218,12 +219,12 @@ def test_each_variant_drops_exactly_its_field_group(variant):
     n_tok = dict(zip(t.column("key").to_pylist(), t.column("clip_tokens").to_pylist()))
     for name, fields in FIELDS.items():
         par, kind, tok = name.split("/", 2)
-        full, got = texts[f"{par}/{kind}/full/{tok}"], texts[f"{par}/{kind}/{variant}/{tok}"]
+        full, got = texts[prompt_key(par, kind, "full", tok)], texts[prompt_key(par, kind, variant, tok)]
         assert "".join(text for text, _ in fields.values()) == full  # the groups make up the whole text
         want = "".join(repl if g == group else text for g, (text, repl) in fields.items())
         assert got == want, (name, variant)
         assert (got == full) == (group not in fields)
-        assert n_tok[f"{par}/{kind}/{variant}/{tok}"] <= n_tok[f"{par}/{kind}/full/{tok}"]
+        assert n_tok[prompt_key(par, kind, variant, tok)] <= n_tok[prompt_key(par, kind, "full", tok)]
 
 
 def test_numbers_round_half_away_from_zero_and_never_print_minus_zero():

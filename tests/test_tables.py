@@ -393,3 +393,23 @@ def test_an_error_in_the_agents_worker_is_the_same_one_line_error(tmp_path):
     with pytest.raises(VLPError, match=f"token '{tok}' field 'sample_token': sample 'sample-gone' does not exist"):
         build_tables(root, None, tmp_path / "work", progress=False, jobs=2)
     assert not (tmp_path / "work" / "tables" / "manifest.json").exists()
+
+
+def test_the_range_option_sets_in_range_and_the_lane_clip_and_the_manifest_records_it(tmp_path, capsys):
+    from cli import main
+    from data.tables import tables_range
+
+    root = _fixture_root(tmp_path)  # one car 10 m ahead of the first keyframe
+    wide, narrow = tmp_path / "wide", tmp_path / "narrow"
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(wide), "--quiet"]) == 0
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(narrow), "--quiet",
+                 "--x-range=-8,8", "--y-range=-4,4"]) == 0
+    assert tables_range(wide)[:2] == ((-30.0, 30.0), (-15.0, 15.0))
+    assert tables_range(narrow)[:2] == ((-8.0, 8.0), (-4.0, 4.0))
+    assert load_table(wide, "agents").column("in_range").to_pylist() == [True]
+    assert load_table(narrow, "agents").column("in_range").to_pylist() == [False]
+    for pts in load_table(narrow, "lanes").column("points").to_pylist():
+        assert all(-8 <= x <= 8 and -4 <= y <= 4 for x, y in pts)
+    capsys.readouterr()
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(narrow), "--x-range=8,-8"]) == 2
+    assert "error: --x-range '8,-8': expected two increasing numbers" in capsys.readouterr().err

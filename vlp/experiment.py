@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vlp.contracts import VARIANTS, gets_prompt
+from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
 from vlp.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
 from vlp.stats import N_BOOT
@@ -213,7 +214,8 @@ def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
         if not manifest.exists():
             _cli(["embed", "--work", str(setup.work), "--lm", lm], log)
         elif len(variants) > 1:  # new variants' texts only; keep the cache's compute dtype (part of its key)
-            dtype = json.loads(manifest.read_text()).get("compute_dtype", "fp32")
+            dtype = read_manifest(manifest, "embeddings", EMBEDDINGS_FORMAT, f"rerun `cli.py embed --work {setup.work} "
+                                  f"--lm {lm} --rebuild`").get("compute_dtype", "fp32")
             _cli(["embed", "--work", str(setup.work), "--lm", lm, "--dtype", dtype], log)
 
 
