@@ -101,8 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     check_numeric_options(parser)
     args = parser.parse_args(rest)
     from vlp.errors import VLPError
+    from vlp.log import setup_logging
 
     try:
+        setup_logging()  # library code logs (vlp.log); the application shows INFO and up on stderr
         rc = module.run(args)
     except VLPError as e:
         print(f"error: {e}", file=sys.stderr)

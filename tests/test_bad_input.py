@@ -120,13 +120,13 @@ def test_missing_map_expansion(tmp_path, capsys):
     assert "boston-seaport.json: map expansion of location 'boston-seaport' is missing" in msg
 
 
-def test_empty_scene_is_skipped_with_a_warning(tmp_path, capsys):
+def test_empty_scene_is_skipped_with_a_warning(tmp_path, caplog):
     fx, _ = dataset(tmp_path)
     fx.add_scene("scene-empty", "boston-seaport", poses=[])
     root = fx.write(tmp_path / "root")
     man = build_tables(root, None, tmp_path / "work", progress=False)
     assert any("skipped 1 empty scene(s) with no keyframes: scene-empty" in w for w in man["warnings"])
-    assert "warning: skipped 1 empty scene" in capsys.readouterr().err
+    assert "warning: skipped 1 empty scene" in caplog.text  # logged (vlp.log), as well as in the manifest
     assert set(load_table(tmp_path / "work", "samples").column("scene_name").to_pylist()) == {"scene-0001"}
 
 

@@ -1,0 +1,111 @@
+"""`build_tables`: all four tables, then the manifest (written last)."""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from vlp.errors import VLPError
+from data.tables.agents import AGENT_TABLES, _agents_table
+from data.tables.cameras import _cameras_table
+from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, _tables_dir
+from data.tables.lanes import _lanes_table
+from data.tables.log import _Log
+from data.tables.manifest import input_fingerprint
+from data.tables.samples import _keyframe_sample_data, _order_samples, _samples_table, _scene_info
+from data.tables.workers import _auto_jobs, _finish_agents_worker, _start_agents_worker
+from data.tables.write import _write_table
+
+
+def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
+                 progress: bool = True, cfg: TablesConfig | None = None, jobs: int | None = None) -> dict:
+    """Build all four tables and the manifest (written last). Returns the manifest.
+
+    `jobs` = 2 builds the agents table (the JSON of ~1.2M annotations and their futures) in a
+    worker process while this one builds samples, cameras and lanes; 1 does all here. Default:
+    2 when sample_annotation.json is large (>= 64 MiB) and there are two cores. The tables are
+    identical either way.
+    """
+    from data import nuscenes
+    from vlp.manifest import write_manifest
+
+    cfg = cfg or TablesConfig()
+    root = Path(dataroot)
+    version = nuscenes.resolve_version(root, version)
+    nuscenes.require_tables(root, version)
+    jobs = _auto_jobs(root, version) if jobs is None else max(1, int(jobs))
+    out = _tables_dir(work)
+    log = _Log(progress)
+    t0 = time.perf_counter()
+    # A rebuild first withdraws the old commit marker: a crash midway leaves no manifest
+    # pointing at a mix of old and new tables.
+    (out / "manifest.json").unlink(missing_ok=True)
+
+    here = [t for t in nuscenes.TABLES if jobs == 1 or t not in AGENT_TABLES or t == "sample"]
+    db = nuscenes.load(root, version, progress=progress, keyframes_only=True, tables=here)  # hashes what it parses
+    log.lap("read")
+    fp, files = input_fingerprint(root, version, cfg, known=db.hashes)
+    log.lap("fingerprint")
+
+    scenes = _scene_info(db, log)
+    smp = _order_samples(db, scenes, cfg, log)
+    sd = _keyframe_sample_data(db, smp, log)
+    samples = _samples_table(db, scenes, smp, sd, cfg, log)
+    log.lap("samples")
+    entries: dict[str, dict] = {}
+    worker = None
+    try:
+        if jobs == 1:
+            entries["agents"] = _write_table(out, "agents", _agents_table(db, smp, cfg, log), fp)
+            log.lap("agents")
+        else:
+            worker = _start_agents_worker(root, version, smp, cfg, out, fp, files)
+        cameras = _cameras_table(db, smp, sd, log)
+        log.lap("cameras")
+        lanes, map_hashes = _lanes_table(root, samples, cfg, log)
+        log.lap("lanes")
+        for rel, h in map_hashes.items():
+            if files.get(rel) != h:
+                raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
+        del db
+        for name, t in (("samples", samples), ("lanes", lanes), ("cameras", cameras)):
+            entries[name] = _write_table(out, name, t, fp)
+            log.lap(f"write {name}")
+        if worker is not None:
+            res = _finish_agents_worker(worker)
+            worker = None
+            log.warnings += res["warnings"]
+            for k, v in res["timings"].items():
+                log.timings[f"worker: {k}"] = v
+            for k, v in res["cpu"].items():
+                log.cpu[f"worker: {k}"] = v
+            entries["agents"] = res["entry"]
+            log.lap("wait for agents")
+    finally:
+        if worker is not None:  # an error here: stop the worker, it must not outlive the build
+            worker[0].terminate()
+            worker[0].join()
+    nan_v = entries["agents"].pop("nan_velocity")
+    for e in entries.values():
+        e.pop("nan_velocity", None)
+    manifest = {
+        "format": FORMAT_VERSION,
+        "fingerprint": fp,
+        "dataroot": str(root.resolve()),
+        "version": version,
+        "config": asdict(cfg),
+        "inputs": files,
+        "tables": {n: entries[n] for n in TABLE_NAMES},
+        "stats": {"scenes": len(set(samples.column("scene_token").to_pylist())),
+                  "agents_nan_velocity": nan_v},
+        "warnings": log.warnings,
+        "jobs": jobs,
+        "timings_s": log.timings,
+        "cpu_s": log.cpu,  # CPU time per stage (its process, all threads): the load-independent figure
+        "total_s": round(time.perf_counter() - t0, 3),
+    }
+    manifest = write_manifest(out / "manifest.json", manifest, "tables")
+    log.info(f"tables written to {out}: " + ", ".join(f"{n} {manifest['tables'][n]['rows']} rows"
+                                                      for n in TABLE_NAMES) + f" in {manifest['total_s']:.1f} s")
+    return manifest

@@ -1,0 +1,129 @@
+"""Fingerprint, status, ensure and load: `WORK/tables/manifest.json` is the commit marker.
+
+Staleness is a content fingerprint: sha256 of every input file (the 13 JSON tables,
+vlp_splits.json, the map expansion files, the official split lists when used) plus the build
+config, the GEOS version and `FORMAT_VERSION`. No file times go into the key. The manifest is read
+and written through `vlp/manifest.py` (kind `tables`).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
+from vlp.errors import VLPError
+from vlp.log import get_logger
+from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, _build_cmd, _tables_dir
+
+logger = get_logger(__name__)
+
+
+def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConfig | None = None,
+                      known: dict[str, str] | None = None) -> tuple[str, dict[str, str]]:
+    """-> (fingerprint hex, {input file (relative): sha256}). Content only, no file times.
+
+    `known` holds hashes already computed from the bytes read (the reader's), reused as is."""
+    from data.io import fingerprint, sha256_file
+    from data.nuscenes import input_files
+    from data.splits import OFFICIAL_SPLITS
+
+    root = Path(dataroot)
+    cfg = cfg or TablesConfig()
+    files: dict[str, str] = {}
+    for p in input_files(root, version):
+        if not p.is_file():
+            continue  # a missing table is reported by the reader with its name
+        rel = str(p.relative_to(root))
+        files[rel] = known[rel] if known and rel in known else sha256_file(p)
+    if not (root / version / "vlp_splits.json").is_file() and OFFICIAL_SPLITS.is_file():
+        files["<toolkit>/data/nuscenes_splits.json"] = sha256_file(OFFICIAL_SPLITS)
+    import shapely
+
+    # GEOS decides the boundary rings (their order names `boundary-<n>`), so its version is an input
+    fp = fingerprint({"format": FORMAT_VERSION, "version": version, "config": asdict(cfg), "files": files,
+                      "geos": shapely.geos_version_string})
+    return fp, files
+
+
+def read_manifest(work: str | os.PathLike, dataroot: Any = None, version: str | None = None) -> dict | None:
+    """WORK/tables/manifest.json (None when absent); VLPError naming it and the rebuild when it is
+    unreadable, another kind, or of a format this version does not read."""
+    from vlp.manifest import read_manifest as _read
+
+    return _read(_tables_dir(work) / "manifest.json", "tables", FORMAT_VERSION,
+                 f"rebuild with `{_build_cmd(work, dataroot, version)} --force`", required=False)
+
+
+def tables_range(work: str | os.PathLike) -> tuple[tuple[float, float], tuple[float, float], Path]:
+    """-> (x_range, y_range, manifest path): the range the tables were built with (agents'
+    `in_range`, lanes clipped to it). A manifest that records none holds the default range."""
+    from vlp.manifest import read_manifest as _read
+
+    path = _tables_dir(work) / "manifest.json"
+    man = _read(path, "tables", FORMAT_VERSION, f"rebuild with `{_build_cmd(work)} --force`",
+                missing=f"missing, the tables in {path.parent} are incomplete; run `{_build_cmd(work)}` first")
+    cfg = man.get("config") or {}
+    x, y = cfg.get("x_range", AGENT_X_RANGE_M), cfg.get("y_range", AGENT_Y_RANGE_M)
+    return (float(x[0]), float(x[1])), (float(y[0]), float(y[1])), path
+
+
+def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
+                  cfg: TablesConfig | None = None) -> tuple[bool, str, str, str]:
+    """-> (up to date?, reason, resolved version, current fingerprint)."""
+    from data.nuscenes import resolve_version
+
+    version = resolve_version(dataroot, version)
+    fp, _ = input_fingerprint(dataroot, version, cfg)
+    try:
+        man = read_manifest(work)
+    except VLPError as e:  # a damaged or foreign manifest: stale, rebuilt
+        return False, str(e), version, fp
+    if man is None:
+        return False, "no manifest.json", version, fp
+    if man.get("fingerprint") != fp:
+        return False, "inputs changed (fingerprint differs)", version, fp
+    missing = [n for n in TABLE_NAMES if not (_tables_dir(work) / f"{n}.parquet").is_file()]
+    if missing:
+        return False, f"missing {', '.join(missing)}", version, fp
+    return True, "up to date", version, fp
+
+
+def ensure_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
+                  progress: bool = True, force: bool = False, cfg: TablesConfig | None = None,
+                  jobs: int | None = None) -> Path:
+    """Build WORK/tables when missing or stale (or `force`); otherwise a no-op that says so."""
+    ok, reason, version, fp = tables_status(dataroot, version, work, cfg)
+    out = _tables_dir(work)
+    if ok and not force:
+        if progress:
+            logger.info(f"tables in {out} are up to date (fingerprint {fp[:12]}); nothing to do")
+        return out
+    if progress:
+        logger.info(f"building tables in {out} ({'forced' if ok else reason})")
+    from data.tables.build import build_tables
+
+    build_tables(dataroot, version, work, progress=progress, cfg=cfg, jobs=jobs)
+    return out
+
+
+def load_table(work: str | os.PathLike, name: str, columns: list[str] | None = None):
+    """WORK/tables/<name>.parquet -> pyarrow.Table (VLPError naming the file and the command to run)."""
+    import pyarrow.parquet as pq
+
+    if name not in TABLE_NAMES:
+        raise VLPError(f"unknown table {name!r} (tables: {', '.join(TABLE_NAMES)})")
+    d = _tables_dir(work)
+    path = d / f"{name}.parquet"
+    if not path.is_file():
+        raise VLPError(f"{path}: table {name!r} not built; run `{_build_cmd(work)}` first")
+    if not (d / "manifest.json").is_file():
+        raise VLPError(f"{d / 'manifest.json'}: missing, the tables in {d} are incomplete; "
+                       f"run `{_build_cmd(work)}` first")
+    try:
+        return pq.read_table(path, columns=columns)
+    except (KeyError, ValueError) as e:  # unknown column
+        raise VLPError(f"{path}: table {name!r}: {e}") from None
+    except OSError as e:
+        raise VLPError(f"{path}: table {name!r} unreadable ({e}); rerun `{_build_cmd(work)} --force`") from None
