@@ -463,12 +463,12 @@ def test_an_interrupted_build_leaves_the_previous_prompts_intact(tmp_path, monke
                 raise KeyboardInterrupt
             yield item
 
-    monkeypatch.setattr(P, "pieces_tables", dying)
+    monkeypatch.setattr("pipeline.prompts.render.pieces_tables", dying)  # where render_prompts looks it up
     with pytest.raises(KeyboardInterrupt):
         _build(work, variants=("full",))
     assert path.read_bytes() == before
     assert not [f for f in os.listdir(path.parent) if ".tmp-" in f]
-    monkeypatch.setattr(P, "pieces_tables", real)
+    monkeypatch.setattr("pipeline.prompts.render.pieces_tables", real)
     assert _build(work)[0]["noop"]  # the manifest still describes the intact file
 
 
