@@ -9,7 +9,7 @@ from vlp.errors import VLPError
 from vlp import config as C
 from vlp.model import DrivingModel, count_params, select_command
 
-# nuScenes-like front camera (REFERENCE.md): 1600x900, fx = fy = 1266, cx = 816, cy = 491,
+# nuScenes-like front camera (docs/contracts.md, "Dataroot"): 1600x900, fx = fy = 1266, cx = 816, cy = 491,
 # mounted 1.5 m ahead of the ego origin and 1.5 m high, looking forward (yaw 0).
 FRONT_K = np.array([[1266.0, 0, 816], [0, 1266, 491], [0, 0, 1]])
 CAM_TO_EGO_AXES = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float)  # cam z -> ego x, cam x -> -y, cam y -> -z

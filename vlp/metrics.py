@@ -1,6 +1,6 @@
 """Open-loop planning metrics (L2, collision rate) and BEV occupancy IoU: pure numpy.
 
-Conventions (docs/metrics.md, "Planning evaluation conventions"):
+Conventions (docs/metrics.md: "Frames", "The ego footprint", "Collision", "Protocols"):
 
 * Trajectories are `(N, T=6, 2)` cumulative positions of the next 6 keyframes (0.5 s apart)
   in each sample's current **ego frame** (x forward, y left, metres; origin = the nuScenes

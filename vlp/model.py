@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from vlp.config import ModelConfig
 from vlp.grid import BEVGrid
 
-CAN_BUS_DIM = 9  # samples.can_bus (data/tables.py)
+CAN_BUS_DIM = 9  # samples.can_bus (data/tables/samples.py)
 HIST_STEPS = 4  # samples.ego_hist_traj: the previous 4 keyframes (2 s)
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
