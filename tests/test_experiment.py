@@ -164,7 +164,7 @@ def test_inputs_reembed_new_variants_with_the_caches_compute_dtype(tmp_path, mon
     rows = X.plan_rows("prompt-fields", setup)
     man = tmp_path / "w" / "embeddings" / "minilm" / "manifest.json"
     man.parent.mkdir(parents=True)
-    man.write_text(json.dumps({"lm": "minilm", "compute_dtype": "bf16"}))
+    man.write_text(json.dumps({"format": 1, "lm": "minilm", "compute_dtype": "bf16"}))
     calls = []
     monkeypatch.setattr(X, "_cli", lambda argv, log: calls.append(argv))
     X._ensure_inputs(rows, setup, tmp_path / "o")
