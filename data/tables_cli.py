@@ -27,15 +27,26 @@ def add_range_arguments(parser) -> None:
         parser.add_argument(f"--{axis}-range", default=None, metavar="A,B",
                             help=f"metres along {axis} ({'forward' if axis == 'x' else 'left'}) in the ego frame that "
                                  f"agents (in_range, ALP prompts) and lanes are taken from; at least the model's "
-                                 f"model.{axis}_range (default {lo:g},{hi:g}; write --{axis}-range=A,B for a negative A)")
+                                 f"model.{axis}_range (default: the range the tables in WORK were built with, else "
+                                 f"{lo:g},{hi:g}; write --{axis}-range=A,B for a negative A)")
 
 
 def tables_config(args):
-    """The TablesConfig the range options ask for (defaults where not given)."""
-    from data.tables import TablesConfig
+    """The TablesConfig the range options ask for. An option not given keeps the range the tables in
+    WORK were built with (so a later `build-prompts` does not rebuild them at the default range),
+    else the default."""
+    from data.tables import TablesConfig, read_manifest
     from vlp.contracts import parse_range
+    from vlp.errors import VLPError
 
     cfg = TablesConfig()
+    try:
+        built = (read_manifest(args.work) or {}).get("config") or {}
+    except VLPError:  # a damaged manifest: the tables are rebuilt anyway
+        built = {}
+    for axis in ("x_range", "y_range"):
+        if isinstance(built.get(axis), list) and len(built[axis]) == 2:
+            setattr(cfg, axis, (float(built[axis][0]), float(built[axis][1])))
     if getattr(args, "x_range", None):
         cfg.x_range = parse_range(args.x_range, "--x-range")
     if getattr(args, "y_range", None):

@@ -413,3 +413,18 @@ def test_the_range_option_sets_in_range_and_the_lane_clip_and_the_manifest_recor
     capsys.readouterr()
     assert main(["build-tables", "--dataroot", str(root), "--work", str(narrow), "--x-range=8,-8"]) == 2
     assert "error: --x-range '8,-8': expected two increasing numbers" in capsys.readouterr().err
+
+
+def test_a_range_once_chosen_is_kept_by_later_builds_without_the_option(tmp_path, capsys):
+    from cli import main
+    from data.tables import tables_range
+
+    root, work = _fixture_root(tmp_path), tmp_path / "work"
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(work), "--x-range=-8,8"]) == 0
+    capsys.readouterr()
+    assert main(["build-prompts", "--dataroot", str(root), "--work", str(work)]) == 0
+    assert tables_range(work)[:2] == ((-8.0, 8.0), (-15.0, 15.0))  # not rebuilt at the default range
+    err = capsys.readouterr().err  # the CLI logs to stderr (vlp.log.setup_logging)
+    assert "are up to date" in err and "inputs changed" not in err
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(work), "--x-range=-30,30", "--quiet"]) == 0
+    assert tables_range(work)[:2] == ((-30.0, 30.0), (-15.0, 15.0))
