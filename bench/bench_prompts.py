@@ -93,7 +93,9 @@ def make_tables(work: Path, n_agents: int, per_sample: int = 30, lanes_per_sampl
     fmask = np.ones((n, 6), bool)
     ends = rng.random(n) < 0.15
     fmask[ends] = np.arange(6)[None, :] < rng.integers(0, 6, ends.sum())[:, None]
-    in_range = (np.abs(x) <= 30) & (np.abs(y) <= 15)
+    from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M, in_box
+
+    in_range = in_box(x, y, AGENT_X_RANGE_M, AGENT_Y_RANGE_M)
     labels[rng.random(n) < 0.01] = ""  # no detection class
     f32 = lambda a: pa.array(np.asarray(a, np.float32))
     agents = pa.table({
@@ -125,7 +127,9 @@ def make_tables(work: Path, n_agents: int, per_sample: int = 30, lanes_per_sampl
     for name, tab in (("samples", samples), ("agents", agents), ("lanes", lanes), ("cameras", cams)):
         pq.write_table(tab, d / f"{name}.parquet")
     (d / "manifest.json").write_text(json.dumps({"format": 1, "bench": True, "agents": n, "seed": seed}))
-    return {"samples": n_s, "agents": n, "in_range_labelled": int((in_range & (labels != "")).sum()), "lanes": m}
+    from vlp.contracts import gets_prompt
+
+    return {"samples": n_s, "agents": n, "in_range_labelled": int(gets_prompt(labels, in_range).sum()), "lanes": m}
 
 
 def main(argv=None) -> int:

@@ -171,7 +171,7 @@ KEY_PATTERN = re.compile(r"""^f['"](alp|slp)/(\{|(ego|fg|lane)/\{)|^f['"]\{\w+\}
 def second_copies(files) -> list[str]:
     """(rel, path) pairs -> the literal copies found: a prompt key f-string with a variable kind or
     variant, a VARIANTS / prompt-kinds tuple, the ego box numbers (code, not prose), a manifest
-    parsed with json.loads instead of vlp.manifest.read_manifest."""
+    parsed with json.loads instead of vlp.manifest.read_manifest, the agent predicate written out."""
     hits = []
     for rel, p in files:
         text = p.read_text(encoding="utf-8")
@@ -189,6 +189,8 @@ def second_copies(files) -> list[str]:
                     hits.append(f"{rel}:{i}: prompt key f-string {m.group(0)}")
             if not test and rel != "vlp/manifest.py" and re.search(r"json\.loads?\(.*manifest", line, re.I):
                 hits.append(f"{rel}:{i}: a manifest read without vlp.manifest.read_manifest")
+            if not test and re.search(r"in_range\b.*&.*label|label.*&.*in_range\b", line) and "gets_prompt" not in line:
+                hits.append(f"{rel}:{i}: the agent predicate (in_range & label) written out, not gets_prompt")
     return hits
 
 
@@ -206,9 +208,11 @@ def test_the_grep_catches_planted_copies(tmp_path):
     planted.write_text('VARIANTS = ("full",)\nKINDS = (("alp", "ego"), ("slp", "ego"))\n'
                        'KEY = lambda v, t: f"alp/fg/{v}/{t}"\nK2 = lambda p, k, v: f"{p}/{k}/{v}/"\n'
                        'L = 4.084  # a comment saying 1.44 is not a hit\n'
-                       'import json\nm = json.loads(open("manifest.json").read())\n')
+                       'import json\nm = json.loads(open("manifest.json").read())\n'
+                       'keep = a["in_range"] & (a["label"] != "")\n')
     hits = "\n".join(second_copies([("vlp/copy.py", planted)]))
-    for what in ("VARIANTS", "prompt-kinds tuple", 'f"alp/fg/{v}/{t}"', 'f"{p}/{k}/{v}/"', "4.084", "manifest read"):
+    for what in ("VARIANTS", "prompt-kinds tuple", 'f"alp/fg/{v}/{t}"', 'f"{p}/{k}/{v}/"', "4.084", "manifest read",
+                 "agent predicate"):
         assert what in hits, what
     assert "1.44" not in hits
     assert second_copies([("tests/copy.py", planted)]) != []  # tests may not copy VARIANTS or keys either
