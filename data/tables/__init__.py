@@ -27,10 +27,13 @@ Frames and rules (docs/contracts.md):
   doubled for the centred case, one-sided at a chain end, NaN when neither or the gap is too
   long), rotated into the ego frame; the future: `sample_annotation.next` chain, 6 steps,
   positions and yaw in the current ego frame, a step valid only while the chain's
-  annotation lies on the k-th next keyframe of the same scene (a gap ends the future).
+  annotation lies on the k-th next keyframe of the same scene (a gap ends the future);
+  `in_range` (`vlp.contracts.in_range`): the box centre inside the build's range, edges included,
+  with at least one lidar or radar point.
 - Lanes: dividers (road_divider, lane_divider), ped crossings (closed outline) and road
   boundaries (rings of the union of road_segment and lane polygons) as polylines clipped to
-  VAD's range (x in [-30, 30], y in [-15, 15]); a clipped element that falls apart into
+  the build's range (`TablesConfig.x_range/y_range`, recorded in the manifest; default VAD's:
+  x in [-30, 30], y in [-15, 15]); a clipped element that falls apart into
   several pieces gives one row per piece (element_token `<token>`, `<token>#1`, ...).
 - Cameras: 6 views; cam2ego maps camera coordinates into the sample's current ego frame via
   the ego pose at the camera's own timestamp (ego motion between camera and lidar included).
