@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 
 import numpy as np
@@ -279,25 +280,28 @@ def _fixture_root(tmp_path):
     return fx.write(tmp_path / "root")
 
 
-def test_ensure_tables_is_a_no_op_until_the_content_changes(tmp_path, capsys):
+def test_ensure_tables_is_a_no_op_until_the_content_changes(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger="vlp")  # the build says what it did through vlp.log
     root, work = _fixture_root(tmp_path), tmp_path / "work"
     ensure_tables(root, None, work)
     man = json.loads((work / "tables" / "manifest.json").read_text())
     assert set(man["tables"]) == set(TABLE_NAMES) and man["tables"]["agents"]["rows"] == 1
-    capsys.readouterr()
+    caplog.clear()
     ensure_tables(root, None, work)
-    assert "up to date" in capsys.readouterr().err
+    assert "up to date" in caplog.text
+    caplog.clear()
     # same content, new file time: still up to date (no file times in the key)
     p = root / "v1.0-fixture" / "sample_annotation.json"
     p.write_bytes(p.read_bytes())
     ensure_tables(root, None, work)
-    assert "up to date" in capsys.readouterr().err
+    assert "up to date" in caplog.text
+    caplog.clear()
     # new content: rebuilt
     anns = json.loads(p.read_text())
     anns[0]["translation"] = [11.0, 0.0, 0.0]
     p.write_text(json.dumps(anns))
     ensure_tables(root, None, work)
-    assert "inputs changed" in capsys.readouterr().err
+    assert "inputs changed" in caplog.text
     assert load_table(work, "agents", columns=["x"]).column("x").to_pylist() == [11.0]
     assert json.loads((work / "tables" / "manifest.json").read_text())["fingerprint"] != man["fingerprint"]
 
@@ -389,3 +393,38 @@ def test_an_error_in_the_agents_worker_is_the_same_one_line_error(tmp_path):
     with pytest.raises(VLPError, match=f"token '{tok}' field 'sample_token': sample 'sample-gone' does not exist"):
         build_tables(root, None, tmp_path / "work", progress=False, jobs=2)
     assert not (tmp_path / "work" / "tables" / "manifest.json").exists()
+
+
+def test_the_range_option_sets_in_range_and_the_lane_clip_and_the_manifest_records_it(tmp_path, capsys):
+    from cli import main
+    from data.tables import tables_range
+
+    root = _fixture_root(tmp_path)  # one car 10 m ahead of the first keyframe
+    wide, narrow = tmp_path / "wide", tmp_path / "narrow"
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(wide), "--quiet"]) == 0
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(narrow), "--quiet",
+                 "--x-range=-8,8", "--y-range=-4,4"]) == 0
+    assert tables_range(wide)[:2] == ((-30.0, 30.0), (-15.0, 15.0))
+    assert tables_range(narrow)[:2] == ((-8.0, 8.0), (-4.0, 4.0))
+    assert load_table(wide, "agents").column("in_range").to_pylist() == [True]
+    assert load_table(narrow, "agents").column("in_range").to_pylist() == [False]
+    for pts in load_table(narrow, "lanes").column("points").to_pylist():
+        assert all(-8 <= x <= 8 and -4 <= y <= 4 for x, y in pts)
+    capsys.readouterr()
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(narrow), "--x-range=8,-8"]) == 2
+    assert "error: --x-range '8,-8': expected two increasing numbers" in capsys.readouterr().err
+
+
+def test_a_range_once_chosen_is_kept_by_later_builds_without_the_option(tmp_path, capsys):
+    from cli import main
+    from data.tables import tables_range
+
+    root, work = _fixture_root(tmp_path), tmp_path / "work"
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(work), "--x-range=-8,8"]) == 0
+    capsys.readouterr()
+    assert main(["build-prompts", "--dataroot", str(root), "--work", str(work)]) == 0
+    assert tables_range(work)[:2] == ((-8.0, 8.0), (-15.0, 15.0))  # not rebuilt at the default range
+    err = capsys.readouterr().err  # the CLI logs to stderr (vlp.log.setup_logging)
+    assert "are up to date" in err and "inputs changed" not in err
+    assert main(["build-tables", "--dataroot", str(root), "--work", str(work), "--x-range=-30,30", "--quiet"]) == 0
+    assert tables_range(work)[:2] == ((-30.0, 30.0), (-15.0, 15.0))

@@ -25,6 +25,8 @@ from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vlp.contracts import VARIANTS, gets_prompt
+from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
 from vlp.errors import VLPError
 from data.io import write_bytes_atomic, write_json_atomic
 from vlp.log import get_logger
@@ -34,7 +36,6 @@ logger = get_logger(__name__)
 
 ROOT = Path(__file__).resolve().parent.parent
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
-VARIANTS = ("full", "no-label", "no-bbox", "no-traj", "no-command")
 LONG_TAIL_LABELS = ("construction_vehicle", "bus", "motorcycle", "bicycle", "trailer")
 # `lm`: two pretrained LMs and the controls (pipeline/controls.py); any other cache in WORK adds a row
 LM_ROWS = ("minilm", "mpnet", "random", "shuffled:minilm", "fields")
@@ -216,7 +217,8 @@ def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
         if not manifest.exists():
             _cli(["embed", "--work", str(setup.work), "--lm", lm], log)
         elif len(variants) > 1:  # new variants' texts only; keep the cache's compute dtype (part of its key)
-            dtype = json.loads(manifest.read_text()).get("compute_dtype", "fp32")
+            dtype = read_manifest(manifest, "embeddings", EMBEDDINGS_FORMAT, f"rerun `cli.py embed --work {setup.work} "
+                                  f"--lm {lm} --rebuild`").get("compute_dtype", "fp32")
             _cli(["embed", "--work", str(setup.work), "--lm", lm, "--dtype", dtype], log)
 
 
@@ -411,8 +413,9 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     agents_full = ev.load_table(setup.work, "agents")
     lanes = ev._maybe_table(setup.work, "lanes")
     cols = agents_full.select(["sample_token", "label", "in_range"]).to_pydict()
-    lt = {t for t, lab, r in zip(cols["sample_token"], cols["label"], cols["in_range"])
-          if r and lab in LONG_TAIL_LABELS}
+    label = np.asarray(cols["label"], dtype=object)
+    alp = gets_prompt(label, np.asarray(cols["in_range"], dtype=object)) & np.isin(label, LONG_TAIL_LABELS)
+    lt = set(np.asarray(cols["sample_token"], dtype=object)[alp].tolist())
     out = {}
     for r in rows:
         out[r.name] = []
