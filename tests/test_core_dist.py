@@ -75,6 +75,7 @@ def worker(rank, world, init_file, out_dir):
             dist.all_reduce(p.grad)  # what DDP does ...
             grads[name] = p.grad / world  # ... averaged
         torch.save({"la": la, "ls": ls, "g_bev": g_bev, "g_ego": g_ego, "grads": grads}, os.path.join(out_dir, f"rank{rank}.pt"))
+        dist.barrier()  # no rank tears gloo down while the other still talks to it (SIGABRT under load)
     finally:
         dist.destroy_process_group()
 

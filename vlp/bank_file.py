@@ -237,8 +237,9 @@ def load_bank_file(path, dtype=None, expect_dim: int | None = None):
 def export_metadata(manifest_path, split: str, variant: str) -> dict:
     """Provenance of a bank exported from a cache: the cache manifest's LM, key and sha256."""
     from vlp.fileio import sha256_file
+    from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
 
-    manifest = json.loads(Path(manifest_path).read_text())
+    manifest = read_manifest(manifest_path, "embeddings", EMBEDDINGS_FORMAT, "run `cli.py embed` for this LM first")
     return {"lm": manifest["lm"], "variant": variant, "split": split,
             "source_manifest_sha256": sha256_file(manifest_path), "cache_key": manifest.get("cache_key"),
             "software": manifest.get("software"), "pooling": manifest.get("pooling"),

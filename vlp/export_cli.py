@@ -76,12 +76,14 @@ def run(args) -> int:
 
 
 def _cache_dtype(work: Path, lm: str) -> str | None:
-    import json
+    from vlp.errors import VLPError
+    from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
 
     try:
-        return json.loads((work / "embeddings" / lm / "manifest.json").read_text()).get("dtype")
-    except (OSError, ValueError):
+        m = read_manifest(work / "embeddings" / lm / "manifest.json", "embeddings", EMBEDDINGS_FORMAT, "", required=False)
+    except VLPError:
         return None  # TextBank.load names the problem
+    return None if m is None else m.get("dtype")
 
 
 def _float16():
