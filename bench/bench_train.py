@@ -220,16 +220,19 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
           f"{agents:.0f} ALP agents + {bs} SLP prompts per batch; {dev_name}, torch {torch.__version__}, threads "
           f"{torch.get_num_threads()}; medians of {args.steps} interleaved rounds after {args.warmup} warm-up; "
           f"load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
-    print(f"matmul 2048^3 in the same run: {str(peak_dtype).split('.')[-1]} {peak / 1e9:,.0f} GFLOP/s, "
+    print(f"matmul 2048^3 in the same run: {str(peak_dtype).split('.')[-1]} {peak / 1e9:,.1f} GFLOP/s, "
           f"float32 {peak32 / 1e9:,.0f} GFLOP/s; the model's work per step ({ref}, counted): {work_flops / 1e9:.2f} GFLOP")
     head = (f"{'path':<12} {'precision':>9} {'ms/step':>9} {'samples/s':>10} {'counted GFLOP':>14} {'achieved GFLOP/s':>17} "
             f"{'% of matmul':>12} {'vs ' + ref:>16} | {'cpu ms/step':>11} {'cpu ratio':>9}")
     print(head)
+    def peak_of(name):  # the matmul of the dtype the path runs in (fp32 where `auto` found no fast bf16)
+        return peak32 if paths[name][2] == "fp32" else peak
+
     for name in paths:
         prec = paths[name][2]
         achieved = work_flops / med[name]
         print(f"{name:<12} {prec:>9} {med[name] * 1000:>9.1f} {bs / med[name]:>10.2f} {flops[name] / 1e9:>14.2f} "
-              f"{achieved / 1e9:>17.1f} {100 * achieved / peak:>11.1f}% {med[ref] / med[name]:>15.2f}x | "
+              f"{achieved / 1e9:>17.1f} {100 * achieved / peak_of(name):>11.1f}% {med[ref] / med[name]:>15.2f}x | "
               f"{mcpu[name] * 1000:>11.1f} {mcpu[ref] / mcpu[name]:>8.2f}x")
     print("(cpu: process CPU time per step; with --threads 1 it is the work itself, robust to other load on the machine)")
     if compile_s is not None:
@@ -238,8 +241,13 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
           f"JPEG decode {statistics.median(dec) * 1000:.2f} ms, image cache {statistics.median(hit) * 1000:.3f} ms "
           f"({statistics.median(dec) / statistics.median(hit):.0f}x)")
     if "default" in paths:
-        print(f"\ndefault vs {ref}: {med[ref] / med['default']:.2f}x samples/s wall, {mcpu[ref] / mcpu['default']:.2f}x by CPU time (target >= 3x); "
-              f"achieved {100 * work_flops / med['default'] / peak:.1f} % of the bf16 matmul (target >= 15 %)")
+        dp = paths["default"][2]
+        print(f"\ndefault ({dp}) vs {ref}: {med[ref] / med['default']:.2f}x samples/s wall, {mcpu[ref] / mcpu['default']:.2f}x by CPU time "
+              f"(target >= 3x); achieved {100 * work_flops / med['default'] / peak_of('default'):.1f} % of the {dp} matmul "
+              f"(target >= 15 % of bf16)")
+        if dp == "fp32" and device.type == "cpu":
+            print("(train.precision=auto chose fp32: this CPU has no fast bf16 matmul, see the bf16 figure above; "
+                  "the 3x target was set on a CPU with AMX / AVX512-BF16)")
 
 
 if __name__ == "__main__":

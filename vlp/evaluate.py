@@ -398,7 +398,7 @@ def _maybe_table(work, name):
     try:
         return load_table(work, name)
     except VLPError as e:
-        log.warning(f"warning: {e}; plots without {name}")
+        log.warning(f"{e}; plots without {name}")
         return None
 
 
@@ -481,7 +481,7 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     result["vlp_mode"] = config.get("vlp", {}).get("mode")
     result["regime"] = _regime(config)
     if not result["params_equal_baseline"]:
-        log.warning(f"warning: inference runs {pred.get('n_params')} parameters, the preset without VLP has {ref}")
+        log.warning(f"inference runs {pred.get('n_params')} parameters, the preset without VLP has {ref}")
     name = run_dir.name + (f"@{tag}" if tag else "")
     return write_outputs(run_dir, name, split, result, samples, agents, work, cfg, compare, lanes, checkpoint=checkpoint)
 
@@ -499,7 +499,7 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
     eval_rows = split_rows(samples, split)
     train_rows = split_rows(samples, train_split) if name == "ego-mlp" else None
     if train_rows is not None and len(np.intersect1d(train_rows, eval_rows)):
-        log.warning(f"warning: train split {train_split!r} and eval split {split!r} share "
+        log.warning(f"train split {train_split!r} and eval split {split!r} share "
                     f"{len(np.intersect1d(train_rows, eval_rows))} samples")
     pred, model = baselines.baseline_predict(name, samples, train_rows, eval_rows, mlp_cfg, progress=True)
     config = {"baseline": name, "work": str(work), "train_split": train_split if model else None,

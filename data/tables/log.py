@@ -24,7 +24,7 @@ class _Log:
 
     def warn(self, msg: str) -> None:
         self.warnings.append(msg)
-        logger.warning("warning: %s", msg)
+        logger.warning("%s", msg)
 
     def info(self, msg: str) -> None:
         if self.progress:
