@@ -37,7 +37,7 @@ LM = "bench-lm"
 def synthesise(work: Path, n_prompts: int, distinct_frac: float, dim: int, shard_rows: int, seed: int = 0) -> dict:
     import pyarrow as pa
 
-    from data.io import sha256_file, write_json_atomic, write_parquet_atomic
+    from data.io import sha256_file, write_parquet_atomic
 
     rng = np.random.default_rng(seed)
     n_text = max(1, int(n_prompts * distinct_frac))
@@ -72,11 +72,13 @@ def synthesise(work: Path, n_prompts: int, distinct_frac: float, dim: int, shard
             "n_tokens": pa.array(np.full(stop - start, 30, np.int32)), "truncated": pa.array(np.zeros(stop - start, bool)),
         }))
         shards.append({"file": name, "rows": stop - start, "sha256": sha256_file(cache / name)})
-    write_json_atomic(cache / "manifest.json", {
-        "format": 1, "lm": LM, "spec": {}, "weights": {"source": "synthetic", "sha256": ""}, "dim": dim,
+    from vlp.manifest import EMBEDDINGS_FORMAT, write_manifest
+
+    write_manifest(cache / "manifest.json", {
+        "format": EMBEDDINGS_FORMAT, "lm": LM, "spec": {}, "weights": {"source": "synthetic", "sha256": ""}, "dim": dim,
         "dtype": "float16", "pooling": "mean", "normalize": True, "max_length": 77, "software": "bench",
         "rows": n_text, "shards": shards,
-    })
+    }, "embeddings")
     return {"n_prompts": n_prompts, "n_texts": n_text, "n_shards": len(shards),
             "disk_mb": sum(f.stat().st_size for f in work.rglob("*.parquet")) / 2**20}
 
@@ -155,6 +157,10 @@ def main() -> None:
                     help="bank dtype:shard reader[:noverify] columns (the first is the reference for ratios)")
     ap.add_argument("--child", nargs=4, metavar=("WORK", "DTYPE", "READER", "VERIFY"), help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if not 0 < a.distinct <= 1:  # a count here (--distinct 10000) would ask for 10,000x the prompts' texts
+        ap.error(f"--distinct {a.distinct}: a fraction of --prompts in (0, 1], e.g. 0.6")
+    if a.prompts < 1:
+        ap.error(f"--prompts {a.prompts}: at least 1")
     if a.child:
         child(a.child[0], a.child[1], a.batch, a.agents, a.reps, a.child[2], a.child[3] == "verify")
         return

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.contracts import PROMPT_KINDS
+from vlp.contracts import COMMANDS, PROMPT_KINDS
 from vlp.errors import VLPError
 from data.io import fingerprint
 
@@ -50,7 +50,6 @@ FIELDS_LAYOUT = (
 )
 FIELDS_DIM = sum(w for _, w, _ in FIELDS_LAYOUT)
 _KINDS = PROMPT_KINDS  # build order (vlp/contracts.py)
-_COMMANDS = ("right", "left", "straight")  # VAD's order (vlp/model.py)
 _M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 
@@ -369,7 +368,7 @@ def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np
         speed = tenths(P._fixed(s.column("ego_status"), (6,))[~alp, 5])
         put("speed", slp, speed[:, None] / 10)
         cmd = P._str_col(s, "command").to_pylist()
-        put("command", slp, np.eye(3, dtype=np.float32)[[_COMMANDS.index(c) for c, a in zip(cmd, alp) if not a]])
+        put("command", slp, np.eye(3, dtype=np.float32)[[COMMANDS.index(c) for c, a in zip(cmd, alp) if not a]])
     fg = np.flatnonzero(pk == "alp/fg")
     if len(fg):
         a = rows_of(agents, "token", "agents", fg)

@@ -180,6 +180,8 @@ def second_copies(files) -> list[str]:
             hits.append(f"{rel}: VARIANTS = (...)")
         if re.search(r"""\(\s*\(\s*['"]alp['"]\s*,\s*['"]ego['"]\s*\)\s*,""", text):
             hits.append(f"{rel}: a prompt-kinds tuple")
+        if re.search(r"""\(\s*['"]right['"]\s*,\s*['"]left['"]\s*,\s*['"]straight['"]\s*\)""", text) and not test:
+            hits.append(f"{rel}: a driving-commands tuple (use vlp.contracts.COMMANDS)")
         for line_no, typ, tok in _code_tokens(p):
             if typ == tokenize.NUMBER and tok in ("4.084", "1.44", "0.943713") and not test:
                 hits.append(f"{rel}:{line_no}: ego box / footprint centre / lidar offset {tok}")
@@ -209,10 +211,11 @@ def test_the_grep_catches_planted_copies(tmp_path):
                        'KEY = lambda v, t: f"alp/fg/{v}/{t}"\nK2 = lambda p, k, v: f"{p}/{k}/{v}/"\n'
                        'L = 4.084  # a comment saying 1.44 is not a hit\n'
                        'import json\nm = json.loads(open("manifest.json").read())\n'
-                       'keep = a["in_range"] & (a["label"] != "")\n')
+                       'keep = a["in_range"] & (a["label"] != "")\n'
+                       'CMDS = ("right", "left", "straight")\n')
     hits = "\n".join(second_copies([("vlp/copy.py", planted)]))
     for what in ("VARIANTS", "prompt-kinds tuple", 'f"alp/fg/{v}/{t}"', 'f"{p}/{k}/{v}/"', "4.084", "manifest read",
-                 "agent predicate"):
+                 "agent predicate", "driving-commands tuple"):
         assert what in hits, what
     assert "1.44" not in hits
     assert second_copies([("tests/copy.py", planted)]) != []  # tests may not copy VARIANTS or keys either

@@ -37,6 +37,11 @@ def parse_prompt_key(key: str) -> tuple[str, str, str, str]:
     return parts[0], parts[1], parts[2], parts[3]
 
 
+# ------------------------------------------------------------------ driving commands
+# index = the samples table's `command_id` = the planner's trajectory head (VAD's order)
+COMMANDS = ("right", "left", "straight")
+
+
 # ------------------------------------------------------------------ which agents get prompts
 # The range (ego frame, metres) the derived tables are built over: an agent is `in_range` when its
 # box centre lies inside it (edges included) and at least one lidar or radar point hits it; the

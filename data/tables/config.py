@@ -8,12 +8,11 @@ from typing import Any
 
 import numpy as np
 
-from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
+from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M, COMMANDS  # noqa: F401  (COMMANDS: index = command_id)
 
 
 FORMAT_VERSION = 2  # bump by hand when the tables' content or meaning changes
 TABLE_NAMES: tuple[str, ...] = ("samples", "agents", "lanes", "cameras")
-COMMANDS: tuple[str, ...] = ("right", "left", "straight")  # index = command_id (VAD's order)
 
 
 @dataclass
