@@ -94,6 +94,11 @@ def dir_sha256(path: Path) -> str:
     )
     if not any(p.suffix in WEIGHT_SUFFIXES for p in files):
         raise VLPError(f"weights directory {path}: no weight file (*.safetensors / *.bin) next to config.json")
+    return files_sha256(files)
+
+
+def files_sha256(files) -> str:
+    """sha256 over the files' names and contents (canonical JSON of {name: sha256 of the file})."""
     return fingerprint({p.name: sha256_file(p) for p in files})
 
 
@@ -225,12 +230,8 @@ def _attn(spec: LMSpec) -> str:
     return "eager" if spec.arch == "mpnet" else "sdpa"
 
 
+@_quiet_transformers()
 def _load_hf_dir(spec: LMSpec, path: Path, source: str):
-    with _quiet_transformers():
-        return _load_hf_dir_quiet(spec, path, source)
-
-
-def _load_hf_dir_quiet(spec: LMSpec, path: Path, source: str):
     from transformers import AutoConfig
 
     cls = _model_class(spec)
@@ -289,6 +290,18 @@ def own_tokenizer_files(path: Path | None) -> list[Path]:
     return [path / n for n in TOKENIZER_FILES if n in has]
 
 
+def _own_tokenizer(spec: LMSpec, weights: WeightsInfo) -> list[Path]:
+    """The weights directory's tokenizer files `load_tokenizer` uses ([]: our built-in one). Checks
+    only which files exist (no hashing), so loading and recording agree without reading twice."""
+    files = own_tokenizer_files(weights.path) if weights.kind == "hf-dir" else []
+    if spec.tokenizer == "hf-dir" and not files:
+        where = weights.path if weights.path is not None else weights.source
+        raise VLPError(f"--lm {spec.id}: no tokenizer.json (nor vocab.json + merges.txt, vocab.txt) in {where}")
+    if not files and spec.tokenizer not in ("clip-bpe", "gpt2-bpe"):
+        raise VLPError(f"LM {spec.id}: unknown tokenizer {spec.tokenizer!r}")
+    return files
+
+
 def tokenizer_info(spec: LMSpec, weights: WeightsInfo) -> dict:
     """Which tokenizer `load_tokenizer` uses, as recorded in the manifest (`tokenizer`):
     - `{"kind": "builtin", "name": "clip-bpe" | "gpt2-bpe"}`: ours (pipeline/tokenizers.py), for a
@@ -297,20 +310,14 @@ def tokenizer_info(spec: LMSpec, weights: WeightsInfo) -> dict:
       (sha256 over their names and contents). For a spec whose tokenizer is `hf-dir` (minilm, mpnet)
       that is the spec's own choice; for a clip / gpt2 spec it `replaces` the built-in one, and only
       then is it an input of the cache key (pipeline/cache.py), so every existing cache keeps its key."""
-    files = own_tokenizer_files(weights.path) if weights.kind == "hf-dir" else []
-    if spec.tokenizer == "hf-dir" or files:
-        if not files:
-            where = weights.path if weights.path is not None else weights.source
-            raise VLPError(f"--lm {spec.id}: no tokenizer.json (nor vocab.json + merges.txt, vocab.txt) in {where}")
-        info = {"kind": "hf-dir", "name": "tokenizer.json" if (weights.path / "tokenizer.json").is_file() else
-                "+".join(p.name for p in files), "source": weights.source,
-                "sha256": fingerprint({p.name: sha256_file(p) for p in files})}
-        if spec.tokenizer != "hf-dir":
-            info["replaces"] = spec.tokenizer
-        return info
-    if spec.tokenizer in ("clip-bpe", "gpt2-bpe"):
+    files = _own_tokenizer(spec, weights)
+    if not files:
         return {"kind": "builtin", "name": spec.tokenizer}
-    raise VLPError(f"LM {spec.id}: unknown tokenizer {spec.tokenizer!r}")
+    info = {"kind": "hf-dir", "name": "tokenizer.json" if files[0].name == "tokenizer.json" else  # TOKENIZER_FILES' order
+            "+".join(p.name for p in files), "source": weights.source, "sha256": files_sha256(files)}
+    if spec.tokenizer != "hf-dir":
+        info["replaces"] = spec.tokenizer
+    return info
 
 
 def load_tokenizer(spec: LMSpec, weights: WeightsInfo):
@@ -319,10 +326,10 @@ def load_tokenizer(spec: LMSpec, weights: WeightsInfo):
     `tokenizers` library, as before), else our built-in CLIP / GPT-2 BPE."""
     from pipeline import tokenizers as T
 
-    info = tokenizer_info(spec, weights)
-    if info["kind"] == "builtin":
-        return T.load_clip_tokenizer(spec.max_length) if info["name"] == "clip-bpe" else T.load_gpt2_tokenizer(spec.max_length)
-    if "replaces" not in info and (weights.path / "tokenizer.json").is_file():
+    files = _own_tokenizer(spec, weights)
+    if not files:
+        return T.load_clip_tokenizer(spec.max_length) if spec.tokenizer == "clip-bpe" else T.load_gpt2_tokenizer(spec.max_length)
+    if spec.tokenizer == "hf-dir" and files[0].name == "tokenizer.json":
         return T.load_hf_dir_tokenizer(weights.path, spec.max_length)
     with _quiet_transformers():
         return T.load_transformers_tokenizer(weights.path, spec.max_length)
