@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 # the one home of these two is the core (vlp/fileio.py: importable without data/); re-exported here
-from vlp.fileio import _tmp_path, atomic_path, sha256_file  # noqa: F401
+from vlp.fileio import atomic_path, sha256_file  # noqa: F401
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:

@@ -35,18 +35,16 @@ def tables_config(args):
     """The TablesConfig the range options ask for. An option not given keeps the range the tables in
     WORK were built with (so a later `build-prompts` does not rebuild them at the default range),
     else the default."""
-    from data.tables import TablesConfig, read_manifest
+    from data.tables import TablesConfig, built_range, read_manifest
     from vlp.contracts import parse_range
     from vlp.errors import VLPError
 
-    cfg = TablesConfig()
     try:
-        built = (read_manifest(args.work) or {}).get("config") or {}
+        built = read_manifest(args.work)
     except VLPError:  # a damaged manifest: the tables are rebuilt anyway
-        built = {}
-    for axis in ("x_range", "y_range"):
-        if isinstance(built.get(axis), list) and len(built[axis]) == 2:
-            setattr(cfg, axis, (float(built[axis][0]), float(built[axis][1])))
+        built = None
+    cfg = TablesConfig()
+    cfg.x_range, cfg.y_range = built_range(built)
     if getattr(args, "x_range", None):
         cfg.x_range = parse_range(args.x_range, "--x-range")
     if getattr(args, "y_range", None):

@@ -125,13 +125,20 @@ class CacheKey:
         # The source path is not part of the key: the same bytes elsewhere are the same weights.
         out = {"format": FORMAT, "lm": self.lm, "spec": self.spec, "weights_sha256": self.weights["sha256"],
                "dtype": self.dtype, "compute_dtype": self.compute_dtype}
-        if self.tokenizer and "replaces" in self.tokenizer:  # a weights directory's own tokenizer instead of ours
-            out["tokenizer_sha256"] = self.tokenizer["sha256"]
+        if keyed_tokenizer_sha256(self.tokenizer) is not None:
+            out["tokenizer_sha256"] = keyed_tokenizer_sha256(self.tokenizer)
         return out
 
     @property
     def key(self) -> str:
         return fingerprint(self.inputs())
+
+
+def keyed_tokenizer_sha256(tokenizer: dict | None) -> str | None:
+    """The tokenizer's part of the cache key: its sha256 when a weights directory's own tokenizer
+    replaces our built-in one (`tokenizer_info`'s `replaces`), else None (not a key input, so every
+    cache made before tokenizers were recorded keeps its key)."""
+    return tokenizer["sha256"] if tokenizer and "replaces" in tokenizer else None
 
 
 @dataclass
@@ -264,7 +271,7 @@ class EmbeddingCache:
             if manifest.get("spec", {}).get(f) != ours.spec.get(f):
                 diffs.append(f"spec.{f} {manifest.get('spec', {}).get(f)!r} vs {ours.spec.get(f)!r}")
         theirs_tok, ours_tok = manifest.get("tokenizer") or {}, ours.tokenizer or {}
-        if theirs_tok.get("sha256") != ours_tok.get("sha256") and ("replaces" in theirs_tok or "replaces" in ours_tok):
+        if keyed_tokenizer_sha256(theirs_tok) != keyed_tokenizer_sha256(ours_tok):
             said = lambda t: (f"{t['name']} of {t['source']}" if t.get("kind") == "hf-dir"  # noqa: E731
                               else f"built-in {t.get('name', '')}".strip())
             diffs.append(f"tokenizer {said(theirs_tok)} vs {said(ours_tok)}")
@@ -403,8 +410,3 @@ def fingerprint_inputs_json(inputs: dict) -> str:
     from data.io import canonical_json
 
     return canonical_json(inputs)
-
-
-def warn(msg: str) -> None:
-    """A warning of an embed run (`warning: <msg>` on stderr under the CLI's logging)."""
-    get_logger(__name__).warning(msg)

@@ -49,7 +49,6 @@ FIELDS_LAYOUT = (
     ("command", 3, "command"),  # one-hot right, left, straight (slp)
 )
 FIELDS_DIM = sum(w for _, w, _ in FIELDS_LAYOUT)
-_KINDS = PROMPT_KINDS  # build order (vlp/contracts.py)
 _M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 
@@ -228,9 +227,9 @@ def prompt_kinds(work: Path) -> dict:
     """{"alp/fg": set of text_hash, ...}: the distinct texts of each prompt kind (a text in two
     kinds counts for the first in build order)."""
     t = _prompts(work, ["paradigm", "kind", "text_hash"]).to_pydict()
-    out: dict = {f"{p}/{k}": set() for p, k in _KINDS}
+    out: dict = {f"{p}/{k}": set() for p, k in PROMPT_KINDS}
     seen: set = set()
-    for order in _KINDS:
+    for order in PROMPT_KINDS:
         name = "/".join(order)
         for p, k, h in zip(t["paradigm"], t["kind"], t["text_hash"]):
             if (p, k) == order and h not in seen:
@@ -347,7 +346,7 @@ def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np
         a, b, _ = slot[name]
         out[idx, a:b] = values
 
-    for ki, name in enumerate("/".join(k) for k in _KINDS):
+    for ki, name in enumerate("/".join(k) for k in PROMPT_KINDS):
         idx = np.flatnonzero(pk == name)
         if len(idx):
             put("kind", idx, np.eye(4, dtype=np.float32)[ki])

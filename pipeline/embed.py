@@ -302,7 +302,7 @@ def embed_prompts(work: str | os.PathLike, lm: str | None = None, *, weights: st
     finally:
         cache.release()
     if n_trunc:
-        C.warn(f"{n_trunc} of {n_new} texts exceed {spec.id}'s context of {spec.max_length} tokens and were "
+        log.warning(f"{n_trunc} of {n_new} texts exceed {spec.id}'s context of {spec.max_length} tokens and were "
                "truncated (column `truncated`)")
     if pending:
         done = cache.committed_hashes(cache.read_manifest())

@@ -50,6 +50,7 @@ from data.tables.config import (  # noqa: F401
     TablesConfig,
 )
 from data.tables.manifest import (  # noqa: F401
+    built_range,
     ensure_tables,
     input_fingerprint,
     load_table,

@@ -47,26 +47,36 @@ def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConf
     return fp, files
 
 
-def read_manifest(work: str | os.PathLike, dataroot: Any = None, version: str | None = None) -> dict | None:
+def read_manifest(work: str | os.PathLike) -> dict | None:
     """WORK/tables/manifest.json (None when absent); VLPError naming it and the rebuild when it is
     unreadable, another kind, or of a format this version does not read."""
     from vlp.manifest import read_manifest as _read
 
     return _read(_tables_dir(work) / "manifest.json", "tables", FORMAT_VERSION,
-                 f"rebuild with `{_build_cmd(work, dataroot, version)} --force`", required=False)
+                 f"rebuild with `{_build_cmd(work)} --force`", required=False)
+
+
+def built_range(manifest: dict | None) -> tuple[tuple[float, float], tuple[float, float]]:
+    """-> (x_range, y_range) a tables manifest records (its `config`); the default range for an axis
+    it records none of (no manifest, or one written before the range was an option)."""
+    cfg = (manifest or {}).get("config") or {}
+    out = []
+    for axis, default in (("x_range", AGENT_X_RANGE_M), ("y_range", AGENT_Y_RANGE_M)):
+        v = cfg.get(axis)
+        lo, hi = v if isinstance(v, (list, tuple)) and len(v) == 2 else default
+        out.append((float(lo), float(hi)))
+    return out[0], out[1]
 
 
 def tables_range(work: str | os.PathLike) -> tuple[tuple[float, float], tuple[float, float], Path]:
     """-> (x_range, y_range, manifest path): the range the tables were built with (agents'
     `in_range`, lanes clipped to it). A manifest that records none holds the default range."""
-    from vlp.manifest import read_manifest as _read
-
     path = _tables_dir(work) / "manifest.json"
-    man = _read(path, "tables", FORMAT_VERSION, f"rebuild with `{_build_cmd(work)} --force`",
-                missing=f"missing, the tables in {path.parent} are incomplete; run `{_build_cmd(work)}` first")
-    cfg = man.get("config") or {}
-    x, y = cfg.get("x_range", AGENT_X_RANGE_M), cfg.get("y_range", AGENT_Y_RANGE_M)
-    return (float(x[0]), float(x[1])), (float(y[0]), float(y[1])), path
+    man = read_manifest(work)
+    if man is None:
+        raise VLPError(f"{path}: missing, the tables in {path.parent} are incomplete; run `{_build_cmd(work)}` first; "
+                       f"rebuild with `{_build_cmd(work)} --force`")
+    return (*built_range(man), path)
 
 
 def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
