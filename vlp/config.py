@@ -236,7 +236,6 @@ def apply(cfg: Config, changes: dict, source: str = "override") -> Config:
             key = f"{section}.{name}"
             try:
                 value = _coerce(key, value, getattr(obj, name))
-                _check_range(key, value)
             except VLPError as e:
                 raise VLPError(f"{source}: {e}") from None
             setattr(obj, name, value)
@@ -298,7 +297,7 @@ def load_preset(name: str) -> dict:
 
 def config_file_source(path: str | Path) -> dict:
     """What a run records about its `--config` file: `{"path": absolute path, "sha256": hex}`."""
-    from data.io import sha256_file
+    from vlp.fileio import sha256_file
 
     p = Path(path).resolve()
     return {"path": str(p), "sha256": sha256_file(p)}
@@ -325,12 +324,15 @@ def from_dict(d: dict) -> Config:
 
 
 def validate(cfg: Config) -> None:
+    for section in SECTIONS:  # every numeric field in its range (RANGES), whoever set it; first, so the
+        for f in dataclasses.fields(getattr(cfg, section)):  # checks below see no zero divisor
+            _check_range(f"{section}.{f.name}", getattr(getattr(cfg, section), f.name))
     if cfg.vlp.mode not in VLP_MODES:
         raise VLPError(f"config vlp.mode: {cfg.vlp.mode!r} is not one of {', '.join(VLP_MODES)}")
     m = cfg.model
     if m.bev_channels % m.planner_heads:
         raise VLPError(f"config model.bev_channels={m.bev_channels} is not divisible by model.planner_heads={m.planner_heads}")
-    if m.depth_bins < 1 or m.depth_max <= m.depth_min:
+    if m.depth_max <= m.depth_min:  # (depth_bins >= 1: RANGES)
         raise VLPError("config model.depth_*: need depth_bins >= 1 and depth_max > depth_min")
     if cfg.train.device not in ("cpu", "cuda"):
         raise VLPError(f"config train.device: {cfg.train.device!r} is not cpu or cuda")
@@ -338,6 +340,3 @@ def validate(cfg: Config) -> None:
         raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
     if m.splat not in ("matmul", "index_add"):
         raise VLPError(f"config model.splat: {m.splat!r} is not matmul or index_add")
-    for section in SECTIONS:  # every numeric field in its range (RANGES), whoever set it
-        for f in dataclasses.fields(getattr(cfg, section)):
-            _check_range(f"{section}.{f.name}", getattr(getattr(cfg, section), f.name))
