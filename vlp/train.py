@@ -415,6 +415,14 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                 "config": cfg.to_dict(), "text_dim": text_dim, "lm": cfg.data.lm if bank is not None else None,
                 "world_size": dist.world, "n_params": count_params(module.model)}
 
+    def log_row(tag: str, row: dict, **tb_only) -> None:
+        """One metrics.jsonl line (NaN as null: strict JSON) and its TensorBoard scalars under `tag`
+        (plus `tb_only`, e.g. the step time); rank 0 calls it."""
+        row = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        tb_scalars(writer, tag, row | tb_only, step)
+
     def validate_now(epoch: int) -> None:
         """The val pass (on every rank: the same subset and weights, so the same numbers and no collective
         of one rank alone); rank 0 writes the row and, on a new best val L2, checkpoints/best.pt."""
@@ -428,12 +436,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
             best_val = {"step": step, "l2": l2}
         state = make_state(False) if better else None  # all ranks: make_state gathers the RNG states
         if dist.main:
-            clean = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in vals.items()}
-            row = {"step": step, "epoch": epoch + 1, "split": "val", "samples": len(val_idx), **clean,
-                   "best": better, "val_s": time.perf_counter() - t0}
-            with open(metrics_path, "a") as f:
-                f.write(json.dumps(row) + "\n")
-            tb_scalars(writer, "val", row, step)
+            log_row("val", {"step": step, "epoch": epoch + 1, "split": "val", "samples": len(val_idx), **vals,
+                            "best": better, "val_s": time.perf_counter() - t0})
             if better:
                 save_checkpoint(ckpt_dir(run) / "best.pt", state)
             bar.write(f"val step {step}: l2 {vals['l2']:.3f} m, loss {vals.get('loss', float('nan')):.3f}"
@@ -491,12 +495,8 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
                     shown = {k.replace("loss_", ""): f"{v:.3f}" for k, v in last_losses.items() if k.startswith("loss")}
                     bar.set_postfix(shown | {"smp/s": f"{rate:.1f}"})
                     if step % cfg.train.log_every == 0 or step == stop_at:
-                        clean = {k: (None if math.isnan(v) else v) for k, v in last_losses.items()}  # strict JSON
-                        row = {"step": step, "epoch": epoch + 1, "lr": sched.get_last_lr()[0], **clean,
-                               "grad_norm": float(gnorm), "samples_per_s": rate}
-                        with open(metrics_path, "a") as f:
-                            f.write(json.dumps(row) + "\n")
-                        tb_scalars(writer, "train", row | {"step_time_s": step_s}, step)
+                        log_row("train", {"step": step, "epoch": epoch + 1, "lr": sched.get_last_lr()[0], **last_losses,
+                                          "grad_norm": float(gnorm), "samples_per_s": rate}, step_time_s=step_s)
                 if val_every and step % val_every == 0:
                     validate_now(epoch)
                     t_last = time.perf_counter()  # the next step's time and samples/s exclude the val pass
