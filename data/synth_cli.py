@@ -34,9 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from data.synth import generate
-    from vlp.log import ensure_logging
 
-    ensure_logging()
     cities = tuple(c.strip() for c in args.cities.split(",") if c.strip())
     summary = generate(args.out, scenes=args.scenes, seed=args.seed, cities=cities, images=not args.no_images,
                        lidar=not (args.no_images or args.no_lidar),

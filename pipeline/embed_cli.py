@@ -52,9 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     """The command: `pipeline.embed.embed_prompts` with the options, its summary on stdout."""
     from pipeline.embed import embed_prompts
-    from vlp.log import ensure_logging
 
-    ensure_logging()
     s = embed_prompts(
         args.work, args.lm, weights=args.weights, device=args.device, dtype=args.dtype, store=args.store,
         batch_tokens=args.batch_tokens, commit_every=args.commit_every, limit=args.limit, shard=args.shard,

@@ -42,9 +42,7 @@ def _exit_on_sigterm() -> None:
 
 def run(args) -> int:
     from pipeline.sql import check_out, run_query, write_result
-    from vlp.log import ensure_logging
 
-    ensure_logging()
     check_out(args.out, args.work)  # refuse a bad --out before running the query
     _exit_on_sigterm()
     table = run_query(args.work, args.query, threads=args.threads, timeout=args.timeout, verify=not args.no_verify,

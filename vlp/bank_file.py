@@ -234,12 +234,11 @@ def load_bank_file(path, dtype=None, expect_dim: int | None = None):
                     source=path)
 
 
-def export_metadata(manifest_path, split: str, variant: str) -> dict:
-    """Provenance of a bank exported from a cache: the cache manifest's LM, key and sha256."""
+def export_metadata(manifest: dict, manifest_path, split: str, variant: str) -> dict:
+    """Provenance of a bank exported from a cache: `manifest` (the cache manifest the bank was
+    loaded with, `TextBank.manifest`) gives the LM and key; the file at `manifest_path` its sha256."""
     from vlp.fileio import sha256_file
-    from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
 
-    manifest = read_manifest(manifest_path, "embeddings", EMBEDDINGS_FORMAT, "run `cli.py embed` for this LM first")
     return {"lm": manifest["lm"], "variant": variant, "split": split,
             "source_manifest_sha256": sha256_file(manifest_path), "cache_key": manifest.get("cache_key"),
             "software": manifest.get("software"), "pooling": manifest.get("pooling"),

@@ -23,13 +23,6 @@ def world_size() -> int:
     return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
-def rank() -> int:
-    """This process's rank in the default group (0 when torch.distributed is not initialised)."""
-    import torch.distributed as dist
-
-    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
-
-
 def gather_sizes(*counts: int, device=None) -> list[list[int]]:
     """Every rank's `counts`, in rank order: `[[c0, c1, ...] of rank 0, ...]` (one collective that
     every rank must call; no communication with one rank)."""

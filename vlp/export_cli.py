@@ -66,7 +66,8 @@ def run(args) -> int:
     bank = TextBank.load(work, args.lm, variant=args.variant, keys=split_keys(work, args.variant, args.split),
                          dtype=None if _cache_dtype(work, args.lm) == "float32" else _float16())
     t1 = time.perf_counter()
-    meta = export_metadata(work / "embeddings" / args.lm / "manifest.json", split=args.split, variant=args.variant)
+    meta = export_metadata(bank.manifest, work / "embeddings" / args.lm / "manifest.json", split=args.split,
+                           variant=args.variant)
     save_bank_file(bank, out, meta)
     t2 = time.perf_counter()
     log.info("loaded the bank in %.2f s, wrote %s in %.2f s", t1 - t0, out, t2 - t1)

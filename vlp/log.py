@@ -68,8 +68,8 @@ def is_configured() -> bool:
 
 
 def ensure_logging() -> None:
-    """`setup_logging()` unless it was called already (a command's `run` calls this, so a command
-    run through `cli.main` or on its own shows its info lines; an earlier `-q` / `-v` stays)."""
+    """`setup_logging()` unless it was called already (an earlier `-q` / `-v` stays): for a script
+    that calls a command's `run` itself; `cli.main` sets logging up for every command."""
     if not is_configured():
         setup_logging(0)
 
