@@ -3,10 +3,10 @@
 Each command lives in its own module, imported only when that command runs, so
 `cli.py --help` and `cli.py sql` start fast and `train` never imports the LM code.
 A command module provides `add_arguments(parser)` and `run(args) -> int | None`.
-Errors meant for the user are raised as `vlp.errors.VLPError`: printed as one
+Errors meant for the user are raised as `vlp.core.errors.VLPError`: printed as one
 line (`error: ...`) with exit code 2, never a traceback.
 
-Logging: the toolkit logs through `vlp.log` (stderr; `vlp.log.setup_logging`, called here once
+Logging: the toolkit logs through `vlp.core.log` (stderr; `vlp.core.log.setup_logging`, called here once
 per command); a command's result (tables, SQL output) goes to stdout. `-v/--verbose` (debug, with
 time and module) and `-q/--quiet` (warnings only) go before the command (`vlp -q train ...`) or
 after it, where the command has no option of that name. Progress: a bar on a terminal,
@@ -26,11 +26,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "build-prompts": ("pipeline.prompts_cli", "render ALP/SLP prompts from the derived tables"),
     "embed": ("pipeline.embed_cli", "embed the prompts once with a frozen LM into the Parquet cache"),
     "sql": ("pipeline.sql_cli", "run DuckDB SQL over tables, prompts and embeddings (read-only)"),
-    "export-bank": ("vlp.export_cli", "write one split's text bank as a single .safetensors/.npz file for another codebase"),
-    "train": ("vlp.train_cli", "train the camera-to-BEV driving model, optionally with ALP/SLP"),
-    "evaluate": ("vlp.evaluate_cli", "evaluate a trained run: L2 / collision / BEV IoU"),
-    "experiment": ("vlp.experiment_cli", "run one of the paper's experiments over several seeds"),
-    "demo": ("vlp.demo_cli", "the main job end to end on synthetic data with the embedded default LM"),
+    "export-bank": ("vlp.cli.export", "write one split's text bank as a single .safetensors/.npz file for another codebase"),
+    "train": ("vlp.cli.train", "train the camera-to-BEV driving model, optionally with ALP/SLP"),
+    "evaluate": ("vlp.cli.evaluate", "evaluate a trained run: L2 / collision / BEV IoU"),
+    "experiment": ("vlp.cli.experiment", "run one of the paper's experiments over several seeds"),
+    "demo": ("vlp.cli.demo", "the main job end to end on synthetic data with the embedded default LM"),
 }
 
 # The smallest value of every numeric option (any command): checked as the option is parsed, so
@@ -125,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     check_numeric_options(parser)
     args = parser.parse_args(rest)
     verbosity += getattr(args, "_verbose", 0) - getattr(args, "_quiet", 0)
-    from vlp.errors import VLPError
-    from vlp.log import setup_logging
+    from vlp.core.errors import VLPError
+    from vlp.core.log import setup_logging
 
     try:
         setup_logging(max(-1, verbosity))  # to sys.stderr as it is at each write

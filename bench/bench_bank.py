@@ -72,7 +72,7 @@ def synthesise(work: Path, n_prompts: int, distinct_frac: float, dim: int, shard
             "n_tokens": pa.array(np.full(stop - start, 30, np.int32)), "truncated": pa.array(np.zeros(stop - start, bool)),
         }))
         shards.append({"file": name, "rows": stop - start, "sha256": sha256_file(cache / name)})
-    from vlp.manifest import EMBEDDINGS_FORMAT, write_manifest
+    from vlp.core.manifest import EMBEDDINGS_FORMAT, write_manifest
 
     write_manifest(cache / "manifest.json", {
         "format": EMBEDDINGS_FORMAT, "lm": LM, "spec": {}, "weights": {"source": "synthetic", "sha256": ""}, "dim": dim,
@@ -100,7 +100,7 @@ def child(work: str, dtype_name: str, batch: int, agents: int, reps: int, reader
     import pyarrow.parquet as pq
     import torch
 
-    from vlp.bank import TextBank
+    from vlp.core.bank import TextBank
 
     torch.set_num_threads(1)
     rss0 = _rss_mb()

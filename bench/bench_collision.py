@@ -2,7 +2,7 @@
 import sys, time
 import numpy as np
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent.parent))
-from vlp.metrics import CollisionConfig, obstacles_from_agents, collisions, occupancy_grid, footprint_grid, planning_metrics
+from vlp.eval.metrics import CollisionConfig, obstacles_from_agents, collisions, occupancy_grid, footprint_grid, planning_metrics
 
 def make(N, A, seed=0):
     rng = np.random.default_rng(seed)

@@ -45,13 +45,13 @@ def history_cost(data: Path, work: Path, preset: str, ks: list[int], steps: int,
     import numpy as np
     import torch
 
-    from vlp import config as C
-    from vlp import precision as P
-    from vlp.data import DrivingDataset, collate
-    from vlp.train import TrainModule, make_adamw
+    from vlp.model import config as C
+    from vlp.model import precision as P
+    from vlp.model.data import DrivingDataset, collate
+    from vlp.train.train import TrainModule, make_adamw
 
     torch.set_num_threads(1)
-    from vlp.config import REGIMES
+    from vlp.model.config import REGIMES
 
     mods = {}
     for k in ks:
@@ -128,7 +128,7 @@ def main() -> None:
     for p in procs:
         _wait(p)
 
-    from vlp.evaluate import evaluate_baseline, evaluate_run, load_result
+    from vlp.eval.evaluate import evaluate_baseline, evaluate_run, load_result
 
     res = {}
     for regime, run in runs.items():

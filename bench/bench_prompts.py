@@ -93,7 +93,7 @@ def make_tables(work: Path, n_agents: int, per_sample: int = 30, lanes_per_sampl
     fmask = np.ones((n, 6), bool)
     ends = rng.random(n) < 0.15
     fmask[ends] = np.arange(6)[None, :] < rng.integers(0, 6, ends.sum())[:, None]
-    from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M, in_box
+    from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M, in_box
 
     in_range = in_box(x, y, AGENT_X_RANGE_M, AGENT_Y_RANGE_M)
     labels[rng.random(n) < 0.01] = ""  # no detection class
@@ -127,7 +127,7 @@ def make_tables(work: Path, n_agents: int, per_sample: int = 30, lanes_per_sampl
     for name, tab in (("samples", samples), ("agents", agents), ("lanes", lanes), ("cameras", cams)):
         pq.write_table(tab, d / f"{name}.parquet")
     (d / "manifest.json").write_text(json.dumps({"format": 1, "bench": True, "agents": n, "seed": seed}))
-    from vlp.contracts import gets_prompt
+    from vlp.core.contracts import gets_prompt
 
     return {"samples": n_s, "agents": n, "in_range_labelled": int(gets_prompt(labels, in_range).sum()), "lanes": m}
 

@@ -92,11 +92,11 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from vlp import config as C
-    from vlp import precision as P
-    from vlp.bank import TextBank
-    from vlp.data import DrivingDataset, collate, to_device
-    from vlp.train import TrainModule, make_adamw
+    from vlp.model import config as C
+    from vlp.model import precision as P
+    from vlp.core.bank import TextBank
+    from vlp.model.data import DrivingDataset, collate, to_device
+    from vlp.train.train import TrainModule, make_adamw
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -212,7 +212,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     import os
 
     dev_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
-    from vlp.config import regime_of
+    from vlp.model.config import regime_of
 
     print(f"\ntraining step, preset {args.preset} ({regime_of(cfg.model)}, history {cfg.model.history}"
           f"{', overrides ' + ' '.join(args.set_items) if args.set_items else ''}), "

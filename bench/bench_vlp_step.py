@@ -93,10 +93,10 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     import pyarrow.parquet as pq
     import torch
 
-    from vlp import config as C
-    from vlp.bank import TextBank
-    from vlp.data import DrivingDataset, collate
-    from vlp.train import TrainModule
+    from vlp.model import config as C
+    from vlp.core.bank import TextBank
+    from vlp.model.data import DrivingDataset, collate
+    from vlp.train.train import TrainModule
 
     if args.threads:
         torch.set_num_threads(args.threads)

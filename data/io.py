@@ -7,30 +7,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-from pathlib import Path
 from typing import Any
 
-# the one home of these two is the core (vlp/fileio.py: importable without data/); re-exported here
-from vlp.fileio import atomic_path, sha256_file  # noqa: F401
-
-
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-
-
-def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2) -> None:
-    write_bytes_atomic(path, (json.dumps(obj, indent=indent, sort_keys=False) + "\n").encode())
-
-
-def write_parquet_atomic(path: str | os.PathLike, table, **kwargs) -> None:
-    """Write a pyarrow Table to Parquet atomically (zstd by default)."""
-    import pyarrow.parquet as pq
-
-    kwargs.setdefault("compression", "zstd")
-    with atomic_path(path) as tmp:
-        pq.write_table(table, tmp, **kwargs)
+# the one home of the atomic writers and sha256 is the core (vlp/core/fileio.py: importable without data/);
+# re-exported here for data/ and pipeline/
+from vlp.core.fileio import atomic_path, sha256_file, write_bytes_atomic, write_json_atomic, write_parquet_atomic  # noqa: F401
 
 
 def canonical_json(obj: Any) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring")  # per point, float32
 NEAR_DEPTH = 0.1  # m: points closer to a camera's optical centre than this are not projected

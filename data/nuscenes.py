@@ -23,7 +23,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 # The 13 tables of a nuScenes release (docs/schema_nuscenes.md).
 TABLES: tuple[str, ...] = (
@@ -336,7 +336,7 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
     calibrated_sensor -> sensor, so both are parsed first when they are loaded; without them
     every sweep is dropped.
     """
-    from vlp.log import progress as progress_bar
+    from vlp.core.log import progress as progress_bar
 
     root = Path(dataroot)
     version = resolve_version(root, version)

@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterable
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 OFFICIAL_SPLITS = Path(__file__).with_name("nuscenes_splits.json")
 SPLITS_META_KEY = b"vlp_splits"          # samples.parquet schema metadata: JSON {name: [scenes]}

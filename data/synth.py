@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.io import atomic_path, write_bytes_atomic, write_json_atomic
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
@@ -308,7 +308,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
         solid = {loc: light_boxes(cm)[:3] for loc, cm in maps.items()}  # what the lidar sees besides the objects
     per_scene = []  # seconds per scene (sim + tables + images)
 
-    from vlp.log import progress as progress_bar
+    from vlp.core.log import progress as progress_bar
 
     it = progress_bar(range(cfg.scenes), desc="synth scenes", unit="scene", disable=not progress)
     import time

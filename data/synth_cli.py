@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 
 def _size(text: str) -> tuple:

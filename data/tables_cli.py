@@ -21,7 +21,7 @@ def add_arguments(parser) -> None:
 
 def add_range_arguments(parser) -> None:
     """`--x-range` / `--y-range`: the range agents get `in_range` (and prompts) and lanes are clipped to."""
-    from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
+    from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
 
     for axis, (lo, hi) in (("x", AGENT_X_RANGE_M), ("y", AGENT_Y_RANGE_M)):
         parser.add_argument(f"--{axis}-range", default=None, metavar="A,B",
@@ -36,8 +36,8 @@ def tables_config(args):
     WORK were built with (so a later `build-prompts` does not rebuild them at the default range),
     else the default."""
     from data.tables import TablesConfig, built_range, read_manifest
-    from vlp.contracts import parse_range
-    from vlp.errors import VLPError
+    from vlp.core.contracts import parse_range
+    from vlp.core.errors import VLPError
 
     try:
         built = read_manifest(args.work)

@@ -31,12 +31,12 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.errors import VLPError
-from vlp.log import get_logger
-from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest, write_manifest
+from vlp.core.errors import VLPError
+from vlp.core.log import get_logger
+from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest, write_manifest
 from data.io import fingerprint, sha256_file, write_parquet_atomic
 
-FORMAT = EMBEDDINGS_FORMAT  # vlp/manifest.py: bump it there when the meaning of stored rows changes
+FORMAT = EMBEDDINGS_FORMAT  # vlp/core/manifest.py: bump it there when the meaning of stored rows changes
 ROW_GROUP = 65536
 MANIFEST = "manifest.json"
 _PART = re.compile(r"^part-(\d{5,})\.parquet$")

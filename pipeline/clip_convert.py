@@ -25,7 +25,7 @@ import re
 import zipfile
 from pathlib import Path
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 _BLOCK = re.compile(r"^transformer\.resblocks\.(\d+)\.(.+)$")
 

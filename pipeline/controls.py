@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.contracts import COMMANDS, PROMPT_KINDS
-from vlp.errors import VLPError
+from vlp.core.contracts import COMMANDS, PROMPT_KINDS
+from vlp.core.errors import VLPError
 from data.io import fingerprint
 
 CONTROL_FORMAT = 1  # bump by hand when a control's vectors change for the same inputs
@@ -245,7 +245,7 @@ def prompt_kinds(work: Path) -> dict:
 
 
 def read_source_manifest(root: Path, src: str, work: Path) -> dict:
-    from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
+    from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 
     m = root / "manifest.json"
     man = read_manifest(m, "embeddings", EMBEDDINGS_FORMAT, f"run `python cli.py embed --work {work} --lm {src}` first",
@@ -405,7 +405,7 @@ def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np
 def embed_control(cache, control: Control, pending: list, commit_every: int, progress: bool = True) -> int:
     """Commit the control's vectors of `pending` text hashes, `commit_every` rows per shard (the
     embed run's resume unit). Returns the number of rows committed."""
-    from vlp.log import progress as progress_bar
+    from vlp.core.log import progress as progress_bar
 
     n = 0
     with progress_bar(total=len(pending), unit="rows", desc=f"embed {control.spec.id}", disable=not progress) as bar:

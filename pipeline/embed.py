@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.errors import VLPError
-from vlp.log import get_logger, progress as progress_bar
+from vlp.core.errors import VLPError
+from vlp.core.log import get_logger, progress as progress_bar
 
 log = get_logger(__name__)
 
@@ -238,7 +238,7 @@ def embed_prompts(work: str | os.PathLike, lm: str | None = None, *, weights: st
     loses at most this much). limit: embed at most this many new texts. shard: "I/N" (default: from a
     torchrun / SLURM launch, else the whole set). repair: drop corrupt shards and redo their texts;
     rebuild: discard the cache first. progress: a bar on a terminal, throttled log lines otherwise
-    (`vlp.log.progress`). Raises VLPError for bad input or a cache built from other inputs.
+    (`vlp.core.log.progress`). Raises VLPError for bad input or a cache built from other inputs.
     """
     from pipeline import cache as C
     from pipeline.lm_loading import resolve_weights, tokenizer_info

@@ -23,7 +23,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.io import fingerprint, sha256_file
 from pipeline.lm_registry import LMSpec, get_spec
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.io import sha256_file
 
 

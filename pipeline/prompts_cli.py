@@ -10,7 +10,7 @@ from __future__ import annotations
 
 def add_arguments(parser) -> None:
     from data.tables_cli import add_range_arguments
-    from vlp.contracts import VARIANTS
+    from vlp.core.contracts import VARIANTS
 
     parser.add_argument("--dataroot", default=None,
                         help="nuScenes-format dataroot; tables are (re)built from it when missing or stale "
@@ -30,7 +30,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     from data.tables_cli import tables_config
     from pipeline.prompts import PromptConfig, build_prompts, parse_variants
-    from vlp.errors import VLPError
+    from vlp.core.errors import VLPError
 
     if (args.x_range or args.y_range) and args.dataroot is None:
         raise VLPError("--x-range / --y-range set the range the tables are built with: pass --dataroot too")

@@ -8,7 +8,7 @@ embeddings` (see docs/sql-examples.md for worked examples).
   `text_hash, embedding (FLOAT[]), n_tokens, truncated, lm`. No cache is an empty view.
 - `results`: every evaluation's per-sample results (`eval-*.samples.parquet`, written by
   `cli.py evaluate`) found under WORK (the baselines) and under each `results=` folder (run or
-  experiment folders), one row per sample and step (`vlp/evaluate.py: SAMPLE_RESULT_COLUMNS`)
+  experiment folders), one row per sample and step (`vlp/eval/evaluate.py: SAMPLE_RESULT_COLUMNS`)
   plus `file`. None found is an empty view.
 
 Read-only guarantee: the database is in memory; only single read statements (SELECT / WITH /
@@ -39,12 +39,12 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vlp.errors import VLPError
-from vlp.manifest import EMBEDDINGS_FORMAT, read_manifest
+from vlp.core.errors import VLPError
+from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 
 TABLES = ("samples", "agents", "lanes", "cameras")
 VIEWS = TABLES + ("prompts", "embeddings", "results")
-RESULT_GLOB = "eval-*.samples.parquet"  # vlp/evaluate.py: samples_path
+RESULT_GLOB = "eval-*.samples.parquet"  # vlp/eval/evaluate.py: samples_path
 RESULT_COLUMNS = ("run VARCHAR, split VARCHAR, protocol VARCHAR, sample_token VARCHAR, scene_token VARCHAR, "
                   "scene_name VARCHAR, city VARCHAR, step INTEGER, t_s FLOAT, evaluated BOOLEAN, gt_valid BOOLEAN, "
                   "l2 FLOAT, col BOOLEAN, pred_col BOOLEAN, gt_col BOOLEAN, curb BOOLEAN, gt_curb BOOLEAN, file VARCHAR")
@@ -360,7 +360,7 @@ class ReadOnlySQL:
                                f"({self._embeddings_error}); repair the cache with: "
                                f"{_repair_hint(self.work, lms if len(self.files.embeddings) == 1 else 'LM')}")
             if not self.verify:
-                from vlp.log import get_logger
+                from vlp.core.log import get_logger
 
                 get_logger(__name__).warning(f"the embedding shards of {', '.join(self.files.embeddings)} were not "
                                              "verified (--no-verify): a corrupt shard gives wrong rows")

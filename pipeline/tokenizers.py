@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 CLIP_BPE_FILE = "bpe_simple_vocab_16e6.txt.gz"
 CLIP_N_MERGES = 49152 - 256 - 2  # 48,894 merges, as in OpenAI's SimpleTokenizer

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from cli import main
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.tables import build_tables, load_table
 from nusc_fixture import NuscFixture
 
@@ -126,7 +126,7 @@ def test_empty_scene_is_skipped_with_a_warning(tmp_path, caplog):
     root = fx.write(tmp_path / "root")
     man = build_tables(root, None, tmp_path / "work", progress=False)
     assert any("skipped 1 empty scene(s) with no keyframes: scene-empty" in w for w in man["warnings"])
-    logged = [r for r in caplog.records if "skipped 1 empty scene" in r.getMessage()]  # logged (vlp.log) too
+    logged = [r for r in caplog.records if "skipped 1 empty scene" in r.getMessage()]  # logged (vlp.core.log) too
     assert [r.levelname for r in logged] == ["WARNING"] and not logged[0].getMessage().startswith("warning")
     assert set(load_table(tmp_path / "work", "samples").column("scene_name").to_pylist()) == {"scene-0001"}
 

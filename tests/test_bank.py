@@ -1,4 +1,4 @@
-"""Spec of `vlp/bank.py`: cached embeddings of a prompt variant -> one tensor + key -> row lookup."""
+"""Spec of `vlp/core/bank.py`: cached embeddings of a prompt variant -> one tensor + key -> row lookup."""
 import hashlib
 import json
 import subprocess
@@ -11,9 +11,9 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.io import sha256_file, write_json_atomic, write_parquet_atomic
-from vlp.bank import TextBank, prompt_key
+from vlp.core.bank import TextBank, prompt_key
 
 REPO = Path(__file__).resolve().parents[1]
 LM = "tiny-lm"
@@ -238,7 +238,7 @@ def test_float32_caches_load_too(tmp_path):
 
 def test_loading_the_bank_never_imports_transformers(work):
     code = (
-        "import sys; from vlp.bank import TextBank; import vlp.losses, vlp.raster;"
+        "import sys; from vlp.core.bank import TextBank; import vlp.core.losses, vlp.core.raster;"
         f"b = TextBank.load({str(work)!r}, {LM!r}); b.rows(['alp/fg/full/a1']);"
         "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('transformers', 'tokenizers', 'sentence_transformers') or m.startswith('pipeline.lm'));"
         "print('BAD', bad) if bad else print('OK', len(b))"

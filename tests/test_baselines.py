@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vlp.errors import VLPError
-from vlp.baselines import EgoMLPConfig, baseline_predict, const_velocity, ego_mlp_features, train_ego_mlp
+from vlp.core.errors import VLPError
+from vlp.eval.baselines import EgoMLPConfig, baseline_predict, const_velocity, ego_mlp_features, train_ego_mlp
 
 
 def status(speed, yaw_rate=0.0, ax=0.0):

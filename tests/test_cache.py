@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from pipeline import cache as C
 from pipeline.lm_registry import get_spec
 

@@ -12,7 +12,7 @@ import math
 import pytest
 import torch
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from pipeline.clip_convert import convert_openai_text_tower, load_checkpoint_state_dict, text_tower_dims
 from pipeline.embed import EncodeConfig, encode_texts
 from pipeline.lm_loading import load_lm

@@ -12,8 +12,8 @@ import json
 import pytest
 
 import cli
-from vlp import config as C
-from vlp.errors import VLPError
+from vlp.model import config as C
+from vlp.core.errors import VLPError
 
 
 def write(path, doc) -> str:

@@ -1,4 +1,4 @@
-"""One home per contract (vlp/contracts.py, vlp/manifest.py): the values, and a grep of the tree
+"""One home per contract (vlp/core/contracts.py, vlp/core/manifest.py): the values, and a grep of the tree
 so that a second literal copy of a key format, the variants, the prompt kinds, the ego box or a
 manifest reader cannot come back."""
 from __future__ import annotations
@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vlp import contracts as K
-from vlp.errors import VLPError
+from vlp.core import contracts as K
+from vlp.core.errors import VLPError
 
 ROOT = Path(__file__).resolve().parent.parent
 CODE_DIRS = ("vlp", "pipeline", "data", "bench")
@@ -59,10 +59,10 @@ def test_the_prompt_builder_uses_the_contracts_lists():
 
 
 def test_every_ego_footprint_default_is_the_contracts_box():
-    from vlp.metrics import CollisionConfig
-    from vlp.plots import EGO_BOX
-    from vlp.raster import ego_box
-    from vlp.vad_metric import VADConfig
+    from vlp.eval.metrics import CollisionConfig
+    from vlp.eval.plots import EGO_BOX
+    from vlp.core.raster import ego_box
+    from vlp.eval.vad_metric import VADConfig
 
     c, v = CollisionConfig(), VADConfig()
     assert (c.ego_length, c.ego_width, c.ego_front_offset) == (K.EGO_LENGTH_M, K.EGO_WIDTH_M, K.EGO_CENTRE_X_M)
@@ -75,8 +75,8 @@ def test_every_ego_footprint_default_is_the_contracts_box():
 
 def test_the_default_ranges_of_tables_and_model_grid_are_the_contracts_range():
     from data.tables import TablesConfig
-    from vlp.config import ModelConfig
-    from vlp.grid import BEVGrid
+    from vlp.model.config import ModelConfig
+    from vlp.core.grid import BEVGrid
 
     for x, y in ((TablesConfig().x_range, TablesConfig().y_range), (BEVGrid().x_range, BEVGrid().y_range),
                  (ModelConfig().x_range, ModelConfig().y_range)):
@@ -119,7 +119,7 @@ def test_parse_range():
 # ------------------------------------------------------------------ manifests
 
 def test_a_manifest_is_written_atomically_with_its_kind_and_read_back(tmp_path):
-    from vlp.manifest import read_manifest, write_manifest
+    from vlp.core.manifest import read_manifest, write_manifest
 
     p = tmp_path / "m" / "manifest.json"
     out = write_manifest(p, {"rows": 3, "format": 2, "kind": "stale"}, "tables")
@@ -138,7 +138,7 @@ def test_a_manifest_is_written_atomically_with_its_kind_and_read_back(tmp_path):
     ('{"format": 1}', "embeddings", (2, 3), r"manifest format 1, this version reads format 2 or 3; run `x`"),
 ])
 def test_a_bad_manifest_is_one_line_naming_the_file_and_the_rebuild(tmp_path, text, kind, fmt, problem):
-    from vlp.manifest import read_manifest
+    from vlp.core.manifest import read_manifest
 
     p = tmp_path / "manifest.json"
     if text is not None:
@@ -149,7 +149,7 @@ def test_a_bad_manifest_is_one_line_naming_the_file_and_the_rebuild(tmp_path, te
 
 
 def test_a_manifest_from_before_kinds_reads_as_the_kind_asked_for(tmp_path):
-    from vlp.manifest import read_manifest
+    from vlp.core.manifest import read_manifest
 
     p = tmp_path / "manifest.json"
     p.write_text('{"format": 1, "lm": "minilm"}')
@@ -158,7 +158,7 @@ def test_a_manifest_from_before_kinds_reads_as_the_kind_asked_for(tmp_path):
 
 def test_the_embedding_cache_writer_and_the_bank_share_one_format_constant():
     from pipeline import cache
-    from vlp import bank, manifest
+    from vlp.core import bank, manifest
 
     assert cache.FORMAT == bank.MANIFEST_FORMAT == manifest.EMBEDDINGS_FORMAT
 
@@ -171,7 +171,7 @@ KEY_PATTERN = re.compile(r"""^f['"](alp|slp)/(\{|(ego|fg|lane)/\{)|^f['"]\{\w+\}
 def second_copies(files) -> list[str]:
     """(rel, path) pairs -> the literal copies found: a prompt key f-string with a variable kind or
     variant, a VARIANTS / prompt-kinds tuple, the ego box numbers (code, not prose), a manifest
-    parsed with json.loads instead of vlp.manifest.read_manifest, the agent predicate written out."""
+    parsed with json.loads instead of vlp.core.manifest.read_manifest, the agent predicate written out."""
     hits = []
     for rel, p in files:
         text = p.read_text(encoding="utf-8")
@@ -181,7 +181,7 @@ def second_copies(files) -> list[str]:
         if re.search(r"""\(\s*\(\s*['"]alp['"]\s*,\s*['"]ego['"]\s*\)\s*,""", text):
             hits.append(f"{rel}: a prompt-kinds tuple")
         if re.search(r"""\(\s*['"]right['"]\s*,\s*['"]left['"]\s*,\s*['"]straight['"]\s*\)""", text) and not test:
-            hits.append(f"{rel}: a driving-commands tuple (use vlp.contracts.COMMANDS)")
+            hits.append(f"{rel}: a driving-commands tuple (use vlp.core.contracts.COMMANDS)")
         for line_no, typ, tok in _code_tokens(p):
             if typ == tokenize.NUMBER and tok in ("4.084", "1.44", "0.943713") and not test:
                 hits.append(f"{rel}:{line_no}: ego box / footprint centre / lidar offset {tok}")
@@ -189,15 +189,15 @@ def second_copies(files) -> list[str]:
             for m in re.finditer(r"""f['"][^'"]*['"]""", line):
                 if KEY_PATTERN.search(m.group(0)):
                     hits.append(f"{rel}:{i}: prompt key f-string {m.group(0)}")
-            if not test and rel != "vlp/manifest.py" and re.search(r"json\.loads?\(.*manifest", line, re.I):
-                hits.append(f"{rel}:{i}: a manifest read without vlp.manifest.read_manifest")
+            if not test and rel != "vlp/core/manifest.py" and re.search(r"json\.loads?\(.*manifest", line, re.I):
+                hits.append(f"{rel}:{i}: a manifest read without vlp.core.manifest.read_manifest")
             if not test and re.search(r"in_range\b.*&.*label|label.*&.*in_range\b", line) and "gets_prompt" not in line:
                 hits.append(f"{rel}:{i}: the agent predicate (in_range & label) written out, not gets_prompt")
     return hits
 
 
 def test_no_second_literal_copy_of_a_contract_in_the_tree():
-    skip = {"vlp/contracts.py", "tests/test_contracts.py",
+    skip = {"vlp/core/contracts.py", "tests/test_contracts.py",
             "data/synth.py"}  # the synthetic rig's LIDAR_TOP calibration (0.943713) is world data
     files = [(_rel(p), p) for p in _sources(include_tests=True) if _rel(p) not in skip]
     hits = second_copies(files)

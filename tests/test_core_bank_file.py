@@ -1,4 +1,4 @@
-"""Spec of the exported bank file (`cli.py export-bank`, `vlp/bank_file.py`): one .safetensors or
+"""Spec of the exported bank file (`cli.py export-bank`, `vlp/core/bank_file.py`): one .safetensors or
 .npz file holding a split's text bank that loads with the core alone and equals the cache's bank."""
 import json
 import struct
@@ -13,9 +13,9 @@ import torch
 
 from data.io import sha256_file, write_parquet_atomic
 from test_bank import LM, PROMPTS, write_cache
-from vlp.bank import TextBank
-from vlp.bank_file import BANK_FILE_FORMAT, load_bank_file, read_safetensors, save_bank_file
-from vlp.errors import VLPError
+from vlp.core.bank import TextBank
+from vlp.core.bank_file import BANK_FILE_FORMAT, load_bank_file, read_safetensors, save_bank_file
+from vlp.core.errors import VLPError
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 # prompts of two samples in two scenes: s1 (scene-a, train), s2 (scene-b, val)
@@ -109,7 +109,7 @@ def test_the_export_is_atomic_and_refuses_a_bad_suffix(work, tmp_path, monkeypat
     def boom(*a, **k):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr("vlp.bank_file._write_safetensors", boom)
+    monkeypatch.setattr("vlp.core.bank_file._write_safetensors", boom)
     with pytest.raises(RuntimeError):
         save_bank_file(bank, out, {"lm": LM, "variant": "full", "split": "all"})
     assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["bank.safetensors"]

@@ -1,4 +1,4 @@
-"""Spec of `vlp/bevformer.py`: a BEVFormer BEV (VAD / UniAD) in our (B, C, H, W) convention, and
+"""Spec of `vlp/core/bevformer.py`: a BEVFormer BEV (VAD / UniAD) in our (B, C, H, W) convention, and
 GT boxes from our ego frame, the host's lidar frame and mmdet3d's box tensor into its cells.
 
 The synthetic BEV encodes, in every query, the metric lidar position BEVFormer gives that query
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from vlp.bevformer import BEVFormerLayout, lidar2ego_matrix
-from vlp.raster import box_masks
+from vlp.core.bevformer import BEVFormerLayout, lidar2ego_matrix
+from vlp.core.raster import box_masks
 
 # deliberately asymmetric and non-square, so a transpose or a wrong mirror cannot pass
 LAYOUT = BEVFormerLayout(pc_range=(-12.0, -30.0, -2.0, 18.0, 36.0, 2.0), bev_h=66, bev_w=20)

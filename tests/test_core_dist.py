@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from vlp.losses import ALPLoss, SLPLoss
+from vlp.core.losses import ALPLoss, SLPLoss
 
 D, C, H, W = 8, 6, 5, 4
 BATCH = (2, 3)  # samples on rank 0, rank 1

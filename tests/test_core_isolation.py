@@ -1,7 +1,8 @@
 """The core installs into another codebase: `import vlp` with only torch and numpy.
 
 Each check runs in a fresh interpreter (`python -I`, a temp dir as cwd) that sees a *copy* of the
-`vlp` package and nothing else of this repository, with a `sys.meta_path` finder installed first
+core (`vlp/__init__.py` and `vlp/core/`, not the model, training, evaluation or CLI above it) and
+nothing else of this repository, with a `sys.meta_path` finder installed first
 that refuses `data`, `pipeline`, `duckdb` and `transformers` (and, for the bank-file path, also
 pyarrow, safetensors, tqdm and PIL): a host whose own `data/` package shadows ours still works.
 """
@@ -16,8 +17,8 @@ import pytest
 import torch
 
 from test_bank import LM, PROMPTS, write_cache
-from vlp.bank import TextBank
-from vlp.bank_file import save_bank_file
+from vlp.core.bank import TextBank
+from vlp.core.bank_file import save_bank_file
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,7 +36,9 @@ sys.meta_path.insert(0, Refuse())
 
 def run_isolated(tmp_path, body: str, blocked) -> dict:
     site = tmp_path / "site"
-    shutil.copytree(REPO / "vlp", site / "vlp", ignore=shutil.ignore_patterns("__pycache__", "presets"))
+    (site / "vlp").mkdir(parents=True)  # the core alone: vlp/__init__.py and vlp/core/, nothing above it
+    shutil.copy(REPO / "vlp" / "__init__.py", site / "vlp" / "__init__.py")
+    shutil.copytree(REPO / "vlp" / "core", site / "vlp" / "core", ignore=shutil.ignore_patterns("__pycache__"))
     (site / "data").mkdir()  # a host's own `data` package next to ours: must never be imported
     (site / "data" / "__init__.py").write_text("raise RuntimeError('the host data package was imported')\n")
     script = BLOCKER.format(blocked=sorted(blocked)) + f"sys.path.insert(0, {str(site)!r})\n" + textwrap.dedent(body)
@@ -102,7 +105,7 @@ def test_the_parquet_bank_falls_back_to_pyarrow_without_duckdb(tmp_path, bank_fi
     _, work, bank = bank_files
     out = run_isolated(tmp_path, f"""
         import json
-        from vlp.bank import TextBank, default_reader
+        from vlp.core.bank import TextBank, default_reader
         b = TextBank.load({str(work)!r}, {LM!r}, progress=False)
         print(json.dumps({{"reader": default_reader(), "emb": b.emb.tolist(), "keys": b.keys.to_pylist(),
                           "duckdb": "duckdb" in sys.modules, "data": "data" in sys.modules}}))
@@ -116,7 +119,7 @@ def test_importing_vlp_or_its_error_type_costs_no_torch(tmp_path):
     out = run_isolated(tmp_path, """
         import json
         import vlp
-        from vlp.errors import VLPError
+        from vlp.core.errors import VLPError
         from vlp import VLPError as E2
         print(json.dumps({"torch": "torch" in sys.modules, "numpy": "numpy" in sys.modules, "same": VLPError is E2,
                           "all": sorted(vlp.__all__), "dir": all(n in dir(vlp) for n in vlp.__all__)}))

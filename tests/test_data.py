@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 CAMS = (("CAM_FRONT", 0), ("CAM_FRONT_RIGHT", -55), ("CAM_FRONT_LEFT", 55), ("CAM_BACK", 180),
         ("CAM_BACK_LEFT", 110), ("CAM_BACK_RIGHT", -110))
@@ -163,7 +163,7 @@ def build_work(root: Path, n_train: int = 8, n_val: int = 4, dim: int = 16, seed
     for name, table in tables.items():
         write_parquet_atomic(work / "tables" / f"{name}.parquet", table)
     from data.tables import FORMAT_VERSION, TablesConfig
-    from vlp.manifest import write_manifest
+    from vlp.core.manifest import write_manifest
 
     cfg = TablesConfig()  # the range the dataset checks the model grid against
     write_manifest(work / "tables" / "manifest.json", {"format": FORMAT_VERSION, "tables": list(tables), "source": "tests/test_data.py",
@@ -179,15 +179,15 @@ def world(tmp_path_factory):
 
 
 def tiny_cfg(dataroot, work, **changes):
-    from vlp import config as C
+    from vlp.model import config as C
 
     cfg = C.build("tiny", {"data": {"dataroot": str(dataroot), "work": str(work), "lm": "fake"}})
     return C.apply(cfg, changes) if changes else cfg
 
 
 def dataset(world, split="train", **changes):
-    from vlp.bank import TextBank
-    from vlp.data import DrivingDataset
+    from vlp.core.bank import TextBank
+    from vlp.model.data import DrivingDataset
 
     cfg = tiny_cfg(*world, **changes)
     bank = TextBank.load(world[1], "fake", progress=False) if cfg.vlp.mode != "none" else None
@@ -215,7 +215,7 @@ def test_split_specs_select_samples_by_scene(world):
 
 def test_occupancy_gt_is_the_rasterised_agents_and_map(world):
     from data.tables import load_table
-    from vlp.raster import box_masks, polygon_masks, polyline_masks
+    from vlp.core.raster import box_masks, polygon_masks, polyline_masks
 
     ds, _ = dataset(world)
     occ = ds[1]["occ"]  # (5, 50, 25)
@@ -271,7 +271,7 @@ def test_a_model_grid_beyond_the_tables_range_is_an_error_naming_both_ranges_and
 
 
 def test_collate_concatenates_agents_with_their_batch_index(world):
-    from vlp.data import collate
+    from vlp.model.data import collate
 
     ds, _ = dataset(world)
     b = collate([ds[0], ds[1]])
@@ -301,7 +301,7 @@ def test_a_missing_image_is_an_error_naming_it_or_skipped_and_counted(tmp_path):
 def test_missing_embeddings_fail_at_start_up_with_counts_and_the_command(tmp_path):
     import pyarrow as pa
 
-    from vlp.bank import TextBank
+    from vlp.core.bank import TextBank
 
     dataroot, work = build_work(tmp_path, n_train=4, n_val=0)
     texts = pa.parquet.read_table(work / "prompts" / "prompts.parquet").column("text").to_pylist()
@@ -311,7 +311,7 @@ def test_missing_embeddings_fail_at_start_up_with_counts_and_the_command(tmp_pat
 
 
 def test_the_image_cache_holds_exactly_the_decoded_pixels_and_is_built_once(tmp_path, monkeypatch):
-    import vlp.image_cache as IC
+    import vlp.model.image_cache as IC
 
     dataroot, work = build_work(tmp_path, n_train=4, n_val=0)
     ds, _ = dataset((dataroot, work), vlp={"mode": "none"})
@@ -334,7 +334,7 @@ def test_the_image_cache_holds_exactly_the_decoded_pixels_and_is_built_once(tmp_
 
 
 def test_a_killed_image_cache_build_commits_nothing_and_a_corrupt_shard_is_refused(tmp_path, monkeypatch):
-    import vlp.image_cache as IC
+    import vlp.model.image_cache as IC
 
     dataroot, work = build_work(tmp_path, n_train=4, n_val=0)
     real = IC.decode_resized
@@ -363,7 +363,7 @@ def test_a_killed_image_cache_build_commits_nothing_and_a_corrupt_shard_is_refus
 
 
 def test_history_frames_follow_prev_tokens_repeat_at_a_scene_start_and_carry_the_pose_delta(world):
-    from vlp.data import collate, history_indices
+    from vlp.model.data import collate, history_indices
 
     ds, _ = dataset(world, model={"history": 2})
     toks = [it.token for it in ds.items]

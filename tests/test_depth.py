@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from vlp.depth import depth_loss, depth_targets, feature_hw
+from vlp.model.depth import depth_loss, depth_targets, feature_hw
 
 REPO = Path(__file__).resolve().parents[1]
 FRONT = np.array([[0, 0, 1, 1.5], [-1, 0, 0, 0], [0, -1, 0, 1.5], [0, 0, 0, 1]], float)  # cam z -> ego x, 1.5 m up
@@ -56,9 +56,9 @@ def test_training_with_the_depth_loss_on_a_synthetic_world_with_lidar(tmp_path):
     for argv in (["synth", "--out", str(data), "--scenes", "2", "--seed", "0", "--image-size", "320x180", "--quiet"],
                  ["build-tables", "--dataroot", str(data), "--work", str(work)]):
         subprocess.run([sys.executable, str(REPO / "cli.py"), *argv], check=True, cwd=REPO, capture_output=True)
-    from vlp import config as C
-    from vlp.data import DrivingDataset
-    from vlp.train import train
+    from vlp.model import config as C
+    from vlp.model.data import DrivingDataset
+    from vlp.train.train import train
 
     cfg = C.build("tiny", {"data": {"dataroot": str(data), "work": str(work), "train_split": "all"}, "vlp": {"mode": "none"},
                            "train": {"w_depth": 1.0, "max_steps": 3}})

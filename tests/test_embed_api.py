@@ -16,7 +16,7 @@ from pipeline.embed import EmbedSummary, embed_prompts
 from pipeline.lm_loading import save_random_model
 from pipeline.lm_registry import register
 from test_embed_cli import TINY, distinct, prompt_rows, write_prompts
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 
 @pytest.fixture(scope="module")

@@ -250,7 +250,7 @@ def test_torchrun_processes_take_their_shards_from_the_launcher(tmp_path, weight
 
 
 def test_launcher_environments_give_the_shard_and_conflicts_are_clear(tmp_path, weights, monkeypatch, capsys):
-    from vlp.errors import VLPError
+    from vlp.core.errors import VLPError
     from pipeline.cache import launcher_shard
 
     assert launcher_shard({}) is None and launcher_shard({"RANK": "0", "WORLD_SIZE": "1"}) is None

@@ -9,7 +9,7 @@ import pytest
 pa = pytest.importorskip("pyarrow")
 
 import cli  # noqa: E402
-from vlp import evaluate as ev  # noqa: E402
+from vlp.eval import evaluate as ev  # noqa: E402
 
 T = 0.5 * np.arange(1, 7)
 STRAIGHT = np.stack([5.0 * T, np.zeros(6)], -1)  # 5 m/s along x
@@ -98,7 +98,7 @@ def setup(tmp_path, monkeypatch):
         checkpoints.append((str(run_dir), checkpoint))
         return dict(fake)
 
-    monkeypatch.setattr("vlp.infer.predict", predict)
+    monkeypatch.setattr("vlp.train.infer.predict", predict)
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"data": {"work": str(tmp_path / "work")}, "vlp": {"mode": "alp,slp"}}))
@@ -293,8 +293,8 @@ def test_evaluate_a_trained_tiny_run_with_the_real_predict(tmp_path, capsys):
     from test_data import build_work
 
     from data.io import write_parquet_atomic
-    from vlp import config as C
-    from vlp.train import train
+    from vlp.model import config as C
+    from vlp.train.train import train
 
     dataroot, work = build_work(tmp_path / "w")
     import pyarrow.parquet as pq

@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from vlp.errors import VLPError
-from vlp import experiment as X
+from vlp.core.errors import VLPError
+from vlp.experiments import experiment as X
 
 
 def _res(l2, col, n=10):
@@ -257,7 +257,7 @@ def test_a_run_that_another_process_is_training_is_waited_for_said_and_then_read
         def emit(self, record):
             said.append(record.getMessage())
 
-    logger, keep = logging.getLogger("vlp.experiment"), Keep()
+    logger, keep = logging.getLogger("vlp.experiments.experiment"), Keep()
     logger.addHandler(keep)
     old = logger.level
     logger.setLevel(logging.INFO)

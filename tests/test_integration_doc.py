@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from test_bank import write_cache
-from vlp.bank import TextBank
-from vlp.bank_file import save_bank_file
+from vlp.core.bank import TextBank
+from vlp.core.bank_file import save_bank_file
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "integration.md"
 LM = "tiny-lm"

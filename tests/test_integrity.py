@@ -127,7 +127,7 @@ def test_sql_remembers_verified_shards_by_size_and_mtime(world, tmp_path):
     os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns + 10**10))  # same bytes, new time: hashed again
     assert verify_shards(files, w, memo) == 1
     flip(shard, shard.stat().st_size // 2)  # same size, a new mtime: hashed, and refused
-    from vlp.errors import VLPError
+    from vlp.core.errors import VLPError
 
     with pytest.raises(VLPError, match="part-00000.parquet: sha256 does not match"):
         verify_shards(files, w, memo)
@@ -163,7 +163,7 @@ def test_a_checkpoint_with_flipped_bytes_stops_resume_and_evaluate(world, tmp_pa
 def test_checkpoints_stay_plain_torch_files_and_a_truncated_one_is_refused(world, tmp_path, capsys):
     import torch
 
-    from vlp.train import load_checkpoint
+    from vlp.train.train import load_checkpoint
 
     dataroot, work, run = world
     ckpt = run / "checkpoints" / "last.pt"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.lidar import pcd_bin_bytes, points_to_ego, project_to_cameras, read_pcd_bin
 from data.synth_lidar import LidarConfig, cast, ray_directions
 

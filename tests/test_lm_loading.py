@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from pipeline.embed import EncodeConfig, encode_texts
 from pipeline.lm_loading import load_lm, resolve_weights, save_random_model
 from pipeline.lm_registry import SPECS, LMSpec, get_spec

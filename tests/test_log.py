@@ -1,4 +1,4 @@
-"""vlp/log.py: logging and the one progress switch. Importing it changes nothing; a bar only on a
+"""vlp/core/log.py: logging and the one progress switch. Importing it changes nothing; a bar only on a
 terminal; to a file or a pipe, a few throttled lines without carriage returns; VLP_PROGRESS=0 and
 disable=True silence it; setup_logging is idempotent and follows -q / -v. And the commands whose
 loops used to draw tqdm bars into log files (synth, the table reader, embed) now write a handful
@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from vlp import log as L
-from vlp.errors import VLPError
+from vlp.core import log as L
+from vlp.core.errors import VLPError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -46,7 +46,7 @@ def clean(monkeypatch):
 def test_import_changes_no_handler_and_no_environment():
     code = ("import json, logging, os\n"
             "env, handlers = dict(os.environ), list(logging.getLogger().handlers)\n"
-            "import vlp.log\n"
+            "import vlp.core.log\n"
             "print(json.dumps({'env': dict(os.environ) == env, 'root': logging.getLogger().handlers == handlers,\n"
             "                  'vlp': logging.getLogger('vlp').handlers, 'level': logging.getLogger('vlp').level}))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=60)
@@ -123,7 +123,7 @@ def test_vlp_progress_1_forces_the_bar_and_auto_follows_the_stream(monkeypatch):
 def test_setup_logging_is_idempotent_and_follows_quiet_and_verbose(monkeypatch):
     out = io.StringIO()
     log = L.get_logger("pipeline.embed")
-    assert log.name == "vlp.pipeline.embed" and L.get_logger("vlp.bank").name == "vlp.bank"
+    assert log.name == "vlp.pipeline.embed" and L.get_logger("vlp.core.bank").name == "vlp.core.bank"
     L.setup_logging(0, stream=out)
     L.setup_logging(0, stream=out)
     assert sum(getattr(h, "_vlp_handler", False) for h in logging.getLogger("vlp").handlers) == 1

@@ -1,4 +1,4 @@
-"""Spec of `vlp/losses.py`: the shared contrastive loss, ALP (pooled BEV vs prompt) and SLP (ego query vs prompt)."""
+"""Spec of `vlp/core/losses.py`: the shared contrastive loss, ALP (pooled BEV vs prompt) and SLP (ego query vs prompt)."""
 import math
 
 import numpy as np
@@ -6,9 +6,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from vlp.grid import BEVGrid
-from vlp.losses import ALPLoss, SLPLoss, contrastive_loss, contrastive_stats, masked_mean_pool
-from vlp.raster import box_masks
+from vlp.core.grid import BEVGrid
+from vlp.core.losses import ALPLoss, SLPLoss, contrastive_loss, contrastive_stats, masked_mean_pool
+from vlp.core.raster import box_masks
 
 
 @pytest.fixture(autouse=True)

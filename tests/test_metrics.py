@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vlp.metrics import (
+from vlp.eval.metrics import (
     CollisionConfig,
     aggregate_planning,
     bev_iou,

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from vlp.errors import VLPError
-from vlp import config as C
-from vlp.model import DrivingModel, count_params, select_command
+from vlp.core.errors import VLPError
+from vlp.model import config as C
+from vlp.model.model import DrivingModel, count_params, select_command
 
 # nuScenes-like front camera (docs/contracts.md, "Dataroot"): 1600x900, fx = fy = 1266, cx = 816, cy = 491,
 # mounted 1.5 m ahead of the ego origin and 1.5 m high, looking forward (yaw 0).
@@ -189,7 +189,7 @@ def test_the_matmul_splat_sums_exactly_what_the_index_add_reference_sums():
 
 
 def test_channels_last_and_bf16_autocast_keep_the_models_outputs():
-    from vlp import precision as P
+    from vlp.model import precision as P
 
     cfg = C.build("tiny")
     torch.manual_seed(0)
@@ -210,7 +210,7 @@ def test_channels_last_and_bf16_autocast_keep_the_models_outputs():
 
 
 def test_precision_auto_resolves_per_device_and_bad_names_are_refused():
-    from vlp import precision as P
+    from vlp.model import precision as P
 
     assert P.resolve("auto", "cpu") == ("bf16" if P.native_bf16("cpu") else "fp32")
     assert P.resolve("fp32", "cpu") == "fp32" and P.resolve("fp16", "cpu") == "fp16"
@@ -235,7 +235,7 @@ def _with_history(cfg, b, K, seed=1):
 
 
 def test_camera_only_reads_nothing_derived_from_the_ego_poses_and_camera_ego_does():
-    from vlp.config import REGIMES, regime_of
+    from vlp.model.config import REGIMES, regime_of
 
     for regime in ("camera-only", "camera+ego"):
         cfg = C.build("tiny", {"model": {**REGIMES[regime], "history": 2, "use_ego_hist": regime == "camera+ego"}})

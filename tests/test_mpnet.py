@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from pipeline import model_install as MI
 
 SENTENCES = [

@@ -9,8 +9,8 @@ import pyarrow as pa
 import pytest
 import torch
 
-from vlp.bank import TextBank, sample_negatives
-from vlp.losses import ALPLoss, SLPLoss, contrastive_logits, contrastive_stats
+from vlp.core.bank import TextBank, sample_negatives
+from vlp.core.losses import ALPLoss, SLPLoss, contrastive_logits, contrastive_stats
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -93,9 +93,9 @@ def test_bank_pools_are_the_rows_of_each_paradigm():
 def test_training_draws_k_bank_negatives_of_the_right_paradigm(tmp_path, monkeypatch):
     from test_data import build_work
 
-    from vlp import config as C
-    from vlp import losses
-    from vlp.train import train
+    from vlp.model import config as C
+    from vlp.core import losses
+    from vlp.train.train import train
 
     dataroot, work = build_work(tmp_path / "world")
     cfg = C.build("tiny", {"data": {"dataroot": str(dataroot), "work": str(work), "lm": "fake"},

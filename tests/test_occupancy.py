@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from vlp.occupancy import average_precision, best_thresholds, iou_at, occupancy_metrics
+from vlp.eval.occupancy import average_precision, best_thresholds, iou_at, occupancy_metrics
 
 
 def test_average_precision_matches_hand_computed_values():
@@ -32,12 +32,12 @@ def test_iou_at_a_threshold_and_the_train_chosen_threshold():
 def test_the_table_shows_a_class_without_positives_as_a_dash_also_after_json():
     import json
 
-    from vlp.occupancy import format_occupancy
+    from vlp.eval.occupancy import format_occupancy
 
     gt = np.zeros((2, 2, 4, 4), bool)
     gt[:, 0, :2] = True  # class 1 has no positive cell: AP and IoU are NaN
     m = occupancy_metrics(np.full(gt.shape, 0.7, np.float32), gt, ("vehicle", "pedestrian"))
-    cleaned = json.loads(json.dumps(m).replace("NaN", "null"))  # as vlp.evaluate.public writes it
+    cleaned = json.loads(json.dumps(m).replace("NaN", "null"))  # as vlp.eval.evaluate.public writes it
     for occ in (m, cleaned):
         row = format_occupancy([("run", occ)]).splitlines()[2]
         assert row.split()[-1] == "-" and "0.500@0.50/" in row.split()[1]

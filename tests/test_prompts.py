@@ -16,8 +16,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from vlp.contracts import prompt_key
-from vlp.errors import VLPError
+from vlp.core.contracts import prompt_key
+from vlp.core.errors import VLPError
 from pipeline import prompts as P
 
 ROOT = Path(__file__).resolve().parents[1]

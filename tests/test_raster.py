@@ -1,9 +1,9 @@
-"""Spec of `vlp/raster.py`: GT footprints -> BEV cell masks (cell in <=> its centre is inside)."""
+"""Spec of `vlp/core/raster.py`: GT footprints -> BEV cell masks (cell in <=> its centre is inside)."""
 import numpy as np
 import pytest
 
-from vlp.grid import BEVGrid
-from vlp.raster import box_masks, ego_box, polygon_masks, polyline_masks
+from vlp.core.grid import BEVGrid
+from vlp.core.raster import box_masks, ego_box, polygon_masks, polyline_masks
 
 VAD = BEVGrid()  # x [-30, 30] x 100 rows, y [-15, 15] x 50 cols: 0.6 m cells
 UNIT = BEVGrid(x_range=(-5.0, 5.0), y_range=(-5.0, 5.0), bev_h=10, bev_w=10)  # 1 m cells, centres at k + 0.5

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from data import geometry as G
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.labels import DETECTION_CLASSES, category_to_detection_name
 from data.nuscenes import TABLES, load, load_map, resolve_version
 from nusc_fixture import NuscFixture

@@ -6,7 +6,7 @@ import json
 import pytest
 
 import data.splits as splits_mod
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.splits import load_split_lists, resolve_split, scene_split_names
 from data.tables import build_tables, load_table
 from nusc_fixture import NuscFixture

@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from pipeline import prompts as P
 from pipeline import sql as S
 from test_prompts import fixture_rows, write_tables, write_two_sample_tables
@@ -254,7 +254,7 @@ def test_output_piped_into_a_reader_that_has_left_is_no_traceback(work):
 def _write_results(folder: Path, run: str, l2_first: float):
     """A per-sample results file as `cli.py evaluate` writes it (two samples of two scenes, 6 steps)."""
     from data.io import write_parquet_atomic
-    from vlp import evaluate as ev
+    from vlp.eval import evaluate as ev
 
     samples = pa.table({"sample_token": ["s0", "s1"], "scene_token": ["sc0", "sc1"],
                         "scene_name": ["scene-0", "scene-1"], "city": ["boston", "singapore"]})

@@ -1,10 +1,10 @@
-"""The scene-clustered paired bootstrap behind the experiment tables' intervals (vlp/stats.py)."""
+"""The scene-clustered paired bootstrap behind the experiment tables' intervals (vlp/eval/stats.py)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from vlp.stats import cluster_bootstrap, paired_interval, per_sample_values
+from vlp.eval.stats import cluster_bootstrap, paired_interval, per_sample_values
 
 
 def synthetic(effect: float, n_scenes: int = 16, frames: int = 30, scene_sd: float = 0.3, noise_sd: float = 0.1,

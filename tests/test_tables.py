@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.tables import TABLE_NAMES, build_tables, command_ids, ensure_tables, load_table
 from nusc_fixture import NuscFixture
 
@@ -281,7 +281,7 @@ def _fixture_root(tmp_path):
 
 
 def test_ensure_tables_is_a_no_op_until_the_content_changes(tmp_path, caplog):
-    caplog.set_level(logging.INFO, logger="vlp")  # the build says what it did through vlp.log
+    caplog.set_level(logging.INFO, logger="vlp")  # the build says what it did through vlp.core.log
     root, work = _fixture_root(tmp_path), tmp_path / "work"
     ensure_tables(root, None, work)
     man = json.loads((work / "tables" / "manifest.json").read_text())
@@ -424,7 +424,7 @@ def test_a_range_once_chosen_is_kept_by_later_builds_without_the_option(tmp_path
     capsys.readouterr()
     assert main(["build-prompts", "--dataroot", str(root), "--work", str(work)]) == 0
     assert tables_range(work)[:2] == ((-8.0, 8.0), (-15.0, 15.0))  # not rebuilt at the default range
-    err = capsys.readouterr().err  # the CLI logs to stderr (vlp.log.setup_logging)
+    err = capsys.readouterr().err  # the CLI logs to stderr (vlp.core.log.setup_logging)
     assert "are up to date" in err and "inputs changed" not in err
     assert main(["build-tables", "--dataroot", str(root), "--work", str(work), "--x-range=-30,30", "--quiet"]) == 0
     assert tables_range(work)[:2] == ((-30.0, 30.0), (-15.0, 15.0))

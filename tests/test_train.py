@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import cli
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from test_data import build_work, write_cache
 
 REPO = Path(__file__).resolve().parents[1]
@@ -28,7 +28,7 @@ def world(tmp_path_factory):
 
 
 def cfg_for(world, **changes):
-    from vlp import config as C
+    from vlp.model import config as C
 
     cfg = C.build("tiny", {"data": {"dataroot": str(world[0]), "work": str(world[1]), "lm": "fake"}})
     return C.apply(cfg, changes) if changes else cfg
@@ -39,7 +39,7 @@ def metrics(run) -> list[dict]:
 
 
 def test_the_loss_decreases_over_twenty_steps(world, tmp_path):
-    from vlp.train import train
+    from vlp.train.train import train
 
     cfg = cfg_for(world, train={"epochs": 5, "lr": 1e-3})  # 8 samples / batch 2 = 4 steps x 5 epochs
     out = train(cfg, tmp_path / "run", progress=False)
@@ -58,7 +58,7 @@ def test_the_loss_decreases_over_twenty_steps(world, tmp_path):
 
 
 def test_resume_takes_exactly_the_steps_of_an_uninterrupted_run(world, tmp_path):
-    from vlp.train import train
+    from vlp.train.train import train
 
     cfg = cfg_for(world, train={"epochs": 3, "max_steps": 6}, model={"dropout": 0.1})  # dropout: the RNG state matters
     train(cfg, tmp_path / "a", progress=False)
@@ -74,7 +74,7 @@ def test_resume_takes_exactly_the_steps_of_an_uninterrupted_run(world, tmp_path)
 
 
 def test_a_second_run_into_the_same_folder_needs_resume(world, tmp_path):
-    from vlp.train import train
+    from vlp.train.train import train
 
     cfg = cfg_for(world, train={"max_steps": 1})
     train(cfg, tmp_path / "run", progress=False)
@@ -83,9 +83,9 @@ def test_a_second_run_into_the_same_folder_needs_resume(world, tmp_path):
 
 
 def test_the_inference_model_has_the_baselines_parameters(world, tmp_path):
-    from vlp.infer import predict
-    from vlp.model import DrivingModel, count_params
-    from vlp.train import TrainModule, train
+    from vlp.train.infer import predict
+    from vlp.model.model import DrivingModel, count_params
+    from vlp.train.train import TrainModule, train
 
     cfg_vlp = cfg_for(world, train={"max_steps": 2})
     cfg_base = cfg_for(world, train={"max_steps": 2}, vlp={"mode": "none"})
@@ -118,7 +118,7 @@ def test_training_never_imports_transformers(world, tmp_path):
 
 
 def test_a_nan_loss_stops_training_says_the_step_and_keeps_the_last_good_checkpoint(world, tmp_path, monkeypatch):
-    import vlp.train as T
+    import vlp.train.train as T
 
     cfg = cfg_for(world, train={"batch_size": 4, "epochs": 3})  # 2 steps per epoch: a checkpoint at step 2
     real = T.planning_loss
@@ -194,7 +194,7 @@ def test_cli_resume_accepts_the_runs_own_flags_and_rejects_changed_ones(world, t
 def test_each_precision_trains_and_is_recorded_in_the_run(world, tmp_path, precision):
     """fp32 (no autocast) and fp16 (autocast + GradScaler; on CPU here, the same code as CUDA AMP);
     bf16 (the CPU default where native) is what the other tests run."""
-    from vlp.train import train
+    from vlp.train.train import train
 
     cfg = cfg_for(world, train={"epochs": 2, "lr": 1e-3, "precision": precision})
     out = train(cfg, tmp_path / "run", progress=False)
@@ -209,7 +209,7 @@ def test_each_precision_trains_and_is_recorded_in_the_run(world, tmp_path, preci
 def test_a_compiled_training_step_matches_the_eager_loss_and_resumes(world, tmp_path):
     """train.compile (on in the small / base presets): the same losses as eager to bf16 rounding, and
     --resume works from the checkpoint of the compiled run (the weights are the eager module's)."""
-    from vlp.train import train
+    from vlp.train.train import train
 
     cfg = cfg_for(world, train={"epochs": 1, "max_steps": 2, "compile": True})
     train(cfg, tmp_path / "compiled", progress=False)

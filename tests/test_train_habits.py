@@ -52,9 +52,9 @@ def log_records():
 
 def test_the_val_pass_writes_val_rows_keeps_the_best_and_leaves_training_untouched(world, tmp_path):
     """Dropout and bank negatives draw from the RNG: a val pass that consumed it would change the training."""
-    from vlp.data import DrivingDataset
-    from vlp.infer import predict
-    from vlp.train import load_checkpoint, train
+    from vlp.model.data import DrivingDataset
+    from vlp.train.infer import predict
+    from vlp.train.train import load_checkpoint, train
 
     common = dict(model={"dropout": 0.1}, vlp={"negatives": 2})
     off = cfg_for(world, train={"max_steps": 6, "tensorboard": False}, **common)
@@ -85,9 +85,9 @@ def test_the_val_pass_writes_val_rows_keeps_the_best_and_leaves_training_untouch
 
 
 def test_val_pass_restores_train_mode_and_the_rng(world):
-    from vlp.bank import TextBank
-    from vlp.monitor import val_pass, val_subset
-    from vlp.train import TrainModule
+    from vlp.core.bank import TextBank
+    from vlp.train.monitor import val_pass, val_subset
+    from vlp.train.train import TrainModule
 
     cfg = cfg_for(world, train={"val_every": 1, "val_samples": 2})
     bank = TextBank.load(cfg.data.work, "fake")
@@ -103,7 +103,7 @@ def test_val_pass_restores_train_mode_and_the_rng(world):
 
 
 def test_resume_is_exact_with_the_val_pass_on(world, tmp_path):
-    from vlp.train import load_checkpoint, train
+    from vlp.train.train import load_checkpoint, train
 
     cfg = cfg_for(world, train={"epochs": 3, "max_steps": 6, "val_every": 2, "val_samples": 2}, model={"dropout": 0.1})
     train(cfg, tmp_path / "a", progress=False)
@@ -124,7 +124,7 @@ def test_resume_is_exact_with_the_val_pass_on(world, tmp_path):
 def test_tensorboard_events_equal_metrics_jsonl(world, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from vlp.train import train
+    from vlp.train.train import train
 
     cfg = cfg_for(world, train={"max_steps": 4, "val_every": 2, "val_samples": 2})
     train(cfg, tmp_path / "run", progress=False)
@@ -144,7 +144,7 @@ def test_tensorboard_events_equal_metrics_jsonl(world, tmp_path):
 
 
 def test_without_the_tensorboard_package_one_warning_and_metrics_only(world, tmp_path, monkeypatch, log_records):
-    from vlp.train import train
+    from vlp.train.train import train
 
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import raises ImportError
     train(cfg_for(world, train={"max_steps": 2}), tmp_path / "run", progress=False)
@@ -177,7 +177,7 @@ def test_a_given_checkpoint_is_what_predict_and_evaluate_load(world, tmp_path, c
     """best.pt (the val pass at step 4 = the end of epoch 1) predicts as epoch-001.pt does, not as last.pt
     (step 6); a damaged checkpoint given to `evaluate --checkpoint` is refused before use, in one line.
     (The evaluation's own outputs under --checkpoint: tests/test_evaluate.py.)"""
-    from vlp.infer import predict
+    from vlp.train.infer import predict
 
     out = tmp_path / "run"
     assert cli.main(["train", "--dataroot", str(world[0]), "--work", str(world[1]), "--lm", "fake", "--preset", "tiny",

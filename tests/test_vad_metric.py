@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from vlp import vad_metric as V
-from vlp.metrics import CollisionConfig, obstacles_from_agents, planning_from_arrays, planning_metrics
+from vlp.eval import vad_metric as V
+from vlp.eval.metrics import CollisionConfig, obstacles_from_agents, planning_from_arrays, planning_metrics
 
 LX = V.VADConfig().lidar_x  # 0.943713 m
 

@@ -7,7 +7,7 @@
 
 The core needs only torch and numpy (a Parquet cache additionally pyarrow, and duckdb when
 installed); it never imports our `data/` or `pipeline/` packages or `transformers`. Names are
-imported lazily on first use (PEP 562), so `from vlp.errors import VLPError` stays cheap.
+imported lazily on first use (PEP 562), so `from vlp.core.errors import VLPError` stays cheap.
 Walk-through: docs/integration.md.
 """
 from __future__ import annotations
@@ -16,21 +16,21 @@ import importlib
 
 # public name -> the module that defines it
 _EXPORTS = {
-    # losses (vlp/losses.py)
-    "ALPLoss": "vlp.losses", "SLPLoss": "vlp.losses", "Adapter": "vlp.losses",
-    "contrastive_loss": "vlp.losses", "masked_mean_pool": "vlp.losses",
-    # data parallel (vlp/dist.py)
-    "gather_cat": "vlp.dist",
-    # text bank (vlp/bank.py, vlp/bank_file.py)
-    "TextBank": "vlp.bank", "sample_negatives": "vlp.bank",
-    "load_bank_file": "vlp.bank_file", "save_bank_file": "vlp.bank_file",
+    # losses (vlp/core/losses.py)
+    "ALPLoss": "vlp.core.losses", "SLPLoss": "vlp.core.losses", "Adapter": "vlp.core.losses",
+    "contrastive_loss": "vlp.core.losses", "masked_mean_pool": "vlp.core.losses",
+    # data parallel (vlp/core/dist.py)
+    "gather_cat": "vlp.core.dist",
+    # text bank (vlp/core/bank.py, vlp/core/bank_file.py)
+    "TextBank": "vlp.core.bank", "sample_negatives": "vlp.core.bank",
+    "load_bank_file": "vlp.core.bank_file", "save_bank_file": "vlp.core.bank_file",
     # BEV grid, GT rasterisation, host layouts
-    "BEVGrid": "vlp.grid",
-    "box_masks": "vlp.raster", "polyline_masks": "vlp.raster", "polygon_masks": "vlp.raster", "ego_box": "vlp.raster",
-    "BEVFormerLayout": "vlp.bevformer", "lidar2ego_matrix": "vlp.bevformer",
+    "BEVGrid": "vlp.core.grid",
+    "box_masks": "vlp.core.raster", "polyline_masks": "vlp.core.raster", "polygon_masks": "vlp.core.raster", "ego_box": "vlp.core.raster",
+    "BEVFormerLayout": "vlp.core.bevformer", "lidar2ego_matrix": "vlp.core.bevformer",
     # contracts
-    "VLPError": "vlp.errors",
-    "prompt_key": "vlp.contracts", "parse_prompt_key": "vlp.contracts", "VARIANTS": "vlp.contracts",
+    "VLPError": "vlp.core.errors",
+    "prompt_key": "vlp.core.contracts", "parse_prompt_key": "vlp.core.contracts", "VARIANTS": "vlp.core.contracts",
 }
 
 __all__ = sorted(_EXPORTS)

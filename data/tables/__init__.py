@@ -28,7 +28,7 @@ Frames and rules (docs/contracts.md):
   long), rotated into the ego frame; the future: `sample_annotation.next` chain, 6 steps,
   positions and yaw in the current ego frame, a step valid only while the chain's
   annotation lies on the k-th next keyframe of the same scene (a gap ends the future);
-  `in_range` (`vlp.contracts.in_range`): the box centre inside the build's range, edges included,
+  `in_range` (`vlp.core.contracts.in_range`): the box centre inside the build's range, edges included,
   with at least one lidar or radar point.
 - Lanes: dividers (road_divider, lane_divider), ped crossings (closed outline) and road
   boundaries (rings of the union of road_segment and lane polygons) as polylines clipped to

@@ -1,5 +1,5 @@
 """The agents table: boxes, velocities (the devkit's `box_velocity`, vectorised) and futures in the
-current ego frame; `in_range` is `vlp.contracts.in_range` over the build's range."""
+current ego frame; `in_range` is `vlp.core.contracts.in_range` over the build's range."""
 from __future__ import annotations
 
 import numpy as np
@@ -38,7 +38,7 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
 
     from data.geometry import quat_x_axis
     from data.labels import category_to_detection_name
-    from vlp.contracts import in_range as agent_in_range
+    from vlp.core.contracts import in_range as agent_in_range
 
     T = "sample_annotation"
     n = len(db.records[T])

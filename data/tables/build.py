@@ -6,7 +6,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.tables.agents import AGENT_TABLES, _agents_table
 from data.tables.cameras import _cameras_table
 from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, _tables_dir
@@ -28,7 +28,7 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     identical either way.
     """
     from data import nuscenes
-    from vlp.manifest import write_manifest
+    from vlp.core.manifest import write_manifest
 
     cfg = cfg or TablesConfig()
     root = Path(dataroot)

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M, COMMANDS  # noqa: F401  (COMMANDS: index = command_id)
+from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M, COMMANDS  # noqa: F401  (COMMANDS: index = command_id)
 
 
 FORMAT_VERSION = 2  # bump by hand when the tables' content or meaning changes
@@ -18,7 +18,7 @@ TABLE_NAMES: tuple[str, ...] = ("samples", "agents", "lanes", "cameras")
 @dataclass
 class TablesConfig:
     fut_steps: int = 6                     # future keyframes (3 s at 2 Hz)
-    x_range: tuple = AGENT_X_RANGE_M       # m, ego frame, forward: agents' in_range, lanes clipped (vlp/contracts.py)
+    x_range: tuple = AGENT_X_RANGE_M       # m, ego frame, forward: agents' in_range, lanes clipped (vlp/core/contracts.py)
     y_range: tuple = AGENT_Y_RANGE_M       # m, ego frame, left
     max_time_diff: float = 1.5             # s, devkit box_velocity (doubled for centred differences)
     command_threshold: float = 2.0         # m, |y| of the last valid future point for left/right

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import time
 
-from vlp.log import get_logger, progress as progress_bar
+from vlp.core.log import get_logger, progress as progress_bar
 
 logger = get_logger(__name__)
 

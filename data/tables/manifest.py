@@ -3,7 +3,7 @@
 Staleness is a content fingerprint: sha256 of every input file (the 13 JSON tables,
 vlp_splits.json, the map expansion files, the official split lists when used) plus the build
 config, the GEOS version and `FORMAT_VERSION`. No file times go into the key. The manifest is read
-and written through `vlp/manifest.py` (kind `tables`).
+and written through `vlp/core/manifest.py` (kind `tables`).
 """
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from vlp.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
-from vlp.errors import VLPError
-from vlp.log import get_logger
+from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
+from vlp.core.errors import VLPError
+from vlp.core.log import get_logger
 from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, _build_cmd, _tables_dir
 
 logger = get_logger(__name__)
@@ -50,7 +50,7 @@ def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConf
 def read_manifest(work: str | os.PathLike) -> dict | None:
     """WORK/tables/manifest.json (None when absent); VLPError naming it and the rebuild when it is
     unreadable, another kind, or of a format this version does not read."""
-    from vlp.manifest import read_manifest as _read
+    from vlp.core.manifest import read_manifest as _read
 
     return _read(_tables_dir(work) / "manifest.json", "tables", FORMAT_VERSION,
                  f"rebuild with `{_build_cmd(work)} --force`", required=False)

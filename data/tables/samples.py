@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.tables.config import COMMANDS, TablesConfig, _fsl
 from data.tables.log import _Log
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from data.tables.agents import AGENT_TABLES, _agents_table
 from data.tables.config import TablesConfig
 from data.tables.log import _Log

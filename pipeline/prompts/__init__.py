@@ -46,7 +46,7 @@ from __future__ import annotations
 # The package's modules, one job each: templates (phrases, field groups, TEMPLATE_VERSION), config
 # (PromptConfig), text (number formatting, Arrow string pieces), tokens (CLIP token count), kinds
 # (the pieces of each prompt kind), render (prompt tables), build (prompts.parquet + manifest).
-from vlp.contracts import VARIANTS  # noqa: F401  (the variants are a shared contract)
+from vlp.core.contracts import VARIANTS  # noqa: F401  (the variants are a shared contract)
 from pipeline.prompts.templates import (  # noqa: F401
     COMMAND_PHRASES,
     DROPS,

@@ -1,5 +1,5 @@
 """`build_prompts`: WORK/prompts/prompts.parquet (written by a thread while rendering goes on) and
-its manifest (written last, `vlp/manifest.py` kind `prompts`); a rerun with unchanged inputs is a no-op."""
+its manifest (written last, `vlp/core/manifest.py` kind `prompts`); a rerun with unchanged inputs is a no-op."""
 from __future__ import annotations
 
 import time
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.errors import VLPError
-from vlp.log import get_logger, progress as progress_bar
+from vlp.core.errors import VLPError
+from vlp.core.log import get_logger, progress as progress_bar
 from pipeline.prompts.config import PromptConfig, parse_variants
 from pipeline.prompts.render import prompt_schema, render_prompts, select_rows
 from pipeline.prompts.templates import KINDS, TEMPLATE_VERSION
@@ -45,7 +45,7 @@ def prompts_fingerprint(work: Path, cfg: PromptConfig) -> dict:
 def prompts_up_to_date(work: Path, cfg: PromptConfig) -> dict | None:
     """The stored manifest when prompts.parquet matches the inputs, else None."""
     from data.io import fingerprint
-    from vlp.manifest import read_manifest
+    from vlp.core.manifest import read_manifest
 
     out = Path(work) / "prompts"
     mpath, ppath = out / "manifest.json", out / "prompts.parquet"
@@ -136,7 +136,7 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
     `data.tables.TablesConfig`, e.g. a wider range) is used when the tables are (re)built from
     `dataroot`. -> the manifest dict, with "noop": True when nothing was rebuilt."""
     from data.io import fingerprint, sha256_file
-    from vlp.manifest import write_manifest
+    from vlp.core.manifest import write_manifest
 
     log = log or logger.info
 

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from vlp.contracts import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M, VARIANTS
-from vlp.errors import VLPError
+from vlp.core.contracts import EGO_HEIGHT_M, EGO_LENGTH_M, EGO_WIDTH_M, VARIANTS
+from vlp.core.errors import VLPError
 from pipeline.prompts.templates import DROPS
 
 
@@ -14,7 +14,7 @@ class PromptConfig:
     split: str = "all"                  # split spec (data/splits.py): train, val, city:boston, a&b, all
     token_budget: int = 76              # max CLIP ids (incl. start/end) of a full-variant prompt; < 77
     lane_points: int = 4                # points written per map element (by arc length)
-    ego_size: tuple = (EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M)  # ego box l, w, h in m (vlp/contracts.py)
+    ego_size: tuple = (EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M)  # ego box l, w, h in m (vlp/core/contracts.py)
 
 
 def parse_variants(spec: str | list | tuple | None) -> tuple:

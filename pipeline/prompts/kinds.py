@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 from pipeline.prompts.config import PromptConfig
 from pipeline.prompts.templates import (
     COMMAND_PHRASES, DROPS, EGO_LABEL, LABEL_PHRASES, LANE_PHRASES, NO_LABEL_AGENT, NO_LABEL_LANE,

@@ -1,11 +1,11 @@
-"""Pieces -> prompt tables: keys (`vlp.contracts.prompt_key`), text hashes, one table per kind and
+"""Pieces -> prompt tables: keys (`vlp.core.contracts.prompt_key`), text hashes, one table per kind and
 variant; `select_rows` picks the split's rows and the agents that get prompts (`gets_prompt`)."""
 from __future__ import annotations
 
 import numpy as np
 
-from vlp.contracts import gets_prompt, prompt_key
-from vlp.errors import VLPError
+from vlp.core.contracts import gets_prompt, prompt_key
+from vlp.core.errors import VLPError
 from pipeline.prompts.config import PromptConfig, parse_variants
 from pipeline.prompts.kinds import Pieces, ego_pieces, fg_pieces, lane_pieces
 from pipeline.prompts.templates import DROPS, GROUPS, TEMPLATE_VERSION
@@ -96,7 +96,7 @@ def _lookup(sample_tokens, samples_tok, values):
 
 
 def select_rows(samples, agents, lanes, split: str):
-    """Filter to the split; agents to those that get prompts (`vlp.contracts.gets_prompt`: in_range
+    """Filter to the split; agents to those that get prompts (`vlp.core.contracts.gets_prompt`: in_range
     and labelled). -> (samples, agents, lanes, scenes)."""
     import pyarrow as pa
     import pyarrow.compute as pc

@@ -2,7 +2,7 @@
 the templates). Changing any template string must bump TEMPLATE_VERSION (the rebuild fingerprint)."""
 from __future__ import annotations
 
-from vlp.contracts import PROMPT_KINDS
+from vlp.core.contracts import PROMPT_KINDS
 
 
 TEMPLATE_VERSION = 2  # 2: compact foreground template (no commas, no unit on the size)
@@ -14,7 +14,7 @@ GROUPS = {
     ("alp", "lane"): ("label", "bbox"),
     ("slp", "ego"): ("command", "traj"),
 }
-KINDS = PROMPT_KINDS  # build order: alp/ego, alp/fg, alp/lane, slp/ego (vlp/contracts.py)
+KINDS = PROMPT_KINDS  # build order: alp/ego, alp/fg, alp/lane, slp/ego (vlp/core/contracts.py)
 LABEL_PHRASES = {  # detection class -> noun phrase
     "barrier": "a barrier",
     "bicycle": "a bicycle",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 
 def _tenths(v) -> np.ndarray:

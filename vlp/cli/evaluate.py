@@ -1,0 +1,88 @@
+"""`cli.py evaluate`: open-loop planning (L2 / collision), BEV IoU, params and latency.
+
+    python cli.py evaluate --run RUN --split val                      # a trained run -> RUN/eval-val.json
+    python cli.py evaluate --run RUN --split val --protocol uniad     # -> RUN/eval-val-uniad.json
+    python cli.py evaluate --run RUN --split val --protocol vad       # -> RUN/eval-val-vad.json (VAD's code exactly)
+    python cli.py evaluate --checkpoint RUN/checkpoints/best.pt --split val   # -> RUN/eval-val-best.json
+    python cli.py evaluate --baseline const-vel --work WORK --split val   # -> WORK/baselines/const-vel/eval-val.json
+    python cli.py evaluate --baseline ego-mlp --work WORK --split val --train-split train
+    python cli.py evaluate --run RUN --split val --compare WORK/baselines/ego-mlp/eval-val.json
+
+Beside each JSON: `<stem>.samples.parquet`, one row per sample and step (L2, collision and curb
+indicators, scene and city); `python cli.py sql --work WORK --results RUN "SELECT ... FROM results"`.
+
+`--compare` adds saved eval results (JSON files) to the printed table and the horizon plot,
+e.g. the baseline run's and the reference baselines' (compare like with like: same split and
+protocol; a mismatch is an error).
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--run", help="a trained run folder (RUN/config.json, RUN/checkpoints/); its checkpoints/last.pt "
+                                   "unless --checkpoint names another")
+    src.add_argument("--baseline", choices=("const-vel", "const-vel-yaw", "ego-mlp"),
+                     help="a reference planner instead of a run: constant velocity (straight / with yaw rate) "
+                          "or the ego-status MLP (AD-MLP style, trained on --train-split)")
+    p.add_argument("--checkpoint", metavar="PATH",
+                   help="a checkpoint file to evaluate (e.g. RUN/checkpoints/best.pt or epoch-003.pt; sealed, checked "
+                        "before use); its run is the folder above checkpoints/ unless --run says otherwise; outputs "
+                        "are named after it (eval-<split>...-<name>.json), so the final checkpoint's eval stays")
+    p.add_argument("--split", default="val", help="split spec (val, city:singapore, val&city:boston, ...); default val")
+    p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
+                   help="stp3 (default, ST-P3/VAD averaging with our symmetric collision rule: each horizon averages "
+                        "its steps; samples without a full future excluded), uniad (the value at each horizon's "
+                        "step; masked steps count 0) or vad (VAD's own code reproduced, quirks included: lidar "
+                        "positions, its two grids with truncation, obstacles by nuScenes category index; for "
+                        "numbers that stand beside published ones)")
+    p.add_argument("--rotate-footprint", action="store_true",
+                   help="rotate the ego footprint by the trajectory heading (VAD keeps it axis-aligned)")
+    p.add_argument("--plots", type=int, default=6, metavar="N", help="BEV pictures of N samples (0: no PNGs); default 6")
+    p.add_argument("--work", help="WORK folder with tables/ (default for --run: the run's data.work)")
+    p.add_argument("--dataroot", help="nuScenes-format dataroot (images) for --run (default: the run's data.dataroot)")
+    p.add_argument("--batch-size", type=int, default=8, help="inference batch size for --run; default 8")
+    p.add_argument("--train-split", default="train", help="split the ego-mlp baseline is fit on; default train")
+    p.add_argument("--seed", type=int, default=0, help="ego-mlp init / shuffling seed; default 0")
+    p.add_argument("--out", help="output folder for --baseline (default WORK/baselines/<name>)")
+    p.add_argument("--compare", nargs="+", default=[], metavar="EVAL_JSON",
+                   help="saved eval results to show side by side (table and horizon plot)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from vlp.core.errors import VLPError
+    from vlp.eval import evaluate as ev
+
+    if args.checkpoint and args.baseline:
+        raise VLPError("--checkpoint evaluates a trained run's checkpoint; it does not go with --baseline")
+    if not (args.run or args.checkpoint or args.baseline):
+        raise VLPError("evaluate needs --run RUN, --checkpoint PATH or --baseline NAME")
+    if args.plots < 0:
+        raise VLPError("--plots must be >= 0")
+    cfg = ev.EvalConfig(protocol=args.protocol, rotate_footprint=args.rotate_footprint, plots=args.plots)
+    compare = [ev.load_result(p) for p in args.compare]
+    for path, (name, r) in zip(args.compare, compare):
+        if r.get("protocol") != cfg.protocol or bool(r.get("rotate_footprint")) != cfg.rotate_footprint:
+            raise VLPError(f"--compare {path}: protocol {r.get('protocol')} rotate_footprint={r.get('rotate_footprint')} "
+                           f"differs from this evaluation's ({cfg.protocol}, rotate_footprint={cfg.rotate_footprint})")
+        if r.get("split") != args.split:
+            raise VLPError(f"--compare {path}: split {r.get('split')!r} differs from --split {args.split!r}")
+    if args.run or args.checkpoint:
+        res = ev.evaluate_run(args.run, args.split, work=args.work, dataroot=args.dataroot, cfg=cfg,
+                              batch_size=args.batch_size, compare=compare, checkpoint=args.checkpoint)
+    else:
+        if not args.work:
+            raise VLPError("--baseline needs --work (the folder with tables/)")
+        from vlp.eval.baselines import EgoMLPConfig
+
+        res = ev.evaluate_baseline(args.baseline, args.work, args.split, out=args.out, train_split=args.train_split,
+                                   cfg=cfg, mlp_cfg=EgoMLPConfig(seed=args.seed), compare=compare)
+    print(ev.format_table([(res["name"], res), *compare]))
+    if res.get("params_equal_baseline") is not None:
+        same = "equal" if res["params_equal_baseline"] else "NOT equal"
+        print(f"inference parameters {res['n_params']} vs {res['n_params_without_vlp']} for the preset without VLP: {same}")
+    for key, path in res["files"].items():
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,88 @@
+"""`cli.py experiment NAME`: the paper's comparisons, same data and seeds, mean +- std.
+
+    python cli.py experiment planning --dataroot D --work W --out runs/exp --seeds 3
+    python cli.py experiment new-city ...        # train Boston -> test Singapore, and the reverse
+    python cli.py experiment prompt-fields ...   # VLP with each prompt field group dropped
+    python cli.py experiment lm ...              # VLP with minilm, mpnet, random, shuffled:minilm, fields (+ other caches)
+    python cli.py experiment long-tail ...       # the planning runs on samples with long-tail agents
+    python cli.py experiment planning ... --quick  # a smoke run: 1 seed, a few steps
+
+The default benchmark dataset is `python cli.py synth --out D --scenes 44 --val-scenes 16 --seed 0`
+(both cities, 400x225 camera JPEGs: 1,760 keyframes; 28 train scenes = 1,120 train samples, 16 val
+scenes = 640 val samples). It is sized for evidence: the tables' 95 % intervals resample val *scenes*
+(frames of a scene are not independent), and 16 scenes (the former 36-scene default had 8) make them
+meaningful at the same training cost (as many train samples, 1,120, so the same optimizer steps; only
+evaluation doubles). `planning` on the former 36-scene dataset took 1 h 41 min on 2 cores with
+--jobs 2 (docs/results.md). `bash bench/experiments.sh` runs the whole sequence; SCENES=N for more.
+
+Every table gives, per row, the paired difference to its baseline (same sample, same seed) with a
+95 % interval from a scene-clustered bootstrap pooling the seeds and its p-value (vlp/eval/stats.py),
+and the curb collision rate (Curb%) beside L2 and Col%.
+
+Resumable: rerun the same command and finished runs are not retrained. Runs the experiments share
+(baseline, VLP full/minilm) are trained once. `--jobs 2` runs two trainings side by side.
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def _regime_items(args) -> list[str]:
+    """--regime NAME as `--set model.*` items (vlp.model.config.REGIMES)."""
+    if not getattr(args, "regime", None):
+        return []
+    from vlp.model.config import REGIMES
+
+    return [f"model.{k}={str(v).lower()}" for k, v in REGIMES[args.regime].items()]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from vlp.experiments.experiment import EXPERIMENTS
+
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = __doc__.split("\n", 1)[1]
+    p.add_argument("name", choices=EXPERIMENTS)
+    p.add_argument("--dataroot", required=True, help="nuScenes-format dataroot (images)")
+    p.add_argument("--work", required=True, help="WORK folder (tables, prompts, embeddings)")
+    p.add_argument("--out", required=True, help="experiments folder: OUT/<name>/results.md; runs go to OUT/runs/<key>/seed-<s>/ "
+                        "(shared by the experiments that train the same thing)")
+    p.add_argument("--lm", default="minilm", help="LM of the VLP rows (default minilm)")
+    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1); default 3")
+    p.add_argument("--preset", default="small", help="model preset; default small")
+    p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
+    p.add_argument("--max-steps", type=int, help="stop each training after N steps")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
+                   help="evaluation protocol of every run (cli.py evaluate --protocol); default stp3")
+    p.add_argument("--regime", choices=["camera+ego", "camera-only"],
+                   help="the model's inputs for every run (default: the preset's, camera+ego); part of the runs' keys")
+    p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override passed to every training run (repeatable)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="runs side by side, each with cpu_count/JOBS torch threads (default 1; on a 2-core CPU "
+                        "--jobs 2 gives ~1.35x the throughput of one 2-thread run)")
+    p.add_argument("--rows", help="only these rows, comma-separated names as in the table (e.g. "
+                   "'baseline,VLP no-traj'); the summary then covers them alone")
+    p.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny preset, 4 steps per run")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from vlp.core.errors import VLPError
+    from vlp.experiments.experiment import Setup, run_experiment
+
+    if args.seeds < 1:
+        raise VLPError("--seeds must be >= 1")
+    if args.jobs < 1:
+        raise VLPError("--jobs must be >= 1")
+    setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=Path(args.out), lm=args.lm,
+                  seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
+                  batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
+                  jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()))
+    if args.quick:
+        setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1
+        setup.out = setup.out / "quick"
+    exp_dir = run_experiment(args.name, setup)
+    print((exp_dir / "results.md").read_text(), end="")  # the result table, on stdout
+    return 0

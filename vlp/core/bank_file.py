@@ -1,0 +1,248 @@
+"""A text bank as one file another codebase loads with the core alone (numpy + torch).
+
+`cli.py export-bank` writes it (`save_bank_file`); `load_bank_file(path)` (= `TextBank.from_file`)
+reads it back into a `vlp.core.bank.TextBank`. Two containers, the same content:
+
+- **`.safetensors`**: 8-byte little-endian header length N, N bytes of JSON header
+  (`{name: {"dtype", "shape", "data_offsets": [begin, end]}, "__metadata__": {str: str}}`, padded
+  with spaces to a multiple of 8), then the raw little-endian tensor bytes, offsets relative to
+  the end of the header. Read here with numpy (the `safetensors` package is not needed; files
+  written here load with `safetensors.numpy.load_file` too). Tensors: `embedding (M, D)` F16|F32,
+  `key_rows (K,)` I64, `key_offsets (K+1,)` I64 + `key_bytes (total,)` U8 (the keys' UTF-8 bytes,
+  concatenated), `text_hash (M, 64)` U8 (ASCII hex). `__metadata__["vlp_bank"]` is the provenance
+  JSON below.
+- **`.npz`** (`np.load(allow_pickle=False)`): `embedding`, `key_rows`, `keys` (K,) fixed-width
+  unicode, `text_hash (M, 64)` uint8, `metadata` a 0-d unicode array holding the provenance JSON.
+
+Provenance (`bank.manifest` after loading): `format` (BANK_FILE_FORMAT), `lm`, `dim`, `dtype`,
+`variant`, `split`, `rows` (M), `keys` (K), `source_manifest_sha256` (the sha256 of the embedding
+cache's manifest.json the bank came from), `cache_key`, `software`. Rows are per distinct text
+(as in the cache-backed bank), so a row doubles as the text id of the losses.
+"""
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from vlp.core.errors import VLPError
+
+BANK_FILE_FORMAT = 1
+SUFFIXES = (".safetensors", ".npz")
+_ST_DTYPES = {"F16": np.float16, "F32": np.float32, "I64": np.int64, "U8": np.uint8}
+_ST_NAMES = {np.dtype(v).str.lstrip("<>|="): k for k, v in _ST_DTYPES.items()}  # 'f2' -> 'F16', ...
+_MAX_HEADER = 100 << 20  # the safetensors package's own limit
+_TENSORS = ("embedding", "key_rows", "key_offsets", "key_bytes", "text_hash")
+_META_FIELDS = ("format", "lm", "dim", "dtype", "variant", "split")
+
+
+def _suffix(path: Path) -> str:
+    if path.suffix not in SUFFIXES:
+        raise VLPError(f"{path}: a bank file must end in {' or '.join(SUFFIXES)}, got {path.suffix or 'no suffix'!r}")
+    return path.suffix
+
+
+def _as_str_list(values) -> list[str]:
+    return values.to_pylist() if hasattr(values, "to_pylist") else [str(v) for v in values]
+
+
+def bank_arrays(bank) -> dict[str, np.ndarray]:
+    """The arrays of a `TextBank` in the file's layout (numpy, little-endian)."""
+    emb = bank.emb.detach().cpu().numpy()  # (M, D)
+    keys = _as_str_list(bank.keys)
+    hashes = _as_str_list(bank.hashes)
+    enc = [k.encode("utf-8") for k in keys]
+    offsets = np.zeros(len(enc) + 1, dtype=np.int64)
+    np.cumsum([len(b) for b in enc], out=offsets[1:])
+    text_hash = np.frombuffer("".join(hashes).encode("ascii"), dtype=np.uint8).reshape(len(hashes), -1) if hashes \
+        else np.zeros((0, 64), dtype=np.uint8)
+    return {
+        "embedding": np.ascontiguousarray(emb),
+        "key_rows": np.ascontiguousarray(bank.key_rows, dtype=np.int64),
+        "key_offsets": offsets,
+        "key_bytes": np.frombuffer(b"".join(enc), dtype=np.uint8),
+        "text_hash": np.ascontiguousarray(text_hash),
+    }
+
+
+def save_bank_file(bank, path, metadata: dict) -> Path:
+    """Write `bank` (a `TextBank`) to `path` (.safetensors | .npz) atomically (temp file + os.replace).
+
+    `metadata` is the provenance (at least `lm`, `variant`, `split`); `format`, `dim`, `dtype`,
+    `rows` and `keys` are filled in here."""
+    from vlp.core.fileio import atomic_path
+
+    path = Path(path)
+    kind = _suffix(path)
+    arrays = bank_arrays(bank)
+    emb = arrays["embedding"]
+    if emb.dtype not in (np.float16, np.float32):
+        raise VLPError(f"{path}: the bank's embeddings are {emb.dtype}, a bank file holds float16 or float32")
+    meta = {"format": BANK_FILE_FORMAT, **metadata, "dim": int(emb.shape[1]), "dtype": str(emb.dtype),
+            "rows": int(emb.shape[0]), "keys": int(len(arrays["key_rows"]))}
+    with atomic_path(path) as tmp:
+        if kind == ".npz":
+            keys = np.array(_as_str_list(bank.keys), dtype=str)
+            if keys.dtype == np.float64:  # an empty list
+                keys = keys.astype("<U1")
+            with open(tmp, "wb") as f:
+                np.savez(f, embedding=emb, key_rows=arrays["key_rows"], keys=keys, text_hash=arrays["text_hash"],
+                         metadata=np.array(json.dumps(meta, sort_keys=True)))
+        else:
+            _write_safetensors(tmp, arrays, {"vlp_bank": json.dumps(meta, sort_keys=True)})
+    return path
+
+
+def _write_safetensors(path: Path, arrays: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
+    header: dict = {"__metadata__": metadata}
+    at = 0
+    for name, a in arrays.items():
+        a = np.asarray(a)
+        code = _ST_NAMES.get(a.dtype.str.lstrip("<>|="))
+        if code is None:
+            raise ValueError(f"safetensors: no dtype code for {a.dtype}")
+        header[name] = {"dtype": code, "shape": list(a.shape), "data_offsets": [at, at + a.nbytes]}
+        at += a.nbytes
+    blob = json.dumps(header, separators=(",", ":")).encode("utf-8")
+    blob += b" " * (-len(blob) % 8)  # the data starts 8-byte aligned
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(blob)))
+        f.write(blob)
+        for a in arrays.values():
+            f.write(np.ascontiguousarray(a).astype(np.asarray(a).dtype.newbyteorder("<"), copy=False).tobytes())
+
+
+def read_safetensors(path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """A safetensors file -> `({name: numpy array}, __metadata__)`, with numpy only. Every structural
+    problem (short file, bad header, offsets outside the data, unknown dtype) is a VLPError naming
+    the file."""
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            raise VLPError(f"{path}: not a safetensors file ({size} bytes, shorter than the 8-byte header length)")
+        (n,) = struct.unpack("<Q", head)
+        if n > min(size - 8, _MAX_HEADER):
+            raise VLPError(f"{path}: not a safetensors file (header length {n} does not fit in {size} bytes)")
+        try:
+            header = json.loads(f.read(n).decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise VLPError(f"{path}: safetensors header is not valid JSON ({e})") from None
+        if not isinstance(header, dict):
+            raise VLPError(f"{path}: safetensors header is not a JSON object")
+        meta = header.pop("__metadata__", None) or {}
+        data_len = size - 8 - n
+        out = {}
+        for name, info in header.items():
+            try:
+                dtype = _ST_DTYPES[info["dtype"]]
+                shape = tuple(int(s) for s in info["shape"])
+                begin, end = (int(v) for v in info["data_offsets"])
+            except (KeyError, TypeError, ValueError):
+                raise VLPError(f"{path}: tensor {name!r}: unsupported or malformed entry {info!r} "
+                               f"(dtypes read here: {sorted(_ST_DTYPES)})") from None
+            count = int(np.prod(shape, dtype=np.int64))
+            if not 0 <= begin <= end <= data_len or end - begin != count * np.dtype(dtype).itemsize:
+                raise VLPError(f"{path}: tensor {name!r}: data_offsets {[begin, end]} do not match shape {list(shape)} "
+                               f"{info['dtype']} within {data_len} data bytes (truncated file?)")
+            f.seek(8 + n + begin)
+            a = np.fromfile(f, dtype=np.dtype(dtype).newbyteorder("<"), count=count)
+            out[name] = a.astype(dtype, copy=False).reshape(shape)
+    return out, meta
+
+
+def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise VLPError(f"{path}: not a readable npz bank file ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+    if "metadata" not in arrays:
+        raise VLPError(f"{path}: npz has no 'metadata' array (not a file written by cli.py export-bank)")
+    meta_text = str(arrays.pop("metadata"))
+    keys = arrays.pop("keys", None)
+    if keys is None or keys.ndim != 1 or keys.dtype.kind != "U":
+        raise VLPError(f"{path}: npz array 'keys' is missing or not a 1-d unicode array")
+    return {**arrays, "keys": keys}, {"vlp_bank": meta_text}
+
+
+def load_bank_file(path, dtype=None, expect_dim: int | None = None):
+    """An exported bank file (`.safetensors` | `.npz`) -> `vlp.core.bank.TextBank` (numpy + torch only).
+
+    dtype: torch dtype of `emb` (default float32); expect_dim: fail unless the bank's dim is this
+    (e.g. the adapters' text_dim). A missing, truncated or foreign file, or one whose arrays
+    disagree with each other or its metadata, is a VLPError naming the file and what is wrong.
+    """
+    import torch
+
+    from vlp.core.bank import TextBank, _count_nonfinite_rows
+
+    path = Path(path)
+    kind = _suffix(path)
+    if not path.is_file():
+        raise VLPError(f"no bank file {path}; write one with: python cli.py export-bank --work WORK --lm LM --out {path}")
+    arrays, raw_meta = _read_npz(path) if kind == ".npz" else read_safetensors(path)
+    try:
+        meta = json.loads(raw_meta["vlp_bank"])
+    except (KeyError, TypeError, json.JSONDecodeError):
+        raise VLPError(f"{path}: no valid 'vlp_bank' provenance metadata (not a file written by cli.py export-bank)") from None
+    for field in _META_FIELDS:
+        if field not in meta:
+            raise VLPError(f"{path}: bank metadata has no field {field!r}")
+    if meta["format"] != BANK_FILE_FORMAT:
+        raise VLPError(f"{path}: bank file format {meta['format']!r}, this version reads format {BANK_FILE_FORMAT}; re-export it")
+    need = ("embedding", "key_rows", "text_hash") + (("keys",) if kind == ".npz" else ("key_offsets", "key_bytes"))
+    for name in need:
+        if name not in arrays:
+            raise VLPError(f"{path}: bank file has no array {name!r}")
+    emb, key_rows, text_hash = arrays["embedding"], arrays["key_rows"], arrays["text_hash"]
+    if emb.ndim != 2 or str(emb.dtype) != meta["dtype"] or emb.shape[1] != meta["dim"]:
+        raise VLPError(f"{path}: 'embedding' is {emb.dtype} {list(emb.shape)}, the metadata says {meta['dtype']} (M, {meta['dim']})")
+    if expect_dim is not None and emb.shape[1] != expect_dim:
+        raise VLPError(f"{path}: bank of lm {meta['lm']!r} has dim {emb.shape[1]} but {expect_dim} is expected (the adapters' text_dim)")
+    if kind == ".npz":
+        keys = arrays["keys"]
+    else:
+        offsets, blob = arrays["key_offsets"], arrays["key_bytes"]
+        if offsets.ndim != 1 or len(offsets) != len(key_rows) + 1 or offsets[0] != 0 or offsets[-1] != len(blob) \
+                or (np.diff(offsets) < 0).any():
+            raise VLPError(f"{path}: 'key_offsets' do not index 'key_bytes' for {len(key_rows)} keys")
+        data = blob.tobytes()
+        try:
+            keys = np.array([data[a:b].decode("utf-8") for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist())], dtype=str)
+        except UnicodeDecodeError:
+            raise VLPError(f"{path}: 'key_bytes' is not UTF-8") from None
+        if not len(keys):
+            keys = np.zeros(0, dtype="<U1")
+    if key_rows.ndim != 1 or len(keys) != len(key_rows) or (len(key_rows) and (key_rows.min() < 0 or key_rows.max() >= len(emb))):
+        raise VLPError(f"{path}: {len(keys)} keys, {len(key_rows)} key_rows: rows must be one per key and in [0, {len(emb)})")
+    if text_hash.shape != (len(emb), 64):
+        raise VLPError(f"{path}: 'text_hash' is {list(text_hash.shape)}, expected [{len(emb)}, 64]")
+    n_bad = _count_nonfinite_rows(emb)
+    if n_bad:
+        raise VLPError(f"{path}: {n_bad} embedding row(s) hold NaN or inf (damaged file); re-export it")
+    hashes = np.ascontiguousarray(text_hash).view("S64").ravel().astype("U64")  # (M,) hex strings
+    dtype = torch.float32 if dtype is None else dtype
+    t = torch.from_numpy(np.ascontiguousarray(emb))
+    t = t.to(dtype) if t.dtype != dtype else t
+    return TextBank(t, keys, key_rows.astype(np.int64, copy=False), hashes, meta["lm"], meta["variant"], None, meta,
+                    source=path)
+
+
+def export_metadata(manifest: dict, manifest_path, split: str, variant: str) -> dict:
+    """Provenance of a bank exported from a cache: `manifest` (the cache manifest the bank was
+    loaded with, `TextBank.manifest`) gives the LM and key; the file at `manifest_path` its sha256."""
+    from vlp.core.fileio import sha256_file
+
+    return {"lm": manifest["lm"], "variant": variant, "split": split,
+            "source_manifest_sha256": sha256_file(manifest_path), "cache_key": manifest.get("cache_key"),
+            "software": manifest.get("software"), "pooling": manifest.get("pooling"),
+            "normalize": manifest.get("normalize")}
+
+
+__all__ = ["BANK_FILE_FORMAT", "SUFFIXES", "bank_arrays", "export_metadata", "load_bank_file", "read_safetensors", "save_bank_file"]

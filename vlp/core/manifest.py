@@ -1,0 +1,72 @@
+"""The one way a `manifest.json` is read and written (docs/contracts.md, "Manifests").
+
+Every artifact folder of the toolkit commits with a manifest written last, atomically:
+the derived tables (`WORK/tables/`, kind `tables`), the prompts (`WORK/prompts/`, kind
+`prompts`), an embedding cache (`WORK/embeddings/<lm>/`, kind `embeddings`) and the image cache
+(`WORK/cache/images/...`, kind `images`). A manifest is a JSON object with `format` (the
+artifact's hand-bumped format version) and `kind`; a manifest written before `kind` existed
+has none and is read as the kind asked for.
+
+Reading and writing need only the standard library (the atomic writer is the core's own,
+`vlp/core/fileio.py`), so the core (`vlp/core/bank.py`) reads manifests without `data`/`pipeline`.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterable
+
+from vlp.core.errors import VLPError
+from vlp.core.fileio import write_json_atomic
+
+KINDS = ("tables", "prompts", "embeddings", "images")
+EMBEDDINGS_FORMAT = 1  # WORK/embeddings/<lm>/: written by pipeline/cache.py, read by vlp/core/bank.py; bump when stored rows change meaning
+
+
+def read_manifest(path: str | os.PathLike, kind: str, formats: int | Iterable[int], rebuild: str,
+                  required: bool = True, missing: str | None = None) -> dict | None:
+    """Parse `path` -> dict, checked for its kind and format version.
+
+    `rebuild` is the command (or action) that makes a good one, named in every error. A missing
+    file is a VLPError (`missing` says what that means; default "missing") or, with
+    `required=False`, None. Unreadable, not JSON, not an object, another kind, or a format this
+    version does not read: a one-line VLPError naming the file and `rebuild`.
+    """
+    path = Path(path)
+    if kind not in KINDS:
+        raise ValueError(f"unknown manifest kind {kind!r} (kinds: {KINDS})")
+    fmts = (formats,) if isinstance(formats, int) else tuple(formats)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        if not required:
+            return None
+        raise VLPError(f"{path}: {missing or 'missing'}; {rebuild}") from None
+    except OSError as e:
+        raise VLPError(f"{path}: unreadable ({e}); {rebuild}") from None
+    try:
+        m = json.loads(text)
+    except ValueError as e:
+        raise VLPError(f"{path}: not valid JSON ({e}); {rebuild}") from None
+    if not isinstance(m, dict):
+        raise VLPError(f"{path}: not a manifest (a JSON {type(m).__name__}, expected an object); {rebuild}")
+    if m.get("kind", kind) != kind:
+        raise VLPError(f"{path}: a {m['kind']!r} manifest where a {kind!r} manifest belongs; {rebuild}")
+    if m.get("format") not in fmts:
+        reads = " or ".join(map(str, fmts))
+        raise VLPError(f"{path}: manifest format {m.get('format')!r}, this version reads format {reads}; {rebuild}")
+    return m
+
+
+def write_manifest(path: str | os.PathLike, manifest: dict[str, Any], kind: str, indent: int | None = 2) -> dict:
+    """Write `manifest` (with `kind` set) atomically: a temp file in the same folder, then `os.replace`.
+
+    The commit marker: call it after every file it lists is in place. -> the dict written."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown manifest kind {kind!r} (kinds: {KINDS})")
+    if "format" not in manifest:
+        raise ValueError("a manifest needs a 'format' version")
+    out = {"format": manifest["format"], "kind": kind, **{k: v for k, v in manifest.items() if k != "kind"}}
+    write_json_atomic(path, out, indent=indent)
+    return out

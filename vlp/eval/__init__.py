@@ -1,0 +1,1 @@
+"""Evaluation: planning metrics, curb and occupancy checks, reference baselines, plots and intervals."""

@@ -1,0 +1,342 @@
+"""Training configuration: dataclasses with commented defaults, presets as data, typed overrides.
+
+A resolved config is `Config(model=..., vlp=..., train=..., data=...)`. Presets
+(`vlp/model/presets/<name>.json`) list only the fields they change, nested by section:
+`{"model": {"bev_channels": 32}, "train": {"batch_size": 2}}`; a `train --config FILE` is any
+JSON file of the same shape, read by the same code (`read_config_file`). Command-line overrides
+are `section.field=value` strings (`--set model.bev_channels=64`), parsed as JSON when
+possible. Every value, whatever set it, is type-checked against the field's default and
+range-checked (`RANGES`); an unknown key or a bad value is a one-line `VLPError` naming its
+source (the preset, the file, `--set`) and the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from vlp.core.errors import VLPError
+
+PRESET_DIR = Path(__file__).parent / "presets"
+VLP_MODES = ("none", "slp", "alp", "alp,slp")
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+
+
+@dataclass
+class ModelConfig:
+    # camera input
+    image_h: int = 144  # rows of the resized camera image fed to the backbone
+    image_w: int = 256  # columns of the resized camera image (nuScenes is 1600x900)
+    # image backbone: a small CNN, random init; each stage halves the resolution
+    backbone_channels: tuple = (32, 64, 128)  # output channels of the stem + each stage
+    backbone_blocks: int = 1  # residual blocks per stage after its strided conv
+    image_channels: int = 64  # feature channels lifted into 3D per pixel
+    # Lift-Splat view transform
+    depth_min: float = 1.0  # metres along the optical axis, first depth bin centre
+    depth_max: float = 45.0  # metres, last depth bin centre
+    depth_bins: int = 44  # number of discrete depths per pixel
+    z_range: tuple = (-4.0, 4.0)  # metres (ego frame, up): frustum points outside are dropped
+    splat: str = "matmul"  # matmul: BEV = S @ features with S the per-batch (cell x pixel) depth-weight matrix (dense, fast on CPU/GPU matmul units); index_add: the outer product summed per cell (the reference; same numbers)
+    # BEV grid (vlp/core/grid.py convention) over VAD's range
+    x_range: tuple = (-30.0, 30.0)  # metres, forward
+    y_range: tuple = (-15.0, 15.0)  # metres, left
+    bev_h: int = 50  # rows along x
+    bev_w: int = 25  # columns along y
+    bev_channels: int = 64  # C of the BEV map (B, C, H, W)
+    bev_blocks: int = 2  # residual conv blocks in the BEV encoder
+    # perception: semantic occupancy, K = 5 classes (vehicle, pedestrian, divider, ped_crossing, boundary)
+    num_classes: int = 5
+    # planner
+    planner_layers: int = 2  # transformer decoder layers (ego query cross-attends BEV tokens)
+    planner_heads: int = 4  # attention heads (bev_channels must be divisible)
+    planner_ffn: int = 256  # hidden width of the decoder FFN
+    dropout: float = 0.0  # dropout in the planner decoder
+    # what the model sees besides the current cameras (the hosts' inputs). `regime_of` names the combination:
+    # camera-only when nothing derived from the ego poses reaches the model, else camera+ego (the default,
+    # as VAD / UniAD); `train --regime camera-only` turns the pose-derived inputs off together.
+    history: int = 1  # previous keyframes whose BEVs (computed without gradients, BN in eval mode, as VAD) are fused with the current BEV
+    align_history: bool = True  # splat each history frame into the *current* ego frame using the ego poses (camera+ego); off: each in its own ego frame
+    use_can_bus: bool = True  # CAN-bus MLP (samples.can_bus: speed, accelerations, yaw rate, pose delta; past only) added to every BEV cell (VAD/UniAD)
+    use_ego_status: bool = True  # ego status (vx, vy, ax, ay, yaw_rate, speed; past only) into the planner's ego query
+    use_ego_hist: bool = False  # VAD's optional past ego trajectory (the previous 4 keyframes' positions) into the ego query
+    bev_pos: bool = True  # a learned projection of the cells' sine positional encoding added to the lifted BEV (the features ALP pools know where they are)
+    fut_steps: int = 6  # future waypoints per command (3 s at 2 Hz)
+    num_commands: int = 3  # right, left, straight (VAD's order)
+
+
+REGIMES = {  # train --regime NAME sets these model fields together
+    "camera-only": {"align_history": False, "use_can_bus": False, "use_ego_status": False, "use_ego_hist": False},
+    "camera+ego": {"align_history": True, "use_can_bus": True, "use_ego_status": True},
+}
+
+
+def regime_of(m: "ModelConfig") -> str:
+    """camera-only when no input derived from the ego poses reaches the model at inference."""
+    posed = m.use_can_bus or m.use_ego_status or m.use_ego_hist or (m.history > 0 and m.align_history)
+    return "camera+ego" if posed else "camera-only"
+
+
+@dataclass
+class VLPConfig:
+    mode: str = "alp,slp"  # none | slp | alp | alp,slp
+    w_alp: float = 1.0  # weight of L_alp (the paper's w_enc)
+    w_slp: float = 1.0  # weight of L_slp
+    lane_width_m: float = 1.0  # width of a lane element's thin polyline mask for ALP
+    gather: bool = False  # all-gather contrastive features across DDP ranks for more negatives
+    negatives: int = 0  # K texts drawn from the text bank per step as extra ALP / SLP negatives (0: in-batch only)
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 12  # the cosine schedule spans all epochs; --max-steps only stops early
+    max_steps: int = 0  # stop after this many optimizer steps (0: run all epochs)
+    batch_size: int = 4  # samples per process per step
+    lr: float = 2e-4  # AdamW, the paper's
+    weight_decay: float = 0.01  # AdamW, the paper's
+    warmup_steps: int = 0  # linear warm-up before the cosine decay
+    min_lr_ratio: float = 0.01  # cosine decays to lr * min_lr_ratio
+    grad_clip: float = 35.0  # max global grad norm (VAD uses 35)
+    w_plan: float = 1.0  # weight of the planning L1 loss
+    w_occ: float = 1.0  # weight of the occupancy loss
+    focal_gamma: float = 2.0  # focal loss gamma for occupancy (0: plain BCE)
+    occ_pos_weight: float = 2.0  # extra weight on positive occupancy cells (sparse classes)
+    w_depth: float = 0.0  # weight of the training-only depth loss on the Lift-Splat bins from LIDAR_TOP points (vlp/model/depth.py); 0: off
+    seed: int = 0
+    num_workers: int = 0  # DataLoader workers (0: load in the training process)
+    threads: int = 0  # torch intra-op threads (0: torch's default; 1 is often faster on a busy shared machine)
+    log_every: int = 1  # write a metrics.jsonl row every N steps
+    val_every: int = 0  # a validation pass every N optimizer steps (0: off; the small / base presets: on): planning L2 and the losses over `val_samples` samples of data.val_split, no gradients, rows with "split": "val" in metrics.jsonl, the best val L2's checkpoint kept as checkpoints/best.pt
+    val_samples: int = 32  # the fixed val subset: this many samples of data.val_split, evenly spaced (all when the split has fewer)
+    tensorboard: bool = True  # also write every metrics.jsonl scalar (and the step time) to RUN/tb/ for TensorBoard (needs the tensorboard package; without it: one warning, metrics.jsonl only)
+    device: str = "cpu"  # cpu | cuda
+    precision: str = "auto"  # auto | fp32 | bf16 | fp16: autocast dtype for forward passes (auto: bf16 where the device runs it natively, else fp32; fp16 uses a GradScaler)
+    channels_last: bool = True  # convolutions in NHWC memory layout (faster with oneDNN on CPU and cuDNN on GPU)
+    compile: bool = False  # torch.compile the training step's forward (the small and base presets: on; ~25 % faster steps on CPU for a one-off ~20-90 s compile, cached on disk across runs; see docs/benchmarks.md)
+
+
+@dataclass
+class DataConfig:
+    dataroot: str = ""  # nuScenes-format dataroot (images)
+    work: str = ""  # WORK folder with tables/, prompts/, embeddings/
+    lm: str = "minilm"  # which LM's embedding cache to read (VLP only)
+    variant: str = "full"  # prompt variant
+    train_split: str = "train"  # split spec (data/splits.py): train, val, city:boston, train&city:boston, ...
+    val_split: str = "val"
+    skip_missing: bool = False  # drop samples with a missing image file (counted) instead of failing
+    cache_images: bool = True  # keep the rasterised GT (and, without image_cache, the decoded images) in memory after the first epoch (training process only: off when train.num_workers > 0)
+    image_cache: bool = True  # decode + resize every camera JPEG once into WORK/cache/images/ (content-addressed uint8 .npy shards, memory-mapped by every run and DataLoader worker)
+
+
+@dataclass
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    vlp: VLPConfig = field(default_factory=VLPConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @property
+    def use_alp(self) -> bool:
+        return "alp" in self.vlp.mode.split(",")
+
+    @property
+    def use_slp(self) -> bool:
+        return "slp" in self.vlp.mode.split(",")
+
+
+SECTIONS = {"model": ModelConfig, "vlp": VLPConfig, "train": TrainConfig, "data": DataConfig}
+
+
+# The allowed range of every numeric field: (lowest, highest or None, lowest excluded). Checked by
+# `validate` whatever set the value (preset, --config file, flag, --set, a saved config.json), as
+# cli.py's MINIMUM checks the options. A numeric field missing here is an error of the code
+# (tests/test_config.py checks that every one is listed).
+RANGES: dict[str, tuple[float, float | None, bool]] = {
+    "model.image_h": (1, None, False), "model.image_w": (1, None, False), "model.backbone_blocks": (0, None, False),
+    "model.image_channels": (1, None, False), "model.depth_min": (0, None, True), "model.depth_max": (0, None, True),
+    "model.depth_bins": (1, None, False), "model.bev_h": (1, None, False), "model.bev_w": (1, None, False),
+    "model.bev_channels": (1, None, False), "model.bev_blocks": (0, None, False), "model.num_classes": (1, None, False),
+    "model.planner_layers": (1, None, False), "model.planner_heads": (1, None, False), "model.planner_ffn": (1, None, False),
+    "model.dropout": (0, 1, False), "model.history": (0, None, False), "model.fut_steps": (1, None, False),
+    "model.num_commands": (1, None, False),
+    "vlp.w_alp": (0, None, False), "vlp.w_slp": (0, None, False), "vlp.lane_width_m": (0, None, True),
+    "vlp.negatives": (0, None, False),
+    "train.epochs": (1, None, False), "train.max_steps": (0, None, False), "train.batch_size": (1, None, False),
+    "train.lr": (0, None, True), "train.weight_decay": (0, None, False), "train.warmup_steps": (0, None, False),
+    "train.min_lr_ratio": (0, 1, False), "train.grad_clip": (0, None, True), "train.w_plan": (0, None, False),
+    "train.w_occ": (0, None, False), "train.focal_gamma": (0, None, False), "train.occ_pos_weight": (0, None, False),
+    "train.w_depth": (0, None, False), "train.seed": (0, None, False), "train.num_workers": (0, None, False),
+    "train.threads": (0, None, False), "train.log_every": (1, None, False), "train.val_every": (0, None, False),
+    "train.val_samples": (1, None, False),
+}
+
+
+def _range_text(lo: float, hi: float | None, open_lo: bool) -> str:
+    if hi is not None:
+        return f"in [{lo:g}, {hi:g}]"
+    return f"{'>' if open_lo else '>='} {lo:g}"
+
+
+def _coerce(key: str, value: Any, default: Any) -> Any:
+    """Type-check `value` against the field's default; tuples accept JSON lists."""
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        raise VLPError(f"config {key}: expected true/false, got {value!r}")
+    if isinstance(default, int):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise VLPError(f"config {key}: expected an integer, got {value!r}")
+    if isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise VLPError(f"config {key}: expected a number, got {value!r}")
+    if isinstance(default, tuple):
+        if isinstance(value, (list, tuple)) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            kind = type(default[0]) if default else float
+            return tuple(kind(v) for v in value)
+        raise VLPError(f"config {key}: expected a list of numbers, got {value!r}")
+    if isinstance(default, str):
+        if isinstance(value, str):
+            return value
+        raise VLPError(f"config {key}: expected a string, got {value!r}")
+    raise VLPError(f"config {key}: unsupported type")
+
+
+def _check_range(key: str, value: Any) -> None:
+    """A numeric field's value against RANGES (and finite): VLPError naming the key otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return
+    if value != value or value in (float("inf"), float("-inf")):
+        raise VLPError(f"config {key}: must be a finite number, got {value!r}")
+    if key not in RANGES:
+        return
+    lo, hi, open_lo = RANGES[key]
+    if value < lo or (open_lo and value == lo) or (hi is not None and value > hi):
+        raise VLPError(f"config {key}: must be {_range_text(lo, hi, open_lo)}, got {value!r}")
+
+
+def apply(cfg: Config, changes: dict, source: str = "override") -> Config:
+    """Apply nested `{"section": {"field": value}}` changes in place (type- and range-checked); return cfg.
+    `source` (a preset, a config file, `--set`, ...) starts every error message."""
+    for section, fields in changes.items():
+        if section not in SECTIONS:
+            raise VLPError(f"{source}: unknown config section {section!r}; sections: {', '.join(SECTIONS)}")
+        if not isinstance(fields, dict):
+            raise VLPError(f"{source}: config section {section!r} must be an object")
+        obj = getattr(cfg, section)
+        names = {f.name for f in dataclasses.fields(obj)}
+        for name, value in fields.items():
+            if name not in names:
+                raise VLPError(f"{source}: unknown config key {section}.{name}; keys of {section}: {', '.join(sorted(names))}")
+            key = f"{section}.{name}"
+            try:
+                value = _coerce(key, value, getattr(obj, name))
+            except VLPError as e:
+                raise VLPError(f"{source}: {e}") from None
+            setattr(obj, name, value)
+    try:
+        validate(cfg)
+    except VLPError as e:
+        raise VLPError(f"{source}: {e}") from None
+    return cfg
+
+
+def parse_set(items: list[str]) -> dict:
+    """`["model.bev_channels=64", "vlp.mode=alp"]` -> nested changes (values parsed as JSON, else str)."""
+    out: dict = {}
+    for item in items or []:
+        if "=" not in item:
+            raise VLPError(f"--set {item!r}: expected section.key=value")
+        key, raw = item.split("=", 1)
+        if key.count(".") != 1:
+            raise VLPError(f"--set {item!r}: the key must be section.field, e.g. model.bev_channels")
+        section, name = key.split(".")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out.setdefault(section, {})[name] = value
+    return out
+
+
+def read_config_file(path: str | Path) -> dict:
+    """A JSON file of config changes, nested as the presets are (`{"model": {...}, "train": {...}}`,
+    listing only what it changes; `_`-prefixed keys such as `"_comment"` are notes). The one reader of
+    presets and `train --config` files: keys and types are checked when the changes are applied."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise VLPError(f"config file {path} does not exist") from None
+    except IsADirectoryError:
+        raise VLPError(f"config file {path} is a folder, not a JSON file") from None
+    except UnicodeDecodeError:
+        raise VLPError(f"config file {path} is not UTF-8 text") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise VLPError(f"config file {path} is not valid JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise VLPError(f"config file {path}: expected a JSON object of sections (model, vlp, train, data), "
+                       f"got {type(data).__name__}")
+    return {k: v for k, v in data.items() if not k.startswith("_")}
+
+
+def load_preset(name: str) -> dict:
+    path = PRESET_DIR / f"{name}.json"
+    if not path.exists():
+        known = sorted(p.stem for p in PRESET_DIR.glob("*.json"))
+        raise VLPError(f"unknown preset {name!r} (no {path}); presets: {', '.join(known)}")
+    return read_config_file(path)
+
+
+def config_file_source(path: str | Path) -> dict:
+    """What a run records about its `--config` file: `{"path": absolute path, "sha256": hex}`."""
+    from vlp.core.fileio import sha256_file
+
+    p = Path(path).resolve()
+    return {"path": str(p), "sha256": sha256_file(p)}
+
+
+def build(preset: str | None = None, changes: dict | None = None, set_items: list[str] | None = None,
+          config_file: str | Path | None = None) -> Config:
+    """Defaults <- preset file <- `config_file` (train --config) <- explicit changes (CLI flags) <- `--set` items."""
+    cfg = Config()
+    if preset:
+        apply(cfg, load_preset(preset), source=f"preset {preset}")
+    if config_file:
+        apply(cfg, read_config_file(config_file), source=f"config file {config_file}")
+    if changes:
+        apply(cfg, changes, source="option")
+    if set_items:
+        apply(cfg, parse_set(set_items), source="--set")
+    return cfg
+
+
+def from_dict(d: dict) -> Config:
+    """Rebuild a Config from `Config.to_dict()` (e.g. RUN/config.json); unknown keys are errors."""
+    return apply(Config(), {k: v for k, v in d.items() if k in SECTIONS}, source="config.json")
+
+
+def validate(cfg: Config) -> None:
+    for section in SECTIONS:  # every numeric field in its range (RANGES), whoever set it; first, so the
+        for f in dataclasses.fields(getattr(cfg, section)):  # checks below see no zero divisor
+            _check_range(f"{section}.{f.name}", getattr(getattr(cfg, section), f.name))
+    if cfg.vlp.mode not in VLP_MODES:
+        raise VLPError(f"config vlp.mode: {cfg.vlp.mode!r} is not one of {', '.join(VLP_MODES)}")
+    m = cfg.model
+    if m.bev_channels % m.planner_heads:
+        raise VLPError(f"config model.bev_channels={m.bev_channels} is not divisible by model.planner_heads={m.planner_heads}")
+    if m.depth_max <= m.depth_min:  # (depth_bins >= 1: RANGES)
+        raise VLPError("config model.depth_*: need depth_bins >= 1 and depth_max > depth_min")
+    if cfg.train.device not in ("cpu", "cuda"):
+        raise VLPError(f"config train.device: {cfg.train.device!r} is not cpu or cuda")
+    if cfg.train.precision not in PRECISIONS:
+        raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
+    if m.splat not in ("matmul", "index_add"):
+        raise VLPError(f"config model.splat: {m.splat!r} is not matmul or index_add")

@@ -1,0 +1,532 @@
+"""The training loop: planning + occupancy losses, plus ALP / SLP from the embedding cache.
+
+`train(cfg, out_dir, resume=False)` writes
+  RUN/config.json       the full resolved config (+ "_run": LM dim, world size, dataset sizes, and where
+                        the config came from: preset, --config file path + sha256, --set items)
+  RUN/metrics.jsonl     one row per logged step: step, epoch, lr, loss terms, samples/s; with
+                        train.val_every > 0 also one row per validation pass, marked "split": "val"
+                        (planning L2 and the losses over a fixed subset of data.val_split)
+  RUN/tb/               the same scalars (and the step time) as TensorBoard events (train.tensorboard)
+  RUN/checkpoints/last.pt and epoch-NNN.pt (atomic; model/losses/optimizer/scheduler/rng/step/config),
+                        best.pt: the step with the lowest val L2 so far (train.val_every > 0)
+The LM never runs: `vlp.core.bank.TextBank` loads the cached embeddings once and each step indexes
+them with the batch's integer rows. Data order is a function of (seed, epoch) only, and the
+checkpoint holds every RNG state, so `resume=True` continues with the very step an
+uninterrupted run would take. Multi-process data parallel: run under
+`torchrun --nproc_per_node=N cli.py train ...` (gloo on CPU, NCCL on CUDA).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from vlp.core.errors import VLPError
+from vlp.core.fileio import write_bytes_atomic, write_json_atomic
+from vlp.model.config import Config, from_dict
+from vlp.core.log import get_logger
+from vlp.train.monitor import VAL_SEED_OFFSET, open_tensorboard, tb_scalars, val_pass, val_subset
+from vlp.core.log import progress as progress_bar
+from vlp.model.model import DrivingModel, count_params, select_command
+
+CKPT_FORMAT = 1
+log = get_logger(__name__)
+
+
+# ---------------------------------------------------------------------- distributed
+class Dist:
+    """Rank / world size from torchrun's environment; a no-op single process otherwise."""
+
+    def __init__(self, device: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.enabled = self.world > 1
+        if device == "cuda":
+            if not torch.cuda.is_available():
+                raise VLPError("--device cuda: no CUDA device is available")
+            torch.cuda.set_device(self.local_rank)
+            self.device = torch.device("cuda", self.local_rank)
+        else:
+            self.device = torch.device("cpu")
+        if self.enabled and not torch.distributed.is_initialized():
+            torch.distributed.init_process_group(backend="nccl" if device == "cuda" else "gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def all_true(self, flag: bool) -> bool:
+        if not self.enabled:
+            return flag
+        t = torch.tensor([1.0 if flag else 0.0], device=self.device)
+        torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.MIN)
+        return bool(t.item() > 0)
+
+    def mean_of(self, values: dict) -> dict:
+        """{name: scalar tensor} -> {name: float}, averaged over ranks (for logging)."""
+        keys = list(values)  # the same order on every rank
+        t = torch.stack([values[k].float().reshape(()) for k in keys]).to(self.device)
+        if self.enabled:
+            torch.distributed.all_reduce(t)
+            t = t / self.world
+        return dict(zip(keys, t.tolist()))
+
+    def barrier(self):
+        if self.enabled:
+            torch.distributed.barrier()
+
+    def close(self):
+        if self.enabled and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+# ---------------------------------------------------------------------- losses
+def planning_loss(traj_all, command, gt, mask):
+    """L1 on the GT command's 6 waypoints over valid steps. traj_all (B,3,6,2), gt (B,6,2), mask (B,6)."""
+    pred = select_command(traj_all, command).float()  # (B, 6, 2)
+    m = mask.float()[..., None]  # (B, 6, 1)
+    return ((pred - gt).abs() * m).sum() / (m.sum() * 2).clamp(min=1.0)
+
+
+def occupancy_loss(logits, target, gamma: float, pos_weight: float):
+    """Focal BCE (gamma 0: plain BCE) over (B, K, H, W) occupancy logits, positives up-weighted."""
+    t = target.float()
+    bce = F.binary_cross_entropy_with_logits(logits.float(), t, reduction="none")  # (B, K, H, W) in float32
+    if gamma > 0:
+        p_t = torch.exp(-bce)
+        bce = (1 - p_t) ** gamma * bce
+    w = 1.0 + (pos_weight - 1.0) * t
+    return (w * bce).mean()
+
+
+class TrainModule(nn.Module):
+    """The driving model plus the training-only VLP losses (adapters + logit scales)."""
+
+    def __init__(self, cfg: Config, text_dim: int | None):
+        super().__init__()
+        self.cfg = cfg
+        self.model = DrivingModel(cfg.model)
+        c = cfg.model.bev_channels
+        self.alp = self.slp = None
+        self.neg_pools: dict = {}  # {"alp" | "slp": (R,) bank rows} for vlp.negatives (set by train())
+        if cfg.use_alp or cfg.use_slp:
+            from vlp.core.losses import ALPLoss, SLPLoss
+
+            if cfg.use_alp:
+                self.alp = ALPLoss(text_dim, c)
+            if cfg.use_slp:
+                self.slp = SLPLoss(text_dim, c)
+
+    def forward(self, batch: dict, bank_emb: torch.Tensor | None, gather: bool = False, text: dict | None = None) -> dict:
+        """Loss dict. Text embeddings are `bank_emb[rows]` (the cache lookup), or given in `text`
+        ({"alp": (M, D), "slp": (B, D)}, e.g. from an LM run live, as bench/bench_vlp_step.py does)."""
+        cfg = self.cfg
+        out = self.model(batch)
+        losses = {
+            "loss_plan": planning_loss(out["traj"], batch["command"], batch["traj"], batch["traj_mask"]),
+            "loss_occ": occupancy_loss(out["occ_logits"], batch["occ"], cfg.train.focal_gamma, cfg.train.occ_pos_weight),
+        }
+        total = cfg.train.w_plan * losses["loss_plan"] + cfg.train.w_occ * losses["loss_occ"]
+        if cfg.train.w_depth > 0:
+            from vlp.model.depth import depth_loss
+
+            losses["loss_depth"] = depth_loss(out["depth_logits"], batch["depth"])
+            total = total + cfg.train.w_depth * losses["loss_depth"]
+        if self.alp is not None:
+            rows = batch["alp_rows"]  # (M,)
+            text_a = bank_emb[rows].float() if text is None else text["alp"]  # (M, D) the cache lookup
+            bev, masks, bidx = out["bev"], batch["alp_masks"], batch["alp_batch"]
+            neg = self._negatives("alp", rows, bank_emb)  # (K,) bank rows or None
+            # the loss all-gathers over the ranks itself when `gather` (vlp.core.losses)
+            la = self.alp(bev, masks, bidx, text_a, rows, *(() if neg is None else (bank_emb[neg].float(), neg)), gather=gather)
+            losses["loss_alp"] = la["loss_alp"]
+            losses["alp_acc"] = la.get("alp_acc", torch.tensor(float("nan")))
+            total = total + cfg.vlp.w_alp * la["loss_alp"]
+        if self.slp is not None:
+            rows = batch["slp_rows"]  # (B,)
+            text_s = bank_emb[rows].float() if text is None else text["slp"]  # (B, D)
+            ego = out["ego_feat"]
+            neg = self._negatives("slp", rows, bank_emb)  # (K,) bank rows or None
+            ls = self.slp(ego, text_s, rows, *(() if neg is None else (bank_emb[neg].float(), neg)), gather=gather)
+            losses["loss_slp"] = ls["loss_slp"]
+            losses["slp_acc"] = ls.get("slp_acc", torch.tensor(float("nan")))
+            total = total + cfg.vlp.w_slp * ls["loss_slp"]
+        losses["loss"] = total
+        return losses
+
+    def _negatives(self, paradigm: str, rows, bank_emb):
+        """vlp.negatives bank rows of `paradigm` not among the batch's `rows` (None when off)."""
+        k = self.cfg.vlp.negatives
+        if not k or bank_emb is None:
+            return None
+        from vlp.core.bank import sample_negatives
+
+        return sample_negatives(self.neg_pools[paradigm], rows, k)
+
+
+def make_adamw(groups, lr: float, fused: bool = True) -> torch.optim.AdamW:
+    """AdamW, fused into one kernel per step where torch supports it for these parameters (CPU since
+    torch 2.4, CUDA), else the per-parameter loop."""
+    if fused:
+        try:
+            return torch.optim.AdamW(groups, lr=lr, fused=True)
+        except (RuntimeError, TypeError, ValueError):
+            pass
+    return torch.optim.AdamW(groups, lr=lr)
+
+
+# ---------------------------------------------------------------------- schedule / rng
+def cosine_lambda(total: int, warmup: int, min_ratio: float):
+    def f(step: int) -> float:
+        if warmup and step < warmup:
+            return (step + 1) / warmup
+        p = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * p))
+
+    return f
+
+
+def rng_state() -> dict:
+    s = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        s["cuda"] = torch.cuda.get_rng_state_all()
+    return s
+
+
+def set_rng_state(s: dict) -> None:
+    random.setstate(s["python"])
+    np.random.set_state(s["numpy"])
+    torch.set_rng_state(s["torch"])
+    if "cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+def seed_all(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def epoch_batches(n: int, batch_size: int, epoch: int, seed: int, world: int, rank: int) -> list[list[int]]:
+    """This rank's batches for `epoch`: a (seed, epoch) permutation split across ranks; last partial batch dropped."""
+    g = torch.Generator().manual_seed(seed * 100003 + epoch)
+    perm = torch.randperm(n, generator=g).tolist()
+    per_rank = n // world
+    mine = perm[rank * per_rank : (rank + 1) * per_rank]
+    nb = len(mine) // batch_size
+    return [mine[i * batch_size : (i + 1) * batch_size] for i in range(nb)]
+
+
+# ---------------------------------------------------------------------- checkpoints
+def ckpt_dir(run: Path) -> Path:
+    return Path(run) / "checkpoints"
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """`torch.save(state)`, sealed with its sha256 (vlp/core/sealed.py), written atomically."""
+    import io
+
+    from vlp.core.sealed import seal
+
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    write_bytes_atomic(path, seal(buf.getvalue()))
+
+
+def checkpoint_repair(path: Path) -> str:
+    """What to do about a damaged checkpoint: the newest epoch checkpoint beside it, or retraining."""
+    path = Path(path)
+    older = sorted(p for p in path.parent.glob("epoch-*.pt") if p != path)
+    run = path.parent.parent
+    retrain = f"retrain into a new folder: python cli.py train ... --out NEW_RUN (config: {run / 'config.json'})"
+    if older and path.name == "last.pt":
+        return f"restore an earlier checkpoint (cp {older[-1]} {path}, then train --resume) or {retrain}"
+    return retrain
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint, its sha256 checked first (VLPError naming the file and the repair otherwise)."""
+    import io
+
+    from vlp.core.sealed import unseal
+
+    path = Path(path)
+    if not path.exists():
+        raise VLPError(f"no checkpoint at {path}")
+    data = unseal(path, checkpoint_repair(path))
+    try:
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - verified bytes that still do not load: another torch version?
+        raise VLPError(f"cannot read checkpoint {path}: {e}") from None
+
+
+def _trim_metrics(path: Path, step: int) -> None:
+    """On resume, drop metrics rows past the checkpoint's step (they will be redone)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
+    write_bytes_atomic(path, ("\n".join(keep) + "\n").encode() if keep else b"")
+
+
+def kept_note(run: Path) -> str:
+    have = ckpt_dir(run) / "last.pt"
+    if not have.exists():
+        return "no checkpoint had been written yet"
+    try:
+        step = load_checkpoint(have)["step"]
+    except VLPError as e:
+        return f"the last checkpoint does not load either: {e}"
+    return f"last good checkpoint {have} (step {step}) kept; continue with --resume"
+
+
+# ---------------------------------------------------------------------- main loop
+def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True,
+          verify_cache: bool = True, source: dict | None = None) -> dict:
+    """Train; return a summary dict (steps, last losses, checkpoint path, best val). `verify_cache=False`
+    skips the sha256 check of the embedding shards (never the default). `source`: where the config came
+    from (`{"preset", "config_file": {"path", "sha256"} | None, "set"}`), recorded in config.json's
+    `_run` (on resume, the saved one is kept)."""
+    from torch.utils.data import DataLoader
+
+    from vlp.model.data import DrivingDataset, collate, to_device
+
+    run = Path(out_dir)
+    if cfg.train.threads > 0:
+        torch.set_num_threads(cfg.train.threads)
+    dist = Dist(cfg.train.device)
+    ckpt = None
+    if resume:
+        ckpt = load_checkpoint(ckpt_dir(run) / "last.pt")
+    elif (ckpt_dir(run) / "last.pt").exists():
+        raise VLPError(f"{run} already holds a run (checkpoints/last.pt); pass --resume to continue it or choose another --out")
+
+    bank = None
+    text_dim = None
+    if cfg.use_alp or cfg.use_slp:
+        from vlp.core.bank import TextBank
+
+        bank = TextBank.load(cfg.data.work, cfg.data.lm, variant=cfg.data.variant, progress=progress and dist.main,
+                              verify_sha256=verify_cache)
+        text_dim = int(bank.dim)
+    if ckpt is not None:
+        saved_dim, saved_lm = ckpt.get("text_dim"), ckpt["config"]["data"]["lm"]
+        if (saved_dim or None) != (text_dim or None):
+            raise VLPError(f"--resume: LM {cfg.data.lm!r} gives {text_dim}-d embeddings but checkpoint "
+                           f"{ckpt_dir(run) / 'last.pt'} was trained with {saved_lm!r} ({saved_dim}-d)")
+
+    seed_all(cfg.train.seed)
+    dataset = DrivingDataset(cfg, cfg.data.train_split, bank=bank, verbose=dist.main)
+    dataset.cache_enabled = cfg.data.cache_images and cfg.train.num_workers == 0
+    per_step = cfg.train.batch_size * dist.world
+    spe = len(dataset) // per_step
+    if spe == 0:
+        raise VLPError(f"split {cfg.data.train_split!r} has {len(dataset)} samples, fewer than one step "
+                       f"(batch size {cfg.train.batch_size} x {dist.world} processes)")
+    total_steps = cfg.train.epochs * spe
+    stop_at = min(total_steps, cfg.train.max_steps) if cfg.train.max_steps > 0 else total_steps
+    val_every = cfg.train.val_every
+    val_ds, val_idx = val_subset(cfg, bank) if val_every > 0 else (None, [])
+
+    from vlp.model import precision as P
+
+    module = TrainModule(cfg, text_dim).to(dist.device)
+    if cfg.train.channels_last:
+        module.model.channels_last()
+    prec = P.resolve(cfg.train.precision, dist.device)
+    scaler = P.grad_scaler(prec, dist.device)
+    bank_emb = bank.emb.to(dist.device) if bank is not None else None
+    if bank is not None and cfg.vlp.negatives:
+        module.neg_pools = {p: torch.from_numpy(bank.paradigm_rows(p)).to(dist.device) for p in ("alp", "slp")}
+    params = [p for p in module.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    opt = make_adamw([{"params": decay, "weight_decay": cfg.train.weight_decay},
+                      {"params": no_decay, "weight_decay": 0.0}], lr=cfg.train.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_lambda(total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
+    step = 0
+    best_val = None  # {"step", "l2"} of checkpoints/best.pt
+    if ckpt is not None:
+        module.model.load_state_dict(ckpt["model"])
+        for name in ("alp", "slp"):
+            part = getattr(module, name)
+            if part is not None:
+                part.load_state_dict(ckpt["losses"][name])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        if "scaler" in ckpt and scaler.is_enabled():
+            scaler.load_state_dict(ckpt["scaler"])
+        step = int(ckpt["step"])
+        best_val = ckpt.get("best_val")
+        set_rng_state(ckpt["rng"][min(dist.rank, len(ckpt["rng"]) - 1)])
+    net = module
+    if dist.enabled:
+        net = nn.parallel.DistributedDataParallel(module, device_ids=[dist.local_rank] if dist.device.type == "cuda" else None)
+    if cfg.train.compile:  # after DDP, as torch recommends; the weights stay `module`'s (checkpoints unchanged)
+        net = torch.compile(net)
+    gather = bool(cfg.vlp.gather and dist.enabled)
+
+    metrics_path = run / "metrics.jsonl"
+    writer = None
+    if dist.main:
+        run.mkdir(parents=True, exist_ok=True)
+        if source is None and resume:  # keep where the run's config came from
+            source = {k: v for k, v in _saved_run_info(run).items() if k in ("preset", "config_file", "set")}
+        doc = cfg.to_dict()
+        doc["_run"] = {"text_dim": text_dim, "world_size": dist.world, "train_samples": len(dataset),
+                       "steps_per_epoch": spe, "total_steps": total_steps, "n_params": count_params(module.model),
+                       "skipped_missing_images": dataset.n_skipped, "precision": prec,
+                       "val_samples": len(val_idx), **(source or {})}
+        write_json_atomic(run / "config.json", doc)
+        if resume:
+            _trim_metrics(metrics_path, step)
+        elif metrics_path.exists():
+            metrics_path.unlink()
+        if not resume and (run / "tb").exists():  # a killed earlier attempt's events
+            shutil.rmtree(run / "tb")
+        if cfg.train.tensorboard:
+            writer = open_tensorboard(run, purge_step=step if resume else None)
+        log.info(f"train: {len(dataset)} samples ({cfg.data.train_split}), {spe} steps/epoch x {cfg.train.epochs} epochs"
+                 f"{f', stopping at step {stop_at}' if stop_at < total_steps else ''}; vlp={cfg.vlp.mode}; "
+                 f"{count_params(module.model):,} model params; {dist.world} process(es) on {dist.device}, precision {prec}"
+                 f"{', channels-last' if cfg.train.channels_last else ''}"
+                 f"{f'; val pass every {val_every} steps on {len(val_idx)} samples ({cfg.data.val_split})' if val_every else ''}")
+
+    def make_state(epoch_done: bool) -> dict:
+        rngs = [rng_state()]
+        if dist.enabled:
+            allr = [None] * dist.world
+            torch.distributed.all_gather_object(allr, rngs[0])
+            rngs = allr
+        return {"format": CKPT_FORMAT, "model": module.model.state_dict(),
+                "losses": {n: getattr(module, n).state_dict() for n in ("alp", "slp") if getattr(module, n) is not None},
+                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
+                "rng": rngs, "step": step, "precision": prec, "best_val": best_val,
+                "config": cfg.to_dict(), "text_dim": text_dim, "lm": cfg.data.lm if bank is not None else None,
+                "world_size": dist.world, "n_params": count_params(module.model)}
+
+    def log_row(tag: str, row: dict, **tb_only) -> None:
+        """One metrics.jsonl line (NaN as null: strict JSON) and its TensorBoard scalars under `tag`
+        (plus `tb_only`, e.g. the step time); rank 0 calls it."""
+        row = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        tb_scalars(writer, tag, row | tb_only, step)
+
+    def validate_now(epoch: int) -> None:
+        """The val pass (on every rank: the same subset and weights, so the same numbers and no collective
+        of one rank alone); rank 0 writes the row and, on a new best val L2, checkpoints/best.pt."""
+        nonlocal best_val
+        t0 = time.perf_counter()
+        vals = val_pass(module, val_ds, val_idx, cfg.train.batch_size, bank_emb, prec, dist.device,
+                        seed=cfg.train.seed + VAL_SEED_OFFSET)
+        l2 = vals["l2"]  # NaN when the subset has no valid future step: never the best
+        better = dist.all_true(l2 == l2 and (best_val is None or l2 < best_val["l2"]))  # one decision on all ranks
+        if better:
+            best_val = {"step": step, "l2": l2}
+        state = make_state(False) if better else None  # all ranks: make_state gathers the RNG states
+        if dist.main:
+            log_row("val", {"step": step, "epoch": epoch + 1, "split": "val", "samples": len(val_idx), **vals,
+                            "best": better, "val_s": time.perf_counter() - t0})
+            if better:
+                save_checkpoint(ckpt_dir(run) / "best.pt", state)
+            bar.write(f"val step {step}: l2 {vals['l2']:.3f} m, loss {vals.get('loss', float('nan')):.3f}"
+                      f"{' (best)' if better else ''}", file=sys.stderr)
+        dist.barrier()
+
+    def checkpoint(epoch: int | None) -> None:
+        state = make_state(epoch is not None)
+        if dist.main:
+            d = ckpt_dir(run)
+            if epoch is not None:
+                save_checkpoint(d / f"epoch-{epoch + 1:03d}.pt", state)
+            save_checkpoint(d / "last.pt", state)
+        dist.barrier()
+
+    bar = progress_bar(total=stop_at, initial=step, disable=not (progress and dist.main), desc="train", unit="step",
+                       logger=log)
+    last_losses: dict = {}
+    t_last = time.perf_counter()
+    module.train()
+    try:
+        while step < stop_at:
+            epoch, start = divmod(step, spe)
+            batches = epoch_batches(len(dataset), cfg.train.batch_size, epoch, cfg.train.seed, dist.world, dist.rank)[start:]
+            # its own generator: creating a DataLoader must not draw from the global RNG (resume exactness)
+            loader = DataLoader(dataset, batch_sampler=batches, collate_fn=collate, num_workers=cfg.train.num_workers,
+                                pin_memory=dist.device.type == "cuda",
+                                generator=torch.Generator().manual_seed(cfg.train.seed * 100003 + epoch))
+            for batch in loader:
+                batch = to_device(batch, dist.device)
+                with P.autocast(prec, dist.device):
+                    losses = net(batch, bank_emb, gather)
+                loss = losses["loss"]
+                if not dist.all_true(bool(torch.isfinite(loss).item())):
+                    terms = ", ".join(f"{k}={v.item():.4g}" for k, v in losses.items() if k.startswith("loss"))
+                    raise VLPError(f"loss is not finite at step {step + 1} ({terms}); training stopped, {kept_note(run)}")
+                opt.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                scaler.unscale_(opt)  # fp16: clip and check the true gradients (a no-op otherwise)
+                gnorm = torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.train.grad_clip)
+                if not torch.isfinite(gnorm) and not scaler.is_enabled():  # the same on every rank (all-reduced)
+                    raise VLPError(f"gradient norm is not finite at step {step + 1} (loss {loss.item():.4g}); "
+                                   f"training stopped before the update, {kept_note(run)}")
+                scaler.step(opt)  # fp16: skips the update (and lowers the scale) on an inf/nan gradient
+                scaler.update()
+                sched.step()
+                step += 1
+                now = time.perf_counter()
+                step_s = now - t_last
+                rate = per_step / max(step_s, 1e-9)
+                t_last = now
+                last_losses = dist.mean_of({k: v.detach() for k, v in losses.items()})  # logged: the mean over ranks
+                if dist.main:
+                    bar.update(1)
+                    shown = {k.replace("loss_", ""): f"{v:.3f}" for k, v in last_losses.items() if k.startswith("loss")}
+                    bar.set_postfix(shown | {"smp/s": f"{rate:.1f}"})
+                    if step % cfg.train.log_every == 0 or step == stop_at:
+                        log_row("train", {"step": step, "epoch": epoch + 1, "lr": sched.get_last_lr()[0], **last_losses,
+                                          "grad_norm": float(gnorm), "samples_per_s": rate}, step_time_s=step_s)
+                if val_every and step % val_every == 0:
+                    validate_now(epoch)
+                    t_last = time.perf_counter()  # the next step's time and samples/s exclude the val pass
+                if step >= stop_at or step % spe == 0:
+                    break
+            if step % spe == 0:
+                checkpoint(step // spe - 1)
+            elif step >= stop_at:
+                checkpoint(None)
+            if writer is not None:
+                writer.flush()
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+        dist.close()
+    return {"step": step, "total_steps": total_steps, "losses": last_losses, "checkpoint": str(ckpt_dir(run) / "last.pt"),
+            "best_val": best_val}
+
+
+def _saved_run_info(run: Path) -> dict:
+    """The `_run` block of an existing RUN/config.json ({} when there is none or it does not parse)."""
+    try:
+        return json.loads((Path(run) / "config.json").read_text()).get("_run") or {}
+    except (OSError, ValueError, AttributeError):
+        return {}
+
+
+def load_run_config(run: str | os.PathLike) -> Config:
+    path = Path(run) / "config.json"
+    if not path.exists():
+        raise VLPError(f"no run at {run} (missing {path})")
+    return from_dict(json.loads(path.read_text()))
