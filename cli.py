@@ -18,6 +18,8 @@ import argparse
 import errno
 import importlib
 import sys
+from vlp.core.errors import VLPError
+from vlp.core.log import setup_logging
 
 # name -> (module, one-line help). Order is the order `--help` lists them.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -125,8 +127,6 @@ def main(argv: list[str] | None = None) -> int:
     check_numeric_options(parser)
     args = parser.parse_args(rest)
     verbosity += getattr(args, "_verbose", 0) - getattr(args, "_quiet", 0)
-    from vlp.core.errors import VLPError
-    from vlp.core.log import setup_logging
 
     try:
         setup_logging(max(-1, verbosity))  # to sys.stderr as it is at each write

@@ -36,6 +36,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from data.geometry import matrix_yaw, wrap_angle
 
 CAN_BUS_FIELDS = ("speed", "ax", "ay", "yaw_rate", "dx", "dy", "dyaw", "vx", "vy")
 EGO_STATUS_FIELDS = ("vx", "vy", "ax", "ay", "yaw_rate", "speed")
@@ -77,8 +78,6 @@ def past_ego_motion(t: np.ndarray, R: np.ndarray, ts: np.ndarray, scene: np.ndar
     """Keyframes: global translation t `(S, 3)`, rotation R `(S, 3, 3)`, pose time ts `(S,)` (int us),
     scene id `(S,)`, prev `(S,)` (row of the previous keyframe, -1 at a scene start). Sweeps: the
     same for the extra past poses (any number, any order, possibly 0). -> EgoMotion."""
-    from data.geometry import matrix_yaw, wrap_angle
-
     s = len(t)
     ts = np.asarray(ts, np.int64)
     pool_t = np.concatenate([t, sweep_t.reshape(-1, 3)])

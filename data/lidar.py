@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from vlp.core.errors import VLPError
+from data.geometry import apply_transform
 
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring")  # per point, float32
 NEAR_DEPTH = 0.1  # m: points closer to a camera's optical centre than this are not projected
@@ -56,8 +57,6 @@ def pcd_bin_bytes(points: np.ndarray) -> bytes:
 
 def points_to_ego(points: np.ndarray, lidar2ego: np.ndarray) -> np.ndarray:
     """Lidar-frame points `(P, >=3)` -> `(P, 3)` in the ego frame of the row-major 4x4 `lidar2ego`."""
-    from data.geometry import apply_transform
-
     return apply_transform(np.asarray(lidar2ego, dtype=np.float64).reshape(4, 4), np.asarray(points)[:, :3])
 
 

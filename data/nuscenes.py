@@ -24,6 +24,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from vlp.core.errors import VLPError
+from vlp.core.log import progress as progress_bar
 
 # The 13 tables of a nuScenes release (docs/schema_nuscenes.md).
 TABLES: tuple[str, ...] = (
@@ -336,8 +337,6 @@ def load(dataroot: str | os.PathLike, version: str | None = None, progress: bool
     calibrated_sensor -> sensor, so both are parsed first when they are loaded; without them
     every sweep is dropped.
     """
-    from vlp.core.log import progress as progress_bar
-
     root = Path(dataroot)
     version = resolve_version(root, version)
     vdir = root / version

@@ -34,6 +34,12 @@ import numpy as np
 
 from vlp.core.errors import VLPError
 from data.io import atomic_path, write_bytes_atomic, write_json_atomic
+from data.synth_map import build_city
+from data.synth_sim import SimConfig, simulate_scene
+from data.synth_render import SceneRenderer, light_boxes, sim_boxes
+from vlp.core.log import progress as progress_bar
+from data.lidar import pcd_bin_bytes
+from data.synth_lidar import cast
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
           "sample_annotation", "sample_data", "scene", "sensor", "visibility")
@@ -276,8 +282,6 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
                       lidar=images if lidar is None else bool(lidar),
                       image_size=tuple(image_size), version=version, val_scenes=val_scenes)
     _check_args(cfg)
-    from data.synth_map import build_city
-    from data.synth_sim import SimConfig, simulate_scene
 
     out = Path(out)
     vdir = out / cfg.version
@@ -290,7 +294,6 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
     sim_cfg = SimConfig()
     renderers = {}
     if cfg.images:
-        from data.synth_render import SceneRenderer
         renderers = {loc: SceneRenderer(cm, rig, cfg.image_size) for loc, cm in maps.items()}
     sensor_tok = {ch: _fixed_token("sensor", ch) for ch in ["LIDAR_TOP", *CAMERAS]}
     cat_tok = {name: _fixed_token("category", name) for name in CATEGORIES}
@@ -304,11 +307,8 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
     n_samples = n_anns = 0
     timings = {"sim": 0.0, "tables": 0.0, "render": 0.0, "lidar": 0.0}
     if cfg.lidar:
-        from data.synth_render import light_boxes
         solid = {loc: light_boxes(cm)[:3] for loc, cm in maps.items()}  # what the lidar sees besides the objects
     per_scene = []  # seconds per scene (sim + tables + images)
-
-    from vlp.core.log import progress as progress_bar
 
     it = progress_bar(range(cfg.scenes), desc="synth scenes", unit="scene", disable=not progress)
     import time
@@ -472,10 +472,6 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
 
 def _write_lidar(out: Path, sim, solid: tuple, files: list, poses: list) -> None:
     """One ray-cast LIDAR_TOP sweep per keyframe: the objects present then and the static solids."""
-    from data.lidar import pcd_bin_bytes
-    from data.synth_lidar import cast
-    from data.synth_render import sim_boxes
-
     (lt, lyaw), (s_c, s_s, s_y) = LIDAR, solid
     for k, (fn, (x, y, yaw)) in enumerate(zip(files, poses)):
         c, s = math.cos(yaw), math.sin(yaw)

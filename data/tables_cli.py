@@ -4,6 +4,8 @@ Derives WORK/tables/{samples,agents,lanes,cameras}.parquet (+ manifest.json, wri
 from a nuScenes-format dataroot. A rerun with unchanged inputs is a no-op that says so.
 """
 from __future__ import annotations
+from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M, parse_range
+from vlp.core.errors import VLPError
 
 
 def add_arguments(parser) -> None:
@@ -21,8 +23,6 @@ def add_arguments(parser) -> None:
 
 def add_range_arguments(parser) -> None:
     """`--x-range` / `--y-range`: the range agents get `in_range` (and prompts) and lanes are clipped to."""
-    from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
-
     for axis, (lo, hi) in (("x", AGENT_X_RANGE_M), ("y", AGENT_Y_RANGE_M)):
         parser.add_argument(f"--{axis}-range", default=None, metavar="A,B",
                             help=f"metres along {axis} ({'forward' if axis == 'x' else 'left'}) in the ego frame that "
@@ -36,8 +36,6 @@ def tables_config(args):
     WORK were built with (so a later `build-prompts` does not rebuild them at the default range),
     else the default."""
     from data.tables import TablesConfig, built_range, read_manifest
-    from vlp.core.contracts import parse_range
-    from vlp.core.errors import VLPError
 
     try:
         built = read_manifest(args.work)

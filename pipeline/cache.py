@@ -34,7 +34,7 @@ import numpy as np
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest, write_manifest
-from data.io import fingerprint, sha256_file, write_parquet_atomic
+from data.io import canonical_json, fingerprint, sha256_file, write_parquet_atomic
 
 FORMAT = EMBEDDINGS_FORMAT  # vlp/core/manifest.py: bump it there when the meaning of stored rows changes
 ROW_GROUP = 65536
@@ -407,6 +407,4 @@ class EmbeddingCache:
 
 
 def fingerprint_inputs_json(inputs: dict) -> str:
-    from data.io import canonical_json
-
     return canonical_json(inputs)

@@ -2,7 +2,7 @@
 
 Does the language matter? Each control is one more cache under `WORK/embeddings/<id>/`, written
 by `cli.py embed --lm <id>` (from Python: `pipeline.embed.embed_prompts(work, "random", dim=384)`,
-or `embed_controls(work, ["random", "shuffled:minilm", "fields"])` below) with the same shards, manifest, resume and SQL view as an LM, read by
+or `pipeline.embed.embed_controls(work, ["random", "shuffled:minilm", "fields"])`) with the same shards, manifest, resume and SQL view as an LM, read by
 the same TextBank and trained by the same `train --lm <id>`. No model and no weights are loaded.
 
 - `random`: a fixed Gaussian direction per distinct text (unit length, like the LMs' vectors),
@@ -34,21 +34,15 @@ import numpy as np
 
 from vlp.core.contracts import COMMANDS, PROMPT_KINDS
 from vlp.core.errors import VLPError
-from data.io import fingerprint
+from data.io import fingerprint, sha256_file
+from pipeline.lm_registry import FIELDS_DIM, FIELDS_LAYOUT, control_spec
+from pipeline.lm_loading import WeightsInfo
+from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
+from pipeline import prompts as P
+from vlp.core.log import progress as progress_bar
 
 CONTROL_FORMAT = 1  # bump by hand when a control's vectors change for the same inputs
 # fields vector layout: (slot, width, the prompt field group that fills it or None)
-FIELDS_LAYOUT = (
-    ("kind", 4, None),  # one-hot alp/ego, alp/fg, alp/lane, slp/ego
-    ("label", 15, "label"),  # one-hot: 10 detection classes, 4 lane kinds, ego
-    ("box", 7, "bbox"),  # x/30, y/15, l/10, w/10, h/10, sin(heading), cos(heading)
-    ("lane", 8, "bbox"),  # 4 polyline points (x/30, y/15)
-    ("traj", 12, "traj"),  # 6 future offsets (x, y) / 10
-    ("traj_mask", 6, "traj"),  # validity of the 6 steps
-    ("speed", 1, "traj"),  # ego speed / 10 (slp)
-    ("command", 3, "command"),  # one-hot right, left, straight (slp)
-)
-FIELDS_DIM = sum(w for _, w, _ in FIELDS_LAYOUT)
 _M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 
@@ -72,36 +66,8 @@ class Control:
 # ----------------------------------------------------------------------------- specs
 
 
-def control_spec(lm: str, dim: int | None = None):
-    """The LMSpec of a control id (`random`, `fields`, `shuffled:<lm>`); `dim` only for random."""
-    from pipeline.lm_registry import DEFAULT_LM, LMSpec, get_spec
-
-    base = dict(layers=0, heads=0, vocab=0, max_length=0, tokenizer="none", act="none", mlp_ratio=0)
-    if lm == "random":
-        d = get_spec(DEFAULT_LM).dim if dim is None else dim
-        if d < 1:
-            raise VLPError(f"--dim {d}: must be >= 1")
-        return LMSpec(id="random", arch="control", width=d, pooling="random", normalize=True, **base,
-                      description=f"control: a fixed random unit vector per distinct text ({d} dims), no LM")
-    if dim is not None:
-        raise VLPError(f"--dim applies to --lm random only, not {lm!r}")
-    if lm == "fields":
-        return LMSpec(id="fields", arch="control", width=FIELDS_DIM, pooling="fields", normalize=False, **base,
-                      description=f"control: the prompt's structured fields from the tables ({FIELDS_DIM} numbers), no LM")
-    if lm.startswith("shuffled:"):
-        src = lm.split(":", 1)[1]
-        if not src or src.startswith("shuffled:"):
-            raise VLPError(f"--lm {lm!r}: expected shuffled:<lm> with a non-shuffled LM id, e.g. shuffled:minilm")
-        s = get_spec(src)
-        return LMSpec(id=lm, arch="control", width=s.dim, pooling="shuffled", normalize=s.normalize, **base,
-                      description=f"control: {src}'s cached vectors permuted among texts of the same prompt kind")
-    raise VLPError(f"{lm!r} is not a control; controls: random, shuffled:<lm>, fields")
-
-
 def resolve(lm: str, work: Path, dim: int | None = None, seed: int = 0) -> Control:
     """The control for `cli.py embed --lm <lm>` over WORK (reads tables / the source cache lazily)."""
-    from pipeline.lm_loading import WeightsInfo
-
     spec = control_spec(lm, dim)
     work = Path(work)
     inputs = {"control": spec.pooling, "format": CONTROL_FORMAT, "seed": seed, "dim": spec.dim}
@@ -245,8 +211,6 @@ def prompt_kinds(work: Path) -> dict:
 
 
 def read_source_manifest(root: Path, src: str, work: Path) -> dict:
-    from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
-
     m = root / "manifest.json"
     man = read_manifest(m, "embeddings", EMBEDDINGS_FORMAT, f"run `python cli.py embed --work {work} --lm {src}` first",
                         missing=f"--lm shuffled:{src} permutes {src}'s cache, but it is missing")
@@ -259,8 +223,6 @@ def read_source_manifest(root: Path, src: str, work: Path) -> dict:
 def _read_cache(root: Path, manifest: dict) -> tuple[list, np.ndarray]:
     """Every committed (text_hash, vector) of a cache, shards checked against their sha256."""
     import pyarrow.parquet as pq
-
-    from data.io import sha256_file
 
     hashes, parts = [], []
     for s in manifest["shards"]:
@@ -327,8 +289,6 @@ def fields_table(work: Path) -> VectorTable:
 def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np.ndarray:
     """(n, FIELDS_DIM) float32 for prompts given by (paradigm, kind, token, variant) columns, from the
     samples / agents / lanes pyarrow tables (docs/contracts.md columns)."""
-    from pipeline import prompts as P
-
     n = len(token)
     out = np.zeros((n, FIELDS_DIM), dtype=np.float32)
     slot = _slots()
@@ -405,8 +365,6 @@ def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np
 def embed_control(cache, control: Control, pending: list, commit_every: int, progress: bool = True) -> int:
     """Commit the control's vectors of `pending` text hashes, `commit_every` rows per shard (the
     embed run's resume unit). Returns the number of rows committed."""
-    from vlp.core.log import progress as progress_bar
-
     n = 0
     with progress_bar(total=len(pending), unit="rows", desc=f"embed {control.spec.id}", disable=not progress) as bar:
         for start in range(0, len(pending), commit_every):
@@ -419,19 +377,3 @@ def embed_control(cache, control: Control, pending: list, commit_every: int, pro
             n += len(chunk)
             bar.update(len(chunk))
     return n
-
-
-def embed_controls(work, lms=("random", "shuffled:minilm", "fields"), *, dim: int | None = None, seed: int = 0,
-                   progress: bool = True, **kw) -> list:
-    """Write the caches of several controls (Python API; `cli.py embed --lm <id>` each):
-    -> one `pipeline.embed.EmbedSummary` per control, in order. `dim` goes to `random` only;
-    `kw` (commit_every, limit, shard, repair, rebuild, store) to every one."""
-    from pipeline.embed import embed_prompts
-    from pipeline.lm_registry import get_spec, is_control
-
-    out = []
-    for lm in lms:
-        if not is_control(get_spec(lm)):
-            raise VLPError(f"embed_controls: {lm!r} is an LM, not a control; use pipeline.embed.embed_prompts")
-        out.append(embed_prompts(work, lm, dim=dim if lm == "random" else None, seed=seed, progress=progress, **kw))
-    return out

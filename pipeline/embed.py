@@ -33,6 +33,10 @@ import numpy as np
 
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger, progress as progress_bar
+from pipeline import cache as C
+from pipeline.lm_loading import load_lm, resolve_weights, tokenizer_info
+from pipeline.lm_registry import DEFAULT_LM, get_spec, is_control
+from pipeline.controls import embed_control, resolve
 
 log = get_logger(__name__)
 
@@ -208,8 +212,6 @@ def read_prompt_texts(work: Path) -> dict[str, str]:
 def resolve_shard(shard: str | tuple[int, int] | None, env=None) -> tuple[int, int]:
     """This run's `(I, N)`: `shard` ("I/N" or a tuple), else the launcher's (torchrun RANK/WORLD_SIZE,
     SLURM array or srun task ids), else (0, 1). Both at once is refused."""
-    from pipeline import cache as C
-
     given = None if shard is None or shard == "" else shard if isinstance(shard, tuple) else C.parse_shard(shard)
     if isinstance(given, tuple) and not (len(given) == 2 and 0 <= given[0] < given[1]):
         raise VLPError(f"shard {given!r}: expected (I, N) with 0 <= I < N, e.g. (0, 4)")
@@ -240,10 +242,6 @@ def embed_prompts(work: str | os.PathLike, lm: str | None = None, *, weights: st
     rebuild: discard the cache first. progress: a bar on a terminal, throttled log lines otherwise
     (`vlp.core.log.progress`). Raises VLPError for bad input or a cache built from other inputs.
     """
-    from pipeline import cache as C
-    from pipeline.lm_loading import resolve_weights, tokenizer_info
-    from pipeline.lm_registry import DEFAULT_LM, get_spec, is_control
-
     t0 = time.perf_counter()
     spec = get_spec(lm or DEFAULT_LM)
     work = Path(work)
@@ -253,7 +251,6 @@ def embed_prompts(work: str | os.PathLike, lm: str | None = None, *, weights: st
     texts = read_prompt_texts(work)
     control = None
     if is_control(spec):  # no LM, no weights: pipeline/controls.py
-        from pipeline.controls import resolve
 
         if weights:
             raise VLPError(f"--weights: --lm {spec.id} is a control and reads no weights")
@@ -292,8 +289,6 @@ def embed_prompts(work: str | os.PathLike, lm: str | None = None, *, weights: st
             scope = f" (shard {i}/{n})" if n > 1 else ""
             log.info(f"{spec.id}: {len(pending)} new of {len(texts)} distinct texts{scope}; weights {winfo.source}")
             if control is not None:
-                from pipeline.controls import embed_control
-
                 n_new = embed_control(cache, control, pending, commit_every, progress)
             else:
                 n_new, n_trunc = embed_pending(cache, spec, winfo, pending, texts, device=device, dtype=dtype,
@@ -320,8 +315,6 @@ def embed_pending(cache, spec, weights, pending: list[str], texts: dict[str, str
                   compile: bool = False, progress: bool = True) -> tuple[int, int]:
     """Embed `pending` hashes with the LM in length-sorted chunks of `commit_every` rows, committing
     each. Returns (rows committed, of them truncated)."""
-    from pipeline.lm_loading import load_lm
-
     lm = load_lm(spec, weights, device=device, dtype=dtype)
     if compile:
         import torch
@@ -347,3 +340,16 @@ def embed_pending(cache, spec, weights, pending: list[str], texts: dict[str, str
             if n_trunc:
                 bar.set_postfix(truncated=n_trunc)
     return n_new, n_trunc
+
+
+def embed_controls(work, lms=("random", "shuffled:minilm", "fields"), *, dim: int | None = None, seed: int = 0,
+                   progress: bool = True, **kw) -> list:
+    """Write the caches of several controls (Python API; `cli.py embed --lm <id>` each):
+    -> one `pipeline.embed.EmbedSummary` per control, in order. `dim` goes to `random` only;
+    `kw` (commit_every, limit, shard, repair, rebuild, store) to every one."""
+    out = []
+    for lm in lms:
+        if not is_control(get_spec(lm)):
+            raise VLPError(f"embed_controls: {lm!r} is an LM, not a control; use pipeline.embed.embed_prompts")
+        out.append(embed_prompts(work, lm, dim=dim if lm == "random" else None, seed=seed, progress=progress, **kw))
+    return out

@@ -15,11 +15,10 @@ with. The same run from Python: `pipeline.embed.embed_prompts(work, lm, ...)`.
 from __future__ import annotations
 
 import argparse
+from pipeline.lm_registry import DEFAULT_LM, known_lms
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from pipeline.lm_registry import DEFAULT_LM, known_lms
-
     p.add_argument("--work", required=True, help="work folder holding prompts/prompts.parquet")
     p.add_argument("--lm", default=DEFAULT_LM, help=f"LM id (default {DEFAULT_LM}); one of: {known_lms()} "
                    "(the last three are controls without an LM: pipeline/controls.py)")

@@ -26,6 +26,8 @@ from pathlib import Path
 from vlp.core.errors import VLPError
 from data.io import fingerprint, sha256_file
 from pipeline.lm_registry import LMSpec, get_spec
+from pipeline.clip_convert import build_clip_config, clip_model_from_openai, load_checkpoint_state_dict
+from pipeline import tokenizers as T
 
 DTYPES = ("fp32", "bf16", "fp16")  # compute dtypes of --dtype
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth")
@@ -165,8 +167,6 @@ def random_weights(spec: LMSpec, seed: int = 0) -> WeightsInfo:
 def hf_config(spec: LMSpec):
     """The transformers config a spec describes (used for random models and for checking a directory)."""
     if spec.arch == "clip":
-        from pipeline.clip_convert import build_clip_config
-
         return build_clip_config(spec)
     if spec.arch == "gpt2":
         from transformers import GPT2Config
@@ -265,8 +265,6 @@ def build_model(spec: LMSpec, weights: WeightsInfo, seed: int = 0):
     elif weights.kind == "hf-dir":
         model = _load_hf_dir(spec, weights.path, weights.source)
     else:
-        from pipeline.clip_convert import clip_model_from_openai, load_checkpoint_state_dict
-
         sd = load_checkpoint_state_dict(weights.path)
         model = clip_model_from_openai(sd, spec, source=weights.source)
     model = model.float().eval()
@@ -324,8 +322,6 @@ def load_tokenizer(spec: LMSpec, weights: WeightsInfo):
     """The tokenizer `tokenizer_info` names: an HF directory's own when it has one (loaded with
     `transformers.AutoTokenizer`, local files only; minilm's / mpnet's tokenizer.json with the
     `tokenizers` library, as before), else our built-in CLIP / GPT-2 BPE."""
-    from pipeline import tokenizers as T
-
     files = _own_tokenizer(spec, weights)
     if not files:
         return T.load_clip_tokenizer(spec.max_length) if spec.tokenizer == "clip-bpe" else T.load_gpt2_tokenizer(spec.max_length)

@@ -123,8 +123,6 @@ def get_spec(lm: str) -> LMSpec:
     if lm in SPECS:
         return SPECS[lm]
     if lm == "random" or lm == "fields" or lm.startswith("shuffled:"):
-        from pipeline.controls import control_spec
-
         return control_spec(lm)
     raise VLPError(f"unknown --lm {lm!r}; known LMs: {known_lms()}")
 
@@ -136,3 +134,42 @@ def register(spec: LMSpec) -> LMSpec:
         raise VLPError(f"LM id {spec.id!r} is already registered with a different spec")
     SPECS[spec.id] = spec
     return spec
+
+
+# ----------------------------------------------------------------------------- controls' specs
+# The `fields` control's vector layout (pipeline/controls.py fills it): (name, width, field group).
+FIELDS_LAYOUT = (
+    ("kind", 4, None),  # one-hot alp/ego, alp/fg, alp/lane, slp/ego
+    ("label", 15, "label"),  # one-hot: 10 detection classes, 4 lane kinds, ego
+    ("box", 7, "bbox"),  # x/30, y/15, l/10, w/10, h/10, sin(heading), cos(heading)
+    ("lane", 8, "bbox"),  # 4 polyline points (x/30, y/15)
+    ("traj", 12, "traj"),  # 6 future offsets (x, y) / 10
+    ("traj_mask", 6, "traj"),  # validity of the 6 steps
+    ("speed", 1, "traj"),  # ego speed / 10 (slp)
+    ("command", 3, "command"),  # one-hot right, left, straight (slp)
+)
+FIELDS_DIM = sum(w for _, w, _ in FIELDS_LAYOUT)
+
+
+def control_spec(lm: str, dim: int | None = None):
+    """The LMSpec of a control id (`random`, `fields`, `shuffled:<lm>`); `dim` only for random."""
+    base = dict(layers=0, heads=0, vocab=0, max_length=0, tokenizer="none", act="none", mlp_ratio=0)
+    if lm == "random":
+        d = get_spec(DEFAULT_LM).dim if dim is None else dim
+        if d < 1:
+            raise VLPError(f"--dim {d}: must be >= 1")
+        return LMSpec(id="random", arch="control", width=d, pooling="random", normalize=True, **base,
+                      description=f"control: a fixed random unit vector per distinct text ({d} dims), no LM")
+    if dim is not None:
+        raise VLPError(f"--dim applies to --lm random only, not {lm!r}")
+    if lm == "fields":
+        return LMSpec(id="fields", arch="control", width=FIELDS_DIM, pooling="fields", normalize=False, **base,
+                      description=f"control: the prompt's structured fields from the tables ({FIELDS_DIM} numbers), no LM")
+    if lm.startswith("shuffled:"):
+        src = lm.split(":", 1)[1]
+        if not src or src.startswith("shuffled:"):
+            raise VLPError(f"--lm {lm!r}: expected shuffled:<lm> with a non-shuffled LM id, e.g. shuffled:minilm")
+        s = get_spec(src)
+        return LMSpec(id=lm, arch="control", width=s.dim, pooling="shuffled", normalize=s.normalize, **base,
+                      description=f"control: {src}'s cached vectors permuted among texts of the same prompt kind")
+    raise VLPError(f"{lm!r} is not a control; controls: random, shuffled:<lm>, fields")

@@ -6,12 +6,12 @@ variant, the rows, the share of distinct texts and the CLIP token length (max / 
 A rerun with unchanged inputs is a no-op that says so.
 """
 from __future__ import annotations
+from data.tables_cli import add_range_arguments, tables_config
+from vlp.core.contracts import VARIANTS
+from vlp.core.errors import VLPError
 
 
 def add_arguments(parser) -> None:
-    from data.tables_cli import add_range_arguments
-    from vlp.core.contracts import VARIANTS
-
     parser.add_argument("--dataroot", default=None,
                         help="nuScenes-format dataroot; tables are (re)built from it when missing or stale "
                              "(optional when WORK/tables already exists)")
@@ -28,9 +28,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from data.tables_cli import tables_config
     from pipeline.prompts import PromptConfig, build_prompts, parse_variants
-    from vlp.core.errors import VLPError
 
     if (args.x_range or args.y_range) and args.dataroot is None:
         raise VLPError("--x-range / --y-range set the range the tables are built with: pass --dataroot too")

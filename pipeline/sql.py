@@ -41,6 +41,8 @@ from pathlib import Path
 
 from vlp.core.errors import VLPError
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
+from data.io import sha256_file, write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from vlp.core.log import get_logger
 
 TABLES = ("samples", "agents", "lanes", "cameras")
 VIEWS = TABLES + ("prompts", "embeddings", "results")
@@ -164,8 +166,6 @@ def verify_shards(files: ViewFiles, work, memo: Path | None = None) -> int:
     A shard whose (size, mtime) and expected sha256 match an entry of `memo` (default
     `verified_memo_path()`) is not hashed again; newly verified shards are added to it (atomically;
     a memo that cannot be written only costs the next query the hashing). -> shards hashed now."""
-    from data.io import sha256_file, write_json_atomic
-
     memo = verified_memo_path() if memo is None else Path(memo)
     try:
         seen = json.loads(memo.read_text())
@@ -360,8 +360,6 @@ class ReadOnlySQL:
                                f"({self._embeddings_error}); repair the cache with: "
                                f"{_repair_hint(self.work, lms if len(self.files.embeddings) == 1 else 'LM')}")
             if not self.verify:
-                from vlp.core.log import get_logger
-
                 get_logger(__name__).warning(f"the embedding shards of {', '.join(self.files.embeddings)} were not "
                                              "verified (--no-verify): a corrupt shard gives wrong rows")
         try:
@@ -559,8 +557,6 @@ def check_out(out, work) -> None:
 def write_result(table, fmt: str, out=None, work=None, stdout=None) -> None:
     """Write the result to `out` (atomically) or stdout. `out` under WORK is refused."""
     import sys
-
-    from data.io import write_bytes_atomic, write_parquet_atomic
 
     if fmt not in FORMATS:
         raise VLPError(f"unknown --format {fmt!r} (formats: {', '.join(FORMATS)})")

@@ -9,6 +9,7 @@ check); `--timeout SECONDS` bounds a query, and Ctrl-C / SIGTERM stop it within 
 Examples: docs/sql-examples.md.
 """
 from __future__ import annotations
+from pipeline.sql import check_out, run_query, write_result
 
 
 def add_arguments(parser) -> None:
@@ -41,8 +42,6 @@ def _exit_on_sigterm() -> None:
 
 
 def run(args) -> int:
-    from pipeline.sql import check_out, run_query, write_result
-
     check_out(args.out, args.work)  # refuse a bad --out before running the query
     _exit_on_sigterm()
     table = run_query(args.work, args.query, threads=args.threads, timeout=args.timeout, verify=not args.no_verify,

@@ -14,7 +14,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import cli
-from pipeline.controls import FIELDS_DIM, _slots, random_vectors
+from pipeline.controls import _slots, random_vectors
+from pipeline.lm_registry import FIELDS_DIM
 
 REPO = Path(__file__).resolve().parents[1]
 

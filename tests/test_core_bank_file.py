@@ -14,7 +14,8 @@ import torch
 from data.io import sha256_file, write_parquet_atomic
 from test_bank import LM, PROMPTS, write_cache
 from vlp.core.bank import TextBank
-from vlp.core.bank_file import BANK_FILE_FORMAT, load_bank_file, read_safetensors, save_bank_file
+from vlp.core.bank import load_bank_file
+from vlp.core.bank_file import BANK_FILE_FORMAT, read_safetensors, save_bank_file
 from vlp.core.errors import VLPError
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]

@@ -311,6 +311,7 @@ def test_missing_embeddings_fail_at_start_up_with_counts_and_the_command(tmp_pat
 
 
 def test_the_image_cache_holds_exactly_the_decoded_pixels_and_is_built_once(tmp_path, monkeypatch):
+    import vlp.model.data as D
     import vlp.model.image_cache as IC
 
     dataroot, work = build_work(tmp_path, n_train=4, n_val=0)
@@ -322,7 +323,8 @@ def test_the_image_cache_holds_exactly_the_decoded_pixels_and_is_built_once(tmp_
     m = json.loads((root / "manifest.json").read_text())
     assert sum(s["rows"] for s in m["shards"]) == len({*ds.image_rows.ravel()}) == 24
     # a second run (another process would be the same) decodes nothing: every key is committed
-    monkeypatch.setattr(IC, "decode_resized", lambda *a: pytest.fail("decoded again"))
+    for where in (IC, D):  # the cache's build and the dataset's uncached path
+        monkeypatch.setattr(where, "decode_resized", lambda *a: pytest.fail("decoded again"))
     ds2, _ = dataset((dataroot, work), vlp={"mode": "none"})
     np.testing.assert_array_equal(ds2[3]["images"], direct[3])
     # the images are content-addressed: a copied dataroot reuses the same rows

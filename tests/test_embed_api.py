@@ -1,4 +1,4 @@
-"""The Python API of embedding (`pipeline.embed.embed_prompts`, `pipeline.controls.embed_controls`):
+"""The Python API of embedding (`pipeline.embed.embed_prompts`, `pipeline.embed.embed_controls`):
 the same files as `cli.py embed` byte for byte, a summary instead of printed lines, the launcher's
 shard taken from the environment. The tiny CLIP tower of tests/test_embed_cli.py stands in for an LM.
 """
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import cli
-from pipeline.controls import embed_controls
+from pipeline.embed import embed_controls
 from pipeline.embed import EmbedSummary, embed_prompts
 from pipeline.lm_loading import save_random_model
 from pipeline.lm_registry import register

@@ -98,7 +98,7 @@ def setup(tmp_path, monkeypatch):
         checkpoints.append((str(run_dir), checkpoint))
         return dict(fake)
 
-    monkeypatch.setattr("vlp.train.infer.predict", predict)
+    monkeypatch.setattr("vlp.eval.evaluate.predict", predict)  # where evaluate looks it up
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.json").write_text(json.dumps({"data": {"work": str(tmp_path / "work")}, "vlp": {"mode": "alp,slp"}}))

@@ -316,16 +316,16 @@ def test_load_table_names_the_file_and_the_command(tmp_path):
 def test_a_crash_midway_leaves_no_manifest_and_readers_refuse(tmp_path, monkeypatch):
     root, work = _fixture_root(tmp_path), tmp_path / "work"
     build_tables(root, None, work, progress=False)
-    import data.io
+    import data.tables.write
 
-    real = data.io.write_parquet_atomic
+    real = data.tables.write.write_parquet_atomic
 
     def crash_on_lanes(path, table, **kw):
         if "lanes" in str(path):
             raise KeyboardInterrupt
         real(path, table, **kw)
 
-    monkeypatch.setattr(data.io, "write_parquet_atomic", crash_on_lanes)
+    monkeypatch.setattr(data.tables.write, "write_parquet_atomic", crash_on_lanes)  # where the build looks it up
     with pytest.raises(KeyboardInterrupt):
         build_tables(root, None, work, progress=False)
     d = work / "tables"

@@ -23,7 +23,7 @@ _EXPORTS = {
     "gather_cat": "vlp.core.dist",
     # text bank (vlp/core/bank.py, vlp/core/bank_file.py)
     "TextBank": "vlp.core.bank", "sample_negatives": "vlp.core.bank",
-    "load_bank_file": "vlp.core.bank_file", "save_bank_file": "vlp.core.bank_file",
+    "load_bank_file": "vlp.core.bank", "save_bank_file": "vlp.core.bank_file",
     # BEV grid, GT rasterisation, host layouts
     "BEVGrid": "vlp.core.grid",
     "box_masks": "vlp.core.raster", "polyline_masks": "vlp.core.raster", "polygon_masks": "vlp.core.raster", "ego_box": "vlp.core.raster",

@@ -41,7 +41,7 @@ Frames and rules (docs/contracts.md):
 from __future__ import annotations
 
 # The package's modules, one job each: config (format version, names, TablesConfig), manifest
-# (fingerprint, status, ensure, load), build (build_tables), write (one table), workers (the agents worker process),
+# (fingerprint, status, load), build (build_tables, ensure_tables), write (one table), workers (the agents worker process),
 # log (warnings and stage times), samples, agents, cameras, lanes (one table each).
 from data.tables.config import (  # noqa: F401
     COMMANDS,
@@ -51,7 +51,6 @@ from data.tables.config import (  # noqa: F401
 )
 from data.tables.manifest import (  # noqa: F401
     built_range,
-    ensure_tables,
     input_fingerprint,
     load_table,
     read_manifest,
@@ -60,6 +59,7 @@ from data.tables.manifest import (  # noqa: F401
 )
 from data.tables.build import (  # noqa: F401
     build_tables,
+    ensure_tables,
 )
 from data.tables.write import (  # noqa: F401
     pc_nan_count,

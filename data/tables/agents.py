@@ -7,6 +7,9 @@ import numpy as np
 from data.tables.config import TablesConfig, _fsl
 from data.tables.log import _Log
 from data.tables.samples import _Samples, _future_in_frame
+from data.geometry import quat_x_axis
+from data.labels import category_to_detection_name
+from vlp.core.contracts import in_range as agent_in_range
 
 
 AGENT_TABLES = ("attribute", "category", "instance", "sample", "sample_annotation", "visibility")
@@ -35,10 +38,6 @@ def box_velocity_global(trans: np.ndarray, times: np.ndarray, prev: np.ndarray, 
 
 def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     import pyarrow as pa
-
-    from data.geometry import quat_x_axis
-    from data.labels import category_to_detection_name
-    from vlp.core.contracts import in_range as agent_in_range
 
     T = "sample_annotation"
     n = len(db.records[T])

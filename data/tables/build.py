@@ -1,4 +1,4 @@
-"""`build_tables`: all four tables, then the manifest (written last)."""
+"""`build_tables`: all four tables, then the manifest (written last); `ensure_tables`: build them when missing or stale."""
 from __future__ import annotations
 
 import os
@@ -7,15 +7,20 @@ from dataclasses import asdict
 from pathlib import Path
 
 from vlp.core.errors import VLPError
+from vlp.core.log import get_logger
 from data.tables.agents import AGENT_TABLES, _agents_table
 from data.tables.cameras import _cameras_table
 from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, _tables_dir
 from data.tables.lanes import _lanes_table
 from data.tables.log import _Log
-from data.tables.manifest import input_fingerprint
+from data.tables.manifest import input_fingerprint, tables_status
 from data.tables.samples import _keyframe_sample_data, _order_samples, _samples_table, _scene_info
 from data.tables.workers import _auto_jobs, _finish_agents_worker, _start_agents_worker
 from data.tables.write import _write_table
+from data import nuscenes
+from vlp.core.manifest import write_manifest
+
+logger = get_logger(__name__)
 
 
 def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
@@ -27,9 +32,6 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     2 when sample_annotation.json is large (>= 64 MiB) and there are two cores. The tables are
     identical either way.
     """
-    from data import nuscenes
-    from vlp.core.manifest import write_manifest
-
     cfg = cfg or TablesConfig()
     root = Path(dataroot)
     version = nuscenes.resolve_version(root, version)
@@ -109,3 +111,19 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     log.info(f"tables written to {out}: " + ", ".join(f"{n} {manifest['tables'][n]['rows']} rows"
                                                       for n in TABLE_NAMES) + f" in {manifest['total_s']:.1f} s")
     return manifest
+
+
+def ensure_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
+                  progress: bool = True, force: bool = False, cfg: TablesConfig | None = None,
+                  jobs: int | None = None) -> Path:
+    """Build WORK/tables when missing or stale (or `force`); otherwise a no-op that says so."""
+    ok, reason, version, fp = tables_status(dataroot, version, work, cfg)
+    out = _tables_dir(work)
+    if ok and not force:
+        if progress:
+            logger.info(f"tables in {out} are up to date (fingerprint {fp[:12]}); nothing to do")
+        return out
+    if progress:
+        logger.info(f"building tables in {out} ({'forced' if ok else reason})")
+    build_tables(dataroot, version, work, progress=progress, cfg=cfg, jobs=jobs)
+    return out

@@ -6,13 +6,12 @@ import numpy as np
 from data.tables.config import _fsl
 from data.tables.log import _Log
 from data.tables.samples import _KeySD, _Samples
+from data.geometry import invert_transform, make_transform
+from data.nuscenes import CAMERAS
 
 
 def _cameras_table(db, smp: _Samples, sd: _KeySD, log: _Log):
     import pyarrow as pa
-
-    from data.geometry import invert_transform, make_transform
-    from data.nuscenes import CAMERAS
 
     cam_idx = {c: i for i, c in enumerate(CAMERAS)}
     sel = np.asarray([c in cam_idx for c in sd.channel], dtype=bool)

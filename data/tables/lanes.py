@@ -7,12 +7,11 @@ import numpy as np
 
 from data.tables.config import TablesConfig, _fsl
 from data.tables.log import _Log
+from data.nuscenes import load_map
 
 
 def _lanes_table(root: Path, samples, cfg: TablesConfig, log: _Log):
     import pyarrow as pa
-
-    from data.nuscenes import load_map
 
     locs = samples.column("location").to_numpy(zero_copy_only=False)
     stoks = np.asarray(samples.column("sample_token").to_pylist(), dtype=object)

@@ -1,4 +1,4 @@
-"""Fingerprint, status, ensure and load: `WORK/tables/manifest.json` is the commit marker.
+"""Fingerprint, status and load (building and `ensure_tables`: data/tables/build.py): `WORK/tables/manifest.json` is the commit marker.
 
 Staleness is a content fingerprint: sha256 of every input file (the 13 JSON tables,
 vlp_splits.json, the map expansion files, the official split lists when used) plus the build
@@ -16,6 +16,10 @@ from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
 from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, _build_cmd, _tables_dir
+from data.io import fingerprint, sha256_file
+from data.nuscenes import input_files, resolve_version
+from data.splits import OFFICIAL_SPLITS
+from vlp.core.manifest import read_manifest as _read
 
 logger = get_logger(__name__)
 
@@ -25,10 +29,6 @@ def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConf
     """-> (fingerprint hex, {input file (relative): sha256}). Content only, no file times.
 
     `known` holds hashes already computed from the bytes read (the reader's), reused as is."""
-    from data.io import fingerprint, sha256_file
-    from data.nuscenes import input_files
-    from data.splits import OFFICIAL_SPLITS
-
     root = Path(dataroot)
     cfg = cfg or TablesConfig()
     files: dict[str, str] = {}
@@ -50,8 +50,6 @@ def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConf
 def read_manifest(work: str | os.PathLike) -> dict | None:
     """WORK/tables/manifest.json (None when absent); VLPError naming it and the rebuild when it is
     unreadable, another kind, or of a format this version does not read."""
-    from vlp.core.manifest import read_manifest as _read
-
     return _read(_tables_dir(work) / "manifest.json", "tables", FORMAT_VERSION,
                  f"rebuild with `{_build_cmd(work)} --force`", required=False)
 
@@ -82,8 +80,6 @@ def tables_range(work: str | os.PathLike) -> tuple[tuple[float, float], tuple[fl
 def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
                   cfg: TablesConfig | None = None) -> tuple[bool, str, str, str]:
     """-> (up to date?, reason, resolved version, current fingerprint)."""
-    from data.nuscenes import resolve_version
-
     version = resolve_version(dataroot, version)
     fp, _ = input_fingerprint(dataroot, version, cfg)
     try:
@@ -98,24 +94,6 @@ def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | 
     if missing:
         return False, f"missing {', '.join(missing)}", version, fp
     return True, "up to date", version, fp
-
-
-def ensure_tables(dataroot: str | os.PathLike, version: str | None, work: str | os.PathLike,
-                  progress: bool = True, force: bool = False, cfg: TablesConfig | None = None,
-                  jobs: int | None = None) -> Path:
-    """Build WORK/tables when missing or stale (or `force`); otherwise a no-op that says so."""
-    ok, reason, version, fp = tables_status(dataroot, version, work, cfg)
-    out = _tables_dir(work)
-    if ok and not force:
-        if progress:
-            logger.info(f"tables in {out} are up to date (fingerprint {fp[:12]}); nothing to do")
-        return out
-    if progress:
-        logger.info(f"building tables in {out} ({'forced' if ok else reason})")
-    from data.tables.build import build_tables
-
-    build_tables(dataroot, version, work, progress=progress, cfg=cfg, jobs=jobs)
-    return out
 
 
 def load_table(work: str | os.PathLike, name: str, columns: list[str] | None = None):

@@ -13,6 +13,10 @@ import numpy as np
 from vlp.core.errors import VLPError
 from data.tables.config import COMMANDS, TablesConfig, _fsl
 from data.tables.log import _Log
+from data.nuscenes import CAMERAS, LIDAR, LOCATIONS
+from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY, load_split_lists, scene_split_names
+from data.geometry import make_transform, matrix_yaw, quat_to_matrix
+from data.ego_status import CAN_BUS_FIELDS, past_ego_motion
 
 
 @dataclass
@@ -41,9 +45,6 @@ class _Scenes:
 
 
 def _scene_info(db, log: _Log) -> _Scenes:
-    from data.nuscenes import LOCATIONS
-    from data.splits import load_split_lists, scene_split_names
-
     names = db.strings("scene", "name")
     tokens = db.strings("scene", "token")
     db.index("scene")
@@ -138,9 +139,6 @@ class _KeySD:
 
 
 def _keyframe_sample_data(db, smp: _Samples, log: _Log) -> _KeySD:
-    from data.geometry import quat_to_matrix
-    from data.nuscenes import CAMERAS, LIDAR
-
     key = np.asarray(db.values("sample_data", "is_key_frame"), dtype=bool)
     rows = np.flatnonzero(key)
     srow = db.refs("sample_data", "sample_token", "sample", rows=rows)
@@ -187,10 +185,6 @@ def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesCo
     import json
 
     import pyarrow as pa
-
-    from data.ego_status import CAN_BUS_FIELDS
-    from data.geometry import make_transform, matrix_yaw
-    from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY
 
     s = len(smp.rows)
     ts = db.floats("sample", "timestamp").astype(np.int64)[smp.rows]
@@ -250,10 +244,6 @@ def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesCo
 def _past_ego_motion(db, smp: _Samples, sd: _KeySD, cfg: TablesConfig):
     """ego_status / can_bus / history of every keyframe from its own and earlier ego poses:
     the previous keyframes' and those of the scene's LIDAR_TOP sweeps (data/ego_status.py)."""
-    from data.ego_status import past_ego_motion
-    from data.geometry import quat_to_matrix
-    from data.nuscenes import LIDAR
-
     key_ts = db.floats("sample_data", "timestamp", rows=sd.rows[smp.lidar_sd]).astype(np.int64)
     is_key = np.asarray(db.values("sample_data", "is_key_frame"), dtype=bool)
     rows = np.flatnonzero(~is_key)

@@ -13,6 +13,7 @@ from data.tables.config import TablesConfig
 from data.tables.log import _Log
 from data.tables.samples import _Samples
 from data.tables.write import _write_table
+from data import nuscenes
 
 
 PARALLEL_MIN_BYTES = 64 << 20  # auto jobs: the agents worker pays off from a sample_annotation.json this big
@@ -59,8 +60,6 @@ def _agents_worker(root: str, version: str, payload: dict, cfg: dict, out: str, 
                    want: dict[str, str], conn) -> None:
     """Worker process: read the annotation tables, build agents, write agents.parquet atomically."""
     import traceback
-
-    from data import nuscenes
 
     try:
         log = _Log(progress=False)

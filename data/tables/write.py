@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from data.io import sha256_file, write_parquet_atomic
 
 
 def _stats_columns(table) -> list[str]:
@@ -21,8 +22,6 @@ def _stats_columns(table) -> list[str]:
 
 
 def _write_table(out: Path, name: str, t, fp: str) -> dict:
-    from data.io import sha256_file, write_parquet_atomic
-
     path = out / f"{name}.parquet"
     md = dict(t.schema.metadata or {})
     md[b"vlp_fingerprint"] = fp.encode()

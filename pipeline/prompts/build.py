@@ -13,6 +13,9 @@ from vlp.core.log import get_logger, progress as progress_bar
 from pipeline.prompts.config import PromptConfig, parse_variants
 from pipeline.prompts.render import prompt_schema, render_prompts, select_rows
 from pipeline.prompts.templates import KINDS, TEMPLATE_VERSION
+from data.io import atomic_path, fingerprint, sha256_file
+from vlp.core.manifest import read_manifest, write_manifest
+from data.tables import ensure_tables, load_table
 
 logger = get_logger(__name__)
 
@@ -24,7 +27,6 @@ def _tables_fingerprint_input(tables_dir: Path) -> str:
     m = tables_dir / "manifest.json"
     if not m.is_file():
         raise VLPError(f"{m} not found: the derived tables are missing (run `cli.py build-tables` first)")
-    from data.io import sha256_file
 
     return sha256_file(m)
 
@@ -44,9 +46,6 @@ def prompts_fingerprint(work: Path, cfg: PromptConfig) -> dict:
 
 def prompts_up_to_date(work: Path, cfg: PromptConfig) -> dict | None:
     """The stored manifest when prompts.parquet matches the inputs, else None."""
-    from data.io import fingerprint
-    from vlp.core.manifest import read_manifest
-
     out = Path(work) / "prompts"
     mpath, ppath = out / "manifest.json", out / "prompts.parquet"
     if not (mpath.is_file() and ppath.is_file()):
@@ -77,7 +76,6 @@ def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progres
     """Render and write prompts.parquet atomically; -> per kind/variant stats."""
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
-    from data.io import atomic_path
 
     variants = parse_variants(cfg.variants)
     stats = []
@@ -135,9 +133,6 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
     `log` (default: this module's logger at INFO) gets the summary lines; `tables_cfg` (a
     `data.tables.TablesConfig`, e.g. a wider range) is used when the tables are (re)built from
     `dataroot`. -> the manifest dict, with "noop": True when nothing was rebuilt."""
-    from data.io import fingerprint, sha256_file
-    from vlp.core.manifest import write_manifest
-
     log = log or logger.info
 
     from dataclasses import replace
@@ -147,8 +142,6 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
     work = Path(work)
     t0 = time.perf_counter()
     if dataroot is not None:
-        from data.tables import ensure_tables
-
         ensure_tables(dataroot, version, work, progress=progress, cfg=tables_cfg)
     elif not (work / "tables" / "manifest.json").is_file():
         raise VLPError(f"{work / 'tables'}: no derived tables; pass --dataroot/--version "
@@ -158,7 +151,6 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
         log(f"prompts up to date: {work / 'prompts' / 'prompts.parquet'} ({man['rows']:,} rows, "
             f"fingerprint {man['fingerprint'][:12]}); nothing to do")
         return dict(man, noop=True)
-    from data.tables import load_table
 
     inputs = prompts_fingerprint(work, cfg)
     samples = load_table(work, "samples")

@@ -10,6 +10,7 @@ from pipeline.prompts.config import PromptConfig, parse_variants
 from pipeline.prompts.kinds import Pieces, ego_pieces, fg_pieces, lane_pieces
 from pipeline.prompts.templates import DROPS, GROUPS, TEMPLATE_VERSION
 from pipeline.prompts.text import _const, _index_of, _join, _keep_rows, _require, _str_col
+from data.splits import resolve_split
 
 
 _HASH_CON = None
@@ -100,8 +101,6 @@ def select_rows(samples, agents, lanes, split: str):
     and labelled). -> (samples, agents, lanes, scenes)."""
     import pyarrow as pa
     import pyarrow.compute as pc
-
-    from data.splits import resolve_split
 
     _require(samples, "samples", ["sample_token", "scene_name", "city", "split"])
     _require(agents, "agents", ["sample_token", "label", "in_range"])

@@ -18,6 +18,7 @@ protocol; a mismatch is an error).
 from __future__ import annotations
 
 import argparse
+from vlp.core.errors import VLPError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,7 +53,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vlp.core.errors import VLPError
     from vlp.eval import evaluate as ev
 
     if args.checkpoint and args.baseline:

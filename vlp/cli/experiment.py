@@ -25,13 +25,14 @@ Resumable: rerun the same command and finished runs are not retrained. Runs the 
 from __future__ import annotations
 
 import argparse
+from vlp.model.config import REGIMES
+from vlp.core.errors import VLPError
 
 
 def _regime_items(args) -> list[str]:
     """--regime NAME as `--set model.*` items (vlp.model.config.REGIMES)."""
     if not getattr(args, "regime", None):
         return []
-    from vlp.model.config import REGIMES
 
     return [f"model.{k}={str(v).lower()}" for k, v in REGIMES[args.regime].items()]
 
@@ -69,7 +70,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from vlp.core.errors import VLPError
     from vlp.experiments.experiment import Setup, run_experiment
 
     if args.seeds < 1:

@@ -11,6 +11,9 @@ the manifest while it is read; the file is written atomically (temp file + os.re
 from __future__ import annotations
 
 from pathlib import Path
+from vlp.core.errors import VLPError
+from vlp.core.log import get_logger
+from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 
 
 def add_arguments(parser) -> None:
@@ -30,7 +33,6 @@ def split_keys(work: Path, variant: str, split: str):
     import pyarrow.parquet as pq
 
     from vlp.model.data import resolve_samples
-    from vlp.core.errors import VLPError
 
     samples_path = work / "tables" / "samples.parquet"
     prompts_path = work / "prompts" / "prompts.parquet"
@@ -55,12 +57,11 @@ def run(args) -> int:
     import time
 
     from vlp.core.bank import TextBank
-    from vlp.core.bank_file import _suffix, export_metadata, save_bank_file
-    from vlp.core.log import get_logger
+    from vlp.core.bank_file import bank_file_kind, export_metadata, save_bank_file
 
     log = get_logger(__name__)
     out = Path(args.out)
-    _suffix(out)  # refuse a bad suffix before loading anything
+    bank_file_kind(out)  # refuse a bad suffix before loading anything
     work = Path(args.work)
     t0 = time.perf_counter()
     bank = TextBank.load(work, args.lm, variant=args.variant, keys=split_keys(work, args.variant, args.split),
@@ -77,9 +78,6 @@ def run(args) -> int:
 
 
 def _cache_dtype(work: Path, lm: str) -> str | None:
-    from vlp.core.errors import VLPError
-    from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
-
     try:
         m = read_manifest(work / "embeddings" / lm / "manifest.json", "embeddings", EMBEDDINGS_FORMAT, "", required=False)
     except VLPError:

@@ -14,6 +14,9 @@ With --resume the run's saved config is used; only --epochs/--max-steps/--device
 from __future__ import annotations
 
 import argparse
+from vlp.model.config import REGIMES
+from vlp.core.errors import VLPError
+from vlp.model import config as C
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -64,8 +67,6 @@ def _changes(args, saved=None) -> dict:
     }
     regime = getattr(args, "regime", None)
     if regime:
-        from vlp.model.config import REGIMES
-
         flags["model"].update(REGIMES[regime])
     changes = {s: {k: v for k, v in f.items() if v is not None} for s, f in flags.items()}
     if saved is not None:
@@ -74,8 +75,6 @@ def _changes(args, saved=None) -> dict:
                for s, f in changes.items() for k, v in f.items()
                if k not in free.get(s, ()) and getattr(getattr(saved, s), k) != v]
         if bad:
-            from vlp.core.errors import VLPError
-
             raise VLPError(f"--resume continues {args.out} with its saved config; these options differ from it: {', '.join(bad)}")
     return changes
 
@@ -83,9 +82,6 @@ def _changes(args, saved=None) -> dict:
 def run(args) -> int:
     import os
     from pathlib import Path
-
-    from vlp.core.errors import VLPError
-    from vlp.model import config as C
 
     out = Path(args.out)
     source = None

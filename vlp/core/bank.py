@@ -34,9 +34,12 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from vlp.core.bank_file import count_nonfinite_rows, read_bank_file
 from vlp.core.contracts import prompt_key  # noqa: F401  (re-exported: `from vlp.core.bank import prompt_key`)
 from vlp.core.errors import VLPError
 from vlp.core.manifest import EMBEDDINGS_FORMAT as MANIFEST_FORMAT, read_manifest
+from vlp.core.fileio import sha256_file
+from vlp.core.log import progress as progress_bar
 
 _DTYPES = {"float16": np.float16, "float32": np.float32}
 _N_EXAMPLES = 5  # example keys shown in an error message
@@ -102,8 +105,6 @@ def corrupt_shard(path: Path, why: str, repair: str) -> VLPError:
 
 def verify_shard(path: Path, entry: dict, repair: str) -> None:
     """Raise `corrupt_shard` unless `path`'s sha256 is the manifest entry's."""
-    from vlp.core.fileio import sha256_file
-
     if "sha256" not in entry:
         raise corrupt_shard(path, "the manifest records no sha256 for it", repair)
     if sha256_file(path) != entry["sha256"]:
@@ -130,14 +131,9 @@ def _copy_shard(path: Path, dim: int, reader: str, expect_hash, sel: np.ndarray,
         raise VLPError(f"{path}: shard changed while the text bank was loading; rerun")
     block = out[at : at + len(sel)]  # (k, D)
     block[:] = vals if len(sel) == len(vals) else vals[sel]
-    n_bad = _count_nonfinite_rows(block)
+    n_bad = count_nonfinite_rows(block)
     if n_bad:  # embed never commits one: only damaged bytes (read without verification) give this
         raise corrupt_shard(path, f"{n_bad} embedding row(s) hold NaN or inf", repair)
-
-
-def _count_nonfinite_rows(a: np.ndarray, rows: int = 8192) -> int:
-    """Rows of `a (n, D)` with a NaN or inf, checked in blocks (no (n, D) temporary)."""
-    return sum(int((~np.isfinite(a[i : i + rows]).all(axis=1)).sum()) for i in range(0, len(a), rows))
 
 
 def _run_parallel(jobs: list, workers: int, bar=None) -> None:
@@ -203,9 +199,7 @@ class TextBank:
 
     @classmethod
     def from_file(cls, path, dtype=None, expect_dim: int | None = None) -> "TextBank":
-        """A bank exported by `cli.py export-bank` (`.safetensors` or `.npz`): `vlp.core.bank_file.load_bank_file`."""
-        from vlp.core.bank_file import load_bank_file
-
+        """A bank exported by `cli.py export-bank` (`.safetensors` or `.npz`): `load_bank_file`."""
         return load_bank_file(path, dtype=dtype, expect_dim=expect_dim)
 
     # ------------------------------------------------------------------ properties
@@ -464,8 +458,6 @@ class TextBank:
                 jobs.append((_copy_shard, path, dim, reader, shard_hashes[i], sel, out, int(starts[i]), entry, repair))
         bar = None
         if progress and len(jobs) >= 4:
-            from vlp.core.log import progress as progress_bar
-
             bar = progress_bar(total=len(jobs), desc=f"text bank {lm}/{variant}", unit="shard", leave=False)
         try:
             _run_parallel(jobs, workers=min(2, os.cpu_count() or 1), bar=bar)
@@ -482,3 +474,19 @@ class TextBank:
             emb = emb.to(dtype)
         pa.default_memory_pool().release_unused()  # shard buffers go back to the OS, not just the pool
         return cls(emb, all_keys, key_rows, hashes, lm, variant, work, manifest)
+
+
+def load_bank_file(path, dtype=None, expect_dim: int | None = None) -> TextBank:
+    """An exported bank file (`.safetensors` | `.npz`, `vlp/core/bank_file.py`) -> `TextBank` (numpy + torch only).
+
+    dtype: torch dtype of `emb` (default float32); expect_dim: fail unless the bank's dim is this
+    (e.g. the adapters' text_dim). A missing, truncated or foreign file, or one whose arrays
+    disagree with each other or its metadata, is a VLPError naming the file and what is wrong.
+    """
+    import torch
+
+    emb, keys, key_rows, hashes, meta = read_bank_file(path, expect_dim=expect_dim)
+    dtype = torch.float32 if dtype is None else dtype
+    t = torch.from_numpy(np.ascontiguousarray(emb))  # (M, D)
+    t = t.to(dtype) if t.dtype != dtype else t
+    return TextBank(t, keys, key_rows, hashes, meta["lm"], meta["variant"], None, meta, source=Path(path))

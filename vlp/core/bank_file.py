@@ -1,7 +1,7 @@
 """A text bank as one file another codebase loads with the core alone (numpy + torch).
 
-`cli.py export-bank` writes it (`save_bank_file`); `load_bank_file(path)` (= `TextBank.from_file`)
-reads it back into a `vlp.core.bank.TextBank`. Two containers, the same content:
+`cli.py export-bank` writes it (`save_bank_file`); `read_bank_file(path)` reads and checks it, and
+`vlp.core.bank.load_bank_file(path)` (= `TextBank.from_file`) makes it a `TextBank`. Two containers, the same content:
 
 - **`.safetensors`**: 8-byte little-endian header length N, N bytes of JSON header
   (`{name: {"dtype", "shape", "data_offsets": [begin, end]}, "__metadata__": {str: str}}`, padded
@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import atomic_path, sha256_file
 
 BANK_FILE_FORMAT = 1
 SUFFIXES = (".safetensors", ".npz")
@@ -38,10 +39,16 @@ _TENSORS = ("embedding", "key_rows", "key_offsets", "key_bytes", "text_hash")
 _META_FIELDS = ("format", "lm", "dim", "dtype", "variant", "split")
 
 
-def _suffix(path: Path) -> str:
+def bank_file_kind(path: Path) -> str:
+    """The container of a bank file by its suffix (`.safetensors` | `.npz`); VLPError for any other."""
     if path.suffix not in SUFFIXES:
         raise VLPError(f"{path}: a bank file must end in {' or '.join(SUFFIXES)}, got {path.suffix or 'no suffix'!r}")
     return path.suffix
+
+
+def count_nonfinite_rows(a: np.ndarray, rows: int = 8192) -> int:
+    """Rows of `a (n, D)` with a NaN or inf, checked in blocks (no (n, D) temporary)."""
+    return sum(int((~np.isfinite(a[i : i + rows]).all(axis=1)).sum()) for i in range(0, len(a), rows))
 
 
 def _as_str_list(values) -> list[str]:
@@ -72,10 +79,8 @@ def save_bank_file(bank, path, metadata: dict) -> Path:
 
     `metadata` is the provenance (at least `lm`, `variant`, `split`); `format`, `dim`, `dtype`,
     `rows` and `keys` are filled in here."""
-    from vlp.core.fileio import atomic_path
-
     path = Path(path)
-    kind = _suffix(path)
+    kind = bank_file_kind(path)
     arrays = bank_arrays(bank)
     emb = arrays["embedding"]
     if emb.dtype not in (np.float16, np.float32):
@@ -171,19 +176,17 @@ def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     return {**arrays, "keys": keys}, {"vlp_bank": meta_text}
 
 
-def load_bank_file(path, dtype=None, expect_dim: int | None = None):
-    """An exported bank file (`.safetensors` | `.npz`) -> `vlp.core.bank.TextBank` (numpy + torch only).
+def read_bank_file(path, expect_dim: int | None = None):
+    """An exported bank file (`.safetensors` | `.npz`), checked -> `(emb (M, D) ndarray, keys (K,) str,
+    key_rows (K,) int64, hashes (M,) str, metadata dict)` (numpy only; `vlp.core.bank.load_bank_file`
+    makes the TextBank).
 
-    dtype: torch dtype of `emb` (default float32); expect_dim: fail unless the bank's dim is this
-    (e.g. the adapters' text_dim). A missing, truncated or foreign file, or one whose arrays
-    disagree with each other or its metadata, is a VLPError naming the file and what is wrong.
+    expect_dim: fail unless the bank's dim is this (e.g. the adapters' text_dim). A missing,
+    truncated or foreign file, or one whose arrays disagree with each other or its metadata, is a
+    VLPError naming the file and what is wrong.
     """
-    import torch
-
-    from vlp.core.bank import TextBank, _count_nonfinite_rows
-
     path = Path(path)
-    kind = _suffix(path)
+    kind = bank_file_kind(path)
     if not path.is_file():
         raise VLPError(f"no bank file {path}; write one with: python cli.py export-bank --work WORK --lm LM --out {path}")
     arrays, raw_meta = _read_npz(path) if kind == ".npz" else read_safetensors(path)
@@ -223,26 +226,21 @@ def load_bank_file(path, dtype=None, expect_dim: int | None = None):
         raise VLPError(f"{path}: {len(keys)} keys, {len(key_rows)} key_rows: rows must be one per key and in [0, {len(emb)})")
     if text_hash.shape != (len(emb), 64):
         raise VLPError(f"{path}: 'text_hash' is {list(text_hash.shape)}, expected [{len(emb)}, 64]")
-    n_bad = _count_nonfinite_rows(emb)
+    n_bad = count_nonfinite_rows(emb)
     if n_bad:
         raise VLPError(f"{path}: {n_bad} embedding row(s) hold NaN or inf (damaged file); re-export it")
     hashes = np.ascontiguousarray(text_hash).view("S64").ravel().astype("U64")  # (M,) hex strings
-    dtype = torch.float32 if dtype is None else dtype
-    t = torch.from_numpy(np.ascontiguousarray(emb))
-    t = t.to(dtype) if t.dtype != dtype else t
-    return TextBank(t, keys, key_rows.astype(np.int64, copy=False), hashes, meta["lm"], meta["variant"], None, meta,
-                    source=path)
+    return emb, keys, key_rows.astype(np.int64, copy=False), hashes, meta
 
 
 def export_metadata(manifest: dict, manifest_path, split: str, variant: str) -> dict:
     """Provenance of a bank exported from a cache: `manifest` (the cache manifest the bank was
     loaded with, `TextBank.manifest`) gives the LM and key; the file at `manifest_path` its sha256."""
-    from vlp.core.fileio import sha256_file
-
     return {"lm": manifest["lm"], "variant": variant, "split": split,
             "source_manifest_sha256": sha256_file(manifest_path), "cache_key": manifest.get("cache_key"),
             "software": manifest.get("software"), "pooling": manifest.get("pooling"),
             "normalize": manifest.get("normalize")}
 
 
-__all__ = ["BANK_FILE_FORMAT", "SUFFIXES", "bank_arrays", "export_metadata", "load_bank_file", "read_safetensors", "save_bank_file"]
+__all__ = ["BANK_FILE_FORMAT", "SUFFIXES", "bank_arrays", "bank_file_kind", "count_nonfinite_rows", "export_metadata",
+           "read_bank_file", "read_safetensors", "save_bank_file"]

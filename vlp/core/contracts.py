@@ -13,6 +13,7 @@ the first edit; `tests/test_contracts.py` greps the tree for copies.
 - **The ego box**: nuScenes' Renault Zoe footprint as ST-P3 / VAD use it, placed in our ego frame.
 """
 from __future__ import annotations
+from vlp.core.errors import VLPError
 
 # ------------------------------------------------------------------ prompt keys
 PARADIGMS = ("alp", "slp")
@@ -30,8 +31,6 @@ def parse_prompt_key(key: str) -> tuple[str, str, str, str]:
     (lane tokens are `<sample_token>/<element_token>`)."""
     parts = key.split("/", 3)
     if len(parts) != 4 or (parts[0], parts[1]) not in PROMPT_KINDS or parts[2] not in VARIANTS:
-        from vlp.core.errors import VLPError
-
         raise VLPError(f"not a prompt key: {key!r} (expected <paradigm>/<kind>/<variant>/<token> with "
                        f"paradigm/kind one of {['/'.join(k) for k in PROMPT_KINDS]} and variant one of {list(VARIANTS)})")
     return parts[0], parts[1], parts[2], parts[3]
@@ -92,7 +91,6 @@ def check_grid_within_tables(grid_x, grid_y, tables_x, tables_y, manifest: str) 
     tx, ty = tuple(map(float, tables_x)), tuple(map(float, tables_y))
     if gx[0] >= tx[0] and gx[1] <= tx[1] and gy[0] >= ty[0] and gy[1] <= ty[1]:
         return
-    from vlp.core.errors import VLPError
 
     wx, wy = (min(gx[0], tx[0]), max(gx[1], tx[1])), (min(gy[0], ty[0]), max(gy[1], ty[1]))
     raise VLPError(
@@ -110,8 +108,6 @@ def parse_range(spec: str, option: str) -> tuple[float, float]:
     except ValueError:
         lo = hi = None
     if lo is None or not lo < hi:
-        from vlp.core.errors import VLPError
-
         raise VLPError(f"{option} {spec!r}: expected two increasing numbers in metres, e.g. {option}=-30,30")
     return lo, hi
 

@@ -23,6 +23,7 @@ import logging
 import os
 import sys
 import time
+from vlp.core.errors import VLPError
 
 _LIBRARY_ROOT = "vlp"
 _progress_override: bool | None = None
@@ -85,8 +86,6 @@ def setup_logging(verbosity: int = 0, stream=None) -> None:
     if env:
         level = logging.getLevelName(env.upper())
         if not isinstance(level, int):
-            from vlp.core.errors import VLPError
-
             raise VLPError(f"VLP_LOG_LEVEL={env!r} is not a logging level (DEBUG, INFO, WARNING, ERROR)")
     root = logging.getLogger(_LIBRARY_ROOT)
     root.setLevel(level)

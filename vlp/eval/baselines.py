@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from vlp.core.errors import VLPError
+from vlp.core.log import progress as progress_bar
+from vlp.eval.metrics import _column
 
 BASELINES = ("const-vel", "const-vel-yaw", "ego-mlp")
 N_STEPS = 6
@@ -130,7 +132,6 @@ def train_ego_mlp(feats: np.ndarray, traj: np.ndarray, mask: np.ndarray, cfg: Eg
     total = max(1, min(cfg.epochs * steps_per_epoch, cfg.max_steps))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + np.cos(np.pi * min(s, total) / total)))
     gen = torch.Generator().manual_seed(cfg.seed)
-    from vlp.core.log import progress as progress_bar
 
     t0 = time.perf_counter()
     threads = torch.get_num_threads()
@@ -189,8 +190,6 @@ def baseline_predict(name: str, samples, train_rows: np.ndarray | None, eval_row
     command_id, ego_fut_traj (6x2), ego_fut_mask (6)`. `train_rows`: rows to fit `ego-mlp` on.
     Returns `(predict dict, the trained EgoMLP or None)`.
     """
-    from vlp.eval.metrics import _column
-
     if name not in BASELINES:
         raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(BASELINES)}")
     tokens = _column(samples, "sample_token")

@@ -14,12 +14,11 @@ reported beside it, since annotated drives touch the kerb too (parking, tight tu
 from __future__ import annotations
 
 import numpy as np
+from vlp.eval.metrics import CollisionConfig, _column, trajectory_headings
 
 
 def boundary_segments(lanes, sample_tokens) -> list[np.ndarray]:
     """Per sample (in `sample_tokens` order) its boundary segments `(S, 2, 2)` float64 (ego frame)."""
-    from vlp.eval.metrics import _column
-
     out = [[] for _ in sample_tokens]
     if lanes is None:
         return [np.zeros((0, 2, 2)) for _ in sample_tokens]
@@ -64,8 +63,6 @@ def segments_hit_boxes(seg: np.ndarray, centre: np.ndarray, yaw: np.ndarray, len
 
 def curb_crossings(traj: np.ndarray, segments: list[np.ndarray], cfg=None, step_mask: np.ndarray | None = None) -> np.ndarray:
     """Per-step indicator `(N, T)`: the footprint along `traj (N, T, 2)` meets a boundary segment of its sample."""
-    from vlp.eval.metrics import CollisionConfig, trajectory_headings
-
     cfg = cfg or CollisionConfig()
     traj = np.asarray(traj, dtype=np.float64)
     N, T, _ = traj.shape

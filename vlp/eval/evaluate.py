@@ -19,7 +19,28 @@ import numpy as np
 
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
-from vlp.core.fileio import write_json_atomic
+from vlp.core.fileio import atomic_path, write_json_atomic, write_parquet_atomic
+from vlp.eval.report import align_columns
+from data.tables import load_table as _load
+from vlp.model.data import resolve_samples
+from vlp.eval.metrics import (
+    CollisionConfig,
+    DT_S,
+    OBSTACLE_CATEGORIES,
+    OCC_CLASSES,
+    _column,
+    aggregate_planning,
+    bev_iou,
+    obstacles_from_agents,
+    planning_from_arrays,
+    planning_metrics,
+)
+from vlp.eval.curb import boundary_segments, curb_crossings
+from vlp.eval.vad_metric import NUSCENES_V1_CATEGORIES, VADConfig, VAD_CATEGORY_INDEX, vad_planning_arrays
+from vlp.eval.occupancy import best_thresholds, format_occupancy, occupancy_metrics
+from vlp.eval import baselines, plots
+from vlp.model.config import from_dict, regime_of
+from vlp.train.infer import predict
 
 log = get_logger(__name__)
 
@@ -52,15 +73,11 @@ class EvalConfig:
 
 def load_table(work, name: str):
     """A derived table `WORK/tables/<name>.parquet` as a pyarrow Table."""
-    from data.tables import load_table as _load
-
     return _load(work, name)
 
 
 def split_rows(samples, spec: str) -> np.ndarray:
     """Row indices of the samples table in split `spec` (data/splits.py semantics)."""
-    from vlp.model.data import resolve_samples
-
     return resolve_samples(samples, spec)
 
 
@@ -79,8 +96,6 @@ def require_columns(table, name: str, columns) -> None:
 
 def _gt_for(samples, tokens: list[str]):
     """GT trajectories `(N, 6, 2)`, masks `(N, 6)` and samples-table rows for the predicted tokens."""
-    from vlp.eval.metrics import _column
-
     all_tokens = _column(samples, "sample_token").astype(str)
     index = {t: i for i, t in enumerate(all_tokens)}
     missing = [t for t in tokens if t not in index]
@@ -97,8 +112,6 @@ def _gt_for(samples, tokens: list[str]):
 
 def _as_columns(table, names) -> dict:
     """Columns of a pyarrow Table / mapping as numpy arrays (fixed-size lists flattened per row)."""
-    from vlp.eval.metrics import _column
-
     out = {}
     for n in names:
         arr = _column(table, n)
@@ -112,18 +125,6 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
     """Result dict for a predict-style dict. Keeps per-sample arrays under `"_arrays"` (not saved).
 
     `lanes` (the lanes table) gives the curb collision rate; without it that metric is n/a."""
-    from vlp.eval.curb import boundary_segments, curb_crossings
-    from vlp.eval.metrics import (
-        OBSTACLE_CATEGORIES,
-        OCC_CLASSES,
-        CollisionConfig,
-        aggregate_planning,
-        bev_iou,
-        obstacles_from_agents,
-        planning_from_arrays,
-        planning_metrics,
-    )
-
     if cfg.protocol not in PROTOCOLS:
         raise VLPError(f"unknown protocol {cfg.protocol!r}; one of {', '.join(PROTOCOLS)}")
     if cfg.protocol == "vad" and cfg.rotate_footprint:
@@ -143,8 +144,6 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
     ccfg = CollisionConfig(rotate_footprint=cfg.rotate_footprint)
     aggregation = "stp3" if cfg.protocol == "vad" else cfg.protocol
     if cfg.protocol == "vad":
-        from vlp.eval.vad_metric import NUSCENES_V1_CATEGORIES, VAD_CATEGORY_INDEX, VADConfig, vad_planning_arrays
-
         vcfg = VADConfig()
         arr = vad_planning_arrays(traj, gt, mask, _as_columns(agents, VAD_AGENT_COLUMNS), tokens, vcfg)
         plan = planning_from_arrays(arr["l2"], arr["pred_col"], arr["gt_col"], mask, aggregation)
@@ -198,8 +197,6 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
     if pred.get("occ_pred") is not None and pred.get("occ_gt") is not None:
         res["iou"] = bev_iou(pred["occ_pred"], pred["occ_gt"], OCC_CLASSES)
     if pred.get("occ_prob") is not None and pred.get("occ_gt") is not None:
-        from vlp.eval.occupancy import occupancy_metrics
-
         res["occupancy"] = occupancy_metrics(pred["occ_prob"], pred["occ_gt"], OCC_CLASSES, pred.get("occ_thresholds"))
     res["_arrays"] = {"tokens": tokens, "pred": traj, "gt": gt, "gt_mask": mask, **plan["_arrays"]}
     res["_arrays"].update(rows=rows, curb=curb, gt_curb=gt_curb)  # samples-table rows; curb indicators (or None)
@@ -209,8 +206,6 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
 def sample_results(result: dict, samples, run: str):
     """The per-sample, per-step results table (`SAMPLE_RESULT_COLUMNS`) of an evaluation result."""
     import pyarrow as pa
-
-    from vlp.eval.metrics import DT_S, _column
 
     arr = result["_arrays"]
     N, T = arr["l2"].shape
@@ -296,13 +291,11 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
         classes = [c for c in iou_rows[0][1]]
         ihead = ["", *(f"IoU {c}" for c in classes)]
         ilines = [[name, *(_fmt(iou.get(c), 3) for c in classes)] for name, iou in iou_rows]
-    blocks = [_align(head, lines)]
+    blocks = [align_columns(head, lines)]
     if iou_rows:
-        blocks.append(_align(ihead, ilines))
+        blocks.append(align_columns(ihead, ilines))
     occ_rows = [(name, r["occupancy"]) for name, r in rows if r.get("occupancy")]
     if occ_rows:
-        from vlp.eval.occupancy import format_occupancy
-
         blocks.append(format_occupancy(occ_rows))
     r0 = rows[0][1] if rows else {}
     proto = r0.get("protocol", "")
@@ -322,12 +315,6 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
         for name, r in rows
     ]
     return "\n\n".join(blocks) + "\n\n" + "\n".join(notes)
-
-
-def _align(head: list[str], lines: list[list[str]]) -> str:
-    widths = [max(len(str(x)) for x in col) for col in zip(head, *lines)]
-    fmt = lambda row: "  ".join(str(x).ljust(w) if i == 0 else str(x).rjust(w) for i, (x, w) in enumerate(zip(row, widths)))
-    return "\n".join([fmt(head), "  ".join("-" * w for w in widths), *(fmt(r) for r in lines)])
 
 
 # --------------------------------------------------------------------------- outputs
@@ -369,8 +356,6 @@ def load_result(path) -> tuple[str, dict]:
 def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents, work, cfg: EvalConfig,
                   compare: list[tuple[str, dict]] = (), lanes=None, checkpoint=None) -> dict:
     """Write `OUT/<stem>.json`, `OUT/<stem>.samples.parquet` and the plots; return the public result."""
-    from vlp.core.fileio import write_parquet_atomic
-
     out_dir = Path(out_dir)
     stem = eval_stem(split, cfg, checkpoint)
     pub = public(result)
@@ -378,8 +363,6 @@ def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents,
     files = {"samples": str(samples_path(out_dir / f"{stem}.json"))}
     write_parquet_atomic(files["samples"], sample_results(result, samples, result.get("_run_id", name)))
     if cfg.plots > 0:
-        from vlp.eval import plots
-
         pdir = out_dir / "plots"
         files["horizon_png"] = str(pdir / f"{stem}-horizon.png")
         plots.plot_horizon([(name, pub), *compare], files["horizon_png"], title=f"{name} on {split}")
@@ -407,7 +390,6 @@ def _maybe_table(work, name):
 
 def reference_param_count(config: dict) -> int:
     """Parameters of the same preset's driving model without VLP (what inference must run)."""
-    from vlp.model.config import from_dict
     from vlp.model.model import DrivingModel, count_params
 
     cfg = from_dict(config)
@@ -433,8 +415,6 @@ def run_id(run_dir) -> str:
 
 def _regime(config: dict) -> str:
     """camera-only | camera+ego of a run's saved config (vlp.model.config.regime_of)."""
-    from vlp.model.config import from_dict, regime_of
-
     return regime_of(from_dict({k: v for k, v in config.items() if not k.startswith("_")}).model)
 
 
@@ -459,12 +439,10 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     work = work or config.get("data", {}).get("work") or None
     if not work:
         raise VLPError(f"{run_dir}/config.json has no data.work; pass --work")
-    from vlp.train.infer import predict
 
     pred = predict(str(run_dir), split, dataroot=dataroot, work=work, batch_size=batch_size, checkpoint=checkpoint)
     train_split = config.get("data", {}).get("train_split") or "train"
     if pred.get("occ_prob") is not None and train_split != split:  # occupancy thresholds chosen on (up to 256 evenly spaced) train samples, never on `split`
-        from vlp.eval.occupancy import best_thresholds
 
         tr = predict(str(run_dir), train_split, dataroot=dataroot, work=work, batch_size=batch_size, limit=256,
                      checkpoint=checkpoint)
@@ -489,8 +467,6 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
 def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = "train",
                       cfg: EvalConfig = EvalConfig(), mlp_cfg=None, compare: list[tuple[str, dict]] = ()) -> dict:
     """Fit (ego-mlp) and evaluate a reference baseline; writes into `out` (default WORK/baselines/<name>)."""
-    from vlp.eval import baselines
-
     if name not in baselines.BASELINES:
         raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(baselines.BASELINES)}")
     mlp_cfg = mlp_cfg or baselines.EgoMLPConfig()
@@ -507,8 +483,6 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
     write_json_atomic(out / "config.json", config)
     if model is not None:
         import torch
-
-        from vlp.core.fileio import atomic_path
 
         with atomic_path(out / "model.pt") as tmp:
             torch.save(model.state(), tmp)

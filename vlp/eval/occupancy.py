@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from vlp.eval.report import align_columns
+
 THRESHOLDS = tuple(np.round(np.arange(0.05, 0.951, 0.05), 2))  # the grid best_thresholds searches
 
 
@@ -96,6 +98,5 @@ def format_occupancy(rows: list[tuple[str, dict]]) -> str:
             ok = all(isinstance(m.get(k), (int, float)) and np.isfinite(m[k]) for k in ("iou@0.5", "iou@best", "ap"))
             cells.append(f"{m['iou@0.5']:.3f}/{m['iou@best']:.3f}@{m['threshold']:.2f}/{m['ap']:.3f}" if ok else "-")
         lines.append([name, *cells])
-    from vlp.eval.evaluate import _align
 
-    return _align(head, lines) + "\n(IoU@best: at the per-class threshold chosen on train predictions; AP over all BEV cells)"
+    return align_columns(head, lines) + "\n(IoU@best: at the per-class threshold chosen on train predictions; AP over all BEV cells)"

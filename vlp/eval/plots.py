@@ -12,6 +12,7 @@ import numpy as np
 
 from vlp.core.fileio import atomic_path
 from vlp.core.contracts import EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M
+from vlp.eval.metrics import _column, is_obstacle
 
 EGO_BOX = (EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0)  # (x, y, l, w, yaw): the ego footprint
 
@@ -81,8 +82,6 @@ def choose_samples(result: dict, n: int) -> list[int]:
 
 def bev_items(result: dict, samples, agents, lanes, n: int = 6) -> list[dict]:
     """Everything a BEV panel draws for n chosen samples of an evaluated result."""
-    from vlp.eval.metrics import _column, is_obstacle
-
     arr = result["_arrays"]
     idx = choose_samples(result, n)
     tokens = [arr["tokens"][i] for i in idx]

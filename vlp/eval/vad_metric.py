@@ -57,6 +57,7 @@ import numpy as np
 
 from data.labels import DETECTION_CLASSES
 from vlp.core.contracts import EGO_AHEAD_OF_LIDAR_M, EGO_LENGTH_M, EGO_WIDTH_M, LIDAR_X_M
+from vlp.eval.metrics import trajectory_headings
 
 # nuScenes v1.0 (trainval / mini / test) `category.json`, in file order: VAD's category index is a
 # position in this list (`cat2idx[name] = idx` over `nusc.category`).
@@ -140,8 +141,6 @@ def lidar_positions(traj: np.ndarray, cfg: VADConfig = VADConfig()) -> np.ndarra
 
     The lidar sits `lidar_x` ahead of the rear axle along the heading at each step, the heading from
     consecutive waypoints (float64), the same rule for prediction and GT."""
-    from vlp.eval.metrics import trajectory_headings
-
     traj = np.asarray(traj, dtype=np.float64)
     h = trajectory_headings(traj, cfg.min_heading_step)  # (N, T)
     lidar_ego = traj + cfg.lidar_x * np.stack([np.cos(h), np.sin(h)], axis=-1)  # (N, T, 2)

@@ -28,9 +28,12 @@ from pathlib import Path
 from vlp.core.contracts import VARIANTS, gets_prompt
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 from vlp.core.errors import VLPError
-from vlp.core.fileio import write_bytes_atomic, write_json_atomic
-from vlp.core.log import get_logger
-from vlp.eval.stats import N_BOOT
+from vlp.core.fileio import write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from vlp.core.log import get_logger, progress
+from vlp.eval.stats import N_BOOT, paired_interval, per_sample_values
+from vlp.eval.evaluate import EvalConfig, eval_stem, samples_path
+from vlp.eval import evaluate as ev
+from vlp.train.infer import predict
 
 logger = get_logger(__name__)
 
@@ -125,8 +128,6 @@ def _cli(argv: list[str], log: Path, threads: int = 0) -> None:
 
 
 def _eval_name(split: str, protocol: str) -> str:
-    from vlp.eval.evaluate import EvalConfig, eval_stem
-
     return eval_stem(split, EvalConfig(protocol=protocol)) + ".json"
 
 
@@ -231,16 +232,12 @@ INTERVAL_METRICS = ("L2 avg", "Col% avg", "Curb% avg")  # paired scene-bootstrap
 
 def _evaluated(eval_path: Path, run_dir: Path) -> bool:
     """The run's eval is there with its per-sample results (or cannot be redone: no checkpoint)."""
-    from vlp.eval.evaluate import samples_path
-
     return eval_path.exists() and (samples_path(eval_path).exists()
                                    or not (run_dir / "checkpoints" / "last.pt").exists())
 
 
 def _with_samples(res: dict, eval_path: Path) -> dict:
     """An eval result with the path of its per-sample results (absent for results of format 1)."""
-    from vlp.eval.evaluate import samples_path
-
     p = samples_path(eval_path)
     if p.exists():
         res["_samples_file"] = str(p)
@@ -252,8 +249,6 @@ def _per_sample(res: dict | None, protocol: str):
     if not res or not res.get("_samples_file"):
         return None
     import pyarrow.parquet as pq
-
-    from vlp.eval.stats import per_sample_values
 
     return per_sample_values(pq.read_table(res["_samples_file"]).to_pydict(), protocol)
 
@@ -293,8 +288,6 @@ def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_met
     for r, e in zip(rows, summary["rows"]):
         base_name = base_by_group.get(r.group, "")
         if base_name and base_name != r.name:
-            from vlp.eval.stats import paired_interval
-
             e["paired_ci"] = {m: paired_interval(per_sample[r.name], per_sample[base_name], m)
                               for m in INTERVAL_METRICS}
         base = by_name.get(base_by_group.get(r.group, ""))
@@ -406,9 +399,6 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     """Re-evaluate the planning runs on the val samples that hold an in-range long-tail agent."""
     import numpy as np
 
-    from vlp.eval import evaluate as ev
-    from vlp.train.infer import predict
-
     samples = ev.load_table(setup.work, "samples")
     agents_full = ev.load_table(setup.work, "agents")
     lanes = ev._maybe_table(setup.work, "lanes")
@@ -437,7 +427,6 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
                        v[keep] if isinstance(v, np.ndarray) and len(v) == len(keep) else v) for k, v in pred.items()}
             full = ev.evaluate_predictions(sub, samples, agents_full, ev.EvalConfig(protocol=setup.protocol),
                                            split=f"{r.eval_split} (long-tail samples)", lanes=lanes)
-            from vlp.core.fileio import write_parquet_atomic
 
             write_parquet_atomic(ev.samples_path(cache), ev.sample_results(full, samples, ev.run_id(run_dir)))
             res = ev.public(full)
@@ -448,8 +437,6 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
 
 def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
     """Every (row, seed), `setup.jobs` at a time; {row name: [eval result per seed]}."""
-    from vlp.core.log import progress
-
     jobs = [(r, s) for s in setup.seeds for r in rows]
     results = {r.name: [None] * len(setup.seeds) for r in rows}
     n = max(1, min(setup.jobs, len(jobs)))

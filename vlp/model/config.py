@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import sha256_file
 
 PRESET_DIR = Path(__file__).parent / "presets"
 VLP_MODES = ("none", "slp", "alp", "alp,slp")
@@ -297,8 +298,6 @@ def load_preset(name: str) -> dict:
 
 def config_file_source(path: str | Path) -> dict:
     """What a run records about its `--config` file: `{"path": absolute path, "sha256": hex}`."""
-    from vlp.core.fileio import sha256_file
-
     p = Path(path).resolve()
     return {"path": str(p), "sha256": sha256_file(p)}
 

@@ -29,6 +29,12 @@ from vlp.model.config import Config
 from vlp.core.contracts import check_grid_within_tables, gets_prompt, in_box, prompt_key
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
+from data.geometry import invert_transform, make_transform
+from data.tables import load_table as _load, tables_range
+from data.splits import resolve_split
+from vlp.model.image_cache import ImageCache, decode_resized
+from vlp.core.raster import box_masks, ego_box, polygon_masks, polyline_masks
+from data.lidar import points_to_ego, read_pcd_bin
 
 logger = get_logger(__name__)
 
@@ -44,8 +50,6 @@ OPTIONAL_STACKED = ("depth", "can_bus", "ego_hist", "ego_hist_mask", "hist_image
 
 def ego_poses(samples) -> np.ndarray:
     """(S, 4, 4) float64 ego -> global transforms of the samples table's keyframes."""
-    from data.geometry import make_transform
-
     return make_transform(_col(samples, "ego_rotation", (4,), np.float64), _col(samples, "ego_translation", (3,), np.float64))
 
 
@@ -69,8 +73,6 @@ def history_indices(items: list, k: int) -> np.ndarray:
 
 def load_table(work: str | os.PathLike, name: str):
     """A derived table as a pyarrow Table (through `data.tables.load_table`)."""
-    from data.tables import load_table as _load
-
     table = _load(work, name)
     if not hasattr(table, "column_names"):  # accept anything convertible to Arrow
         import pyarrow as pa
@@ -124,8 +126,6 @@ def _group(keys: np.ndarray) -> dict:
 
 def resolve_samples(samples, spec: str) -> np.ndarray:
     """Indices of the samples table rows in split `spec` (data/splits.py: names, city:, location:, &)."""
-    from data.splits import resolve_split
-
     names = resolve_split(spec, samples)
     scene_names = _col(samples, "scene_name").astype(str)
     idx = np.flatnonzero(np.isin(scene_names, np.array(sorted(names), dtype=str)))
@@ -187,8 +187,6 @@ class DrivingDataset:
         self.image_rows = None  # (n, 6) its rows of each sample's cameras
         self._build(split, bank, verbose)
         if cfg.data.image_cache:
-            from vlp.model.image_cache import ImageCache
-
             mc = cfg.model
             self.image_cache = ImageCache(self.work, mc.image_h, mc.image_w)
             files = [f for it in self.items for f in it.files]
@@ -202,7 +200,6 @@ class DrivingDataset:
         lanes = load_table(self.work, "lanes")
         rows = resolve_samples(samples, split)
         mc, dc = self.cfg.model, self.cfg.data
-        from data.tables import tables_range
 
         tx, ty, tables_manifest = tables_range(self.work)
         check_grid_within_tables(mc.x_range, mc.y_range, tx, ty, str(tables_manifest))
@@ -322,8 +319,6 @@ class DrivingDataset:
 
     def load_images(self, item: SampleIndex) -> np.ndarray:
         """The 6 resized images (6, 3, H, W) uint8, decoded from the JPEGs."""
-        from vlp.model.image_cache import decode_resized
-
         mc = self.cfg.model
         out = np.empty((len(CAMERAS), 3, mc.image_h, mc.image_w), np.uint8)
         for n, path in enumerate(item.files):
@@ -338,8 +333,6 @@ class DrivingDataset:
 
     def targets(self, item: SampleIndex) -> dict:
         """Occupancy GT (K, H, W) bool and the ALP masks/rows (rasterised with vlp/core/raster.py)."""
-        from vlp.core.raster import box_masks, ego_box, polygon_masks, polyline_masks
-
         g = self.grid
         H, W = g.bev_h, g.bev_w
         occ = np.zeros((len(OCC_CLASSES), H, W), bool)
@@ -382,7 +375,6 @@ class DrivingDataset:
 
     def depth_target(self, item: SampleIndex) -> np.ndarray:
         """(6, fH, fW) int16 depth-bin labels from the keyframe's LIDAR_TOP points (vlp/model/depth.py)."""
-        from data.lidar import points_to_ego, read_pcd_bin
         from vlp.model.depth import depth_targets, feature_hw
 
         mc = self.cfg.model
@@ -415,8 +407,6 @@ class DrivingDataset:
         if self.cfg.model.use_ego_hist:
             out["ego_hist"], out["ego_hist_mask"] = item.ego_hist.astype(np.float32), item.ego_hist_mask
         if self.hist_idx.shape[1]:
-            from data.geometry import invert_transform
-
             hist = [self.items[j] for j in self.hist_idx[i]]
             inv = invert_transform(item.pose)
             out["hist_images"] = np.stack([self.images(j) for j in self.hist_idx[i]])  # (K, 6, 3, H, W)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+from data.lidar import project_to_cameras
 
 
 def feature_hw(image_hw: tuple, n_strided: int) -> tuple[int, int]:
@@ -28,8 +29,6 @@ def feature_hw(image_hw: tuple, n_strided: int) -> tuple[int, int]:
 def depth_targets(points_ego: np.ndarray, cam2ego: np.ndarray, intrinsics: np.ndarray, image_hw: tuple,
                   feat_hw: tuple, depth_min: float, depth_max: float, bins: int) -> np.ndarray:
     """(N, fH, fW) int16 depth-bin index per feature cell (-1: no label)."""
-    from data.lidar import project_to_cameras
-
     H, W = image_hw
     fH, fW = feat_hw
     step = (depth_max - depth_min) / max(bins - 1, 1)

@@ -32,6 +32,7 @@ import numpy as np
 from vlp.core.errors import VLPError
 from vlp.core.manifest import read_manifest, write_manifest
 from vlp.core.fileio import atomic_path, sha256_file, write_json_atomic
+from vlp.core.log import progress as progress_bar
 
 FORMAT = 1  # bump when decode_resized changes the pixels it returns
 SHARD_ROWS = 2048  # images per shard (at 144x256: 226 MB)
@@ -144,8 +145,6 @@ class ImageCache:
         return np.array([have[k] for k in keys], dtype=np.int64)
 
     def _build(self, todo: list[tuple[str, str]], progress: bool) -> None:
-        from vlp.core.log import progress as progress_bar
-
         bar = progress_bar(total=len(todo), desc=f"image cache {self.image_h}x{self.image_w}", unit="img",
                            disable=not progress, mininterval=2.0)
         try:

@@ -14,6 +14,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from vlp.core.errors import VLPError
+from vlp.model.data import DrivingDataset, collate, to_device
+from vlp.core.log import progress as progress_bar
 
 
 def load_model(run_dir: str | os.PathLike, device: str = "cpu", checkpoint: str | os.PathLike | None = None):
@@ -21,7 +24,6 @@ def load_model(run_dir: str | os.PathLike, device: str = "cpu", checkpoint: str 
     (a sealed checkpoint file of that run; one whose weights do not fit the run's model is refused)."""
     import torch
 
-    from vlp.core.errors import VLPError
     from vlp.model.model import DrivingModel
     from vlp.train.train import ckpt_dir, load_checkpoint, load_run_config
 
@@ -48,9 +50,7 @@ def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, 
     `precision` (auto | fp32 | bf16 | fp16; default: the run's `train.precision`) is the autocast of the forward."""
     import torch
 
-    from vlp.model.data import DrivingDataset, collate, to_device
     from vlp.model import precision as P
-    from vlp.core.log import progress as progress_bar
     from vlp.model.model import count_params, select_command
 
     model, cfg = load_model(run_dir, device, checkpoint=checkpoint)

@@ -2,13 +2,12 @@
 
 - `val_pass`: planning L2 and the losses over a fixed subset of the val split (`val_subset`), in eval
   mode without gradients, drawing from its own seeded RNG with the global states saved and restored
-  (`rng_preserved`), so a run with the pass on trains the same numbers and `--resume` stays exact.
+  (`vlp.train.rng.rng_preserved`), so a run with the pass on trains the same numbers and `--resume` stays exact.
 - `open_tensorboard` / `tb_scalars`: RUN/tb/ events equal to the metrics.jsonl rows (rank 0 only; one
   warning and no events when the tensorboard package is missing).
 """
 from __future__ import annotations
 
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -18,23 +17,11 @@ from vlp.model.config import Config
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
 from vlp.model.model import select_command
+from vlp.train.rng import rng_preserved
+from vlp.model.data import DrivingDataset, collate, to_device
+from vlp.model import precision as P
 
 log = get_logger(__name__)
-
-
-@contextmanager
-def rng_preserved(seed: int | None = None):
-    """Run a block without touching the global RNGs: their states are saved and restored (the block
-    starts from `seed` when given, so it draws the same numbers every time). Resume stays exact."""
-    from vlp.train.train import rng_state, seed_all, set_rng_state
-
-    saved = rng_state()
-    try:
-        if seed is not None:
-            seed_all(seed)
-        yield
-    finally:
-        set_rng_state(saved)
 
 
 VAL_SEED_OFFSET = 7919  # the val pass's own RNG seed is train.seed + this (bank negatives, dropout: none in eval)
@@ -42,8 +29,6 @@ VAL_SEED_OFFSET = 7919  # the val pass's own RNG seed is train.seed + this (bank
 
 def val_subset(cfg: Config, bank) -> tuple:
     """(dataset of data.val_split, the fixed indices: train.val_samples evenly spaced) for the val pass."""
-    from vlp.model.data import DrivingDataset
-
     spec = cfg.data.val_split
     fix = f"choose another with --val-split, or turn the pass off with --set train.val_every=0"
     try:
@@ -71,9 +56,6 @@ def val_pass(module: "TrainModule", dataset, indices: list[int], batch_size: int
              seed: int) -> dict:
     """Mean losses and planning L2 (m, over valid future steps) on the fixed val subset: eval mode, no
     gradients, the module back in its former mode afterwards, the global RNG states untouched."""
-    from vlp.model import precision as P
-    from vlp.model.data import collate, to_device
-
     outputs: dict = {}
     hook = module.model.register_forward_hook(lambda _m, _i, out: outputs.update(out))  # the traj, unchanged forward
     was_training = module.training

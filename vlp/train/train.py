@@ -20,7 +20,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import random
 import shutil
 import sys
 import time
@@ -36,8 +35,15 @@ from vlp.core.fileio import write_bytes_atomic, write_json_atomic
 from vlp.model.config import Config, from_dict
 from vlp.core.log import get_logger
 from vlp.train.monitor import VAL_SEED_OFFSET, open_tensorboard, tb_scalars, val_pass, val_subset
+from vlp.train.rng import rng_state, seed_all, set_rng_state
 from vlp.core.log import progress as progress_bar
 from vlp.model.model import DrivingModel, count_params, select_command
+from vlp.core.losses import ALPLoss, SLPLoss
+from vlp.model.depth import depth_loss
+from vlp.core.bank import TextBank, sample_negatives
+from vlp.core.sealed import seal, unseal
+from vlp.model.data import DrivingDataset, collate, to_device
+from vlp.model import precision as P
 
 CKPT_FORMAT = 1
 log = get_logger(__name__)
@@ -121,8 +127,6 @@ class TrainModule(nn.Module):
         self.alp = self.slp = None
         self.neg_pools: dict = {}  # {"alp" | "slp": (R,) bank rows} for vlp.negatives (set by train())
         if cfg.use_alp or cfg.use_slp:
-            from vlp.core.losses import ALPLoss, SLPLoss
-
             if cfg.use_alp:
                 self.alp = ALPLoss(text_dim, c)
             if cfg.use_slp:
@@ -139,8 +143,6 @@ class TrainModule(nn.Module):
         }
         total = cfg.train.w_plan * losses["loss_plan"] + cfg.train.w_occ * losses["loss_occ"]
         if cfg.train.w_depth > 0:
-            from vlp.model.depth import depth_loss
-
             losses["loss_depth"] = depth_loss(out["depth_logits"], batch["depth"])
             total = total + cfg.train.w_depth * losses["loss_depth"]
         if self.alp is not None:
@@ -170,7 +172,6 @@ class TrainModule(nn.Module):
         k = self.cfg.vlp.negatives
         if not k or bank_emb is None:
             return None
-        from vlp.core.bank import sample_negatives
 
         return sample_negatives(self.neg_pools[paradigm], rows, k)
 
@@ -197,27 +198,6 @@ def cosine_lambda(total: int, warmup: int, min_ratio: float):
     return f
 
 
-def rng_state() -> dict:
-    s = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        s["cuda"] = torch.cuda.get_rng_state_all()
-    return s
-
-
-def set_rng_state(s: dict) -> None:
-    random.setstate(s["python"])
-    np.random.set_state(s["numpy"])
-    torch.set_rng_state(s["torch"])
-    if "cuda" in s and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(s["cuda"])
-
-
-def seed_all(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
 def epoch_batches(n: int, batch_size: int, epoch: int, seed: int, world: int, rank: int) -> list[list[int]]:
     """This rank's batches for `epoch`: a (seed, epoch) permutation split across ranks; last partial batch dropped."""
     g = torch.Generator().manual_seed(seed * 100003 + epoch)
@@ -236,8 +216,6 @@ def ckpt_dir(run: Path) -> Path:
 def save_checkpoint(path: Path, state: dict) -> None:
     """`torch.save(state)`, sealed with its sha256 (vlp/core/sealed.py), written atomically."""
     import io
-
-    from vlp.core.sealed import seal
 
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -258,8 +236,6 @@ def checkpoint_repair(path: Path) -> str:
 def load_checkpoint(path: Path) -> dict:
     """A checkpoint, its sha256 checked first (VLPError naming the file and the repair otherwise)."""
     import io
-
-    from vlp.core.sealed import unseal
 
     path = Path(path)
     if not path.exists():
@@ -299,8 +275,6 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     `_run` (on resume, the saved one is kept)."""
     from torch.utils.data import DataLoader
 
-    from vlp.model.data import DrivingDataset, collate, to_device
-
     run = Path(out_dir)
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
@@ -314,8 +288,6 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     bank = None
     text_dim = None
     if cfg.use_alp or cfg.use_slp:
-        from vlp.core.bank import TextBank
-
         bank = TextBank.load(cfg.data.work, cfg.data.lm, variant=cfg.data.variant, progress=progress and dist.main,
                               verify_sha256=verify_cache)
         text_dim = int(bank.dim)
@@ -337,8 +309,6 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     stop_at = min(total_steps, cfg.train.max_steps) if cfg.train.max_steps > 0 else total_steps
     val_every = cfg.train.val_every
     val_ds, val_idx = val_subset(cfg, bank) if val_every > 0 else (None, [])
-
-    from vlp.model import precision as P
 
     module = TrainModule(cfg, text_dim).to(dist.device)
     if cfg.train.channels_last:
