@@ -18,6 +18,7 @@ import argparse
 import errno
 import importlib
 import sys
+
 from vlp.core.errors import VLPError
 from vlp.core.log import setup_logging
 
@@ -35,46 +36,58 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("vlp.cli.demo", "the main job end to end on synthetic data with the embedded default LM"),
 }
 
-# The smallest value of every numeric option (any command): checked as the option is parsed, so
-# `embed --batch-tokens -1` is refused at once. A numeric option missing here is an error of the
-# code (tests/test_integrity.py checks that every command's numeric options are listed).
+# The smallest value of every numeric option that sets no config field (any command): checked as the
+# option is parsed, so `embed --batch-tokens -1` is refused at once. An option that sets a config
+# field takes the field's range instead: its command module lists it in `OPTION_RANGES` (derived from
+# vlp/model/config.py RANGES). A numeric option in neither is an error of the code
+# (tests/test_integrity.py checks that every command's numeric options have a range).
 MINIMUM: dict[str, float] = {
     "--batch-size": 1, "--batch-tokens": 1, "--commit-every": 1, "--epochs": 1, "--jobs": 1,
-    "--limit": 0, "--max-steps": 1, "--plots": 0, "--scenes": 1, "--seed": 0, "--seeds": 1,
-    "--threads": 1, "--timeout": 0.001, "--dim": 1, "--history": 0, "--val-scenes": 0,
+    "--limit": 0, "--plots": 0, "--scenes": 1, "--seed": 0, "--seeds": 1,
+    "--threads": 1, "--timeout": 0.001, "--dim": 1, "--val-scenes": 0,
 }
 
 
-class _Parser(argparse.ArgumentParser):
+class CommandParser(argparse.ArgumentParser):
     """argparse, but a usage error is one line (`error: vlp embed: argument ...`), exit 2."""
 
     def error(self, message: str):
         self.exit(2, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
-def _ranged(option: str, base):
-    """`base` (int or float) that also refuses values below MINIMUM[option] and non-finite floats."""
-    lo = MINIMUM.get(option, 0)
+def range_text(lo: float, hi: float | None = None, open_lo: bool = False) -> str:
+    """`>= 1`, `> 0`, `in [0, 1]`: how an option's range reads in its error message."""
+    if hi is not None:
+        return f"in [{lo:g}, {hi:g}]"
+    return f"{'>' if open_lo else '>='} {lo:g}"
+
+
+def _ranged(base, lo: float, hi: float | None, open_lo: bool):
+    """`base` (int or float) that also refuses values outside the range and non-finite floats."""
 
     def convert(text: str):
         value = base(text)
-        if value != value or value in (float("inf"), float("-inf")) or value < lo:
-            raise argparse.ArgumentTypeError(f"must be a number >= {lo:g}, got {text!r}")
+        if value != value or value in (float("inf"), float("-inf")) or value < lo or (open_lo and value == lo) \
+                or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"must be a number {range_text(lo, hi, open_lo)}, got {text!r}")
         return value
 
     convert.__name__ = base.__name__  # argparse's "invalid int value" message names the type
     return convert
 
 
-def check_numeric_options(parser: argparse.ArgumentParser) -> list[str]:
-    """Give every int/float option of `parser` its range check; -> the numeric options' names."""
-    names = []
+def check_numeric_options(parser: argparse.ArgumentParser, ranges: dict | None = None) -> dict[str, tuple]:
+    """Give every int/float option of `parser` its range check: `ranges[option]` (lowest, highest or
+    None, lowest excluded; a command's `OPTION_RANGES`) or `>= MINIMUM[option]`.
+    -> {option: its range} for the numeric options."""
+    out = {}
     for action in parser._actions:
         if action.type in (int, float) and action.option_strings:
             option = max(action.option_strings, key=len)
-            action.type = _ranged(option, action.type)
-            names.append(option)
-    return names
+            rng = tuple((ranges or {}).get(option) or (MINIMUM.get(option, 0), None, False))
+            action.type = _ranged(action.type, *rng)
+            out[option] = rng
+    return out
 
 
 _VERBOSITY_FLAGS = {"-v": 1, "--verbose": 1, "-vv": 2, "-q": -1, "--quiet": -1}
@@ -121,10 +134,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: command {name!r} is not available in this version", file=sys.stderr)
             return 2
         raise
-    parser = _Parser(prog=f"vlp {name}", description=help_)
+    parser = CommandParser(prog=f"vlp {name}", description=help_)
     module.add_arguments(parser)
     add_verbosity_options(parser)
-    check_numeric_options(parser)
+    check_numeric_options(parser, getattr(module, "OPTION_RANGES", None))
     args = parser.parse_args(rest)
     verbosity += getattr(args, "_verbose", 0) - getattr(args, "_quiet", 0)
 

@@ -36,6 +36,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from data.geometry import matrix_yaw, wrap_angle
 
 CAN_BUS_FIELDS = ("speed", "ax", "ay", "yaw_rate", "dx", "dy", "dyaw", "vx", "vy")

@@ -190,7 +190,7 @@ class NuScenesData:
         self._index.pop(table, None)
 
     # -- validating columnar accessors ------------------------------------------------
-    def _bad(self, table: str, i: int, fld: str, problem: str, count: int = 1) -> VLPError:
+    def bad_field(self, table: str, i: int, fld: str, problem: str, count: int = 1) -> VLPError:
         rec = self.records[table][i]
         tok = rec.get("token", f"#{i}") if isinstance(rec, dict) else f"#{i}"
         more = f" ({count} records like this)" if count > 1 else ""
@@ -207,7 +207,7 @@ class NuScenesData:
                     i = j if rows is None else int(rows[j])
                     if not isinstance(r, dict):
                         raise VLPError(f"{self.file(table)}: record #{i} is not a JSON object") from None
-                    raise self._bad(table, i, fld, "missing field") from None
+                    raise self.bad_field(table, i, fld, "missing field") from None
             raise
 
     def strings(self, table: str, fld: str) -> list[str]:
@@ -216,7 +216,7 @@ class NuScenesData:
         vals = self.values(table, fld)
         bad = [i for i, v in enumerate(vals) if not isinstance(v, str)] if not _all_str(vals) else []
         if bad:
-            raise self._bad(table, bad[0], fld, f"expected a string, got {vals[bad[0]]!r}", len(bad))
+            raise self.bad_field(table, bad[0], fld, f"expected a string, got {vals[bad[0]]!r}", len(bad))
         if fld == "token":
             self._tokens[table] = vals
         return vals
@@ -248,14 +248,14 @@ class NuScenesData:
                     pass
                 i = j if rows is None else int(rows[j])
                 want = "a number" if width is None else f"a list of {width} numbers"
-                raise self._bad(table, i, fld, f"expected {want}, got {v!r}")
-            raise self._bad(table, 0, fld, "inconsistent values")  # pragma: no cover
+                raise self.bad_field(table, i, fld, f"expected {want}, got {v!r}")
+            raise self.bad_field(table, 0, fld, "inconsistent values")  # pragma: no cover
         if finite:
             badm = ~np.isfinite(arr) if width is None else ~np.isfinite(arr).all(axis=1)
             if badm.any():
                 j = int(np.flatnonzero(badm)[0])
                 i = j if rows is None else int(rows[j])
-                raise self._bad(table, i, fld, f"non-finite value {vals[j]!r} (NaN or infinity)", int(badm.sum()))
+                raise self.bad_field(table, i, fld, f"non-finite value {vals[j]!r} (NaN or infinity)", int(badm.sum()))
         return arr
 
     def quats(self, table: str, fld: str = "rotation", rows: np.ndarray | None = None) -> np.ndarray:
@@ -266,7 +266,7 @@ class NuScenesData:
         if badm.any():
             j = int(np.flatnonzero(badm)[0])
             i = j if rows is None else int(rows[j])
-            raise self._bad(table, i, fld, f"non-unit quaternion (norm {n[j]:.6g}); expected (w, x, y, z) with norm 1",
+            raise self.bad_field(table, i, fld, f"non-unit quaternion (norm {n[j]:.6g}); expected (w, x, y, z) with norm 1",
                             int(badm.sum()))
         return q / n[:, None]
 
@@ -295,7 +295,7 @@ class NuScenesData:
         if not _all_str(vals):
             j = next(k for k, v in enumerate(vals) if not isinstance(v, str))
             i, f = where(j)
-            raise self._bad(table, i, f, f"expected a token string, got {vals[j]!r}")
+            raise self.bad_field(table, i, f, f"expected a token string, got {vals[j]!r}")
         arr = pa.array(vals, type=pa.string())
         keys = self.token_array(target)
         idx = pc.index_in(arr, value_set=keys).to_numpy(zero_copy_only=False)
@@ -307,7 +307,7 @@ class NuScenesData:
         if missing.any():
             j = int(np.flatnonzero(missing)[0])
             i, f = where(j)
-            raise self._bad(table, i, f, f"{target} {vals[j]!r} does not exist", int(missing.sum()))
+            raise self.bad_field(table, i, f, f"{target} {vals[j]!r} does not exist", int(missing.sum()))
         return idx
 
 
@@ -404,7 +404,7 @@ class MapData:
     _node_index: dict[str, int] | None = None
     _node_xy: np.ndarray | None = None
 
-    def _bad(self, layer: str, tok: str, fld: str, problem: str) -> VLPError:
+    def bad_field(self, layer: str, tok: str, fld: str, problem: str) -> VLPError:
         return VLPError(f"{self.file}: layer {layer!r} token {tok!r} field {fld!r}: {problem}")
 
     def node_xy(self) -> tuple[dict[str, int], np.ndarray]:
@@ -417,15 +417,15 @@ class MapData:
                 for n in nodes:
                     for f in ("token", "x", "y"):
                         if not isinstance(n, dict) or f not in n:
-                            raise self._bad("node", str(n.get("token", "?")) if isinstance(n, dict) else "?",
+                            raise self.bad_field("node", str(n.get("token", "?")) if isinstance(n, dict) else "?",
                                             f, "missing field") from None
                         if f != "token" and not isinstance(n[f], (int, float)):
-                            raise self._bad("node", n["token"], f, f"expected a number, got {n[f]!r}") from None
+                            raise self.bad_field("node", n["token"], f, f"expected a number, got {n[f]!r}") from None
                 raise
             badm = ~np.isfinite(xy).all(axis=1)
             if badm.any():
                 j = int(np.flatnonzero(badm)[0])
-                raise self._bad("node", toks[j], "x", f"non-finite coordinate ({int(badm.sum())} nodes like this)")
+                raise self.bad_field("node", toks[j], "x", f"non-finite coordinate ({int(badm.sum())} nodes like this)")
             self._node_index = {t: i for i, t in enumerate(toks)}
             self._node_xy = xy
         return self._node_index, self._node_xy
@@ -435,9 +435,9 @@ class MapData:
         try:
             rows = [idx[n] for n in node_tokens]
         except KeyError as e:
-            raise self._bad(layer, tok, fld, f"node {e.args[0]!r} does not exist") from None
+            raise self.bad_field(layer, tok, fld, f"node {e.args[0]!r} does not exist") from None
         except TypeError:
-            raise self._bad(layer, tok, fld, "expected a list of node tokens") from None
+            raise self.bad_field(layer, tok, fld, "expected a list of node tokens") from None
         return xy[rows]
 
     def _get(self, layer: str) -> list[dict]:
@@ -454,7 +454,7 @@ class MapData:
             tok = r.get("token", "?")
             lt = r.get("line_token")
             if lt not in lines:
-                raise self._bad(layer, tok, "line_token", f"line {lt!r} does not exist")
+                raise self.bad_field(layer, tok, "line_token", f"line {lt!r} does not exist")
             out.append((tok, self._coords("line", lt, "node_tokens", lines[lt].get("node_tokens"))))
         return out
 
@@ -466,7 +466,7 @@ class MapData:
             tok = r.get("token", "?")
             pt = r.get("polygon_token")
             if pt not in polys:
-                raise self._bad(layer, tok, "polygon_token", f"polygon {pt!r} does not exist")
+                raise self.bad_field(layer, tok, "polygon_token", f"polygon {pt!r} does not exist")
             p = polys[pt]
             ext = self._coords("polygon", pt, "exterior_node_tokens", p.get("exterior_node_tokens"))
             holes = [self._coords("polygon", pt, "holes", h.get("node_tokens") if isinstance(h, dict) else h)

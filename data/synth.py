@@ -227,7 +227,7 @@ def _commands(xy: np.ndarray, yaw: np.ndarray) -> list:
     return out
 
 
-def _check_args(cfg: SynthConfig):
+def check_synth_config(cfg: SynthConfig):
     bad = [c for c in cfg.cities if c not in KNOWN_CITIES]
     if bad or not cfg.cities:
         raise VLPError(f"synth: unknown city {bad[0] if bad else '(none)'!r}; known: {', '.join(KNOWN_CITIES)}")
@@ -281,7 +281,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
     cfg = SynthConfig(scenes=scenes, seed=seed, cities=tuple(cities), images=images,
                       lidar=images if lidar is None else bool(lidar),
                       image_size=tuple(image_size), version=version, val_scenes=val_scenes)
-    _check_args(cfg)
+    check_synth_config(cfg)
 
     out = Path(out)
     vdir = out / cfg.version
@@ -445,7 +445,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
         write_json_atomic(vdir / "map.json", [{"token": map_tok[loc], "log_tokens": map_logs[loc],
                                                "category": "semantic_prior", "filename": map_png[loc]}
                                               for loc in cfg.cities])
-        splits = _splits(names, cfg)
+        splits = scene_splits(names, cfg)
         write_json_atomic(vdir / "vlp_splits.json", splits)
         write_json_atomic(vdir / "scene.json", scenes_rec)
 
@@ -570,7 +570,7 @@ def _describe(sim, cmds, city, inr) -> str:
     return ", ".join(p[0].upper() + p[1:] if i == 0 else p for i, p in enumerate(parts))
 
 
-def _splits(names: dict, cfg: SynthConfig) -> dict:
+def scene_splits(names: dict, cfg: SynthConfig) -> dict:
     train, val = [], []
     for c, (loc, lst) in enumerate(names.items()):
         n = len(lst)

@@ -46,7 +46,7 @@ CONTROL_FORMAT = 1  # bump by hand when a control's vectors change for the same 
 _M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
 
 
-def _slots() -> dict:
+def fields_slots() -> dict:
     out, at = {}, 0
     for name, width, group in FIELDS_LAYOUT:
         out[name] = (at, at + width, group)
@@ -291,13 +291,13 @@ def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np
     samples / agents / lanes pyarrow tables (docs/contracts.md columns)."""
     n = len(token)
     out = np.zeros((n, FIELDS_DIM), dtype=np.float32)
-    slot = _slots()
+    slot = fields_slots()
     pk = np.array([f"{p}/{k}" for p, k in zip(paradigm, kind)], dtype=object)
     token = np.asarray(token, dtype=object)
     labels = list(P.LABEL_PHRASES) + list(P.LANE_PHRASES) + ["ego"]
 
     def rows_of(table, col, name, idx):
-        pos = P._index_of(list(token[idx]), P._str_col(table, col))
+        pos = P.index_of(list(token[idx]), P.str_column(table, col))
         if (pos < 0).any():
             raise VLPError(f"prompt token {token[idx][int(np.flatnonzero(pos < 0)[0])]} is not a {col} of table {name}")
         return table.take(pos)
@@ -310,13 +310,13 @@ def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np
         idx = np.flatnonzero(pk == name)
         if len(idx):
             put("kind", idx, np.eye(4, dtype=np.float32)[ki])
-    tenths = lambda v: P._tenths(v) / 10.0  # noqa: E731 - as the text prints it
+    tenths = lambda v: P.to_tenths(v) / 10.0  # noqa: E731 - as the text prints it
 
     ego = np.flatnonzero((pk == "alp/ego") | (pk == "slp/ego"))
     if len(ego):
         s = rows_of(samples, "sample_token", "samples", ego)
-        mask = P._fixed(s.column("ego_fut_mask"), (6,)).astype(bool)
-        fut = np.where(mask[..., None], tenths(np.nan_to_num(P._fixed(s.column("ego_fut_traj"), (6, 2)))), 0.0)
+        mask = P.fixed_array(s.column("ego_fut_mask"), (6,)).astype(bool)
+        fut = np.where(mask[..., None], tenths(np.nan_to_num(P.fixed_array(s.column("ego_fut_traj"), (6, 2)))), 0.0)
         put("traj", ego, fut.reshape(len(ego), 12) / 10)
         put("traj_mask", ego, mask)
         alp = pk[ego] == "alp/ego"
@@ -324,27 +324,27 @@ def fields_vectors(paradigm, kind, token, variant, samples, agents, lanes) -> np
         put("label", ego[alp], np.eye(15, dtype=np.float32)[labels.index("ego")])
         put("box", ego[alp], [0, 0, tenths(l) / 10, tenths(w) / 10, tenths(h) / 10, 0, 1])
         slp = ego[~alp]
-        speed = tenths(P._fixed(s.column("ego_status"), (6,))[~alp, 5])
+        speed = tenths(P.fixed_array(s.column("ego_status"), (6,))[~alp, 5])
         put("speed", slp, speed[:, None] / 10)
-        cmd = P._str_col(s, "command").to_pylist()
+        cmd = P.str_column(s, "command").to_pylist()
         put("command", slp, np.eye(3, dtype=np.float32)[[COMMANDS.index(c) for c, a in zip(cmd, alp) if not a]])
     fg = np.flatnonzero(pk == "alp/fg")
     if len(fg):
         a = rows_of(agents, "token", "agents", fg)
         col = {c: a.column(c).to_numpy().astype(np.float64) for c in ("x", "y", "l", "w", "h", "yaw")}
-        put("label", fg, np.eye(15, dtype=np.float32)[[labels.index(v) for v in P._str_col(a, "label").to_pylist()]])
+        put("label", fg, np.eye(15, dtype=np.float32)[[labels.index(v) for v in P.str_column(a, "label").to_pylist()]])
         deg = np.radians(np.sign(np.degrees(col["yaw"])) * np.floor(np.abs(np.degrees(col["yaw"])) + 0.5))
         x, y = tenths(col["x"]), tenths(col["y"])
         put("box", fg, np.stack([x / 30, y / 15, tenths(col["l"]) / 10, tenths(col["w"]) / 10,
                                  tenths(col["h"]) / 10, np.sin(deg), np.cos(deg)], 1))
-        mask = P._fixed(a.column("fut_mask"), (6,)).astype(bool)
-        fut = tenths(np.nan_to_num(P._fixed(a.column("fut_traj"), (6, 2)))) - np.stack([x, y], 1)[:, None]
+        mask = P.fixed_array(a.column("fut_mask"), (6,)).astype(bool)
+        fut = tenths(np.nan_to_num(P.fixed_array(a.column("fut_traj"), (6, 2)))) - np.stack([x, y], 1)[:, None]
         put("traj", fg, np.where(mask[..., None], fut, 0.0).reshape(len(fg), 12) / 10)
         put("traj_mask", fg, mask)
     ln = np.flatnonzero(pk == "alp/lane")
     if len(ln):
         r = rows_of(lanes, "token", "lanes", ln)
-        kinds = P._str_col(r, "kind").to_pylist()
+        kinds = P.str_column(r, "kind").to_pylist()
         xt, yt = P.lane_points(r.column("points"), kinds, 4)
         put("label", ln, np.eye(15, dtype=np.float32)[[labels.index(k) for k in kinds]])
         put("lane", ln, np.stack([xt / 300, yt / 150], 2).reshape(len(ln), 8))

@@ -15,6 +15,7 @@ with. The same run from Python: `pipeline.embed.embed_prompts(work, lm, ...)`.
 from __future__ import annotations
 
 import argparse
+
 from pipeline.lm_registry import DEFAULT_LM, known_lms
 
 

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import cli
-from pipeline.controls import _slots, random_vectors
+from pipeline.controls import fields_slots, random_vectors
 from pipeline.lm_registry import FIELDS_DIM
 
 REPO = Path(__file__).resolve().parents[1]
@@ -160,7 +160,7 @@ def test_fields_vectors_hold_the_numbers_the_text_prints(work):
     assert embed(work, "fields") == 0
     man = json.loads((work / "embeddings" / "fields" / "manifest.json").read_text())
     assert man["dim"] == FIELDS_DIM and man["normalize"] is False and "no LM" in man["weights"]["source"]
-    vecs, p, slot = cache(work, "fields"), prompts(work), _slots()
+    vecs, p, slot = cache(work, "fields"), prompts(work), fields_slots()
     get = lambda v, name: v[slot[name][0]:slot[name][1]]  # noqa: E731
     checked = {"fg": 0, "slp": 0, "no-traj": 0, "no-label": 0}
     for par, kind, var, text, h in zip(p["paradigm"], p["kind"], p["variant"], p["text"], p["text_hash"]):

@@ -110,7 +110,7 @@ def test_the_export_is_atomic_and_refuses_a_bad_suffix(work, tmp_path, monkeypat
     def boom(*a, **k):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr("vlp.core.bank_file._write_safetensors", boom)
+    monkeypatch.setattr("vlp.core.bank_file.write_safetensors", boom)
     with pytest.raises(RuntimeError):
         save_bank_file(bank, out, {"lm": LM, "variant": "full", "split": "all"})
     assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["bank.safetensors"]

@@ -114,5 +114,5 @@ def test_without_a_process_group_gather_is_a_no_op():
 
 def test_gather_per_call_overrides_the_module_switch():
     alp = ALPLoss(D, C)
-    assert alp.gather is False and alp._gathering(True) is False  # one process: nothing to gather
+    assert alp.gather is False and alp.gathering(True) is False  # one process: nothing to gather
     assert ALPLoss(D, C, gather=True).gather is True

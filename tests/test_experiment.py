@@ -60,8 +60,8 @@ def test_lm_table_names_each_rows_kind(tmp_path):
 def test_lm_inputs_embed_an_lm_before_its_shuffled_control(tmp_path, monkeypatch):
     setup = _setup(tmp_path)
     calls = []
-    monkeypatch.setattr(X, "_cli", lambda argv, log: calls.append(argv))
-    X._ensure_inputs(X.plan_rows("lm", setup), setup, tmp_path / "o")
+    monkeypatch.setattr(X, "run_cli", lambda argv, log: calls.append(argv))
+    X.ensure_inputs(X.plan_rows("lm", setup), setup, tmp_path / "o")
     lms = [c[c.index("--lm") + 1] for c in calls if c[0] == "embed"]
     assert sorted(lms) == sorted(X.LM_ROWS) and lms.index("minilm") < lms.index("shuffled:minilm")
 
@@ -102,7 +102,7 @@ def test_run_one_skips_a_finished_run_and_resumes_a_started_one(tmp_path, monkey
             (run_dir / "eval-val.json").write_text(json.dumps(_res(1.0, 0.1)))
             (run_dir / "eval-val.samples.parquet").write_bytes(b"x")
 
-    monkeypatch.setattr(X, "_cli", fake_cli)
+    monkeypatch.setattr(X, "run_cli", fake_cli)
     ckpt = run_dir / "checkpoints"
     ckpt.mkdir(parents=True)
     (ckpt / "last.pt").write_bytes(b"x")
@@ -166,8 +166,8 @@ def test_inputs_reembed_new_variants_with_the_caches_compute_dtype(tmp_path, mon
     man.parent.mkdir(parents=True)
     man.write_text(json.dumps({"format": 1, "lm": "minilm", "compute_dtype": "bf16"}))
     calls = []
-    monkeypatch.setattr(X, "_cli", lambda argv, log: calls.append(argv))
-    X._ensure_inputs(rows, setup, tmp_path / "o")
+    monkeypatch.setattr(X, "run_cli", lambda argv, log: calls.append(argv))
+    X.ensure_inputs(rows, setup, tmp_path / "o")
     assert calls[0][0] == "build-prompts" and calls[0][-1] == ",".join(sorted(X.VARIANTS))
     assert calls[1][:5] == ["embed", "--work", str(tmp_path / "w"), "--lm", "minilm"]
     assert calls[1][5:] == ["--dtype", "bf16"]  # a cache's dtype is part of its key: never mixed
@@ -179,8 +179,8 @@ def test_inputs_keep_the_variants_already_rendered(tmp_path, monkeypatch):
     man.parent.mkdir(parents=True)
     man.write_text(json.dumps({"inputs": {"variants": ["full", "no-traj"]}}))
     calls = []
-    monkeypatch.setattr(X, "_cli", lambda argv, log: calls.append(argv))
-    X._ensure_inputs(X.plan_rows("planning", setup), setup, tmp_path / "o")
+    monkeypatch.setattr(X, "run_cli", lambda argv, log: calls.append(argv))
+    X.ensure_inputs(X.plan_rows("planning", setup), setup, tmp_path / "o")
     assert calls[0][0] == "build-prompts" and calls[0][-1] == "full,no-traj"  # not a rebuild with `full` alone
 
 
@@ -250,7 +250,7 @@ def test_a_run_that_another_process_is_training_is_waited_for_said_and_then_read
     row = X.plan_rows("planning", setup)[0]
     run_dir = X.run_dir_for(row, 0, setup)
     run_dir.mkdir(parents=True)
-    eval_path = run_dir / X._eval_name(row.eval_split, setup.protocol)
+    eval_path = run_dir / X.eval_name(row.eval_split, setup.protocol)
     said: list[str] = []
 
     class Keep(logging.Handler):

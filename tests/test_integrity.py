@@ -8,6 +8,7 @@ running `sql` query stops on --timeout, Ctrl-C and SIGTERM and leaves no temp fo
 """
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import shutil
@@ -308,32 +309,52 @@ def test_an_empty_annotation_table_is_valid_all_the_way_through(synth_root, tmp_
     assert set(result["col"].values()) == {0.0}  # nothing to collide with
 
 
-def numeric_options() -> list[tuple[str, str]]:
+def numeric_options() -> list[tuple[str, str, tuple]]:
+    """(command, option, its range) for every numeric option of every command, as cli.main checks it."""
     import importlib
 
     out = []
     for name, (module, help_) in cli.COMMANDS.items():
-        parser = cli._Parser(prog=f"vlp {name}")
-        importlib.import_module(module).add_arguments(parser)
-        out += [(name, opt) for opt in cli.check_numeric_options(parser)]
+        parser = cli.CommandParser(prog=f"vlp {name}")
+        mod = importlib.import_module(module)
+        mod.add_arguments(parser)
+        out += [(name, opt, rng) for opt, rng in cli.check_numeric_options(parser, getattr(mod, "OPTION_RANGES", None)).items()]
     return out
 
 
 def test_every_numeric_option_has_a_declared_range():
     opts = numeric_options()
-    assert ("embed", "--batch-tokens") in opts and ("sql", "--timeout") in opts
-    assert sorted({o for _, o in opts} - set(cli.MINIMUM)) == []
+    assert ("embed", "--batch-tokens", (1, None, False)) in opts and ("sql", "--timeout", (0.001, None, False)) in opts
+    declared = {(name, o) for name, (module, _) in cli.COMMANDS.items()
+                for o in getattr(importlib.import_module(module), "OPTION_RANGES", {})}
+    assert sorted({o for c, o, _ in opts if (c, o) not in declared} - set(cli.MINIMUM)) == []
 
 
-@pytest.mark.parametrize("command,option", numeric_options())
-def test_an_out_of_range_numeric_option_is_one_line_exit_2(command, option, capsys):
-    bad = str(cli.MINIMUM[option] - 1) if cli.MINIMUM[option] >= 1 else "-1"
+def test_an_option_that_sets_a_config_field_takes_the_fields_range():
+    from vlp.model.config import RANGES
+
+    ranges = {(c, o): r for c, o, r in numeric_options()}
+    assert ranges[("train", "--max-steps")] == RANGES["train.max_steps"] == (0, None, False)  # 0: all epochs
+    assert ranges[("experiment", "--max-steps")] == RANGES["train.max_steps"]
+    assert ranges[("train", "--history")] == RANGES["model.history"]
+    assert ranges[("train", "--batch-size")] == RANGES["train.batch_size"]
+    assert ranges[("evaluate", "--batch-size")] == (cli.MINIMUM["--batch-size"], None, False)  # no config field
+    parser = cli.CommandParser(prog="vlp train")
+    importlib.import_module("vlp.cli.train").add_arguments(parser)
+    cli.check_numeric_options(parser, importlib.import_module("vlp.cli.train").OPTION_RANGES)
+    assert parser.parse_args(["--out", "r", "--max-steps", "0"]).max_steps == 0  # the config's default, accepted
+
+
+@pytest.mark.parametrize("command,option,rng", numeric_options())
+def test_an_out_of_range_numeric_option_is_one_line_exit_2(command, option, rng, capsys):
+    lo, hi, open_lo = rng
+    bad = str(lo - 1) if lo >= 1 else "-1"
     with pytest.raises(SystemExit) as e:
         cli.main([command, option, bad])
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"error: vlp {command}: argument {option}"), err
-    assert f"must be a number >= {cli.MINIMUM[option]:g}" in err
+    assert f"must be a number {cli.range_text(lo, hi, open_lo)}" in err
 
 
 def test_nan_and_words_are_refused_too(capsys):

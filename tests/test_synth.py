@@ -410,17 +410,17 @@ def test_vlp_splits_cover_every_scene_once_per_city(db, synth_root):
 
 def test_val_scenes_sets_the_split_sizes_of_the_default_benchmark():
     """`synth --scenes 44 --val-scenes 16`: 16 val scenes (8 a city) and the 28 train scenes of `--scenes 36`."""
-    from data.synth import SynthConfig, _check_args, _splits
+    from data.synth import SynthConfig, check_synth_config, scene_splits
 
     names = {loc: [f"{loc}-{i}" for i in range(22)] for loc in ("boston-seaport", "singapore-onenorth")}
-    sp = _splits(names, SynthConfig(scenes=44, val_scenes=16))
+    sp = scene_splits(names, SynthConfig(scenes=44, val_scenes=16))
     assert len(sp["val"]) == 16 and len(sp["train"]) == 28
     assert sum(n.startswith("boston") for n in sp["val"]) == 8
-    old = _splits({loc: v[:18] for loc, v in names.items()}, SynthConfig(scenes=36))  # the former default
+    old = scene_splits({loc: v[:18] for loc, v in names.items()}, SynthConfig(scenes=36))  # the former default
     assert (len(old["train"]), len(old["val"])) == (28, 8)
     for bad in (-1, 43):
         with pytest.raises(VLPError, match="--val-scenes"):
-            _check_args(SynthConfig(scenes=44, val_scenes=bad))
+            check_synth_config(SynthConfig(scenes=44, val_scenes=bad))
 
 
 # ----------------------------------------------------------------------------- cameras and rendering

@@ -59,8 +59,8 @@ def test_fill_poly_draws_opencv_edges_and_scanlines_on_a_hand_traced_triangle():
     # -> 74..78; the edges add (72,70) .. (75,70) and (77,70) but not (78,70): that pixel is the rounding's
     rows, cols = V.fill_poly(np.array([[77, 69], [70, 71], [71, 73], [78, 71]]), 200, 200)
     assert sorted(c for r, c in zip(rows, cols) if r == 70) == [72, 73, 74, 75, 76, 77, 78]
-    assert [p for p in V._line8((70, 71), (77, 69)) if p[1] == 70] == [(72, 70), (73, 70), (74, 70), (75, 70)]
-    assert V._line8((77, 69), (78, 71)) == [(77, 69), (77, 70), (78, 71)]
+    assert [p for p in V.line8((70, 71), (77, 69)) if p[1] == 70] == [(72, 70), (73, 70), (74, 70), (75, 70)]
+    assert V.line8((77, 69), (78, 71)) == [(77, 69), (77, 70), (78, 71)]
     # a diamond: the digital diamond, 13 pixels; an axis-aligned rectangle includes its boundary
     assert len(V.fill_poly(np.array([[2, 0], [4, 2], [2, 4], [0, 2]]), 10, 10)[0]) == 13
     assert len(V.fill_poly(np.array([[0, 0], [4, 0], [4, 2], [0, 2]]), 10, 10)[0]) == 15

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from data.tables.config import TablesConfig, _fsl
-from data.tables.log import _Log
-from data.tables.samples import _Samples, _future_in_frame
+from data.tables.config import TablesConfig, fixed_list_array
+from data.tables.log import BuildLog
+from data.tables.samples import SampleOrder, future_in_frame
 from data.geometry import quat_x_axis
 from data.labels import category_to_detection_name
 from vlp.core.contracts import in_range as agent_in_range
@@ -36,7 +36,7 @@ def box_velocity_global(trans: np.ndarray, times: np.ndarray, prev: np.ndarray, 
     return np.where(ok[:, None], v, np.nan)
 
 
-def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
+def agents_table(db, smp: SampleOrder, cfg: TablesConfig, log: BuildLog):
     import pyarrow as pa
 
     T = "sample_annotation"
@@ -53,7 +53,7 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     size = db.floats(T, "size", 3)            # (w, l, h)
     if (size < 0).any():
         j = int(np.flatnonzero((size < 0).any(axis=1))[0])
-        raise db._bad(T, j, "size", f"negative box size {db.records[T][j]['size']!r}", int((size < 0).any(axis=1).sum()))
+        raise db.bad_field(T, j, "size", f"negative box size {db.records[T][j]['size']!r}", int((size < 0).any(axis=1).sum()))
     quat = db.quats(T, "rotation")
     pn_rows = db.refs(T, ["prev", "next"], T, allow_empty=True)  # one lookup pass for both
     prev, nxt = pn_rows[:n], pn_rows[n:]
@@ -70,7 +70,7 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     unknown_vis = {v for v in vis_set if v not in vis_names and v != ""}
     if unknown_vis:
         j = next(i for i, v in enumerate(vis_vals) if v in unknown_vis)
-        raise db._bad(T, j, "visibility_token", f"visibility {vis_vals[j]!r} does not exist")
+        raise db.bad_field(T, j, "visibility_token", f"visibility {vis_vals[j]!r} does not exist")
     vis_code = {v: k for k, v in enumerate(vis_set)}
     vis_idx = np.fromiter(map(vis_code.__getitem__, vis_vals), dtype=np.int64, count=n)
     vis_int_u = np.asarray([int(v) if str(v).isdigit() else -1 for v in vis_set], dtype=np.int8)
@@ -83,7 +83,7 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
     if bad_at:
         j = at_keys.index(bad_at[0])
         a = next(a for a in bad_at[0] if a not in attr_names)
-        raise db._bad(T, j, "attribute_tokens", f"attribute {a!r} does not exist")
+        raise db.bad_field(T, j, "attribute_tokens", f"attribute {a!r} does not exist")
     at_code = {k: i for i, k in enumerate(at_set)}
     at_idx = np.fromiter(map(at_code.__getitem__, at_keys), dtype=np.int64, count=n)
     at_str_u = [",".join(attr_names[a] for a in k) for k in at_set]
@@ -119,7 +119,7 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
         cur = np.where(cur >= 0, nxt[np.maximum(cur, 0)], -1)
     c0 = np.maximum(chain, 0)
     on_time = (chain >= 0) & (pos[c0] == smp.nextk[p]) & (smp.nextk[p] >= 0)
-    fut, fmask = _future_in_frame(trans[c0], on_time, R, et)               # (A, K, 3), (A, K)
+    fut, fmask = future_in_frame(trans[c0], on_time, R, et)               # (A, K, 3), (A, K)
     fx = bx[c0]                                                            # (A, K, 3) future boxes' x axes
     fyaw = np.arctan2(np.einsum("aj,akj->ak", R[:, :, 1], fx), np.einsum("aj,akj->ak", R[:, :, 0], fx))
     fyaw = np.where(fmask, fyaw, 0.0)
@@ -147,9 +147,9 @@ def _agents_table(db, smp: _Samples, cfg: TablesConfig, log: _Log):
         "num_radar_pts": pa.array(n_radar[order].astype(np.int32)),
         "visibility": pa.array(vis_int_u[vis_idx[order]]),
         "visibility_level": take(pa.array(vis_lvl_u, pa.string()), vis_idx[order]),
-        "fut_traj": _fsl(fut[..., :2].astype(np.float32), K, 2),
-        "fut_yaw": _fsl(fyaw.astype(np.float32), K),
-        "fut_mask": _fsl(fmask, K),
+        "fut_traj": fixed_list_array(fut[..., :2].astype(np.float32), K, 2),
+        "fut_yaw": fixed_list_array(fyaw.astype(np.float32), K),
+        "fut_mask": fixed_list_array(fmask, K),
         "in_range": pa.array(in_range),
     })
 

@@ -8,15 +8,15 @@ from pathlib import Path
 
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
-from data.tables.agents import AGENT_TABLES, _agents_table
-from data.tables.cameras import _cameras_table
-from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, _tables_dir
-from data.tables.lanes import _lanes_table
-from data.tables.log import _Log
+from data.tables.agents import AGENT_TABLES, agents_table
+from data.tables.cameras import cameras_table
+from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, tables_dir
+from data.tables.lanes import lanes_table
+from data.tables.log import BuildLog
 from data.tables.manifest import input_fingerprint, tables_status
-from data.tables.samples import _keyframe_sample_data, _order_samples, _samples_table, _scene_info
-from data.tables.workers import _auto_jobs, _finish_agents_worker, _start_agents_worker
-from data.tables.write import _write_table
+from data.tables.samples import keyframe_sample_data, order_samples, samples_table, scene_info
+from data.tables.workers import auto_jobs, finish_agents_worker, start_agents_worker
+from data.tables.write import write_table
 from data import nuscenes
 from vlp.core.manifest import write_manifest
 
@@ -36,9 +36,9 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     root = Path(dataroot)
     version = nuscenes.resolve_version(root, version)
     nuscenes.require_tables(root, version)
-    jobs = _auto_jobs(root, version) if jobs is None else max(1, int(jobs))
-    out = _tables_dir(work)
-    log = _Log(progress)
+    jobs = auto_jobs(root, version) if jobs is None else max(1, int(jobs))
+    out = tables_dir(work)
+    log = BuildLog(progress)
     t0 = time.perf_counter()
     # A rebuild first withdraws the old commit marker: a crash midway leaves no manifest
     # pointing at a mix of old and new tables.
@@ -50,32 +50,32 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     fp, files = input_fingerprint(root, version, cfg, known=db.hashes)
     log.lap("fingerprint")
 
-    scenes = _scene_info(db, log)
-    smp = _order_samples(db, scenes, cfg, log)
-    sd = _keyframe_sample_data(db, smp, log)
-    samples = _samples_table(db, scenes, smp, sd, cfg, log)
+    scenes = scene_info(db, log)
+    smp = order_samples(db, scenes, cfg, log)
+    sd = keyframe_sample_data(db, smp, log)
+    samples = samples_table(db, scenes, smp, sd, cfg, log)
     log.lap("samples")
     entries: dict[str, dict] = {}
     worker = None
     try:
         if jobs == 1:
-            entries["agents"] = _write_table(out, "agents", _agents_table(db, smp, cfg, log), fp)
+            entries["agents"] = write_table(out, "agents", agents_table(db, smp, cfg, log), fp)
             log.lap("agents")
         else:
-            worker = _start_agents_worker(root, version, smp, cfg, out, fp, files)
-        cameras = _cameras_table(db, smp, sd, log)
+            worker = start_agents_worker(root, version, smp, cfg, out, fp, files)
+        cameras = cameras_table(db, smp, sd, log)
         log.lap("cameras")
-        lanes, map_hashes = _lanes_table(root, samples, cfg, log)
+        lanes, map_hashes = lanes_table(root, samples, cfg, log)
         log.lap("lanes")
         for rel, h in map_hashes.items():
             if files.get(rel) != h:
                 raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
         del db
         for name, t in (("samples", samples), ("lanes", lanes), ("cameras", cameras)):
-            entries[name] = _write_table(out, name, t, fp)
+            entries[name] = write_table(out, name, t, fp)
             log.lap(f"write {name}")
         if worker is not None:
-            res = _finish_agents_worker(worker)
+            res = finish_agents_worker(worker)
             worker = None
             log.warnings += res["warnings"]
             for k, v in res["timings"].items():
@@ -118,7 +118,7 @@ def ensure_tables(dataroot: str | os.PathLike, version: str | None, work: str | 
                   jobs: int | None = None) -> Path:
     """Build WORK/tables when missing or stale (or `force`); otherwise a no-op that says so."""
     ok, reason, version, fp = tables_status(dataroot, version, work, cfg)
-    out = _tables_dir(work)
+    out = tables_dir(work)
     if ok and not force:
         if progress:
             logger.info(f"tables in {out} are up to date (fingerprint {fp[:12]}); nothing to do")

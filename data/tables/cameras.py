@@ -3,14 +3,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from data.tables.config import _fsl
-from data.tables.log import _Log
-from data.tables.samples import _KeySD, _Samples
+from data.tables.config import fixed_list_array
+from data.tables.log import BuildLog
+from data.tables.samples import KeyframeSampleData, SampleOrder
 from data.geometry import invert_transform, make_transform
 from data.nuscenes import CAMERAS
 
 
-def _cameras_table(db, smp: _Samples, sd: _KeySD, log: _Log):
+def cameras_table(db, smp: SampleOrder, sd: KeyframeSampleData, log: BuildLog):
     import pyarrow as pa
 
     cam_idx = {c: i for i, c in enumerate(CAMERAS)}
@@ -23,7 +23,7 @@ def _cameras_table(db, smp: _Samples, sd: _KeySD, log: _Log):
     dup = np.flatnonzero(np.diff(key) == 0)
     if len(dup):
         r = sd.rows[j[dup[0]]]
-        raise db._bad("sample_data", int(r), "is_key_frame",
+        raise db.bad_field("sample_data", int(r), "is_key_frame",
                       f"a second {CAMERAS[ci[dup[0]]]} keyframe for its sample ({len(dup)} like this)")
     s = len(smp.rows)
     missing = s * len(CAMERAS) - len(j)
@@ -43,7 +43,7 @@ def _cameras_table(db, smp: _Samples, sd: _KeySD, log: _Log):
     if bad is None or bad.any():
         k = next(i for i, v in enumerate(intr) if np.asarray(v, dtype=object).shape != (3, 3)
                  or not np.isfinite(np.asarray(v, dtype=np.float64)).all()) if bad is None else int(np.flatnonzero(bad)[0])
-        raise db._bad("calibrated_sensor", int(cs[k]), "camera_intrinsic",
+        raise db.bad_field("calibrated_sensor", int(cs[k]), "camera_intrinsic",
                       f"expected a finite 3x3 matrix for {CAMERAS[ci[k]]}, got {intr[k]!r}")
     p = sd.pos[j]
     T_s2e = make_transform(s2e_q, s2e_t)                        # (n, 4, 4) camera -> ego(t_cam)
@@ -64,8 +64,8 @@ def _cameras_table(db, smp: _Samples, sd: _KeySD, log: _Log):
                               if len(rows) else np.zeros(0, np.int64)),
         "width": pa.array(width),
         "height": pa.array(height),
-        "intrinsic": _fsl(K.astype(np.float32), 9),
-        "sensor2ego_translation": _fsl(s2e_t.astype(np.float32), 3),
-        "sensor2ego_rotation": _fsl(s2e_q.astype(np.float32), 4),
-        "cam2ego": _fsl(cam2ego.reshape(-1, 16).astype(np.float32), 16),
+        "intrinsic": fixed_list_array(K.astype(np.float32), 9),
+        "sensor2ego_translation": fixed_list_array(s2e_t.astype(np.float32), 3),
+        "sensor2ego_rotation": fixed_list_array(s2e_q.astype(np.float32), 4),
+        "cam2ego": fixed_list_array(cam2ego.reshape(-1, 16).astype(np.float32), 16),
     })

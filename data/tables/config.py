@@ -27,7 +27,7 @@ class TablesConfig:
     boundary_chunk: int = 64               # vertices per piece of a boundary ring (clip speed only)
 
 
-def _fsl(values: np.ndarray, *shape: int):
+def fixed_list_array(values: np.ndarray, *shape: int):
     """numpy `(N, *shape)` -> nested Arrow fixed_size_list (DuckDB FLOAT[a][b] ...)."""
     import pyarrow as pa
 
@@ -37,11 +37,11 @@ def _fsl(values: np.ndarray, *shape: int):
     return arr
 
 
-def _tables_dir(work: str | os.PathLike) -> Path:
+def tables_dir(work: str | os.PathLike) -> Path:
     return Path(work) / "tables"
 
 
-def _build_cmd(work: Any, dataroot: Any = None, version: str | None = None) -> str:
+def build_command(work: Any, dataroot: Any = None, version: str | None = None) -> str:
     d = dataroot if dataroot is not None else "DATAROOT"
     v = f" --version {version}" if version else ""
     return f"python cli.py build-tables --dataroot {d}{v} --work {work}"

@@ -5,12 +5,12 @@ from pathlib import Path
 
 import numpy as np
 
-from data.tables.config import TablesConfig, _fsl
-from data.tables.log import _Log
+from data.tables.config import TablesConfig, fixed_list_array
+from data.tables.log import BuildLog
 from data.nuscenes import load_map
 
 
-def _lanes_table(root: Path, samples, cfg: TablesConfig, log: _Log):
+def lanes_table(root: Path, samples, cfg: TablesConfig, log: BuildLog):
     import pyarrow as pa
 
     locs = samples.column("location").to_numpy(zero_copy_only=False)
@@ -89,7 +89,7 @@ def map_elements(m, cfg: TablesConfig | None = None):
             np.asarray(toks, dtype=object), np.asarray(groups, dtype=np.int64))
 
 
-def _lanes_for_map(m, stoks: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray, cfg: TablesConfig, log: _Log):
+def _lanes_for_map(m, stoks: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray, cfg: TablesConfig, log: BuildLog):
     """Clip every element near each sample to the sample's range box, vectorised over all pairs."""
     import pyarrow as pa
     import shapely
@@ -154,7 +154,7 @@ def _lanes_for_map(m, stoks: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray
     local[:, 0] = np.clip(local[:, 0], x0, x1)  # remove 1e-12 overshoot from the rotation
     local[:, 1] = np.clip(local[:, 1], y0, y1)
     offsets = np.r_[0, np.cumsum(np.bincount(cidx, minlength=len(piece)))].astype(np.int32)
-    pts = pa.ListArray.from_arrays(pa.array(offsets), _fsl(local, 2))
+    pts = pa.ListArray.from_arrays(pa.array(offsets), fixed_list_array(local, 2))
     etok = [t if k == 0 else f"{t}#{k}" for t, k in zip(toks[g_of].tolist(), nth.tolist())]
     st = stoks[b_of].tolist()
     return pa.table({

@@ -8,7 +8,7 @@ from vlp.core.log import get_logger, progress as progress_bar
 logger = get_logger(__name__)
 
 
-class _Log:
+class BuildLog:
     """Collects warnings (logged as `warning: ...`) and per-stage wall times."""
 
     STAGES = 10  # read, fingerprint, samples, agents, cameras, lanes, 4 writes

@@ -15,7 +15,7 @@ from typing import Any
 from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
-from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, _build_cmd, _tables_dir
+from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, build_command, tables_dir
 from data.io import fingerprint, sha256_file
 from data.nuscenes import input_files, resolve_version
 from data.splits import OFFICIAL_SPLITS
@@ -50,8 +50,8 @@ def input_fingerprint(dataroot: str | os.PathLike, version: str, cfg: TablesConf
 def read_manifest(work: str | os.PathLike) -> dict | None:
     """WORK/tables/manifest.json (None when absent); VLPError naming it and the rebuild when it is
     unreadable, another kind, or of a format this version does not read."""
-    return _read(_tables_dir(work) / "manifest.json", "tables", FORMAT_VERSION,
-                 f"rebuild with `{_build_cmd(work)} --force`", required=False)
+    return _read(tables_dir(work) / "manifest.json", "tables", FORMAT_VERSION,
+                 f"rebuild with `{build_command(work)} --force`", required=False)
 
 
 def built_range(manifest: dict | None) -> tuple[tuple[float, float], tuple[float, float]]:
@@ -69,11 +69,11 @@ def built_range(manifest: dict | None) -> tuple[tuple[float, float], tuple[float
 def tables_range(work: str | os.PathLike) -> tuple[tuple[float, float], tuple[float, float], Path]:
     """-> (x_range, y_range, manifest path): the range the tables were built with (agents'
     `in_range`, lanes clipped to it). A manifest that records none holds the default range."""
-    path = _tables_dir(work) / "manifest.json"
+    path = tables_dir(work) / "manifest.json"
     man = read_manifest(work)
     if man is None:
-        raise VLPError(f"{path}: missing, the tables in {path.parent} are incomplete; run `{_build_cmd(work)}` first; "
-                       f"rebuild with `{_build_cmd(work)} --force`")
+        raise VLPError(f"{path}: missing, the tables in {path.parent} are incomplete; run `{build_command(work)}` first; "
+                       f"rebuild with `{build_command(work)} --force`")
     return (*built_range(man), path)
 
 
@@ -90,7 +90,7 @@ def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | 
         return False, "no manifest.json", version, fp
     if man.get("fingerprint") != fp:
         return False, "inputs changed (fingerprint differs)", version, fp
-    missing = [n for n in TABLE_NAMES if not (_tables_dir(work) / f"{n}.parquet").is_file()]
+    missing = [n for n in TABLE_NAMES if not (tables_dir(work) / f"{n}.parquet").is_file()]
     if missing:
         return False, f"missing {', '.join(missing)}", version, fp
     return True, "up to date", version, fp
@@ -102,16 +102,16 @@ def load_table(work: str | os.PathLike, name: str, columns: list[str] | None = N
 
     if name not in TABLE_NAMES:
         raise VLPError(f"unknown table {name!r} (tables: {', '.join(TABLE_NAMES)})")
-    d = _tables_dir(work)
+    d = tables_dir(work)
     path = d / f"{name}.parquet"
     if not path.is_file():
-        raise VLPError(f"{path}: table {name!r} not built; run `{_build_cmd(work)}` first")
+        raise VLPError(f"{path}: table {name!r} not built; run `{build_command(work)}` first")
     if not (d / "manifest.json").is_file():
         raise VLPError(f"{d / 'manifest.json'}: missing, the tables in {d} are incomplete; "
-                       f"run `{_build_cmd(work)}` first")
+                       f"run `{build_command(work)}` first")
     try:
         return pq.read_table(path, columns=columns)
     except (KeyError, ValueError) as e:  # unknown column
         raise VLPError(f"{path}: table {name!r}: {e}") from None
     except OSError as e:
-        raise VLPError(f"{path}: table {name!r} unreadable ({e}); rerun `{_build_cmd(work)} --force`") from None
+        raise VLPError(f"{path}: table {name!r} unreadable ({e}); rerun `{build_command(work)} --force`") from None

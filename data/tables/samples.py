@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vlp.core.errors import VLPError
-from data.tables.config import COMMANDS, TablesConfig, _fsl
-from data.tables.log import _Log
+from data.tables.config import COMMANDS, TablesConfig, fixed_list_array
+from data.tables.log import BuildLog
 from data.nuscenes import CAMERAS, LIDAR, LOCATIONS
 from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY, load_split_lists, scene_split_names
 from data.geometry import make_transform, matrix_yaw, quat_to_matrix
@@ -20,7 +20,7 @@ from data.ego_status import CAN_BUS_FIELDS, past_ego_motion
 
 
 @dataclass
-class _Samples:
+class SampleOrder:
     rows: np.ndarray          # (S,) row in db sample table, in output order
     scene_of: np.ndarray      # (S,) scene row
     frame_idx: np.ndarray     # (S,)
@@ -44,7 +44,7 @@ class _Scenes:
     lists_source: str
 
 
-def _scene_info(db, log: _Log) -> _Scenes:
+def scene_info(db, log: BuildLog) -> _Scenes:
     names = db.strings("scene", "name")
     tokens = db.strings("scene", "token")
     db.index("scene")
@@ -71,7 +71,7 @@ def _scene_info(db, log: _Log) -> _Scenes:
     return _Scenes(names, tokens, location, city, split, lists, source)
 
 
-def _order_samples(db, scenes: _Scenes, cfg: TablesConfig, log: _Log) -> _Samples:
+def order_samples(db, scenes: _Scenes, cfg: TablesConfig, log: BuildLog) -> SampleOrder:
     """Walk each scene's keyframe chain (first_sample_token, sample.next) -> output order."""
     n_rows = len(db.records["sample"])
     scene_of_row = db.refs("sample", "scene_token", "scene")
@@ -124,12 +124,12 @@ def _order_samples(db, scenes: _Scenes, cfg: TablesConfig, log: _Log) -> _Sample
     prev = np.full(s, -1, dtype=np.int64)
     has = nxt >= 0
     prev[nxt[has]] = np.flatnonzero(has)
-    return _Samples(rows=rows_a, scene_of=np.asarray(scene_of, dtype=np.int64),
+    return SampleOrder(rows=rows_a, scene_of=np.asarray(scene_of, dtype=np.int64),
                     frame_idx=np.asarray(frame, dtype=np.int64), nextk=nextk, prev=prev, pos_of_row=pos_of_row)
 
 
 @dataclass
-class _KeySD:
+class KeyframeSampleData:
     rows: np.ndarray      # keyframe sample_data rows (kept samples only)
     pos: np.ndarray       # output sample position of each
     channel: list[str]
@@ -138,7 +138,7 @@ class _KeySD:
     cs_rows: np.ndarray   # calibrated_sensor row
 
 
-def _keyframe_sample_data(db, smp: _Samples, log: _Log) -> _KeySD:
+def keyframe_sample_data(db, smp: SampleOrder, log: BuildLog) -> KeyframeSampleData:
     key = np.asarray(db.values("sample_data", "is_key_frame"), dtype=bool)
     rows = np.flatnonzero(key)
     srow = db.refs("sample_data", "sample_token", "sample", rows=rows)
@@ -178,10 +178,10 @@ def _keyframe_sample_data(db, smp: _Samples, log: _Log) -> _KeySD:
     smp.ego_t = ego_t[lidar_sd]
     smp.ego_q = ego_q[lidar_sd]
     smp.ego_R = quat_to_matrix(smp.ego_q)
-    return _KeySD(rows=rows, pos=pos, channel=channel, ego_t=ego_t, ego_q=ego_q, cs_rows=cs)
+    return KeyframeSampleData(rows=rows, pos=pos, channel=channel, ego_t=ego_t, ego_q=ego_q, cs_rows=cs)
 
 
-def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesConfig, log: _Log):
+def samples_table(db, scenes: _Scenes, smp: SampleOrder, sd: KeyframeSampleData, cfg: TablesConfig, log: BuildLog):
     import json
 
     import pyarrow as pa
@@ -189,7 +189,7 @@ def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesCo
     s = len(smp.rows)
     ts = db.floats("sample", "timestamp").astype(np.int64)[smp.rows]
     R, t = smp.ego_R, smp.ego_t
-    fut, mask = _future_in_frame(t[smp.nextk.clip(0)], smp.nextk >= 0, R, t)  # (S,K,3), (S,K)
+    fut, mask = future_in_frame(t[smp.nextk.clip(0)], smp.nextk >= 0, R, t)  # (S,K,3), (S,K)
     fut_xy = fut[..., :2]
     n_valid = mask.sum(axis=1)
     last = np.where((n_valid > 0)[:, None], fut_xy[np.arange(s), np.maximum(n_valid - 1, 0)], 0.0)  # (S, 2)
@@ -216,32 +216,32 @@ def _samples_table(db, scenes: _Scenes, smp: _Samples, sd: _KeySD, cfg: TablesCo
         "split": pa.array(col(scenes.split), pa.string()),
         "timestamp": pa.array(ts, pa.int64()),
         "frame_idx": pa.array(smp.frame_idx.astype(np.int32)),
-        "ego_translation": _fsl(t.astype(np.float64), 3),
-        "ego_rotation": _fsl(smp.ego_q.astype(np.float64), 4),
+        "ego_translation": fixed_list_array(t.astype(np.float64), 3),
+        "ego_rotation": fixed_list_array(smp.ego_q.astype(np.float64), 4),
         "ego_yaw": pa.array(yaw.astype(np.float64)),
-        "ego_fut_traj": _fsl(np.where(mask[..., None], fut_xy, 0.0).astype(np.float32), cfg.fut_steps, 2),
-        "ego_fut_mask": _fsl(mask, cfg.fut_steps),
+        "ego_fut_traj": fixed_list_array(np.where(mask[..., None], fut_xy, 0.0).astype(np.float32), cfg.fut_steps, 2),
+        "ego_fut_mask": fixed_list_array(mask, cfg.fut_steps),
         "command": pa.array([COMMANDS[i] for i in cmd_id], pa.string()),
         "command_id": pa.array(cmd_id.astype(np.int8)),
         "fut_valid": pa.array(mask.all(axis=1)),
-        "ego_status": _fsl(ego.ego_status.astype(np.float32), 6),
+        "ego_status": fixed_list_array(ego.ego_status.astype(np.float32), 6),
         "ego_status_valid": pa.array(ego.valid),
-        "can_bus": _fsl(ego.can_bus.astype(np.float32), len(CAN_BUS_FIELDS)),
-        "ego_hist_traj": _fsl(ego.hist_traj.astype(np.float32), cfg.hist_steps, 2),
-        "ego_hist_mask": _fsl(ego.hist_mask, cfg.hist_steps),
+        "can_bus": fixed_list_array(ego.can_bus.astype(np.float32), len(CAN_BUS_FIELDS)),
+        "ego_hist_traj": fixed_list_array(ego.hist_traj.astype(np.float32), cfg.hist_steps, 2),
+        "ego_hist_mask": fixed_list_array(ego.hist_mask, cfg.hist_steps),
         "prev_sample_token": pa.array(prev_tok.tolist(), pa.string()),
         "next_sample_token": pa.array(next_tok.tolist(), pa.string()),
         "lidar_sample_data_token": pa.array(
             [db.records["sample_data"][sd.rows[i]]["token"] for i in smp.lidar_sd], pa.string()),
         "lidar_filename": pa.array(db.values("sample_data", "filename", rows=lid_rows), pa.string()),
-        "lidar2ego": _fsl(lidar2ego.reshape(-1, 16).astype(np.float32), 16),
+        "lidar2ego": fixed_list_array(lidar2ego.reshape(-1, 16).astype(np.float32), 16),
     })
     md = {SPLITS_META_KEY: json.dumps(scenes.lists or {}).encode(),
           SPLITS_SOURCE_META_KEY: scenes.lists_source.encode()}
     return table.replace_schema_metadata(md)
 
 
-def _past_ego_motion(db, smp: _Samples, sd: _KeySD, cfg: TablesConfig):
+def _past_ego_motion(db, smp: SampleOrder, sd: KeyframeSampleData, cfg: TablesConfig):
     """ego_status / can_bus / history of every keyframe from its own and earlier ego poses:
     the previous keyframes' and those of the scene's LIDAR_TOP sweeps (data/ego_status.py)."""
     key_ts = db.floats("sample_data", "timestamp", rows=sd.rows[smp.lidar_sd]).astype(np.int64)
@@ -271,7 +271,7 @@ def command_ids(last_y: np.ndarray, threshold: float = 2.0) -> np.ndarray:
     return np.where(last_y >= threshold, 1, np.where(last_y <= -threshold, 0, 2)).astype(np.int64)
 
 
-def _future_in_frame(points: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarray):
+def future_in_frame(points: np.ndarray, valid: np.ndarray, R: np.ndarray, t: np.ndarray):
     """Global points `(N, K, 3)` into frames (R `(N,3,3)`, t `(N,3)`); -> (points `(N,K,3)`, mask `(N,K)`).
     The mask is cumulative: a step is valid only if all steps before it are."""
     d = points - t[:, None, :]                                   # (N, K, 3)

@@ -8,24 +8,24 @@ from pathlib import Path
 import numpy as np
 
 from vlp.core.errors import VLPError
-from data.tables.agents import AGENT_TABLES, _agents_table
+from data.tables.agents import AGENT_TABLES, agents_table
 from data.tables.config import TablesConfig
-from data.tables.log import _Log
-from data.tables.samples import _Samples
-from data.tables.write import _write_table
+from data.tables.log import BuildLog
+from data.tables.samples import SampleOrder
+from data.tables.write import write_table
 from data import nuscenes
 
 
 PARALLEL_MIN_BYTES = 64 << 20  # auto jobs: the agents worker pays off from a sample_annotation.json this big
 
 
-def _auto_jobs(root: Path, version: str) -> int:
+def auto_jobs(root: Path, version: str) -> int:
     p = root / version / "sample_annotation.json"
     big = p.is_file() and p.stat().st_size >= PARALLEL_MIN_BYTES
     return 2 if big and (os.cpu_count() or 1) >= 2 else 1
 
 
-def _start_agents_worker(root: Path, version: str, smp: "_Samples", cfg: TablesConfig, out: Path, fp: str,
+def start_agents_worker(root: Path, version: str, smp: "SampleOrder", cfg: TablesConfig, out: Path, fp: str,
                          files: dict[str, str]):
     import multiprocessing as mp
 
@@ -40,7 +40,7 @@ def _start_agents_worker(root: Path, version: str, smp: "_Samples", cfg: TablesC
     return p, recv
 
 
-def _finish_agents_worker(worker) -> dict:
+def finish_agents_worker(worker) -> dict:
     p, recv = worker
     try:
         res = recv.recv()
@@ -62,20 +62,20 @@ def _agents_worker(root: str, version: str, payload: dict, cfg: dict, out: str, 
     import traceback
 
     try:
-        log = _Log(progress=False)
+        log = BuildLog(progress=False)
         cfg_ = TablesConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg.items()})
         db = nuscenes.load(root, version, progress=False, tables=AGENT_TABLES)
         for rel, h in db.hashes.items():
             if want.get(rel) != h:
                 raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
         log.lap("read")
-        smp = _Samples(rows=np.zeros(0, np.int64), scene_of=np.zeros(0, np.int64), frame_idx=np.zeros(0, np.int64),
+        smp = SampleOrder(rows=np.zeros(0, np.int64), scene_of=np.zeros(0, np.int64), frame_idx=np.zeros(0, np.int64),
                        prev=np.zeros(0, np.int64), nextk=payload["nextk"], pos_of_row=payload["pos_of_row"],
                        ego_t=payload["ego_t"], ego_R=payload["ego_R"])
-        agents = _agents_table(db, smp, cfg_, log)
+        agents = agents_table(db, smp, cfg_, log)
         del db
         log.lap("agents")
-        entry = _write_table(Path(out), "agents", agents, fp)
+        entry = write_table(Path(out), "agents", agents, fp)
         log.lap("write agents")
         conn.send({"entry": entry, "warnings": log.warnings, "timings": log.timings, "cpu": log.cpu})
     except VLPError as e:

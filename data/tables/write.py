@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+
 from data.io import sha256_file, write_parquet_atomic
 
 
@@ -21,7 +22,7 @@ def _stats_columns(table) -> list[str]:
     return out
 
 
-def _write_table(out: Path, name: str, t, fp: str) -> dict:
+def write_table(out: Path, name: str, t, fp: str) -> dict:
     path = out / f"{name}.parquet"
     md = dict(t.schema.metadata or {})
     md[b"vlp_fingerprint"] = fp.encode()

@@ -64,12 +64,12 @@ from pipeline.prompts.config import (  # noqa: F401
     PromptConfig,
     parse_variants,
 )
-from pipeline.prompts.text import (  # noqa: F401  (_index_of ... _tenths: pipeline/controls.py)
-    _fixed,
-    _index_of,
-    _keep_rows,
-    _str_col,
-    _tenths,
+from pipeline.prompts.text import (  # noqa: F401  (index_of ... to_tenths: pipeline/controls.py)
+    fixed_array,
+    index_of,
+    keep_rows,
+    str_column,
+    to_tenths,
     fmt1,
     fmt_deg,
     fmt_tenths,

@@ -13,7 +13,7 @@ from pipeline.prompts.templates import (
     SLP_SUBJECT,
 )
 from pipeline.prompts.text import (
-    _check_finite, _const, _fixed, _index_of, _join, _pair, _require, _str_col, _tenths, fmt1, fmt_deg,
+    check_finite, const_strings, fixed_array, index_of, join_strings, xy_strings, require_columns, str_column, to_tenths, fmt1, fmt_deg,
     traj_phrase,
 )
 from pipeline.prompts.tokens import content_tokens
@@ -38,7 +38,7 @@ class Pieces:
         return [dropped if g is not None and g == drop else piece for g, piece, dropped in self.order]
 
     def text(self, variant: str):
-        return _join(*[p for p in self._parts(variant) if p is not None], sep="")
+        return join_strings(*[p for p in self._parts(variant) if p is not None], sep="")
 
     def n_tokens(self, variant: str) -> np.ndarray:
         """CLIP ids incl. start/end of the variant's texts: the sum of its pieces' counts."""
@@ -77,43 +77,43 @@ def ego_pieces(samples, cfg: PromptConfig) -> tuple[Pieces, Pieces]:
     """ALP ego and SLP ego pieces from the samples table."""
     import pyarrow as pa
 
-    _require(samples, "samples", ["sample_token", "ego_fut_traj", "ego_fut_mask", "command", "ego_status"])
-    tok = _str_col(samples, "sample_token")
+    require_columns(samples, "samples", ["sample_token", "ego_fut_traj", "ego_fut_mask", "command", "ego_status"])
+    tok = str_column(samples, "sample_token")
     n = len(tok)
-    fut = _fixed(samples.column("ego_fut_traj"), (6, 2))
-    mask = _fixed(samples.column("ego_fut_mask"), (6,)).astype(bool)
-    status = _fixed(samples.column("ego_status"), (6,))
+    fut = fixed_array(samples.column("ego_fut_traj"), (6, 2))
+    mask = fixed_array(samples.column("ego_fut_mask"), (6,)).astype(bool)
+    status = fixed_array(samples.column("ego_status"), (6,))
     toks = tok.to_pylist() if n else []
-    _check_finite("samples", toks, "ego_fut_traj", np.where(mask[..., None], fut, 0.0))
-    _check_finite("samples", toks, "ego_status[5] (speed)", status[:, 5])
-    ft = _tenths(np.where(mask[..., None], fut, 0.0))
+    check_finite("samples", toks, "ego_fut_traj", np.where(mask[..., None], fut, 0.0))
+    check_finite("samples", toks, "ego_status[5] (speed)", status[:, 5])
+    ft = to_tenths(np.where(mask[..., None], fut, 0.0))
     fx, fy = ft[..., 0], ft[..., 1]
     traj = traj_phrase(fx, fy, mask)
     l, w, h = cfg.ego_size
-    size = _join(fmt1([l] * n), "x", fmt1([w] * n), "x", fmt1([h] * n), " m at the origin", sep="")
-    bbox = _join(_const(",", n), _const(" ", n), size, sep="")
-    alp = Pieces("alp", "ego", tok, tok, _const("ego", n), [
-        ("label", _const(EGO_LABEL, n), _const(NO_LABEL_AGENT, n)),
+    size = join_strings(fmt1([l] * n), "x", fmt1([w] * n), "x", fmt1([h] * n), " m at the origin", sep="")
+    bbox = join_strings(const_strings(",", n), const_strings(" ", n), size, sep="")
+    alp = Pieces("alp", "ego", tok, tok, const_strings("ego", n), [
+        ("label", const_strings(EGO_LABEL, n), const_strings(NO_LABEL_AGENT, n)),
         ("bbox", bbox, None),
         ("traj", traj, None),
     ])
     _fit_traj(alp, 2, lambda idx: traj_phrase(fx[idx], fy[idx], mask[idx], steps=[1, 3, 5]), cfg.token_budget)
 
-    cmd = _str_col(samples, "command").to_pylist()
+    cmd = str_column(samples, "command").to_pylist()
     bad = [i for i, c in enumerate(cmd) if c not in COMMAND_PHRASES]
     if bad:
         raise VLPError(f"table samples: command {cmd[bad[0]]!r} of sample {toks[bad[0]]} is not one of "
                        f"{', '.join(COMMAND_PHRASES)}")
     command = pa.array([COMMAND_PHRASES[c] for c in cmd], pa.string()) if n else pa.array([], pa.string())
-    speed = _join(_const(", speed ", n), fmt1(status[:, 5]), _const(" m/s", n), sep="")
+    speed = join_strings(const_strings(", speed ", n), fmt1(status[:, 5]), const_strings(" m/s", n), sep="")
 
     def slp_traj(idx=None, steps=None):
         if idx is None:
-            return _join(speed, traj_phrase(fx, fy, mask, steps=steps), sep="")
-        return _join(speed.take(pa.array(idx)), traj_phrase(fx[idx], fy[idx], mask[idx], steps=steps), sep="")
+            return join_strings(speed, traj_phrase(fx, fy, mask, steps=steps), sep="")
+        return join_strings(speed.take(pa.array(idx)), traj_phrase(fx[idx], fy[idx], mask[idx], steps=steps), sep="")
 
-    slp = Pieces("slp", "ego", tok, tok, _const("ego", n), [
-        (None, _const(SLP_SUBJECT, n), None),
+    slp = Pieces("slp", "ego", tok, tok, const_strings("ego", n), [
+        (None, const_strings(SLP_SUBJECT, n), None),
         ("command", command, None),
         ("traj", slp_traj(), None),
     ])
@@ -125,18 +125,18 @@ def fg_pieces(agents, cfg: PromptConfig) -> Pieces:
     """ALP foreground pieces for agents rows with in_range and a label (caller filters)."""
     import pyarrow as pa
 
-    _require(agents, "agents", ["token", "sample_token", "label", "x", "y", "l", "w", "h", "yaw",
+    require_columns(agents, "agents", ["token", "sample_token", "label", "x", "y", "l", "w", "h", "yaw",
                                 "fut_traj", "fut_mask"])
-    tok = _str_col(agents, "token")
+    tok = str_column(agents, "token")
     n = len(tok)
     toks = tok.to_pylist() if n else []
     cols = {c: agents.column(c).to_numpy().astype(np.float64) for c in ("x", "y", "l", "w", "h", "yaw")}
     for c, v in cols.items():
-        _check_finite("agents", toks, c, v)
-    fut = _fixed(agents.column("fut_traj"), (6, 2))
-    mask = _fixed(agents.column("fut_mask"), (6,)).astype(bool)
-    _check_finite("agents", toks, "fut_traj", np.where(mask[..., None], fut, 0.0))
-    labels = _str_col(agents, "label")
+        check_finite("agents", toks, c, v)
+    fut = fixed_array(agents.column("fut_traj"), (6, 2))
+    mask = fixed_array(agents.column("fut_mask"), (6,)).astype(bool)
+    check_finite("agents", toks, "fut_traj", np.where(mask[..., None], fut, 0.0))
+    labels = str_column(agents, "label")
     lab = labels.to_pylist()
     bad = [i for i, v in enumerate(lab) if v not in LABEL_PHRASES]
     if bad:
@@ -146,17 +146,17 @@ def fg_pieces(agents, cfg: PromptConfig) -> Pieces:
 
     keys = pa.array(list(LABEL_PHRASES), pa.string())
     phrases = pa.array(list(LABEL_PHRASES.values()), pa.string())
-    label_piece = phrases.take(pa.array(_index_of(lab, keys)))
-    xt, yt = _tenths(cols["x"]), _tenths(cols["y"])
+    label_piece = phrases.take(pa.array(index_of(lab, keys)))
+    xt, yt = to_tenths(cols["x"]), to_tenths(cols["y"])
     # compact (no commas): 3 CLIP tokens fewer, so more trajectories fit at 0.5 s steps
-    bbox = _join(_const(" at ", n), _pair(xt, yt), _const(" size ", n), fmt1(cols["l"]), _const("x", n),
-                 fmt1(cols["w"]), _const("x", n), fmt1(cols["h"]), _const(" heading ", n),
-                 fmt_deg(cols["yaw"]), _const("°", n), sep="")
-    ft = _tenths(np.where(mask[..., None], fut, 0.0))
+    bbox = join_strings(const_strings(" at ", n), xy_strings(xt, yt), const_strings(" size ", n), fmt1(cols["l"]), const_strings("x", n),
+                 fmt1(cols["w"]), const_strings("x", n), fmt1(cols["h"]), const_strings(" heading ", n),
+                 fmt_deg(cols["yaw"]), const_strings("°", n), sep="")
+    ft = to_tenths(np.where(mask[..., None], fut, 0.0))
     ox = np.where(mask, ft[..., 0] - xt[:, None], 0)
     oy = np.where(mask, ft[..., 1] - yt[:, None], 0)
-    p = Pieces("alp", "fg", tok, _str_col(agents, "sample_token"), labels, [
-        ("label", label_piece, _const(NO_LABEL_AGENT, n)),
+    p = Pieces("alp", "fg", tok, str_column(agents, "sample_token"), labels, [
+        ("label", label_piece, const_strings(NO_LABEL_AGENT, n)),
         ("bbox", bbox, None),
         ("traj", traj_phrase(ox, oy, mask, lead=""), None),
     ])
@@ -177,7 +177,7 @@ def lane_points(points_col, kinds: list, n_points: int) -> tuple[np.ndarray, np.
     n = len(arr)
     lens = pc.list_value_length(arr).fill_null(0).to_numpy(zero_copy_only=False).astype(np.int64)
     flat = pc.list_flatten(arr)
-    xy = _fixed(flat, (2,)) if len(flat) else np.zeros((0, 2))
+    xy = fixed_array(flat, (2,)) if len(flat) else np.zeros((0, 2))
     starts = np.concatenate([[0], np.cumsum(lens)])[:-1]
     seg = np.zeros(len(xy))
     if len(xy) > 1:
@@ -198,18 +198,18 @@ def lane_points(points_col, kinds: list, n_points: int) -> tuple[np.ndarray, np.
     span = cum[j] - cum[i]
     t = np.where(span > 0, (target - cum[i]) / np.where(span > 0, span, 1.0), 0.0)
     pts = xy[i] + t[..., None] * (xy[j] - xy[i])  # (N, P, 2)
-    return _tenths(pts[..., 0]), _tenths(pts[..., 1])
+    return to_tenths(pts[..., 0]), to_tenths(pts[..., 1])
 
 
 def lane_pieces(lanes, cfg: PromptConfig) -> Pieces:
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    _require(lanes, "lanes", ["token", "sample_token", "kind", "points"])
-    tok = _str_col(lanes, "token")
+    require_columns(lanes, "lanes", ["token", "sample_token", "kind", "points"])
+    tok = str_column(lanes, "token")
     n = len(tok)
     toks = tok.to_pylist() if n else []
-    kinds = _str_col(lanes, "kind")
+    kinds = str_column(lanes, "kind")
     kl = kinds.to_pylist()
     bad = [i for i, v in enumerate(kl) if v not in LANE_PHRASES]
     if bad:
@@ -223,16 +223,16 @@ def lane_pieces(lanes, cfg: PromptConfig) -> Pieces:
         raise VLPError("table lanes: non-finite points")
     pts = []
     for k in range(cfg.lane_points):  # ' x,y' per point; a repeated point (short element) is written once
-        p = _join(_const(" ", n), _pair(xt[:, k], yt[:, k]), sep="")
+        p = join_strings(const_strings(" ", n), xy_strings(xt[:, k], yt[:, k]), sep="")
         if k > 0:
             same = (xt[:, k] == xt[:, k - 1]) & (yt[:, k] == yt[:, k - 1])
             p = pc.if_else(pa.array(same), "", p)
         pts.append(p)
     keys = pa.array(list(LANE_PHRASES), pa.string())
     phrases = pa.array(list(LANE_PHRASES.values()), pa.string())
-    label_piece = phrases.take(pa.array(_index_of(kl, keys)))
-    where = _join(_const(" through", n), *pts, sep="")
-    return Pieces("alp", "lane", tok, _str_col(lanes, "sample_token"), kinds, [
-        ("label", label_piece, _const(NO_LABEL_LANE, n)),
+    label_piece = phrases.take(pa.array(index_of(kl, keys)))
+    where = join_strings(const_strings(" through", n), *pts, sep="")
+    return Pieces("alp", "lane", tok, str_column(lanes, "sample_token"), kinds, [
+        ("label", label_piece, const_strings(NO_LABEL_LANE, n)),
         ("bbox", where, None),
     ])

@@ -9,7 +9,7 @@ from vlp.core.errors import VLPError
 from pipeline.prompts.config import PromptConfig, parse_variants
 from pipeline.prompts.kinds import Pieces, ego_pieces, fg_pieces, lane_pieces
 from pipeline.prompts.templates import DROPS, GROUPS, TEMPLATE_VERSION
-from pipeline.prompts.text import _const, _index_of, _join, _keep_rows, _require, _str_col
+from pipeline.prompts.text import const_strings, index_of, join_strings, keep_rows, require_columns, str_column
 from data.splits import resolve_split
 
 
@@ -76,10 +76,10 @@ def pieces_tables(p: Pieces, variants: tuple, city, split):
                 full_text, full_hash = text, (hashes, distinct)
         p.extra[f"distinct/{v}"] = distinct
         n_tok = p.n_tokens(v)
-        key = _join(_const(prompt_key(p.paradigm, p.kind, v, ""), n), p.token, sep="")  # + token
+        key = join_strings(const_strings(prompt_key(p.paradigm, p.kind, v, ""), n), p.token, sep="")  # + token
         yield v, pa.table({
-            "key": key, "paradigm": _const(p.paradigm, n), "kind": _const(p.kind, n), "token": p.token,
-            "sample_token": p.sample_token, "city": city, "split": split, "variant": _const(v, n),
+            "key": key, "paradigm": const_strings(p.paradigm, n), "kind": const_strings(p.kind, n), "token": p.token,
+            "sample_token": p.sample_token, "city": city, "split": split, "variant": const_strings(v, n),
             "text": text, "text_hash": hashes, "label": p.label,
             "template_version": pa.array(np.full(n, TEMPLATE_VERSION, dtype=np.int32)),
             "clip_tokens": pa.array(n_tok.astype(np.int32)),
@@ -90,7 +90,7 @@ def _lookup(sample_tokens, samples_tok, values):
     """values[index of sample token] for each sample token (all present: caller filtered)."""
     import pyarrow as pa
 
-    idx = _index_of(sample_tokens, samples_tok)
+    idx = index_of(sample_tokens, samples_tok)
     if (idx < 0).any():
         raise VLPError(f"sample token {sample_tokens[int(np.flatnonzero(idx < 0)[0])]} not in table samples")
     return values.take(pa.array(idx))
@@ -102,18 +102,18 @@ def select_rows(samples, agents, lanes, split: str):
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    _require(samples, "samples", ["sample_token", "scene_name", "city", "split"])
-    _require(agents, "agents", ["sample_token", "label", "in_range"])
-    _require(lanes, "lanes", ["sample_token"])
+    require_columns(samples, "samples", ["sample_token", "scene_name", "city", "split"])
+    require_columns(agents, "agents", ["sample_token", "label", "in_range"])
+    require_columns(lanes, "lanes", ["sample_token"])
     scenes = resolve_split(split, samples)
-    keep = _index_of(_str_col(samples, "scene_name"), sorted(scenes)) >= 0
-    samples = _keep_rows(samples, keep)
-    stok = _str_col(samples, "sample_token")
+    keep = index_of(str_column(samples, "scene_name"), sorted(scenes)) >= 0
+    samples = keep_rows(samples, keep)
+    stok = str_column(samples, "sample_token")
     in_range = agents.column("in_range").to_numpy(zero_copy_only=False)
-    a_keep = (_index_of(_str_col(agents, "sample_token"), stok) >= 0) & \
-        gets_prompt(np.asarray(_str_col(agents, "label").to_pylist(), dtype=object), in_range)
-    agents = _keep_rows(agents, a_keep)
-    lanes = _keep_rows(lanes, _index_of(_str_col(lanes, "sample_token"), stok) >= 0)
+    a_keep = (index_of(str_column(agents, "sample_token"), stok) >= 0) & \
+        gets_prompt(np.asarray(str_column(agents, "label").to_pylist(), dtype=object), in_range)
+    agents = keep_rows(agents, a_keep)
+    lanes = keep_rows(lanes, index_of(str_column(lanes, "sample_token"), stok) >= 0)
     return samples, agents, lanes, scenes
 
 
@@ -124,9 +124,9 @@ def render_prompts(samples, agents, lanes, cfg: PromptConfig | None = None, prog
     already filtered to the wanted split (see `select_rows`)."""
     cfg = cfg or PromptConfig()
     variants = parse_variants(cfg.variants)
-    stok = _str_col(samples, "sample_token")
-    city = _str_col(samples, "city")
-    split = _str_col(samples, "split")
+    stok = str_column(samples, "sample_token")
+    city = str_column(samples, "city")
+    split = str_column(samples, "split")
     alp_ego, slp_ego = ego_pieces(samples, cfg)
     fg = fg_pieces(agents, cfg)
     fg_city, fg_split = _lookup(fg.sample_token, stok, city), _lookup(fg.sample_token, stok, split)

@@ -7,7 +7,7 @@ import numpy as np
 from vlp.core.errors import VLPError
 
 
-def _tenths(v) -> np.ndarray:
+def to_tenths(v) -> np.ndarray:
     """Round to 0.1 half away from zero -> int64 tenths (NaN must be excluded by the caller)."""
     v = np.asarray(v, dtype=np.float64)
     return (np.sign(v) * np.floor(np.abs(v) * 10.0 + 0.5)).astype(np.int64)
@@ -28,7 +28,7 @@ def fmt_tenths(t: np.ndarray):
 
 def fmt1(v) -> "pa.Array":
     """Floats -> strings rounded to 0.1 ('4.2', '-3.1')."""
-    return fmt_tenths(_tenths(v))
+    return fmt_tenths(to_tenths(v))
 
 
 def fmt_deg(yaw_rad) -> "pa.Array":
@@ -42,7 +42,7 @@ def fmt_deg(yaw_rad) -> "pa.Array":
     return pc.cast(pa.array(d), pa.string())
 
 
-def _index_of(values, keys) -> np.ndarray:
+def index_of(values, keys) -> np.ndarray:
     """Position of each string of `values` in `keys` (-1 when absent), with a Python dict.
 
     (Used instead of pc.is_in / pc.index_in, which crashed intermittently on large string
@@ -52,7 +52,7 @@ def _index_of(values, keys) -> np.ndarray:
     return np.fromiter((pos.get(v, -1) for v in vals), dtype=np.int64, count=len(vals))
 
 
-def _keep_rows(table, mask: np.ndarray):
+def keep_rows(table, mask: np.ndarray):
     """Rows of `table` where `mask` is true, in order (by `take`: Table.filter crashed
     intermittently on the nested fixed-size-list columns with pyarrow 26.0.1)."""
     import pyarrow as pa
@@ -60,7 +60,7 @@ def _keep_rows(table, mask: np.ndarray):
     return table.take(pa.array(np.flatnonzero(np.asarray(mask, dtype=bool)), pa.int64()))
 
 
-def _join(*parts, sep=""):
+def join_strings(*parts, sep=""):
     """Element-wise concatenation of string arrays / scalars (no nulls: an omitted part is '').
 
     (pyarrow's null_handling='skip' is avoided: it drops rows whose inputs are all null.)"""
@@ -69,12 +69,12 @@ def _join(*parts, sep=""):
     return pc.binary_join_element_wise(*parts, sep)
 
 
-def _pair(xt: np.ndarray, yt: np.ndarray):
+def xy_strings(xt: np.ndarray, yt: np.ndarray):
     """tenths -> 'x,y' strings."""
-    return _join(fmt_tenths(xt), ",", fmt_tenths(yt))
+    return join_strings(fmt_tenths(xt), ",", fmt_tenths(yt))
 
 
-def _fixed(col, shape: tuple) -> np.ndarray:
+def fixed_array(col, shape: tuple) -> np.ndarray:
     """A (nested) fixed_size_list column -> float64 array (N, *shape)."""
     import pyarrow as pa
     import pyarrow.compute as pc
@@ -90,7 +90,7 @@ def _fixed(col, shape: tuple) -> np.ndarray:
     return out.astype(np.float64 if out.dtype != bool else bool).reshape((n,) + shape)
 
 
-def _str_col(table, name: str):
+def str_column(table, name: str):
     import pyarrow as pa
 
     col = table.column(name)
@@ -100,13 +100,13 @@ def _str_col(table, name: str):
     return col.cast(pa.string())
 
 
-def _require(table, name: str, columns: list[str]) -> None:
+def require_columns(table, name: str, columns: list[str]) -> None:
     missing = [c for c in columns if c not in table.column_names]
     if missing:
         raise VLPError(f"table {name}: missing column(s) {', '.join(missing)} (rebuild it with `cli.py build-tables`)")
 
 
-def _check_finite(table_name: str, tokens, field_name: str, values: np.ndarray) -> None:
+def check_finite(table_name: str, tokens, field_name: str, values: np.ndarray) -> None:
     bad = ~np.isfinite(values)
     if bad.ndim > 1:  # (N, ...) -> (N,); also for N = 0 (a dataset without annotations)
         bad = bad.any(axis=tuple(range(1, bad.ndim)))
@@ -133,16 +133,16 @@ def traj_phrase(off_x: np.ndarray, off_y: np.ndarray, mask: np.ndarray, steps=No
     static = any_valid & ~(mask & ((off_x != 0) | (off_y != 0))).any(axis=1)
     pts = []
     for k in range(s):  # ' x,y' for a valid step, ' ?' for an invalid one before the last valid, else ''
-        p = _join(_const(" ", n), _pair(off_x[:, k], off_y[:, k]), sep="")
+        p = join_strings(const_strings(" ", n), xy_strings(off_x[:, k], off_y[:, k]), sep="")
         p = pc.if_else(pa.array(mask[:, k]), p, " ?")
         pts.append(pc.if_else(pa.array(k <= last), p, ""))
     head = f"{lead} moves each 1 s" if steps is not None else f"{lead} moves"
-    out = _join(_const(head, n), *pts, sep="")
+    out = join_strings(const_strings(head, n), *pts, sep="")
     out = pc.if_else(pa.array(static), f"{lead} static", out)
     return pc.if_else(pa.array(any_valid), out, f"{lead} future unknown")
 
 
-def _const(s: str, n: int):
+def const_strings(s: str, n: int):
     import pyarrow as pa
 
     return pa.array([s], pa.string()).take(np.zeros(n, dtype=np.int64))

@@ -4,15 +4,17 @@ user would run them, so training runs without the LM code loaded."""
 from __future__ import annotations
 
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
+from vlp.experiments.launch import cli_argv, cli_env
+from vlp.model.config import option_ranges
 
 log = get_logger(__name__)
-ROOT = Path(__file__).resolve().parents[2]
+# --epochs and --seed go to `train`: the config fields' ranges (vlp/model/config.py RANGES)
+OPTION_RANGES = option_ranges({"--epochs": "train.epochs", "--seed": "train.seed"})
 
 
 def add_arguments(p):
@@ -29,7 +31,7 @@ def add_arguments(p):
 def _stage(title: str, argv: list[str]) -> float:
     log.info(f"\n== {title}: python cli.py {' '.join(argv)}")  # a StreamHandler flushes each line: ours comes before the stage's
     t0 = time.perf_counter()
-    rc = subprocess.call([sys.executable, str(ROOT / "cli.py"), *argv], cwd=ROOT)
+    rc = subprocess.call(cli_argv(argv), env=cli_env())
     if rc != 0:
         raise VLPError(f"demo stage {title!r} failed with exit code {rc} (command: python cli.py {' '.join(argv)})")
     return time.perf_counter() - t0

@@ -18,6 +18,7 @@ protocol; a mismatch is an error).
 from __future__ import annotations
 
 import argparse
+
 from vlp.core.errors import VLPError
 
 

@@ -25,8 +25,13 @@ Resumable: rerun the same command and finished runs are not retrained. Runs the 
 from __future__ import annotations
 
 import argparse
-from vlp.model.config import REGIMES
+
 from vlp.core.errors import VLPError
+from vlp.model.config import REGIMES, option_ranges
+
+# the options handed to every `train` run take the config fields' ranges (vlp/model/config.py RANGES)
+OPTION_RANGES = option_ranges({"--epochs": "train.epochs", "--max-steps": "train.max_steps",
+                               "--batch-size": "train.batch_size"})
 
 
 def _regime_items(args) -> list[str]:
@@ -55,7 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
                    help="evaluation protocol of every run (cli.py evaluate --protocol); default stp3")
-    p.add_argument("--regime", choices=["camera+ego", "camera-only"],
+    p.add_argument("--regime", choices=list(REGIMES),
                    help="the model's inputs for every run (default: the preset's, camera+ego); part of the runs' keys")
     p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
                    help="config override passed to every training run (repeatable)")

@@ -11,6 +11,7 @@ the manifest while it is read; the file is written atomically (temp file + os.re
 from __future__ import annotations
 
 from pathlib import Path
+
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest

@@ -14,9 +14,15 @@ With --resume the run's saved config is used; only --epochs/--max-steps/--device
 from __future__ import annotations
 
 import argparse
-from vlp.model.config import REGIMES
+
 from vlp.core.errors import VLPError
 from vlp.model import config as C
+from vlp.model.config import DEVICES, PRECISIONS, REGIMES, VLP_MODES
+
+# the options that set a config field are range-checked as they are parsed against the field's range
+# (vlp/model/config.py RANGES); cli.py reads OPTION_RANGES
+OPTION_RANGES = C.option_ranges({"--epochs": "train.epochs", "--max-steps": "train.max_steps",
+                                 "--batch-size": "train.batch_size", "--seed": "train.seed", "--history": "model.history"})
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--work", help="WORK folder with tables/, prompts/, embeddings/")
     p.add_argument("--lm", help="LM whose embedding cache to use (default minilm), or a control: random, "
                    "shuffled:<lm>, fields (made by `cli.py embed --lm ...`)")
-    p.add_argument("--vlp", choices=["none", "slp", "alp", "alp,slp", "slp,alp"], metavar="none|slp|alp|alp,slp",
+    p.add_argument("--vlp", choices=[*VLP_MODES, "slp,alp"], metavar="|".join(VLP_MODES),
                    help="VLP losses (default alp,slp)")
     p.add_argument("--preset", default="small", help="tiny | small | base (vlp/model/presets/*.json); default small")
     p.add_argument("--config", metavar="PATH",
@@ -40,12 +46,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", help="prompt variant (default full)")
     p.add_argument("--skip-missing", action="store_true", default=None, help="drop samples with a missing image file (counted)")
     p.add_argument("--resume", action="store_true", help="continue RUN from checkpoints/last.pt exactly")
-    p.add_argument("--device", choices=["cpu", "cuda"], help="default cpu (the base preset: cuda)")
-    p.add_argument("--regime", choices=["camera+ego", "camera-only"],
+    p.add_argument("--device", choices=DEVICES, help="default cpu (the base preset: cuda)")
+    p.add_argument("--regime", choices=list(REGIMES),
                    help="camera+ego (default: the hosts' inputs: CAN bus into the BEV, ego status into the planner, "
                         "history aligned by the ego poses) or camera-only (nothing derived from the ego poses)")
     p.add_argument("--history", type=int, help="previous keyframes fused into the BEV (model.history)")
-    p.add_argument("--precision", choices=["auto", "fp32", "bf16", "fp16"],
+    p.add_argument("--precision", choices=list(PRECISIONS),
                    help="autocast precision (default auto: bf16 where the device runs it natively)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-verify", action="store_true",

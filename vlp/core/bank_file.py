@@ -96,11 +96,11 @@ def save_bank_file(bank, path, metadata: dict) -> Path:
                 np.savez(f, embedding=emb, key_rows=arrays["key_rows"], keys=keys, text_hash=arrays["text_hash"],
                          metadata=np.array(json.dumps(meta, sort_keys=True)))
         else:
-            _write_safetensors(tmp, arrays, {"vlp_bank": json.dumps(meta, sort_keys=True)})
+            write_safetensors(tmp, arrays, {"vlp_bank": json.dumps(meta, sort_keys=True)})
     return path
 
 
-def _write_safetensors(path: Path, arrays: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
+def write_safetensors(path: Path, arrays: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
     header: dict = {"__metadata__": metadata}
     at = 0
     for name, a in arrays.items():

@@ -23,6 +23,7 @@ import logging
 import os
 import sys
 import time
+
 from vlp.core.errors import VLPError
 
 _LIBRARY_ROOT = "vlp"

@@ -174,7 +174,7 @@ class _ScaledContrast(nn.Module):
         """The logit multiplier, `exp(log_scale)` clamped at `max_scale` (no gradient past the clamp)."""
         return self.log_scale.clamp(max=math.log(self.max_scale)).exp()
 
-    def _gathering(self, gather: bool | None) -> bool:
+    def gathering(self, gather: bool | None) -> bool:
         """Whether this forward all-gathers: the call's `gather` (else the module's) and > 1 rank."""
         return (self.gather if gather is None else bool(gather)) and world_size() > 1
 
@@ -230,7 +230,7 @@ class ALPLoss(_ScaledContrast):
             text_ids = None if text_ids is None else torch.as_tensor(text_ids, device=bev.device)[keep]
         a_exp = self.F_bev(text_emb)  # (N', C)
         neg_exp = None if neg_emb is None else self.F_bev(torch.as_tensor(neg_emb, device=bev.device))  # (K, C)
-        if self._gathering(gather):  # -> the global batch: (sum N', C) etc.
+        if self.gathering(gather):  # -> the global batch: (sum N', C) etc.
             a_bev, a_exp, text_ids, neg_exp, neg_ids, (n_empty,) = _gather_pairs(
                 bev.device, a_bev, a_exp, text_ids, neg_exp, neg_ids, n_empty)
         scale = self.scale()
@@ -267,7 +267,7 @@ class SLPLoss(_ScaledContrast):
             raise ValueError(f"text_emb has {len(text_emb)} rows for a batch of {len(ego_feat)}")
         e_exp = self.F_ego(text_emb)  # (B, C)
         neg_exp = None if neg_emb is None else self.F_ego(torch.as_tensor(neg_emb, device=ego_feat.device))  # (K, C)
-        if self._gathering(gather):  # -> the global batch: (sum B, C) etc.
+        if self.gathering(gather):  # -> the global batch: (sum B, C) etc.
             ego_feat, e_exp, text_ids, neg_exp, neg_ids, _ = _gather_pairs(ego_feat.device, ego_feat, e_exp, text_ids, neg_exp, neg_ids)
         scale = self.scale()
         loss, acc = contrastive_stats(ego_feat, e_exp, scale, text_ids, neg_exp, neg_ids)

@@ -25,7 +25,7 @@ import numpy as np
 
 from vlp.core.errors import VLPError
 from vlp.core.log import progress as progress_bar
-from vlp.eval.metrics import _column
+from vlp.eval.metrics import table_column
 
 BASELINES = ("const-vel", "const-vel-yaw", "ego-mlp")
 N_STEPS = 6
@@ -192,8 +192,8 @@ def baseline_predict(name: str, samples, train_rows: np.ndarray | None, eval_row
     """
     if name not in BASELINES:
         raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(BASELINES)}")
-    tokens = _column(samples, "sample_token")
-    status = _column(samples, "ego_status", (6,)).astype(np.float32)
+    tokens = table_column(samples, "sample_token")
+    status = table_column(samples, "ego_status", (6,)).astype(np.float32)
     bad = ~np.isfinite(status[eval_rows]).all(1)
     if bad.any():
         raise VLPError(f"samples.ego_status is not finite for sample {tokens[eval_rows][bad][0]} ({int(bad.sum())} samples)")
@@ -207,10 +207,10 @@ def baseline_predict(name: str, samples, train_rows: np.ndarray | None, eval_row
     else:
         if train_rows is None or len(train_rows) == 0:
             raise VLPError("ego-mlp needs train samples (the train split is empty)")
-        cmd = _column(samples, "command_id").astype(np.int64)
+        cmd = table_column(samples, "command_id").astype(np.int64)
         feats_all = ego_mlp_features(np.nan_to_num(status), cmd)
-        fut = _column(samples, "ego_fut_traj", (N_STEPS, 2)).astype(np.float32)
-        fmask = _column(samples, "ego_fut_mask", (N_STEPS,)).astype(bool) & np.isfinite(fut).all(-1)
+        fut = table_column(samples, "ego_fut_traj", (N_STEPS, 2)).astype(np.float32)
+        fmask = table_column(samples, "ego_fut_mask", (N_STEPS,)).astype(bool) & np.isfinite(fut).all(-1)
         model = train_ego_mlp(feats_all[train_rows], fut[train_rows], fmask[train_rows], mlp_cfg, progress=progress)
         feats = feats_all[eval_rows]
         traj = model.predict(feats)

@@ -14,7 +14,8 @@ reported beside it, since annotated drives touch the kerb too (parking, tight tu
 from __future__ import annotations
 
 import numpy as np
-from vlp.eval.metrics import CollisionConfig, _column, trajectory_headings
+
+from vlp.eval.metrics import CollisionConfig, table_column, trajectory_headings
 
 
 def boundary_segments(lanes, sample_tokens) -> list[np.ndarray]:
@@ -23,8 +24,8 @@ def boundary_segments(lanes, sample_tokens) -> list[np.ndarray]:
     if lanes is None:
         return [np.zeros((0, 2, 2)) for _ in sample_tokens]
     index = {str(t): i for i, t in enumerate(sample_tokens)}
-    toks = _column(lanes, "sample_token")
-    kinds = _column(lanes, "kind")
+    toks = table_column(lanes, "sample_token")
+    kinds = table_column(lanes, "kind")
     pts = lanes.column("points").to_pylist() if hasattr(lanes, "column") else list(lanes["points"])
     for tok, kind, p in zip(toks, kinds, pts):
         i = index.get(str(tok))

@@ -28,7 +28,7 @@ from vlp.eval.metrics import (
     DT_S,
     OBSTACLE_CATEGORIES,
     OCC_CLASSES,
-    _column,
+    table_column,
     aggregate_planning,
     bev_iou,
     obstacles_from_agents,
@@ -96,14 +96,14 @@ def require_columns(table, name: str, columns) -> None:
 
 def _gt_for(samples, tokens: list[str]):
     """GT trajectories `(N, 6, 2)`, masks `(N, 6)` and samples-table rows for the predicted tokens."""
-    all_tokens = _column(samples, "sample_token").astype(str)
+    all_tokens = table_column(samples, "sample_token").astype(str)
     index = {t: i for i, t in enumerate(all_tokens)}
     missing = [t for t in tokens if t not in index]
     if missing:
         raise VLPError(f"samples table has no sample_token {missing[0]!r} ({len(missing)} predicted samples missing)")
     rows = np.array([index[t] for t in tokens], dtype=np.int64)
-    fut = _column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]  # (N, 6, 2)
-    mask = _column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)  # (N, 6)
+    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]  # (N, 6, 2)
+    mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)  # (N, 6)
     return np.where(mask[..., None], fut, 0.0), mask, rows
 
 
@@ -114,7 +114,7 @@ def _as_columns(table, names) -> dict:
     """Columns of a pyarrow Table / mapping as numpy arrays (fixed-size lists flattened per row)."""
     out = {}
     for n in names:
-        arr = _column(table, n)
+        arr = table_column(table, n)
         rows = table.num_rows if hasattr(table, "num_rows") else len(table[n])
         out[n] = arr.reshape(rows, -1) if arr.size != rows and rows else arr
     return out
@@ -213,7 +213,7 @@ def sample_results(result: dict, samples, run: str):
     have = set(samples.column_names) if hasattr(samples, "column_names") else set(samples)
 
     def per_sample(name):
-        vals = _column(samples, name).astype(str)[rows] if name in have else np.full(N, "", dtype=object)
+        vals = table_column(samples, name).astype(str)[rows] if name in have else np.full(N, "", dtype=object)
         return np.repeat(np.asarray(vals, dtype=object), T)
 
     mask = np.asarray(arr["gt_mask"], bool)
@@ -366,7 +366,7 @@ def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents,
         pdir = out_dir / "plots"
         files["horizon_png"] = str(pdir / f"{stem}-horizon.png")
         plots.plot_horizon([(name, pub), *compare], files["horizon_png"], title=f"{name} on {split}")
-        lanes = lanes if lanes is not None else _maybe_table(work, "lanes")
+        lanes = lanes if lanes is not None else table_or_none(work, "lanes")
         items = plots.bev_items(result, samples, agents, lanes, n=cfg.plots)
         files["bev_png"] = str(pdir / f"{stem}-bev.png")
         plots.plot_bev_grid(items, files["bev_png"], title=f"{name} on {split}: GT (green) vs predicted (red)")
@@ -377,7 +377,7 @@ def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents,
     return pub
 
 
-def _maybe_table(work, name):
+def table_or_none(work, name):
     try:
         return load_table(work, name)
     except VLPError as e:
@@ -448,7 +448,7 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
                      checkpoint=checkpoint)
         pred["occ_thresholds"] = best_thresholds(tr["occ_prob"], tr["occ_gt"]).tolist()
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
-    lanes = _maybe_table(work, "lanes")
+    lanes = table_or_none(work, "lanes")
     result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
     tag = Path(checkpoint).stem if checkpoint else None
     result["_run_id"] = run_id(run_dir) + (f"@{tag}" if tag else "")
@@ -486,7 +486,7 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
 
         with atomic_path(out / "model.pt") as tmp:
             torch.save(model.state(), tmp)
-    lanes = _maybe_table(work, "lanes")
+    lanes = table_or_none(work, "lanes")
     result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
     result["baseline"] = name
     result["regime"] = "ego status only"  # no camera: the reference baselines read the (past-only) ego status

@@ -134,7 +134,7 @@ class Obstacles:
         return Obstacles(np.zeros(0, int), np.zeros(0, int), np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)))
 
 
-def _column(table: Any, name: str, shape: tuple = ()) -> np.ndarray:
+def table_column(table: Any, name: str, shape: tuple = ()) -> np.ndarray:
     """A column of a pyarrow Table or a mapping of arrays as numpy, reshaped to (n, *shape)."""
     if isinstance(table, Mapping):
         if name not in table:
@@ -165,18 +165,18 @@ def obstacles_from_agents(agents: Any, sample_tokens, n_steps: int = 6) -> Obsta
     frame. Only vehicles and pedestrians (`OBSTACLE_CATEGORIES`) at steps with `fut_mask` set.
     """
     index = {tok: i for i, tok in enumerate(sample_tokens)}
-    toks = _column(agents, "sample_token")
+    toks = table_column(agents, "sample_token")
     if len(toks) == 0:
         return Obstacles.empty()
     sidx = np.array([index.get(t, -1) for t in toks], dtype=np.int64)
-    keep = (sidx >= 0) & is_obstacle(_column(agents, "category"))
+    keep = (sidx >= 0) & is_obstacle(table_column(agents, "category"))
     rows = np.nonzero(keep)[0]
     if len(rows) == 0:
         return Obstacles.empty()
-    fut = _column(agents, "fut_traj", (n_steps, 2)).astype(np.float64)[rows]  # (A, T, 2)
-    yaw = _column(agents, "fut_yaw", (n_steps,)).astype(np.float64)[rows]  # (A, T)
-    mask = _column(agents, "fut_mask", (n_steps,)).astype(bool)[rows]  # (A, T)
-    lw = np.stack([_column(agents, "l"), _column(agents, "w")], axis=1).astype(np.float64)[rows]  # (A, 2)
+    fut = table_column(agents, "fut_traj", (n_steps, 2)).astype(np.float64)[rows]  # (A, T, 2)
+    yaw = table_column(agents, "fut_yaw", (n_steps,)).astype(np.float64)[rows]  # (A, T)
+    mask = table_column(agents, "fut_mask", (n_steps,)).astype(bool)[rows]  # (A, T)
+    lw = np.stack([table_column(agents, "l"), table_column(agents, "w")], axis=1).astype(np.float64)[rows]  # (A, 2)
     mask &= np.isfinite(fut).all(-1) & np.isfinite(yaw)
     a, t = np.nonzero(mask)
     return Obstacles(sample=sidx[rows][a], step=t, xy=fut[a, t], yaw=yaw[a, t], lw=lw[a])

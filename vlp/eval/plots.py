@@ -12,7 +12,7 @@ import numpy as np
 
 from vlp.core.fileio import atomic_path
 from vlp.core.contracts import EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M
-from vlp.eval.metrics import _column, is_obstacle
+from vlp.eval.metrics import table_column, is_obstacle
 
 EGO_BOX = (EGO_CENTRE_X_M, 0.0, EGO_LENGTH_M, EGO_WIDTH_M, 0.0)  # (x, y, l, w, yaw): the ego footprint
 
@@ -85,14 +85,14 @@ def bev_items(result: dict, samples, agents, lanes, n: int = 6) -> list[dict]:
     arr = result["_arrays"]
     idx = choose_samples(result, n)
     tokens = [arr["tokens"][i] for i in idx]
-    a_tok = _column(agents, "sample_token").astype(str)
+    a_tok = table_column(agents, "sample_token").astype(str)
     a_rows = {t: np.flatnonzero(a_tok == t) for t in tokens}
-    box = np.stack([_column(agents, k).astype(float) for k in ("x", "y", "l", "w", "yaw")], axis=1)  # (A, 5)
-    cats = _column(agents, "category").astype(str)
+    box = np.stack([table_column(agents, k).astype(float) for k in ("x", "y", "l", "w", "yaw")], axis=1)  # (A, 5)
+    cats = table_column(agents, "category").astype(str)
     lane_by = {t: [] for t in tokens}
     if lanes is not None and getattr(lanes, "num_rows", len(lanes) if hasattr(lanes, "__len__") else 0):
-        l_tok = _column(lanes, "sample_token").astype(str)
-        kinds = _column(lanes, "kind").astype(str)
+        l_tok = table_column(lanes, "sample_token").astype(str)
+        kinds = table_column(lanes, "kind").astype(str)
         pts_col = lanes.column("points") if hasattr(lanes, "column") else lanes["points"]
         for t in tokens:
             for r in np.flatnonzero(l_tok == t):

@@ -196,7 +196,7 @@ _XY_SHIFT = 16
 _XY_ONE = 1 << _XY_SHIFT
 
 
-def _line8(p0, p1) -> list[tuple[int, int]]:
+def line8(p0, p1) -> list[tuple[int, int]]:
     """Pixels `(x, y)` of OpenCV's `Line` (LineIterator, 8-connected, left to right)."""
     (x0, y0), (x1, y1) = p0, p1
     if x1 < x0:  # leftToRight: start at the left end
@@ -232,7 +232,7 @@ def fill_poly(pts, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
     edges = []
     p0 = pts[-1]
     for p1 in pts:
-        pix.update(_line8(p0, p1))
+        pix.update(line8(p0, p1))
         if p0[1] != p1[1]:
             a, b = (p0, p1) if p0[1] < p1[1] else (p1, p0)
             dxf = _cdiv((p1[0] - p0[0]) << _XY_SHIFT, p1[1] - p0[1])

@@ -19,7 +19,6 @@ import json
 import math
 import os
 import subprocess
-import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -34,10 +33,10 @@ from vlp.eval.stats import N_BOOT, paired_interval, per_sample_values
 from vlp.eval.evaluate import EvalConfig, eval_stem, samples_path
 from vlp.eval import evaluate as ev
 from vlp.train.infer import predict
+from vlp.experiments.launch import cli_argv, cli_env
 
 logger = get_logger(__name__)
 
-ROOT = Path(__file__).resolve().parents[2]
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
 LONG_TAIL_LABELS = ("construction_vehicle", "bus", "motorcycle", "bicycle", "trailer")
 # `lm`: two pretrained LMs and the controls (pipeline/controls.py); any other cache in WORK adds a row
@@ -113,7 +112,7 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name.replace("+", "plus-")).strip("_")
 
 
-def _cli(argv: list[str], log: Path, threads: int = 0) -> None:
+def run_cli(argv: list[str], log: Path, threads: int = 0) -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     if threads > 0:  # torch reads these at start-up for its intra-op pool
@@ -121,13 +120,13 @@ def _cli(argv: list[str], log: Path, threads: int = 0) -> None:
     with open(log, "ab") as f:
         f.write(f"\n$ python cli.py {' '.join(argv)}\n".encode())
         f.flush()
-        rc = subprocess.call([sys.executable, str(ROOT / "cli.py"), *argv], cwd=ROOT, stdout=f, stderr=f, env=env)
+        rc = subprocess.call(cli_argv(argv), stdout=f, stderr=f, env=cli_env(env))
     if rc != 0:
         tail = log.read_text(errors="replace").strip().splitlines()[-5:]
         raise VLPError(f"`python cli.py {' '.join(argv)}` failed (exit {rc}); log {log}:\n  " + "\n  ".join(tail))
 
 
-def _eval_name(split: str, protocol: str) -> str:
+def eval_name(split: str, protocol: str) -> str:
     return eval_stem(split, EvalConfig(protocol=protocol)) + ".json"
 
 
@@ -164,7 +163,7 @@ def run_dir_for(row: Row, seed: int, setup: Setup) -> Path:
 def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
     """Train (or resume) and evaluate one (row, seed); return the eval result."""
     run_dir = run_dir_for(row, seed, setup)
-    eval_path = run_dir / _eval_name(row.eval_split, setup.protocol)
+    eval_path = run_dir / eval_name(row.eval_split, setup.protocol)
     if _evaluated(eval_path, run_dir):
         return _with_samples(json.loads(eval_path.read_text()), eval_path)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -181,7 +180,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
         evaluate = ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
                     "--plots", "0"]
         if eval_path.exists():  # evaluated before per-sample results existed: evaluate the checkpoint again
-            _cli(evaluate, log, threads)
+            run_cli(evaluate, log, threads)
             return _with_samples(json.loads(eval_path.read_text()), eval_path)
         t0 = time.perf_counter()
         train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
@@ -190,16 +189,16 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
             train += ["--resume", *_length_args(setup)]
         else:
             train += [*train_args(row, setup), "--seed", str(seed)]
-        _cli(train, log, threads)
+        run_cli(train, log, threads)
         t_train = time.perf_counter() - t0
-        _cli(evaluate, log, threads)
+        run_cli(evaluate, log, threads)
         res = _with_samples(json.loads(eval_path.read_text()), eval_path)
         times = {"train_s": t_train, "eval_s": time.perf_counter() - t0 - t_train, "threads": threads}
         write_json_atomic(run_dir / "experiment-times.json", times)
         return res
 
 
-def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
+def ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
     """Prompts for every variant the rows use and embeddings for every LM (no-ops when present)."""
     variants = {r.variant for r in rows} | {"full"}
     man = setup.work / "prompts" / "manifest.json"
@@ -210,17 +209,17 @@ def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
             pass  # unreadable: build-prompts itself says what is wrong with it
     variants = sorted(variants)
     log = exp_dir / "inputs.log"
-    _cli(["build-prompts", "--dataroot", str(setup.dataroot), "--work", str(setup.work),
+    run_cli(["build-prompts", "--dataroot", str(setup.dataroot), "--work", str(setup.work),
           "--variants", ",".join(variants)], log)
     # a shuffled:<lm> control permutes <lm>'s cache: embed the LMs first
     for lm in sorted({r.lm for r in rows if r.vlp != "none"}, key=lambda m: (m.startswith("shuffled:"), m)):
         manifest = setup.work / "embeddings" / lm / "manifest.json"
         if not manifest.exists():
-            _cli(["embed", "--work", str(setup.work), "--lm", lm], log)
+            run_cli(["embed", "--work", str(setup.work), "--lm", lm], log)
         elif len(variants) > 1:  # new variants' texts only; keep the cache's compute dtype (part of its key)
             dtype = read_manifest(manifest, "embeddings", EMBEDDINGS_FORMAT, f"rerun `cli.py embed --work {setup.work} "
                                   f"--lm {lm} --rebuild`").get("compute_dtype", "fp32")
-            _cli(["embed", "--work", str(setup.work), "--lm", lm, "--dtype", dtype], log)
+            run_cli(["embed", "--work", str(setup.work), "--lm", lm, "--dtype", dtype], log)
 
 
 METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3s")), ("L2 avg", ("L2", "avg")),
@@ -401,7 +400,7 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
 
     samples = ev.load_table(setup.work, "samples")
     agents_full = ev.load_table(setup.work, "agents")
-    lanes = ev._maybe_table(setup.work, "lanes")
+    lanes = ev.table_or_none(setup.work, "lanes")
     cols = agents_full.select(["sample_token", "label", "in_range"]).to_pydict()
     label = np.asarray(cols["label"], dtype=object)
     alp = gets_prompt(label, np.asarray(cols["in_range"], dtype=object)) & np.isin(label, LONG_TAIL_LABELS)
@@ -482,7 +481,7 @@ def run_experiment(name: str, setup: Setup) -> Path:
         results = long_tail_results(rows, setup, exp_dir)
         extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian")]
     else:
-        _ensure_inputs(rows, setup, exp_dir)
+        ensure_inputs(rows, setup, exp_dir)
         results = run_all(name, rows, setup)
         if name == "planning":
             extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian", "divider")] + [

@@ -22,7 +22,10 @@ from vlp.core.fileio import sha256_file
 
 PRESET_DIR = Path(__file__).parent / "presets"
 VLP_MODES = ("none", "slp", "alp", "alp,slp")
-PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+# train.precision's values (the one list: validate, `train --precision` and vlp/model/precision.py use it):
+# name -> the torch dtype autocast runs in (None: no autocast; `auto` picks one for the device)
+PRECISIONS = {"auto": None, "fp32": None, "bf16": "bfloat16", "fp16": "float16"}
+DEVICES = ("cpu", "cuda")  # train.device
 
 
 @dataclass
@@ -153,8 +156,9 @@ SECTIONS = {"model": ModelConfig, "vlp": VLPConfig, "train": TrainConfig, "data"
 
 
 # The allowed range of every numeric field: (lowest, highest or None, lowest excluded). Checked by
-# `validate` whatever set the value (preset, --config file, flag, --set, a saved config.json), as
-# cli.py's MINIMUM checks the options. A numeric field missing here is an error of the code
+# `validate` whatever set the value (preset, --config file, flag, --set, a saved config.json); a
+# command-line option that sets a field is checked against the same range as it is parsed (the
+# command's OPTION_RANGES, from `option_ranges`). A numeric field missing here is an error of the code
 # (tests/test_config.py checks that every one is listed).
 RANGES: dict[str, tuple[float, float | None, bool]] = {
     "model.image_h": (1, None, False), "model.image_w": (1, None, False), "model.backbone_blocks": (0, None, False),
@@ -174,6 +178,11 @@ RANGES: dict[str, tuple[float, float | None, bool]] = {
     "train.threads": (0, None, False), "train.log_every": (1, None, False), "train.val_every": (0, None, False),
     "train.val_samples": (1, None, False),
 }
+
+
+def option_ranges(options: dict[str, str]) -> dict[str, tuple[float, float | None, bool]]:
+    """{command-line option: config key} -> {option: the key's range in RANGES}, for a command's OPTION_RANGES."""
+    return {option: RANGES[key] for option, key in options.items()}
 
 
 def _range_text(lo: float, hi: float | None, open_lo: bool) -> str:
@@ -333,8 +342,8 @@ def validate(cfg: Config) -> None:
         raise VLPError(f"config model.bev_channels={m.bev_channels} is not divisible by model.planner_heads={m.planner_heads}")
     if m.depth_max <= m.depth_min:  # (depth_bins >= 1: RANGES)
         raise VLPError("config model.depth_*: need depth_bins >= 1 and depth_max > depth_min")
-    if cfg.train.device not in ("cpu", "cuda"):
-        raise VLPError(f"config train.device: {cfg.train.device!r} is not cpu or cuda")
+    if cfg.train.device not in DEVICES:
+        raise VLPError(f"config train.device: {cfg.train.device!r} is not one of {', '.join(DEVICES)}")
     if cfg.train.precision not in PRECISIONS:
         raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
     if m.splat not in ("matmul", "index_add"):

@@ -17,8 +17,10 @@ import contextlib
 import torch
 
 from vlp.core.errors import VLPError
+from vlp.model.config import PRECISIONS
 
-DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": None}
+# the concrete precisions (train.precision's values but `auto`: vlp.model.config.PRECISIONS) -> autocast dtype
+DTYPES = {name: getattr(torch, dtype) if dtype else None for name, dtype in PRECISIONS.items() if name != "auto"}
 
 
 def native_bf16(device: torch.device | str) -> bool:
@@ -45,7 +47,7 @@ def resolve(precision: str, device: torch.device | str) -> str:
             return "bf16"
         return "fp16" if dev.type == "cuda" else "fp32"
     if precision not in DTYPES:
-        raise VLPError(f"precision {precision!r} is not one of auto, {', '.join(DTYPES)}")
+        raise VLPError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
     return precision
 
 

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from vlp.core.errors import VLPError
 from vlp.model.data import DrivingDataset, collate, to_device
 from vlp.core.log import progress as progress_bar
