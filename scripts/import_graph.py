@@ -154,7 +154,9 @@ class _Visitor(ast.NodeVisitor):
 
     def _add(self, target: str | None, line: int):
         if target is not None and target != self.module:
-            self.imports.append(Import(self.module, target, line, self.depth > 0))
+            imp = Import(self.module, target, line, self.depth > 0)
+            if imp not in self.imports:  # `from m import a, b`: one import of m
+                self.imports.append(imp)
 
     def visit_Import(self, node):
         for a in node.names:
@@ -183,6 +185,20 @@ class _Visitor(ast.NodeVisitor):
                 self._add(_resolve(mod, self.modules), node.lineno)
                 if mod in self.modules:
                     self.from_names.append((node.lineno, mod, a.name))
+
+    def visit_Constant(self, node):
+        # "pkg.module._name": a monkeypatch target names a private of another module
+        if isinstance(node.value, str) and "._" in node.value and " " not in node.value:
+            mod, _, name = node.value.rpartition(".")
+            if mod in self.modules:
+                self.attr_uses.append((node.lineno, mod, name))
+
+    def visit_Call(self, node):
+        # monkeypatch.setattr(module, "_name", ...) / getattr(module, "_name")
+        if len(node.args) >= 2 and isinstance(node.args[0], ast.Name) and node.args[0].id in self.aliases \
+                and isinstance(node.args[1], ast.Constant) and isinstance(node.args[1].value, str):
+            self.attr_uses.append((node.lineno, self.aliases[node.args[0].id], node.args[1].value))
+        self.generic_visit(node)
 
     def visit_Attribute(self, node):
         chain, n = [node.attr], node.value
@@ -232,9 +248,41 @@ def build(root: Path = ROOT, extra_users: tuple[str, ...] = ()) -> Graph:
             imports += v.imports
             heavy[m] = v.heavy
         for line, owner, name in v.from_names + v.attr_uses:
-            if name.startswith("_") and not name.startswith("__") and owner != m and name in defined.get(owner, ()):
+            if _is_private(name) and owner != m:
                 privates.append((m, line, owner, name))
+    # private members of our classes (`obj._name`) used in a file that does not define them
+    members = {m: _private_members(t) for m, t in users.items()}
+    for m, tree in users.items():
+        mine = members[m] | {n for n in _defined_names(tree) if _is_private(n)}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and _is_private(node.attr) and node.attr not in mine \
+                    and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")):
+                owner = next((o for o in sorted(modules) if o != m and node.attr in members[o]), None)
+                if owner is not None:
+                    privates.append((m, node.lineno, owner, node.attr))
     return Graph(modules, imports, heavy, sorted(set(privates)))
+
+
+def _is_private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def _private_members(tree: ast.Module) -> set[str]:
+    """`_names` a file's classes define: methods, class attributes and `self._name = ...`."""
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef):
+            for b in node.body:
+                if isinstance(b, (ast.FunctionDef, ast.AsyncFunctionDef)) and _is_private(b.name):
+                    out.add(b.name)
+                elif isinstance(b, (ast.Assign, ast.AnnAssign)):
+                    for tgt in (b.targets if isinstance(b, ast.Assign) else [b.target]):
+                        if isinstance(tgt, ast.Name) and _is_private(tgt.id):
+                            out.add(tgt.id)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store) and _is_private(node.attr) \
+                and isinstance(node.value, ast.Name) and node.value.id == "self":
+            out.add(node.attr)
+    return out
 
 
 def strongly_connected(nodes, edges) -> list[list[str]]:
@@ -320,7 +368,12 @@ def write_drawing(g: Graph, path: Path) -> None:
         "Floors bottom to top; an arrow `A --> B` with its count: modules of A import modules of B.\n\n"
         + mermaid(g) + "\n\n"
         f"{len(g.modules)} modules, {len(g.edges())} module-to-module arrows, {sum(arrows.values())} between floors, "
-        f"{len(g.upward())} pointing up, {len(g.cycles())} circles.\n"
+        f"{len(g.upward())} pointing up, {len(g.cycles())} circles. `cli.py` reaches the command modules "
+        "(`vlp.cli.*`, `data.*_cli`, `pipeline.*_cli`) through its `COMMANDS` table and `vlp/__init__.py` the "
+        "core's public names through `_EXPORTS`, both by `importlib` (down, and not drawn).\n\n"
+        "## Modules by floor (bottom to top)\n\n"
+        + "".join(f"- `{f}`: " + ", ".join(f"`{m}`" for m in sorted(g.modules) if floor_of(m) == f) + "\n"
+                  for f in FLOORS)
     )
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
