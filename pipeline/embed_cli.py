@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 
+from pipeline.lm_loading import DTYPES
 from pipeline.lm_registry import DEFAULT_LM, known_lms
 
 
@@ -29,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="HF-format model directory, or an OpenAI/open_clip checkpoint (.pt TorchScript or state dict); "
                         "default: $VLP_MODELS_DIR/<lm>/ or the LM's bundled package")
     p.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N (default cpu)")
-    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"],
+    p.add_argument("--dtype", default="fp32", choices=DTYPES,
                    help="compute dtype (bf16: AMX/AVX512-BF16 CPUs and GPUs; fp16: GPU only). Part of the cache key")
     p.add_argument("--store", default="float16", choices=["float16", "float32"],
                    help="stored embedding dtype (default float16). Part of the cache key")

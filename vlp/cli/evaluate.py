@@ -20,13 +20,14 @@ from __future__ import annotations
 import argparse
 
 from vlp.core.errors import VLPError
+from vlp.eval.choices import BASELINES, PROTOCOLS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--run", help="a trained run folder (RUN/config.json, RUN/checkpoints/); its checkpoints/last.pt "
                                    "unless --checkpoint names another")
-    src.add_argument("--baseline", choices=("const-vel", "const-vel-yaw", "ego-mlp"),
+    src.add_argument("--baseline", choices=BASELINES,
                      help="a reference planner instead of a run: constant velocity (straight / with yaw rate) "
                           "or the ego-status MLP (AD-MLP style, trained on --train-split)")
     p.add_argument("--checkpoint", metavar="PATH",
@@ -34,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "before use); its run is the folder above checkpoints/ unless --run says otherwise; outputs "
                         "are named after it (eval-<split>...-<name>.json), so the final checkpoint's eval stays")
     p.add_argument("--split", default="val", help="split spec (val, city:singapore, val&city:boston, ...); default val")
-    p.add_argument("--protocol", choices=("stp3", "uniad", "vad"), default="stp3",
+    p.add_argument("--protocol", choices=PROTOCOLS, default="stp3",
                    help="stp3 (default, ST-P3/VAD averaging with our symmetric collision rule: each horizon averages "
                         "its steps; samples without a full future excluded), uniad (the value at each horizon's "
                         "step; masked steps count 0) or vad (VAD's own code reproduced, quirks included: lidar "

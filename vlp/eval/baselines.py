@@ -25,9 +25,9 @@ import numpy as np
 
 from vlp.core.errors import VLPError
 from vlp.core.log import progress as progress_bar
+from vlp.eval.choices import BASELINES
 from vlp.eval.metrics import table_column
 
-BASELINES = ("const-vel", "const-vel-yaw", "ego-mlp")
 N_STEPS = 6
 DT_S = 0.5
 N_COMMANDS = 3  # 0 right, 1 left, 2 straight (VAD's order)

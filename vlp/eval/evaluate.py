@@ -20,6 +20,7 @@ import numpy as np
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
 from vlp.core.fileio import atomic_path, write_json_atomic, write_parquet_atomic
+from vlp.eval.choices import BASELINES, PROTOCOLS
 from vlp.eval.report import align_columns
 from data.tables import load_table as _load
 from vlp.model.data import resolve_samples
@@ -45,7 +46,6 @@ from vlp.train.infer import predict
 log = get_logger(__name__)
 
 EVAL_FORMAT = 2  # 2: curb collision rate, per-sample results file, protocol vad
-PROTOCOLS = ("stp3", "uniad", "vad")
 # The per-sample results file (`<stem>.samples.parquet`), one row per (sample, step):
 SAMPLE_RESULT_COLUMNS = (
     "run", "split", "protocol",  # which evaluation (run: `run_id`, the run folder or `<key>/seed-<s>`; or the baseline)
@@ -467,8 +467,8 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
 def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = "train",
                       cfg: EvalConfig = EvalConfig(), mlp_cfg=None, compare: list[tuple[str, dict]] = ()) -> dict:
     """Fit (ego-mlp) and evaluate a reference baseline; writes into `out` (default WORK/baselines/<name>)."""
-    if name not in baselines.BASELINES:
-        raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(baselines.BASELINES)}")
+    if name not in BASELINES:
+        raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(BASELINES)}")
     mlp_cfg = mlp_cfg or baselines.EgoMLPConfig()
     out = Path(out) if out else Path(work) / "baselines" / name
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
