@@ -14,6 +14,12 @@ the reference baselines (constant velocity, the ego-status MLP) and prints the t
 - the cost of each history frame per training step (ratio to history 0), measured side by side.
 
 Runs resume (`train --resume` semantics: a finished run is reused), so a rerun only evaluates.
+
+`--references-only` (issue 19) trains no camera model: the reference rows every planning table carries
+(const-vel, const-vel-yaw, ego-mlp, ego-mlp-full; the MLPs over `--mlp-seeds`) on val and on the
+scene-dependent split, the GT trajectory's own collision steps under the default (turned) and the
+axis-aligned footprint, and the location prior's perception AP (vehicle / pedestrian, all and visible
+agents, centre-distance AP), all on the same data.
 """
 from __future__ import annotations
 
@@ -80,6 +86,60 @@ def history_cost(data: Path, work: Path, preset: str, ks: list[int], steps: int,
     return {k: statistics.median(v) for k, v in cpu.items()}
 
 
+def reference_table(work: Path, seeds: list[int], presets=("small", "base")) -> None:
+    """Print the references on val and the scene-dependent split, the GT's collision steps and the prior's AP."""
+    import numpy as np
+
+    from vlp.eval import evaluate as ev
+    from vlp.eval.baselines import EgoMLPConfig, baseline_predict
+    from vlp.model.config import build
+    from vlp.eval.metrics import CollisionConfig, table_column, collisions, obstacles_from_agents
+    from vlp.model.model import grid_of
+    from vlp.eval.occupancy import (AGENT_CLASSES, agent_occupancy, best_thresholds, centre_distance_ap, location_prior,
+                               occupancy_metrics)
+
+    S, A, L = ev.load_table(work, "samples"), ev.load_table(work, "agents"), ev.load_table(work, "lanes")
+    tr, va = ev.split_rows(S, "train"), ev.split_rows(S, "val")
+    print(f"\nreferences on val ({len(va)} samples), the MLPs over seeds {seeds} (mean +- std; per seed in brackets)")
+    print(f"{'row':<14} {'L2 avg':>14} {'Col% avg':>14} {'L2 avg dyn':>14} {'Col% avg dyn':>14}  n / n dyn")
+    for name in ("const-vel", "const-vel-yaw", "ego-mlp", "ego-mlp-full"):
+        runs = []
+        for sd in (seeds if name.startswith("ego-mlp") else seeds[:1]):
+            pred, _ = baseline_predict(name, S, tr, va, EgoMLPConfig(seed=sd))
+            runs.append(ev.evaluate_predictions(pred, S, A, ev.EvalConfig(), "val", lanes=L))
+        cells = []
+        for get in (lambda r: r["L2"]["avg"], lambda r: r["col"]["avg"], lambda r: r["scene_dependent"]["L2"]["avg"],
+                    lambda r: r["scene_dependent"]["col"]["avg"]):
+            v = [get(r) for r in runs]
+            cells.append(f"{np.mean(v):.3f}" + (f" +- {np.std(v, ddof=1):.3f}" if len(v) > 1 else ""))
+        r0 = runs[0]
+        print(f"{name:<14} " + " ".join(f"{c:>14}" for c in cells) + f"  {r0['n_evaluated']} / {r0['scene_dependent']['n_evaluated']}"
+              + (f"  L2 per seed {[round(r['L2']['avg'], 3) for r in runs]}" if len(runs) > 1 else ""))
+    d = runs[0]["scene_dependent"]
+    print(f"scene-dependent split: {d['n_samples']} of {runs[0]['n_evaluated']} val samples ({100 * d['share_of_evaluated']:.1f} %): {d['rule']}")
+    tok = table_column(S, "sample_token").astype(str)[va].tolist()
+    gt, mask, _ = ev._gt_for(S, tok)
+    obs, full = obstacles_from_agents(A, tok), mask.all(1)
+    for label, cfg in (("turned with the planned heading (default)", CollisionConfig()),
+                       ("axis-aligned", CollisionConfig(rotate_footprint=False))):
+        c = collisions(gt, obs, cfg, step_mask=mask)
+        print(f"GT trajectory collision steps on val, footprint {label}: {int((c & full[:, None]).sum())} "
+              f"(samples with a full future; {int(c.sum())} over every valid step)")
+    ttok = table_column(S, "sample_token").astype(str)[tr].tolist()
+    for preset in presets:
+        g = grid_of(build(preset).model)
+        otr, ova = agent_occupancy(A, ttok, g), agent_occupancy(A, tok, g)
+        for who, gtr, gva, ign in (("all agents", otr["visible"] | otr["hidden"], ova["visible"] | ova["hidden"], None),
+                                   ("visible agents", otr["visible"], ova["visible"], ova["hidden"])):
+            prior = location_prior(gtr)
+            p = np.broadcast_to(prior, gva.shape)
+            m = occupancy_metrics(p, gva, AGENT_CLASSES, best_thresholds(np.broadcast_to(prior, gtr.shape), gtr), ignore=ign)
+            cap = {c: centre_distance_ap(p[:, k], ova["centres"][c], g) for k, c in enumerate(AGENT_CLASSES)}
+            print(f"location prior, grid {g.bev_h}x{g.bev_w} ({preset}), {who}: " + "; ".join(
+                f"{c} AP {m[c]['ap']:.3f} IoU@best {m[c]['iou@best']:.3f} cAP@0.5/1/2 m "
+                f"{cap[c]['ap@0.5m']:.3f}/{cap[c]['ap@1m']:.3f}/{cap[c]['ap@2m']:.3f}" for c in AGENT_CLASSES))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="out/bench-planner/data", help="dataroot (built with the default benchmark size if missing)")
@@ -93,6 +153,10 @@ def main() -> None:
     ap.add_argument("--set", dest="set_items", action="append", default=[], help="extra train --set items for both runs")
     ap.add_argument("--cost-steps", type=int, default=5, help="timed steps per history length (0: skip)")
     ap.add_argument("--history-costs", default="0,1,2", help="history lengths whose step cost is measured")
+    ap.add_argument("--references-only", action="store_true",
+                    help="train nothing: the reference rows on val and the scene-dependent split, the GT's own "
+                         "collision steps and the location prior's AP (issue 19)")
+    ap.add_argument("--mlp-seeds", default="0,1,2", help="seeds of the ego-mlp / ego-mlp-full references")
     args = ap.parse_args()
 
     data, work, out = Path(args.data), Path(args.work), Path(args.out)
@@ -102,6 +166,12 @@ def main() -> None:
             synth = ["--scenes", str(args.scenes), "--seed", "0"]
         sh(["synth", "--out", str(data), *synth])
     sh(["build-tables", "--dataroot", str(data), "--work", str(work)])
+    if args.references_only:
+        import platform
+
+        print(f"CPU: {_cpu_name() or platform.processor()}")
+        reference_table(work, [int(s) for s in args.mlp_seeds.split(",")])
+        return
 
     runs = {}
     threads = max(1, (os.cpu_count() or 1) // max(1, args.jobs))
@@ -133,7 +203,7 @@ def main() -> None:
     res = {}
     for regime, run in runs.items():
         res[regime] = evaluate_run(run, "val", work=str(work), dataroot=str(data))
-    for name in ("const-vel", "ego-mlp"):
+    for name in ("const-vel", "const-vel-yaw", "ego-mlp", "ego-mlp-full"):
         res[name] = evaluate_baseline(name, str(work), "val", out=out / "reference" / name)
     cfg = json.loads((runs["camera+ego"] / "config.json").read_text())
 
@@ -147,7 +217,7 @@ def main() -> None:
           f"{cfg['_run']['train_samples']} train samples x {cfg['train']['epochs']} epochs, val {res['camera+ego']['n_evaluated']} samples")
     print(f"{'row':<14} {'regime':<12} {'L2 avg (m)':>10} {'Col avg (%)':>11} {'IoU veh@.5':>10} {'IoU ped@.5':>10} "
           f"{'veh best/AP':>12}")
-    for n in ("camera+ego", "camera-only", "ego-mlp", "const-vel"):
+    for n in ("camera+ego", "camera-only", "ego-mlp-full", "ego-mlp", "const-vel-yaw", "const-vel"):
         occ = res[n].get("occupancy") or {}
         veh, ped = occ.get("vehicle", {}), occ.get("pedestrian", {})
         reg = n if n in runs else "ego only"  # the reference baselines read the ego status, no camera
@@ -171,6 +241,13 @@ def main() -> None:
         print(f"\ntraining step CPU time (1 thread, preset {args.preset}, batch from the preset, median of {args.cost_steps}):")
         for k in ks:
             print(f"  history {k}: {cost[k] * 1000:7.1f} ms  ({cost[k] / cost[ks[0]]:.2f}x history {ks[0]})")
+
+
+def _cpu_name() -> str:
+    try:
+        return next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return ""
 
 
 def _wait(p) -> None:

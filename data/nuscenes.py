@@ -44,6 +44,7 @@ CAMERAS: tuple[str, ...] = (
     "CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT",
 )
 LIDAR = "LIDAR_TOP"
+ROUTE_COMMANDS_FILE = "vlp_route_commands.json"  # the synthetic generator's route commands (data/synth.py)
 
 QUAT_TOL = 1e-3  # |norm(q) - 1| above this is a non-unit quaternion (an error)
 
@@ -128,9 +129,10 @@ def input_files(dataroot: str | os.PathLike, version: str) -> list[Path]:
     """Every input file the derived tables depend on (for the fingerprint)."""
     root = Path(dataroot)
     files = [root / version / f"{t}.json" for t in TABLES]
-    extra = root / version / "vlp_splits.json"
-    if extra.is_file():
-        files.append(extra)
+    for name in ("vlp_splits.json", ROUTE_COMMANDS_FILE):
+        extra = root / version / name
+        if extra.is_file():
+            files.append(extra)
     exp = root / "maps" / "expansion"
     if exp.is_dir():
         files += sorted(exp.glob("*.json"))

@@ -32,7 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
+from vlp.core.contracts import EGO_CENTRE_X_M
 from vlp.core.errors import VLPError
+from data.nuscenes import ROUTE_COMMANDS_FILE
 from data.io import atomic_path, write_bytes_atomic, write_json_atomic
 from data.synth_map import build_city
 from data.synth_sim import SimConfig, simulate_scene
@@ -103,6 +105,24 @@ CAMERAS = {
     "CAM_FRONT_LEFT": ((1.52387, 0.49463, 1.50932), 55.0, 1272.60, 1272.60, 826.62, 479.75, 4.7),
 }
 LIDAR = ((0.943713, 0.0, 1.84023), -90.0)
+# The sensor positions above (CAMERAS, LIDAR) are relative to the simulated body's centre, where the
+# simulator keeps the ego (data/synth_sim.py: its gap and stop rules use half lengths) and where the
+# renderer and the lidar ray-caster place the sensors. The *written* ego pose is the rear axle, as in
+# nuScenes, REAR_AXLE_M behind the body centre along the heading, so the evaluation footprint
+# (vlp.contracts: centred EGO_CENTRE_X_M ahead of the ego pose) covers the simulated body; the
+# calibrated_sensor translations are written REAR_AXLE_M further forward (`sensor_to_rear_axle`), so
+# every sensor stays where it is on the body and in the world (LIDAR_TOP 2.38 m ahead of the rear axle).
+REAR_AXLE_M = EGO_CENTRE_X_M
+
+
+# ROUTE_COMMANDS_FILE (data/nuscenes.py, the reader's name): {"rule": ..., "commands": {sample token: left|right|straight}}
+ROUTE_COMMAND_RULE = ("the turn of the next junction connector on the ego's planned route that the body centre has "
+                      "not yet left (known before the ego gets there); straight when no junction is left")
+
+
+def sensor_to_rear_axle(t) -> list:
+    """A body-centre sensor translation (x, y, z) as written in calibrated_sensor (rear-axle ego frame)."""
+    return [float(t[0]) + REAR_AXLE_M, float(t[1]), float(t[2])]
 
 
 @dataclass(frozen=True)
@@ -227,6 +247,26 @@ def _commands(xy: np.ndarray, yaw: np.ndarray) -> list:
     return out
 
 
+def route_commands(cm, route, xy: np.ndarray) -> list:
+    """The route's command per keyframe: the turn (`left` / `right` / `straight`) of the next junction
+    connector on the ego's planned route that the body centre has not yet left, known before the ego
+    gets there (the route is planned when the scene starts); `straight` when the route has no junction
+    left. `route` lane indices into `cm.lanes`, `xy (K, 2)` the body centre at the keyframes (the ego
+    drives the route's centreline, so its arc position is the nearest point of the route polyline,
+    taken monotone)."""
+    lanes = [cm.lanes[i] for i in route]
+    pts = np.concatenate([ln.pts for ln in lanes])  # (P, 2) the route polyline
+    owner = np.concatenate([np.full(len(ln.pts), j) for j, ln in enumerate(lanes)])  # route position of each vertex
+    out, lo = [], 0
+    for p in np.asarray(xy, dtype=np.float64):
+        d = np.linalg.norm(pts[lo:] - p, axis=1)
+        lo += int(np.argmin(d))
+        j = int(owner[lo])
+        nxt = next((ln for ln in lanes[j:] if ln.kind == "connector"), None)
+        out.append(nxt.turn if nxt is not None else "straight")
+    return out
+
+
 def check_synth_config(cfg: SynthConfig):
     bad = [c for c in cfg.cities if c not in KNOWN_CITIES]
     if bad or not cfg.cities:
@@ -309,6 +349,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
     if cfg.lidar:
         solid = {loc: light_boxes(cm)[:3] for loc, cm in maps.items()}  # what the lidar sees besides the objects
     per_scene = []  # seconds per scene (sim + tables + images)
+    route_cmds: dict = {}  # sample token -> the route's command at its next junction (vlp_route_commands.json)
 
     it = progress_bar(range(cfg.scenes), desc="synth scenes", unit="scene", disable=not progress)
     import time
@@ -339,10 +380,10 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
             cs_tok = dict(zip(["LIDAR_TOP", *CAMERAS], tok(1 + len(CAMERAS))))
             lt, lyaw = LIDAR
             calib.append({"token": cs_tok["LIDAR_TOP"], "sensor_token": sensor_tok["LIDAR_TOP"],
-                          "translation": list(lt), "rotation": _r(quat_yaw(math.radians(lyaw)), 8),
+                          "translation": _r(sensor_to_rear_axle(lt), 6), "rotation": _r(quat_yaw(math.radians(lyaw)), 8),
                           "camera_intrinsic": []})
             for ch, cam in rig.items():
-                calib.append({"token": cs_tok[ch], "sensor_token": sensor_tok[ch], "translation": _r(cam["t"], 5),
+                calib.append({"token": cs_tok[ch], "sensor_token": sensor_tok[ch], "translation": _r(sensor_to_rear_axle(cam["t"]), 5),
                               "rotation": _r(quat_from_matrix(cam["R"]), 8), "camera_intrinsic": _r(cam["K"], 4)})
 
             ks = sim.key_steps
@@ -362,6 +403,9 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
             ey = np.interp(tsec, sim.t, sim.ego_xy[:, 1])
             eyaw = np.interp(tsec, sim.t, yaw_u)
             eq = quat_yaw(eyaw)
+            # the written ego pose: the rear axle, REAR_AXLE_M behind the body centre (ex, ey)
+            rx = ex - REAR_AXLE_M * np.cos(eyaw)
+            ry = ey - REAR_AXLE_M * np.sin(eyaw)
             ego_recs, sd_recs = [], []
             W, H = cfg.image_size
             for c, ch in enumerate(chans):
@@ -369,7 +413,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
                     t_ = sd_tok[k, c]
                     ego_recs.append({"token": t_, "timestamp": int(sd_ts[k, c]),
                                      "rotation": _r(eq[k, c], 8),
-                                     "translation": [round(float(ex[k, c]), 4), round(float(ey[k, c]), 4), 0.0]})
+                                     "translation": [round(float(rx[k, c]), 4), round(float(ry[k, c]), 4), 0.0]})
                     if ch == "LIDAR_TOP":
                         fn, fmt, hw = f"samples/LIDAR_TOP/{logname}__LIDAR_TOP__{sd_ts[k, c]}.pcd.bin", "pcd", (0, 0)
                     else:
@@ -394,7 +438,8 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
             vis[:, cols], pts[:, cols], radar[:, cols] = lidar_visibility(
                 lid, sim.xy[:, cols], sim.yaw[:, cols], sim.size[cols], inr[:, cols])
             ann_recs, inst_recs = _annotations(sim, inr, vis, pts, radar, sample_t, tok, cat_tok, attr_tok)
-            cmds = _commands(ego_xy, eyaw[:, 0])
+            cmds = _commands(np.stack([rx[:, 0], ry[:, 0]], 1), eyaw[:, 0])  # the rear axle's, as the tables'
+            route_cmds.update(zip(sample_t, route_commands(cm, sim.ego_route, ego_xy)))
             for c_ in cmds:
                 cmd_count[city][c_] += 1
             for r in inst_recs:
@@ -447,6 +492,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
                                               for loc in cfg.cities])
         splits = scene_splits(names, cfg)
         write_json_atomic(vdir / "vlp_splits.json", splits)
+        write_json_atomic(vdir / ROUTE_COMMANDS_FILE, {"rule": ROUTE_COMMAND_RULE, "commands": route_cmds}, indent=None)
         write_json_atomic(vdir / "scene.json", scenes_rec)
 
     total = sum(cat_count.values())

@@ -106,6 +106,7 @@ class SceneSim:
     present: np.ndarray    # (K, N) bool: the object exists at that keyframe
     role: np.ndarray       # (N,) 0 moving vehicle, 1 parked, 2 walker, 3 static, 4 cyclist
     events: dict           # for the scene description: turns, stops
+    ego_route: tuple = ()  # the ego's planned route: lane indices into the city map, in order
 
 
 def _pick(rng: np.random.Generator, mix: dict, n: int) -> list:
@@ -551,7 +552,7 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
     return SceneSim(t=t, ego_xy=ego_xy, ego_yaw=ego_yaw, ego_v=ego_v, key_steps=key_steps, cat=cat,
                     size=np.concatenate(obj_size), xy=xy, yaw=np.concatenate(obj_yaw, axis=1),
                     speed=np.concatenate(obj_spd, axis=1), present=np.concatenate(obj_pres, axis=1),
-                    role=np.concatenate(obj_role), events=events)
+                    role=np.concatenate(obj_role), events=events, ego_route=tuple(int(i) for i in routes[0]))
 
 
 def _ego_events(xy, yaw, v, turns) -> dict:

@@ -252,7 +252,9 @@ def test_compare_refuses_a_result_of_another_protocol(setup, capsys):
 
 def test_eval_file_names_are_safe_for_split_specs():
     assert ev.eval_stem("val&city:boston", ev.EvalConfig()) == "eval-val-city-boston"
-    assert ev.eval_stem("val", ev.EvalConfig(protocol="uniad", rotate_footprint=True)) == "eval-val-uniad-rotated"
+    assert ev.eval_stem("val", ev.EvalConfig(protocol="uniad", rotate_footprint=True)) == "eval-val-uniad"  # the default rule
+    assert ev.eval_stem("val", ev.EvalConfig(protocol="uniad", rotate_footprint=False)) == "eval-val-uniad-axis-aligned"
+    assert ev.eval_stem("val", ev.EvalConfig(protocol="vad")) == "eval-val-vad"
 
 
 def test_baselines_on_tables_built_from_a_nuscenes_format_dataroot(tmp_path, capsys):
@@ -362,3 +364,21 @@ def test_evaluate_checkpoint_outside_a_run_needs_run_and_refuses_a_baseline(setu
     assert "does not go with --baseline" in capsys.readouterr().err
     assert cli.main(["evaluate", "--checkpoint", str(tmp_path / "nope.pt"), "--split", "val"]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_evaluate_run_shows_the_reference_planners_on_the_same_split(setup, capsys):
+    """Every planning table carries the references: const-vel, const-vel-yaw and the MLPs, through the same
+    metrics and split; a reference the tables cannot feed (this world has no CAN bus: ego-mlp-full) is skipped
+    with a warning. const-vel drives on at 5 m/s: exactly the GT but for v1, which stops."""
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0"]) == 0
+    cap = capsys.readouterr()
+    res = json.loads((setup["run"] / "eval-val.json").read_text())
+    assert set(res["references"]) == {"const-vel", "const-vel-yaw", "ego-mlp"}
+    assert "reference ego-mlp-full skipped" in cap.err and "can_bus" in cap.err
+    cv = res["references"]["const-vel"]
+    stop_l2 = 5.0 * 0.5 * np.arange(1, 7) - np.asarray(STOP)[:, 0]
+    assert cv["L2"]["3s"] == pytest.approx(stop_l2.mean() / 3) and cv["command"] == "none"
+    assert [line.split()[0] for line in cap.out.splitlines()[2:6]] == ["run", "const-vel", "const-vel-yaw", "ego-mlp"]
+    assert "driving command: run gt-future" in cap.out
+    assert cli.main(["evaluate", "--run", str(setup["run"]), "--split", "val", "--plots", "0", "--no-references"]) == 0
+    assert "references" not in json.loads((setup["run"] / "eval-val.json").read_text())

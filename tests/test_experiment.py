@@ -20,8 +20,38 @@ def _setup(tmp_path, seeds=(0, 1)):
 def test_planning_rows_are_the_papers_table_rows(tmp_path):
     rows = X.plan_rows("planning", _setup(tmp_path))
     assert [(r.name, r.vlp) for r in rows] == [("baseline", "none"), ("+SLP", "slp"), ("+ALP", "alp"),
-                                                ("+ALP+SLP (VLP)", "alp,slp")]
-    assert [r.baseline for r in rows] == [True, False, False, False]
+                                                ("+ALP+SLP (VLP)", "alp,slp"), (X.BLIND_TWIN, "none")]
+    assert [r.baseline for r in rows] == [True, False, False, False, False]
+    # the blind twin is the baseline's training with the images zeroed: its own run key
+    setup = _setup(tmp_path)
+    assert X.train_args(rows[-1], setup) == X.train_args(rows[0], setup) + ["--set", "model.images=false"]
+    assert X.run_dir_for(rows[-1], 0, setup) != X.run_dir_for(rows[0], 0, setup)
+    # and every planning table carries the reference rows, one set per group, evaluated as baselines
+    refs = X.reference_rows(rows)
+    assert [r.reference for r in refs] == list(X.REFERENCES) and all(r.eval_split == "val" for r in refs)
+    city = X.reference_rows(X.plan_rows("new-city", setup))
+    assert len(city) == 2 * len(X.REFERENCES) and {r.group for r in city} == {"boston->singapore", "singapore->boston"}
+
+
+def test_a_reference_row_is_evaluated_with_the_baseline_command_once(tmp_path, monkeypatch):
+    setup = _setup(tmp_path, seeds=(1,))
+    row = X.reference_rows(X.plan_rows("planning", setup))[3]
+    assert row.reference == "ego-mlp-full"
+    run_dir = X.run_dir_for(row, 1, setup)
+    calls = []
+
+    def fake_cli(argv, log, threads=0):
+        calls.append(argv)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "eval-val.json").write_text(json.dumps(_res(0.5, 0.1)))
+
+    monkeypatch.setattr(X, "_cli", fake_cli)
+    assert X.run_one(row, 1, setup)["L2"]["avg"] == 0.5
+    argv = calls[0]
+    assert argv[:3] == ["evaluate", "--baseline", "ego-mlp-full"]
+    assert argv[argv.index("--seed") + 1] == "1" and argv[argv.index("--out") + 1] == str(run_dir)
+    X.run_one(row, 1, setup)
+    assert len(calls) == 1  # cached
 
 
 def test_new_city_trains_on_one_city_and_tests_on_the_other(tmp_path):

@@ -141,6 +141,8 @@ def test_the_pruned_ray_cast_equals_testing_every_ray_against_every_box():
 def test_synthetic_lidar_files_sit_in_the_ego_frame_of_the_samples_table(synth_root, tmp_path):
     import pyarrow.compute as pc
 
+    from data.synth import sensor_to_rear_axle
+
     from data.tables import build_tables, load_table
 
     work = tmp_path / "work"
@@ -155,7 +157,7 @@ def test_synthetic_lidar_files_sit_in_the_ego_frame_of_the_samples_table(synth_r
     checked = 0
     for r in rows[::23]:
         T = np.asarray(r["lidar2ego"], np.float64).reshape(4, 4)
-        np.testing.assert_allclose(T[:3, 3], LIDAR_T, atol=1e-5)
+        np.testing.assert_allclose(T[:3, 3], sensor_to_rear_axle(LIDAR_T), atol=1e-5)  # written from the rear axle
         pts = read_pcd_bin(synth_root / r["lidar_filename"])
         ego = points_to_ego(pts, T)
         assert ego[:, 2].min() > -1e-3 and (np.abs(ego[:, 2]) < 1e-3).sum() > 1000  # on or above the ground z = 0

@@ -130,8 +130,45 @@ def test_rotating_the_footprint_by_the_heading_changes_a_constructed_case():
     assert heading[0, 3:] == pytest.approx([np.pi / 2] * 3)
     row = {"sample_token": "s0", "l": 1.0, "w": 1.0, "fut_traj": [[40.0, 40.0]] * 4 + [[8.0, 5.0], [40.0, 40.0]]}
     obs = obstacles_from_agents(agents_table([row]), ["s0"])
-    assert collisions(turn, obs)[0].tolist() == [False] * 4 + [True, False]
+    assert collisions(turn, obs, CollisionConfig(rotate_footprint=False))[0].tolist() == [False] * 4 + [True, False]
     assert not collisions(turn, obs, CollisionConfig(rotate_footprint=True)).any()
+    assert not collisions(turn, obs).any()  # the default rule turns the footprint
+
+
+def test_footprint_heading_is_the_tangent_of_a_circular_arc():
+    """A rear axle on a circle of radius 12 m at 0.3 rad per step (left): the tangent at step k is
+    0.3 * (k + 1), exactly, where a chord's heading lags it by half a step (0.15 rad)."""
+    from vlp.eval.metrics import footprint_headings
+
+    r, w = 12.0, 0.3
+    th = w * np.arange(1, 7)
+    arc = np.stack([r * np.sin(th), r * (1 - np.cos(th))], -1)[None]  # (1, 6, 2), starts at the origin heading +x
+    assert footprint_headings(arc)[0] == pytest.approx(th, abs=1e-9)
+    assert trajectory_headings(arc)[0] == pytest.approx(th - w / 2, abs=1e-9)
+    # a future that ends after 4 steps: the masked points (zeros here) do not turn the last valid one
+    cut = arc.copy()
+    cut[0, 4:] = 0.0
+    mask = np.array([[True] * 4 + [False] * 2])
+    h = footprint_headings(cut, mask=mask)[0]
+    assert h[:3] == pytest.approx(th[:3], abs=1e-9) and h[3] == pytest.approx(th[3] - w / 2, abs=1e-9)
+
+
+def test_a_footprint_turned_with_the_tangent_sits_on_a_turning_body():
+    """A body 4.084 x 1.85 m whose rear axle drives a 10 m circle: obstacles 0.3 m beside its sides at every
+    step never touch the turned footprint; the axis-aligned one (heading ignored) hits them once it turns."""
+    from vlp.eval.metrics import Obstacles
+
+    r, w = 10.0, 0.25
+    th = w * np.arange(1, 7)
+    arc = np.stack([r * np.sin(th), r * (1 - np.cos(th))], -1)[None]
+    c = arc[0] + 1.44 * np.stack([np.cos(th), np.sin(th)], -1)  # the body centre at each step
+    side = 1.85 / 2 + 0.3 + 0.25  # 0.3 m gap to a 0.5 m wide obstacle centred beyond it
+    normal = np.stack([-np.sin(th), np.cos(th)], -1)
+    xy = np.concatenate([c + side * normal, c - side * normal])
+    obs = Obstacles(sample=np.zeros(12, int), step=np.tile(np.arange(6), 2), xy=xy, yaw=np.tile(th, 2),
+                    lw=np.tile([[4.0, 0.5]], (12, 1)))
+    assert not collisions(arc, obs).any()
+    assert collisions(arc, obs, CollisionConfig(rotate_footprint=False))[0, 3:].all()
 
 
 def test_stopped_car_keeps_its_heading():

@@ -195,9 +195,17 @@ def test_annotation_chains_follow_consecutive_keyframes_of_one_instance(db):
 
 
 def test_boxes_are_well_formed_and_within_range_of_the_ego(db):
+    from data.synth import REAR_AXLE_M
+
     poses = by_token(db["ego_pose"])
     lidar_pose = {sd["sample_token"]: poses[sd["ego_pose_token"]] for sd in db["sample_data"]
                   if sd["fileformat"] == "pcd"}
+
+    def body_centre(pose):  # annotations are kept within 50 m of the simulated body's centre
+        q = pose["rotation"]
+        yaw = 2 * math.atan2(q[3], q[0])
+        return np.add(pose["translation"][:2], REAR_AXLE_M * np.array([math.cos(yaw), math.sin(yaw)]))
+
     d, pts = [], []
     for a in db["sample_annotation"]:
         q = np.array(a["rotation"])
@@ -205,7 +213,7 @@ def test_boxes_are_well_formed_and_within_range_of_the_ego(db):
         w, l, h = a["size"]
         assert 0.1 < w < 4 and 0.2 < l < 20 and 0.2 < h < 5
         assert math.isclose(a["translation"][2], h / 2, abs_tol=2e-3)
-        d.append(np.linalg.norm(np.subtract(a["translation"][:2], lidar_pose[a["sample_token"]]["translation"][:2])))
+        d.append(np.linalg.norm(np.subtract(a["translation"][:2], body_centre(lidar_pose[a["sample_token"]]))))
         pts.append(a["num_lidar_pts"])
     d, pts = np.array(d), np.array(pts)
     assert d.max() < 50.0
@@ -427,7 +435,7 @@ def test_val_scenes_sets_the_split_sizes_of_the_default_benchmark():
 
 
 def test_camera_rig_follows_the_nuscenes_conventions(db):
-    from data.synth import camera_rig
+    from data.synth import camera_rig, sensor_to_rear_axle
 
     rig = camera_rig((400, 225))
     assert np.allclose(rig["CAM_FRONT"]["R"] @ [0, 0, 1], [1, 0, 0])      # optical axis = ego forward
@@ -447,7 +455,8 @@ def test_camera_rig_follows_the_nuscenes_conventions(db):
             continue
         assert np.allclose(quat_matrix(c["rotation"]), small[ch]["R"], atol=1e-6)
         assert np.allclose(c["camera_intrinsic"], small[ch]["K"], atol=1e-3)
-        assert np.allclose(c["translation"], small[ch]["t"], atol=1e-4)
+        # the rig is placed on the body; calibrated_sensor is relative to the rear axle, REAR_AXLE_M behind it
+        assert np.allclose(c["translation"], sensor_to_rear_axle(small[ch]["t"]), atol=1e-4)
 
 
 def test_a_box_lands_where_the_calibration_says(tmp_path):
@@ -657,5 +666,5 @@ def test_the_synth_command_writes_a_dataroot_and_prints_its_summary(tmp_path, ca
     s = json.loads(capsys.readouterr().out)
     assert s["scenes"] == 1 and s["samples"] == 40 and s["annotations"] > 0 and set(s["command_shares"]) == {"boston"}
     assert sorted(p.name for p in (tmp_path / "v1.0-mini-synth").glob("*.json")) == sorted(
-        [f"{t}.json" for t in TABLES] + ["vlp_splits.json"])
+        [f"{t}.json" for t in TABLES] + ["vlp_splits.json", "vlp_route_commands.json"])
     assert not (tmp_path / "maps" / "expansion" / "singapore-onenorth.json").exists()

@@ -146,3 +146,79 @@ def test_fill_poly_matches_opencv_pixel_for_pixel_where_cv2_is_installed():
         cv2.fillPoly(img, [poly], 1.0)
         rows, cols = V.fill_poly(poly, 200, 200)
         assert set(zip(*np.nonzero(img))) == set(zip(rows.tolist(), cols.tolist())), poly.tolist()
+
+
+def _fuzz(seed: int, n_cases: int) -> tuple[int, int, int]:
+    """Random ego futures and agents (sizes 0.3-13 m, moving and turning, cut-short futures, VAD-selected and
+    unselected categories, with and without lidar points) through `vad_planning_arrays` and through
+    tests/vad_literal.py (a line-by-line second reading of VAD's PlanningMetric on the inputs VAD's converter and
+    test pipeline would build: lidar-frame boxes in SECOND yaw, future offsets and yaw deltas, category index).
+    -> (differing indicators, indicators, collisions)."""
+    from vad_literal import PM
+    from vlp.eval.vad_metric import NUSCENES_V1_CATEGORIES, VADConfig, ego_to_lidar, lidar_positions, vad_planning_arrays
+
+    CATS = ["vehicle.car", "human.pedestrian.police_officer", "vehicle.construction", "movable_object.barrier",
+            "vehicle.truck", "movable_object.trafficcone", "vehicle.trailer", "human.pedestrian.adult"]
+    LABEL = {"vehicle.car": "car", "human.pedestrian.police_officer": "pedestrian", "vehicle.construction": "construction_vehicle",
+             "movable_object.barrier": "barrier", "vehicle.truck": "truck", "movable_object.trafficcone": "traffic_cone",
+             "vehicle.trailer": "trailer", "human.pedestrian.adult": "pedestrian"}
+    rng = np.random.default_rng(seed)
+    pm = PM(); cfg = VADConfig()
+    n_diff, n_ind, n_col = 0, 0, 0
+    for case in range(n_cases):
+        # ego GT: speed, yaw rate; pred: GT + noise
+        v = rng.uniform(0, 12); w = rng.uniform(-0.4, 0.4)
+        t = 0.5 * np.arange(1, 7); th = w * t
+        gt = np.stack([np.where(abs(w) < 1e-6, v * t, v * np.sin(th) / (w + 1e-12)), np.where(abs(w) < 1e-6, 0, v * (1 - np.cos(th)) / (w + 1e-12))], -1)
+        pred = gt + rng.normal(0, 1.0, gt.shape).cumsum(0) * 0.5
+        A = rng.integers(3, 15)
+        cat = rng.choice(CATS, A)
+        # agents around the ego path
+        base = gt[rng.integers(0, 6, A)] + rng.normal(0, 3, (A, 2))
+        yaw0 = rng.uniform(-np.pi, np.pi, A)
+        l = rng.uniform(0.3, 13, A); wd = rng.uniform(0.3, 3.2, A)
+        vel = rng.normal(0, 2, (A, 2)); yr = rng.normal(0, 0.2, A)
+        fut = base[:, None] + vel[:, None] * t[None, :, None]
+        fyaw = yaw0[:, None] + yr[:, None] * t[None]
+        fmask = np.ones((A, 6), bool)
+        cut = rng.integers(1, 7, A); fmask &= np.arange(6)[None] < cut[:, None]
+        fut = np.where(fmask[..., None], fut, 0.0); fyaw = np.where(fmask, fyaw, 0.0)
+        npts = rng.integers(0, 3, A)
+        agents = {"sample_token": np.array(["s"] * A), "category": cat, "label": np.array([LABEL[c] for c in cat]),
+                  "num_lidar_pts": npts, "x": base[:, 0], "y": base[:, 1], "l": l, "w": wd,
+                  "fut_traj": fut.reshape(A, 12), "fut_yaw": fyaw, "fut_mask": fmask}
+        mask = np.ones((1, 6), bool)
+        ours = vad_planning_arrays(pred[None], gt[None], mask, agents, ["s"], cfg)
+        # VAD's inputs, as its converter and test pipeline make them
+        keep = (npts > 0)
+        xl, yl = ego_to_lidar(base, cfg.lidar_x).T
+        keep &= (xl.astype(np.float32) > -15) & (xl.astype(np.float32) < 15) & (yl.astype(np.float32) > -30) & (yl.astype(np.float32) < 30)
+        idx = np.flatnonzero(keep)
+        rot = yaw0 + np.pi / 2  # nuScenes yaw in the lidar frame
+        boxes = np.zeros((len(idx), 9), np.float32)
+        feats = np.zeros((1, len(idx), 34), np.float32)
+        for j, a in enumerate(idx):
+            boxes[j, :2] = [xl[a], yl[a]]; boxes[j, 3:6] = [wd[a], l[a], 1.5]; boxes[j, 6] = -rot[a] - np.pi / 2
+            futl = ego_to_lidar(fut[a], cfg.lidar_x); yl_ = fyaw[a] + np.pi / 2
+            prev_xy, prev_yaw = np.array([xl[a], yl[a]]), rot[a]
+            for s in range(6):
+                if not fmask[a, s]: break
+                feats[0, j, 2 * s:2 * s + 2] = futl[s] - prev_xy; feats[0, j, 12 + s] = 1
+                feats[0, j, 28 + s] = yl_[s] - prev_yaw
+                prev_xy, prev_yaw = futl[s], yl_[s]
+            feats[0, j, 27] = NUSCENES_V1_CATEGORIES.index(cat[a])
+        seg, ped = pm.get_birds_eye_view_label(boxes, feats)
+        occ = np.logical_or(seg, ped)
+        pl, gl = lidar_positions(pred[None], cfg)[0], lidar_positions(gt[None], cfg)[0]
+        pc = pm.evaluate_single_coll(pl, occ); gc = pm.evaluate_single_coll(gl, occ)
+        d = (pc != ours["pred_col"][0]).sum() + (gc != ours["gt_col"][0]).sum()
+        n_ind += 12
+        n_diff += d
+        n_col += int(pc.sum() + gc.sum())
+    return n_diff, n_ind, n_col
+
+
+def test_a_literal_second_reading_of_vads_code_agrees_on_random_cases():
+    n_diff, n_ind, n_col = _fuzz(seed=11, n_cases=150)
+    assert n_ind == 150 * 12 and n_col > 100  # the cases do collide, often
+    assert n_diff == 0

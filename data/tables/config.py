@@ -11,7 +11,7 @@ import numpy as np
 from vlp.core.contracts import AGENT_X_RANGE_M, AGENT_Y_RANGE_M, COMMANDS  # noqa: F401  (COMMANDS: index = command_id)
 
 
-FORMAT_VERSION = 2  # bump by hand when the tables' content or meaning changes
+FORMAT_VERSION = 3  # bump by hand when the tables' content or meaning changes
 TABLE_NAMES: tuple[str, ...] = ("samples", "agents", "lanes", "cameras")
 
 

@@ -6,14 +6,16 @@ Command: VAD's rule on the last valid future point (`command_ids`). Ego motion, 
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from vlp.core.errors import VLPError
 from data.tables.config import COMMANDS, TablesConfig, fixed_list_array
 from data.tables.log import BuildLog
-from data.nuscenes import CAMERAS, LIDAR, LOCATIONS
+from data.nuscenes import CAMERAS, LIDAR, LOCATIONS, ROUTE_COMMANDS_FILE
 from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY, load_split_lists, scene_split_names
 from data.geometry import make_transform, matrix_yaw, quat_to_matrix
 from data.ego_status import CAN_BUS_FIELDS, past_ego_motion
@@ -223,6 +225,7 @@ def samples_table(db, scenes: _Scenes, smp: SampleOrder, sd: KeyframeSampleData,
         "ego_fut_mask": fixed_list_array(mask, cfg.fut_steps),
         "command": pa.array([COMMANDS[i] for i in cmd_id], pa.string()),
         "command_id": pa.array(cmd_id.astype(np.int8)),
+        "route_command_id": pa.array(_route_command_ids(db, sample_tok).astype(np.int8)),
         "fut_valid": pa.array(mask.all(axis=1)),
         "ego_status": fixed_list_array(ego.ego_status.astype(np.float32), 6),
         "ego_status_valid": pa.array(ego.valid),
@@ -239,6 +242,27 @@ def samples_table(db, scenes: _Scenes, smp: SampleOrder, sd: KeyframeSampleData,
     md = {SPLITS_META_KEY: json.dumps(scenes.lists or {}).encode(),
           SPLITS_SOURCE_META_KEY: scenes.lists_source.encode()}
     return table.replace_schema_metadata(md)
+
+
+def _route_command_ids(db, sample_tok) -> np.ndarray:
+    """The route's command per sample (`COMMANDS` index) from DATAROOT/<version>/vlp_route_commands.json (the
+    synthetic generator's: the turn at the ego route's next junction, known before it gets there); -1 where
+    the file is absent (real nuScenes) or does not list the sample."""
+    path = Path(db.dataroot) / db.version / ROUTE_COMMANDS_FILE
+    out = np.full(len(sample_tok), -1, dtype=np.int64)
+    if not path.is_file():
+        return out
+    try:
+        cmds = json.loads(path.read_text())["commands"]
+        ids = {c: i for i, c in enumerate(COMMANDS)}
+        for k, tok in enumerate(sample_tok):
+            c = cmds.get(tok)
+            if c is not None:
+                out[k] = ids[c]
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise VLPError(f"{path}: not a route-command file ({{\"commands\": {{sample token: {'|'.join(COMMANDS)}}}}}): "
+                       f"{type(e).__name__} {e}") from None
+    return out
 
 
 def _past_ego_motion(db, smp: SampleOrder, sd: KeyframeSampleData, cfg: TablesConfig):

@@ -28,8 +28,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--run", help="a trained run folder (RUN/config.json, RUN/checkpoints/); its checkpoints/last.pt "
                                    "unless --checkpoint names another")
     src.add_argument("--baseline", choices=BASELINES,
-                     help="a reference planner instead of a run: constant velocity (straight / with yaw rate) "
-                          "or the ego-status MLP (AD-MLP style, trained on --train-split)")
+                     help="a reference planner instead of a run: constant velocity (straight / with yaw rate), "
+                          "the ego-status MLP (AD-MLP style: status + command, trained on --train-split) or "
+                          "ego-mlp-full (the same MLP fed every ego input camera+ego gets: status, command, CAN bus, "
+                          "2 s past trajectory, the previous keyframe's CAN bus)")
     p.add_argument("--checkpoint", metavar="PATH",
                    help="a checkpoint file to evaluate (e.g. RUN/checkpoints/best.pt or epoch-003.pt; sealed, checked "
                         "before use); its run is the folder above checkpoints/ unless --run says otherwise; outputs "
@@ -41,15 +43,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "step; masked steps count 0) or vad (VAD's own code reproduced, quirks included: lidar "
                         "positions, its two grids with truncation, obstacles by nuScenes category index; for "
                         "numbers that stand beside published ones)")
-    p.add_argument("--rotate-footprint", action="store_true",
-                   help="rotate the ego footprint by the trajectory heading (VAD keeps it axis-aligned)")
+    p.add_argument("--rotate-footprint", action=argparse.BooleanOptionalAction, default=None,
+                   help="turn the ego footprint with the planned heading (the trajectory's tangent): the default of "
+                        "stp3 and uniad; --no-rotate-footprint keeps it axis-aligned (VAD's box, the default and only "
+                        "rule of --protocol vad)")
     p.add_argument("--plots", type=int, default=6, metavar="N", help="BEV pictures of N samples (0: no PNGs); default 6")
     p.add_argument("--work", help="WORK folder with tables/ (default for --run: the run's data.work)")
     p.add_argument("--dataroot", help="nuScenes-format dataroot (images) for --run (default: the run's data.dataroot)")
     p.add_argument("--batch-size", type=int, default=8, help="inference batch size for --run; default 8")
     p.add_argument("--train-split", default="train", help="split the ego-mlp baseline is fit on; default train")
     p.add_argument("--seed", type=int, default=0, help="ego-mlp init / shuffling seed; default 0")
+    p.add_argument("--command", choices=("gt-future", "route"), default="gt-future",
+                   help="the command the MLP baselines are given: gt-future (VAD's rule on the GT future, the default) "
+                        "or route (the synthetic route's turn at its next junction; a run's own config decides for --run)")
     p.add_argument("--out", help="output folder for --baseline (default WORK/baselines/<name>)")
+    p.add_argument("--references", action=argparse.BooleanOptionalAction, default=True,
+                   help="with --run: also evaluate the reference planners (const-vel, const-vel-yaw, ego-mlp, "
+                        "ego-mlp-full; the MLPs fit on the run's train split with its seed) on the same split and "
+                        "metrics, as rows of the table and `references` in the JSON (default on; --no-references)")
     p.add_argument("--compare", nargs="+", default=[], metavar="EVAL_JSON",
                    help="saved eval results to show side by side (table and horizon plot)")
 
@@ -66,22 +77,23 @@ def run(args: argparse.Namespace) -> int:
     cfg = ev.EvalConfig(protocol=args.protocol, rotate_footprint=args.rotate_footprint, plots=args.plots)
     compare = [ev.load_result(p) for p in args.compare]
     for path, (name, r) in zip(args.compare, compare):
-        if r.get("protocol") != cfg.protocol or bool(r.get("rotate_footprint")) != cfg.rotate_footprint:
+        if r.get("protocol") != cfg.protocol or bool(r.get("rotate_footprint")) != cfg.rotated:
             raise VLPError(f"--compare {path}: protocol {r.get('protocol')} rotate_footprint={r.get('rotate_footprint')} "
-                           f"differs from this evaluation's ({cfg.protocol}, rotate_footprint={cfg.rotate_footprint})")
+                           f"differs from this evaluation's ({cfg.protocol}, rotate_footprint={cfg.rotated})")
         if r.get("split") != args.split:
             raise VLPError(f"--compare {path}: split {r.get('split')!r} differs from --split {args.split!r}")
     if args.run or args.checkpoint:
         res = ev.evaluate_run(args.run, args.split, work=args.work, dataroot=args.dataroot, cfg=cfg,
-                              batch_size=args.batch_size, compare=compare, checkpoint=args.checkpoint)
+                              batch_size=args.batch_size, compare=compare, checkpoint=args.checkpoint,
+                              references=args.references)
     else:
         if not args.work:
             raise VLPError("--baseline needs --work (the folder with tables/)")
         from vlp.eval.baselines import EgoMLPConfig
 
         res = ev.evaluate_baseline(args.baseline, args.work, args.split, out=args.out, train_split=args.train_split,
-                                   cfg=cfg, mlp_cfg=EgoMLPConfig(seed=args.seed), compare=compare)
-    print(ev.format_table([(res["name"], res), *compare]))
+                                   cfg=cfg, mlp_cfg=EgoMLPConfig(seed=args.seed), compare=compare, command=args.command)
+    print(ev.format_table([(res["name"], res), *(res.get("references") or {}).items(), *compare]))
     if res.get("params_equal_baseline") is not None:
         same = "equal" if res["params_equal_baseline"] else "NOT equal"
         print(f"inference parameters {res['n_params']} vs {res['n_params_without_vlp']} for the preset without VLP: {same}")

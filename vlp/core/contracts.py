@@ -59,12 +59,19 @@ def in_box(x, y, x_range, y_range):
     return (x >= x_range[0]) & (x <= x_range[1]) & (y >= y_range[0]) & (y <= y_range[1])
 
 
-def in_range(x, y, n_points, x_range=AGENT_X_RANGE_M, y_range=AGENT_Y_RANGE_M):
-    """The agents table's `in_range` column: box centre inside the range box and at least one
-    lidar or radar point (`n_points` = num_lidar_pts + num_radar_pts)."""
+def visible(n_points):
+    """Bool array: the agents a sensor saw, at least one lidar or radar point (`n_points` = num_lidar_pts +
+    num_radar_pts). One rule for the agents that get ALP prompts (`in_range`) and the agents perception is
+    scored on (`vlp/eval/occupancy.py`: visible-agent AP / IoU, centre-distance AP)."""
     import numpy as np
 
-    return in_box(x, y, x_range, y_range) & (np.asarray(n_points) > 0)
+    return np.asarray(n_points) > 0
+
+
+def in_range(x, y, n_points, x_range=AGENT_X_RANGE_M, y_range=AGENT_Y_RANGE_M):
+    """The agents table's `in_range` column: box centre inside the range box and `visible` (at least one
+    lidar or radar point; `n_points` = num_lidar_pts + num_radar_pts)."""
+    return in_box(x, y, x_range, y_range) & visible(n_points)
 
 
 def gets_prompt(label, in_range_):

@@ -11,6 +11,13 @@
   to the 6 future waypoints, trained with an L1 loss on the valid steps of the train split.
   Deterministic for a seed (CPU, fixed shuffling generator). The known sanity anchor: on real
   nuScenes such a model matches or beats camera planners in open-loop L2.
+* `ego-mlp-full`: the same MLP and training fed every ego input the camera+ego model gets
+  (`vlp.model.config.REGIMES`, `vlp/model/data.py`), no images: the ego status, the command, the CAN bus (9: speed,
+  accelerations, yaw rate, the pose delta from the previous keyframe = the aligned history frame's
+  `hist_T`), the 2 s past trajectory (`ego_hist_traj` 4 x 2 + its mask, VAD's optional input) and the
+  previous keyframe's CAN bus (what the history frame's `hist_can_bus` carries; a scene's first keyframe
+  repeats its own, as `history_indices` does). The blind reference a camera planner has to beat
+  ("Is Ego Status All You Need?", Li et al. 2024).
 
 Every baseline returns the predict-style dict of `vlp.train.infer.predict` (minus occupancy):
 `{"sample_token": [...], "traj": (N, 6, 2) float32, "n_params": int, "latency_ms": float}`.
@@ -27,7 +34,9 @@ from vlp.core.errors import VLPError
 from vlp.core.log import progress as progress_bar
 from vlp.eval.choices import BASELINES
 from vlp.eval.metrics import table_column
+from vlp.model.data import _command_ids
 
+MLP_BASELINES = ("ego-mlp", "ego-mlp-full")  # the baselines fit on a train split
 N_STEPS = 6
 DT_S = 0.5
 N_COMMANDS = 3  # 0 right, 1 left, 2 straight (VAD's order)
@@ -73,6 +82,24 @@ def ego_mlp_features(ego_status: np.ndarray, command_id: np.ndarray) -> np.ndarr
     if cmd.min(initial=0) < 0 or cmd.max(initial=0) >= N_COMMANDS:
         raise VLPError(f"samples.command_id outside 0..{N_COMMANDS - 1}: {sorted(set(cmd.tolist()))[:5]}")
     return np.concatenate([st, np.eye(N_COMMANDS, dtype=np.float32)[cmd]], axis=1)
+
+
+def ego_mlp_full_features(samples, command_id: np.ndarray | None = None) -> np.ndarray:
+    """`(N, 6 + 3 + 9 + 8 + 4 + 9)` float32 for every samples row: ego status, command one-hot, CAN bus, the
+    2 s past trajectory (4 previous keyframes' positions, zero where masked) and its mask, the previous
+    keyframe's CAN bus (the row's own at a scene's first keyframe). `command_id`: the command source's ids
+    (default the samples table's `command_id`, VAD's GT-future rule)."""
+    status = np.nan_to_num(table_column(samples, "ego_status", (6,)).astype(np.float32))
+    cmd = table_column(samples, "command_id").astype(np.int64) if command_id is None else np.asarray(command_id, np.int64)
+    can = np.nan_to_num(table_column(samples, "can_bus", (9,)).astype(np.float32))
+    hist = np.nan_to_num(table_column(samples, "ego_hist_traj", (4, 2)).astype(np.float32))
+    hmask = table_column(samples, "ego_hist_mask", (4,)).astype(bool)
+    tokens = table_column(samples, "sample_token").astype(str)
+    prev = table_column(samples, "prev_sample_token").astype(str)
+    index = {t: i for i, t in enumerate(tokens)}
+    prow = np.array([index.get(p, i) for i, p in enumerate(prev)], dtype=np.int64)
+    return np.concatenate([ego_mlp_features(status, cmd), can, (hist * hmask[..., None]).reshape(len(hist), -1),
+                           hmask.astype(np.float32), can[prow]], axis=1).astype(np.float32)
 
 
 def _build_mlp(in_dim: int, cfg: EgoMLPConfig):
@@ -183,7 +210,8 @@ def _latency_ms(fn, n: int, repeats: int = 3) -> float:
 
 
 def baseline_predict(name: str, samples, train_rows: np.ndarray | None, eval_rows: np.ndarray,
-                     mlp_cfg: EgoMLPConfig = EgoMLPConfig(), progress: bool = False) -> tuple[dict, EgoMLP | None]:
+                     mlp_cfg: EgoMLPConfig = EgoMLPConfig(), progress: bool = False,
+                     command: str = "gt-future") -> tuple[dict, EgoMLP | None]:
     """Predict the eval rows of the samples table with a baseline.
 
     `samples`: pyarrow Table (or mapping of arrays) with `sample_token, ego_status (6),
@@ -206,9 +234,10 @@ def baseline_predict(name: str, samples, train_rows: np.ndarray | None, eval_row
         n_params = 0
     else:
         if train_rows is None or len(train_rows) == 0:
-            raise VLPError("ego-mlp needs train samples (the train split is empty)")
-        cmd = table_column(samples, "command_id").astype(np.int64)
-        feats_all = ego_mlp_features(np.nan_to_num(status), cmd)
+            raise VLPError(f"{name} needs train samples (the train split is empty)")
+        cmd = _command_ids(samples, command)
+        feats_all = (ego_mlp_full_features(samples, cmd) if name == "ego-mlp-full"
+                     else ego_mlp_features(np.nan_to_num(status), cmd))
         fut = table_column(samples, "ego_fut_traj", (N_STEPS, 2)).astype(np.float32)
         fmask = table_column(samples, "ego_fut_mask", (N_STEPS,)).astype(bool) & np.isfinite(fut).all(-1)
         model = train_ego_mlp(feats_all[train_rows], fut[train_rows], fmask[train_rows], mlp_cfg, progress=progress)

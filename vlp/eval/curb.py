@@ -5,8 +5,8 @@ The boundaries are the lanes table's `kind == 'boundary'` polylines (the contour
 road segments and lanes, as VAD's map class; ego frame of the sample, clipped to VAD's range
 x in [-30, 30] m, y in [-15, 15] m: a waypoint beyond it is tested against no boundary). The
 footprint is the ego rectangle of the collision metric (`CollisionConfig`, defaults
-`vlp.core.contracts.EGO_*`: 4.084 m x 1.85 m centred 1.44 m ahead of the rear axle) *rotated* by the heading from consecutive waypoints
-(`trajectory_headings`), as BEV-Planner rotates its ego box by the planned yaw. A step counts when
+`vlp.core.contracts.EGO_*`: 4.084 m x 1.85 m centred 1.44 m ahead of the rear axle) *rotated* by the planned heading, the trajectory's tangent
+(`footprint_headings`, as the collision metric's default), as BEV-Planner rotates its ego box by the planned yaw. A step counts when
 any boundary segment meets the rectangle (boundary included), exact geometry, no grid. Horizons
 aggregate like the collision rate (`aggregate_planning`); the GT trajectory's own rate is
 reported beside it, since annotated drives touch the kerb too (parking, tight turns).
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vlp.eval.metrics import CollisionConfig, table_column, trajectory_headings
+from vlp.eval.metrics import CollisionConfig, footprint_headings, table_column
 
 
 def boundary_segments(lanes, sample_tokens) -> list[np.ndarray]:
@@ -67,7 +67,7 @@ def curb_crossings(traj: np.ndarray, segments: list[np.ndarray], cfg=None, step_
     cfg = cfg or CollisionConfig()
     traj = np.asarray(traj, dtype=np.float64)
     N, T, _ = traj.shape
-    yaw = trajectory_headings(traj, cfg.min_heading_step)  # (N, T)
+    yaw = footprint_headings(traj, cfg.min_heading_step, step_mask)  # (N, T)
     centre = traj + cfg.ego_front_offset * np.stack([np.cos(yaw), np.sin(yaw)], -1)  # (N, T, 2)
     out = np.zeros((N, T), dtype=bool)
     for i, seg in enumerate(segments):

@@ -2,7 +2,7 @@
 
 `evaluate_predictions` turns a predict-style dict (`vlp.train.infer.predict`, `vlp.eval.baselines`) plus
 the samples and agents tables into a result dict (see `vlp/eval/metrics.py` for the conventions);
-`evaluate_run` / `evaluate_baseline` do the I/O: `OUT/eval-<split>[-uniad|-vad][-rotated].json`
+`evaluate_run` / `evaluate_baseline` do the I/O: `OUT/eval-<split>[-uniad|-vad][-axis-aligned].json`
 (atomic; `evaluate_run(checkpoint=PATH)` adds `-<checkpoint stem>`, e.g. `eval-val-best.json`, so the
 eval of the run's final checkpoint is not overwritten), the per-sample results beside it (`<stem>.samples.parquet`: one row per sample and step,
 see `SAMPLE_RESULT_COLUMNS`; `cli.py sql` reads them as the `results` view) and PNG plots under
@@ -30,22 +30,32 @@ from vlp.eval.metrics import (
     OBSTACLE_CATEGORIES,
     OCC_CLASSES,
     table_column,
+    DEPARTS_SPEED_RANGE_MPS,
+    DEPARTS_TURN_DEG,
     aggregate_planning,
     bev_iou,
+    departs_from_constant_velocity,
     obstacles_from_agents,
     planning_from_arrays,
     planning_metrics,
 )
 from vlp.eval.curb import boundary_segments, curb_crossings
 from vlp.eval.vad_metric import NUSCENES_V1_CATEGORIES, VADConfig, VAD_CATEGORY_INDEX, vad_planning_arrays
-from vlp.eval.occupancy import best_thresholds, format_occupancy, occupancy_metrics
+from vlp.eval.occupancy import (agent_occupancy, best_thresholds, format_occupancy, format_perception, occupancy_metrics,
+                                perception_beside_prior)
 from vlp.eval import baselines, plots
 from vlp.model.config import from_dict, regime_of
 from vlp.train.infer import predict
 
 log = get_logger(__name__)
 
-EVAL_FORMAT = 2  # 2: curb collision rate, per-sample results file, protocol vad
+EVAL_FORMAT = 3  # 2: curb collision rate, per-sample results file, protocol vad; 3: the scene-dependent split, the command source, the turned footprint by default
+COMMAND_NOTES = {
+    "gt-future": "gt-future = VAD's rule on the GT future's last point, the default, as VAD / UniAD / VLP evaluate: "
+                 "it tells the planner where the GT goes",
+    "route": "route = the synthetic route's turn at its next junction, known before the ego gets there",
+    "none": "none = the planner reads no command",
+}
 # The per-sample results file (`<stem>.samples.parquet`), one row per (sample, step):
 SAMPLE_RESULT_COLUMNS = (
     "run", "split", "protocol",  # which evaluation (run: `run_id`, the run folder or `<key>/seed-<s>`; or the baseline)
@@ -57,6 +67,7 @@ SAMPLE_RESULT_COLUMNS = (
     "col",  # the counted collision indicator: pred_col and not gt_col
     "pred_col", "gt_col",  # the predicted / GT footprint meets an obstacle
     "curb", "gt_curb",  # the predicted / GT footprint crosses a road boundary (null: no lanes table)
+    "scene_dependent",  # the sample is in the scene-dependent split (vlp.eval.metrics.departs_from_constant_velocity)
 )
 
 
@@ -64,7 +75,13 @@ SAMPLE_RESULT_COLUMNS = (
 class EvalConfig:
     protocol: str = "stp3"  # stp3 (ST-P3 / VAD: horizon means, full futures only) | uniad (per-step, masked)
     #                        | vad (VAD's code exactly: lidar positions, its grids and obstacle selection)
-    rotate_footprint: bool = False  # rotate the ego footprint by the trajectory heading (VAD: axis-aligned)
+    rotate_footprint: bool | None = None  # turn the ego footprint with the planned heading (the trajectory's tangent);
+    #                                      None: the protocol's rule (stp3 / uniad: turned; vad: VAD's axis-aligned box)
+
+    @property
+    def rotated(self) -> bool:
+        """Whether the footprint turns with the planned heading under this protocol."""
+        return self.protocol != "vad" if self.rotate_footprint is None else bool(self.rotate_footprint)
     plots: int = 6  # BEV pictures of this many samples (0: write no PNGs)
 
 
@@ -129,6 +146,7 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
         raise VLPError(f"unknown protocol {cfg.protocol!r}; one of {', '.join(PROTOCOLS)}")
     if cfg.protocol == "vad" and cfg.rotate_footprint:
         raise VLPError("--rotate-footprint does not apply to --protocol vad (VAD's footprint is axis-aligned)")
+    rotated = cfg.rotated
     tokens = [str(t) for t in pred["sample_token"]]
     traj = np.asarray(pred["traj"], dtype=np.float64)
     if traj.shape != (len(tokens), 6, 2):
@@ -141,7 +159,7 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
     require_columns(samples, "samples", SAMPLE_COLUMNS)
     require_columns(agents, "agents", VAD_AGENT_COLUMNS if cfg.protocol == "vad" else AGENT_COLUMNS)
     gt, mask, rows = _gt_for(samples, tokens)
-    ccfg = CollisionConfig(rotate_footprint=cfg.rotate_footprint)
+    ccfg = CollisionConfig(rotate_footprint=rotated)
     aggregation = "stp3" if cfg.protocol == "vad" else cfg.protocol
     if cfg.protocol == "vad":
         vcfg = VADConfig()
@@ -168,7 +186,7 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
         "format": EVAL_FORMAT,
         "split": split,
         "protocol": cfg.protocol,
-        "rotate_footprint": cfg.rotate_footprint,
+        "rotate_footprint": rotated,
         "n_samples": plan["n_samples"],
         "n_evaluated": plan["n_evaluated"],
         "n_excluded_no_full_future": plan["n_excluded"],
@@ -200,7 +218,31 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
         res["occupancy"] = occupancy_metrics(pred["occ_prob"], pred["occ_gt"], OCC_CLASSES, pred.get("occ_thresholds"))
     res["_arrays"] = {"tokens": tokens, "pred": traj, "gt": gt, "gt_mask": mask, **plan["_arrays"]}
     res["_arrays"].update(rows=rows, curb=curb, gt_curb=gt_curb)  # samples-table rows; curb indicators (or None)
+    res["scene_dependent"] = scene_dependent_result(res, aggregation)
     return res
+
+
+def scene_dependent_result(res: dict, aggregation: str) -> dict:
+    """The same metrics on the scene-dependent split (`vlp.eval.metrics.departs_from_constant_velocity`: the samples
+    whose GT 3 s future brakes, starts, stops or turns), from the per-sample arrays of `res`."""
+    arr = res["_arrays"]
+    keep = departs_from_constant_velocity(arr["gt"], arr["gt_mask"])
+    arr["scene_dependent"] = keep
+    out = {"rule": f"GT future complete and its step speeds span >= {DEPARTS_SPEED_RANGE_MPS:g} m/s (brakes, starts, "
+                   f"stops) or its heading at 3 s differs by >= {DEPARTS_TURN_DEG:g} deg (turns)",
+           "n_samples": int(keep.sum()), "share_of_evaluated": float(keep.sum() / max(res["n_evaluated"], 1))}
+    if not keep.any():
+        nan = {k: float("nan") for k in ("1s", "2s", "3s", "avg")}
+        return {**out, "n_evaluated": 0, "L2": nan, "col": dict(nan), "curb": dict(nan)}
+    m = arr["gt_mask"][keep]
+    plan = aggregate_planning(arr["l2"][keep], arr["col"][keep], m, aggregation)
+    out.update(n_evaluated=plan["n_evaluated"], L2=plan["L2"], col=plan["col"],
+               n_gt_collision_steps=int((arr["gt_col"][keep] & m).sum()))
+    if arr.get("curb") is not None:
+        out["curb"] = aggregate_planning(arr["l2"][keep], arr["curb"][keep], m, aggregation)["col"]
+    else:
+        out["curb"] = {k: float("nan") for k in plan["col"]}
+    return out
 
 
 def sample_results(result: dict, samples, run: str):
@@ -240,6 +282,7 @@ def sample_results(result: dict, samples, run: str):
         "gt_col": flat(arr["gt_col"], bool),
         "curb": flat(arr.get("curb"), bool),
         "gt_curb": flat(arr.get("gt_curb"), bool),
+        "scene_dependent": pa.array(np.repeat(np.asarray(arr.get("scene_dependent", np.zeros(N, bool)), bool), T)),
     })
 
 
@@ -292,11 +335,23 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
         ihead = ["", *(f"IoU {c}" for c in classes)]
         ilines = [[name, *(_fmt(iou.get(c), 3) for c in classes)] for name, iou in iou_rows]
     blocks = [align_columns(head, lines)]
+    dyn = [(name, r["scene_dependent"]) for name, r in rows if r.get("scene_dependent")]
+    if dyn:
+        dlines = [[name, *(_fmt(d["L2"][k]) for k in keys), *(_fmt(d["col"][k]) for k in keys),
+                   *(_fmt((d.get("curb") or {}).get(k)) for k in keys), str(d.get("n_evaluated", ""))]
+                  for name, d in dyn]
+        dhead = ["scene-dependent split", *(f"L2 {k}" for k in keys), *(f"Col% {k}" for k in keys),
+                 *(f"Curb% {k}" for k in keys), "n"]
+        blocks.append(align_columns(dhead, dlines) + f"\nscene-dependent split: {dyn[0][1]['n_samples']} samples "
+                      f"({100 * dyn[0][1]['share_of_evaluated']:.1f} % of the evaluated): {dyn[0][1]['rule']}")
     if iou_rows:
         blocks.append(align_columns(ihead, ilines))
     occ_rows = [(name, r["occupancy"]) for name, r in rows if r.get("occupancy")]
     if occ_rows:
         blocks.append(format_occupancy(occ_rows))
+    per_rows = [(name, r["perception"]) for name, r in rows if r.get("perception")]
+    if per_rows:
+        blocks.append(format_perception(per_rows))
     r0 = rows[0][1] if rows else {}
     proto = r0.get("protocol", "")
     note = f"protocol {proto}" + {
@@ -306,8 +361,14 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
     }.get(proto, " (value at the horizon's step; masked steps count 0)")
     note += "; Curb% = steps whose footprint crosses a road boundary (BEV-Planner's CCR)"
     if r0.get("rotate_footprint"):
-        note += "; footprint rotated by heading"
+        note += "; footprint turned with the planned heading (the trajectory's tangent)"
+    elif proto != "vad":
+        note += "; footprint axis-aligned (--no-rotate-footprint)"
     regimes = [f"{name}: regime {r['regime']}" for name, r in rows if r.get("regime")]
+    cmds = sorted({r.get("command") or "gt-future" for _, r in rows})
+    regimes.append("driving command: " + ", ".join(
+        f"{name} {r.get('command') or 'gt-future'}" for name, r in rows) + " (" + "; ".join(
+        COMMAND_NOTES[c] for c in cmds if c in COMMAND_NOTES) + ")")
     notes = [note] + regimes + [
         f"{name}: {r.get('n_samples')} samples, {r.get('n_excluded_no_full_future')} excluded without a full "
         f"future, {r.get('n_gt_collision_steps')} step(s) not counted (the GT trajectory collides there)"
@@ -325,11 +386,11 @@ def _slug(text: str, empty: str) -> str:
 
 
 def eval_stem(split: str, cfg: EvalConfig, checkpoint: str | None = None) -> str:
-    """`eval-<split>` plus `-uniad` / `-vad` / `-rotated` for non-default settings, plus `-<checkpoint
+    """`eval-<split>` plus `-uniad` / `-vad` / `-axis-aligned` for non-default settings, plus `-<checkpoint
     stem>` when a given checkpoint (not the run's final one by default) was evaluated; split specs slugged."""
     proto = f"-{cfg.protocol}" if cfg.protocol != "stp3" else ""
     tag = f"-{_slug(Path(checkpoint).stem, 'checkpoint')}" if checkpoint else ""
-    return f"eval-{_slug(split, 'split')}" + proto + ("-rotated" if cfg.rotate_footprint else "") + tag
+    return f"eval-{_slug(split, 'split')}" + proto + ("-axis-aligned" if cfg.protocol != "vad" and not cfg.rotated else "") + tag
 
 
 def samples_path(json_path) -> Path:
@@ -429,8 +490,54 @@ def checkpoint_run_dir(checkpoint) -> Path:
     return run
 
 
+REFERENCE_KEYS = ("protocol", "rotate_footprint", "L2", "col", "curb", "gt_curb", "per_step", "n_samples", "n_evaluated",
+                  "n_excluded_no_full_future", "n_gt_collision_steps", "scene_dependent", "regime", "command",
+                  "n_params", "latency_ms")
+
+
+def reference_results(samples, agents, lanes, split: str, train_split: str, cfg: EvalConfig, seed: int = 0,
+                      command: str = "gt-future") -> list[tuple[str, dict]]:
+    """The reference planners (`vlp.eval.baselines.BASELINES`: const-vel, const-vel-yaw, ego-mlp, ego-mlp-full) on
+    `split` through the same metrics, the MLPs fit on `train_split` with `seed`; (name, public result) each.
+    A reference the tables cannot feed (a missing column) is skipped with a warning."""
+    eval_rows = split_rows(samples, split)
+    train_rows = split_rows(samples, train_split)
+    out = []
+    for name in baselines.BASELINES:
+        try:
+            mlp = baselines.EgoMLPConfig(seed=seed)
+            pred, _ = baselines.baseline_predict(name, samples, train_rows if name in baselines.MLP_BASELINES else None,
+                                                 eval_rows, mlp, command=command)
+        except (VLPError, KeyError) as e:
+            log.warning(f"reference {name} skipped: {e}")
+            continue
+        res = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
+        res["regime"] = BASELINE_REGIMES[name]
+        res["command"] = command if name in baselines.MLP_BASELINES else "none"
+        out.append((name, public(res)))
+    return out
+
+
+def _perception(pred: dict, samples, agents, config: dict, train_split: str) -> dict | None:
+    """Visible-agent occupancy AP / IoU and centre-distance AP, beside the location prior from `train_split`
+    (`vlp.eval.occupancy.perception_beside_prior`); None (with a warning) when the agents table lacks a column."""
+    from vlp.model.model import grid_of  # torch: imported when a run is evaluated
+
+    grid = grid_of(from_dict({k: v for k, v in config.items() if not k.startswith("_")}).model)
+    names = set(agents.column_names) if hasattr(agents, "column_names") else set(agents)
+    need = {"sample_token", "label", "num_lidar_pts", "num_radar_pts", "x", "y", "l", "w", "yaw"}
+    if not need <= names:
+        log.warning(f"perception beside its prior skipped: the agents table has no {sorted(need - names)[0]!r}")
+        return None
+    train_tokens = table_column(samples, "sample_token").astype(str)[split_rows(samples, train_split)].tolist()
+    train_vis = agent_occupancy(agents, train_tokens, grid)["visible"]
+    return perception_beside_prior(pred["occ_prob"], pred["sample_token"], agents, grid, train_vis,
+                                   pred.get("occ_thresholds"))
+
+
 def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig = EvalConfig(),
-                 batch_size: int = 8, compare: list[tuple[str, dict]] = (), checkpoint=None) -> dict:
+                 batch_size: int = 8, compare: list[tuple[str, dict]] = (), checkpoint=None,
+                 references: bool = False) -> dict:
     """Predict with a trained run (`vlp.train.infer.predict`) and evaluate; writes into the run folder.
     `checkpoint`: a sealed checkpoint file to evaluate instead of RUN/checkpoints/last.pt (e.g. best.pt);
     the outputs are then named after it (`eval-<split>...-<stem>`) and the result records its path."""
@@ -450,6 +557,8 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
     lanes = table_or_none(work, "lanes")
     result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
+    if pred.get("occ_prob") is not None and pred["occ_prob"].shape[1] >= 2:
+        result["perception"] = _perception(pred, samples, agents, config, train_split)
     tag = Path(checkpoint).stem if checkpoint else None
     result["_run_id"] = run_id(run_dir) + (f"@{tag}" if tag else "")
     result["checkpoint"] = str(Path(checkpoint).resolve()) if checkpoint else str(run_dir.resolve() / "checkpoints" / "last.pt")
@@ -458,14 +567,25 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     result["params_equal_baseline"] = bool(pred.get("n_params") == ref)
     result["vlp_mode"] = config.get("vlp", {}).get("mode")
     result["regime"] = _regime(config)
+    result["command"] = config.get("data", {}).get("command", "gt-future")
     if not result["params_equal_baseline"]:
         log.warning(f"inference runs {pred.get('n_params')} parameters, the preset without VLP has {ref}")
     name = run_dir.name + (f"@{tag}" if tag else "")
+    if references:  # the reference rows, same split and metrics: the table shows what the cameras add
+        refs = reference_results(samples, agents, lanes, split, train_split, cfg, config.get("train", {}).get("seed", 0),
+                                 result["command"])
+        result["references"] = {n: {k: r.get(k) for k in REFERENCE_KEYS} for n, r in refs}
+        compare = [*compare, *refs]
     return write_outputs(run_dir, name, split, result, samples, agents, work, cfg, compare, lanes, checkpoint=checkpoint)
 
 
+BASELINE_REGIMES = {"const-vel": "ego status only", "const-vel-yaw": "ego status only",
+                    "ego-mlp": "ego status + command", "ego-mlp-full": "every camera+ego ego input, no images"}
+
+
 def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = "train",
-                      cfg: EvalConfig = EvalConfig(), mlp_cfg=None, compare: list[tuple[str, dict]] = ()) -> dict:
+                      cfg: EvalConfig = EvalConfig(), mlp_cfg=None, compare: list[tuple[str, dict]] = (),
+                      command: str = "gt-future") -> dict:
     """Fit (ego-mlp) and evaluate a reference baseline; writes into `out` (default WORK/baselines/<name>)."""
     if name not in BASELINES:
         raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(BASELINES)}")
@@ -473,12 +593,12 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
     out = Path(out) if out else Path(work) / "baselines" / name
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
     eval_rows = split_rows(samples, split)
-    train_rows = split_rows(samples, train_split) if name == "ego-mlp" else None
+    train_rows = split_rows(samples, train_split) if name in baselines.MLP_BASELINES else None
     if train_rows is not None and len(np.intersect1d(train_rows, eval_rows)):
         log.warning(f"train split {train_split!r} and eval split {split!r} share "
                     f"{len(np.intersect1d(train_rows, eval_rows))} samples")
-    pred, model = baselines.baseline_predict(name, samples, train_rows, eval_rows, mlp_cfg, progress=True)
-    config = {"baseline": name, "work": str(work), "train_split": train_split if model else None,
+    pred, model = baselines.baseline_predict(name, samples, train_rows, eval_rows, mlp_cfg, progress=True, command=command)
+    config = {"baseline": name, "work": str(work), "train_split": train_split if model else None, "command": command,
               "ego_mlp": asdict(mlp_cfg) if model else None, "train_info": model.info if model else None}
     write_json_atomic(out / "config.json", config)
     if model is not None:
@@ -489,5 +609,6 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
     lanes = table_or_none(work, "lanes")
     result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
     result["baseline"] = name
-    result["regime"] = "ego status only"  # no camera: the reference baselines read the (past-only) ego status
+    result["regime"] = BASELINE_REGIMES[name]  # no camera: the reference baselines read past-only ego inputs
+    result["command"] = command if name in baselines.MLP_BASELINES else "none"
     return write_outputs(out, name, split, result, samples, agents, work, cfg, compare, lanes)

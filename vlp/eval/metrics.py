@@ -103,7 +103,7 @@ class CollisionConfig:
     # pose positions (rear axle), about 0.94 m (LIDAR_TOP's x offset) behind the lidar, so the
     # same footprint is centred 0.5 + 0.94 = 1.44 m ahead of our trajectory point (docs/metrics.md).
     ego_front_offset: float = EGO_CENTRE_X_M
-    rotate_footprint: bool = False  # False: axis-aligned as VAD (heading ignored); True: heading from waypoints (GT and predicted)
+    rotate_footprint: bool = True  # True (default): turned with the planned heading at each waypoint (`footprint_headings`, the trajectory's tangent; GT and predicted alike); False: axis-aligned as VAD (heading ignored)
     min_heading_step: float = 0.1  # m; a shorter step keeps the previous heading (stopped car)
 
 
@@ -203,11 +203,40 @@ def trajectory_headings(traj: np.ndarray, min_step: float = 0.1) -> np.ndarray:
     return out
 
 
-def _footprint_pose(traj: np.ndarray, cfg: CollisionConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Footprint centres `(N, T, 2)` and yaws `(N, T)` for the trajectory points."""
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def footprint_headings(traj: np.ndarray, min_step: float = 0.1, mask: np.ndarray | None = None) -> np.ndarray:
+    """The planned heading at each waypoint, `(N, T)`: the trajectory's tangent there, estimated as the
+    mean of the headings of the chords before and after it (`trajectory_headings`: the first chord from the
+    origin, a chord under `min_step` keeps the previous heading); the last waypoint extrapolates the last
+    chord's turn by half a step. Exact on a circular arc driven at constant speed (a chord's heading is the
+    tangent's half-way between its ends), so a rear axle that drives an arc gets the body's heading, and
+    the footprint centred ahead of it sits on the body (docs/metrics.md, "The ego footprint"). `mask (N, T)`:
+    the valid steps (a GT future's prefix); a masked step's chord keeps the last valid heading, so the last
+    valid waypoint takes its own chord's heading (no waypoint beyond it to say where it turns)."""
+    traj = np.asarray(traj, dtype=np.float64)
+    if mask is not None:  # masked points repeat the last valid one: their chords are stops (heading kept)
+        m = np.asarray(mask, dtype=bool)
+        last = np.maximum.accumulate(np.where(m, np.arange(m.shape[1]), -1), axis=1)  # (N, T) last valid step
+        held = np.take_along_axis(traj, np.maximum(last, 0)[..., None], axis=1)
+        traj = np.where(m[..., None], traj, np.where((last >= 0)[..., None], held, 0.0))
+    c = trajectory_headings(traj, min_step)  # (N, T) chord headings
+    if c.shape[1] < 2:
+        return c
+    ext = c[:, -1] + _wrap(c[:, -1] - c[:, -2])
+    if mask is not None:
+        ext = np.where(m[:, -1], ext, c[:, -1])  # the future ends earlier: no turn to extrapolate
+    nxt = np.concatenate([c[:, 1:], ext[:, None]], axis=1)  # the chord after each waypoint
+    return c + 0.5 * _wrap(nxt - c)
+
+
+def _footprint_pose(traj: np.ndarray, cfg: CollisionConfig, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Footprint centres `(N, T, 2)` and yaws `(N, T)` for the trajectory points (`mask`: valid steps)."""
     traj = np.asarray(traj, dtype=np.float64)
     if cfg.rotate_footprint:
-        yaw = trajectory_headings(traj, cfg.min_heading_step)  # (N, T)
+        yaw = footprint_headings(traj, cfg.min_heading_step, mask)  # (N, T)
     else:
         yaw = np.zeros(traj.shape[:2])
     off = cfg.ego_front_offset * np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)  # (N, T, 2)
@@ -275,7 +304,7 @@ def collisions(
     if len(obstacles) == 0 or N == 0:
         return out
     g = cfg.grid
-    centres, yaws = _footprint_pose(traj, cfg)  # (N, T, 2), (N, T)
+    centres, yaws = _footprint_pose(traj, cfg, step_mask)  # (N, T, 2), (N, T)
     cells, valid = _footprint_cells(centres, yaws, cfg)  # (N, T, K, 2), (N, T, K)
     if step_mask is not None:
         valid &= np.asarray(step_mask, dtype=bool)[..., None]
@@ -444,6 +473,33 @@ def planning_from_arrays(l2, pred_col, gt_col, gt_mask, protocol: str = "stp3") 
     res["_arrays"] = {"l2": np.asarray(l2, np.float64), "pred_col": np.asarray(pred_col, bool),
                       "gt_col": np.asarray(gt_col, bool), "col": col}
     return res
+
+
+# --------------------------------------------------------------------------- the scene-dependent split
+
+# NAVSIM-style filtering (Dauner et al. 2024 drop the samples a constant-velocity agent already drives
+# well): the samples whose GT 3 s future departs from constant velocity. docs/metrics.md, "Splits".
+DEPARTS_SPEED_RANGE_MPS = 1.5  # the 6 step speeds span >= 1.5 m/s: it brakes, starts or stops (>= 0.5 m/s^2 over 3 s)
+DEPARTS_TURN_DEG = 15.0  # or its heading at 3 s (`footprint_headings`) differs from now by >= 15 deg: it turns
+SCENE_DEPENDENT = "scene-dependent"
+
+
+def departs_from_constant_velocity(gt: np.ndarray, gt_mask: np.ndarray, dt: float = DT_S,
+                                   speed_range: float = DEPARTS_SPEED_RANGE_MPS,
+                                   turn_deg: float = DEPARTS_TURN_DEG) -> np.ndarray:
+    """`(N,)` bool: the samples of the scene-dependent split. A sample belongs when its GT future is
+    complete (`gt_mask` all set) and it departs from constant velocity within it: the speeds of its steps
+    (|p_k - p_(k-1)| / dt, p_0 the origin) span at least `speed_range` m/s, or the planned heading at its
+    last waypoint differs from the current one (the ego frame's x axis) by at least `turn_deg` degrees.
+    Uses the GT alone, so every planner is measured on the same samples."""
+    gt = np.asarray(gt, dtype=np.float64)
+    full = np.asarray(gt_mask, dtype=bool).all(1)
+    if gt.shape[0] == 0:
+        return full
+    p = np.concatenate([np.zeros_like(gt[:, :1]), gt], axis=1)
+    v = np.hypot(*np.moveaxis(np.diff(p, axis=1), -1, 0)) / dt  # (N, T) step speeds
+    turn = np.degrees(np.abs(footprint_headings(gt)[:, -1]))
+    return full & ((v.max(1) - v.min(1) >= speed_range) | (turn >= turn_deg))
 
 
 # --------------------------------------------------------------------------- perception

@@ -65,6 +65,28 @@ class Row:
     group: str = ""  # rows of one group share a baseline (e.g. one direction of new-city)
     baseline: bool = False
     kind: str = ""  # what the row's targets are (experiment lm: pretrained LM or which control)
+    sets: tuple = ()  # `--set` items of this row's training (part of its run key), e.g. the blind twin's model.images=false
+    reference: str = ""  # a reference planner (vlp.eval.baselines.BASELINES) evaluated instead of a trained run
+
+
+# The reference rows every planning table carries (issue 19), evaluated per seed through the same metrics and
+# split as the trained rows (`cli.py evaluate --baseline`): no camera at all.
+REFERENCES = ("const-vel", "const-vel-yaw", "ego-mlp", "ego-mlp-full")
+BLIND_TWIN = "baseline, blind twin (images zeroed)"
+
+
+def reference_rows(rows: list[Row]) -> list[Row]:
+    """One row per reference planner for each (group, train split, eval split) of `rows`, in its group."""
+    out, seen = [], set()
+    for r in rows:
+        key = (r.group, r.train_split, r.eval_split)
+        if key in seen or r.reference:
+            continue
+        seen.add(key)
+        for ref in REFERENCES:
+            out.append(Row(f"{r.group} {ref}" if r.group else ref, vlp="none", train_split=r.train_split,
+                           eval_split=r.eval_split, group=r.group, kind="reference, no camera", reference=ref))
+    return out
 
 
 @dataclass
@@ -87,8 +109,11 @@ class Setup:
 def plan_rows(name: str, setup: Setup) -> list[Row]:
     lm = setup.lm
     if name == "planning" or name == "long-tail":
-        return [Row("baseline", vlp="none", lm=lm, baseline=True), Row("+SLP", vlp="slp", lm=lm),
+        rows = [Row("baseline", vlp="none", lm=lm, baseline=True), Row("+SLP", vlp="slp", lm=lm),
                 Row("+ALP", vlp="alp", lm=lm), Row("+ALP+SLP (VLP)", vlp="alp,slp", lm=lm)]
+        if name == "planning":  # the same network and training with the images zeroed: the images' share
+            rows.append(Row(BLIND_TWIN, vlp="none", lm=lm, sets=("model.images=false",), kind="blind twin"))
+        return rows
     if name == "new-city":
         rows = []
         for src, dst in (("boston", "singapore"), ("singapore", "boston")):
@@ -138,7 +163,7 @@ def train_args(row: Row, setup: Setup) -> list[str]:
         args += ["--lm", row.lm, "--variant", row.variant]
     if setup.batch_size:
         args += ["--batch-size", str(setup.batch_size)]
-    for item in setup.set_items:
+    for item in list(setup.set_items) + list(row.sets):
         args += ["--set", item]
     return args + _length_args(setup)
 
@@ -154,14 +179,33 @@ def _length_args(setup: Setup) -> list[str]:
 
 
 def run_dir_for(row: Row, seed: int, setup: Setup) -> Path:
+    if row.reference:  # a reference planner's evaluation (fit on the row's train split for the MLPs)
+        extra = [i for i in setup.set_items if i.startswith("data.command=")]
+        key = hashlib.sha256(json.dumps([row.reference, row.train_split, *extra]).encode()).hexdigest()[:10]
+        return setup.out / "runs" / f"ref-{row.reference}_{_slug(row.train_split)}-{key}" / f"seed-{seed}"
     args = train_args(row, setup)
     key = hashlib.sha256(json.dumps(args).encode()).hexdigest()[:10]
     name = f"{row.vlp.replace(',', '-')}" + ("" if row.vlp == "none" else f"_{row.lm}_{row.variant}")
     return setup.out / "runs" / f"{_slug(name + '_' + row.train_split)}-{key}" / f"seed-{seed}"
 
 
+def run_reference(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
+    """Evaluate (fitting the MLPs on the row's train split with this seed) one reference planner; cached."""
+    run_dir = run_dir_for(row, seed, setup)
+    eval_path = run_dir / _eval_name(row.eval_split, setup.protocol)
+    if eval_path.exists():
+        return _with_samples(json.loads(eval_path.read_text()), eval_path)
+    command = next((i.split("=", 1)[1] for i in setup.set_items if i.startswith("data.command=")), "gt-future")
+    _cli(["evaluate", "--baseline", row.reference, "--work", str(setup.work), "--split", row.eval_split,
+          "--train-split", row.train_split, "--seed", str(seed), "--protocol", setup.protocol, "--plots", "0",
+          "--command", command, "--out", str(run_dir)], run_dir.parent / f"seed-{seed}.log", threads)
+    return _with_samples(json.loads(eval_path.read_text()), eval_path)
+
+
 def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
     """Train (or resume) and evaluate one (row, seed); return the eval result."""
+    if row.reference:
+        return run_reference(row, seed, setup, threads)
     run_dir = run_dir_for(row, seed, setup)
     eval_path = run_dir / eval_name(row.eval_split, setup.protocol)
     if _evaluated(eval_path, run_dir):
@@ -178,7 +222,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
             return _with_samples(json.loads(eval_path.read_text()), eval_path)
         log = run_dir.parent / f"seed-{seed}.log"
         evaluate = ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
-                    "--plots", "0"]
+                    "--plots", "0", "--no-references"]  # the experiment's reference rows are evaluated once per seed
         if eval_path.exists():  # evaluated before per-sample results existed: evaluate the checkpoint again
             run_cli(evaluate, log, threads)
             return _with_samples(json.loads(eval_path.read_text()), eval_path)
@@ -225,7 +269,8 @@ def ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
 METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3s")), ("L2 avg", ("L2", "avg")),
            ("Col% 1s", ("col", "1s")), ("Col% 2s", ("col", "2s")), ("Col% 3s", ("col", "3s")),
            ("Col% avg", ("col", "avg")),
-           ("Curb% 1s", ("curb", "1s")), ("Curb% 2s", ("curb", "2s")), ("Curb% 3s", ("curb", "3s"))]
+           ("Curb% 1s", ("curb", "1s")), ("Curb% 2s", ("curb", "2s")), ("Curb% 3s", ("curb", "3s")),
+           ("L2 avg scene-dep.", ("scene_dependent", "L2", "avg")), ("Col% avg scene-dep.", ("scene_dependent", "col", "avg"))]
 INTERVAL_METRICS = ("L2 avg", "Col% avg", "Curb% avg")  # paired scene-bootstrap intervals (vlp/eval/stats.py)
 
 
@@ -271,7 +316,9 @@ def _mean_std(vals: list) -> tuple[float, float]:
 def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_metrics=()) -> dict:
     metrics = METRICS + list(extra_metrics)
     summary = {"experiment": name, "protocol": setup.protocol, "seeds": list(setup.seeds), "rows": []}
-    regimes = sorted({x.get("regime") for r in rows for x in results[r.name] if x.get("regime")})
+    regimes = sorted({x.get("regime") for r in rows if not r.reference for x in results[r.name] if x and x.get("regime")})
+    summary["command"] = sorted({x.get("command") or "gt-future" for r in rows if not r.reference
+                                 for x in results[r.name] if x}) or ["gt-future"]
     summary["regime"] = " / ".join(regimes) or "unknown"
     base_by_group = {r.group: r.name for r in rows if r.baseline}
     for r in rows:
@@ -324,6 +371,14 @@ def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
              "the 2.5 / 97.5 percentiles, `p` the two-sided bootstrap p-value of no difference "
              "(vlp/eval/stats.py). Curb% is the share of planned steps whose ego footprint crosses a road "
              "boundary (BEV-Planner's curb collision rate; vlp/eval/curb.py).", "",
+             f"Driving command of the trained rows: {', '.join(summary.get('command', ['gt-future']))} "
+             "(gt-future = VAD's rule on the GT future's last point, the default, as VAD / UniAD / VLP evaluate; "
+             "`--set data.command=route` gives the synthetic route's turn at its next junction, known before the "
+             "ego gets there). Reference rows (" + ", ".join(REFERENCES) + ") see no camera: constant velocity "
+             "(straight / with yaw rate), the status + command MLP, and the same MLP fed every ego input "
+             "camera+ego gets (ego-mlp-full); the blind twin is the baseline's network and training with every "
+             "image zeroed. `scene-dep.` columns: the scene-dependent split (the samples whose GT 3 s future "
+             "brakes, starts, stops or turns; vlp.eval.metrics.departs_from_constant_velocity).", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in rows:
         cells = [e["name"] + (f" ({e['kind']})" if e.get("kind") else ""), f"`{e['train_split']}`", f"`{e['eval_split']}`"]
@@ -482,6 +537,7 @@ def run_experiment(name: str, setup: Setup) -> Path:
         extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian")]
     else:
         ensure_inputs(rows, setup, exp_dir)
+        rows = rows + reference_rows(rows)
         results = run_all(name, rows, setup)
         if name == "planning":
             extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian", "divider")] + [

@@ -65,6 +65,7 @@ class ModelConfig:
     use_can_bus: bool = True  # CAN-bus MLP (samples.can_bus: speed, accelerations, yaw rate, pose delta; past only) added to every BEV cell (VAD/UniAD)
     use_ego_status: bool = True  # ego status (vx, vy, ax, ay, yaw_rate, speed; past only) into the planner's ego query
     use_ego_hist: bool = False  # VAD's optional past ego trajectory (the previous 4 keyframes' positions) into the ego query
+    images: bool = True  # False: the blind twin: the same network, inputs and training with every camera image (current and history) zeroed after normalisation, so the images' share of a result is one row's difference
     bev_pos: bool = True  # a learned projection of the cells' sine positional encoding added to the lifted BEV (the features ALP pools know where they are)
     fut_steps: int = 6  # future waypoints per command (3 s at 2 Hz)
     num_commands: int = 3  # right, left, straight (VAD's order)
@@ -128,6 +129,7 @@ class DataConfig:
     variant: str = "full"  # prompt variant
     train_split: str = "train"  # split spec (data/splits.py): train, val, city:boston, train&city:boston, ...
     val_split: str = "val"
+    command: str = "gt-future"  # the driving command the planner is given: gt-future (VAD's rule on the GT future's last point, the default as VAD / UniAD / VLP) | route (the synthetic route's turn at its next junction, known before the ego gets there: samples.route_command_id)
     skip_missing: bool = False  # drop samples with a missing image file (counted) instead of failing
     cache_images: bool = True  # keep the rasterised GT (and, without image_cache, the decoded images) in memory after the first epoch (training process only: off when train.num_workers > 0)
     image_cache: bool = True  # decode + resize every camera JPEG once into WORK/cache/images/ (content-addressed uint8 .npy shards, memory-mapped by every run and DataLoader worker)
@@ -346,5 +348,7 @@ def validate(cfg: Config) -> None:
         raise VLPError(f"config train.device: {cfg.train.device!r} is not one of {', '.join(DEVICES)}")
     if cfg.train.precision not in PRECISIONS:
         raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
+    if cfg.data.command not in ("gt-future", "route"):
+        raise VLPError(f"config data.command: {cfg.data.command!r} is not gt-future or route")
     if m.splat not in ("matmul", "index_add"):
         raise VLPError(f"config model.splat: {m.splat!r} is not matmul or index_add")

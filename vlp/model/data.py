@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vlp.model.config import Config
+from vlp.model.config import Config, regime_of
 from vlp.core.contracts import check_grid_within_tables, gets_prompt, in_box, prompt_key
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
@@ -51,6 +51,41 @@ OPTIONAL_STACKED = ("depth", "can_bus", "ego_hist", "ego_hist_mask", "hist_image
 def ego_poses(samples) -> np.ndarray:
     """(S, 4, 4) float64 ego -> global transforms of the samples table's keyframes."""
     return make_transform(_col(samples, "ego_rotation", (4,), np.float64), _col(samples, "ego_translation", (3,), np.float64))
+
+
+def static_cam2ego(cameras) -> np.ndarray:
+    """(n, 4, 4) float32 camera -> ego from the cameras table's static calibration alone
+    (`sensor2ego_rotation`, `sensor2ego_translation`: calibrated_sensor), with no ego pose in it: the
+    camera-only regime's geometry. (`cam2ego` adds the ego's motion between the camera's and the
+    lidar's timestamps, from the ego poses.)"""
+
+    q = _col(cameras, "sensor2ego_rotation", (4,), np.float64)
+    t = _col(cameras, "sensor2ego_translation", (3,), np.float64)
+    return make_transform(q, t).astype(np.float32)
+
+
+COMMAND_SOURCES = ("gt-future", "route")  # data.command
+
+
+def _command_ids(samples, source: str) -> np.ndarray:
+    """The driving command per samples row (a pyarrow Table or a mapping of arrays): `gt-future` = VAD's rule
+    on the GT future (`command_id`, the default, as VAD / UniAD / VLP); `route` = the route's command at its
+    next junction, known before the ego gets there (`route_command_id`, written by the synthetic generator;
+    -1 where the dataset has none)."""
+    if source not in COMMAND_SOURCES:
+        raise VLPError(f"data.command {source!r}: one of {', '.join(COMMAND_SOURCES)}")
+    name = "command_id" if source == "gt-future" else "route_command_id"
+    names = samples.column_names if hasattr(samples, "column_names") else list(samples)
+    if name not in names:
+        raise VLPError(f"samples table has no column {name!r} (command {source}; rebuild with `cli.py build-tables`)")
+    col = samples.column(name).to_numpy(zero_copy_only=False) if hasattr(samples, "column") else samples[name]
+    ids = np.asarray(col, dtype=np.int64)
+    if (ids < 0).any():
+        toks = samples.column("sample_token").to_pylist() if hasattr(samples, "column") else list(samples["sample_token"])
+        raise VLPError(f"samples table: {name} is unknown (-1) for sample {toks[int(np.flatnonzero(ids < 0)[0])]} and "
+                       f"{int((ids < 0).sum()) - 1} more (command route needs the synthetic generator's "
+                       "vlp_route_commands.json; real nuScenes has no route)")
+    return ids
 
 
 def history_indices(items: list, k: int) -> np.ndarray:
@@ -207,8 +242,16 @@ class DrivingDataset:
         s_tok = _col(samples, "sample_token").astype(str)
         s_traj = _col(samples, "ego_fut_traj", (6, 2))
         s_mask = _col(samples, "ego_fut_mask", (6,), bool)
-        s_cmd = _col(samples, "command_id", (), np.int64)
+        s_cmd = _command_ids(samples, dc.command)  # (S,) VAD's GT-future rule unless data.command=route
         s_status = _col(samples, "ego_status", (6,))
+        # camera-only (vlp.model.config.regime_of): nothing derived from the ego poses reaches the model. The
+        # cameras' cam2ego composes the ego poses at each camera's own timestamp (the ego's motion over the
+        # few ms between the lidar and the camera), so camera-only reads the static sensor-to-ego
+        # calibration instead, for the current and the history frames alike; the ego status (not read by a
+        # camera-only model) is zeroed, and the history frames are not aligned (identity hist_T).
+        self.pose_free = regime_of(mc) == "camera-only"
+        if self.pose_free:
+            s_status = np.zeros_like(s_status)
         s_pose = ego_poses(samples)  # (S, 4, 4)
         s_prev = _col(samples, "prev_sample_token").astype(str)
         n_s = len(s_tok)
@@ -227,7 +270,7 @@ class DrivingDataset:
         c_w = _col(cameras, "width", (), np.float64)
         c_h = _col(cameras, "height", (), np.float64)
         c_K = _col(cameras, "intrinsic", (3, 3))
-        c_T = _col(cameras, "cam2ego", (4, 4))
+        c_T = static_cam2ego(cameras) if self.pose_free else _col(cameras, "cam2ego", (4, 4))
         cam_by_sample = _group(c_tok)
 
         a_tok = _col(agents, "token").astype(str)
@@ -412,7 +455,10 @@ class DrivingDataset:
             out["hist_images"] = np.stack([self.images(j) for j in self.hist_idx[i]])  # (K, 6, 3, H, W)
             out["hist_intrinsics"] = np.stack([h.intrinsics for h in hist])  # (K, 6, 3, 3)
             out["hist_cam2ego"] = np.stack([h.cam2ego for h in hist])  # (K, 6, 4, 4) in each frame's own ego frame
-            out["hist_T"] = np.stack([inv @ h.pose for h in hist]).astype(np.float32)  # (K, 4, 4) history ego -> current ego
+            if self.pose_free:  # camera-only: no ego pose reaches the model; each history frame stays in its own frame
+                out["hist_T"] = np.broadcast_to(np.eye(4, dtype=np.float32), (len(hist), 4, 4)).copy()
+            else:
+                out["hist_T"] = np.stack([inv @ h.pose for h in hist]).astype(np.float32)  # (K, 4, 4) history ego -> current ego
             out["hist_can_bus"] = np.stack([h.can_bus for h in hist]).astype(np.float32)  # (K, 9)
         return out
 

@@ -275,6 +275,8 @@ class DrivingModel(nn.Module):
         """One keyframe per batch entry -> BEV (B, C, H, W) and depth logits (B, N, D, fH, fW)."""
         B, N, _, H, W = images.shape
         x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
+        if not self.cfg.images:  # the blind twin (model.images=false): the mean image, nothing of the scene
+            x = torch.zeros_like(x)
         x = x.contiguous(memory_format=self.memory_format)
         feats = self.backbone(x)  # (B*N, C_b, fH, fW)
         bev, depth_logits = self.lift(feats, intrinsics, cam2ego, (H, W))  # (B, C_img, bev_h, bev_w)
