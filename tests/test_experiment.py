@@ -45,7 +45,7 @@ def test_a_reference_row_is_evaluated_with_the_baseline_command_once(tmp_path, m
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "eval-val.json").write_text(json.dumps(_res(0.5, 0.1)))
 
-    monkeypatch.setattr(X, "_cli", fake_cli)
+    monkeypatch.setattr(X, "run_cli", fake_cli)
     assert X.run_one(row, 1, setup)["L2"]["avg"] == 0.5
     argv = calls[0]
     assert argv[:3] == ["evaluate", "--baseline", "ego-mlp-full"]

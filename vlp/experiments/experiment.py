@@ -192,11 +192,11 @@ def run_dir_for(row: Row, seed: int, setup: Setup) -> Path:
 def run_reference(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
     """Evaluate (fitting the MLPs on the row's train split with this seed) one reference planner; cached."""
     run_dir = run_dir_for(row, seed, setup)
-    eval_path = run_dir / _eval_name(row.eval_split, setup.protocol)
+    eval_path = run_dir / eval_name(row.eval_split, setup.protocol)
     if eval_path.exists():
         return _with_samples(json.loads(eval_path.read_text()), eval_path)
     command = next((i.split("=", 1)[1] for i in setup.set_items if i.startswith("data.command=")), "gt-future")
-    _cli(["evaluate", "--baseline", row.reference, "--work", str(setup.work), "--split", row.eval_split,
+    run_cli(["evaluate", "--baseline", row.reference, "--work", str(setup.work), "--split", row.eval_split,
           "--train-split", row.train_split, "--seed", str(seed), "--protocol", setup.protocol, "--plots", "0",
           "--command", command, "--out", str(run_dir)], run_dir.parent / f"seed-{seed}.log", threads)
     return _with_samples(json.loads(eval_path.read_text()), eval_path)
