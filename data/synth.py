@@ -254,6 +254,8 @@ def route_commands(cm, route, xy: np.ndarray) -> list:
     left. `route` lane indices into `cm.lanes`, `xy (K, 2)` the body centre at the keyframes (the ego
     drives the route's centreline, so its arc position is the nearest point of the route polyline,
     taken monotone)."""
+    if not len(route):
+        raise ValueError("the simulated scene carries no ego route (SceneSim.ego_route): no route command")
     lanes = [cm.lanes[i] for i in route]
     pts = np.concatenate([ln.pts for ln in lanes])  # (P, 2) the route polyline
     owner = np.concatenate([np.full(len(ln.pts), j) for j, ln in enumerate(lanes)])  # route position of each vertex
