@@ -118,7 +118,9 @@ def reference_table(work: Path, seeds: list[int], presets=("small", "base")) -> 
     d = runs[0]["scene_dependent"]
     print(f"scene-dependent split: {d['n_samples']} of {runs[0]['n_evaluated']} val samples ({100 * d['share_of_evaluated']:.1f} %): {d['rule']}")
     tok = table_column(S, "sample_token").astype(str)[va].tolist()
-    gt, mask, _ = ev._gt_for(S, tok)
+    fut = table_column(S, "ego_fut_traj", (6, 2)).astype(np.float64)[va]
+    mask = table_column(S, "ego_fut_mask", (6,)).astype(bool)[va] & np.isfinite(fut).all(-1)
+    gt = np.where(mask[..., None], fut, 0.0)
     obs, full = obstacles_from_agents(A, tok), mask.all(1)
     for label, cfg in (("turned with the planned heading (default)", CollisionConfig()),
                        ("axis-aligned", CollisionConfig(rotate_footprint=False))):

@@ -74,7 +74,9 @@ def test_the_gt_trajectory_never_collides_with_the_footprint_on_the_body(synth_r
     build_tables(synth_root_noimg, SYNTH_VERSION, tmp_path, progress=False, jobs=1)
     S, A = ev.load_table(tmp_path, "samples"), ev.load_table(tmp_path, "agents")
     tok = table_column(S, "sample_token").astype(str).tolist()
-    gt, mask, _ = ev._gt_for(S, tok)
+    fut = table_column(S, "ego_fut_traj", (6, 2)).astype(np.float64)[slice(None)]
+    mask = table_column(S, "ego_fut_mask", (6,)).astype(bool)[slice(None)] & np.isfinite(fut).all(-1)
+    gt = np.where(mask[..., None], fut, 0.0)
     obs = obstacles_from_agents(A, tok)
     assert len(obs) > 1000
     assert not collisions(gt, obs, CollisionConfig(), step_mask=mask).any()

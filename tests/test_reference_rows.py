@@ -130,11 +130,11 @@ def test_the_route_command_is_the_next_junctions_turn_known_before_the_ego_gets_
 def test_the_samples_table_carries_the_route_command_beside_vads(synth_root_noimg, tmp_path):
     from conftest import SYNTH_VERSION
     from data.tables import build_tables, load_table
-    from vlp.model.data import _command_ids
+    from vlp.model.data import driving_command_ids
 
     build_tables(synth_root_noimg, SYNTH_VERSION, tmp_path, progress=False, jobs=1)
     s = load_table(tmp_path, "samples")
-    route, gt = _command_ids(s, "route"), _command_ids(s, "gt-future")
+    route, gt = driving_command_ids(s, "route"), driving_command_ids(s, "gt-future")
     assert set(route.tolist()) <= {0, 1, 2} and len(set(route.tolist())) > 1
     # the route announces a turn before the GT future shows it: turns appear earlier and last longer
     assert (route != 2).sum() > (gt != 2).sum()

@@ -1,7 +1,20 @@
 """A literal second reading of VAD's PlanningMetric (metric_stp3.py) + VAD.compute_planner_metric_stp3, numpy for torch.
-cv2.fillPoly -> vlp.eval.vad_metric.fill_poly (checked vs cv2 4.8.1); skimage.draw.polygon -> a literal transcription."""
+cv2.fillPoly -> vlp.eval.vad_metric.fill_poly (checked vs cv2 4.8.1); skimage.draw.polygon and its point test
+transcribed here."""
 import copy, numpy as np
-from vlp.eval.vad_metric import fill_poly, _point_in_polygon
+from vlp.eval.vad_metric import fill_poly
+
+
+def point_in_polygon(x, y, xp, yp):
+    """skimage 0.19 `_shared/geometry.pxd` point_in_polygon, one point (its vertex / edge cases cannot occur for
+    VAD's footprint, whose vertices lie off the pixel lattice)."""
+    c = False
+    j = len(xp) - 1
+    for i in range(len(xp)):
+        if ((yp[i] <= y < yp[j]) or (yp[j] <= y < yp[i])) and x < (xp[j] - xp[i]) * (y - yp[i]) / (yp[j] - yp[i]) + xp[i]:
+            c = not c
+        j = i
+    return c
 
 ego_width, ego_length = 1.85, 4.084
 class PM:
@@ -49,7 +62,7 @@ class PM:
         rr,cc=[],[]
         for ri in range(minr,maxr+1):
             for ci in range(minc,maxc+1):
-                if _point_in_polygon(np.float64(ci), np.float64(ri), c.astype(np.float64), r.astype(np.float64)):
+                if point_in_polygon(float(ci), float(ri), c.astype(np.float64), r.astype(np.float64)):
                     rr.append(ri); cc.append(ci)
         return np.array(rr,np.int64), np.array(cc,np.int64)
     def evaluate_single_coll(self, traj, seg):

@@ -34,7 +34,7 @@ from vlp.core.errors import VLPError
 from vlp.core.log import progress as progress_bar
 from vlp.eval.choices import BASELINES
 from vlp.eval.metrics import table_column
-from vlp.model.data import _command_ids
+from vlp.model.data import driving_command_ids
 
 MLP_BASELINES = ("ego-mlp", "ego-mlp-full")  # the baselines fit on a train split
 N_STEPS = 6
@@ -235,7 +235,7 @@ def baseline_predict(name: str, samples, train_rows: np.ndarray | None, eval_row
     else:
         if train_rows is None or len(train_rows) == 0:
             raise VLPError(f"{name} needs train samples (the train split is empty)")
-        cmd = _command_ids(samples, command)
+        cmd = driving_command_ids(samples, command)
         feats_all = (ego_mlp_full_features(samples, cmd) if name == "ego-mlp-full"
                      else ego_mlp_features(np.nan_to_num(status), cmd))
         fut = table_column(samples, "ego_fut_traj", (N_STEPS, 2)).astype(np.float32)

@@ -24,6 +24,7 @@ from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from vlp.eval.choices import BASELINES
 from vlp.core.contracts import VARIANTS, gets_prompt
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 from vlp.core.errors import VLPError
@@ -71,7 +72,7 @@ class Row:
 
 # The reference rows every planning table carries (issue 19), evaluated per seed through the same metrics and
 # split as the trained rows (`cli.py evaluate --baseline`): no camera at all.
-REFERENCES = ("const-vel", "const-vel-yaw", "ego-mlp", "ego-mlp-full")
+REFERENCES = BASELINES
 BLIND_TWIN = "baseline, blind twin (images zeroed)"
 
 

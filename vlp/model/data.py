@@ -67,7 +67,7 @@ def static_cam2ego(cameras) -> np.ndarray:
 COMMAND_SOURCES = ("gt-future", "route")  # data.command
 
 
-def _command_ids(samples, source: str) -> np.ndarray:
+def driving_command_ids(samples, source: str) -> np.ndarray:
     """The driving command per samples row (a pyarrow Table or a mapping of arrays): `gt-future` = VAD's rule
     on the GT future (`command_id`, the default, as VAD / UniAD / VLP); `route` = the route's command at its
     next junction, known before the ego gets there (`route_command_id`, written by the synthetic generator;
@@ -242,7 +242,7 @@ class DrivingDataset:
         s_tok = _col(samples, "sample_token").astype(str)
         s_traj = _col(samples, "ego_fut_traj", (6, 2))
         s_mask = _col(samples, "ego_fut_mask", (6,), bool)
-        s_cmd = _command_ids(samples, dc.command)  # (S,) VAD's GT-future rule unless data.command=route
+        s_cmd = driving_command_ids(samples, dc.command)  # (S,) VAD's GT-future rule unless data.command=route
         s_status = _col(samples, "ego_status", (6,))
         # camera-only (vlp.model.config.regime_of): nothing derived from the ego poses reaches the model. The
         # cameras' cam2ego composes the ego poses at each camera's own timestamp (the ego's motion over the
