@@ -60,6 +60,10 @@ def synthesise(work: Path, n_prompts: int, distinct_frac: float, dim: int, shard
         "variant": pa.array(["full"] * n_prompts), "token": pa.array(tokens.tolist()),
         "text_hash": pa.array(hashes[text_of].tolist(), pa.string()),
     }))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from artifacts import commit_prompts  # a manifest with the sha256 every reader checks
+
+    commit_prompts(work)
     cache = work / "embeddings" / LM
     shards = []
     for s, start in enumerate(range(0, n_text, shard_rows)):
@@ -97,7 +101,7 @@ def _rss_mb(field: str = "VmHWM") -> float:
 def child(work: str, dtype_name: str, batch: int, agents: int, reps: int, reader: str, verify: bool = True) -> None:
     """One fresh process: load, resolve, look up; print a JSON line."""
     import pyarrow.compute  # noqa: F401  (a training process has pyarrow loaded: time the bank, not the import)
-    import pyarrow.parquet as pq
+    from vlp.core.fileio import read_parquet, write_parquet
     import torch
 
     from vlp.core.bank import TextBank
@@ -108,7 +112,7 @@ def child(work: str, dtype_name: str, batch: int, agents: int, reps: int, reader
     bank = TextBank.load(work, LM, dtype=getattr(torch, dtype_name), progress=False, reader=reader, verify_sha256=verify)
     load_s = time.perf_counter() - t
     rss_load, rss_now = _rss_mb(), _rss_mb("VmRSS")
-    keys = pq.read_table(Path(work) / "prompts" / "prompts.parquet", columns=["key"]).column("key").to_pylist()
+    keys = read_parquet(Path(work) / "prompts" / "prompts.parquet", columns=["key"]).column("key").to_pylist()
     res = []
     for _ in range(3):
         t = time.perf_counter()

@@ -69,6 +69,11 @@ def synthesise(work: Path, n: int, seed: int = 0) -> None:
         "key": [f"{p}/{k}/full/{t}" for p, k, t in zip(par, kind, tok)], "paradigm": par, "kind": kind,
         "token": tok, "variant": ["full"] * len(tok), "text": texts,
         "text_hash": [hashlib.sha256(x.encode()).hexdigest() for x in texts]}))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from artifacts import commit_prompts, commit_tables  # manifests with the sha256 every reader checks
+
+    commit_tables(work)
+    commit_prompts(work)
 
 
 def realistic_texts(k: int, seed: int = 0) -> list[str]:
@@ -93,13 +98,13 @@ def main() -> None:
     try:
         t0 = time.perf_counter()
         synthesise(work, args.n)
-        n = len(__import__("pyarrow.parquet", fromlist=["x"]).read_table(work / "prompts" / "prompts.parquet",
+        n = len(__import__("vlp.fileio", fromlist=["x"]).read_parquet(work / "prompts" / "prompts.parquet",
                                                                           columns=["text_hash"]))
         print(f"synthetic WORK with {n:,} distinct texts in {time.perf_counter() - t0:.1f} s ({tmp}); "
               f"load average {os.getloadavg()[0]:.1f}", file=sys.stderr)
-        import pyarrow.parquet as pq
+        from vlp.core.fileio import read_parquet, write_parquet
 
-        hashes = pq.read_table(work / "prompts" / "prompts.parquet", columns=["text_hash"]).column(0).to_pylist()
+        hashes = read_parquet(work / "prompts" / "prompts.parquet", columns=["text_hash"]).column(0).to_pylist()
         def timed(name, fn, k=n, scale=1.0):
             t, c = time.perf_counter(), time.process_time()
             fn()

@@ -50,9 +50,9 @@ def generated_prompts(n: int, seed: int = 0) -> list[str]:
 
 
 def read_work_prompts(work: Path) -> list[str]:
-    import pyarrow.parquet as pq
+    from vlp.core.fileio import read_parquet, write_parquet
 
-    return pq.read_table(work / "prompts" / "prompts.parquet", columns=["text"]).column(0).to_pylist()
+    return read_parquet(work / "prompts" / "prompts.parquet", columns=["text"]).column(0).to_pylist()
 
 
 def median_time(fn, repeats: int) -> float:

@@ -49,7 +49,7 @@ def _fsl(values: np.ndarray, *shape):
 def make_tables(work: Path, n_agents: int, per_sample: int = 30, lanes_per_sample: int = 20, seed: int = 0):
     """Synthetic samples / agents / lanes / cameras tables with the contract's columns."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
+    from vlp.core.fileio import read_parquet, write_parquet
 
     rng = np.random.default_rng(seed)
     n_s = max(1, n_agents // per_sample)
@@ -125,8 +125,11 @@ def make_tables(work: Path, n_agents: int, per_sample: int = 30, lanes_per_sampl
     })
     cams = pa.table({"sample_token": pa.array([], pa.string()), "channel": pa.array([], pa.string())})
     for name, tab in (("samples", samples), ("agents", agents), ("lanes", lanes), ("cameras", cams)):
-        pq.write_table(tab, d / f"{name}.parquet")
-    (d / "manifest.json").write_text(json.dumps({"format": 1, "bench": True, "agents": n, "seed": seed}))
+        write_parquet(d / f"{name}.parquet", tab)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from artifacts import commit_tables  # a manifest with the sha256 every reader checks
+
+    commit_tables(work, bench=True, agents=n, seed=seed)
     from vlp.core.contracts import gets_prompt
 
     return {"samples": n_s, "agents": n, "in_range_labelled": int(gets_prompt(labels, in_range).sum()), "lanes": m}
@@ -141,7 +144,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default=None, help="work folder (default: a temp folder, removed after)")
     args = ap.parse_args(argv)
 
-    import pyarrow.parquet as pq
+    from vlp.core.fileio import read_parquet, write_parquet
 
     from pipeline import prompts as P
 
@@ -187,7 +190,7 @@ def main(argv=None) -> int:
             from pipeline.tokenizers import load_clip_tokenizer
 
             tok = load_clip_tokenizer()
-            t = pq.read_table(work / "prompts" / "prompts.parquet", columns=["paradigm", "kind", "variant", "text",
+            t = read_parquet(work / "prompts" / "prompts.parquet", columns=["paradigm", "kind", "variant", "text",
                                                                                "clip_tokens"],
                               filters=[("variant", "=", "full")])
             print()

@@ -90,7 +90,7 @@ def in_world(args, fn) -> None:
 
 def run_bench(args, dataroot: Path, work: Path) -> None:
     import numpy as np
-    import pyarrow.parquet as pq
+    from vlp.core.fileio import read_parquet, write_parquet
     import torch
 
     from vlp.model import config as C
@@ -110,7 +110,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     batches = [collate([ds[int(i)] for i in idx[k * args.batch_size:(k + 1) * args.batch_size]]) for k in range(args.batches)]
 
     # texts of the bank rows the batches use, and the tower's embeddings of them as the "cache"
-    hash_to_text = dict(zip(*pq.read_table(work / "prompts" / "prompts.parquet", columns=["text_hash", "text"]).to_pydict().values()))
+    hash_to_text = dict(zip(*read_parquet(work / "prompts" / "prompts.parquet", columns=["text_hash", "text"]).to_pydict().values()))
     row_text = bank.hashes.to_pylist()
     from pipeline.tokenizers import load_clip_tokenizer
 

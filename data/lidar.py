@@ -32,7 +32,9 @@ NEAR_DEPTH = 0.1  # m: points closer to a camera's optical centre than this are 
 
 def read_pcd_bin(path: str | os.PathLike) -> np.ndarray:
     """A nuScenes `.pcd.bin` -> `(P, 5)` float32 (x, y, z, intensity, ring) in the lidar frame.
-    VLPError naming the file when it is missing or its size is not a whole number of points."""
+    VLPError naming the file when it is missing, empty, its size is not a whole number of points,
+    or a point holds NaN or infinity (real nuScenes sweeps hold neither; such a point would enter
+    the depth targets, so the file is refused rather than the points dropped)."""
     p = Path(path)
     try:
         raw = p.read_bytes()
@@ -44,7 +46,15 @@ def read_pcd_bin(path: str | os.PathLike) -> np.ndarray:
     if len(raw) % width:
         raise VLPError(f"{p}: {len(raw)} bytes is not a whole number of {len(PCD_FIELDS)}-float32 points "
                        f"({width} bytes each); expected a nuScenes .pcd.bin")
-    return np.frombuffer(raw, dtype="<f4").reshape(-1, len(PCD_FIELDS)).astype(np.float32)
+    if not raw:
+        raise VLPError(f"{p}: LIDAR_TOP point cloud is empty (0 bytes); the depth loss needs its points "
+                       "(restore the file, or train without the depth loss)")
+    pts = np.frombuffer(raw, dtype="<f4").reshape(-1, len(PCD_FIELDS)).astype(np.float32)
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():
+        raise VLPError(f"{p}: {int(bad.sum())} of {len(pts)} LIDAR_TOP points hold NaN or infinity (first: point "
+                       f"{int(np.flatnonzero(bad)[0])}); a damaged point cloud: restore the file")
+    return pts
 
 
 def pcd_bin_bytes(points: np.ndarray) -> bytes:

@@ -47,6 +47,9 @@ LIDAR = "LIDAR_TOP"
 ROUTE_COMMANDS_FILE = "vlp_route_commands.json"  # the synthetic generator's route commands (data/synth.py)
 
 QUAT_TOL = 1e-3  # |norm(q) - 1| above this is a non-unit quaternion (an error)
+# Global x, y of a pose or box: nuScenes' largest map (boston-seaport) spans about 3 km, so a coordinate
+# beyond 100 km is not a place but a damaged value (it would also lose its metres in float32).
+COORD_LIMIT_M = 1e5
 
 
 def _loads(data: bytes) -> Any:
@@ -232,7 +235,7 @@ class NuScenesData:
         try:
             if width is None:
                 arr = np.asarray(vals, dtype=np.float64)
-            elif set(map(len, vals)) == {width}:  # then a flat iterator is exact (and 3x faster)
+            elif _all_lists(vals) and set(map(len, vals)) == {width}:  # then a flat iterator is exact (and 3x faster)
                 arr = np.fromiter(itertools.chain.from_iterable(vals), dtype=np.float64,
                                   count=len(vals) * width).reshape(len(vals), width)
             else:
@@ -244,7 +247,8 @@ class NuScenesData:
             for j, v in enumerate(vals):
                 try:
                     a = np.asarray(v, dtype=np.float64)
-                    if a.shape == (() if width is None else (width,)):
+                    if a.shape == (() if width is None else (width,)) and not isinstance(v, (str, bytes)) and \
+                            (width is None or all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
                         continue
                 except (ValueError, TypeError):
                     pass
@@ -311,6 +315,21 @@ class NuScenesData:
             i, f = where(j)
             raise self.bad_field(table, i, f, f"{target} {vals[j]!r} does not exist", int(missing.sum()))
         return idx
+
+
+def _all_lists(vals: list) -> bool:
+    """Every value a list of numbers (a string "123" would pass a length test and parse digit by digit)."""
+    return set(map(type, vals)) <= {list, tuple} and set(map(type, itertools.chain.from_iterable(vals))) <= {int, float}
+
+
+def check_coordinates(db: "NuScenesData", table: str, fld: str, xyz: np.ndarray, rows: np.ndarray | None = None) -> None:
+    """A global x or y beyond COORD_LIMIT_M is an error naming the first record and the count."""
+    bad = (np.abs(xyz[:, :2]) > COORD_LIMIT_M).any(axis=1)
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        i = j if rows is None else int(rows[j])
+        raise db.bad_field(table, i, fld, f"coordinate {xyz[j, :2].tolist()} m is beyond {COORD_LIMIT_M:.0e} m of the map "
+                      "origin (nuScenes' maps span about 3 km)", int(bad.sum()))
 
 
 def _all_str(vals: list) -> bool:

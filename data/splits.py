@@ -39,6 +39,31 @@ def _validate_lists(obj: Any, path: str) -> dict[str, list[str]]:
     return out
 
 
+# splits that must not share a scene (a scene in train and val would evaluate on what was trained on)
+DISJOINT = (("train", "val"), ("train", "test"), ("val", "test"), ("mini_train", "mini_val"))
+
+
+def check_split_lists(lists: dict[str, list[str]], source: str, scene_names=None) -> None:
+    """VLPError naming the file, split and scene when two splits of DISJOINT share a scene, or, given the
+    dataset's `scene_names` (for the dataset's own vlp_splits.json, which lists only its scenes), a split
+    names a scene the dataset does not have. The official lists name all 1000 scenes and are not held
+    to a partial dataroot's."""
+    for a, b in DISJOINT:
+        if a in lists and b in lists:
+            both = [x for x in lists[a] if x in set(lists[b])]
+            if both:
+                raise VLPError(f"{source}: splits {a!r} and {b!r} share scene {both[0]!r}"
+                               + (f" ({len(both)} scenes like this)" if len(both) > 1 else "")
+                               + "; a scene belongs to one of them")
+    if scene_names is not None:
+        have = set(scene_names)
+        for name, scenes in lists.items():
+            gone = [x for x in scenes if x not in have]
+            if gone:
+                raise VLPError(f"{source}: split {name!r} names scene {gone[0]!r}, which scene.json does not have"
+                               + (f" ({len(gone)} scenes like this)" if len(gone) > 1 else ""))
+
+
 def load_split_lists(dataroot: str | os.PathLike, version: str) -> tuple[dict[str, list[str]], str]:
     """-> ({split name: [scene names]}, source path). VLPError when no split file exists."""
     from data.nuscenes import read_json

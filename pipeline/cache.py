@@ -35,6 +35,7 @@ from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest, write_manifest
 from data.io import canonical_json, fingerprint, sha256_file, write_parquet_atomic
+from vlp.core.fileio import read_parquet, read_parquet_schema
 
 FORMAT = EMBEDDINGS_FORMAT  # vlp/core/manifest.py: bump it there when the meaning of stored rows changes
 ROW_GROUP = 65536
@@ -287,7 +288,6 @@ class EmbeddingCache:
 
     def verify(self, manifest: dict | None) -> Verified:
         """Check every listed shard: present, sha256 as recorded, same cache key."""
-        import pyarrow.parquet as pq
 
         v = Verified()
         for s in (manifest or {}).get("shards", []):
@@ -298,7 +298,7 @@ class EmbeddingCache:
             if sha256_file(p) != s["sha256"]:
                 v.bad.append((s["file"], f"sha256 mismatch (truncated or corrupt; {p.stat().st_size} bytes)", s["rows"]))
                 continue
-            meta = pq.read_schema(p).metadata or {}
+            meta = read_parquet_schema(p).metadata or {}
             if meta.get(b"vlp.cache_key", b"").decode() != self.key.key:
                 v.bad.append((s["file"], "cache key in its metadata differs from the manifest's", s["rows"]))
                 continue
@@ -342,12 +342,11 @@ class EmbeddingCache:
         return removed
 
     def committed_hashes(self, manifest: dict | None) -> set[str]:
-        import pyarrow.parquet as pq
 
         seen: set[str] = set()
         total = 0
         for s in (manifest or {}).get("shards", []):
-            col = pq.read_table(self.root / s["file"], columns=["text_hash"]).column(0).to_pylist()
+            col = read_parquet(self.root / s["file"], columns=["text_hash"]).column(0).to_pylist()
             total += len(col)
             seen.update(col)
         if len(seen) != total:

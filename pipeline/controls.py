@@ -40,6 +40,9 @@ from pipeline.lm_loading import WeightsInfo
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 from pipeline import prompts as P
 from vlp.core.log import progress as progress_bar
+from data.tables import load_table
+from vlp.core.manifest import verify_listed_file
+from vlp.core.fileio import read_parquet, read_parquet_schema
 
 CONTROL_FORMAT = 1  # bump by hand when a control's vectors change for the same inputs
 # fields vector layout: (slot, width, the prompt field group that fills it or None)
@@ -177,16 +180,16 @@ def lookup(table: VectorTable, hashes, what: str) -> np.ndarray:
 
 
 def _prompts(work: Path, columns: list[str]):
-    import pyarrow.parquet as pq
-
     path = work / "prompts" / "prompts.parquet"
+    make = f"python cli.py build-prompts --dataroot DATAROOT --work {work}"
     if not path.is_file():
-        raise VLPError(f"no prompts table {path}; run `python cli.py build-prompts --dataroot DATAROOT --work {work}` first")
-    names = pq.read_schema(path).names
+        raise VLPError(f"no prompts table {path}; run `{make}` first")
+    verify_listed_file(path, "prompts", f"rebuild it with `{make}`", "prompts table")
+    names = read_parquet_schema(path).names
     missing = [c for c in columns if c not in names]
     if missing:
         raise VLPError(f"{path}: prompts table has no column(s) {', '.join(missing)} (rebuild it with build-prompts)")
-    return pq.read_table(path, columns=columns)
+    return read_parquet(path, columns=columns, fix=f"rebuild it with `{make}`")
 
 
 def prompt_kinds(work: Path) -> dict:
@@ -222,7 +225,6 @@ def read_source_manifest(root: Path, src: str, work: Path) -> dict:
 
 def _read_cache(root: Path, manifest: dict) -> tuple[list, np.ndarray]:
     """Every committed (text_hash, vector) of a cache, shards checked against their sha256."""
-    import pyarrow.parquet as pq
 
     hashes, parts = [], []
     for s in manifest["shards"]:
@@ -230,7 +232,7 @@ def _read_cache(root: Path, manifest: dict) -> tuple[list, np.ndarray]:
         if not p.is_file() or sha256_file(p) != s.get("sha256"):
             raise VLPError(f"{p}: shard listed in {root / 'manifest.json'} is missing or does not match its sha256; "
                            f"run `python cli.py embed --repair` for that LM")
-        t = pq.read_table(p, columns=["text_hash", "embedding"])
+        t = read_parquet(p, columns=["text_hash", "embedding"])
         hashes += t.column("text_hash").to_pylist()
         col = t.column("embedding").combine_chunks()
         parts.append(col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(col), manifest["dim"]))
@@ -265,7 +267,6 @@ def shuffled_table(src_root: Path, kinds: dict, seed: int) -> VectorTable:
 
 def fields_table(work: Path) -> VectorTable:
     """The fields vector of every distinct prompt text of WORK (first prompt by key per text)."""
-    import pyarrow.parquet as pq
 
     cols = ["key", "paradigm", "kind", "token", "variant", "text_hash"]
     t = _prompts(work, cols).to_pydict()
@@ -280,7 +281,7 @@ def fields_table(work: Path) -> VectorTable:
         if not p.is_file():
             raise VLPError(f"--lm fields reads {p}, which is missing; run `python cli.py build-tables --dataroot "
                            f"DATAROOT --work {work}`")
-        tables[name] = pq.read_table(p)
+        tables[name] = load_table(work, name)  # sha256 against the tables manifest, page CRCs
     vecs = fields_vectors(sel["paradigm"], sel["kind"], sel["token"], sel["variant"], tables["samples"],
                           tables["agents"], tables["lanes"])
     return VectorTable({h: i for i, h in enumerate(sel["text_hash"])}, vecs)

@@ -37,6 +37,8 @@ from pipeline import cache as C
 from pipeline.lm_loading import load_lm, resolve_weights, tokenizer_info
 from pipeline.lm_registry import DEFAULT_LM, get_spec, is_control
 from pipeline.controls import embed_control, resolve
+from vlp.core.fileio import read_parquet
+from vlp.core.manifest import verify_listed_file
 
 log = get_logger(__name__)
 
@@ -183,16 +185,17 @@ class EmbedSummary:
 
 
 def read_prompt_texts(work: Path) -> dict[str, str]:
-    """Distinct texts of WORK/prompts/prompts.parquet: {text_hash: text}, hashes checked."""
-    import pyarrow.parquet as pq
-
+    """Distinct texts of WORK/prompts/prompts.parquet: {text_hash: text}, hashes checked (and the
+    file's sha256 against WORK/prompts/manifest.json, page CRCs at the read)."""
     path = Path(work) / "prompts" / "prompts.parquet"
+    make = f"python cli.py build-prompts --dataroot DATAROOT --work {work}"
     if not path.is_file():
-        raise VLPError(
-            f"no prompts table {path}; run `python cli.py build-prompts --dataroot DATAROOT --work {work}` first"
-        )
+        raise VLPError(f"no prompts table {path}; run `{make}` first")
+    verify_listed_file(path, "prompts", f"rebuild it with `{make}`", "prompts table")
     try:
-        t = pq.read_table(path, columns=["key", "text", "text_hash"])
+        t = read_parquet(path, columns=["key", "text", "text_hash"], fix=f"rebuild it with `{make}`")
+    except VLPError:
+        raise
     except Exception as e:  # noqa: BLE001
         raise VLPError(f"{path}: cannot read columns key, text, text_hash ({type(e).__name__}: {e})") from None
     if t.num_rows == 0:

@@ -19,11 +19,12 @@ locked, so COPY ... TO, ATTACH, EXPORT, INSTALL or reading/writing any other fil
 a statement got through. DuckDB may spill to a private temp folder outside WORK, removed on
 every exit (an error, Ctrl-C, SIGTERM, --timeout).
 
-Integrity: a query that reads the `embeddings` view first checks each listed shard's sha256
-against its manifest and refuses a cache that does not verify (the message names the shard and
-`cli.py embed --repair`). A shard that verified is remembered by path, size and mtime in
-`$VLP_STATE_DIR/verified-shards.json` (default `~/.cache/vlp/`, never under WORK), so repeated
-queries do not hash it again. `verify=False` (`sql --no-verify`) skips the check with a warning.
+Integrity: DuckDB (2.0.1) does not check Parquet page CRCs, so before a query the files of every
+view it names are checked here (`verify_view_files`): tables, prompts and embedding shards by
+their sha256 against their manifests, per-sample results by every page's CRC; a file that does not
+verify is refused with a message naming it and the command that repairs it. Nothing is remembered,
+not even between two queries of one process: each query hashes what it reads. `verify=False`
+(`sql --no-verify`) skips the check with a warning.
 
 Stopping: the query runs in a worker thread while the main thread waits, so Ctrl-C (and
 SIGTERM, and `timeout`) reach DuckDB's `interrupt()` within a fraction of a second.
@@ -40,9 +41,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vlp.core.errors import VLPError
-from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
-from data.io import sha256_file, write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from data.io import write_bytes_atomic, write_parquet_atomic
 from vlp.core.log import get_logger
+from vlp.core.fileio import read_parquet_schema, verify_parquet_pages, verify_sha256_once
+from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest, verify_listed_file
 
 TABLES = ("samples", "agents", "lanes", "cameras")
 VIEWS = TABLES + ("prompts", "embeddings", "results")
@@ -148,53 +150,47 @@ def _repair_hint(work: Path, lm: str) -> str:
     return f"python cli.py embed --work {work} --lm {lm} --repair"
 
 
-def verified_memo_path() -> Path:
-    """Where shards that verified are remembered: `$VLP_STATE_DIR` or `~/.cache/vlp` (never WORK)."""
-    root = os.environ.get("VLP_STATE_DIR") or os.path.join(os.environ.get("XDG_CACHE_HOME") or
-                                                           os.path.expanduser("~/.cache"), "vlp")
-    return Path(root) / "verified-shards.json"
-
-
-def _stamp(p: Path) -> list:
-    st = os.stat(p)
-    return [st.st_size, st.st_mtime_ns]
-
-
-def verify_shards(files: ViewFiles, work, memo: Path | None = None) -> int:
+def verify_shards(files: ViewFiles, work) -> int:
     """Check every embedding shard's sha256 against its manifest; VLPError naming the first bad one.
 
-    A shard whose (size, mtime) and expected sha256 match an entry of `memo` (default
-    `verified_memo_path()`) is not hashed again; newly verified shards are added to it (atomically;
-    a memo that cannot be written only costs the next query the hashing). -> shards hashed now."""
-    memo = verified_memo_path() if memo is None else Path(memo)
-    try:
-        seen = json.loads(memo.read_text())
-        seen = seen if isinstance(seen, dict) else {}
-    except (OSError, ValueError):
-        seen = {}
+    Hashed before every query (DuckDB checks nothing as it reads, so nothing is remembered, not even
+    in this process): a byte that changed on disk since the last query, at the same size and mtime,
+    is seen. -> shards hashed."""
     hashed = 0
     for lm, paths in files.embeddings.items():
+        fix = f"repair the cache with: {_repair_hint(Path(work), lm)} (or query with --no-verify)"
         for p in paths:
-            want = files.shard_sha256.get(p)
-            if not want:
-                raise VLPError(f"{p}: its manifest records no sha256, so the shard cannot be verified; repair the "
-                               f"cache with: {_repair_hint(Path(work), lm)} (or query with --no-verify)")
-            key, stamp = str(p.resolve()), _stamp(p)
-            if seen.get(key) == [*stamp, want]:
-                continue
-            hashed += 1
-            if sha256_file(p) != want:
-                seen.pop(key, None)
-                raise VLPError(f"{p}: sha256 does not match the manifest's (corrupt, truncated or replaced shard); "
-                               f"repair the cache with: {_repair_hint(Path(work), lm)} (or query with --no-verify)")
-            seen[key] = [*stamp, want]
-    if hashed:
-        seen = {k: v for k, v in seen.items() if os.path.exists(k)}  # forget shards that are gone
-        try:
-            write_json_atomic(memo, seen, indent=None)
-        except OSError:
-            pass
+            hashed += verify_sha256_once(p, files.shard_sha256.get(p), fix, "shard", remember=False)
     return hashed
+
+
+def _mentions(sql: str, name: str, path: Path) -> bool:
+    """Does the query name the view `name` or the file `path` (as a word or a path)? (a false yes
+    only costs a check)"""
+    return bool(re.search(rf"\b{re.escape(name)}\b", sql, re.IGNORECASE)) or path.name.lower() in sql.lower()
+
+
+def verify_view_files(files: ViewFiles, result_files: list[Path], work, sql: str) -> int:
+    """Before a query: check the files of every view the query names, since DuckDB (2.0.1) does not
+    check Parquet page CRCs. Tables and prompts: their sha256 against their manifests (every query);
+    shards: `verify_shards`; per-sample results (no manifest vouches for them): every page's
+    CRC, read by pyarrow. VLPError naming the first file that does not verify. -> files checked now."""
+    work = Path(work)
+    n = 0
+    tables_fix = f"rebuild with `python cli.py build-tables --dataroot DATAROOT --work {work} --force` (or query with --no-verify)"
+    for name, p in files.tables.items():
+        if _mentions(sql, name, p):
+            n += verify_listed_file(p, "tables", tables_fix, f"table {name!r}", remember=False)
+    if files.prompts is not None and _mentions(sql, "prompts", files.prompts):
+        n += verify_listed_file(files.prompts, "prompts", f"rebuild it with `{_build_hint(work)}` (or query with "
+                                "--no-verify)", "prompts table", remember=False)
+    if files.embeddings and (re.search(r"embeddings", sql, re.IGNORECASE)):  # the view, or a shard's path
+        n += verify_shards(files, work)
+    if result_files and any(_mentions(sql, "results", p) for p in result_files):
+        for p in result_files:
+            verify_parquet_pages(p, fix="rerun the evaluation that wrote it (or query with --no-verify)")
+            n += 1
+    return n
 
 
 _DUCK_SCALARS = {"float": "FLOAT", "double": "DOUBLE", "bool": "BOOLEAN", "int8": "TINYINT", "int16": "SMALLINT",
@@ -219,10 +215,8 @@ def _duck_array_type(t) -> str | None:
 def _select_list(path: Path) -> str:
     """Columns of a Parquet file; fixed-size arrays (stored as lists) cast back to DuckDB ARRAY
     types from the file's Arrow schema, so `fut_traj` is FLOAT[2][6] as in docs/contracts.md."""
-    import pyarrow.parquet as pq
-
     try:
-        schema = pq.read_schema(path)
+        schema = read_parquet_schema(path)
     except Exception as e:  # noqa: BLE001 - any unreadable footer
         raise VLPError(f"{path}: unreadable Parquet file ({e})") from None
     cols = []
@@ -270,13 +264,13 @@ class ReadOnlySQL:
     """An in-memory DuckDB with the WORK views, locked so queries can only read.
 
     Use as a context manager; `query(sql, timeout=None)` -> pyarrow.Table. `verify=False` skips the
-    sha256 check of the embedding shards (with a warning); `memo` overrides `verified_memo_path()`."""
+    check of the view files (`verify_view_files`), with a warning."""
 
-    def __init__(self, work, threads: int | None = None, verify: bool = True, memo: Path | None = None, results=()):
+    def __init__(self, work, threads: int | None = None, verify: bool = True, results=()):
         import duckdb
 
         self.work = Path(work)
-        self.verify, self.memo = verify, memo
+        self.verify = verify
         self.files = find_view_files(self.work)
         self.result_files = find_result_files(self.work, results)
         self._tmp = tempfile.mkdtemp(prefix="vlp-sql-")
@@ -351,17 +345,18 @@ class ReadOnlySQL:
         import duckdb
 
         self.check(sql)
+        if self.verify:
+            verify_view_files(self.files, self.result_files, self.work, sql)
         if self.files.embeddings and re.search(r"embeddings", sql, re.IGNORECASE):  # the view, or a shard's path
-            if self.verify:
-                verify_shards(self.files, self.work, self.memo)
             if self._embeddings_error is not None:  # unreadable although verified, or not verified
                 lms = ", ".join(self.files.embeddings)
                 raise VLPError(f"{self.work / 'embeddings'}: the shards of {lms} cannot be read "
                                f"({self._embeddings_error}); repair the cache with: "
                                f"{_repair_hint(self.work, lms if len(self.files.embeddings) == 1 else 'LM')}")
-            if not self.verify:
-                get_logger(__name__).warning(f"the embedding shards of {', '.join(self.files.embeddings)} were not "
-                                             "verified (--no-verify): a corrupt shard gives wrong rows")
+        if not self.verify:
+
+            get_logger(__name__).warning("the files of the views were not verified (--no-verify): a corrupt table, "
+                                         "prompts file, shard or result file gives wrong rows")
         try:
             return self._execute(sql, timeout)
         except duckdb.CatalogException as e:
@@ -425,10 +420,10 @@ def _duck_message(e) -> str:
 
 
 def run_query(work, sql: str, threads: int | None = None, timeout: float | None = None, verify: bool = True,
-              memo: Path | None = None, results=()):
+              results=()):
     """-> pyarrow.Table of the query's result (read-only; see ReadOnlySQL); `results`: folders searched for
     per-sample results."""
-    with ReadOnlySQL(work, threads=threads, verify=verify, memo=memo, results=results) as db:
+    with ReadOnlySQL(work, threads=threads, verify=verify, results=results) as db:
         return db.query(sql, timeout=timeout)
 
 

@@ -4,8 +4,8 @@ Runs one read-only DuckDB query over the views samples, agents, lanes, cameras, 
 embeddings and results of WORK (pipeline/sql.py); `results` also reads the per-sample
 evaluation results under each `--results DIR` (run or experiment folders). Output: an aligned table by default; csv / json to
 stdout or --out; parquet needs --out. SQL errors print DuckDB's message, exit 2.
-A query over the embeddings is refused while a shard does not verify (`--no-verify` skips the
-check); `--timeout SECONDS` bounds a query, and Ctrl-C / SIGTERM stop it within a second.
+A query is refused while a file of a view it names does not verify (tables, prompts and shards:
+sha256 against their manifests; results: Parquet page CRCs; `--no-verify` skips the check); `--timeout SECONDS` bounds a query, and Ctrl-C / SIGTERM stop it within a second.
 Examples: docs/sql-examples.md.
 """
 from __future__ import annotations
@@ -26,7 +26,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
                         help="stop the query after this many seconds (exit 2); Ctrl-C stops it at any time")
     parser.add_argument("--no-verify", action="store_true",
-                        help="skip the sha256 check of the embedding shards (a warning says so)")
+                        help="skip the check of the view files (sha256 of tables, prompts, shards; page CRCs of "
+                             "results); a warning says so")
 
 
 def _exit_on_sigterm() -> None:

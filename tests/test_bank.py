@@ -14,6 +14,7 @@ import torch
 from vlp.core.errors import VLPError
 from data.io import sha256_file, write_json_atomic, write_parquet_atomic
 from vlp.core.bank import TextBank, prompt_key
+from artifacts import commit_prompts
 
 REPO = Path(__file__).resolve().parents[1]
 LM = "tiny-lm"
@@ -45,6 +46,7 @@ def write_cache(work, prompts: dict, lm: str = LM, dim: int = DIM, dtype: str = 
         "variant": [p[2] for p in parts], "token": [p[3] for p in parts],
         "text": texts, "text_hash": [text_hash(t) for t in texts],
     }))
+    commit_prompts(work)
     distinct = [t for t in dict.fromkeys(texts) if t not in skip_texts]
     cache = work / "embeddings" / lm
     value_type = pa.float16() if dtype == "float16" else pa.float32()

@@ -16,6 +16,7 @@ import pytest
 import cli
 from pipeline.controls import fields_slots, random_vectors
 from pipeline.lm_registry import FIELDS_DIM
+from artifacts import commit_prompts
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -145,6 +146,7 @@ def test_shuffled_refuses_a_changed_prompt_set(work, tmp_path, capsys):
     t = pq.read_table(w / "prompts" / "prompts.parquet")
     gone = t.column("text_hash")[0]
     pq.write_table(t.filter(pc.not_equal(t.column("text_hash"), gone)), w / "prompts" / "prompts.parquet")  # one text fewer
+    commit_prompts(w)
     capsys.readouterr()
     assert embed(w, "shuffled:random") == 2
     err = capsys.readouterr().err

@@ -17,6 +17,7 @@ from vlp.core.bank import TextBank
 from vlp.core.bank import load_bank_file
 from vlp.core.bank_file import BANK_FILE_FORMAT, read_safetensors, save_bank_file
 from vlp.core.errors import VLPError
+from artifacts import commit_prompts, commit_tables
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 # prompts of two samples in two scenes: s1 (scene-a, train), s2 (scene-b, val)
@@ -31,9 +32,11 @@ def work(tmp_path_factory):
     prompts = pq.read_table(work / "prompts" / "prompts.parquet")
     tokens = [SAMPLE_OF[t] for t in prompts.column("token").to_pylist()]
     write_parquet_atomic(work / "prompts" / "prompts.parquet", prompts.append_column("sample_token", pa.array(tokens)))
+    commit_prompts(work)
     write_parquet_atomic(work / "tables" / "samples.parquet", pa.table({
         "sample_token": ["s1", "s2"], "scene_name": ["scene-a", "scene-b"], "location": ["boston-seaport"] * 2,
         "city": ["boston"] * 2, "split": ["train", "val"]}))
+    commit_tables(work)
     return work
 
 
@@ -131,6 +134,10 @@ def _damaged(path, how):
         at = 8 + n + h["embedding"]["data_offsets"][0]
         b[at : at + 2] = np.array([np.nan], np.float16).tobytes()
         return bytes(b)
+    if how == "flipped":  # 16 bytes in the middle of the data (the embedding values)
+        at = len(b) // 2
+        b[at : at + 16] = bytes(x ^ 0xFF for x in b[at : at + 16])
+        return bytes(b)
     return b"hello"
 
 
@@ -138,7 +145,8 @@ def _damaged(path, how):
     ("truncated", r"tensor '\w+': data_offsets .*truncated file\?"),
     ("header", "header is not valid JSON"),
     ("length", "header length .* does not fit"),
-    ("nan", "NaN or inf"),
+    ("nan", "the arrays' sha256 does not match the one in its metadata"),
+    ("flipped", "the arrays' sha256 does not match the one in its metadata .*re-export it with: python cli.py export-bank"),
     ("tiny", "shorter than the 8-byte header length"),
 ])
 def test_a_damaged_file_is_one_error_naming_the_file_and_the_problem(work, tmp_path, how, message):
@@ -164,3 +172,48 @@ def test_foreign_and_missing_files_are_refused(work, tmp_path):
     save_bank_file(TextBank.load(work, LM, progress=False), out, {"lm": LM, "variant": "full", "split": "all"})
     with pytest.raises(VLPError, match="has dim 8 but 16 is expected"):
         load_bank_file(out, expect_dim=16)
+
+
+@pytest.mark.parametrize("suffix", [".safetensors", ".npz"])
+def test_sixteen_flipped_data_bytes_are_refused_in_both_containers(work, tmp_path, suffix):
+    good = tmp_path / f"good{suffix}"
+    save_bank_file(TextBank.load(work, LM, progress=False), good, {"lm": LM, "variant": "full", "split": "all"})
+    assert load_bank_file(good).manifest["arrays_sha256"]
+    if suffix == ".npz":  # npz members are zip-stored: rewrite the embedding array with 16 bytes changed
+        with np.load(good, allow_pickle=False) as z:
+            held = {k: z[k] for k in z.files}
+        raw = bytearray(held["embedding"].tobytes())
+        raw[len(raw) // 2: len(raw) // 2 + 16] = bytes(x ^ 0xFF for x in raw[len(raw) // 2: len(raw) // 2 + 16])
+        held["embedding"] = np.frombuffer(bytes(raw), held["embedding"].dtype).reshape(held["embedding"].shape)
+        bad = tmp_path / "bad.npz"
+        np.savez(bad, **held)
+    else:
+        bad = tmp_path / "bad.safetensors"
+        bad.write_bytes(_damaged(good, "flipped"))
+    with pytest.raises(VLPError, match=r"the arrays' sha256 does not match") as e:
+        load_bank_file(bad)
+    assert str(e.value).startswith(str(bad)) and "\n" not in str(e.value)
+
+
+def test_a_format_1_file_without_a_checksum_still_loads_with_a_warning(work, tmp_path, caplog):
+    """Files exported before the checksum (format 1) keep loading; the warning says they cannot be verified."""
+    from vlp.core.bank_file import write_safetensors, bank_arrays
+
+    bank = TextBank.load(work, LM, progress=False)
+    new = tmp_path / "new.safetensors"
+    save_bank_file(bank, new, {"lm": LM, "variant": "full", "split": "all"})
+    meta = dict(load_bank_file(new).manifest, format=1)
+    meta.pop("arrays_sha256")
+    old = tmp_path / "old.safetensors"
+    write_safetensors(old, bank_arrays(bank), {"vlp_bank": json.dumps(meta, sort_keys=True)})
+    caplog.clear()
+    b = load_bank_file(old)
+    assert torch.equal(b.emb, load_bank_file(new).emb) and b.manifest["format"] == 1
+    assert any("format 1 carries no checksum" in r.getMessage() for r in caplog.records)
+    b = bytearray(old.read_bytes())  # the NaN check still guards such a file
+    (n,) = struct.unpack("<Q", b[:8])
+    at = 8 + n + json.loads(b[8: 8 + n])["embedding"]["data_offsets"][0]
+    b[at: at + 4] = np.array([np.nan], np.float32).tobytes()
+    old.write_bytes(bytes(b))
+    with pytest.raises(VLPError, match="NaN or inf"):
+        load_bank_file(old)

@@ -9,12 +9,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from vlp.core.errors import VLPError
+from artifacts import commit_prompts, commit_tables
 
 CAMS = (("CAM_FRONT", 0), ("CAM_FRONT_RIGHT", -55), ("CAM_FRONT_LEFT", 55), ("CAM_BACK", 180),
         ("CAM_BACK_LEFT", 110), ("CAM_BACK_RIGHT", -110))
@@ -162,13 +164,12 @@ def build_work(root: Path, n_train: int = 8, n_val: int = 4, dim: int = 16, seed
     }
     for name, table in tables.items():
         write_parquet_atomic(work / "tables" / f"{name}.parquet", table)
-    from data.tables import FORMAT_VERSION, TablesConfig
-    from vlp.core.manifest import write_manifest
+    from data.tables import TablesConfig
 
     cfg = TablesConfig()  # the range the dataset checks the model grid against
-    write_manifest(work / "tables" / "manifest.json", {"format": FORMAT_VERSION, "tables": list(tables), "source": "tests/test_data.py",
-                                                       "config": {"x_range": list(cfg.x_range), "y_range": list(cfg.y_range)}}, "tables")
+    commit_tables(work, source="tests/test_data.py", config={"x_range": list(cfg.x_range), "y_range": list(cfg.y_range)})
     write_parquet_atomic(work / "prompts" / "prompts.parquet", pa.table(P))
+    commit_prompts(work)
     write_cache(work, lm, P["text"], dim)
     return dataroot, work
 
@@ -355,13 +356,45 @@ def test_a_killed_image_cache_build_commits_nothing_and_a_corrupt_shard_is_refus
     assert not (root / "manifest.json").exists() and not list(root.glob("part-*"))  # nothing looks complete
     monkeypatch.setattr(IC, "decode_resized", real)
     ds, _ = dataset((dataroot, work), vlp={"mode": "none"})
-    assert ds[0]["images"].shape == (6, 3, 72, 128)  # opened and verified once: remembered by size + mtime
+    assert ds[0]["images"].shape == (6, 3, 72, 128)  # opened and read: every image checked against its CRC32
+    shard = root / "part-00000.npy"
+    st = shard.stat()
+    data = bytearray(shard.read_bytes())
+    data[-100] ^= 0xFF  # one flipped pixel byte in the last image, same size
+    shard.write_bytes(bytes(data))
+    os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns))  # and the same mtime: no stat can tell
+    cache = IC.ImageCache(work, 72, 128)
+    n = sum(s["rows"] for s in cache.read_manifest()["shards"])
+    assert cache.get(np.arange(n - 1)).shape == (n - 1, 3, 72, 128)  # the other images still read
+    with pytest.raises(VLPError, match=rf"image cache shard .*part-00000\.npy: image {n - 1} \(row {n - 1}\) does not "
+                                       r"match its CRC32 .*delete .* and rerun"):
+        cache.get([n - 1])
+    ds, _ = dataset((dataroot, work), vlp={"mode": "none"})  # the same through the dataset, in a new one
+    with pytest.raises(VLPError, match="does not match its CRC32"):
+        for i in range(len(ds)):
+            ds[i]
+
+
+def test_an_image_cache_shard_from_before_per_image_crcs_is_hashed_at_open_with_a_warning(tmp_path, caplog):
+    import vlp.model.image_cache as IC
+
+    dataroot, work = build_work(tmp_path, n_train=2, n_val=0)
+    ds, _ = dataset((dataroot, work), vlp={"mode": "none"})
+    want = ds[1]["images"]
+    root = work / "cache" / "images" / f"72x128-v{IC.FORMAT}"
+    m = json.loads((root / "manifest.json").read_text())
+    for s in m["shards"]:
+        del s["crc32"]  # as committed by the version before
+    (root / "manifest.json").write_text(json.dumps(m))
+    ds, _ = dataset((dataroot, work), vlp={"mode": "none"})
+    np.testing.assert_array_equal(ds[1]["images"], want)
+    assert any("has no per-image CRCs" in r.getMessage() for r in caplog.records)
     shard = root / "part-00000.npy"
     data = bytearray(shard.read_bytes())
-    data[-100] ^= 0xFF  # one flipped pixel byte, same size
+    data[-100] ^= 0xFF
     shard.write_bytes(bytes(data))
-    with pytest.raises(VLPError, match=r"image cache shard .*part-00000\.npy does not match its sha256.*delete"):
-        dataset((dataroot, work), vlp={"mode": "none"})[0][0]
+    with pytest.raises(VLPError, match=r"part-00000\.npy does not match its sha256"):
+        IC.ImageCache(work, 72, 128).get([0])
 
 
 def test_history_frames_follow_prev_tokens_repeat_at_a_scene_start_and_carry_the_pose_delta(world):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -68,3 +69,17 @@ def test_training_with_the_depth_loss_on_a_synthetic_world_with_lidar(tmp_path):
     out = train(cfg, tmp_path / "run", progress=False)
     rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert out["step"] == 3 and all(np.isfinite(r["loss_depth"]) and r["loss_depth"] > 0 for r in rows)
+    # a damaged point cloud (NaN points) or an empty one stops the depth-supervised dataset naming the file
+    from data.lidar import pcd_bin_bytes, read_pcd_bin
+    from vlp.core.errors import VLPError
+
+    item = ds.items[len(ds) // 2]
+    lidar = Path(item.lidar_file)
+    pts = read_pcd_bin(lidar)
+    pts[::7, 2] = np.nan
+    lidar.write_bytes(pcd_bin_bytes(pts))
+    with pytest.raises(VLPError, match=re.escape(str(lidar)) + rf": \d+ of {len(pts)} LIDAR_TOP points hold NaN or infinity"):
+        DrivingDataset(cfg, "all", verbose=False)[len(ds) // 2]  # a new one: the first keeps its targets in memory
+    lidar.write_bytes(b"")
+    with pytest.raises(VLPError, match=rf"{re.escape(str(lidar))}: LIDAR_TOP point cloud is empty"):
+        DrivingDataset(cfg, "all", verbose=False)[len(ds) // 2]

@@ -22,6 +22,7 @@ import pytest
 import cli
 from pipeline.lm_loading import save_random_model
 from pipeline.lm_registry import LMSpec, register
+from artifacts import commit_prompts
 
 TINY = LMSpec(id="clip-tiny-cli", arch="clip", width=32, layers=2, heads=2, proj=16, vocab=49408, max_length=77,
               tokenizer="clip-bpe", pooling="eot")
@@ -54,6 +55,7 @@ def write_prompts(work: Path, rows: list[dict]) -> Path:
     schema = pa.schema([(c, pa.string()) for c in ("key", "paradigm", "kind", "token", "sample_token", "city",
                                                   "split", "variant", "text", "text_hash")])
     pq.write_table(pa.Table.from_pylist(rows, schema=schema), work / "prompts" / "prompts.parquet")
+    commit_prompts(work)
     return work
 
 

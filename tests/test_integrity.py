@@ -115,25 +115,23 @@ def test_a_truncated_shard_is_one_line_naming_it(world, tmp_path, capsys, verify
     one_error_line(capsys, str(shard), "--repair")
 
 
-def test_sql_remembers_verified_shards_by_size_and_mtime(world, tmp_path):
-    from pipeline.sql import find_view_files, verify_shards
-
+def test_sql_sees_bit_rot_after_a_verified_query_at_the_same_size_and_mtime(world, tmp_path, capsys):
+    """No memo of verified files (on disk or in this process) lets a changed byte through: a shard and
+    a table verified by one query, then changed with their size and mtime restored (os.utime), are
+    refused by the next query of the same process."""
     w = copy_work(world[1], tmp_path / "work")
-    memo = tmp_path / "state" / "verified.json"
-    files = find_view_files(w)
-    assert verify_shards(files, w, memo) == 1  # hashed once
-    assert verify_shards(files, w, memo) == 0  # then remembered
     shard = w / "embeddings" / "fake" / "part-00000.parquet"
-    st = shard.stat()
-    os.utime(shard, ns=(st.st_atime_ns, st.st_mtime_ns + 10**10))  # same bytes, new time: hashed again
-    assert verify_shards(files, w, memo) == 1
-    flip(shard, shard.stat().st_size // 2)  # same size, a new mtime: hashed, and refused
-    from vlp.core.errors import VLPError
-
-    with pytest.raises(VLPError, match="part-00000.parquet: sha256 does not match"):
-        verify_shards(files, w, memo)
-    with pytest.raises(VLPError, match="sha256 does not match"):  # and not remembered as good
-        verify_shards(files, w, memo)
+    samples = w / "tables" / "samples.parquet"
+    assert cli.main(["sql", "--work", str(w), "SELECT count(*) FROM embeddings, samples"]) == 0
+    capsys.readouterr()
+    for path, query, at in ((shard, "SELECT count(*) FROM embeddings", shard.stat().st_size // 2),
+                            (samples, "SELECT count(*) FROM samples", column_offset(samples, "ego_hist_traj"))):
+        st = path.stat()
+        flip(path, at)
+        os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert (path.stat().st_size, path.stat().st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+        assert cli.main(["sql", "--work", str(w), query]) == 2
+        one_error_line(capsys, str(path), "sha256 does not match")
 
 
 def test_sql_no_verify_reads_a_damaged_cache_with_a_warning(world, tmp_path, capsys):
@@ -422,3 +420,65 @@ def test_sql_messages_name_what_was_given(world, tmp_path, capsys):
     lanes.symlink_to(lanes)
     assert cli.main(["sql", "--work", str(w), "SELECT 1"]) == 2
     one_error_line(capsys, str(lanes), "symbolic link loop")
+
+
+# ----------------------------------------------------------------------------- derived tables, prompts, results (issue 22)
+
+@pytest.mark.parametrize("name", ["samples", "lanes", "cameras", "prompts"])
+def test_flipped_bytes_in_a_table_or_the_prompts_stop_train_sql_and_build_prompts(world, tmp_path, capsys, name):
+    """Each file's sha256 against its manifest (first use in a process) and the Parquet page CRCs
+    (every read): 16 flipped bytes in a data page are refused with one line naming the file."""
+    dataroot, work, _ = world
+    w = copy_work(work, tmp_path / "work")
+    path = w / ("prompts" if name == "prompts" else "tables") / f"{name}.parquet"
+    col = {"samples": "ego_hist_traj", "lanes": "points", "cameras": "filename", "prompts": "text"}[name]
+    flip(path, column_offset(path, col))
+    from vlp.core.fileio import forget_verified
+
+    forget_verified()  # as a new process: the copy's files were never hashed here
+    assert cli.main(train_args(dataroot, w, tmp_path / "run")) == 2
+    one_error_line(capsys, str(path), "sha256 does not match")
+    view = name
+    assert cli.main(["sql", "--work", str(w), f"SELECT count(*) FROM {view}"]) == 2
+    one_error_line(capsys, str(path), "sha256 does not match")
+    if name in ("samples", "lanes"):  # the tables build-prompts reads (of these)
+        (w / "prompts" / "manifest.json").unlink()  # so that it rebuilds
+        assert cli.main(["build-prompts", "--work", str(w), "--quiet"]) == 2
+        one_error_line(capsys, str(path), "sha256 does not match", "build-tables")
+
+
+def test_the_in_process_memo_still_leaves_every_page_crc_checked(world, tmp_path):
+    """A table verified once in this process is not hashed again, but each read checks its page CRCs:
+    a byte changed later (same size, mtime restored) is still refused by the next read."""
+    from data.tables import load_table
+    from vlp.core.errors import VLPError
+
+    w = copy_work(world[1], tmp_path / "work")
+    t = load_table(w, "samples")
+    path = w / "tables" / "samples.parquet"
+    st = path.stat()
+    c = [c for c in (pq.ParquetFile(path).metadata.row_group(0).column(i) for i in range(t.num_columns))
+         if c.path_in_schema.startswith("ego_hist_traj")][0]
+    flip(path, (c.dictionary_page_offset or c.data_page_offset) + c.total_compressed_size - 12, 4)  # the last page's values
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    with pytest.raises(VLPError, match=r"samples\.parquet: damaged Parquet file: a page's CRC does not match .*build-tables"):
+        load_table(w, "samples")
+    assert t.num_rows
+
+
+def test_a_damaged_results_file_is_refused_by_sql_results(world, tmp_path, capsys):
+    from vlp.core.fileio import write_parquet
+
+    w = copy_work(world[1], tmp_path / "work")
+    res = tmp_path / "runs" / "r1" / "eval-val.samples.parquet"
+    n = 5000
+    write_parquet(res, __import__("pyarrow").table({"run": ["r1"] * n, "split": ["val"] * n, "step": list(range(n)),
+                                                   "l2": [0.5 + (i % 7) / 10 for i in range(n)]}))
+    q = ["sql", "--work", str(w), "--results", str(res.parent.parent), "SELECT count(*), avg(l2) FROM results"]
+    assert cli.main(q) == 0
+    capsys.readouterr()
+    flip(res, column_offset(res, "l2"))
+    assert cli.main(q) == 2
+    one_error_line(capsys, str(res), "damaged Parquet file", "rerun the evaluation")  # a page's CRC, or its header
+    assert cli.main(q[:-1] + ["--no-verify", q[-1]]) == 0  # the opt-out reads it, with a warning
+    assert "were not verified (--no-verify)" in capsys.readouterr().err

@@ -46,6 +46,15 @@ def test_pcd_bin_round_trips_and_bad_files_name_themselves(tmp_path):
         read_pcd_bin(p)
     with pytest.raises(VLPError, match=r"missing\.pcd\.bin: LIDAR_TOP point cloud missing"):
         read_pcd_bin(tmp_path / "missing.pcd.bin")
+    (tmp_path / "empty.pcd.bin").write_bytes(b"")
+    with pytest.raises(VLPError, match=r"empty\.pcd\.bin: LIDAR_TOP point cloud is empty \(0 bytes\)"):
+        read_pcd_bin(tmp_path / "empty.pcd.bin")
+    for bad in (np.nan, np.inf, -np.inf):
+        pts = np.zeros((4, 5), np.float32)
+        pts[2, 1] = bad
+        (tmp_path / "bad.pcd.bin").write_bytes(pcd_bin_bytes(pts))
+        with pytest.raises(VLPError, match=r"bad\.pcd\.bin: 1 of 4 LIDAR_TOP points hold NaN or infinity \(first: point 2\)"):
+            read_pcd_bin(tmp_path / "bad.pcd.bin")
 
 
 def test_projection_keeps_points_in_front_and_inside_the_image_with_optical_axis_depth():

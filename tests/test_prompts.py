@@ -96,12 +96,17 @@ def write_tables(work: Path, samples, agents, lanes, cameras=(), tag="v1", row_g
     """Write WORK/tables/*.parquet + manifest.json the way the table builder does."""
     d = Path(work) / "tables"
     d.mkdir(parents=True, exist_ok=True)
+    from data.tables.config import FORMAT_VERSION
+    from vlp.core.fileio import sha256_file, write_parquet
+
+    entries = {}
     for name, rows, schema in (("samples", samples, SAMPLES_SCHEMA), ("agents", agents, AGENTS_SCHEMA),
                                ("lanes", lanes, LANES_SCHEMA), ("cameras", list(cameras), CAMERAS_SCHEMA)):
-        pq.write_table(pa.Table.from_pylist(list(rows), schema=schema), d / f"{name}.parquet",
-                       row_group_size=row_group_size)
-    (d / "manifest.json").write_text(json.dumps({"format": 1, "tag": tag, "tables": ["samples", "agents", "lanes",
-                                                                                     "cameras"]}))
+        t = pa.Table.from_pylist(list(rows), schema=schema)
+        write_parquet(d / f"{name}.parquet", t, row_group_size=row_group_size)
+        entries[name] = {"file": f"{name}.parquet", "rows": t.num_rows, "sha256": sha256_file(d / f"{name}.parquet")}
+    (d / "manifest.json").write_text(json.dumps({"format": FORMAT_VERSION, "kind": "tables", "tag": tag,
+                                                 "tables": entries}))
     return d
 
 

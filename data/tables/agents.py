@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from data.nuscenes import check_coordinates
 from data.tables.config import TablesConfig, fixed_list_array
 from data.tables.log import BuildLog
 from data.tables.samples import SampleOrder, future_in_frame
@@ -13,6 +14,36 @@ from vlp.core.contracts import in_range as agent_in_range
 
 
 AGENT_TABLES = ("attribute", "category", "instance", "sample", "sample_annotation", "visibility")
+
+
+def _check_chains(db, smp: SampleOrder, srow: np.ndarray, inst: np.ndarray, prev: np.ndarray, nxt: np.ndarray) -> None:
+    """An annotation's `next` must name one of the same instance, in a later sample of the same scene,
+    whose `prev` names it back (so no chain can loop). VLPError naming the first record broken."""
+    T = "sample_annotation"
+    a = np.flatnonzero(nxt >= 0)
+    b = nxt[a]
+    pos = smp.pos_of_row  # sample row -> output position (-1: in no scene's keyframe chain)
+    scene = np.where(pos >= 0, smp.scene_of[np.maximum(pos, 0)], -1 - np.arange(len(pos)))  # orphans: each its own
+    ts = db.floats("sample", "timestamp")
+    checks = (
+        (prev[b] != a, "next", lambda j: f"names {db.records[T][b[j]]['token']!r}, whose prev is "
+                                         f"{db.records[T][b[j]].get('prev')!r}, not this annotation (an inconsistent chain)"),
+        (inst[b] != inst[a], "next", lambda j: f"names {db.records[T][b[j]]['token']!r}, an annotation of another instance"),
+        (scene[srow[b]] != scene[srow[a]], "next", lambda j: f"names {db.records[T][b[j]]['token']!r}, an annotation in "
+                                                            "another scene's sample"),
+        (ts[srow[b]] <= ts[srow[a]], "next", lambda j: f"names {db.records[T][b[j]]['token']!r}, whose sample is not "
+                                                       "later (a cyclic or reversed chain)"),
+    )
+    for bad, fld, why in checks:
+        if bad.any():
+            j = int(np.flatnonzero(bad)[0])
+            raise db.bad_field(T, int(a[j]), fld, why(j), int(bad.sum()))
+    p = np.flatnonzero(prev >= 0)
+    bad = nxt[prev[p]] != p
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise db.bad_field(T, int(p[j]), "prev", f"names {db.records[T][prev[p[j]]]['token']!r}, whose next is "
+                      f"{db.records[T][prev[p[j]]].get('next')!r}, not this annotation (an inconsistent chain)", int(bad.sum()))
 
 
 def box_velocity_global(trans: np.ndarray, times: np.ndarray, prev: np.ndarray, nxt: np.ndarray,
@@ -54,10 +85,17 @@ def agents_table(db, smp: SampleOrder, cfg: TablesConfig, log: BuildLog):
     if (size < 0).any():
         j = int(np.flatnonzero((size < 0).any(axis=1))[0])
         raise db.bad_field(T, j, "size", f"negative box size {db.records[T][j]['size']!r}", int((size < 0).any(axis=1).sum()))
+    zero = (size == 0).any(axis=1)
+    if zero.any():
+        log.warn(f"{int(zero.sum())} of {n} annotations have a zero box size (first: token "
+                 f"{db.records[T][int(np.flatnonzero(zero)[0])]['token']!r}); kept: such a box covers no "
+                 "occupancy cell, so it counts in no collision")
+    check_coordinates(db, T, "translation", trans)
     quat = db.quats(T, "rotation")
     pn_rows = db.refs(T, ["prev", "next"], T, allow_empty=True)  # one lookup pass for both
     prev, nxt = pn_rows[:n], pn_rows[n:]
     inst = db.refs(T, "instance_token", "instance")
+    _check_chains(db, smp, srow, inst, prev, nxt)
     cat_of_inst = db.refs("instance", "category_token", "category")
     cat_names = db.strings("category", "name")
     cat = cat_of_inst[inst]

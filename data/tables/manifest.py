@@ -19,7 +19,8 @@ from data.tables.config import FORMAT_VERSION, TABLE_NAMES, TablesConfig, build_
 from data.io import fingerprint, sha256_file
 from data.nuscenes import input_files, resolve_version
 from data.splits import OFFICIAL_SPLITS
-from vlp.core.manifest import read_manifest as _read
+from vlp.core.manifest import read_manifest as _read, recorded_sha256
+from vlp.core.fileio import read_parquet, verify_sha256_once
 
 logger = get_logger(__name__)
 
@@ -96,9 +97,9 @@ def tables_status(dataroot: str | os.PathLike, version: str | None, work: str | 
     return True, "up to date", version, fp
 
 
-def load_table(work: str | os.PathLike, name: str, columns: list[str] | None = None):
-    """WORK/tables/<name>.parquet -> pyarrow.Table (VLPError naming the file and the command to run)."""
-    import pyarrow.parquet as pq
+def _verified_path(work: str | os.PathLike, name: str) -> tuple[Path, str]:
+    """-> (WORK/tables/<name>.parquet, the rebuild hint), its sha256 checked against the tables
+    manifest on its first use in this process (`vlp.core.fileio.verify_sha256_once`)."""
 
     if name not in TABLE_NAMES:
         raise VLPError(f"unknown table {name!r} (tables: {', '.join(TABLE_NAMES)})")
@@ -106,12 +107,31 @@ def load_table(work: str | os.PathLike, name: str, columns: list[str] | None = N
     path = d / f"{name}.parquet"
     if not path.is_file():
         raise VLPError(f"{path}: table {name!r} not built; run `{build_command(work)}` first")
-    if not (d / "manifest.json").is_file():
+    man = read_manifest(work)
+    if man is None:
         raise VLPError(f"{d / 'manifest.json'}: missing, the tables in {d} are incomplete; "
                        f"run `{build_command(work)}` first")
+    fix = f"rebuild with `{build_command(work)} --force`"
+    verify_sha256_once(path, recorded_sha256(man, d / "manifest.json", "tables", path.name, fix), fix, f"table {name!r}")
+    return path, fix
+
+
+def verify_tables(work: str | os.PathLike, names=TABLE_NAMES) -> None:
+    """Check each table's sha256 against the manifest (once per process), before reading any of them."""
+    for name in names:
+        _verified_path(work, name)
+
+
+def load_table(work: str | os.PathLike, name: str, columns: list[str] | None = None):
+    """WORK/tables/<name>.parquet -> pyarrow.Table (VLPError naming the file and the command to run).
+
+    Verified: the file's sha256 against the tables manifest on its first use in this process
+    (`vlp.core.fileio.verify_sha256_once`), and every page's CRC at every read (`vlp.core.fileio.read_parquet`)."""
+    path, fix = _verified_path(work, name)
     try:
-        return pq.read_table(path, columns=columns)
+        return read_parquet(path, columns=columns, fix=fix)
     except (KeyError, ValueError) as e:  # unknown column
         raise VLPError(f"{path}: table {name!r}: {e}") from None
     except OSError as e:
-        raise VLPError(f"{path}: table {name!r} unreadable ({e}); rerun `{build_command(work)} --force`") from None
+        why = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise VLPError(f"{path}: table {name!r} unreadable ({why}); rerun `{build_command(work)} --force`") from None

@@ -15,8 +15,8 @@ import numpy as np
 from vlp.core.errors import VLPError
 from data.tables.config import COMMANDS, TablesConfig, fixed_list_array
 from data.tables.log import BuildLog
-from data.nuscenes import CAMERAS, LIDAR, LOCATIONS, ROUTE_COMMANDS_FILE
-from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY, load_split_lists, scene_split_names
+from data.nuscenes import CAMERAS, LIDAR, LOCATIONS, ROUTE_COMMANDS_FILE, check_coordinates
+from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY, check_split_lists, load_split_lists, scene_split_names
 from data.geometry import make_transform, matrix_yaw, quat_to_matrix
 from data.ego_status import CAN_BUS_FIELDS, past_ego_motion
 
@@ -50,6 +50,23 @@ def scene_info(db, log: BuildLog) -> _Scenes:
     names = db.strings("scene", "name")
     tokens = db.strings("scene", "token")
     db.index("scene")
+    if len(set(names)) != len(names):
+        seen: dict = {}
+        for j, nm in enumerate(names):
+            if nm in seen:
+                raise VLPError(f"{db.file('scene')}: token {tokens[j]!r} field 'name': duplicate scene name {nm!r} "
+                               f"(also token {tokens[seen[nm]]!r}); scene names identify scenes in the splits")
+            seen[nm] = j
+    if db.records.get("map"):
+        log_tokens = set(db.strings("log", "token"))
+        for i, m in enumerate(db.records["map"]):
+            lt = m.get("log_tokens") if isinstance(m, dict) else None
+            if not isinstance(lt, list):
+                raise db.bad_field("map", i, "log_tokens", f"expected a list of log tokens, got {lt!r}")
+            gone = [t for t in lt if t not in log_tokens]
+            if gone:
+                raise db.bad_field("map", i, "log_tokens", f"log {gone[0]!r} does not exist" +
+                              (f" ({len(gone)} tokens like this)" if len(gone) > 1 else ""))
     log_rows = db.refs("scene", "log_token", "log")
     locs_by_log = db.strings("log", "location")
     location = [locs_by_log[i] for i in log_rows]
@@ -61,8 +78,19 @@ def scene_info(db, log: BuildLog) -> _Scenes:
                            f"unknown location {loc!r} (scene {names[j]!r}; known: {', '.join(LOCATIONS)})"
                            + (f" ({n_bad} scenes like this)" if n_bad > 1 else ""))
     city = [LOCATIONS[l] for l in location]
+    own = db.dataroot / db.version / "vlp_splits.json"
     try:
         lists, source = load_split_lists(db.dataroot, db.version)
+    except VLPError as e:
+        if own.is_file():  # the dataset's own lists are damaged: not a missing file to work around
+            raise
+        lists = None
+        err = e
+    if lists is not None:
+        check_split_lists(lists, source, names if Path(source) == own else None)
+    try:
+        if lists is None:
+            raise err
         split = scene_split_names(names, lists, db.version)
         unlisted = sum(1 for s in split if not s)
         if unlisted:
@@ -80,6 +108,11 @@ def order_samples(db, scenes: _Scenes, cfg: TablesConfig, log: BuildLog) -> Samp
     nxt_row = db.refs("sample", "next", "sample", allow_empty=True)
     sidx = db.index("sample")
     first = db.values("scene", "first_sample_token")
+    ts = db.floats("sample", "timestamp")
+    if (ts < 0).any():
+        j = int(np.flatnonzero(ts < 0)[0])
+        raise db.bad_field("sample", j, "timestamp", f"negative timestamp {db.records['sample'][j]['timestamp']!r} "
+                      "(microseconds since the epoch)", int((ts < 0).sum()))
     rows: list[int] = []
     scene_of: list[int] = []
     frame: list[int] = []
@@ -104,7 +137,14 @@ def order_samples(db, scenes: _Scenes, cfg: TablesConfig, log: BuildLog) -> Samp
             scene_of.append(j)
             frame.append(k)
             k += 1
-            r = int(nxt_row[r])
+            nr = int(nxt_row[r])
+            if nr >= 0 and ts[nr] <= ts[r]:
+                rec = db.records["sample"][nr]
+                raise VLPError(f"{db.file('sample')}: token {rec['token']!r} field 'timestamp': {rec['timestamp']!r} is "
+                               f"{'equal to' if ts[nr] == ts[r] else 'before'} the timestamp of the keyframe before it "
+                               f"({db.records['sample'][r]['token']!r}, {db.records['sample'][r]['timestamp']!r}) in "
+                               f"scene {scenes.names[j]!r}; keyframes follow each other in time")
+            r = nr
     if empty:
         log.warn(f"skipped {len(empty)} empty scene(s) with no keyframes: {', '.join(empty[:5])}"
                  + (" ..." if len(empty) > 5 else ""))
@@ -157,6 +197,7 @@ def keyframe_sample_data(db, smp: SampleOrder, log: BuildLog) -> KeyframeSampleD
     channel = [c for c, k in zip(channel, sel) if k]
     ep = db.refs("sample_data", "ego_pose_token", "ego_pose", rows=rows)
     ego_t = db.floats("ego_pose", "translation", 3, rows=ep)
+    check_coordinates(db, "ego_pose", "translation", ego_t, rows=ep)
     ego_q = db.quats("ego_pose", "rotation", rows=ep)
     # the sample's ego frame: its LIDAR_TOP keyframe
     s = len(smp.rows)

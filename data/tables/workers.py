@@ -31,7 +31,8 @@ def start_agents_worker(root: Path, version: str, smp: "SampleOrder", cfg: Table
 
     ctx = mp.get_context("spawn")  # a fresh interpreter: forking a process with Arrow threads is unsafe
     recv, send = ctx.Pipe(duplex=False)
-    payload = {"pos_of_row": smp.pos_of_row, "nextk": smp.nextk, "ego_R": smp.ego_R, "ego_t": smp.ego_t}
+    payload = {"pos_of_row": smp.pos_of_row, "nextk": smp.nextk, "ego_R": smp.ego_R, "ego_t": smp.ego_t,
+               "scene_of": smp.scene_of}
     want = {f"{version}/{t}.json": files.get(f"{version}/{t}.json") for t in AGENT_TABLES}
     p = ctx.Process(target=_agents_worker, args=(str(root), version, payload, asdict(cfg), str(out), fp, want, send),
                     name="vlp-agents", daemon=True)
@@ -69,7 +70,7 @@ def _agents_worker(root: str, version: str, payload: dict, cfg: dict, out: str, 
             if want.get(rel) != h:
                 raise VLPError(f"{rel}: changed while the tables were being built; run the command again")
         log.lap("read")
-        smp = SampleOrder(rows=np.zeros(0, np.int64), scene_of=np.zeros(0, np.int64), frame_idx=np.zeros(0, np.int64),
+        smp = SampleOrder(rows=np.zeros(0, np.int64), scene_of=payload["scene_of"], frame_idx=np.zeros(0, np.int64),
                        prev=np.zeros(0, np.int64), nextk=payload["nextk"], pos_of_row=payload["pos_of_row"],
                        ego_t=payload["ego_t"], ego_R=payload["ego_R"])
         agents = agents_table(db, smp, cfg_, log)

@@ -16,6 +16,8 @@ from pipeline.prompts.templates import KINDS, TEMPLATE_VERSION
 from data.io import atomic_path, fingerprint, sha256_file
 from vlp.core.manifest import read_manifest, write_manifest
 from data.tables import ensure_tables, load_table
+from data.tables.manifest import verify_tables
+from vlp.core.fileio import parquet_writer
 
 logger = get_logger(__name__)
 
@@ -75,7 +77,6 @@ def format_stats(stats: list[dict]) -> str:
 def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progress: bool = False) -> list[dict]:
     """Render and write prompts.parquet atomically; -> per kind/variant stats."""
     import pyarrow.compute as pc
-    import pyarrow.parquet as pq
 
     variants = parse_variants(cfg.variants)
     stats = []
@@ -90,7 +91,7 @@ def write_prompts(path: Path, samples, agents, lanes, cfg: PromptConfig, progres
     low_card = ["paradigm", "kind", "city", "split", "variant", "label", "template_version", "clip_tokens",
                 "sample_token"]
     with atomic_path(path) as tmp:
-        with pq.ParquetWriter(tmp, prompt_schema(), compression="zstd", use_dictionary=low_card) as w:
+        with parquet_writer(tmp, prompt_schema(), compression="zstd", use_dictionary=low_card) as w:
 
             def writer():
                 while (t := parts.get()) is not None:
@@ -153,6 +154,7 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
         return dict(man, noop=True)
 
     inputs = prompts_fingerprint(work, cfg)
+    verify_tables(work, ("samples", "agents", "lanes"))  # every input's sha256 before any is used
     samples = load_table(work, "samples")
     agents = load_table(work, "agents", columns=["token", "sample_token", "label", "x", "y", "l", "w", "h", "yaw",
                                                  "fut_traj", "fut_mask", "in_range"])

@@ -13,8 +13,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import read_parquet, read_parquet_schema
 from vlp.core.log import get_logger
-from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
+from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest, verify_listed_file
+from data.tables import load_table
 
 
 def add_arguments(parser) -> None:
@@ -31,7 +33,6 @@ def split_keys(work: Path, variant: str, split: str):
         return None
     import numpy as np
     import pyarrow.compute as pc
-    import pyarrow.parquet as pq
 
     from vlp.model.data import resolve_samples
 
@@ -40,13 +41,15 @@ def split_keys(work: Path, variant: str, split: str):
     for p, make in ((samples_path, "build-prompts"), (prompts_path, "build-prompts")):
         if not p.exists():
             raise VLPError(f"no table {p}; make it with: python cli.py {make} --dataroot DATAROOT --work {work}")
-    samples = pq.read_table(samples_path)
+    samples = load_table(work, "samples")  # sha256 against the tables manifest, page CRCs
+    verify_listed_file(prompts_path, "prompts", f"rebuild it with: python cli.py build-prompts --dataroot DATAROOT "
+                       f"--work {work}", "prompts table")
     tokens = samples.column("sample_token").combine_chunks().take(resolve_samples(samples, split))
-    names = pq.read_schema(prompts_path).names
+    names = read_parquet_schema(prompts_path).names
     for col in ("key", "sample_token", "variant"):
         if col not in names:
             raise VLPError(f"{prompts_path}: prompts table has no column {col!r} (columns: {names})")
-    prompts = pq.read_table(prompts_path, columns=["key", "sample_token", "variant"])
+    prompts = read_parquet(prompts_path, columns=["key", "sample_token", "variant"])
     keep = pc.and_(pc.equal(prompts.column("variant"), variant), pc.is_in(prompts.column("sample_token"), value_set=tokens))
     keys = prompts.column("key").filter(keep).combine_chunks()
     if len(keys) == 0:

@@ -37,9 +37,10 @@ import numpy as np
 from vlp.core.bank_file import count_nonfinite_rows, read_bank_file
 from vlp.core.contracts import prompt_key  # noqa: F401  (re-exported: `from vlp.core.bank import prompt_key`)
 from vlp.core.errors import VLPError
-from vlp.core.manifest import EMBEDDINGS_FORMAT as MANIFEST_FORMAT, read_manifest
+from vlp.core.manifest import EMBEDDINGS_FORMAT as MANIFEST_FORMAT, read_manifest, verify_listed_file
 from vlp.core.fileio import sha256_file
 from vlp.core.log import progress as progress_bar
+from vlp.core.fileio import read_parquet, read_parquet_metadata, read_parquet_schema
 
 _DTYPES = {"float16": np.float16, "float32": np.float32}
 _N_EXAMPLES = 5  # example keys shown in an error message
@@ -88,9 +89,8 @@ def _read_shard(path: Path, dim: int, reader: str):
             con.close()
         col = t.column("e").combine_chunks()
     else:
-        import pyarrow.parquet as pq
 
-        t = pq.read_table(path, columns=["text_hash", "embedding"])
+        t = read_parquet(path, columns=["text_hash", "embedding"])
         col = t.column("embedding").combine_chunks()
     if col.null_count:
         raise VLPError(f"{path}: column 'embedding' has {col.null_count} null rows")
@@ -317,7 +317,6 @@ class TextBank:
             raise ValueError(f"reader must be 'duckdb' or 'pyarrow', got {reader!r}")
         import pyarrow as pa
         import pyarrow.compute as pc
-        import pyarrow.parquet as pq
         import torch
 
         dtype = torch.float32 if dtype is None else dtype
@@ -330,12 +329,13 @@ class TextBank:
         # ---- prompts of the variant: key -> text_hash
         if not prompts_path.exists():
             raise VLPError(f"no prompts table {prompts_path}; make it with: {make_prompts}")
-        names = pq.read_schema(prompts_path).names
+        verify_listed_file(prompts_path, "prompts", f"rebuild it with: {make_prompts}", "prompts table")
+        names = read_parquet_schema(prompts_path).names
         for col in ("key", "text_hash"):
             if col not in names:
                 raise VLPError(f"{prompts_path}: prompts table has no column {col!r} (columns: {names})")
         cols = ["key", "text_hash"] + (["variant"] if "variant" in names else [])
-        table = pq.read_table(prompts_path, columns=cols)
+        table = read_parquet(prompts_path, columns=cols, fix=f"rebuild it with: {make_prompts}")
         if "variant" in names:
             var_col = table.column("variant")
         else:  # the key's third field is the variant
@@ -399,7 +399,7 @@ class TextBank:
             if not path.exists():
                 raise VLPError(f"{manifest_path}: shard {sh['file']} listed in the manifest is missing at {path}; repair: {repair}")
             try:
-                meta = pq.read_metadata(path)
+                meta = read_parquet_metadata(path)
             except (pa.ArrowException, OSError) as e:
                 if isinstance(e, PermissionError):
                     raise
@@ -422,8 +422,8 @@ class TextBank:
         shard_hashes = []
         for sh, p in zip(shards, paths):
             try:
-                shard_hashes.append(pq.read_table(p, columns=["text_hash"]).column("text_hash").combine_chunks().cast(pa.string()))
-            except (pa.ArrowException, OSError) as e:
+                shard_hashes.append(read_parquet(p, columns=["text_hash"]).column("text_hash").combine_chunks().cast(pa.string()))
+            except (pa.ArrowException, OSError, VLPError) as e:  # VLPError: a page CRC that does not match
                 if isinstance(e, PermissionError):
                     raise
                 verify_all()

@@ -16,11 +16,15 @@
 
 Provenance (`bank.manifest` after loading): `format` (BANK_FILE_FORMAT), `lm`, `dim`, `dtype`,
 `variant`, `split`, `rows` (M), `keys` (K), `source_manifest_sha256` (the sha256 of the embedding
-cache's manifest.json the bank came from), `cache_key`, `software`. Rows are per distinct text
+cache's manifest.json the bank came from), `cache_key`, `software`, and `arrays_sha256`: the
+sha256 of the arrays (`arrays_sha256()`: each array's name, dtype, shape and little-endian bytes,
+in name order), which `load_bank_file` checks before it uses any value. Format 1 (before the
+checksum) still loads, with a warning that it cannot be verified; re-exporting gives format 2. Rows are per distinct text
 (as in the cache-backed bank), so a row doubles as the text id of the losses.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import struct
 from pathlib import Path
@@ -29,8 +33,10 @@ import numpy as np
 
 from vlp.core.errors import VLPError
 from vlp.core.fileio import atomic_path, sha256_file
+from vlp.core.log import get_logger
 
-BANK_FILE_FORMAT = 1
+BANK_FILE_FORMAT = 2  # 2: arrays_sha256 in the metadata; 1 (no checksum) is still read, with a warning
+READ_FORMATS = (1, 2)
 SUFFIXES = (".safetensors", ".npz")
 _ST_DTYPES = {"F16": np.float16, "F32": np.float32, "I64": np.int64, "U8": np.uint8}
 _ST_NAMES = {np.dtype(v).str.lstrip("<>|="): k for k, v in _ST_DTYPES.items()}  # 'f2' -> 'F16', ...
@@ -53,6 +59,19 @@ def count_nonfinite_rows(a: np.ndarray, rows: int = 8192) -> int:
 
 def _as_str_list(values) -> list[str]:
     return values.to_pylist() if hasattr(values, "to_pylist") else [str(v) for v in values]
+
+
+def arrays_sha256(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 over the arrays in name order: for each, `name`, dtype (little-endian str), shape, then
+    its C-order little-endian bytes. The same for both containers' arrays (the npz stores `keys`
+    as unicode, the safetensors file as key_offsets + key_bytes: each file hashes what it holds)."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.asarray(arrays[name])
+        le = a.astype(a.dtype.newbyteorder("<"), copy=False) if a.dtype.byteorder == ">" else a
+        h.update(f"{name}|{le.dtype.str}|{list(a.shape)}|".encode())
+        h.update(np.ascontiguousarray(le).tobytes())
+    return h.hexdigest()
 
 
 def bank_arrays(bank) -> dict[str, np.ndarray]:
@@ -92,10 +111,12 @@ def save_bank_file(bank, path, metadata: dict) -> Path:
             keys = np.array(_as_str_list(bank.keys), dtype=str)
             if keys.dtype == np.float64:  # an empty list
                 keys = keys.astype("<U1")
+            held = {"embedding": emb, "key_rows": arrays["key_rows"], "keys": keys, "text_hash": arrays["text_hash"]}
+            meta["arrays_sha256"] = arrays_sha256(held)
             with open(tmp, "wb") as f:
-                np.savez(f, embedding=emb, key_rows=arrays["key_rows"], keys=keys, text_hash=arrays["text_hash"],
-                         metadata=np.array(json.dumps(meta, sort_keys=True)))
+                np.savez(f, **held, metadata=np.array(json.dumps(meta, sort_keys=True)))
         else:
+            meta["arrays_sha256"] = arrays_sha256(arrays)
             write_safetensors(tmp, arrays, {"vlp_bank": json.dumps(meta, sort_keys=True)})
     return path
 
@@ -197,8 +218,17 @@ def read_bank_file(path, expect_dim: int | None = None):
     for field in _META_FIELDS:
         if field not in meta:
             raise VLPError(f"{path}: bank metadata has no field {field!r}")
-    if meta["format"] != BANK_FILE_FORMAT:
-        raise VLPError(f"{path}: bank file format {meta['format']!r}, this version reads format {BANK_FILE_FORMAT}; re-export it")
+    if meta["format"] not in READ_FORMATS:
+        raise VLPError(f"{path}: bank file format {meta['format']!r}, this version reads formats "
+                       f"{', '.join(map(str, READ_FORMATS))}; re-export it")
+    if meta["format"] >= 2:
+        if arrays_sha256(arrays) != meta.get("arrays_sha256"):
+            raise VLPError(f"{path}: the arrays' sha256 does not match the one in its metadata (corrupt, truncated or "
+                           "changed bank file); re-export it with: python cli.py export-bank --work WORK --lm "
+                           f"{meta.get('lm', 'LM')} --out {path}")
+    else:
+        get_logger(__name__).warning(f"{path}: bank file format 1 carries no checksum, so its values cannot be "
+                                     "verified; re-export it (python cli.py export-bank ...) to get format 2")
     need = ("embedding", "key_rows", "text_hash") + (("keys",) if kind == ".npz" else ("key_offsets", "key_bytes"))
     for name in need:
         if name not in arrays:
@@ -242,5 +272,5 @@ def export_metadata(manifest: dict, manifest_path, split: str, variant: str) -> 
             "normalize": manifest.get("normalize")}
 
 
-__all__ = ["BANK_FILE_FORMAT", "SUFFIXES", "bank_arrays", "bank_file_kind", "count_nonfinite_rows", "export_metadata",
+__all__ = ["BANK_FILE_FORMAT", "READ_FORMATS", "SUFFIXES", "arrays_sha256", "bank_arrays", "bank_file_kind", "count_nonfinite_rows", "export_metadata",
            "read_bank_file", "read_safetensors", "save_bank_file"]

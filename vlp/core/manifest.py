@@ -18,16 +18,17 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from vlp.core.errors import VLPError
-from vlp.core.fileio import write_json_atomic
+from vlp.core.fileio import verify_sha256_once, write_json_atomic
 
 KINDS = ("tables", "prompts", "embeddings", "images")
 EMBEDDINGS_FORMAT = 1  # WORK/embeddings/<lm>/: written by pipeline/cache.py, read by vlp/core/bank.py; bump when stored rows change meaning
 
 
-def read_manifest(path: str | os.PathLike, kind: str, formats: int | Iterable[int], rebuild: str,
+def read_manifest(path: str | os.PathLike, kind: str, formats: int | Iterable[int] | None, rebuild: str,
                   required: bool = True, missing: str | None = None) -> dict | None:
     """Parse `path` -> dict, checked for its kind and format version.
 
+    `formats=None` accepts any format (a reader that needs only the recorded checksums).
     `rebuild` is the command (or action) that makes a good one, named in every error. A missing
     file is a VLPError (`missing` says what that means; default "missing") or, with
     `required=False`, None. Unreadable, not JSON, not an object, another kind, or a format this
@@ -36,7 +37,7 @@ def read_manifest(path: str | os.PathLike, kind: str, formats: int | Iterable[in
     path = Path(path)
     if kind not in KINDS:
         raise ValueError(f"unknown manifest kind {kind!r} (kinds: {KINDS})")
-    fmts = (formats,) if isinstance(formats, int) else tuple(formats)
+    fmts = None if formats is None else (formats,) if isinstance(formats, int) else tuple(formats)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -53,7 +54,7 @@ def read_manifest(path: str | os.PathLike, kind: str, formats: int | Iterable[in
         raise VLPError(f"{path}: not a manifest (a JSON {type(m).__name__}, expected an object); {rebuild}")
     if m.get("kind", kind) != kind:
         raise VLPError(f"{path}: a {m['kind']!r} manifest where a {kind!r} manifest belongs; {rebuild}")
-    if m.get("format") not in fmts:
+    if fmts is not None and m.get("format") not in fmts:
         reads = " or ".join(map(str, fmts))
         raise VLPError(f"{path}: manifest format {m.get('format')!r}, this version reads format {reads}; {rebuild}")
     return m
@@ -70,3 +71,36 @@ def write_manifest(path: str | os.PathLike, manifest: dict[str, Any], kind: str,
     out = {"format": manifest["format"], "kind": kind, **{k: v for k, v in manifest.items() if k != "kind"}}
     write_json_atomic(path, out, indent=indent)
     return out
+
+
+def recorded_sha256(manifest: dict, manifest_path: str | os.PathLike, kind: str, file_name: str, rebuild: str) -> str:
+    """The sha256 a parsed manifest records for one of its files: a `tables` manifest per table
+    (`tables.<name>.sha256`, `<name>.parquet`), a `prompts` manifest for `prompts.parquet`
+    (`sha256`). A manifest that lists no such file, or no sha256 for it, is a VLPError naming it."""
+    mp = Path(manifest_path)
+    try:
+        if kind == "tables":
+            entry = manifest["tables"][Path(file_name).stem]
+            if entry.get("file", file_name) != file_name:
+                raise KeyError(file_name)
+            sha = entry["sha256"]
+        elif kind == "prompts":
+            sha = manifest["sha256"]
+        else:
+            raise ValueError(f"recorded_sha256: no per-file sha256 in a {kind!r} manifest")
+    except (KeyError, TypeError, AttributeError):
+        raise VLPError(f"{mp}: records no sha256 for {file_name} (a damaged or hand-made manifest); {rebuild}") from None
+    if not isinstance(sha, str) or len(sha) != 64:
+        raise VLPError(f"{mp}: the sha256 it records for {file_name} is not a sha256 ({sha!r}); {rebuild}")
+    return sha
+
+
+def verify_listed_file(path: str | os.PathLike, kind: str, rebuild: str, what: str | None = None,
+                       remember: bool = True) -> bool:
+    """Full sha256 check of `path` against the `manifest.json` beside it (once per process per file
+    state, or every time with `remember=False`: `vlp.fileio.verify_sha256_once`). -> True when hashed now."""
+    p = Path(path)
+    mpath = p.parent / "manifest.json"
+    m = read_manifest(mpath, kind, None, rebuild, missing=f"missing, so {p.name} is not committed")
+    return verify_sha256_once(p, recorded_sha256(m, mpath, kind, p.name, rebuild), rebuild, what or f"{kind} file",
+                              remember=remember)

@@ -28,7 +28,7 @@ from vlp.eval.choices import BASELINES
 from vlp.core.contracts import VARIANTS, gets_prompt
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 from vlp.core.errors import VLPError
-from vlp.core.fileio import write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from vlp.core.fileio import read_parquet, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 from vlp.core.log import get_logger, progress
 from vlp.eval.stats import N_BOOT, paired_interval, per_sample_values
 from vlp.eval.evaluate import EvalConfig, eval_stem, samples_path
@@ -293,9 +293,8 @@ def _per_sample(res: dict | None, protocol: str):
     """`vlp.eval.stats.per_sample_values` of a result's per-sample file, or None without one."""
     if not res or not res.get("_samples_file"):
         return None
-    import pyarrow.parquet as pq
 
-    return per_sample_values(pq.read_table(res["_samples_file"]).to_pydict(), protocol)
+    return per_sample_values(read_parquet(res["_samples_file"]).to_pydict(), protocol)
 
 
 def _get(res: dict, path: tuple):

@@ -15,9 +15,14 @@ Layout and contracts (the embedding cache's rules, `pipeline/cache.py`):
   `manifest.json` (atomic, written last, under an exclusive `flock`): a killed build leaves
   nothing that looks complete; a rerun decodes only what no committed shard holds. Runs side by
   side (`experiment --jobs 2`) wait for each other's build, then share the shards.
-- Integrity: the manifest records each shard's byte size and sha256. Each shard is hashed once
-  before its first use and the verified (size, mtime_ns) remembered in `verified.json`; a shard
-  that does not match is refused with its path and the command that repairs it.
+- Integrity: the manifest records each shard's byte size and sha256, and each image's CRC32
+  (`crc32`, one per row). Opening checks the size and the array header; every read of an image
+  (`get`) checks that image's CRC32 (about 23 us per 144x256 image, 5 GB/s), so a byte changed on
+  disk at any time, also at the same size and mtime, is refused with the shard, row and the
+  command that repairs it. It is refused rather than decoded again from its JPEG: a row holds no
+  file name (rows are content-addressed), and a changed byte in a cache that is only ever written
+  once means the disk is failing. A shard committed before per-image CRCs (no `crc32`) is hashed
+  in full (sha256) when a process opens it, with a warning, and its CRCs taken from those bytes.
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ import contextlib
 import fcntl
 import json
 import os
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +38,7 @@ import numpy as np
 from vlp.core.errors import VLPError
 from vlp.core.manifest import read_manifest, write_manifest
 from vlp.core.fileio import atomic_path, sha256_file, write_json_atomic
-from vlp.core.log import progress as progress_bar
+from vlp.core.log import get_logger, progress as progress_bar
 
 FORMAT = 1  # bump when decode_resized changes the pixels it returns
 SHARD_ROWS = 2048  # images per shard (at 144x256: 226 MB)
@@ -67,6 +73,7 @@ class ImageCache:
         self.image_h, self.image_w = int(image_h), int(image_w)
         self.root = Path(work) / "cache" / "images" / f"{self.image_h}x{self.image_w}-v{FORMAT}"
         self._maps: list[np.ndarray] | None = None
+        self._crcs: list[np.ndarray] | None = None  # per shard: (rows,) uint32 CRC32 of each image's bytes
         self._offsets: np.ndarray | None = None
 
     # ------------------------------------------------------------------ manifest
@@ -166,55 +173,66 @@ class ImageCache:
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
                 np.save(f, arr, allow_pickle=False)
-        m["shards"].append({"file": name, "rows": len(keys), "bytes": path.stat().st_size, "sha256": sha256_file(path), "keys": keys})
+        crcs = [zlib.crc32(a) for a in arr]  # each image's bytes, checked at every read
+        m["shards"].append({"file": name, "rows": len(keys), "bytes": path.stat().st_size, "sha256": sha256_file(path),
+                            "keys": keys, "crc32": crcs})
         write_manifest(self.root / "manifest.json", m, "images", indent=None)  # the commit marker, last
 
     # ------------------------------------------------------------------ read
+    def _fix(self) -> str:
+        return f"delete {self.root} and rerun to rebuild the image cache (or set data.image_cache=false)"
+
     def _open(self) -> None:
         shards = self.read_manifest()["shards"]
-        vpath = self.root / "verified.json"
-        try:
-            verified = json.loads(vpath.read_text()) if vpath.exists() else {}
-        except (OSError, json.JSONDecodeError):
-            verified = {}
-        maps, sizes, newly = [], [], False
+        maps, crcs, sizes = [], [], []
+        fix = self._fix()
         for s in shards:
             path = self.root / s["file"]
-            fix = f"delete {self.root} and rerun to rebuild the image cache (or set data.image_cache=false)"
             try:
                 st = path.stat()
             except OSError:
                 raise VLPError(f"image cache shard {path} is listed in the manifest but missing; {fix}") from None
-            stamp = [st.st_size, st.st_mtime_ns, s["sha256"]]
             if st.st_size != s["bytes"]:
                 raise VLPError(f"image cache shard {path} has {st.st_size} bytes, the manifest says {s['bytes']}; {fix}")
-            if verified.get(s["file"]) != stamp:
-                if sha256_file(path) != s["sha256"]:
-                    raise VLPError(f"image cache shard {path} does not match its sha256 in the manifest (corrupt); {fix}")
-                verified[s["file"]] = stamp
-                newly = True
-            a = np.load(path, mmap_mode="r", allow_pickle=False)
+            try:
+                a = np.load(path, mmap_mode="r", allow_pickle=False)
+            except (ValueError, OSError) as e:
+                raise VLPError(f"image cache shard {path}: unreadable array header ({e}); {fix}") from None
             if a.shape != (s["rows"], 3, self.image_h, self.image_w) or a.dtype != np.uint8:
                 raise VLPError(f"image cache shard {path} holds {a.dtype}{a.shape}, not {s['rows']} uint8 images; {fix}")
+            crc = s.get("crc32")
+            if crc is None:  # committed before per-image CRCs: the whole shard's sha256, then CRCs from those bytes
+                get_logger(__name__).warning(f"image cache shard {path} has no per-image CRCs (written by an older "
+                                             f"version): hashing it in full at each start; {fix} to give it CRCs")
+                if sha256_file(path) != s["sha256"]:
+                    raise VLPError(f"image cache shard {path} does not match its sha256 in the manifest (corrupt); {fix}")
+                crc = [zlib.crc32(x) for x in a]
+            if not isinstance(crc, list) or len(crc) != s["rows"]:
+                raise VLPError(f"image cache manifest {self.root / 'manifest.json'}: shard {s['file']} lists "
+                               f"{len(crc) if isinstance(crc, list) else crc!r} CRCs for {s['rows']} images; {fix}")
             maps.append(a)
+            crcs.append(np.asarray(crc, dtype=np.uint32))
             sizes.append(s["rows"])
-        if newly:
-            write_json_atomic(vpath, verified, indent=None)
-        self._maps = maps
+        self._maps, self._crcs = maps, crcs
         self._offsets = np.r_[0, np.cumsum(sizes)].astype(np.int64)
 
     def get(self, rows) -> np.ndarray:
-        """uint8 (len(rows), 3, H, W) copies of the cached images."""
+        """uint8 (len(rows), 3, H, W) copies of the cached images, each checked against its CRC32."""
         if self._maps is None:
             self._open()
         rows = np.asarray(rows, dtype=np.int64)
         shard = np.searchsorted(self._offsets, rows, side="right") - 1
         out = np.empty((len(rows), 3, self.image_h, self.image_w), np.uint8)
         for i, (s, r) in enumerate(zip(shard, rows)):
-            out[i] = self._maps[s][r - self._offsets[s]]
+            j = r - self._offsets[s]
+            out[i] = self._maps[s][j]
+            if zlib.crc32(out[i]) != self._crcs[s][j]:
+                name = self.read_manifest()["shards"][s]["file"]
+                raise VLPError(f"image cache shard {self.root / name}: image {int(j)} (row {int(r)}) does not match "
+                               f"its CRC32 in the manifest (bytes changed on disk); {self._fix()}")
         return out
 
     def __getstate__(self):  # DataLoader workers reopen the memory maps themselves
         d = dict(self.__dict__)
-        d["_maps"] = None
+        d["_maps"] = d["_crcs"] = None
         return d
