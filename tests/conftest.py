@@ -14,20 +14,6 @@ import pytest
 SYNTH_VERSION = "v1.0-synth"
 
 
-@pytest.fixture(autouse=True, scope="session")
-def _private_state_dir(tmp_path_factory):
-    """`sql` remembers verified shards in $VLP_STATE_DIR: a private one per test session, not ~/.cache."""
-    import os
-
-    old = os.environ.get("VLP_STATE_DIR")
-    os.environ["VLP_STATE_DIR"] = str(tmp_path_factory.mktemp("vlp_state"))
-    yield
-    if old is None:
-        os.environ.pop("VLP_STATE_DIR", None)
-    else:
-        os.environ["VLP_STATE_DIR"] = old
-
-
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory):
     from data.synth import generate

@@ -480,5 +480,7 @@ def test_a_damaged_results_file_is_refused_by_sql_results(world, tmp_path, capsy
     flip(res, column_offset(res, "l2"))
     assert cli.main(q) == 2
     one_error_line(capsys, str(res), "damaged Parquet file", "rerun the evaluation")  # a page's CRC, or its header
-    assert cli.main(q[:-1] + ["--no-verify", q[-1]]) == 0  # the opt-out reads it, with a warning
-    assert "were not verified (--no-verify)" in capsys.readouterr().err
+    # the opt-out hands the bytes to DuckDB as they are, with a warning (its answer depends on where they changed)
+    assert cli.main(q[:-1] + ["--no-verify", q[-1]]) in (0, 2)
+    err = capsys.readouterr().err
+    assert "were not verified (--no-verify)" in err and "Traceback" not in err
