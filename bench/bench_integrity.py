@@ -57,10 +57,11 @@ def pairs(rounds: int, a, b) -> tuple[float, float]:
     return statistics.median(ta), statistics.median(tb)
 
 
-def row(name: str, checked: float, unchecked: float, unit: str = "ms") -> None:
-    k = 1e3 if unit == "ms" else 1.0
-    ratio = checked / unchecked if unchecked > 0 else float("nan")
-    print(f"  {name:<44} {checked * k:>10.3f} {unchecked * k:>10.3f}   {ratio:6.3f}x")
+def row(name: str, checked: float, unchecked: float | None) -> None:
+    if unchecked is None:
+        print(f"  {name:<44} {checked * 1e3:>10.3f} {'-':>10}")
+        return
+    print(f"  {name:<44} {checked * 1e3:>10.3f} {unchecked * 1e3:>10.3f}   {checked / unchecked:6.3f}x")
 
 
 def main() -> None:
@@ -122,7 +123,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
 
     rc, ru = pairs(args.rounds, read_checked, read_raw)
     print(f"train start (once per process): {len(files)} files, {sizes / 2**20:.1f} MiB")
-    row("sha256 of the 4 tables + prompts.parquet", t_sha, 0.0)
+    row("sha256 of the 4 tables + prompts.parquet", t_sha, None)
     row("read the 4 tables: page CRCs on vs off", rc, ru)
 
     # ---- train step vs the per-step CRCs of the image cache
@@ -175,14 +176,26 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     row("image-cache read of a batch: CRC32 vs copy", gc, gu)
     print(f"  -> per-step integrity work: {t_crc * 1e3:.3f} ms of CRC32 = {100 * t_crc / t_step:.3f} % of the step "
           f"(read with CRCs minus the copy alone: {100 * (gc - gu) / t_step:.3f} %); train start once: "
-          f"{t_sha * 1e3:.0f} ms sha256 = {t_sha / t_step:.2f} steps")
+          f"{t_sha * 1e3:.0f} ms sha256 = {100 * t_sha / t_step:.2f} % of one step")
 
-    # ---- sql over every view
-    print("sql over every view (run_query, in process; verified: the files each query names):")
+    # ---- sql over every view (results: one evaluation's per-sample file of the size `evaluate` writes)
+    import logging
+
+    import pyarrow as pa
+
+    logging.getLogger("vlp").setLevel(logging.ERROR)  # the --no-verify warning of every unchecked query
+    res_dir = Path(tempfile.mkdtemp(prefix="bench-integrity-results-"))
+    n = len(ds) * 6
+    fileio.write_parquet(res_dir / "eval-val.samples.parquet", pa.table({
+        "run": ["bench"] * n, "split": ["val"] * n, "protocol": ["stp3"] * n, "sample_token": [f"s{i // 6}" for i in range(n)],
+        "step": pa.array(np.tile(np.arange(6), len(ds)), pa.int32()), "t_s": pa.array(np.tile(np.arange(1, 7) * 0.5, len(ds)), pa.float32()),
+        "l2": pa.array(rng.random(n), pa.float32()), "col": rng.random(n) < 0.01}))
+    print(f"sql over every view (run_query, in process; verified: the files each query names; results: {n:,} rows):")
     tot_c = tot_u = 0.0
     for v in VIEWS:
         for q in (f"SELECT count(*) FROM {v}", f"SELECT * FROM {v}"):
-            c, u = pairs(args.rounds, lambda q=q: run_query(work, q), lambda q=q: run_query(work, q, verify=False))
+            c, u = pairs(args.rounds, lambda q=q: run_query(work, q, results=(res_dir,)),
+                         lambda q=q: run_query(work, q, verify=False, results=(res_dir,)))
             tot_c, tot_u = tot_c + c, tot_u + u
             row(q, c, u)
     row("all 14 queries", tot_c, tot_u)
@@ -195,9 +208,6 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
         meta = dict(load_bank_file(new).manifest, format=1)
         meta.pop("arrays_sha256")
         _write_safetensors(old, bank_arrays(bank), {"vlp_bank": json.dumps(meta, sort_keys=True)})
-        import logging
-
-        logging.getLogger("vlp").setLevel(logging.ERROR)  # the format-1 warning, once per load
         print(f"bank load ({bank.emb.shape[0]:,} x {bank.dim} rows, {new.stat().st_size / 2**20:.1f} MiB file):")
         row("load_bank_file: format 2 (sha256) vs format 1", *pairs(args.rounds, lambda: load_bank_file(new),
                                                                       lambda: load_bank_file(old)))
@@ -208,6 +218,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
         import shutil
 
         shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(res_dir, ignore_errors=True)
     print(f"load average at the end: {', '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 

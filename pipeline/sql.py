@@ -218,7 +218,7 @@ def _select_list(path: Path) -> str:
     try:
         schema = read_parquet_schema(path)
     except Exception as e:  # noqa: BLE001 - any unreadable footer
-        raise VLPError(f"{path}: unreadable Parquet file ({e})") from None
+        raise VLPError(f"{path}: unreadable Parquet file ({(str(e).strip().splitlines() or [type(e).__name__])[0]})") from None
     cols = []
     for f in schema:
         name = '"' + f.name.replace('"', '""') + '"'
