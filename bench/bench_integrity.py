@@ -88,7 +88,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
 
     from vlp.core import fileio
     from vlp.core.bank import TextBank, load_bank_file
-    from vlp.core.bank_file import _write_safetensors, bank_arrays, save_bank_file
+    from vlp.core.bank_file import write_safetensors, bank_arrays, save_bank_file
     from vlp.model import config as C
     from vlp.model.data import DrivingDataset, collate
     from vlp.train.train import TrainModule, make_adamw
@@ -159,8 +159,9 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
     if getattr(ds, "hist_idx", None) is not None and cfg.model.history:
         rows = np.concatenate([rows] + [ds.image_rows[int(h)].ravel() for i in idx[:bs] for h in ds.hist_idx[int(i)]])
     n_img = len(rows)
-    cache.get(rows[:1])  # opened
-    maps, offs = cache._maps, cache._offsets
+    shards = cache.read_manifest()["shards"]  # the same memory-mapped shards, read without the CRCs
+    maps = [np.load(cache.root / sh["file"], mmap_mode="r") for sh in shards]
+    offs = np.r_[0, np.cumsum([sh["rows"] for sh in shards])].astype(np.int64)
 
     def copy_only():
         shard = np.searchsorted(offs, rows, side="right") - 1
@@ -207,7 +208,7 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
         save_bank_file(bank, new, {"lm": args.lm, "variant": "full", "split": "all"})
         meta = dict(load_bank_file(new).manifest, format=1)
         meta.pop("arrays_sha256")
-        _write_safetensors(old, bank_arrays(bank), {"vlp_bank": json.dumps(meta, sort_keys=True)})
+        write_safetensors(old, bank_arrays(bank), {"vlp_bank": json.dumps(meta, sort_keys=True)})
         print(f"bank load ({bank.emb.shape[0]:,} x {bank.dim} rows, {new.stat().st_size / 2**20:.1f} MiB file):")
         row("load_bank_file: format 2 (sha256) vs format 1", *pairs(args.rounds, lambda: load_bank_file(new),
                                                                       lambda: load_bank_file(old)))

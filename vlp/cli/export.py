@@ -16,7 +16,6 @@ from vlp.core.errors import VLPError
 from vlp.core.fileio import read_parquet, read_parquet_schema
 from vlp.core.log import get_logger
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest, verify_listed_file
-from data.tables import load_table
 
 
 def add_arguments(parser) -> None:
@@ -34,6 +33,7 @@ def split_keys(work: Path, variant: str, split: str):
     import numpy as np
     import pyarrow.compute as pc
 
+    from data.tables import load_table
     from vlp.model.data import resolve_samples
 
     samples_path = work / "tables" / "samples.parquet"
