@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 
 from vlp.core.errors import VLPError
-from vlp.eval.choices import PROTOCOLS
+from vlp.eval.choices import L2_PROTOCOLS
 from vlp.model.config import REGIMES, option_ranges
 
 # the options handed to every `train` run take the config fields' ranges (vlp/model/config.py RANGES)
@@ -59,7 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
     p.add_argument("--max-steps", type=int, help="stop each training after N steps")
     p.add_argument("--batch-size", type=int)
-    p.add_argument("--protocol", choices=PROTOCOLS, default="stp3",
+    p.add_argument("--protocol", choices=L2_PROTOCOLS, default="stp3",
                    help="evaluation protocol of every run (cli.py evaluate --protocol); default stp3")
     p.add_argument("--regime", choices=list(REGIMES),
                    help="the model's inputs for every run (default: the preset's, camera+ego); part of the runs' keys")

@@ -1,1 +1,1 @@
-"""Evaluation: planning metrics, curb and occupancy checks, reference baselines, plots and intervals."""
+"""Evaluation: planning metrics, curb and occupancy checks, reference baselines, plots and intervals; NAVSIM's PDM score (`pdms`)."""

@@ -20,7 +20,7 @@ import numpy as np
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger
 from vlp.core.fileio import atomic_path, write_json_atomic, write_parquet_atomic
-from vlp.eval.choices import BASELINES, PROTOCOLS
+from vlp.eval.choices import BASELINES, PDMS_BASELINES, PROTOCOLS
 from vlp.eval.report import align_columns
 from data.tables import load_table as _load
 from vlp.model.data import resolve_samples
@@ -43,7 +43,7 @@ from vlp.eval.curb import boundary_segments, curb_crossings
 from vlp.eval.vad_metric import NUSCENES_V1_CATEGORIES, VADConfig, VAD_CATEGORY_INDEX, vad_planning_arrays
 from vlp.eval.occupancy import (agent_occupancy, best_thresholds, format_occupancy, format_perception, occupancy_metrics,
                                 perception_beside_prior)
-from vlp.eval import baselines, plots
+from vlp.eval import baselines, pdms, plots
 from vlp.model.config import from_dict, regime_of
 from vlp.train.infer import predict
 
@@ -83,6 +83,7 @@ class EvalConfig:
         """Whether the footprint turns with the planned heading under this protocol."""
         return self.protocol != "vad" if self.rotate_footprint is None else bool(self.rotate_footprint)
     plots: int = 6  # BEV pictures of this many samples (0: write no PNGs)
+    ego_centre_x: float | None = None  # pdms only: footprint centre ahead of the ego pose (None: vlp.contracts')
 
 
 # --------------------------------------------------------------------------- tables
@@ -138,14 +139,17 @@ def _as_columns(table, names) -> dict:
 
 
 def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConfig(), split: str = "",
-                         lanes=None) -> dict:
+                         lanes=None, dataroot=None) -> dict:
     """Result dict for a predict-style dict. Keeps per-sample arrays under `"_arrays"` (not saved).
 
-    `lanes` (the lanes table) gives the curb collision rate; without it that metric is n/a."""
+    `lanes` (the lanes table) gives the curb collision rate; without it that metric is n/a. `protocol="pdms"`
+    returns `vlp.eval.pdms.evaluate_pdms`'s result instead (maps read from `dataroot`)."""
     if cfg.protocol not in PROTOCOLS:
         raise VLPError(f"unknown protocol {cfg.protocol!r}; one of {', '.join(PROTOCOLS)}")
     if cfg.protocol == "vad" and cfg.rotate_footprint:
         raise VLPError("--rotate-footprint does not apply to --protocol vad (VAD's footprint is axis-aligned)")
+    if cfg.protocol == "pdms":
+        return _evaluate_pdms(pred, samples, agents, cfg, split, dataroot)
     rotated = cfg.rotated
     tokens = [str(t) for t in pred["sample_token"]]
     traj = np.asarray(pred["traj"], dtype=np.float64)
@@ -245,9 +249,23 @@ def scene_dependent_result(res: dict, aggregation: str) -> dict:
     return out
 
 
+def _evaluate_pdms(pred, samples, agents, cfg: EvalConfig, split: str, dataroot) -> dict:
+    if cfg.rotate_footprint is not None:
+        raise VLPError("--rotate-footprint / --no-rotate-footprint do not apply to --protocol pdms (the simulated "
+                       "footprint always follows the tracked heading)")
+    if not dataroot:
+        raise VLPError("--protocol pdms needs the dataroot (its map expansion: drivable area and lanes); pass --dataroot")
+    pcfg = pdms.PDMSConfig() if cfg.ego_centre_x is None else pdms.PDMSConfig(ego_centre_x=cfg.ego_centre_x)
+    return pdms.evaluate_pdms(pred, samples, agents, dataroot, split, pcfg)
+
+
 def sample_results(result: dict, samples, run: str):
-    """The per-sample, per-step results table (`SAMPLE_RESULT_COLUMNS`) of an evaluation result."""
+    """The per-sample, per-step results table (`SAMPLE_RESULT_COLUMNS`) of an evaluation result
+    (`protocol: "pdms"`: one row per sample, `vlp.eval.pdms.SAMPLE_COLUMNS`)."""
     import pyarrow as pa
+
+    if result.get("protocol") == "pdms":
+        return pdms.sample_results(result, samples, run)
 
     arr = result["_arrays"]
     N, T = arr["l2"].shape
@@ -318,6 +336,8 @@ def _fmt_params(n) -> str:
 
 def format_table(rows: list[tuple[str, dict]]) -> str:
     """An aligned text table: one line per (name, result); IoU per class below when present."""
+    if rows and rows[0][1].get("protocol") == "pdms":
+        return pdms.format_table(rows)
     keys = ("1s", "2s", "3s", "avg")
     head = ["", *(f"L2 {k}" for k in keys), *(f"Col% {k}" for k in keys), *(f"Curb% {k}" for k in keys),
             "params", "ms/sample", "n"]
@@ -390,7 +410,8 @@ def eval_stem(split: str, cfg: EvalConfig, checkpoint: str | None = None) -> str
     stem>` when a given checkpoint (not the run's final one by default) was evaluated; split specs slugged."""
     proto = f"-{cfg.protocol}" if cfg.protocol != "stp3" else ""
     tag = f"-{_slug(Path(checkpoint).stem, 'checkpoint')}" if checkpoint else ""
-    return f"eval-{_slug(split, 'split')}" + proto + ("-axis-aligned" if cfg.protocol != "vad" and not cfg.rotated else "") + tag
+    cx = f"-cx{cfg.ego_centre_x:g}" if cfg.protocol == "pdms" and cfg.ego_centre_x is not None else ""
+    return f"eval-{_slug(split, 'split')}" + proto + cx + ("-axis-aligned" if cfg.protocol != "vad" and not cfg.rotated else "") + tag
 
 
 def samples_path(json_path) -> Path:
@@ -408,7 +429,7 @@ def load_result(path) -> tuple[str, dict]:
         data = json.loads(p.read_text())
     except json.JSONDecodeError as e:
         raise VLPError(f"{p} is not valid JSON: {e}") from None
-    for key in ("L2", "col", "per_step"):
+    for key in (("pdms",) if data.get("protocol") == "pdms" else ("L2", "col", "per_step")):
         if key not in data:
             raise VLPError(f"{p} is not an eval result (no field {key!r})")
     return data.get("name") or p.parent.name, data
@@ -423,7 +444,7 @@ def write_outputs(out_dir, name: str, split: str, result: dict, samples, agents,
     pub["name"] = name
     files = {"samples": str(samples_path(out_dir / f"{stem}.json"))}
     write_parquet_atomic(files["samples"], sample_results(result, samples, result.get("_run_id", name)))
-    if cfg.plots > 0:
+    if cfg.plots > 0 and cfg.protocol != "pdms":  # the plots show L2 / collision
         pdir = out_dir / "plots"
         files["horizon_png"] = str(pdir / f"{stem}-horizon.png")
         plots.plot_horizon([(name, pub), *compare], files["horizon_png"], title=f"{name} on {split}")
@@ -556,8 +577,13 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
         pred["occ_thresholds"] = best_thresholds(tr["occ_prob"], tr["occ_gt"]).tolist()
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
     lanes = table_or_none(work, "lanes")
-    result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
-    if pred.get("occ_prob") is not None and pred["occ_prob"].shape[1] >= 2:
+    if cfg.protocol == "pdms":
+        if references:
+            raise VLPError("--references compares L2 / collision rows; it does not go with --protocol pdms (evaluate "
+                           "the baselines with --protocol pdms and pass them to --compare)")
+        dataroot = pdms.dataroot_for(work, dataroot or config.get("data", {}).get("dataroot"))
+    result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes, dataroot=dataroot)
+    if cfg.protocol != "pdms" and pred.get("occ_prob") is not None and pred["occ_prob"].shape[1] >= 2:
         result["perception"] = _perception(pred, samples, agents, config, train_split)
     tag = Path(checkpoint).stem if checkpoint else None
     result["_run_id"] = run_id(run_dir) + (f"@{tag}" if tag else "")
@@ -580,15 +606,18 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
 
 
 BASELINE_REGIMES = {"const-vel": "ego status only", "const-vel-yaw": "ego status only",
-                    "ego-mlp": "ego status + command", "ego-mlp-full": "every camera+ego ego input, no images"}
+                    "ego-mlp": "ego status + command", "ego-mlp-full": "every camera+ego ego input, no images",
+                    "gt": "ground truth (privileged)", "pdm-ref": "privileged map, route and object futures"}
 
 
 def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = "train",
                       cfg: EvalConfig = EvalConfig(), mlp_cfg=None, compare: list[tuple[str, dict]] = (),
-                      command: str = "gt-future") -> dict:
-    """Fit (ego-mlp) and evaluate a reference baseline; writes into `out` (default WORK/baselines/<name>)."""
-    if name not in BASELINES:
-        raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(BASELINES)}")
+                      command: str = "gt-future", dataroot=None) -> dict:
+    """Fit (ego-mlp) and evaluate a reference baseline; writes into `out` (default WORK/baselines/<name>).
+    `gt` (the GT future) and `pdm-ref` (the PDM score's reference planner) come from `vlp.eval.pdms`;
+    `dataroot` (default: the tables manifest's) is read by `pdm-ref` and `protocol="pdms"`."""
+    if name not in BASELINES + PDMS_BASELINES:
+        raise VLPError(f"unknown baseline {name!r}; baselines: {', '.join(BASELINES + PDMS_BASELINES)}")
     mlp_cfg = mlp_cfg or baselines.EgoMLPConfig()
     out = Path(out) if out else Path(work) / "baselines" / name
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
@@ -597,7 +626,14 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
     if train_rows is not None and len(np.intersect1d(train_rows, eval_rows)):
         log.warning(f"train split {train_split!r} and eval split {split!r} share "
                     f"{len(np.intersect1d(train_rows, eval_rows))} samples")
-    pred, model = baselines.baseline_predict(name, samples, train_rows, eval_rows, mlp_cfg, progress=True, command=command)
+    if cfg.protocol == "pdms" or name == "pdm-ref":
+        dataroot = pdms.dataroot_for(work, dataroot)
+    if name in PDMS_BASELINES:
+        pcfg = pdms.PDMSConfig() if cfg.ego_centre_x is None else pdms.PDMSConfig(ego_centre_x=cfg.ego_centre_x)
+        pred, model = pdms.baseline_predict(name, samples, agents, eval_rows, dataroot, pcfg), None
+    else:
+        pred, model = baselines.baseline_predict(name, samples, train_rows, eval_rows, mlp_cfg, progress=True,
+                                                 command=command)
     config = {"baseline": name, "work": str(work), "train_split": train_split if model else None, "command": command,
               "ego_mlp": asdict(mlp_cfg) if model else None, "train_info": model.info if model else None}
     write_json_atomic(out / "config.json", config)
@@ -607,7 +643,7 @@ def evaluate_baseline(name: str, work, split: str, out=None, train_split: str = 
         with atomic_path(out / "model.pt") as tmp:
             torch.save(model.state(), tmp)
     lanes = table_or_none(work, "lanes")
-    result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
+    result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes, dataroot=dataroot)
     result["baseline"] = name
     result["regime"] = BASELINE_REGIMES[name]  # no camera: the reference baselines read past-only ego inputs
     result["command"] = command if name in baselines.MLP_BASELINES else "none"
