@@ -682,7 +682,7 @@ def build_scenes(samples, agents, tokens, gt: np.ndarray, maps: dict, n_waypoint
     n_steps = n_waypoints * 5 + max(cfg.ttc_steps) + 1
     a_tok = table_column(agents, "sample_token").astype(str)
     want = {t: i for i, t in enumerate(tokens)}
-    a_row = np.array([want.get(t, -1) for t in a_tok])
+    a_row = np.array([want.get(t, -1) for t in a_tok], dtype=np.int64)
     ax0, ay0 = table_column(agents, "x").astype(np.float64), table_column(agents, "y").astype(np.float64)
     sel = np.flatnonzero((a_row >= 0) & (np.hypot(ax0, ay0) <= cfg.agent_radius))
     sel = sel[np.argsort(a_row[sel], kind="stable")]
