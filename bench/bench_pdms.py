@@ -21,7 +21,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from data.tables import load_table  # noqa: E402
 from vlp.eval import pdms  # noqa: E402
+from vlp.eval.baselines import const_velocity  # noqa: E402
+from vlp.eval.metrics import _column  # noqa: E402
+from vlp.model.data import resolve_samples  # noqa: E402
 
 
 def cpu_name() -> str:
@@ -40,11 +44,6 @@ def main() -> None:
     ap.add_argument("--planner", choices=("const-vel", "gt"), default="const-vel")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-
-    from data.tables import load_table
-    from vlp.baselines import const_velocity
-    from vlp.data import resolve_samples
-    from vlp.metrics import _column
 
     samples, agents = load_table(args.work, "samples"), load_table(args.work, "agents")
     rows = resolve_samples(samples, args.split)
