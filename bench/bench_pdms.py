@@ -73,7 +73,7 @@ def main() -> None:
     total = t_maps + t_scenes + t_score
     print(f"PDM score, planner {args.planner}, split {args.split}: {len(keep)} samples scored "
           f"({len(tokens) - len(keep)} without a full GT future excluded), {len(maps)} maps")
-    print(f"CPU: {cpu_name()}, {os.cpu_count()} cores visible; threads: numpy default")
+    print(f"CPU: {cpu_name()}, {os.cpu_count()} cores visible; load average {os.getloadavg()[0]:.1f} (shared machine?)")
     print(f"{'stage':<44} {'s':>8} {'ms/sample':>10}")
     for name, t in (("maps (drivable union, lanes, centrelines)", t_maps), ("scenes (objects at 10 Hz, routes)", t_scenes),
                     (f"pdm_scores (median of {len(times)}: reference + plan)", t_score), ("total", total)):

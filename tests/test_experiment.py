@@ -1,6 +1,7 @@
 """Experiment runner: the rows of each experiment, aggregation over seeds, resumability."""
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -309,3 +310,39 @@ def test_a_run_that_another_process_is_training_is_waited_for_said_and_then_read
             logger.setLevel(old)
     assert res["L2"]["avg"] == 1.0
     assert any("is being trained by another process; waiting for it" in m for m in said)
+
+
+def test_pdms_columns_come_from_each_runs_pdms_evaluation(tmp_path, monkeypatch):
+    setup = X.Setup(dataroot=tmp_path / "d", work=tmp_path / "w", out=tmp_path / "o", seeds=(0,), pdms=True)
+    rows = X.plan_rows("planning", setup)[:2]
+    calls = []
+
+    def fake_cli(argv, log, threads=0):
+        calls.append(argv)
+        if argv[0] != "evaluate":
+            return
+        run_dir = Path(argv[argv.index("--run") + 1])
+        score = 0.8
+        if argv[argv.index("--protocol") + 1] == "pdms":
+            (run_dir / "eval-val-pdms.json").write_text(json.dumps(
+                {"protocol": "pdms", "pdms": {"PDMS": score, "NC": 1.0, "DAC": 1.0, "TTC": 1.0, "EP": score, "C": 1.0}}))
+        else:
+            (run_dir / "eval-val.json").write_text(json.dumps(_res(1.0, 0.1)))
+            (run_dir / "eval-val.samples.parquet").write_bytes(b"x")
+
+    monkeypatch.setattr(X, "_cli", fake_cli)
+    results = {}
+    for r in rows:
+        d = X.run_dir_for(r, 0, setup)
+        (d / "checkpoints").mkdir(parents=True)
+        (d / "checkpoints" / "last.pt").write_bytes(b"x")
+        res = X.run_one(r, 0, setup)
+        res.pop("_samples_file")  # a stand-in file: no paired intervals here
+        results[r.name] = [res]
+    assert sum("pdms" in c for c in calls) == 2  # one PDM-score evaluation per run
+    s = X.summarise("planning", rows, results, setup, X.PDMS_METRICS)
+    vals = [e["metrics"]["PDMS %"]["mean"] for e in s["rows"]]
+    assert vals == [pytest.approx(80.0)] * 2 and s["rows"][0]["metrics"]["DAC %"]["mean"] == 100.0
+    assert "PDMS %" in X.markdown(s, setup, 1.0)
+    calls.clear()
+    assert X.run_one(rows[0], 0, setup)["_pdms"]["pdms"]["NC"] == 100.0 and calls == []  # not evaluated again

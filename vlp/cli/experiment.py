@@ -61,6 +61,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--protocol", choices=L2_PROTOCOLS, default="stp3",
                    help="evaluation protocol of every run (cli.py evaluate --protocol); default stp3")
+    p.add_argument("--pdms", action="store_true",
+                   help="also score every run with NAVSIM's PDM score (evaluate --protocol pdms): PDMS, NC, DAC, "
+                        "TTC, EP and C columns (not for long-tail)")
     p.add_argument("--regime", choices=list(REGIMES),
                    help="the model's inputs for every run (default: the preset's, camera+ego); part of the runs' keys")
     p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
@@ -85,7 +88,7 @@ def run(args) -> int:
     setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=Path(args.out), lm=args.lm,
                   seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
                   batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
-                  jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()))
+                  pdms=args.pdms, jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()))
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1
         setup.out = setup.out / "quick"

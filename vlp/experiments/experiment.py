@@ -103,6 +103,7 @@ class Setup:
     batch_size: int | None = None
     set_items: list = field(default_factory=list)
     protocol: str = "stp3"
+    pdms: bool = False  # also `evaluate --protocol pdms` every run: PDMS columns (PDMS_METRICS)
     jobs: int = 1  # (row, seed) runs side by side
     rows: tuple = ()  # a subset of the experiment's rows by name (empty: all)
 
@@ -204,9 +205,27 @@ def run_reference(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
 
 
 def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
-    """Train (or resume) and evaluate one (row, seed); return the eval result."""
-    if row.reference:
-        return run_reference(row, seed, setup, threads)
+    """Train (or resume) and evaluate one (row, seed); return the eval result (with `setup.pdms`, the PDM
+    score's result under `_pdms`, in %)."""
+    res = run_reference(row, seed, setup, threads) if row.reference else _run_one(row, seed, setup, threads)
+    if setup.pdms:
+        run_dir = run_dir_for(row, seed, setup)
+        path = run_dir / eval_name(row.eval_split, "pdms")
+        if not path.exists():
+            if row.reference:
+                argv = ["evaluate", "--baseline", row.reference, "--work", str(setup.work), "--dataroot",
+                        str(setup.dataroot), "--split", row.eval_split, "--train-split", row.train_split, "--seed",
+                        str(seed), "--protocol", "pdms", "--plots", "0", "--out", str(run_dir)]
+            else:
+                argv = ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", "pdms"]
+            run_cli(argv, run_dir.parent / f"seed-{seed}.log", threads)
+        pd = json.loads(path.read_text())
+        pd["pdms"] = {k: None if v is None else 100.0 * v for k, v in (pd.get("pdms") or {}).items()}
+        res["_pdms"] = pd
+    return res
+
+
+def _run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
     run_dir = run_dir_for(row, seed, setup)
     eval_path = run_dir / eval_name(row.eval_split, setup.protocol)
     if _evaluated(eval_path, run_dir):
@@ -272,6 +291,7 @@ METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3
            ("Col% avg", ("col", "avg")),
            ("Curb% 1s", ("curb", "1s")), ("Curb% 2s", ("curb", "2s")), ("Curb% 3s", ("curb", "3s")),
            ("L2 avg scene-dep.", ("scene_dependent", "L2", "avg")), ("Col% avg scene-dep.", ("scene_dependent", "col", "avg"))]
+PDMS_METRICS = [(f"{k} %", ("_pdms", "pdms", k)) for k in ("PDMS", "NC", "DAC", "TTC", "EP", "C")]  # Setup.pdms
 INTERVAL_METRICS = ("L2 avg", "Col% avg", "Curb% avg")  # paired scene-bootstrap intervals (vlp/eval/stats.py)
 
 
@@ -542,6 +562,8 @@ def run_experiment(name: str, setup: Setup) -> Path:
         if name == "planning":
             extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian", "divider")] + [
                 ("params", ("n_params",)), ("ms/sample", ("latency_ms",))]
+    if setup.pdms and name != "long-tail":
+        extra = list(extra) + PDMS_METRICS
     summary = summarise(name, rows, results, setup, extra)
     run_s = 0.0
     for r, e in zip(rows, summary["rows"]):
