@@ -266,3 +266,14 @@ def test_pdms_needs_a_map_and_refuses_a_rotated_footprint(work, tmp_path, capsys
                      "--dataroot", str(tmp_path)]) == 2
     assert "map expansion" in capsys.readouterr().err
     assert cli.main(["evaluate", "--baseline", "gt", "--work", str(work), "--split", "val", "--ego-centre-x", "0"]) == 2
+
+
+def test_arcline_paths_are_discretised_as_the_devkit_turns():
+    """Real nuScenes centrelines are arcs: a quarter circle left of radius 10, then 5 m straight, then right."""
+    arc = {"start_pose": [0.0, 0.0, 0.0], "shape": "LSR", "radius": 10.0,
+           "segment_length": [np.pi / 2 * 10.0, 5.0, np.pi / 2 * 10.0]}
+    pts = pdms._arcline_points([arc], 0.5)
+    quarter = np.argmin(np.hypot(pts[:, 0] - 10.0, pts[:, 1] - 10.0))
+    assert pts[quarter, :2] == pytest.approx([10.0, 10.0], abs=1e-6) and pts[quarter, 2] == pytest.approx(np.pi / 2)
+    assert pts[-1] == pytest.approx([20.0, 25.0, 0.0], abs=1e-6)  # up 5 m, then a quarter circle right
+    assert np.hypot(*np.diff(pts[:, :2], axis=0).T).max() <= 0.5 + 1e-9
