@@ -45,6 +45,7 @@ MINIMUM: dict[str, float] = {
     "--batch-size": 1, "--batch-tokens": 1, "--commit-every": 1, "--epochs": 1, "--jobs": 1,
     "--limit": 0, "--plots": 0, "--scenes": 1, "--seed": 0, "--seeds": 1,
     "--threads": 1, "--timeout": 0.001, "--dim": 1, "--val-scenes": 0,
+    "--ego-centre-x": 0,
 }
 
 

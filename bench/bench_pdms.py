@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from data.tables import load_table  # noqa: E402
 from vlp.eval import pdms  # noqa: E402
 from vlp.eval.baselines import const_velocity  # noqa: E402
-from vlp.eval.metrics import _column  # noqa: E402
+from vlp.eval.metrics import table_column  # noqa: E402
 from vlp.model.data import resolve_samples  # noqa: E402
 
 
@@ -47,15 +47,15 @@ def main() -> None:
 
     samples, agents = load_table(args.work, "samples"), load_table(args.work, "agents")
     rows = resolve_samples(samples, args.split)
-    tokens = _column(samples, "sample_token").astype(str)[rows].tolist()
+    tokens = table_column(samples, "sample_token").astype(str)[rows].tolist()
     dataroot = pdms.dataroot_for(args.work, args.dataroot)
     cfg = pdms.PDMSConfig()
 
     t0 = time.perf_counter()
-    locs = _column(samples, "location").astype(str)[rows]
+    locs = table_column(samples, "location").astype(str)[rows]
     maps = pdms.load_maps(dataroot, locs, cfg)
     t_maps = time.perf_counter() - t0
-    _, gt, full = pdms._evaluated_rows(samples, tokens)
+    _, gt, full = pdms.gt_futures(samples, tokens)
     keep = np.flatnonzero(full)
     t0 = time.perf_counter()
     scn = pdms.build_scenes(samples, agents, [tokens[i] for i in keep], gt[keep], maps, 6, cfg)
@@ -63,7 +63,7 @@ def main() -> None:
     if args.planner == "gt":
         traj = gt[keep]
     else:
-        traj = const_velocity(np.nan_to_num(_column(samples, "ego_status", (6,)).astype(np.float64)[rows][keep]))
+        traj = const_velocity(np.nan_to_num(table_column(samples, "ego_status", (6,)).astype(np.float64)[rows][keep]))
     times = []
     for _ in range(max(1, args.repeats)):
         t0 = time.perf_counter()

@@ -8,7 +8,10 @@ import pytest
 
 import cli
 from data.nuscenes import MapData
+from data.tables import build_tables, load_table
+from nusc_fixture import NuscFixture
 from vlp.eval import pdms
+from vlp.eval.metrics import table_column
 
 T = 0.5 * np.arange(1, 7)  # waypoint times, s
 LANE_W = 3.5
@@ -225,8 +228,6 @@ def test_the_route_follows_the_lane_the_gt_future_runs_along():
 
 @pytest.fixture(scope="module")
 def work(synth_root_noimg, tmp_path_factory):
-    from data.tables import build_tables
-
     w = tmp_path_factory.mktemp("pdms_work")
     build_tables(synth_root_noimg, None, w, progress=False)
     return w
@@ -277,3 +278,41 @@ def test_arcline_paths_are_discretised_as_the_devkit_turns():
     assert pts[quarter, :2] == pytest.approx([10.0, 10.0], abs=1e-6) and pts[quarter, 2] == pytest.approx(np.pi / 2)
     assert pts[-1] == pytest.approx([20.0, 25.0, 0.0], abs=1e-6)  # up 5 m, then a quarter circle right
     assert np.hypot(*np.diff(pts[:, :2], axis=0).T).max() <= 0.5 + 1e-9
+
+
+def test_pdms_on_a_nuscenes_format_dataroot_without_lane_centrelines(tmp_path, capsys):
+    """build-tables output of a hand-made nuScenes-format dataroot: a road polygon, no lanes or arclines
+    (the route is the GT path itself), a car parked ahead of the ego."""
+    import pyarrow.parquet as pq
+
+    fx = NuscFixture()
+    fx.add_scene("scene-0001", "boston-seaport", poses=[(2.5 * i, 0.0, 0.0) for i in range(10)])
+    val = fx.add_scene("scene-0002", "boston-seaport", poses=[(0.0, 0, 0), (2.5, 0, 0)] + [(5.0, 0, 0)] * 6)
+    fx.add_instance("vehicle.car", [(tok, (15.0, 0.0, 0.0), 0.0) for tok in val], size=(2.0, 4.0, 1.5))
+    fx.splits = {"train": ["scene-0001"], "val": ["scene-0002"]}
+    root, work = fx.write(tmp_path / "root"), tmp_path / "work"
+    build_tables(root, None, work, progress=False)
+    scores = {}
+    for b in ("gt", "const-vel"):
+        assert cli.main(["evaluate", "--baseline", b, "--work", str(work), "--split", "val", "--protocol", "pdms"]) == 0
+        tab = pq.read_table(work / "baselines" / b / "eval-val-pdms.samples.parquet").to_pydict()
+        scores[b] = {k: [v for v, e in zip(tab[k], tab["evaluated"]) if e] for k in ("nc", "dac", "pdms")}
+    assert len(scores["gt"]["nc"]) == 2  # the two keyframes with 6 future keyframes
+    assert scores["gt"]["nc"] == [1.0, 1.0] and scores["gt"]["dac"] == [1.0, 1.0]
+    # sample 1 moves at 5 m/s: constant velocity drives into the parked car (at fault); the GT stops short
+    assert scores["const-vel"]["nc"][1] == 0.0 and scores["const-vel"]["pdms"][1] == 0.0
+
+
+def test_eight_waypoints_are_scored_over_4_s(work):
+    samples, agents = load_table(work, "samples"), load_table(work, "agents")
+    toks = table_column(samples, "sample_token").astype(str)[:12].tolist()
+    gt = np.nan_to_num(table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[:12])
+    step = gt[:, 5] - gt[:, 4]
+    traj8 = np.concatenate([gt, gt[:, 5:6] + step[:, None] * np.array([1.0, 2.0])[None, :, None]], axis=1)
+    res8 = pdms.evaluate_pdms({"sample_token": toks, "traj": traj8}, samples, agents, pdms.dataroot_for(work), "x")
+    res6 = pdms.evaluate_pdms({"sample_token": toks, "traj": gt}, samples, agents, pdms.dataroot_for(work), "x")
+    assert (res8["horizon_s"], res8["n_waypoints"], res6["horizon_s"]) == (4.0, 8, 3.0)
+    ok = res8["_arrays"]["evaluated"]
+    assert ok.any() and (res8["_arrays"]["progress"][ok] >= res6["_arrays"]["progress"][ok] - 0.5).all()
+    with pytest.raises(pdms.VLPError, match="6 or 8"):
+        pdms.evaluate_pdms({"sample_token": toks, "traj": gt[:, :4]}, samples, agents, pdms.dataroot_for(work), "x")

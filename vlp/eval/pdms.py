@@ -42,6 +42,7 @@ from vlp.core.errors import VLPError
 from vlp.eval.baselines import const_velocity
 from vlp.eval.choices import PDMS_BASELINES
 from vlp.eval.metrics import table_column
+from vlp.eval.report import align_columns
 
 # state array columns (NAVSIM's StateIndex)
 X, Y, H, VX, VY, AX, AY, STEER, STEER_RATE, W, WDOT = range(11)
@@ -760,7 +761,7 @@ def _relative_angle(ex, ey, eh, px, py) -> np.ndarray:
     return np.arccos(np.clip((np.cos(eh) * dx + np.sin(eh) * dy) / n, -1.0, 1.0))
 
 
-def _first_blocked(b, k, order, qualifies, n_b):
+def _first_blocked(b, k, order, qualifies):
     """Per (trajectory b, object k) events in `order`: the events that come before the first non-qualifying
     event of their pair (NAVSIM's `collided_track_ids` lists). -> bool mask over the events that count."""
     if not len(b):
@@ -884,7 +885,7 @@ def score(states: np.ndarray, rows: np.ndarray, scn: Scenes, cfg: PDMSConfig = P
         active_front = ~ego_stopped & ~track_stopped & ~behind & front
         lateral = ~ego_stopped & ~track_stopped & ~behind & ~front
         at_fault = stopped_track | active_front | (lateral & (ml | nd))
-        counts = _first_blocked(b, k, t, at_fault, bsz)
+        counts = _first_blocked(b, k, t, at_fault)
         val = np.where(scn.is_agent[n, k], 0.0, 0.5)
         np.minimum.at(nc, b[counts], val[counts])
     # TTC (_calculate_ttc)
@@ -904,7 +905,7 @@ def score(states: np.ndarray, rows: np.ndarray, scn: Scenes, cfg: PDMSConfig = P
         eb.append(b), ek.append(k), eo.append(t * len(cfg.ttc_steps) + j), eq.append(ahead | ((ml | nd | inter) & not_behind))
     if eb:
         b, k, o, q = (np.concatenate(a) for a in (eb, ek, eo, eq))
-        counts = _first_blocked(b, k, o, q, bsz)
+        counts = _first_blocked(b, k, o, q)
         ttc[np.unique(b[counts])] = 0.0
     # EP (raw) and comfort
     s, _ = project_batched(np.stack([cx[:, [0, -1]], cy[:, [0, -1]]], -1), scn.centreline[rows])
@@ -955,7 +956,7 @@ def reference_proposals(scn: Scenes, n_poses: int, cfg: PDMSConfig = PDMSConfig(
         pts = np.stack([scn.ax[lo:hi, :, :st], scn.ay[lo:hi, :, :st]], -1).reshape(hi - lo, -1, 2)
         s_, d_ = project_batched(pts, cl[lo:hi])
         sa[lo:hi], da[lo:hi] = s_.reshape(hi - lo, k, st), d_.reshape(hi - lo, k, st)
-    ia = np.clip(np.searchsorted(arc, sa) , 0, len(arc) - 1)
+    ia = np.clip(np.searchsorted(arc, sa), 0, len(arc) - 1)
     ph = np.take_along_axis(heading, ia.reshape(n, -1), 1).reshape(n, k, st)
     v_along = scn.avx[:, :, :st] * np.cos(ph) + scn.avy[:, :, :st] * np.sin(ph)
     front = cfg.ego_centre_x + cfg.ego_length / 2
@@ -1056,7 +1057,7 @@ def dataroot_for(work, dataroot=None) -> str:
     return str(root)
 
 
-def _evaluated_rows(samples, tokens):
+def gt_futures(samples, tokens):
     """-> (rows into the samples table, GT futures (N, 6, 2), full-future mask (N,))."""
     all_tok = table_column(samples, "sample_token").astype(str)
     index = {t: i for i, t in enumerate(all_tok)}
@@ -1080,7 +1081,7 @@ def scenes_for(samples, agents, tokens, dataroot, n_waypoints: int = 6, cfg: PDM
             if c not in have:
                 raise VLPError(f"{name} table has no column {c!r} (needed by the PDM score; rebuild with "
                                "`cli.py build-tables`)")
-    rows, gt, full = _evaluated_rows(samples, tokens)
+    rows, gt, full = gt_futures(samples, tokens)
     keep = np.flatnonzero(full)
     locs = table_column(samples, "location").astype(str)[rows[keep]]
     maps = load_maps(dataroot, locs, cfg)
@@ -1106,7 +1107,7 @@ def baseline_predict(name: str, samples, agents, eval_rows: np.ndarray, dataroot
         raise VLPError(f"unknown baseline {name!r}")
     tokens = [str(t) for t in table_column(samples, "sample_token").astype(str)[eval_rows]]
     t0 = time.perf_counter()
-    _, gt, full = _evaluated_rows(samples, tokens)
+    _, gt, full = gt_futures(samples, tokens)
     traj = gt.copy()
     if name == "pdm-ref":
         st = table_column(samples, "ego_status", (6,)).astype(np.float64)[eval_rows]
@@ -1207,9 +1208,7 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
         lines.append([name, f(p.get("PDMS")), *(f(p.get(k)) for k in ("NC", "DAC", "TTC", "EP", "C")),
                       f((r.get("reference") or {}).get("PDMS")), f"{r.get('horizon_s', float('nan')):.1f} s",
                       str(r.get("n_evaluated", ""))])
-    widths = [max(len(str(x)) for x in c) for c in zip(head, *lines)]
-    fmt = lambda row: "  ".join(str(x).ljust(wd) if i == 0 else str(x).rjust(wd) for i, (x, wd) in enumerate(zip(row, widths)))
-    table = "\n".join([fmt(head), "  ".join("-" * wd for wd in widths), *(fmt(r) for r in lines)])
+    table = align_columns(head, lines)
     r0 = rows[0][1] if rows else {}
     note = (f"protocol pdms: NAVSIM v1.1's PDM score, non-reactive, over the planner's horizon "
             f"({r0.get('horizon_s', float('nan')):.1f} s at 10 Hz; NAVSIM's is 4 s); PDMS = NC x DAC x (5 TTC + 5 EP "
