@@ -330,7 +330,7 @@ def test_pdms_columns_come_from_each_runs_pdms_evaluation(tmp_path, monkeypatch)
             (run_dir / "eval-val.json").write_text(json.dumps(_res(1.0, 0.1)))
             (run_dir / "eval-val.samples.parquet").write_bytes(b"x")
 
-    monkeypatch.setattr(X, "_cli", fake_cli)
+    monkeypatch.setattr(X, "run_cli", fake_cli)
     results = {}
     for r in rows:
         d = X.run_dir_for(r, 0, setup)

@@ -273,7 +273,7 @@ def test_arcline_paths_are_discretised_as_the_devkit_turns():
     """Real nuScenes centrelines are arcs: a quarter circle left of radius 10, then 5 m straight, then right."""
     arc = {"start_pose": [0.0, 0.0, 0.0], "shape": "LSR", "radius": 10.0,
            "segment_length": [np.pi / 2 * 10.0, 5.0, np.pi / 2 * 10.0]}
-    pts = pdms._arcline_points([arc], 0.5)
+    pts = pdms.arcline_points([arc], 0.5)
     quarter = np.argmin(np.hypot(pts[:, 0] - 10.0, pts[:, 1] - 10.0))
     assert pts[quarter, :2] == pytest.approx([10.0, 10.0], abs=1e-6) and pts[quarter, 2] == pytest.approx(np.pi / 2)
     assert pts[-1] == pytest.approx([20.0, 25.0, 0.0], abs=1e-6)  # up 5 m, then a quarter circle right

@@ -320,7 +320,7 @@ def comfort(states: np.ndarray, dt: float = 0.1) -> np.ndarray:
 # --------------------------------------------------------------------------- the map
 
 
-def _arcline_points(arcs: list, step: float) -> np.ndarray:
+def arcline_points(arcs: list, step: float) -> np.ndarray:
     """A lane's arcline paths (map expansion `arcline_path_3`, devkit `discretize_lane`) -> `(K, 3)` x, y, yaw."""
     out = []
     for arc in arcs:
@@ -398,7 +398,7 @@ class PDMMap:
         arcs = m.layers.get("arcline_path_3") or {}
         conn = m.layers.get("connectivity") or {}
         self.lane_tokens = [t for t, a in arcs.items() if isinstance(a, list) and a]
-        self.lane_pts = [_arcline_points(arcs[t], cfg.lane_step) for t in self.lane_tokens]
+        self.lane_pts = [arcline_points(arcs[t], cfg.lane_step) for t in self.lane_tokens]
         ok = [i for i, p in enumerate(self.lane_pts) if len(p) >= 2]
         self.lane_tokens = [self.lane_tokens[i] for i in ok]
         self.lane_pts = [self.lane_pts[i] for i in ok]
