@@ -316,3 +316,27 @@ def test_eight_waypoints_are_scored_over_4_s(work):
     assert ok.any() and (res8["_arrays"]["progress"][ok] >= res6["_arrays"]["progress"][ok] - 0.5).all()
     with pytest.raises(pdms.VLPError, match="6 or 8"):
         pdms.evaluate_pdms({"sample_token": toks, "traj": gt[:, :4]}, samples, agents, pdms.dataroot_for(work), "x")
+
+
+def test_evaluate_run_protocol_pdms_takes_the_dataroot_from_the_runs_config(work, tmp_path, monkeypatch, capsys):
+    samples = load_table(work, "samples")
+    val = np.flatnonzero(np.array(samples.column("split").to_pylist()) == "val")
+    toks = table_column(samples, "sample_token").astype(str)[val].tolist()
+    gt = np.nan_to_num(table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float32)[val])
+
+    def predict(run_dir, split, dataroot=None, work=None, batch_size=8, checkpoint=None):
+        return {"sample_token": toks, "traj": gt, "n_params": 7, "latency_ms": 1.0}
+
+    monkeypatch.setattr("vlp.eval.evaluate.predict", predict)
+    monkeypatch.setattr("vlp.eval.evaluate.reference_param_count", lambda config: 7)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"data": {"work": str(work), "dataroot": pdms.dataroot_for(work)},
+                                                 "vlp": {"mode": "none"}}))
+    assert cli.main(["evaluate", "--run", str(run), "--split", "val", "--protocol", "pdms"]) == 0
+    res = json.loads((run / "eval-val-pdms.json").read_text())
+    assert res["protocol"] == "pdms" and res["n_evaluated"] > 0 and res["pdms_setup"]["dataroot"] == pdms.dataroot_for(work)
+    direct = pdms.evaluate_pdms({"sample_token": toks, "traj": gt}, samples, load_table(work, "agents"),
+                                pdms.dataroot_for(work), "val")
+    assert res["pdms"] == pytest.approx(direct["pdms"])  # the run's plans, scored as the API scores them
+    assert "eval-val-pdms.json" in capsys.readouterr().out
