@@ -339,4 +339,8 @@ def test_evaluate_run_protocol_pdms_takes_the_dataroot_from_the_runs_config(work
     direct = pdms.evaluate_pdms({"sample_token": toks, "traj": gt}, samples, load_table(work, "agents"),
                                 pdms.dataroot_for(work), "val")
     assert res["pdms"] == pytest.approx(direct["pdms"])  # the run's plans, scored as the API scores them
-    assert "eval-val-pdms.json" in capsys.readouterr().out
+    # the reference rows beside it, through the same PDM score
+    assert {"const-vel", "ego-mlp"} <= set(res["references"])
+    assert 0.0 <= res["references"]["const-vel"]["pdms"]["PDMS"] <= 1.0 and "L2" not in res["references"]["const-vel"]
+    out = capsys.readouterr().out
+    assert "eval-val-pdms.json" in out and "const-vel" in out.split("protocol pdms")[0]

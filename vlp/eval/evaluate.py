@@ -514,10 +514,13 @@ def checkpoint_run_dir(checkpoint) -> Path:
 REFERENCE_KEYS = ("protocol", "rotate_footprint", "L2", "col", "curb", "gt_curb", "per_step", "n_samples", "n_evaluated",
                   "n_excluded_no_full_future", "n_gt_collision_steps", "scene_dependent", "regime", "command",
                   "n_params", "latency_ms")
+PDMS_REFERENCE_KEYS = ("protocol", "rotate_footprint", "pdms", "reference", "progress_m", "horizon_s", "n_waypoints",
+                       "n_samples", "n_evaluated", "n_excluded_no_full_future", "regime", "command", "n_params",
+                       "latency_ms")  # the same, for --protocol pdms
 
 
 def reference_results(samples, agents, lanes, split: str, train_split: str, cfg: EvalConfig, seed: int = 0,
-                      command: str = "gt-future") -> list[tuple[str, dict]]:
+                      command: str = "gt-future", dataroot=None) -> list[tuple[str, dict]]:
     """The reference planners (`vlp.eval.baselines.BASELINES`: const-vel, const-vel-yaw, ego-mlp, ego-mlp-full) on
     `split` through the same metrics, the MLPs fit on `train_split` with `seed`; (name, public result) each.
     A reference the tables cannot feed (a missing column) is skipped with a warning."""
@@ -532,7 +535,7 @@ def reference_results(samples, agents, lanes, split: str, train_split: str, cfg:
         except (VLPError, KeyError) as e:
             log.warning(f"reference {name} skipped: {e}")
             continue
-        res = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes)
+        res = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes, dataroot=dataroot)
         res["regime"] = BASELINE_REGIMES[name]
         res["command"] = command if name in baselines.MLP_BASELINES else "none"
         out.append((name, public(res)))
@@ -578,9 +581,6 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
     lanes = table_or_none(work, "lanes")
     if cfg.protocol == "pdms":
-        if references:
-            raise VLPError("--references compares L2 / collision rows; it does not go with --protocol pdms (evaluate "
-                           "the baselines with --protocol pdms and pass them to --compare)")
         dataroot = pdms.dataroot_for(work, dataroot or config.get("data", {}).get("dataroot"))
     result = evaluate_predictions(pred, samples, agents, cfg, split, lanes=lanes, dataroot=dataroot)
     if cfg.protocol != "pdms" and pred.get("occ_prob") is not None and pred["occ_prob"].shape[1] >= 2:
@@ -599,8 +599,9 @@ def evaluate_run(run_dir, split: str, work=None, dataroot=None, cfg: EvalConfig 
     name = run_dir.name + (f"@{tag}" if tag else "")
     if references:  # the reference rows, same split and metrics: the table shows what the cameras add
         refs = reference_results(samples, agents, lanes, split, train_split, cfg, config.get("train", {}).get("seed", 0),
-                                 result["command"])
-        result["references"] = {n: {k: r.get(k) for k in REFERENCE_KEYS} for n, r in refs}
+                                 result["command"], dataroot=dataroot)
+        keys = PDMS_REFERENCE_KEYS if cfg.protocol == "pdms" else REFERENCE_KEYS
+        result["references"] = {n: {k: r.get(k) for k in keys} for n, r in refs}
         compare = [*compare, *refs]
     return write_outputs(run_dir, name, split, result, samples, agents, work, cfg, compare, lanes, checkpoint=checkpoint)
 
