@@ -57,7 +57,7 @@ def test_the_layout_keeps_gradients_and_refuses_a_wrong_size():
 def pooled_lidar_position(boxes_fl):
     """Mean lidar (x, y) of the cells a box covers, read from the synthetic BEV."""
     bev = LAYOUT.to_bchw(bevformer_query_positions(LAYOUT, bs=1))[0].numpy()  # (2, H, W)
-    m = box_masks(boxes_fl, LAYOUT.grid)[0]
+    m = box_masks(boxes_fl, LAYOUT.grid, frame="fl")[0]
     assert m.sum() >= 4
     return bev[0][m].mean(), bev[1][m].mean(), m
 

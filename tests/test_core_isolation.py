@@ -76,7 +76,7 @@ def test_the_core_runs_with_torch_and_numpy_alone(tmp_path, bank_files):
         bev = layout.to_bchw(embed)  # (B, C, H, W)
         lidar2ego = vlp.lidar2ego_matrix([0.94, 0.0, 1.84], [0.7071068, 0.0, 0.0, -0.7071068])
         boxes = layout.boxes_from_ego(np.r_[vlp.ego_box(), [[10.0, 2.0, 4.5, 1.9, 0.1]]], lidar2ego)
-        masks = torch.as_tensor(vlp.box_masks(boxes, layout.grid))  # (2, H, W)
+        masks = torch.as_tensor(vlp.box_masks(boxes, layout.grid, frame="fl"))  # (2, H, W)
         rows = torch.as_tensor(bank.rows(["alp/ego/full/s1", "alp/fg/full/a1"]))
         alp = vlp.ALPLoss(text_dim=bank.dim, bev_dim=16, gather=True)
         slp = vlp.SLPLoss(text_dim=bank.dim, query_dim=16, gather=True)

@@ -24,6 +24,8 @@ _EXPORTS = {
     # text bank (vlp/core/bank.py, vlp/core/bank_file.py)
     "TextBank": "vlp.core.bank", "sample_negatives": "vlp.core.bank",
     "load_bank_file": "vlp.core.bank", "save_bank_file": "vlp.core.bank_file",
+    # the host's ground truth in the bank file, and the head that turns it into the losses
+    "BankTargets": "vlp.core.targets", "VLPHead": "vlp.core.head", "VLPTargets": "vlp.core.head",
     # BEV grid, GT rasterisation, host layouts
     "BEVGrid": "vlp.core.grid",
     "box_masks": "vlp.core.raster", "polyline_masks": "vlp.core.raster", "polygon_masks": "vlp.core.raster", "ego_box": "vlp.core.raster",

@@ -7,6 +7,7 @@ rows, and provenance (format version, LM id, dim, dtype, variant, split, the sha
 manifest.json). Format: `vlp/core/bank_file.py`. The split selects the prompts of the samples in the
 split's scenes (docs/contracts.md "Split specs"; default `all`). Every shard is checked against
 the manifest while it is read; the file is written atomically (temp file + os.replace).
+`--targets` adds the host's ground truth (vlp/cli/export_targets.py, vlp/core/targets.py).
 """
 from __future__ import annotations
 
@@ -24,6 +25,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--variant", default="full", help="prompt variant (default: full)")
     parser.add_argument("--split", default="all", help="split spec: train, val, city:boston, train&city:boston, ... (default: all)")
     parser.add_argument("--out", required=True, help="the bank file to write: FILE.safetensors or FILE.npz")
+    parser.add_argument("--targets", action="store_true",
+                        help="also write each sample's prompted agents (key, label, ego-frame box), lane polylines and "
+                             "lidar2ego from WORK/tables, so a host looks its ALP targets up from the bank file alone "
+                             "(vlp.VLPHead; bank file format 2)")
 
 
 def split_keys(work: Path, variant: str, split: str):
@@ -62,6 +67,7 @@ def run(args) -> int:
 
     from vlp.core.bank import TextBank
     from vlp.core.bank_file import bank_file_kind, export_metadata, save_bank_file
+    from vlp.cli.export_targets import bank_targets  # numpy, pyarrow: only when the command runs
 
     log = get_logger(__name__)
     out = Path(args.out)
@@ -73,11 +79,14 @@ def run(args) -> int:
     t1 = time.perf_counter()
     meta = export_metadata(bank.manifest, work / "embeddings" / args.lm / "manifest.json", split=args.split,
                            variant=args.variant)
-    save_bank_file(bank, out, meta)
+    targets = bank_targets(work, bank.keys, args.variant) if args.targets else None
+    save_bank_file(bank, out, meta, targets=targets)
     t2 = time.perf_counter()
     log.info("loaded the bank in %.2f s, wrote %s in %.2f s", t1 - t0, out, t2 - t1)
     print(f"wrote {out}: {len(bank.keys)} keys, {len(bank)} rows x {bank.dim} {str(bank.emb.dtype).replace('torch.', '')} "
-          f"(lm {args.lm}, variant {args.variant}, split {args.split}), {out.stat().st_size / 1e6:.1f} MB")
+          f"(lm {args.lm}, variant {args.variant}, split {args.split}), {out.stat().st_size / 1e6:.1f} MB"
+          + ("" if targets is None else f"; targets of {len(targets)} samples: {len(targets.agent_keys)} agents, "
+             f"{len(targets.lane_keys)} lane elements"))
     return 0
 
 

@@ -196,6 +196,7 @@ class TextBank:
         self.work = None if work is None else Path(work)
         self.source = None if source is None else Path(source)
         self._dict: dict[str, int] | None = None  # built on the first small lookup
+        self.targets = None  # a bank file's host ground truth (vlp.core.targets.BankTargets), when exported with it
 
     @classmethod
     def from_file(cls, path, dtype=None, expect_dim: int | None = None) -> "TextBank":
@@ -485,8 +486,10 @@ def load_bank_file(path, dtype=None, expect_dim: int | None = None) -> TextBank:
     """
     import torch
 
-    emb, keys, key_rows, hashes, meta = read_bank_file(path, expect_dim=expect_dim)
+    emb, keys, key_rows, hashes, meta, targets = read_bank_file(path, expect_dim=expect_dim)
     dtype = torch.float32 if dtype is None else dtype
     t = torch.from_numpy(np.ascontiguousarray(emb))  # (M, D)
     t = t.to(dtype) if t.dtype != dtype else t
-    return TextBank(t, keys, key_rows, hashes, meta["lm"], meta["variant"], None, meta, source=Path(path))
+    bank = TextBank(t, keys, key_rows, hashes, meta["lm"], meta["variant"], None, meta, source=Path(path))
+    bank.targets = targets  # format 2 with export-bank --targets; else None
+    return bank

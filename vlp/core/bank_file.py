@@ -21,6 +21,10 @@ sha256 of the arrays (`arrays_sha256()`: each array's name, dtype, shape and lit
 in name order), which `load_bank_file` checks before it uses any value. Format 1 (before the
 checksum) still loads, with a warning that it cannot be verified; re-exporting gives format 2. Rows are per distinct text
 (as in the cache-backed bank), so a row doubles as the text id of the losses.
+
+Format 3 (`export-bank --targets`) may add the host's ground truth: the `tgt_*` arrays (covered by
+`arrays_sha256`) and a `targets` entry in the provenance (`vlp/core/targets.py`), read into
+`bank.targets` (None without them). Formats 1 and 2 (no targets) are still read.
 """
 from __future__ import annotations
 
@@ -34,9 +38,10 @@ import numpy as np
 from vlp.core.errors import VLPError
 from vlp.core.fileio import atomic_path, sha256_file
 from vlp.core.log import get_logger
+from vlp.core.targets import BankTargets
 
-BANK_FILE_FORMAT = 2  # 2: arrays_sha256 in the metadata; 1 (no checksum) is still read, with a warning
-READ_FORMATS = (1, 2)
+BANK_FILE_FORMAT = 3  # 3: optional targets (tgt_* arrays); 2: arrays_sha256 in the metadata; 1 (no checksum): read, with a warning
+READ_FORMATS = (1, 2, 3)
 SUFFIXES = (".safetensors", ".npz")
 _ST_DTYPES = {"F16": np.float16, "F32": np.float32, "I64": np.int64, "U8": np.uint8}
 _ST_NAMES = {np.dtype(v).str.lstrip("<>|="): k for k, v in _ST_DTYPES.items()}  # 'f2' -> 'F16', ...
@@ -93,11 +98,12 @@ def bank_arrays(bank) -> dict[str, np.ndarray]:
     }
 
 
-def save_bank_file(bank, path, metadata: dict) -> Path:
+def save_bank_file(bank, path, metadata: dict, targets: BankTargets | None = None) -> Path:
     """Write `bank` (a `TextBank`) to `path` (.safetensors | .npz) atomically (temp file + os.replace).
 
     `metadata` is the provenance (at least `lm`, `variant`, `split`); `format`, `dim`, `dtype`,
-    `rows` and `keys` are filled in here."""
+    `rows` and `keys` are filled in here. `targets`: the host's ground truth to store beside the
+    embeddings (`vlp.core.targets.BankTargets`; `export-bank --targets`)."""
     path = Path(path)
     kind = bank_file_kind(path)
     arrays = bank_arrays(bank)
@@ -106,18 +112,21 @@ def save_bank_file(bank, path, metadata: dict) -> Path:
         raise VLPError(f"{path}: the bank's embeddings are {emb.dtype}, a bank file holds float16 or float32")
     meta = {"format": BANK_FILE_FORMAT, **metadata, "dim": int(emb.shape[1]), "dtype": str(emb.dtype),
             "rows": int(emb.shape[0]), "keys": int(len(arrays["key_rows"]))}
+    extra = {} if targets is None else targets.arrays()
+    if targets is not None:
+        meta["targets"] = targets.metadata()
     with atomic_path(path) as tmp:
         if kind == ".npz":
             keys = np.array(_as_str_list(bank.keys), dtype=str)
             if keys.dtype == np.float64:  # an empty list
                 keys = keys.astype("<U1")
-            held = {"embedding": emb, "key_rows": arrays["key_rows"], "keys": keys, "text_hash": arrays["text_hash"]}
+            held = {"embedding": emb, "key_rows": arrays["key_rows"], "keys": keys, "text_hash": arrays["text_hash"], **extra}
             meta["arrays_sha256"] = arrays_sha256(held)
             with open(tmp, "wb") as f:
                 np.savez(f, **held, metadata=np.array(json.dumps(meta, sort_keys=True)))
         else:
-            meta["arrays_sha256"] = arrays_sha256(arrays)
-            write_safetensors(tmp, arrays, {"vlp_bank": json.dumps(meta, sort_keys=True)})
+            meta["arrays_sha256"] = arrays_sha256({**arrays, **extra})
+            write_safetensors(tmp, {**arrays, **extra}, {"vlp_bank": json.dumps(meta, sort_keys=True)})
     return path
 
 
@@ -199,7 +208,7 @@ def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
 
 def read_bank_file(path, expect_dim: int | None = None):
     """An exported bank file (`.safetensors` | `.npz`), checked -> `(emb (M, D) ndarray, keys (K,) str,
-    key_rows (K,) int64, hashes (M,) str, metadata dict)` (numpy only; `vlp.core.bank.load_bank_file`
+    key_rows (K,) int64, hashes (M,) str, metadata dict, targets: vlp.core.targets.BankTargets | None)` (numpy only; `vlp.core.bank.load_bank_file`
     makes the TextBank).
 
     expect_dim: fail unless the bank's dim is this (e.g. the adapters' text_dim). A missing,
@@ -260,7 +269,8 @@ def read_bank_file(path, expect_dim: int | None = None):
     if n_bad:
         raise VLPError(f"{path}: {n_bad} embedding row(s) hold NaN or inf (damaged file); re-export it")
     hashes = np.ascontiguousarray(text_hash).view("S64").ravel().astype("U64")  # (M,) hex strings
-    return emb, keys, key_rows.astype(np.int64, copy=False), hashes, meta
+    targets = BankTargets.from_arrays(arrays, meta["targets"], path) if meta.get("targets") else None
+    return emb, keys, key_rows.astype(np.int64, copy=False), hashes, meta, targets
 
 
 def export_metadata(manifest: dict, manifest_path, split: str, variant: str) -> dict:

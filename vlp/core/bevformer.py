@@ -77,7 +77,7 @@ class BEVFormerLayout:
         """The cells of `to_bchw`'s map in our convention, in the FL frame (forward = lidar y,
         left = -lidar x, origin at the lidar): rasterise FL-frame footprints into this grid."""
         pc = self.pc_range
-        return BEVGrid(x_range=(pc[1], pc[4]), y_range=(-pc[3], -pc[0]), bev_h=self.bev_h, bev_w=self.bev_w)
+        return BEVGrid(x_range=(pc[1], pc[4]), y_range=(-pc[3], -pc[0]), bev_h=self.bev_h, bev_w=self.bev_w, frame="fl")
 
     # ------------------------------------------------------------------ feature maps
     def to_bchw(self, bev_embed, layout: str = "bnc"):

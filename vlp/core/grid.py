@@ -4,6 +4,9 @@ BEV maps are `(B, C, H, W)` in the current ego frame (x forward, y left, metres)
 row `i` (H axis) covers x in `[x_min + i*dx, x_min + (i+1)*dx)` (row 0 is the rearmost),
 column `j` (W axis) covers y in `[y_min + j*dy, y_min + (j+1)*dy)` (column 0 is the rightmost).
 Cell centres: `x_min + (i + 0.5) * dx`, `y_min + (j + 0.5) * dy`.
+`frame` names the frame the ranges are in: "ego" (ours), or "fl" for a BEVFormer BEV's cells
+(`vlp.core.bevformer.BEVFormerLayout.grid`: forward = lidar y, left = -lidar x, origin at the
+lidar); the rasterisers refuse footprints given in another frame than the grid's.
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ class BEVGrid:
     y_range: tuple = (-15.0, 15.0)  # metres, ego frame, left
     bev_h: int = 100  # cells along x (rows)
     bev_w: int = 50  # cells along y (columns)
+    frame: str = "ego"  # the frame of x_range / y_range: "ego" (ours) or "fl" (a BEVFormer BEV: BEVFormerLayout.grid)
 
     @property
     def dx(self) -> float:

@@ -40,6 +40,16 @@ def ego_box(length: float = EGO_LENGTH_M, width: float = EGO_WIDTH_M, centre_x: 
     return np.array([[centre_x, 0.0, length, width, 0.0]], dtype=np.float64)
 
 
+def check_frame(grid: BEVGrid, frame: str) -> None:
+    """Refuse footprints in another frame than the grid's: ego-frame boxes rasterised into a BEVFormer
+    grid (frame "fl", origin at the lidar) would land about 0.94 m off without a word."""
+    if frame != grid.frame:
+        raise ValueError(f"footprints in the {frame!r} frame given for a grid in the {grid.frame!r} frame: move them "
+                         f"into it first (BEVFormerLayout.boxes_from_ego(boxes, lidar2ego) / points_from_ego / "
+                         f"boxes_from_lidar give 'fl'; or vlp.VLPHead.masks(..., frame='ego' | 'lidar')) and pass "
+                         f"frame={grid.frame!r}")
+
+
 def _centres(grid: BEVGrid) -> tuple[np.ndarray, np.ndarray]:
     xs, ys = grid.cell_centres()
     return xs.astype(np.float64), ys.astype(np.float64)
@@ -116,14 +126,16 @@ def _mark_points(masks: np.ndarray, grid: BEVGrid, shape_idx: np.ndarray, x: np.
     masks[shape_idx[keep], r, c] = True
 
 
-def box_masks(boxes, grid: BEVGrid, min_one: bool = True) -> np.ndarray:
+def box_masks(boxes, grid: BEVGrid, min_one: bool = True, frame: str = "ego") -> np.ndarray:
     """Rotated rectangles -> `(N, H, W)` bool masks.
 
     boxes: `(N, 5)` rows `(x, y, l, w, yaw)` in the grid's frame (metres, radians); `l` runs along
     the heading `yaw` (counter-clockwise from +x), `w` across it. A cell is in when its centre is
     inside the closed rectangle. With `min_one`, a box covering no centre gets the cell containing
-    its centre, if that is in the grid (see the module doc).
+    its centre, if that is in the grid (see the module doc). `frame`: the boxes' frame, which must be
+    the grid's (`grid.frame`; a ValueError otherwise).
     """
+    check_frame(grid, frame)
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 5)  # (N, 5)
     N = len(boxes)
     if N == 0:
@@ -155,14 +167,15 @@ def _as_point_lists(shapes: Sequence) -> list[np.ndarray]:
     return out
 
 
-def polyline_masks(polylines: Sequence, grid: BEVGrid, width_m: float, min_one: bool = True) -> np.ndarray:
+def polyline_masks(polylines: Sequence, grid: BEVGrid, width_m: float, min_one: bool = True, frame: str = "ego") -> np.ndarray:
     """Polylines -> `(N, H, W)` bool "thin" masks: cells whose centre is within `width_m / 2` of a segment.
 
     polylines: a list of `(K, 2)` arrays of `(x, y)` vertices (K >= 1; a single point gives a disc,
     K = 0 an empty mask). Use `width_m >= max(dx, dy) * sqrt(2)` for masks without gaps; with a
     thinner width, `min_one` still marks the cells of the in-grid vertices of a polyline that
-    would otherwise be empty.
+    would otherwise be empty. `frame`: as `box_masks`.
     """
+    check_frame(grid, frame)
     polys = _as_point_lists(polylines)
     N = len(polys)
     H, W = grid.bev_h, grid.bev_w
@@ -221,13 +234,14 @@ def polyline_masks(polylines: Sequence, grid: BEVGrid, width_m: float, min_one: 
     return masks
 
 
-def polygon_masks(polygons: Sequence, grid: BEVGrid, min_one: bool = True) -> np.ndarray:
+def polygon_masks(polygons: Sequence, grid: BEVGrid, min_one: bool = True, frame: str = "ego") -> np.ndarray:
     """Closed polygons -> `(N, H, W)` bool masks by the even-odd rule on cell centres.
 
     polygons: a list of `(K, 2)` vertex arrays (the closing edge last -> first is implied; a
     repeated first vertex at the end is harmless). K < 3 has no interior; with `min_one` its
-    in-grid vertices' cells are marked like a too-small polygon's.
+    in-grid vertices' cells are marked like a too-small polygon's. `frame`: as `box_masks`.
     """
+    check_frame(grid, frame)
     polys = _as_point_lists(polygons)
     N = len(polys)
     H, W = grid.bev_h, grid.bev_w
