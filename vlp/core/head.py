@@ -206,6 +206,8 @@ class VLPHead(nn.Module):
                                f" (or pass the host's own boxes, keys and frame)")
             if self.missing == "raise":
                 tgts.sample(sample_token)  # raises, naming the token and the file
+            H, W = self.grid.bev_h, self.grid.bev_w  # dropped whole: one missing sample
+            return VLPTargets(sample_token, torch.zeros((0, H, W), dtype=torch.bool), torch.zeros(0, dtype=torch.long), -1, 1)
         T = lidar2ego if lidar2ego is not None else (None if gt is None else gt.lidar2ego)
         if boxes is not None:
             if frame is None or keys is None:
@@ -214,10 +216,8 @@ class VLPHead(nn.Module):
                 raise ValueError(f"{len(keys)} keys for {len(_as_boxes5(boxes))} boxes")
             agent_keys = [prompt_key("alp", "fg", self.variant, str(k)) for k in keys]
             agent_masks = self.masks(boxes, frame, T)
-        elif gt is not None:
+        else:
             agent_keys, agent_masks = list(gt.agent_keys), self.masks(gt.boxes, "ego", T)
-        else:  # a sample the bank has no targets of, dropped: nothing but its ego and SLP keys
-            agent_keys, agent_masks = [], np.zeros((0, self.grid.bev_h, self.grid.bev_w), dtype=bool)
         lane_keys, lane_masks = [], np.zeros((0, self.grid.bev_h, self.grid.bev_w), dtype=bool)
         if gt is not None and gt.lane_keys:
             lane_keys, lane_masks = list(gt.lane_keys), self.lane_masks(gt.lanes, gt.lane_kinds, "ego", T)
@@ -227,7 +227,7 @@ class VLPHead(nn.Module):
         rows, found = self._rows(keys_all + [prompt_key("slp", "ego", self.variant, sample_token)], sample_token)
         slp_row = int(rows[-1])
         rows, found = rows[:-1], found[:-1]
-        n_missing = int((~found).sum()) + int(slp_row < 0) + int(gt is None and boxes is None)
+        n_missing = int((~found).sum()) + int(slp_row < 0)
         return VLPTargets(sample_token, torch.from_numpy(masks[found]), torch.from_numpy(rows[found]), slp_row, n_missing)
 
     # ------------------------------------------------------------------ the range the bank's agents were prompted in
