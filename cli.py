@@ -131,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
-        if e.name == module_name:
-            print(f"error: command {name!r} is not available in this version", file=sys.stderr)
+        if e.name is not None and module_name.startswith(e.name):  # the command's own package or module is missing
+            print(f"error: {not_this_checkout(module_name) or f'command {name!r} is not available in this version'}",
+                  file=sys.stderr)
             return 2
         raise
     parser = CommandParser(prog=f"vlp {name}", description=help_)
@@ -163,6 +164,25 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         return _broken_pipe()
     return int(rc or 0)
+
+
+def not_this_checkout(module_name: str) -> str | None:
+    """Why `module_name`'s top-level package is not this checkout's (another `data` or `pipeline` first on
+    sys.path, e.g. a host repository's, or none importable), or None when it is the checkout's."""
+    import importlib.util
+    from pathlib import Path
+
+    top = module_name.split(".")[0]
+    mine = Path(__file__).resolve().parent / top
+    loaded = sys.modules.get(top)
+    spec = None if loaded is not None else importlib.util.find_spec(top)
+    where = getattr(loaded, "__file__", None) if loaded is not None else (spec.origin if spec is not None else None)
+    if where is not None and Path(where).resolve().parent == mine:
+        return None
+    found = f"the {top!r} package imported from {Path(where).parent}" if where else f"no {top!r} package is importable"
+    return (f"{module_name} is this checkout's ({mine}), but {found}: another {top!r} comes first on sys.path (a host "
+            f"repository's own {top}/ on PYTHONPATH?); run `python {Path(__file__).resolve()} ...`, or put {mine.parent} "
+            f"first on PYTHONPATH")
 
 
 _OS_ERRORS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ELOOP, errno.EISDIR}

@@ -168,7 +168,12 @@ def sample_negatives(pool, exclude, k: int, generator=None):
 
     if k < 0:
         raise ValueError(f"k must be >= 0, got {k}")
-    cand = pool[~torch.isin(pool, exclude.to(pool.device))] if len(exclude) else pool  # (R',)
+    if len(exclude):  # pool minus exclude by a sorted search (torch.isin is torch >= 1.10; hosts pin 1.9)
+        ex = torch.unique(exclude.to(pool.device))  # (E,) sorted
+        hit = ex[torch.searchsorted(ex, pool).clamp(max=len(ex) - 1)] == pool  # (R,)
+        cand = pool[~hit]  # (R',)
+    else:
+        cand = pool
     if len(cand) <= k:
         return cand
     pick = torch.randperm(len(cand), generator=generator, device="cpu")[:k].to(pool.device)
