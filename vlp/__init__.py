@@ -1,9 +1,12 @@
 """VLP's importable core: what a host planner (VAD, UniAD, your own) needs to add ALP / SLP.
 
     import vlp
-    bank = vlp.load_bank_file("bank-train.safetensors")          # cli.py export-bank wrote it
-    alp = vlp.ALPLoss(text_dim=bank.dim, bev_dim=256, gather=True)
-    slp = vlp.SLPLoss(text_dim=bank.dim, query_dim=512, gather=True)
+    head = vlp.VLPHead("bank-train.safetensors", vlp.BEVFormerLayout(PC_RANGE, 200, 200), bev_dim=256)
+    losses = head(outs["bev_embed"], outs["ego_feats"], [head.targets(token) for token in tokens])
+
+(`cli.py export-bank --targets` wrote the bank; the losses alone: `vlp.ALPLoss`, `vlp.SLPLoss`.)
+Installed alone into a host's environment (Python >= 3.8, torch >= 1.9, numpy) as the distribution
+`vlp-core`: `pip install path/to/vlp-toolkit/packaging/vlp-core` (this file and `vlp/core/` only).
 
 The core needs only torch and numpy (a Parquet cache additionally pyarrow, and duckdb when
 installed); it never imports our `data/` or `pipeline/` packages or `transformers`. Names are
