@@ -21,7 +21,8 @@ from vlp.core.targets import BOX_FIELDS, BankTargets
 def bank_targets(work: Path, keys, variant: str) -> BankTargets:
     """The targets of the samples whose `alp/ego/<variant>/<token>` is among `keys` (the bank's prompt keys)."""
     keys = set(keys.to_pylist() if hasattr(keys, "to_pylist") else [str(k) for k in keys])
-    samples = [parse_prompt_key(k)[3] for k in sorted(keys) if k.startswith(f"alp/ego/{variant}/")]
+    parsed = [parse_prompt_key(k) for k in sorted(keys)]  # (paradigm, kind, variant, token)
+    samples = [tok for par, kind, var, tok in parsed if (par, kind, var) == ("alp", "ego", variant)]
     index = {t: i for i, t in enumerate(samples)}
     x_range, y_range, _ = tables_range(work)
 
@@ -47,7 +48,7 @@ def bank_targets(work: Path, keys, variant: str) -> BankTargets:
     kinds = l_tab.column("kind").to_pylist()
     points = l_tab.column("points").to_pylist()
 
-    n_fg = sum(1 for k in keys if k.startswith(f"alp/fg/{variant}/"))
+    n_fg = sum(1 for par, kind, var, _ in parsed if (par, kind, var) == ("alp", "fg", variant))
     if len(take) != n_fg:
         raise VLPError(f"{work / 'tables' / 'agents.parquet'}: {n_fg - len(take)} of the bank's {n_fg} agent prompts have no "
                        f"row in the agents table (tables rebuilt since the prompts?); rerun build-prompts, embed and export-bank")
