@@ -17,7 +17,9 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import importlib.util
 import sys
+from pathlib import Path
 
 from vlp.core.errors import VLPError
 from vlp.core.log import setup_logging
@@ -169,9 +171,6 @@ def main(argv: list[str] | None = None) -> int:
 def not_this_checkout(module_name: str) -> str | None:
     """Why `module_name`'s top-level package is not this checkout's (another `data` or `pipeline` first on
     sys.path, e.g. a host repository's, or none importable), or None when it is the checkout's."""
-    import importlib.util
-    from pathlib import Path
-
     top = module_name.split(".")[0]
     mine = Path(__file__).resolve().parent / top
     loaded = sys.modules.get(top)

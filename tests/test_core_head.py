@@ -13,7 +13,8 @@ import torch
 
 import vlp
 from vlp.core import bank_file
-from vlp.core.bank_file import load_bank_file, save_bank_file
+from vlp.core.bank import load_bank_file
+from vlp.core.bank_file import save_bank_file
 from vlp.core.errors import VLPError
 from vlp.core.raster import box_masks
 

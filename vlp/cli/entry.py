@@ -4,11 +4,12 @@ The toolkit's wheel installs the package `vlp` only; `data/`, `pipeline/` and `c
 the checkout (the repository's layout, which its users rely on) and are never installed as
 top-level names. So the script finds the checkout beside the `vlp` it was installed from (an
 editable install: `pip install -e .`, as scripts/setup.sh does), puts it first on `sys.path` and
-calls `cli.main`. A non-editable install has no checkout beside it: one line says so and what to
+runs its `cli.py` as `python cli.py` would (a file run, not an import: the CLI sits above this floor). A non-editable install has no checkout beside it: one line says so and what to
 run instead (exit 2). Standard library only, so the message costs nothing to reach.
 """
 from __future__ import annotations
 
+import runpy
 import sys
 from pathlib import Path
 
@@ -31,9 +32,8 @@ def main() -> int:
               f"pip install -e path/to/vlp-toolkit", file=sys.stderr)
         return 2
     sys.path.insert(0, str(root))
-    import cli
-
-    return cli.main()
+    runpy.run_path(str(root / "cli.py"), run_name="__main__")  # as `python cli.py`: it exits with the command's code
+    return 0
 
 
 if __name__ == "__main__":
