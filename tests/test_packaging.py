@@ -41,6 +41,8 @@ absent = {n: importlib.util.find_spec(n) is None for n in NOT_OURS}
 import numpy as np, torch
 import vlp
 assert vlp.__file__.startswith(prefix), vlp.__file__
+resolved = [getattr(vlp, n) for n in vlp.__all__]  # every public name, from the core alone
+exported = sorted(m for m in sys.modules if m == "vlp" or m.startswith("vlp."))
 torch.manual_seed(0)
 layout = vlp.BEVFormerLayout(pc_range=(-15.0, -30.0, -2.0, 15.0, 30.0, 2.0), bev_h=40, bev_w=20)
 head = vlp.VLPHead(bank_path, layout, bev_dim=16)
@@ -59,7 +61,7 @@ la = alp(bev2, masks, torch.zeros(2, dtype=torch.long), bank.emb[rows].float(), 
 ls = slp(torch.randn(2, 16, requires_grad=True), bank.emb[rows].float(), rows)
 (la["loss_alp"] + ls["loss_slp"]).backward()
 print(json.dumps({"python": sys.version.split()[0], "torch": torch.__version__, "numpy": np.__version__,
-                  "absent": absent, "alp_n": out["alp_n"].item(), "slp_n": out["slp_n"].item(),
+                  "absent": absent, "exported": exported, "alp_n": out["alp_n"].item(), "slp_n": out["slp_n"].item(),
                   "loss_alp": out["loss_alp"].item(), "loss_slp": out["loss_slp"].item(),
                   "grad": float(bev.grad.abs().sum()), "raw_grad": float(bev2.grad.abs().sum()),
                   "emb_dtype": str(head.emb.dtype), "state": sorted(head.state_dict())[:2],
@@ -210,6 +212,8 @@ def test_the_core_installs_into_a_clean_venv_and_trains_from_outside_the_checkou
     got = host_check(py, bank_path, tmp_path)
     assert all(got["absent"].values()), got["absent"]  # no data, pipeline, cli, pyarrow, ... in that venv
     assert got["modules"] == [] and got["emb_dtype"] == "torch.float16" and got["state"][0].startswith("alp.")
+    assert {"vlp.core.head", "vlp.core.targets", "vlp.core.losses"} <= set(got["exported"])  # every public name resolved
+    assert all(m == "vlp" or m.startswith("vlp.core") for m in got["exported"]), got["exported"]
     assert got["alp_n"] == 1 + 1 + 1 + 1 + 1 and got["slp_n"] == 2  # s0: ego, a0; s1: ego, a1, e1
     assert got["loss_alp"] > 0 and got["grad"] > 0 and got["raw_grad"] > 0
 
