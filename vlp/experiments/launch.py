@@ -6,7 +6,7 @@ import os
 import sys
 from pathlib import Path
 
-CLI_MODULE = "cli"  # the entry point's module (`python -m cli`, the `vlp` console script's `cli:main`)
+CLI_MODULE = "cli"  # the entry point's module (`python -m cli`; the `vlp` console script runs the same cli.py)
 SOURCE_ROOT = Path(__file__).resolve().parents[2]  # the folder that holds our packages (vlp/, data/, pipeline/)
 
 
