@@ -1,6 +1,7 @@
 """The host's ground truth without our tables: `export-bank --targets` (bank file format 2) and the
 core `VLPHead` (vlp/core/head.py, vlp/core/targets.py), on a synthetic world run through the real
 pipeline (synth -> build-prompts in VAD's grid range -> embed --lm random -> export-bank --targets)."""
+import json
 import math
 import subprocess
 import sys
@@ -20,7 +21,16 @@ from vlp.core.raster import box_masks
 
 REPO = Path(__file__).resolve().parents[1]
 VAD = vlp.BEVFormerLayout(pc_range=(-15.0, -30.0, -2.0, 15.0, 30.0, 2.0), bev_h=100, bev_w=50)  # 0.6 m cells
-VAD_EGO_X = "--x-range=-29.06,30.94"  # VAD's grid in the ego frame with nuScenes' LIDAR_TOP 0.94 m ahead
+
+
+def lidar_x_m(dataroot: Path) -> float:
+    """How far ahead of the ego pose the world's LIDAR_TOP sits (nuScenes: 0.94 m; ours: its own rig)."""
+    version = next(p for p in dataroot.iterdir() if (p / "sensor.json").is_file())
+    (lidar,) = [s["token"] for s in json.loads((version / "sensor.json").read_text()) if s["channel"] == "LIDAR_TOP"]
+    xs = {round(c["translation"][0], 2) for c in json.loads((version / "calibrated_sensor.json").read_text())
+          if c["sensor_token"] == lidar}
+    assert len(xs) == 1
+    return xs.pop()
 
 
 def cli(*args, cwd=REPO):
@@ -33,7 +43,9 @@ def cli(*args, cwd=REPO):
 def world(tmp_path_factory):
     d = tmp_path_factory.mktemp("head")
     cli("synth", "--out", str(d / "root"), "--scenes", "2", "--no-images", "--no-lidar")
-    cli("build-prompts", "--dataroot", str(d / "root"), "--work", str(d / "work"), VAD_EGO_X, "--y-range=-15,15")
+    t = lidar_x_m(d / "root")  # VAD's grid (lidar y in [-30, 30]) covers ego x in [-30 + t, 30 + t]
+    cli("build-prompts", "--dataroot", str(d / "root"), "--work", str(d / "work"), f"--x-range={-30 + t:.2f},{30 + t:.2f}",
+        "--y-range=-15,15")
     cli("embed", "--work", str(d / "work"), "--lm", "random", "--dim", "8", "--no-progress")
     out = cli("export-bank", "--work", str(d / "work"), "--lm", "random", "--split", "train", "--targets",
               "--out", str(d / "bank.safetensors"))
@@ -46,7 +58,8 @@ def test_the_bank_file_holds_each_samples_prompted_agents_lanes_and_calibration(
     bank = load_bank_file(world / "bank.safetensors")
     t = bank.targets
     assert bank.manifest["format"] == 2 and bank.manifest["targets"]["frame"] == "ego"
-    assert (t.x_range, t.y_range) == ((-29.06, 30.94), (-15.0, 15.0))
+    lx = lidar_x_m(world / "root")
+    assert (t.x_range, t.y_range) == ((round(-30 + lx, 2), round(30 + lx, 2)), (-15.0, 15.0))
     keys = bank.keys.tolist()
     # exactly the agents and lane elements the bank has prompts for, and every sample's ego prompt
     assert sorted(t.agent_keys) == sorted(k for k in keys if k.startswith("alp/fg/full/"))
@@ -183,7 +196,8 @@ def test_a_bank_prompted_in_another_range_than_the_grid_is_refused_with_the_fix(
     t = bank.targets
     t.x_range = (-30.0, 30.0)  # the tables' default range, which VAD's grid does not cover
     save_bank_file(bank, tmp_path / "default-range.safetensors", {"lm": "random", "variant": "full", "split": "train"}, targets=t)
-    with pytest.raises(VLPError, match=r"ego x \[-30.0, 30.0\].*grid covers ego x \[-29.06, 30.94\].*--x-range=-29.06,30.94"):
+    lo, hi = f"{-30 + lidar_x_m(world / 'root'):.2f}", f"{30 + lidar_x_m(world / 'root'):.2f}"
+    with pytest.raises(VLPError, match=rf"ego x \[-30.0, 30.0\].*grid covers ego x \[{lo}, {hi}\].*--x-range={lo},{hi}"):
         vlp.VLPHead(tmp_path / "default-range.safetensors", VAD, bev_dim=8)
     vlp.VLPHead(tmp_path / "default-range.safetensors", VAD, bev_dim=8, check_range=False)  # accepted on request
     ours = vlp.BEVGrid(x_range=(-30.0, 30.0), y_range=(-15.0, 15.0), bev_h=100, bev_w=50)
