@@ -57,7 +57,7 @@ def world(tmp_path_factory):
 def test_the_bank_file_holds_each_samples_prompted_agents_lanes_and_calibration(world):
     bank = load_bank_file(world / "bank.safetensors")
     t = bank.targets
-    assert bank.manifest["format"] == 2 and bank.manifest["targets"]["frame"] == "ego"
+    assert bank.manifest["format"] == bank_file.BANK_FILE_FORMAT == 3 and bank.manifest["targets"]["frame"] == "ego"
     lx = lidar_x_m(world / "root")
     assert (t.x_range, t.y_range) == ((round(-30 + lx, 2), round(30 + lx, 2)), (-15.0, 15.0))
     keys = bank.keys.tolist()
@@ -93,10 +93,10 @@ def test_format_1_files_still_load_and_unknown_formats_are_refused(world, tmp_pa
     save_bank_file(bank, tmp_path / "v1.safetensors", {"lm": "random", "variant": "full", "split": "train"})
     old = load_bank_file(tmp_path / "v1.safetensors")
     assert old.manifest["format"] == 1 and old.targets is None and torch.equal(old.emb, bank.emb)
-    monkeypatch.setattr(bank_file, "BANK_FILE_FORMAT", 3)
-    save_bank_file(bank, tmp_path / "v3.npz", {"lm": "random", "variant": "full", "split": "train"})
-    with pytest.raises(VLPError, match=r"format 3, this version reads formats \[1, 2\]"):
-        load_bank_file(tmp_path / "v3.npz")
+    monkeypatch.setattr(bank_file, "BANK_FILE_FORMAT", 4)
+    save_bank_file(bank, tmp_path / "v4.npz", {"lm": "random", "variant": "full", "split": "train"})
+    with pytest.raises(VLPError, match=r"format 4, this version reads formats 1, 2, 3"):
+        load_bank_file(tmp_path / "v4.npz")
     head = vlp.VLPHead(tmp_path / "v1.safetensors", VAD, bev_dim=8)  # no targets: no range to check
     with pytest.raises(VLPError, match=r"holds no targets; re-export it with: python cli.py export-bank .*--targets"):
         head.targets(bank.targets.samples[0])

@@ -28,7 +28,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--targets", action="store_true",
                         help="also write each sample's prompted agents (key, label, ego-frame box), lane polylines and "
                              "lidar2ego from WORK/tables, so a host looks its ALP targets up from the bank file alone "
-                             "(vlp.VLPHead; bank file format 2)")
+                             "(vlp.VLPHead; bank file format 3)")
 
 
 def split_keys(work: Path, variant: str, split: str):

@@ -1,6 +1,6 @@
 """The host's ground truth in the bank file: each sample's prompted agents and lane elements.
 
-`cli.py export-bank --targets` writes them beside the embeddings (bank file format 2), so a host
+`cli.py export-bank --targets` writes them beside the embeddings (bank file format 3), so a host
 (VAD, UniAD) looks a sample's ALP targets up by its nuScenes sample token from the bank file
 alone: no tables, no annotation tokens in its own infos, no range or class filter of its own to
 agree with ours. What is stored (numpy arrays, one row per prompted thing, sorted by sample):
