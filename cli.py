@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("vlp.cli.evaluate", "evaluate a trained run: L2 / collision / BEV IoU"),
     "experiment": ("vlp.cli.experiment", "run one of the paper's experiments over several seeds"),
     "demo": ("vlp.cli.demo", "the main job end to end on synthetic data with the embedded default LM"),
+    "drive": ("vlp.cli.drive", "closed-loop driving in the synthetic world: driving score, route completion, infractions"),
 }
 
 # The smallest value of every numeric option that sets no config field (any command): checked as the
@@ -46,6 +47,7 @@ MINIMUM: dict[str, float] = {
     "--limit": 0, "--plots": 0, "--scenes": 1, "--seed": 0, "--seeds": 1,
     "--threads": 1, "--timeout": 0.001, "--dim": 1, "--val-scenes": 0,
     "--ego-centre-x": 0,
+    "--routes": 1, "--seconds": 1, "--slack-seconds": 0, "--gif": 0, "--worst": 0,
 }
 
 

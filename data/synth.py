@@ -184,6 +184,38 @@ def camera_rig(image_size: tuple) -> dict:
     return rig
 
 
+def camera_calibration(token: str, sensor_token: str, cam: dict) -> dict:
+    """The calibrated_sensor record of one camera of `camera_rig` (as written, rounded)."""
+    return {"token": token, "sensor_token": sensor_token, "translation": _r(sensor_to_rear_axle(cam["t"]), 5),
+            "rotation": _r(quat_from_matrix(cam["R"]), 8), "camera_intrinsic": _r(cam["K"], 4)}
+
+
+def body_poses_at(t: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray, tsec: np.ndarray) -> tuple:
+    """The simulated body's pose (centre x, y, yaw) at sensor times `tsec` (s, any shape), from its
+    track: times t (S,), body-centre positions ego_xy (S, 2), headings ego_yaw (S,). The renderer and
+    the lidar are placed on it (the sensor positions of CAMERAS / LIDAR are relative to it)."""
+    yaw_u = np.unwrap(ego_yaw)
+    ex = np.interp(tsec, t, ego_xy[:, 0])
+    ey = np.interp(tsec, t, ego_xy[:, 1])
+    eyaw = np.interp(tsec, t, yaw_u)
+    return ex, ey, eyaw
+
+
+def ego_poses_at(t: np.ndarray, ego_xy: np.ndarray, ego_yaw: np.ndarray, tsec: np.ndarray) -> tuple:
+    """The ego pose the world writes at sensor times `tsec`: the rear axle, REAR_AXLE_M behind the
+    body centre (`body_poses_at`) along the heading. -> (x, y, yaw) like tsec. The closed loop
+    (data/synth_world.py) writes its poses with this too and derives the written pose's offset from
+    the body from it; `camera_calibration` writes the sensors in the same frame."""
+    ex, ey, eyaw = body_poses_at(t, ego_xy, ego_yaw, tsec)
+    return ex - REAR_AXLE_M * np.cos(eyaw), ey - REAR_AXLE_M * np.sin(eyaw), eyaw
+
+
+def ego_pose_record(token: str, timestamp: int, q: np.ndarray, x: float, y: float) -> dict:
+    """One ego_pose record (rotation q (w, x, y, z), translation at z = 0, rounded as written)."""
+    return {"token": token, "timestamp": int(timestamp), "rotation": _r(q, 8),
+            "translation": [round(float(x), 4), round(float(y), 4), 0.0]}
+
+
 def _fixed_token(*parts) -> str:
     return hashlib.md5("/".join(map(str, parts)).encode()).hexdigest()
 
@@ -385,8 +417,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
                           "translation": _r(sensor_to_rear_axle(lt), 6), "rotation": _r(quat_yaw(math.radians(lyaw)), 8),
                           "camera_intrinsic": []})
             for ch, cam in rig.items():
-                calib.append({"token": cs_tok[ch], "sensor_token": sensor_tok[ch], "translation": _r(sensor_to_rear_axle(cam["t"]), 5),
-                              "rotation": _r(quat_from_matrix(cam["R"]), 8), "camera_intrinsic": _r(cam["K"], 4)})
+                calib.append(camera_calibration(cs_tok[ch], sensor_tok[ch], cam))
 
             ks = sim.key_steps
             K = len(ks)
@@ -400,22 +431,15 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
             for c, ch in enumerate(CAMERAS, start=1):
                 sd_ts[:, c] = key_ts + rig[ch]["offset_us"] + jit.integers(-800, 800, K)
             tsec = (sd_ts - base_ts) / 1e6  # seconds since the first keyframe
-            yaw_u = np.unwrap(sim.ego_yaw)
-            ex = np.interp(tsec, sim.t, sim.ego_xy[:, 0])
-            ey = np.interp(tsec, sim.t, sim.ego_xy[:, 1])
-            eyaw = np.interp(tsec, sim.t, yaw_u)
+            ex, ey, eyaw = body_poses_at(sim.t, sim.ego_xy, sim.ego_yaw, tsec)  # the body (renderer, lidar)
             eq = quat_yaw(eyaw)
-            # the written ego pose: the rear axle, REAR_AXLE_M behind the body centre (ex, ey)
-            rx = ex - REAR_AXLE_M * np.cos(eyaw)
-            ry = ey - REAR_AXLE_M * np.sin(eyaw)
+            rx, ry, _ = ego_poses_at(sim.t, sim.ego_xy, sim.ego_yaw, tsec)  # the written ego pose: the rear axle
             ego_recs, sd_recs = [], []
             W, H = cfg.image_size
             for c, ch in enumerate(chans):
                 for k in range(K):
                     t_ = sd_tok[k, c]
-                    ego_recs.append({"token": t_, "timestamp": int(sd_ts[k, c]),
-                                     "rotation": _r(eq[k, c], 8),
-                                     "translation": [round(float(rx[k, c]), 4), round(float(ry[k, c]), 4), 0.0]})
+                    ego_recs.append(ego_pose_record(t_, int(sd_ts[k, c]), eq[k, c], rx[k, c], ry[k, c]))
                     if ch == "LIDAR_TOP":
                         fn, fmt, hw = f"samples/LIDAR_TOP/{logname}__LIDAR_TOP__{sd_ts[k, c]}.pcd.bin", "pcd", (0, 0)
                     else:

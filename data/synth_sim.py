@@ -184,154 +184,339 @@ def _dist_to(points: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return d.min(1)
 
 
-def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimConfig()) -> SceneSim:
-    city = cm.cfg.city
-    tr = TRAFFIC[city]
-    idx = city_index(cm)
-    kerb = -1.0 if cm.cfg.drive_side == "right" else 1.0  # kerb side as a sign of the left normal
-    n_steps = int(round((cfg.warmup + cfg.duration) / cfg.dt))
-    warm = int(round(cfg.warmup / cfg.dt))
-    K = int(round(cfg.duration / cfg.dt)) // cfg.key_every
-    key_steps = warm + cfg.key_every * np.arange(K)
-    t = (np.arange(n_steps) - warm) * cfg.dt
+class TrafficSim:
+    """One scene's world, step by step: `TrafficSim(cm, rng, cfg)` draws the scene (the ego's route,
+    traffic, parked vehicles, pedestrians, static objects: every random number, in the batch
+    simulator's order), then each `step()` advances the vehicles' IDM by `cfg.dt`; after all
+    `n_steps`, `scene()` is the `SceneSim` (what `simulate_scene` returns).
 
-    # ---- the ego: a random start on a road lane, a route that turns a lot ----
-    long_lanes = [i for i in idx.cm.road_lanes if cm.lanes[i].length > 40]
-    inner = [i for i in long_lanes if cm.lanes[i].k == 0]
-    # half the scenes start in an innermost lane (the one that may turn across the traffic)
-    lane0 = int(rng.choice(inner if rng.random() < 0.5 else long_lanes))
-    L_0 = cm.lanes[lane0].length
-    s0_ego = float(rng.uniform(max(5.0, L_0 - 75.0), L_0 - 15.0))  # an intersection comes soon
-    routes = [_route(cm, lane0, rng, cfg.route_len + s0_ego, EGO_TURN_W)]
-    s0 = [s0_ego]
-    cats = ["ego"]
-    ego_route_pts = np.concatenate([cm.lanes[i].pts for i in routes[0]])[::3]
-    # the part of the route the ego can reach in the scene (for where traffic goes)
-    reach = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(ego_route_pts, axis=0), axis=1))])
-    ego_route_pts = ego_route_pts[reach <= s0_ego + 320.0]
+    Vehicle 0 is the ego. `step()` alone simulates it as an IDM driver like the others (the batch
+    world; in closed loop, the log a non-reactive run replays). `step(ego=...)` puts vehicle 0 where
+    a driven ego is (its arc length along its route and speed, when it is near its route) and
+    makes the others react to it: their leader search sees it in their lane, and any vehicle with
+    the ego's box in its path corridor ahead follows it. Pedestrians and static objects do not
+    depend on the vehicles: `objects_at(t)` gives them at any time."""
 
-    # ---- traffic on lanes near the route ----
-    near_lane = np.unique(idx.lane_ids[_dist_to(idx.lane_pts, ego_route_pts) < cfg.spawn_radius])
-    for li in near_lane:
-        L = cm.lanes[li].length
-        pos = 4.0 + np.cumsum(rng.exponential(tr.lane_gap, size=int(L // 8) + 2) + 9.0)
-        pos = pos[pos < L - 6.0]
-        if li == lane0:
-            pos = pos[np.abs(pos - s0_ego) > 14.0]
-        for p in pos:
-            routes.append(_route(cm, int(li), rng, cfg.route_len + p, TRAFFIC_TURN_W))
-            s0.append(float(p))
-    n_mov = len(routes)
-    cats += _pick(rng, TRAFFIC_MIX[city], n_mov - 1)
-    # ego: nuScenes' Renault Zoe as the world draws it (w, l, h; 4.08 m, the generator's bytes depend on it).
-    # Deliberately not vlp.core.contracts' EGO_LENGTH_M (4.084 m, the evaluation footprint): a world body, not a metric.
-    size = np.concatenate([[[1.85, 4.08, 1.56]], _sizes(rng, cats[1:])])
-    is_cyc = np.array([c == "vehicle.bicycle" for c in cats])
-    v0 = tr.v0 * rng.uniform(0.8, 1.15, n_mov)
-    v0[0] = tr.v0 * rng.uniform(0.9, 1.2)
-    for i, c in enumerate(cats):
-        if c in ("vehicle.truck", "vehicle.trailer"):
-            v0[i] *= 0.85
-        elif c.startswith("vehicle.bus") or c == "vehicle.construction":
-            v0[i] *= 0.7
-        elif c == "vehicle.bicycle":
-            v0[i] = rng.uniform(3.5, 5.5)
-        elif c == "vehicle.motorcycle":
-            v0[i] *= 1.1
-    T_gap = rng.uniform(1.0, 1.6, n_mov)
-    a_max = np.where(is_cyc, 1.0, rng.uniform(1.3, 2.0, n_mov))
-    b_cmf = 2.5
-    s_min = 2.0
-    length = size[:, 1]
+    def __init__(self, cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimConfig()):
+        self.cm, self.cfg = cm, cfg
+        city = cm.cfg.city
+        tr = TRAFFIC[city]
+        idx = city_index(cm)
+        kerb = -1.0 if cm.cfg.drive_side == "right" else 1.0  # kerb side as a sign of the left normal
+        n_steps = int(round((cfg.warmup + cfg.duration) / cfg.dt))
+        warm = int(round(cfg.warmup / cfg.dt))
+        K = int(round(cfg.duration / cfg.dt)) // cfg.key_every
+        key_steps = warm + cfg.key_every * np.arange(K)
+        t = (np.arange(n_steps) - warm) * cfg.dt
+        self.n_steps, self.warm, self.K, self.key_steps, self.t = n_steps, warm, K, key_steps, t
 
-    # ---- route arrays: concatenated polylines, lanes, stop points ----
-    Kmax = max(len(r) for r in routes) + 2
-    r_lanes = np.full((n_mov, Kmax), -1, int)
-    r_start = np.full((n_mov, Kmax), np.inf)
-    r_len = np.zeros((n_mov, Kmax))
-    r_total = np.zeros(n_mov)
-    P = 2 * Kmax
-    st_s = np.full((n_mov, P), np.inf)  # route arc length of the stop point (front bumper)
-    st_kind = np.zeros((n_mov, P), int)  # 0 light, 1 crossing
-    st_a = np.zeros((n_mov, P), int)     # node | crossing
-    st_b = np.zeros((n_mov, P), int)     # approach
-    GAP = 10000.0
-    all_x, all_y, all_s, all_h, all_vlim = [], [], [], [], []
-    for m, r in enumerate(routes):
-        lens = idx.lane_len[r]
-        starts = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
-        r_lanes[m, :len(r)] = r
-        r_start[m, :len(r)] = starts
-        r_len[m, :len(r)] = lens
-        r_total[m] = starts[-1] + lens[-1]
-        hs, h_prev = [], None
-        for j, li in enumerate(r):
-            h = idx.lane_h[li] if j == 0 else idx.lane_h[li][1:]
-            if h_prev is not None:
-                h = h + 2 * np.pi * np.round((h_prev - h[0]) / (2 * np.pi))
-            hs.append(h)
-            h_prev = h[-1]
-        all_x.append(np.concatenate([idx.lane_pts_[r[0]][:, 0]] + [idx.lane_pts_[i][1:, 0] for i in r[1:]]))
-        all_y.append(np.concatenate([idx.lane_pts_[r[0]][:, 1]] + [idx.lane_pts_[i][1:, 1] for i in r[1:]]))
-        all_s.append(np.concatenate([idx.lane_s[r[0]]] + [idx.lane_s[i][1:] + st for i, st in zip(r[1:], starts[1:])])
-                     + m * GAP)
-        all_h.append(np.concatenate(hs))
-        all_vlim.append(np.concatenate([idx.lane_vlim[r[0]]] + [idx.lane_vlim[i][1:] for i in r[1:]]))
-        p = 0
-        for j, li in enumerate(r):
-            ln = cm.lanes[li]
-            if ln.kind != "road":
-                continue
-            if j + 1 < len(r):  # stop line at the lane's end
-                st_s[m, p], st_kind[m, p], st_a[m, p], st_b[m, p] = starts[j] + lens[j] - 5.5, 0, ln.node_end, ln.approach
-                p += 1
-                st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + lens[j] - 5.5, 1, ln.cross_end
-                p += 1
-            if j > 0:  # the crossing just after the intersection
-                st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + 0.5, 1, ln.cross_start
-                p += 1
-    ax, ay, as_, ah, avl = map(np.concatenate, (all_x, all_y, all_s, all_h, all_vlim))
-    st_node = np.where(st_kind == 0, st_a, 0)
+        # ---- the ego: a random start on a road lane, a route that turns a lot ----
+        long_lanes = [i for i in idx.cm.road_lanes if cm.lanes[i].length > 40]
+        inner = [i for i in long_lanes if cm.lanes[i].k == 0]
+        # half the scenes start in an innermost lane (the one that may turn across the traffic)
+        lane0 = int(rng.choice(inner if rng.random() < 0.5 else long_lanes))
+        L_0 = cm.lanes[lane0].length
+        s0_ego = float(rng.uniform(max(5.0, L_0 - 75.0), L_0 - 15.0))  # an intersection comes soon
+        routes = [_route(cm, lane0, rng, cfg.route_len + s0_ego, EGO_TURN_W)]
+        s0 = [s0_ego]
+        cats = ["ego"]
+        ego_route_pts = np.concatenate([cm.lanes[i].pts for i in routes[0]])[::3]
+        # the part of the route the ego can reach in the scene (for where traffic goes)
+        reach = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(ego_route_pts, axis=0), axis=1))])
+        ego_route_pts = ego_route_pts[reach <= s0_ego + 320.0]
 
-    # ---- pedestrians crossing: start times, speeds (occupancy of crossings per step) ----
-    near_cross = np.nonzero(_dist_to(idx.cross_mid, ego_route_pts) < cfg.near_radius + 20)[0]
-    n_cp = rng.poisson(tr.cross_rate, size=len(near_cross))
-    cp_cross = np.repeat(near_cross, n_cp)
-    cp_t0 = rng.uniform(-cfg.warmup - 30.0, cfg.duration, len(cp_cross))
-    # pedestrians step out when the road they cross gets red (plus a second), like a walk signal
-    if len(cp_cross):
-        nd = np.array([cm.segments[cm.crossings[c]["segment"]]["nodes"][cm.crossings[c]["end"]] for c in cp_cross])
-        appr = np.array([cm.nodes[n]["approaches"].index((cm.crossings[c]["segment"], cm.crossings[c]["end"]))
-                         for n, c in zip(nd, cp_cross)])
-        cyc = 2 * (cm.GREEN + cm.CLEAR)
-        red_on = (appr % 2) * (cm.GREEN + cm.CLEAR) + cm.GREEN
-        cp_t0 = cp_t0 + np.mod(red_on - (cp_t0 + cm.node_offset[nd]), cyc) + 1.0 + rng.exponential(1.0, len(cp_cross))
-    cp_v = rng.uniform(1.1, 1.6, len(cp_cross))
-    cp_dir = rng.integers(0, 2, len(cp_cross))
-    cp_w = np.array([cm.crossings[c]["width"] for c in cp_cross])
-    sw = cm.cfg.sidewalk_w
-    u_all = np.clip((t[:, None] - cp_t0[None, :]) * cp_v[None, :], 0.0, cp_w[None, :])  # (S, C)
-    on_road = (u_all > sw / 2 - 1.0) & (u_all < cp_w[None, :] - sw / 2 + 1.0)
-    n_cross = len(cm.crossings)
-    occ = np.zeros((n_steps, n_cross + 1), bool)
-    if len(cp_cross):
-        rows = np.nonzero(on_road)
-        occ[rows[0], cp_cross[rows[1]]] = True
+        # ---- traffic on lanes near the route ----
+        near_lane = np.unique(idx.lane_ids[_dist_to(idx.lane_pts, ego_route_pts) < cfg.spawn_radius])
+        for li in near_lane:
+            L = cm.lanes[li].length
+            pos = 4.0 + np.cumsum(rng.exponential(tr.lane_gap, size=int(L // 8) + 2) + 9.0)
+            pos = pos[pos < L - 6.0]
+            if li == lane0:
+                pos = pos[np.abs(pos - s0_ego) > 14.0]
+            for p in pos:
+                routes.append(_route(cm, int(li), rng, cfg.route_len + p, TRAFFIC_TURN_W))
+                s0.append(float(p))
+        n_mov = len(routes)
+        cats += _pick(rng, TRAFFIC_MIX[city], n_mov - 1)
+        # ego: nuScenes' Renault Zoe as the world draws it (w, l, h; 4.08 m, the generator's bytes depend on it).
+        # Deliberately not vlp.contracts' EGO_LENGTH_M (4.084 m, the evaluation footprint): a world body, not a metric.
+        size = np.concatenate([[[1.85, 4.08, 1.56]], _sizes(rng, cats[1:])])
+        is_cyc = np.array([c == "vehicle.bicycle" for c in cats])
+        v0 = tr.v0 * rng.uniform(0.8, 1.15, n_mov)
+        v0[0] = tr.v0 * rng.uniform(0.9, 1.2)
+        for i, c in enumerate(cats):
+            if c in ("vehicle.truck", "vehicle.trailer"):
+                v0[i] *= 0.85
+            elif c.startswith("vehicle.bus") or c == "vehicle.construction":
+                v0[i] *= 0.7
+            elif c == "vehicle.bicycle":
+                v0[i] = rng.uniform(3.5, 5.5)
+            elif c == "vehicle.motorcycle":
+                v0[i] *= 1.1
+        T_gap = rng.uniform(1.0, 1.6, n_mov)
+        a_max = np.where(is_cyc, 1.0, rng.uniform(1.3, 2.0, n_mov))
+        length = size[:, 1]
 
-    # ---- IDM over all vehicles ----
-    s = np.array(s0, float)
-    v = v0 * rng.uniform(0.3, 0.9, n_mov)
-    ar = np.arange(n_mov)
-    S_rec = np.zeros((n_steps, n_mov))
-    V_rec = np.zeros((n_steps, n_mov))
-    look = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 30.0])
-    is_conn = np.array([ln.kind == "connector" for ln in cm.lanes])
-    eye = np.eye(n_mov, dtype=bool)
-    for k in range(n_steps):
+        # ---- route arrays: concatenated polylines, lanes, stop points ----
+        Kmax = max(len(r) for r in routes) + 2
+        r_lanes = np.full((n_mov, Kmax), -1, int)
+        r_start = np.full((n_mov, Kmax), np.inf)
+        r_len = np.zeros((n_mov, Kmax))
+        r_total = np.zeros(n_mov)
+        P = 2 * Kmax
+        st_s = np.full((n_mov, P), np.inf)  # route arc length of the stop point (front bumper)
+        st_kind = np.zeros((n_mov, P), int)  # 0 light, 1 crossing
+        st_a = np.zeros((n_mov, P), int)     # node | crossing
+        st_b = np.zeros((n_mov, P), int)     # approach
+        all_x, all_y, all_s, all_h, all_vlim = [], [], [], [], []
+        for m, r in enumerate(routes):
+            lens = idx.lane_len[r]
+            starts = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
+            r_lanes[m, :len(r)] = r
+            r_start[m, :len(r)] = starts
+            r_len[m, :len(r)] = lens
+            r_total[m] = starts[-1] + lens[-1]
+            hs, h_prev = [], None
+            for j, li in enumerate(r):
+                h = idx.lane_h[li] if j == 0 else idx.lane_h[li][1:]
+                if h_prev is not None:
+                    h = h + 2 * np.pi * np.round((h_prev - h[0]) / (2 * np.pi))
+                hs.append(h)
+                h_prev = h[-1]
+            all_x.append(np.concatenate([idx.lane_pts_[r[0]][:, 0]] + [idx.lane_pts_[i][1:, 0] for i in r[1:]]))
+            all_y.append(np.concatenate([idx.lane_pts_[r[0]][:, 1]] + [idx.lane_pts_[i][1:, 1] for i in r[1:]]))
+            all_s.append(np.concatenate([idx.lane_s[r[0]]] + [idx.lane_s[i][1:] + st for i, st in zip(r[1:], starts[1:])])
+                         + m * GAP)
+            all_h.append(np.concatenate(hs))
+            all_vlim.append(np.concatenate([idx.lane_vlim[r[0]]] + [idx.lane_vlim[i][1:] for i in r[1:]]))
+            p = 0
+            for j, li in enumerate(r):
+                ln = cm.lanes[li]
+                if ln.kind != "road":
+                    continue
+                if j + 1 < len(r):  # stop line at the lane's end
+                    st_s[m, p], st_kind[m, p], st_a[m, p], st_b[m, p] = starts[j] + lens[j] - 5.5, 0, ln.node_end, ln.approach
+                    p += 1
+                    st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + lens[j] - 5.5, 1, ln.cross_end
+                    p += 1
+                if j > 0:  # the crossing just after the intersection
+                    st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + 0.5, 1, ln.cross_start
+                    p += 1
+        ax, ay, as_, ah, avl = map(np.concatenate, (all_x, all_y, all_s, all_h, all_vlim))
+        st_node = np.where(st_kind == 0, st_a, 0)
+
+        # ---- pedestrians crossing: start times, speeds (occupancy of crossings per step) ----
+        near_cross = np.nonzero(_dist_to(idx.cross_mid, ego_route_pts) < cfg.near_radius + 20)[0]
+        n_cp = rng.poisson(tr.cross_rate, size=len(near_cross))
+        cp_cross = np.repeat(near_cross, n_cp)
+        cp_t0 = rng.uniform(-cfg.warmup - 30.0, cfg.duration, len(cp_cross))
+        # pedestrians step out when the road they cross gets red (plus a second), like a walk signal
+        if len(cp_cross):
+            nd = np.array([cm.segments[cm.crossings[c]["segment"]]["nodes"][cm.crossings[c]["end"]] for c in cp_cross])
+            appr = np.array([cm.nodes[n]["approaches"].index((cm.crossings[c]["segment"], cm.crossings[c]["end"]))
+                             for n, c in zip(nd, cp_cross)])
+            cyc = 2 * (cm.GREEN + cm.CLEAR)
+            red_on = (appr % 2) * (cm.GREEN + cm.CLEAR) + cm.GREEN
+            cp_t0 = cp_t0 + np.mod(red_on - (cp_t0 + cm.node_offset[nd]), cyc) + 1.0 + rng.exponential(1.0, len(cp_cross))
+        cp_v = rng.uniform(1.1, 1.6, len(cp_cross))
+        cp_dir = rng.integers(0, 2, len(cp_cross))
+        cp_w = np.array([cm.crossings[c]["width"] for c in cp_cross])
+        sw = cm.cfg.sidewalk_w
+        u_all = _cross_u(t, cp_t0, cp_v, cp_w)  # (S, C)
+        on_road = (u_all > sw / 2 - 1.0) & (u_all < cp_w[None, :] - sw / 2 + 1.0)
+        n_cross = len(cm.crossings)
+        occ = np.zeros((n_steps, n_cross + 1), bool)
+        if len(cp_cross):
+            rows = np.nonzero(on_road)
+            occ[rows[0], cp_cross[rows[1]]] = True
+
+        # ---- IDM state over all vehicles ----
+        self.s = np.array(s0, float)
+        self.v = v0 * rng.uniform(0.3, 0.9, n_mov)
+        self.S_rec = np.zeros((n_steps, n_mov))
+        self.V_rec = np.zeros((n_steps, n_mov))
+        self.k = 0  # the next step
+        self.n_mov, self.routes, self.cats, self.size, self.is_cyc = n_mov, routes, cats, size, is_cyc
+        self.v0, self.T_gap, self.a_max, self.length, self.kerb = v0, T_gap, a_max, length, kerb
+        self.Kmax, self.r_lanes, self.r_start, self.r_len, self.r_total = Kmax, r_lanes, r_start, r_len, r_total
+        self.st_s, self.st_kind, self.st_a, self.st_b, self.st_node = st_s, st_kind, st_a, st_b, st_node
+        self.ax, self.ay, self.as_, self.ah, self.avl = ax, ay, as_, ah, avl
+        self.occ, self.n_cross = occ, n_cross
+        self.is_conn = np.array([ln.kind == "connector" for ln in cm.lanes])
+        self.ego_route_pts = ego_route_pts
+        tk = t[key_steps]
+
+        # ---- the other objects: groups in the order of the SceneSim's columns after the vehicles ----
+        self._groups = []  # (cat list, sizes (n, 3), role (n,), f(times (T,)) -> xy (T,n,2), yaw (T,n), speed (T,n))
+
+        def add_static(cat_list, xy, yaw, role, sizes=None):
+            n = len(cat_list)
+            if n == 0:
+                return
+            xy, yaw = np.asarray(xy, float), np.asarray(yaw, float)
+
+            def at(tt, xy=xy, yaw=yaw, n=n):
+                T = len(tt)
+                return (np.broadcast_to(xy[None], (T, n, 2)).copy(), np.broadcast_to(yaw[None], (T, n)).copy(),
+                        np.zeros((T, n)))
+            self._groups.append((list(cat_list), _sizes(rng, cat_list) if sizes is None else sizes, np.full(n, role), at))
+
+        # parked vehicles: kerbside strips (Boston) and carparks (Singapore)
+        spots = [cm.parking_spots[:, :3]] + [cp["spots"][:, :3] for cp in cm.carparks]
+        spots = np.concatenate(spots) if len(spots) else np.zeros((0, 3))
+        if len(spots):
+            near = _dist_to(spots[:, :2], ego_route_pts) < cfg.near_radius
+            take = near & (rng.random(len(spots)) < tr.park_occupancy)
+            sp = spots[take]
+            pc = _pick(rng, PARKED_MIX[city], len(sp))
+            sz = _sizes(rng, pc)
+            jitter = rng.normal(0, 0.15, (len(sp), 2))
+            # long vehicles take a double spot: keep them, drop a neighbour implicitly by spacing
+            add_static(pc, sp[:, :2] + jitter, sp[:, 2] + rng.normal(0, 0.03, len(sp)), 1, sz)
+
+        # walkers on sidewalks
+        near_w = np.nonzero(_dist_to(idx.walk_mid, ego_route_pts) < cfg.near_radius)[0]
+        n_w = rng.poisson(tr.n_walkers) if len(near_w) else 0
+        if n_w:
+            wk = rng.choice(near_w, n_w)
+            wc = _pick(rng, PED_MIX, n_w)
+            vw = np.where(rng.random(n_w) < 0.25, 0.0, rng.uniform(1.0, 1.7, n_w))
+            d_w = rng.choice([-1.0, 1.0], n_w)
+            lat = rng.uniform(-0.7, 0.7, n_w) * (sw / 2.5)
+            u0 = [rng.uniform(0, idx.walk[w][1][0][-1]) for w in wk]
+
+            def walkers_at(tt, wk=wk, vw=vw, d_w=d_w, lat=lat, u0=u0):
+                T = len(tt)
+                wxy = np.zeros((T, n_w, 2))
+                wyaw = np.zeros((T, n_w))
+                wsp = np.zeros((T, n_w))
+                for i, w in enumerate(wk):
+                    path, (ps, pt, pn) = idx.walk[w]
+                    Lw = ps[-1]
+                    u = u0[i] + d_w[i] * vw[i] * tt
+                    period = 2 * Lw
+                    uu = np.mod(u, period)
+                    back = uu > Lw
+                    su = np.where(back, period - uu, uu)
+                    x = np.interp(su, ps, path[:, 0]) + lat[i] * np.interp(su, ps, pn[:, 0])
+                    y = np.interp(su, ps, path[:, 1]) + lat[i] * np.interp(su, ps, pn[:, 1])
+                    h = np.arctan2(np.interp(su, ps, pt[:, 1]), np.interp(su, ps, pt[:, 0]))
+                    moving_fwd = (d_w[i] > 0) != back
+                    h = np.where(moving_fwd, h, h + np.pi) if vw[i] > 0 else np.full(T, h[0] + (np.pi if d_w[i] < 0 else 0))
+                    wxy[:, i] = np.stack([x, y], 1)
+                    wyaw[:, i], wsp[:, i] = h, vw[i]
+                return wxy, wyaw, wsp
+            self._groups.append((wc, _sizes(rng, wc), np.full(n_w, 2), walkers_at))
+
+        # walkers on crossings (they wait at the kerb, cross, then stand on the far side)
+        n_c = len(cp_cross)
+        if n_c:
+            a = np.array([cm.crossings[c]["path"][0] for c in cp_cross])
+            b = np.array([cm.crossings[c]["path"][1] for c in cp_cross])
+            a2 = np.where(cp_dir[:, None] == 0, a, b)
+            b2 = np.where(cp_dir[:, None] == 0, b, a)
+            hd = np.arctan2(b2[:, 1] - a2[:, 1], b2[:, 0] - a2[:, 0])
+
+            def crossers_at(tt):
+                u = _cross_u(tt, cp_t0, cp_v, cp_w)  # (T, C)
+                f = (u / cp_w[None, :])[..., None]
+                cxy = a2[None] + f * (b2 - a2)[None]
+                walking = (u > 0) & (u < cp_w[None, :])
+                return cxy, np.broadcast_to(hd, (len(tt), n_c)).copy(), np.where(walking, cp_v[None, :], 0.0)
+            cc = _pick(rng, PED_MIX, n_c)
+            self._groups.append((cc, _sizes(rng, cc), np.full(n_c, 2), crossers_at))
+
+        # static objects near the route: construction zones, barrier rows, racks, debris
+        near_seg = np.nonzero(_dist_to(idx.seg_mid, ego_route_pts) < cfg.near_radius)[0]
+
+        def along(si, a_s, b_s, o, step):
+            c = cm.segments[si]["centre"]
+            cs, ct, cn = polyline_frame(c)
+            q = np.arange(a_s, min(b_s, cs[-1] - 6), step)
+            x = np.interp(q, cs, c[:, 0]) + o * np.interp(q, cs, cn[:, 0])
+            y = np.interp(q, cs, c[:, 1]) + o * np.interp(q, cs, cn[:, 1])
+            h = np.arctan2(np.interp(q, cs, ct[:, 1]), np.interp(q, cs, ct[:, 0]))
+            return np.stack([x, y], 1), h
+
+        if len(near_seg):
+            if rng.random() < tr.p_construction:
+                si = int(rng.choice(near_seg))
+                sg = cm.segments[si]
+                sgn = rng.choice([-1.0, 1.0])
+                a_s = rng.uniform(8, max(9, sg["length"] - 35))
+                kind = "movable_object.trafficcone" if rng.random() < 0.55 else "movable_object.barrier"
+                xy, h = along(si, a_s, a_s + rng.uniform(15, 30), sgn * (sg["hw"] - 0.4), 3.0 if kind.endswith("cone") else 2.6)
+                add_static([kind] * len(xy), xy, h + (np.pi / 2 if kind.endswith("barrier") else 0), 3)
+                if rng.random() < 0.5 and len(xy):
+                    xy2, h2 = along(si, a_s + 4, a_s + 5, sgn * (sg["hw"] + 1.6), 5.0)
+                    add_static(["vehicle.construction"] * len(xy2), xy2, h2, 1)
+                nwk = int(rng.integers(1, 4))
+                xy3, h3 = along(si, a_s, a_s + 15, sgn * (sg["hw"] + 0.9), 15.0 / nwk)
+                add_static(["human.pedestrian.construction_worker"] * len(xy3), xy3 + rng.normal(0, 0.5, xy3.shape),
+                           rng.uniform(-np.pi, np.pi, len(xy3)), 3)
+            for _ in range(rng.poisson(tr.barrier_rows)):
+                si = int(rng.choice(near_seg))
+                sg = cm.segments[si]
+                sgn = rng.choice([-1.0, 1.0])
+                a_s = rng.uniform(6, max(7, sg["length"] - 30))
+                xy, h = along(si, a_s, a_s + 2.6 * rng.integers(4, 12), sgn * (sg["hw"] + 0.35), 2.6)
+                add_static(["movable_object.barrier"] * len(xy), xy, h + np.pi / 2, 3)
+            for _ in range(rng.poisson(1.3)):  # small groups of cones at the kerb
+                si = int(rng.choice(near_seg))
+                sg = cm.segments[si]
+                sgn = rng.choice([-1.0, 1.0])
+                a_s = rng.uniform(6, max(7, sg["length"] - 20))
+                xy, h = along(si, a_s, a_s + 1.5 * rng.integers(2, 7), sgn * (sg["hw"] - 0.3), 1.5)
+                add_static(["movable_object.trafficcone"] * len(xy), xy, h, 3)
+            if rng.random() < 0.35:
+                si = int(rng.choice(near_seg))
+                sg = cm.segments[si]
+                sgn = rng.choice([-1.0, 1.0])
+                a_s = rng.uniform(6, max(7, sg["length"] - 12))
+                xy, h = along(si, a_s, a_s + 1, sgn * (sg["hw"] + sw - 0.6), 5.0)
+                add_static(["static_object.bicycle_rack"] * len(xy), xy, h, 3)
+                if len(xy):
+                    nb = int(rng.integers(1, 5))
+                    xb, hb = along(si, a_s - 1.6, a_s + 1.6, sgn * (sg["hw"] + sw - 0.6), 3.2 / nb)
+                    add_static(["vehicle.bicycle"] * len(xb), xb, hb + np.pi / 2, 1)
+            for cat, p, n_max in (("movable_object.pushable_pullable", 0.3, 3), ("movable_object.debris", 0.12, 2),
+                                  ("animal", 0.06, 1)):
+                if rng.random() < p:
+                    n = int(rng.integers(1, n_max + 1))
+                    si = rng.choice(near_seg, n)
+                    xy = np.zeros((n, 2))
+                    hh = np.zeros(n)
+                    for i, sj in enumerate(si):
+                        sg = cm.segments[sj]
+                        o = rng.choice([-1.0, 1.0]) * (sg["hw"] + (0.3 if cat.endswith("debris") else sw / 2))
+                        a_s = rng.uniform(6, max(7, sg["length"] - 7))
+                        q, h = along(int(sj), a_s, a_s + 1, o, 5.0)
+                        if len(q):
+                            xy[i], hh[i] = q[0], h[0]
+                    add_static([cat] * n, xy, hh + rng.uniform(-0.5, 0.5, n), 3)
+
+        # the SceneSim's object columns: the vehicles but the ego, then each group
+        self.cat = list(cats[1:]) + [c for g in self._groups for c in g[0]]
+        self.obj_size = np.concatenate([size[1:]] + [g[1] for g in self._groups])
+        self.obj_role = np.concatenate([np.where(is_cyc[1:], 4, 0)] + [g[2] for g in self._groups])
+        self._tk = tk
+
+    # ------------------------------------------------------------------ the vehicles
+    def _accel(self, s: np.ndarray, v: np.ndarray, k: int, ego: dict | None = None):
+        """IDM accelerations of all vehicles at step k for arc lengths s and speeds v (nothing is
+        changed); -> (acc, active, aux of vehicle 0: its leader gap and speed, stop-point gap, speed cap)."""
+        cm, cfg = self.cm, self.cfg
+        n_mov, Kmax, length = self.n_mov, self.Kmax, self.length
+        r_lanes, r_start, r_len, r_total = self.r_lanes, self.r_start, self.r_len, self.r_total
+        ar = np.arange(n_mov)
+        b_cmf = 2.5
+        s_min = 2.0
         active = s < r_total - 0.5
         j = (s[:, None] >= r_start).sum(1) - 1
         j = np.clip(j, 0, Kmax - 3)
         lane = np.where(active, r_lanes[ar, j], -2)
+        if ego is not None and not ego["on_route"]:
+            lane[0] = -4  # off its route: nobody's lane leader (the corridor check still sees it)
         s_in = s - r_start[ar, j]
         L0 = r_len[ar, j]
         lane1, lane2, L1 = r_lanes[ar, j + 1], r_lanes[ar, j + 2], r_len[ar, j + 1]
@@ -342,30 +527,46 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
         # the opposite right turn) queue by their distance to where the paths join; the leader must
         # already be on its connector: one still waiting at its own (red) light leads nobody, else
         # the ego would wait at a green light for a bus stopped at the cross street's red one
-        on_conn = is_conn[np.maximum(lane, 0)] & (lane >= 0)
+        on_conn = self.is_conn[np.maximum(lane, 0)] & (lane >= 0)
         ml = np.where(on_conn, lane1, r_lanes[ar, np.minimum(j + 2, Kmax - 1)])
         dm = np.where(on_conn, L0 - s_in, L0 - s_in + L1)
         ml = np.where(active & (dm < 40.0), ml, -3 - ar)
         merge = (ml[None, :] == ml[:, None]) & (lane[None, :] != lane[:, None]) & (dm[None, :] < dm[:, None])
         merge &= on_conn[None, :]  # a merge leader is already in the intersection (one waiting at its own light is not)
         g = np.minimum(g, np.where(merge, dm[:, None] - dm[None, :], np.inf))
-        g[eye] = np.inf
+        g[np.eye(n_mov, dtype=bool)] = np.inf
         gap = g - (length[:, None] + length[None, :]) / 2
         lead = np.argmin(gap, axis=1)
         gap_l = gap[ar, lead]
         dv = v - v[lead]
+        if ego is not None:  # any vehicle with the driven ego's box in its path corridor ahead follows it
+            X, Y, H = self.vehicle_poses(s)
+            rx, ry = ego["xy"][0] - X, ego["xy"][1] - Y
+            lon = rx * np.cos(H) + ry * np.sin(H)
+            lat = -rx * np.sin(H) + ry * np.cos(H)
+            dh = ego["yaw"] - H
+            half_l = length[0] / 2 * np.abs(np.cos(dh)) + self.size[0, 0] / 2 * np.abs(np.sin(dh))
+            half_w = length[0] / 2 * np.abs(np.sin(dh)) + self.size[0, 0] / 2 * np.abs(np.cos(dh))
+            gc = np.where((lon > 0) & (lon < 40.0) & (np.abs(lat) < self.size[:, 0] / 2 + half_w + 0.4),
+                          lon - length / 2 - half_l, np.inf)
+            gc[0] = np.inf
+            use = gc < gap_l
+            gap_l = np.where(use, gc, gap_l)
+            dv = np.where(use, v - ego["v"] * np.cos(dh), dv)
         # stop points: red lights and occupied crossings ahead that can still be stopped for
-        red = cm.light_red(st_node, st_b, float(t[k])) & (st_kind == 0)
-        busy = (st_kind == 1) & occ[k, np.where(st_kind == 1, st_a, n_cross)]
-        dist = st_s - (s + length / 2)[:, None]
+        st_kind = self.st_kind
+        red = cm.light_red(self.st_node, self.st_b, float(self.t[k])) & (st_kind == 0)
+        busy = (st_kind == 1) & self.occ[k, np.where(st_kind == 1, self.st_a, self.n_cross)]
+        dist = self.st_s - (s + length / 2)[:, None]
         can = (v[:, None] ** 2 <= 2 * 5.0 * np.maximum(dist, 0) + 0.5) & (dist > -0.5)
         dist = np.where((red | busy) & can, dist, np.inf)
         gap_o = dist.min(1)
         # curve speed limit ahead (braking at b_cmf to the lowest limit within 30 m)
-        q = (s + ar * GAP)[:, None] + look[None, :]
-        vl = np.interp(q, as_, avl)
-        vcap = np.sqrt(vl**2 + 2 * b_cmf * look[None, :]).min(1)
-        v0e = np.minimum(v0, vcap)
+        q = (s + ar * GAP)[:, None] + _LOOK[None, :]
+        vl = np.interp(q, self.as_, self.avl)
+        vcap = np.sqrt(vl**2 + 2 * b_cmf * _LOOK[None, :]).min(1)
+        v0e = np.minimum(self.v0, vcap)
+        a_max, T_gap = self.a_max, self.T_gap
         sab = 2 * np.sqrt(a_max * b_cmf)
         free = 1 - (v / np.maximum(v0e, 0.5)) ** 4
         sl = s_min + np.maximum(0, v * T_gap + v * dv / sab)
@@ -373,186 +574,111 @@ def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimCo
         acc_l = a_max * (free - np.where(np.isfinite(gap_l), (sl / np.maximum(gap_l, 0.1)) ** 2, 0))
         acc_o = a_max * (free - np.where(np.isfinite(gap_o), (so / np.maximum(gap_o, 0.05)) ** 2, 0))
         acc = np.clip(np.minimum(acc_l, acc_o), -9.0, a_max)
-        v = np.maximum(0.0, v + acc * cfg.dt)
-        s = np.where(active, s + v * cfg.dt, s)
-        S_rec[k], V_rec[k] = s, v
+        aux = {"gap_lead": float(gap_l[0]), "v_lead": float(v[0] - dv[0]), "gap_stop": float(gap_o[0]),
+               "v_cap": float(v0e[0]), "acc": float(acc[0])}
+        return acc, active, aux
 
-    # positions along the routes (+ kerb offset for cyclists)
-    gs = S_rec + ar[None, :] * GAP  # (S, M)
-    X = np.interp(gs, as_, ax)
-    Y = np.interp(gs, as_, ay)
-    H = np.interp(gs, as_, ah)
-    off = np.where(is_cyc, kerb * (LANE_W / 2 - 0.7), 0.0)
-    X = X - np.sin(H) * off[None, :]
-    Y = Y + np.cos(H) * off[None, :]
-    present_m = S_rec < (r_total - 1.0)[None, :]
+    def step(self, ego: dict | None = None) -> dict:
+        """Advance the vehicles one step (cfg.dt) and record them; -> vehicle 0's IDM inputs.
+        `ego`: None (vehicle 0 drives itself by IDM) or the driven ego {"s": arc length along its
+        route, "v": speed, "xy": (2,) box centre, "yaw", "on_route": bool}: vehicle 0 is set to it
+        first, the others react to it, and its own IDM acceleration is not applied."""
+        k = self.k
+        if k >= self.n_steps:
+            raise IndexError(f"the scene has {self.n_steps} steps")
+        if ego is not None:
+            self.s[0], self.v[0] = ego["s"], ego["v"]
+        acc, active, aux = self._accel(self.s, self.v, k, ego)
+        v = np.maximum(0.0, self.v + acc * self.cfg.dt)
+        s = np.where(active, self.s + v * self.cfg.dt, self.s)
+        if ego is not None:
+            v[0], s[0] = self.v[0], self.s[0]
+        self.s, self.v = s, v
+        self.S_rec[k], self.V_rec[k] = s, v
+        self.k = k + 1
+        return aux
 
-    ego_xy = np.stack([X[:, 0], Y[:, 0]], 1)
-    ego_yaw = H[:, 0]
-    ego_v = V_rec[:, 0]
+    def probe(self, ego: dict, k: int) -> dict:
+        """Vehicle 0's IDM inputs at step k (the others as recorded at step k - 1) were it where the
+        driven `ego` is (nothing changes)."""
+        k = min(k, self.n_steps - 1)
+        s, v = self.S_rec[k - 1].copy(), self.V_rec[k - 1].copy()
+        s[0], v[0] = ego["s"], ego["v"]
+        return self._accel(s, v, k, ego)[2]
 
-    # ---- collect objects (K keyframes) ----
-    ks = key_steps
-    obj_cat, obj_size, obj_role = list(cats[1:]), [size[1:]], [np.where(is_cyc[1:], 4, 0)]
-    obj_xy = [np.stack([X[ks, 1:], Y[ks, 1:]], 2)]
-    obj_yaw = [H[ks, 1:]]
-    obj_spd = [V_rec[ks, 1:]]
-    obj_pres = [present_m[ks, 1:]]
-    tk = t[ks]
+    def vehicle_poses(self, S: np.ndarray) -> tuple:
+        """Box centres and headings of the vehicles at route arc lengths S (..., n_mov): X, Y, H."""
+        ar = np.arange(self.n_mov)
+        gs = S + ar * GAP
+        X = np.interp(gs, self.as_, self.ax)
+        Y = np.interp(gs, self.as_, self.ay)
+        H = np.interp(gs, self.as_, self.ah)
+        off = np.where(self.is_cyc, self.kerb * (LANE_W / 2 - 0.7), 0.0)
+        X = X - np.sin(H) * off
+        Y = Y + np.cos(H) * off
+        return X, Y, H
 
-    def add_static(cat_list, xy, yaw, role, sizes=None):
-        n = len(cat_list)
-        if n == 0:
-            return
-        obj_cat.extend(cat_list)
-        obj_size.append(_sizes(rng, cat_list) if sizes is None else sizes)
-        obj_role.append(np.full(n, role))
-        obj_xy.append(np.broadcast_to(np.asarray(xy, float)[None], (K, n, 2)).copy())
-        obj_yaw.append(np.broadcast_to(np.asarray(yaw, float)[None], (K, n)).copy())
-        obj_spd.append(np.zeros((K, n)))
-        obj_pres.append(np.ones((K, n), bool))
+    def objects_at(self, t: float, S: np.ndarray, V: np.ndarray) -> tuple:
+        """Every object column of the SceneSim at time t (s), the vehicles at arc lengths S and speeds V
+        (n_mov,): (xy (N, 2), yaw (N,), speed (N,), present (N,) bool)."""
+        X, Y, H = self.vehicle_poses(S)
+        xy, yaw, spd = [np.stack([X[1:], Y[1:]], 1)], [H[1:]], [V[1:]]
+        pres = [S[1:] < self.r_total[1:] - 1.0]
+        tt = np.array([float(t)])
+        for cats, _, _, at in self._groups:
+            gx, gy, gs = at(tt)
+            xy.append(gx[0]); yaw.append(gy[0]); spd.append(gs[0]); pres.append(np.ones(len(cats), bool))
+        return np.concatenate(xy), np.concatenate(yaw), np.concatenate(spd), np.concatenate(pres)
 
-    # parked vehicles: kerbside strips (Boston) and carparks (Singapore)
-    spots = [cm.parking_spots[:, :3]] + [cp["spots"][:, :3] for cp in cm.carparks]
-    spots = np.concatenate(spots) if len(spots) else np.zeros((0, 3))
-    if len(spots):
-        near = _dist_to(spots[:, :2], ego_route_pts) < cfg.near_radius
-        take = near & (rng.random(len(spots)) < tr.park_occupancy)
-        sp = spots[take]
-        pc = _pick(rng, PARKED_MIX[city], len(sp))
-        sz = _sizes(rng, pc)
-        jitter = rng.normal(0, 0.15, (len(sp), 2))
-        # long vehicles take a double spot: keep them, drop a neighbour implicitly by spacing
-        add_static(pc, sp[:, :2] + jitter, sp[:, 2] + rng.normal(0, 0.03, len(sp)), 1, sz)
+    def scene(self) -> SceneSim:
+        """The recorded scene (after all n_steps steps)."""
+        if self.k != self.n_steps:
+            raise RuntimeError(f"scene(): {self.k} of {self.n_steps} steps simulated")
+        S_rec, V_rec, ar = self.S_rec, self.V_rec, np.arange(self.n_mov)
+        # positions along the routes (+ kerb offset for cyclists)
+        gs = S_rec + ar[None, :] * GAP  # (S, M)
+        X = np.interp(gs, self.as_, self.ax)
+        Y = np.interp(gs, self.as_, self.ay)
+        H = np.interp(gs, self.as_, self.ah)
+        off = np.where(self.is_cyc, self.kerb * (LANE_W / 2 - 0.7), 0.0)
+        X = X - np.sin(H) * off[None, :]
+        Y = Y + np.cos(H) * off[None, :]
+        present_m = S_rec < (self.r_total - 1.0)[None, :]
+        ego_xy = np.stack([X[:, 0], Y[:, 0]], 1)
+        ego_yaw = H[:, 0]
+        ego_v = V_rec[:, 0]
+        ks, K, tk = self.key_steps, self.K, self._tk
+        obj_xy = [np.stack([X[ks, 1:], Y[ks, 1:]], 2)]
+        obj_yaw = [H[ks, 1:]]
+        obj_spd = [V_rec[ks, 1:]]
+        obj_pres = [present_m[ks, 1:]]
+        for cats, _, _, at in self._groups:
+            gx, gy, gsp = at(tk)
+            obj_xy.append(gx); obj_yaw.append(gy); obj_spd.append(gsp); obj_pres.append(np.ones((K, len(cats)), bool))
+        cm = self.cm
+        events = _ego_events(ego_xy[ks], ego_yaw[ks], ego_v[ks], [cm.lanes[i].turn for i in self.routes[0]
+                                                                 if cm.lanes[i].kind == "connector"])
+        return SceneSim(t=self.t, ego_xy=ego_xy, ego_yaw=ego_yaw, ego_v=ego_v, key_steps=ks, cat=list(self.cat),
+                        size=self.obj_size, xy=np.concatenate(obj_xy, axis=1), yaw=np.concatenate(obj_yaw, axis=1),
+                        speed=np.concatenate(obj_spd, axis=1), present=np.concatenate(obj_pres, axis=1),
+                        role=self.obj_role, events=events, ego_route=tuple(int(i) for i in self.routes[0]))
 
-    # walkers on sidewalks
-    near_w = np.nonzero(_dist_to(idx.walk_mid, ego_route_pts) < cfg.near_radius)[0]
-    n_w = rng.poisson(tr.n_walkers) if len(near_w) else 0
-    if n_w:
-        wk = rng.choice(near_w, n_w)
-        wc = _pick(rng, PED_MIX, n_w)
-        vw = np.where(rng.random(n_w) < 0.25, 0.0, rng.uniform(1.0, 1.7, n_w))
-        d_w = rng.choice([-1.0, 1.0], n_w)
-        lat = rng.uniform(-0.7, 0.7, n_w) * (sw / 2.5)
-        wxy = np.zeros((K, n_w, 2))
-        wyaw = np.zeros((K, n_w))
-        wsp = np.zeros((K, n_w))
-        for i, w in enumerate(wk):
-            path, (ps, pt, pn) = idx.walk[w]
-            Lw = ps[-1]
-            u = rng.uniform(0, Lw) + d_w[i] * vw[i] * tk
-            period = 2 * Lw
-            uu = np.mod(u, period)
-            back = uu > Lw
-            su = np.where(back, period - uu, uu)
-            x = np.interp(su, ps, path[:, 0]) + lat[i] * np.interp(su, ps, pn[:, 0])
-            y = np.interp(su, ps, path[:, 1]) + lat[i] * np.interp(su, ps, pn[:, 1])
-            h = np.arctan2(np.interp(su, ps, pt[:, 1]), np.interp(su, ps, pt[:, 0]))
-            moving_fwd = (d_w[i] > 0) != back
-            h = np.where(moving_fwd, h, h + np.pi) if vw[i] > 0 else np.full(K, h[0] + (np.pi if d_w[i] < 0 else 0))
-            wxy[:, i] = np.stack([x, y], 1)
-            wyaw[:, i], wsp[:, i] = h, vw[i]
-        obj_cat.extend(wc)
-        obj_size.append(_sizes(rng, wc))
-        obj_role.append(np.full(n_w, 2))
-        obj_xy.append(wxy); obj_yaw.append(wyaw); obj_spd.append(wsp); obj_pres.append(np.ones((K, n_w), bool))
 
-    # walkers on crossings (they wait at the kerb, cross, then stand on the far side)
-    n_c = len(cp_cross)
-    if n_c:
-        u = u_all[ks]  # (K, C)
-        a = np.array([cm.crossings[c]["path"][0] for c in cp_cross])
-        b = np.array([cm.crossings[c]["path"][1] for c in cp_cross])
-        a2 = np.where(cp_dir[:, None] == 0, a, b)
-        b2 = np.where(cp_dir[:, None] == 0, b, a)
-        f = (u / cp_w[None, :])[..., None]
-        cxy = a2[None] + f * (b2 - a2)[None]
-        hd = np.arctan2(b2[:, 1] - a2[:, 1], b2[:, 0] - a2[:, 0])
-        walking = (u > 0) & (u < cp_w[None, :])
-        cc = _pick(rng, PED_MIX, n_c)
-        obj_cat.extend(cc)
-        obj_size.append(_sizes(rng, cc))
-        obj_role.append(np.full(n_c, 2))
-        obj_xy.append(cxy); obj_yaw.append(np.broadcast_to(hd, (K, n_c)).copy())
-        obj_spd.append(np.where(walking, cp_v[None, :], 0.0)); obj_pres.append(np.ones((K, n_c), bool))
+GAP = 10000.0  # route arc lengths of vehicle m are offset by m * GAP (one np.interp over all routes)
+_LOOK = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 30.0])  # metres ahead where the curve speed limit is read
 
-    # static objects near the route: construction zones, barrier rows, racks, debris
-    near_seg = np.nonzero(_dist_to(idx.seg_mid, ego_route_pts) < cfg.near_radius)[0]
 
-    def along(si, a_s, b_s, o, step):
-        c = cm.segments[si]["centre"]
-        cs, ct, cn = polyline_frame(c)
-        q = np.arange(a_s, min(b_s, cs[-1] - 6), step)
-        x = np.interp(q, cs, c[:, 0]) + o * np.interp(q, cs, cn[:, 0])
-        y = np.interp(q, cs, c[:, 1]) + o * np.interp(q, cs, cn[:, 1])
-        h = np.arctan2(np.interp(q, cs, ct[:, 1]), np.interp(q, cs, ct[:, 0]))
-        return np.stack([x, y], 1), h
+def _cross_u(t: np.ndarray, t0: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Distance walked along each crossing (T, C) at times t (T,): waiting, walking, then across."""
+    return np.clip((t[:, None] - t0[None, :]) * v[None, :], 0.0, w[None, :])
 
-    if len(near_seg):
-        if rng.random() < tr.p_construction:
-            si = int(rng.choice(near_seg))
-            sg = cm.segments[si]
-            sgn = rng.choice([-1.0, 1.0])
-            a_s = rng.uniform(8, max(9, sg["length"] - 35))
-            kind = "movable_object.trafficcone" if rng.random() < 0.55 else "movable_object.barrier"
-            xy, h = along(si, a_s, a_s + rng.uniform(15, 30), sgn * (sg["hw"] - 0.4), 3.0 if kind.endswith("cone") else 2.6)
-            add_static([kind] * len(xy), xy, h + (np.pi / 2 if kind.endswith("barrier") else 0), 3)
-            if rng.random() < 0.5 and len(xy):
-                xy2, h2 = along(si, a_s + 4, a_s + 5, sgn * (sg["hw"] + 1.6), 5.0)
-                add_static(["vehicle.construction"] * len(xy2), xy2, h2, 1)
-            nwk = int(rng.integers(1, 4))
-            xy3, h3 = along(si, a_s, a_s + 15, sgn * (sg["hw"] + 0.9), 15.0 / nwk)
-            add_static(["human.pedestrian.construction_worker"] * len(xy3), xy3 + rng.normal(0, 0.5, xy3.shape),
-                       rng.uniform(-np.pi, np.pi, len(xy3)), 3)
-        for _ in range(rng.poisson(tr.barrier_rows)):
-            si = int(rng.choice(near_seg))
-            sg = cm.segments[si]
-            sgn = rng.choice([-1.0, 1.0])
-            a_s = rng.uniform(6, max(7, sg["length"] - 30))
-            xy, h = along(si, a_s, a_s + 2.6 * rng.integers(4, 12), sgn * (sg["hw"] + 0.35), 2.6)
-            add_static(["movable_object.barrier"] * len(xy), xy, h + np.pi / 2, 3)
-        for _ in range(rng.poisson(1.3)):  # small groups of cones at the kerb
-            si = int(rng.choice(near_seg))
-            sg = cm.segments[si]
-            sgn = rng.choice([-1.0, 1.0])
-            a_s = rng.uniform(6, max(7, sg["length"] - 20))
-            xy, h = along(si, a_s, a_s + 1.5 * rng.integers(2, 7), sgn * (sg["hw"] - 0.3), 1.5)
-            add_static(["movable_object.trafficcone"] * len(xy), xy, h, 3)
-        if rng.random() < 0.35:
-            si = int(rng.choice(near_seg))
-            sg = cm.segments[si]
-            sgn = rng.choice([-1.0, 1.0])
-            a_s = rng.uniform(6, max(7, sg["length"] - 12))
-            xy, h = along(si, a_s, a_s + 1, sgn * (sg["hw"] + sw - 0.6), 5.0)
-            add_static(["static_object.bicycle_rack"] * len(xy), xy, h, 3)
-            if len(xy):
-                nb = int(rng.integers(1, 5))
-                xb, hb = along(si, a_s - 1.6, a_s + 1.6, sgn * (sg["hw"] + sw - 0.6), 3.2 / nb)
-                add_static(["vehicle.bicycle"] * len(xb), xb, hb + np.pi / 2, 1)
-        for cat, p, n_max in (("movable_object.pushable_pullable", 0.3, 3), ("movable_object.debris", 0.12, 2),
-                              ("animal", 0.06, 1)):
-            if rng.random() < p:
-                n = int(rng.integers(1, n_max + 1))
-                si = rng.choice(near_seg, n)
-                xy = np.zeros((n, 2))
-                hh = np.zeros(n)
-                for i, sj in enumerate(si):
-                    sg = cm.segments[sj]
-                    o = rng.choice([-1.0, 1.0]) * (sg["hw"] + (0.3 if cat.endswith("debris") else sw / 2))
-                    a_s = rng.uniform(6, max(7, sg["length"] - 7))
-                    q, h = along(int(sj), a_s, a_s + 1, o, 5.0)
-                    if len(q):
-                        xy[i], hh[i] = q[0], h[0]
-                add_static([cat] * n, xy, hh + rng.uniform(-0.5, 0.5, n), 3)
 
-    cat = obj_cat
-    xy = np.concatenate(obj_xy, axis=1)
-    events = _ego_events(ego_xy[ks], ego_yaw[ks], ego_v[ks], [cm.lanes[i].turn for i in routes[0]
-                                                             if cm.lanes[i].kind == "connector"])
-    return SceneSim(t=t, ego_xy=ego_xy, ego_yaw=ego_yaw, ego_v=ego_v, key_steps=key_steps, cat=cat,
-                    size=np.concatenate(obj_size), xy=xy, yaw=np.concatenate(obj_yaw, axis=1),
-                    speed=np.concatenate(obj_spd, axis=1), present=np.concatenate(obj_pres, axis=1),
-                    role=np.concatenate(obj_role), events=events, ego_route=tuple(int(i) for i in routes[0]))
+def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimConfig()) -> SceneSim:
+    """The batch world: a `TrafficSim` stepped to its end with vehicle 0 (the ego) driving by IDM."""
+    sim = TrafficSim(cm, rng, cfg)
+    for _ in range(sim.n_steps):
+        sim.step()
+    return sim.scene()
 
 
 def _ego_events(xy, yaw, v, turns) -> dict:

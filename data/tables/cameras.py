@@ -10,6 +10,16 @@ from data.geometry import invert_transform, make_transform
 from data.nuscenes import CAMERAS
 
 
+def cam2ego_transforms(s2e_q, s2e_t, cam_ego_q, cam_ego_t, cur_R, cur_t) -> np.ndarray:
+    """(n, 4, 4) camera -> the sample's ego frame: the calibration (s2e_q (n, 4), s2e_t (n, 3)), the ego
+    pose at the camera's own timestamp (cam_ego_q, cam_ego_t) and the sample's (LIDAR_TOP) ego pose
+    (cur_R (n, 3, 3), cur_t (n, 3)): the ego's motion between the camera and the lidar is included."""
+    T_s2e = make_transform(s2e_q, s2e_t)                        # (n, 4, 4) camera -> ego(t_cam)
+    T_e2g_cam = make_transform(cam_ego_q, cam_ego_t)           # ego(t_cam) -> global
+    T_g2e_cur = invert_transform(make_transform(cur_R, cur_t))  # global -> current ego
+    return T_g2e_cur @ T_e2g_cam @ T_s2e
+
+
 def cameras_table(db, smp: SampleOrder, sd: KeyframeSampleData, log: BuildLog):
     import pyarrow as pa
 
@@ -46,10 +56,7 @@ def cameras_table(db, smp: SampleOrder, sd: KeyframeSampleData, log: BuildLog):
         raise db.bad_field("calibrated_sensor", int(cs[k]), "camera_intrinsic",
                       f"expected a finite 3x3 matrix for {CAMERAS[ci[k]]}, got {intr[k]!r}")
     p = sd.pos[j]
-    T_s2e = make_transform(s2e_q, s2e_t)                        # (n, 4, 4) camera -> ego(t_cam)
-    T_e2g_cam = make_transform(sd.ego_q[j], sd.ego_t[j])       # ego(t_cam) -> global
-    T_g2e_cur = invert_transform(make_transform(smp.ego_R[p], smp.ego_t[p]))  # global -> current ego
-    cam2ego = T_g2e_cur @ T_e2g_cam @ T_s2e                     # (n, 4, 4)
+    cam2ego = cam2ego_transforms(s2e_q, s2e_t, sd.ego_q[j], sd.ego_t[j], smp.ego_R[p], smp.ego_t[p])  # (n, 4, 4)
     width = db.floats("sample_data", "width", rows=rows).astype(np.int32) if len(rows) else np.zeros(0, np.int32)
     height = db.floats("sample_data", "height", rows=rows).astype(np.int32) if len(rows) else np.zeros(0, np.int32)
     sdtok = db.strings("sample_data", "token")

@@ -194,13 +194,40 @@ class SampleIndex:
     ego_hist_mask: np.ndarray = None  # (4,) bool
     lidar_file: str = ""  # LIDAR_TOP keyframe file (only when the depth loss is on)
     lidar2ego: np.ndarray = None  # (4, 4) lidar -> current ego frame
+    pixels: np.ndarray = None  # (6, 3, H, W) uint8 images held in memory (the closed loop's), else None: decode `files`
+
+
+def sample_item(mc, token: str, files: list, intrinsic, width, height, cam2ego, traj, traj_mask, command_id,
+                ego_status, pose, prev: str, can_bus, ego_hist, ego_hist_mask, vehicle_boxes=None,
+                pedestrian_boxes=None, lanes=(), fg_boxes=None, lidar_file: str = "", lidar2ego=None,
+                pixels=None) -> SampleIndex:
+    """One sample's SampleIndex from its samples-table values (traj (6, 2), traj_mask (6,), command_id,
+    ego_status (6,), pose (4, 4), prev, can_bus (9,), ego_hist (4, 2), ego_hist_mask (4,)) and its
+    cameras rows in CAMERAS order (files, intrinsic (6, 3, 3) at the files' width (6,) x height (6,),
+    cam2ego (6, 4, 4)): the intrinsics scaled to the model's image size. The dataset's index and the
+    closed loop (vlp/eval/drive.py, `pixels` rendered in memory) both build their samples here."""
+    none = np.zeros((0, 5), np.float32)
+    K = np.asarray(intrinsic, np.float32).copy()  # (6, 3, 3)
+    K[:, 0] *= (mc.image_w / np.asarray(width, np.float64))[:, None]  # row 0 (fx, skew, cx) scales with the width
+    K[:, 1] *= (mc.image_h / np.asarray(height, np.float64))[:, None]  # row 1 (fy, cy) with the height
+    empty = np.zeros(0, np.int64)
+    return SampleIndex(
+        token=token, files=files, intrinsics=K.astype(np.float32), cam2ego=np.asarray(cam2ego).astype(np.float32),
+        traj=traj, traj_mask=traj_mask, command=int(command_id), ego_status=np.nan_to_num(ego_status),
+        vehicle_boxes=none if vehicle_boxes is None else vehicle_boxes,
+        pedestrian_boxes=none if pedestrian_boxes is None else pedestrian_boxes, lanes=list(lanes),
+        fg_boxes=none if fg_boxes is None else fg_boxes, fg_rows=empty, lane_rows=empty, ego_row=-1, slp_row=-1,
+        lidar_file=lidar_file, lidar2ego=lidar2ego, pose=pose, prev=prev, can_bus=np.nan_to_num(can_bus),
+        ego_hist=ego_hist, ego_hist_mask=ego_hist_mask, pixels=pixels)
 
 
 class DrivingDataset:
-    """Map-style dataset over one split. `bank` (vlp.core.bank.TextBank) is needed when ALP or SLP is on."""
+    """Map-style dataset over one split. `bank` (vlp.core.bank.TextBank) is needed when ALP or SLP is on.
+    `items` (SampleIndex list, from `sample_item`): a dataset of those samples instead of a split's."""
 
     def __init__(self, cfg: Config, split: str, bank=None, use_alp: bool | None = None, use_slp: bool | None = None,
-                 dataroot: str | None = None, work: str | None = None, verbose: bool = True):
+                 dataroot: str | None = None, work: str | None = None, verbose: bool = True,
+                 items: list | None = None):
         self.cfg = cfg
         self.use_alp = cfg.use_alp if use_alp is None else use_alp
         self.use_slp = cfg.use_slp if use_slp is None else use_slp
@@ -220,6 +247,10 @@ class DrivingDataset:
         self.cache_enabled = cfg.data.cache_images
         self.image_cache = None  # vlp.model.image_cache.ImageCache when cfg.data.image_cache
         self.image_rows = None  # (n, 6) its rows of each sample's cameras
+        if items is not None:  # samples built in memory (the closed loop): no tables, no files
+            self.items = list(items)
+            self.hist_idx = history_indices(self.items, cfg.model.history)
+            return
         self._build(split, bank, verbose)
         if cfg.data.image_cache:
             mc = cfg.model
@@ -305,22 +336,17 @@ class DrivingDataset:
                     raise VLPError(f"missing image file {gone[0]} (sample {tok}); pass --skip-missing to drop such samples")
                 missing.append(gone[0])
                 continue
-            K = c_K[js].copy()  # (6, 3, 3)
-            K[:, 0] *= (mc.image_w / c_w[js])[:, None]  # row 0 (fx, skew, cx) scales with the width
-            K[:, 1] *= (mc.image_h / c_h[js])[:, None]  # row 1 (fy, cy) with the height
             ag = ag_by_sample.get(tok, empty)
             labels = a_label[ag]
             fg = ag[a_alp[ag]]
             ln = ln_by_sample.get(tok, empty)
-            item = SampleIndex(
-                token=tok, files=files, intrinsics=K.astype(np.float32), cam2ego=c_T[js].astype(np.float32),
-                traj=s_traj[r], traj_mask=s_mask[r], command=int(s_cmd[r]), ego_status=np.nan_to_num(s_status[r]),
+            item = sample_item(
+                mc, tok, files, c_K[js], c_w[js], c_h[js], c_T[js], s_traj[r], s_mask[r], s_cmd[r], s_status[r],
+                s_pose[r], s_prev[r], s_can[r], s_hist[r], s_hmask[r],
                 vehicle_boxes=a_box[ag[np.isin(labels, list(VEHICLE_LABELS))]],
                 pedestrian_boxes=a_box[ag[labels == "pedestrian"]],
-                lanes=[(l_kind[j], l_pts[j]) for j in ln],
-                fg_boxes=a_box[fg], fg_rows=empty, lane_rows=empty, ego_row=-1, slp_row=-1,
+                lanes=[(l_kind[j], l_pts[j]) for j in ln], fg_boxes=a_box[fg],
                 lidar_file=str(self.dataroot / s_lidar[r]) if depth_on else "", lidar2ego=s_l2e[r],
-                pose=s_pose[r], prev=s_prev[r], can_bus=np.nan_to_num(s_can[r]), ego_hist=s_hist[r], ego_hist_mask=s_hmask[r],
             )
             pending.append((item, [a_tok[j] for j in fg], [l_tok[j] for j in ln]))
         self.n_skipped = len(missing)
@@ -362,6 +388,8 @@ class DrivingDataset:
 
     def load_images(self, item: SampleIndex) -> np.ndarray:
         """The 6 resized images (6, 3, H, W) uint8, decoded from the JPEGs."""
+        if item.pixels is not None:
+            return item.pixels
         mc = self.cfg.model
         out = np.empty((len(CAMERAS), 3, mc.image_h, mc.image_w), np.uint8)
         for n, path in enumerate(item.files):

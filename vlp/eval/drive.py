@@ -1,0 +1,429 @@
+"""Closed-loop driving in the synthetic world, scored as the CARLA leaderboard / Bench2Drive do.
+
+Routes: `make_routes(n, seed)` draws n routes per city from scenes of the batch simulator with
+seeds `[seed, city, j, 20]`, a stream no training scene uses (the synthetic dataset's scene i
+is `[seed, i, 0]`), keeping those whose route (the log's ego path over `route_s` seconds) is
+at least 30 m long (1.5 m per second for routes under 20 s) and has a traffic light on it or
+within 30 m after its end (the light the route ends at). A route runs in `data.synth_world.World`.
+
+At each keyframe (2 Hz) the planner gets the sample open loop would give it, built by the same
+code: the world writes the ego pose records (data/synth.py's functions) and renders the six
+cameras from the ego's actual pose; `SampleBuilder` turns them into the samples-table values
+(`data.ego_status.past_ego_motion` for ego_status / can_bus / history, `command_ids` for the
+route's command, `cam2ego_transforms` for the cameras) and `vlp.data.sample_item` /
+`DrivingDataset.__getitem__` / `collate` into the model's batch (JPEG-encoded at the dataset's
+quality and decoded with the training decoder). The plan (the command's 6 waypoints) is tracked
+for 0.5 s, then the next keyframe.
+
+Scores (docs/metrics.md "Closed loop"): per route, driving score = 100 x route completion x the
+product of the penalty factors of its infractions (PENALTY); overall, the mean driving score,
+the mean route completion and the success rate (routes completed with no infraction).
+"""
+from __future__ import annotations
+
+import io
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from data.synth_world import INFRACTIONS, PLAN_DT, World, WorldConfig
+from vlp.errors import VLPError
+from vlp.log import get_logger
+
+logger = get_logger(__name__)
+
+# CARLA leaderboard 2.0 / Bench2Drive penalty factors; an infraction kind missing here has no
+# factor (it ends the route or removes distance from the completion instead, as on the leaderboard)
+PENALTY = {"collision_pedestrian": 0.50, "collision_vehicle": 0.60, "collision_static": 0.65, "red_light": 0.70}
+ROUTE_ENDING = ("route_deviation", "stuck", "timeout")
+BASELINES = ("expert", "const-vel", "ego-mlp", "ego-mlp-full")
+CITIES = ("boston-seaport", "singapore-onenorth")
+ROUTE_STREAM = 20  # the last entry of a route's seed: no training scene's seed has four entries
+
+
+def driving_score(completion: float, counts: dict) -> float:
+    """100 x completion x prod(PENALTY[kind] ** count)."""
+    f = 1.0
+    for kind, n in counts.items():
+        f *= PENALTY.get(kind, 1.0) ** int(n)
+    return 100.0 * float(completion) * f
+
+
+def is_success(ended_by: str, counts: dict) -> bool:
+    """Completed with no infraction (collisions not at fault do not count)."""
+    return ended_by == "completed" and not any(counts.get(k, 0) for k in INFRACTIONS)
+
+
+@dataclass
+class Route:
+    index: int
+    location: str
+    seed: tuple
+    info: dict
+
+
+def make_routes(n_per_city: int, seed: int, cities=CITIES, wcfg: WorldConfig = WorldConfig(),
+                max_tries: int = 50) -> list[Route]:
+    """n routes per city (see the module docstring), in city order."""
+    from data.synth_map import build_city
+
+    routes = []
+    for ci, loc in enumerate(cities):
+        cm = build_city(loc)
+        world = World(cm, wcfg)
+        got, j = 0, 0
+        while got < n_per_city:
+            if j >= max_tries * max(n_per_city, 1):
+                raise VLPError(f"drive: found only {got} of {n_per_city} routes with a light in {loc} "
+                               f"after {j} scenes")
+            key = (int(seed), ci, j, ROUTE_STREAM)
+            j += 1
+            info = world.reset(key).info()
+            if info["length_m"] >= min(30.0, 1.5 * wcfg.route_s) and info["lights"] >= 1:
+                routes.append(Route(len(routes), loc, key, info))
+                got += 1
+    return routes
+
+
+# --------------------------------------------------------------------------- the model's inputs
+
+
+class SampleBuilder:
+    """The open-loop sample of each keyframe of one route, from the world's records (module docstring)."""
+
+    def __init__(self, cfg, world: World, with_images: bool, jpeg_quality: int = 88):
+        from data.synth import CAMERAS as SYNTH_CAMERAS, camera_calibration
+        from data.tables.config import TablesConfig
+
+        self.cfg, self.world, self.with_images, self.quality = cfg, world, with_images, jpeg_quality
+        self.tcfg = TablesConfig()
+        calib = {ch: camera_calibration("", "", cam) for ch, cam in world.rig.items()}
+        from vlp.data import CAMERAS
+
+        assert set(CAMERAS) == set(SYNTH_CAMERAS)
+        self.channels = CAMERAS
+        self.K = np.array([calib[ch]["camera_intrinsic"] for ch in CAMERAS], np.float32)  # as the cameras table reads them
+        self.s2e_q = np.array([calib[ch]["rotation"] for ch in CAMERAS], np.float64)
+        self.s2e_t = np.array([calib[ch]["translation"] for ch in CAMERAS], np.float64)
+        self.wh = np.array([world.image_size] * len(CAMERAS), np.float64)
+        self.frames: list = []  # Keyframe
+        self.items: list = []   # SampleIndex
+
+    def add(self, kf) -> object:
+        """The SampleIndex of keyframe `kf` (the latest), its past the keyframes added before."""
+        from data.ego_status import past_ego_motion
+        from data.geometry import make_transform, quat_to_matrix
+        from data.tables.cameras import cam2ego_transforms
+        from data.tables.samples import command_ids
+        from vlp.data import sample_item
+
+        self.frames.append(kf)
+        n = len(self.frames)
+        t = np.array([f.lidar_pose["translation"] for f in self.frames], np.float64)
+        q = np.array([f.lidar_pose["rotation"] for f in self.frames], np.float64)
+        R = quat_to_matrix(q)
+        ts = np.array([f.timestamp for f in self.frames], np.int64)
+        prev = np.arange(n) - 1
+        tc = self.tcfg
+        ego = past_ego_motion(t, R, ts, np.zeros(n, np.int64), prev, np.zeros((0, 3)), np.zeros((0, 3, 3)),
+                              np.zeros(0, np.int64), np.zeros(0, np.int64), hist_steps=tc.hist_steps,
+                              min_gap=tc.status_min_gap, max_dt=tc.max_time_diff)
+        # the route's command: VAD's rule on where the route goes in the next 3 s
+        p = self.world.route_command_point()
+        y = (R[-1][:2, :2].T @ (p - t[-1, :2]))[1]
+        cmd = int(command_ids(np.array([y]), tc.command_threshold)[0])
+        cam_q = np.array([kf.camera_poses[ch]["rotation"] for ch in self.channels], np.float64)
+        cam_t = np.array([kf.camera_poses[ch]["translation"] for ch in self.channels], np.float64)
+        cam2ego = cam2ego_transforms(self.s2e_q, self.s2e_t, cam_q, cam_t, np.broadcast_to(R[-1], (6, 3, 3)),
+                                     np.broadcast_to(t[-1], (6, 3)))
+        pixels = self._pixels(kf) if self.with_images and kf.images else None
+        mc = self.cfg.model
+        item = sample_item(mc, f"drive-{kf.timestamp}", [f"memory:{ch}" for ch in self.channels], self.K,
+                           self.wh[:, 0], self.wh[:, 1], cam2ego, np.zeros((mc.fut_steps, 2), np.float32),
+                           np.zeros(mc.fut_steps, bool), cmd, ego.ego_status[-1].astype(np.float32),
+                           make_transform(q[-1], t[-1]), self.items[-1].token if self.items else "",
+                           ego.can_bus[-1].astype(np.float32) if mc.use_can_bus else np.zeros(9, np.float32),
+                           ego.hist_traj[-1].astype(np.float32) if mc.use_ego_hist else np.zeros((4, 2), np.float32),
+                           ego.hist_mask[-1] if mc.use_ego_hist else np.zeros(4, bool), pixels=pixels)
+        item.can_bus_full = ego.can_bus[-1].astype(np.float32)  # for ego-mlp-full (not a model input)
+        item.hist_full = (ego.hist_traj[-1].astype(np.float32), ego.hist_mask[-1])
+        self.items.append(item)
+        return item
+
+    def _pixels(self, kf) -> np.ndarray:
+        from data.synth import _jpeg
+        from vlp.image_cache import decode_resized
+
+        mc = self.cfg.model
+        out = np.empty((len(self.channels), 3, mc.image_h, mc.image_w), np.uint8)
+        for n, ch in enumerate(self.channels):
+            out[n] = decode_resized(io.BytesIO(_jpeg(kf.images[ch], self.quality)), mc.image_h, mc.image_w)
+        return out
+
+    def batch(self) -> dict:
+        """The collated batch of the latest sample (its history from the earlier ones)."""
+        from vlp.data import DrivingDataset, collate
+
+        keep = self.items[-(self.cfg.model.history + 1):]
+        ds = DrivingDataset(self.cfg, "", use_alp=False, use_slp=False, items=keep, verbose=False)
+        ds.cache_enabled = False
+        return collate([ds[len(ds) - 1]])
+
+
+# --------------------------------------------------------------------------- planners
+
+
+class Planner:
+    name = ""
+    needs_images = False
+    cfg = None  # the vlp Config whose model inputs are built
+
+    def plan(self, world: World, builder: SampleBuilder) -> np.ndarray:
+        raise NotImplementedError
+
+
+class ExpertPlanner(Planner):
+    """The simulator's own IDM driver with privileged state (World.expert_plan)."""
+    name = "expert"
+
+    def plan(self, world, builder):
+        return world.expert_plan()
+
+
+class ConstVelPlanner(Planner):
+    name = "const-vel"
+
+    def plan(self, world, builder):
+        from vlp.baselines import const_velocity
+
+        return const_velocity(builder.items[-1].ego_status[None])[0]
+
+
+def _full_features(status, can_bus, hist, hmask, cmd) -> np.ndarray:
+    """ego-mlp-full's input: ego status (6), CAN bus (9), past trajectory (4 x 2) and its mask (4),
+    the command one-hot (3): every past-only ego input the camera model may read."""
+    from vlp.baselines import ego_mlp_features
+
+    base = ego_mlp_features(status, cmd)
+    return np.concatenate([base, np.asarray(can_bus, np.float32), np.asarray(hist, np.float32).reshape(len(base), -1),
+                           np.asarray(hmask, np.float32)], axis=1)
+
+
+class EgoMLPPlanner(Planner):
+    """The ego-status MLP (vlp.baselines), trained on WORK's train split; `full`: on every past-only ego input."""
+
+    def __init__(self, work, full: bool = False, train_split: str = "train", progress: bool = False):
+        from vlp.baselines import EgoMLPConfig, ego_mlp_features, train_ego_mlp
+        from vlp.data import _col, load_table, resolve_samples
+
+        self.name = "ego-mlp-full" if full else "ego-mlp"
+        self.full = full
+        samples = load_table(work, "samples")
+        rows = resolve_samples(samples, train_split)
+        status = np.nan_to_num(_col(samples, "ego_status", (6,)))[rows]
+        cmd = _col(samples, "command_id", (), np.int64)[rows]
+        fut = _col(samples, "ego_fut_traj", (6, 2))[rows]
+        mask = _col(samples, "ego_fut_mask", (6,), bool)[rows] & np.isfinite(fut).all(-1)
+        if full:
+            feats = _full_features(status, np.nan_to_num(_col(samples, "can_bus", (9,)))[rows],
+                                   _col(samples, "ego_hist_traj", (4, 2))[rows], _col(samples, "ego_hist_mask", (4,), bool)[rows], cmd)
+        else:
+            feats = ego_mlp_features(status, cmd)
+        self.model = train_ego_mlp(feats, fut, mask, EgoMLPConfig(), progress=progress)
+
+    def plan(self, world, builder):
+        from vlp.baselines import ego_mlp_features
+
+        it = builder.items[-1]
+        st, cmd = it.ego_status[None].astype(np.float32), np.array([it.command])
+        if self.full:
+            h, m = it.hist_full
+            f = _full_features(st, it.can_bus_full[None], h[None], m[None], cmd)
+        else:
+            f = ego_mlp_features(st, cmd)
+        return self.model.predict(f)[0]
+
+
+class RunPlanner(Planner):
+    """A trained run's driving model (vlp.infer.load_model), the route command's trajectory."""
+    needs_images = True
+
+    def __init__(self, run_dir, device: str = "cpu", checkpoint=None):
+        from vlp import precision as P
+        from vlp.infer import load_model
+
+        self.model, self.cfg = load_model(run_dir, device, checkpoint=checkpoint)
+        self.device = device
+        self.prec = P.resolve(self.cfg.train.precision, device)
+        self.name = f"run:{run_dir}"
+
+    def plan(self, world, builder):
+        import torch
+
+        from vlp import precision as P
+        from vlp.data import to_device
+        from vlp.model import select_command
+
+        batch = to_device(builder.batch(), self.device)
+        with torch.inference_mode(), P.autocast(self.prec, self.device):
+            out = self.model(batch)
+        return select_command(out["traj"], batch["command"]).float().cpu().numpy()[0]
+
+
+def _default_cfg():
+    from vlp.config import Config
+
+    return Config()
+
+
+# --------------------------------------------------------------------------- the loop
+
+PREROLL = 4  # keyframes before t = 0 (the log's drive) that give the first sample its past
+
+
+def drive_route(planner: Planner, route: Route, wcfg: WorldConfig, image_size: tuple, gif: bool = False) -> dict:
+    """One route in closed loop -> its row (scores, infractions, timings)."""
+    from data.synth_map import build_city
+
+    cm = build_city(route.location)
+    world = World(cm, wcfg, image_size).reset(route.seed)
+    cfg = planner.cfg or _default_cfg()
+    images = planner.needs_images
+    builder = SampleBuilder(cfg, world, images)
+    times = {"render": 0.0, "model": 0.0, "sim": 0.0, "inputs": 0.0}
+    frames = []
+    hist_img = images and cfg.model.history > 0
+    for j in range(PREROLL, 0, -1):  # the past: the log's ego (images only where the history reads them)
+        builder.add(world.sensors(-PLAN_DT * j, images=hist_img and j <= cfg.model.history))
+    steps = 0
+    while not world.done:
+        r0 = world.timings["render"]
+        kf = world.sensors(images=images or gif)
+        times["render"] += world.timings["render"] - r0
+        t0 = time.perf_counter()
+        builder.add(kf)
+        t1 = time.perf_counter()
+        plan = np.asarray(planner.plan(world, builder), np.float64).reshape(-1, 2)
+        t2 = time.perf_counter()
+        if not np.isfinite(plan).all():
+            raise VLPError(f"drive: planner {planner.name} returned a non-finite plan on route {route.index}")
+        s0 = world.timings["sim"]
+        world.step(plan)
+        times["sim"] += world.timings["sim"] - s0
+        times["inputs"] += t1 - t0
+        times["model"] += t2 - t1
+        steps += 1
+        if gif:
+            frames.append(_gif_frame(world, kf, plan))
+    counts = {k: 0 for k in INFRACTIONS}
+    not_at_fault = 0
+    for e in world.events:
+        if e.kind in counts:
+            counts[e.kind] += 1
+        else:
+            not_at_fault += 1
+    comp = world.completion
+    row = {
+        "route": route.index, "location": route.location, "seed": list(route.seed), **route.info,
+        "completion": round(comp, 6), "driving_score": driving_score(comp, counts),
+        "success": is_success(world.ended_by, counts), "ended_by": world.ended_by, "seconds": round(world.t, 2),
+        "steps": steps, **{k: counts[k] for k in INFRACTIONS}, "collision_not_at_fault": not_at_fault,
+        "offroad_m": round(world.offroad_m, 2), "events": [e.as_dict() for e in world.events],
+        "render_s": times["render"], "model_s": times["model"] + times["inputs"], "sim_s": times["sim"],
+    }
+    if gif:
+        row["_frames"] = frames
+    return row
+
+
+def drive(planner: Planner, routes: list[Route], wcfg: WorldConfig = WorldConfig(), image_size=(400, 225),
+          gif_route: int | None = None, progress: bool = True) -> dict:
+    """All routes -> {"routes": [row...], "summary": {...}}."""
+    from vlp.log import progress as progress_bar
+
+    rows = []
+    t0 = time.perf_counter()
+    for r in progress_bar(routes, desc=f"drive {planner.name}", unit="route", disable=not progress):
+        rows.append(drive_route(planner, r, wcfg, image_size, gif=(gif_route == r.index)))
+    return {"routes": rows, "summary": summarise(rows, time.perf_counter() - t0)}
+
+
+def summarise(rows: list[dict], wall_s: float = 0.0) -> dict:
+    n = len(rows)
+    km = sum(r["completion"] * r["length_m"] for r in rows) / 1000.0
+    inf = {k: int(sum(r[k] for r in rows)) for k in INFRACTIONS}
+    steps = max(1, sum(r["steps"] for r in rows))
+    return {
+        "routes": n, "driving_score": float(np.mean([r["driving_score"] for r in rows])) if n else float("nan"),
+        "route_completion": 100.0 * float(np.mean([r["completion"] for r in rows])) if n else float("nan"),
+        "success_rate": 100.0 * float(np.mean([r["success"] for r in rows])) if n else float("nan"),
+        "infractions": inf, "infractions_per_km": {k: (v / km if km > 0 else float("nan")) for k, v in inf.items()},
+        "collision_not_at_fault": int(sum(r["collision_not_at_fault"] for r in rows)), "km_driven": km,
+        "ms_per_step": {k: 1000.0 * sum(r[f"{k}_s"] for r in rows) / steps for k in ("render", "model", "sim")},
+        "steps": steps, "wall_s": wall_s,
+    }
+
+
+# --------------------------------------------------------------------------- a GIF for a person
+
+
+def _gif_frame(world: World, kf, plan: np.ndarray):
+    """One frame: a 60 m BEV around the ego (roads, objects, the route, the plan) beside CAM_FRONT."""
+    from PIL import Image, ImageDraw
+
+    S, res = 240, 0.25  # pixels, metres per pixel
+    img = Image.new("RGB", (S, S), (40, 44, 40))
+    dr = ImageDraw.Draw(img)
+    cx, cy, yaw = world.x, world.y, world.yaw
+    c, s = math.cos(-yaw + math.pi / 2), math.sin(-yaw + math.pi / 2)
+
+    def px(p):  # world -> pixel, the ego heading up
+        p = np.asarray(p, float).reshape(-1, 2) - [cx, cy]
+        x = c * p[:, 0] - s * p[:, 1]
+        y = s * p[:, 0] + c * p[:, 1]
+        return [(float(S / 2 + x_ / res), float(S * 0.7 - y_ / res)) for x_, y_ in zip(x, y)]
+
+    cm = world.cm
+    for poly in [sg["polygon"] for sg in cm.segments] + [nd["polygon"] for nd in cm.nodes]:
+        if np.hypot(*(np.asarray(poly).mean(0) - [cx, cy])) < 150:
+            dr.polygon(px(poly), fill=(90, 90, 94))
+    near = np.abs(world.route_s_arr - world.s_ego) < 80
+    dr.line(px(world.route_xy[near]), fill=(70, 130, 220), width=2)
+    xy, oyaw, _, pres = world.objects(world.t)
+    size = world.live.obj_size
+    for n in np.flatnonzero(pres & (np.hypot(xy[:, 0] - cx, xy[:, 1] - cy) < 45)):
+        l, w = size[n, 1] / 2, size[n, 0] / 2
+        cc, ss = math.cos(oyaw[n]), math.sin(oyaw[n])
+        corners = [(xy[n, 0] + cc * a - ss * b, xy[n, 1] + ss * a + cc * b) for a, b in ((l, w), (l, -w), (-l, -w), (-l, w))]
+        cat = world.live.cat[n]
+        col = (230, 120, 150) if cat.startswith("human") else (200, 200, 90) if cat.startswith("vehicle") else (160, 160, 160)
+        dr.polygon(px(corners), fill=col)
+    l, w = world.body[1] / 2, world.body[0] / 2
+    cc, ss = math.cos(yaw), math.sin(yaw)
+    dr.polygon(px([(cx + cc * a - ss * b, cy + ss * a + cc * b) for a, b in ((l, w), (l, -w), (-l, -w), (-l, w))]),
+               fill=(80, 220, 120))
+    if world.plan_global is not None:
+        for p in px(world.plan_global):
+            dr.ellipse([p[0] - 2, p[1] - 2, p[0] + 2, p[1] + 2], fill=(255, 60, 60))
+    dr.text((4, 4), f"t={kf.t:4.1f}s v={world.v:4.1f}m/s", fill=(255, 255, 255))
+    if world.events:
+        dr.text((4, 16), world.events[-1].kind, fill=(255, 90, 90))
+    front = kf.images.get("CAM_FRONT")
+    if front is None:
+        return img
+    fw = int(front.width * S / front.height)
+    out = Image.new("RGB", (S + fw, S))
+    out.paste(img, (0, 0))
+    out.paste(front.resize((fw, S)), (S, 0))
+    return out
+
+
+def write_gif(path, frames: list, fps: float = 2.0) -> None:
+    from vlp.fileio import atomic_path
+
+    if not frames:
+        raise VLPError("drive: no frames for the GIF")
+    with atomic_path(path) as tmp:
+        frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
