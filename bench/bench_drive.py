@@ -38,8 +38,8 @@ def tiny_run(tmp: Path, steps: int) -> tuple[Path, Path, Path]:
     """(dataroot, work, run): 8 synthetic scenes at 400x225, their tables, a tiny camera run."""
     from data.synth import generate
     from data.tables import build_tables
-    from vlp import config as C
-    from vlp.train import train
+    from vlp.model import config as C
+    from vlp.train.train import train
 
     root, work, run = tmp / "root", tmp / "work", tmp / "run"
     generate(root, scenes=8, seed=0, image_size=(400, 225), progress=False, lidar=False)

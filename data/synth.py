@@ -489,7 +489,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
                     for k in range(K):
                         pose = (float(ex[k, c]), float(ey[k, c]), float(eyaw[k, c]))
                         img = r.render(ch, pose, sim, k, t=float(tsec[k, c]))  # lights at the camera time
-                        _write_image(out / sd_recs[c * K + k]["filename"], _jpeg(img, cfg.jpeg_quality))
+                        _write_image(out / sd_recs[c * K + k]["filename"], jpeg_bytes(img, cfg.jpeg_quality))
             t3 = time.perf_counter()
             if cfg.lidar:
                 _write_lidar(out, sim, solid[loc], [sd_recs[k]["filename"] for k in range(K)],
@@ -692,7 +692,7 @@ def _write_image(path: Path, data: bytes) -> None:
         raise
 
 
-def _jpeg(img, quality: int) -> bytes:
+def jpeg_bytes(img, quality: int) -> bytes:
     import io
 
     buf = io.BytesIO()

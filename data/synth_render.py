@@ -199,7 +199,7 @@ class SceneRenderer:
         key = (id(sim), k)
         if getattr(self, "_box_key", None) != key:
             if getattr(self, "_col_key", None) != id(sim):
-                self._cols = np.array([self._colour(c, n) for n, c in enumerate(sim.cat)], float).reshape(-1, 3)
+                self._cols = np.array([self.colour(c, n) for n, c in enumerate(sim.cat)], float).reshape(-1, 3)
                 self._col_key = id(sim)
             n, centres, sizes, yaws = sim_boxes(sim, k)
             self._boxes = (centres, sizes, yaws, self._cols[n])
@@ -207,7 +207,7 @@ class SceneRenderer:
         t = float(sim.t[sim.key_steps[k]]) if t is None else float(t)
         return self.render_view(channel, pose, self._boxes, lights_t=t)
 
-    def _colour(self, cat: str, n: int) -> tuple:
+    def colour(self, cat: str, n: int) -> tuple:
         if cat == "vehicle.car":
             pal = self.look.car_palette
             base = pal[(n * 7919) % len(pal)]

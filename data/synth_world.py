@@ -37,10 +37,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from data.synth import CAMERAS, camera_rig, ego_pose_record, ego_poses_at, quat_yaw
-from data.synth_map import CityMap, resample
+from data.geometry import quat_to_matrix
+from data.synth import CAMERAS, body_poses_at, camera_rig, ego_pose_record, ego_poses_at, quat_yaw
+from data.synth_map import CityMap
+from data.synth_render import SceneRenderer, light_boxes
 from data.synth_sim import SimConfig, TrafficSim
-from vlp.contracts import EGO_CENTRE_X_M
+from vlp.core.contracts import EGO_CENTRE_X_M
 
 WHEELBASE_M = 2.588          # Renault Zoe
 REAR_AXLE_BEHIND_CENTRE_M = EGO_CENTRE_X_M  # the body's centre is this far ahead of the rear axle
@@ -143,11 +145,9 @@ class World:
         self.rig = camera_rig(self.image_size)
         self.road = _RoadMask.of(cm)
         self._renderer = None
-        from data.synth_render import light_boxes
-
         c, s, y, _ = light_boxes(cm)
         poles = s[:, 2] < 2.8  # the poles (the housings hang above the car)
-        self._poles = (c[poles, :2], s[poles, 1::-1] / 2 + 0.05, y[poles])  # centres, half (l, w), yaw
+        self.poles = (c[poles, :2], s[poles, 1::-1] / 2 + 0.05, y[poles])  # centres, half (l, w), yaw
         # the ego pose the world writes, relative to the body centre (data/synth.py's convention)
         px, py, _ = ego_poses_at(np.array([0.0, 1.0]), np.zeros((2, 2)), np.zeros(2), np.array(0.0))
         self._pose_off = np.array([float(px), float(py)])
@@ -208,6 +208,7 @@ class World:
         self.red_passed: set = set()
         self.moved = [(0.0, self.x, self.y)]
         self.plan_global = None
+        self.frame = None  # the ego_pose record of the last keyframe's LIDAR_TOP (the plan's frame)
         self.timings = {"sim": 0.0, "render": 0.0}
         return self
 
@@ -262,8 +263,6 @@ class World:
     # ------------------------------------------------------------------ stepping
     def _set_plan(self, plan: np.ndarray, frame: dict) -> None:
         """The plan (T, 2) in the ego frame of `frame` (an ego_pose record) -> rear-axle targets (global)."""
-        from data.geometry import quat_to_matrix
-
         plan = np.asarray(plan, np.float64).reshape(-1, 2)
         R = quat_to_matrix(np.asarray(frame["rotation"], np.float64))[:2, :2]
         o = np.asarray(frame["translation"][:2], np.float64)
@@ -326,7 +325,7 @@ class World:
         steer = float(np.clip(steer, -MAX_STEER, MAX_STEER))
         return acc, steer
 
-    def _tick(self, acc: float, steer: float) -> None:
+    def tick(self, acc: float, steer: float) -> None:
         dt = self.cfg.ctrl_dt
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         rx, ry = self.x - c * REAR_AXLE_BEHIND_CENTRE_M, self.y - s * REAR_AXLE_BEHIND_CENTRE_M
@@ -359,7 +358,7 @@ class World:
 
         if self.done:
             return []
-        frame = frame or self._frame
+        frame = frame or self.frame
         self._set_plan(plan, frame)
         n0 = len(self.events)
         t_end = round(self.t + PLAN_DT, 9)
@@ -369,8 +368,8 @@ class World:
             while self.k_sim < self.live.n_steps and self.t_sim[self.k_sim - 1] < self.t + self.cfg.ctrl_dt - 1e-9:
                 self._sim_step()
             acc, steer = self._control(self.t)
-            self._tick(acc, steer)
-            self._check()
+            self.tick(acc, steer)
+            self.check()
         self.timings["sim"] += time.perf_counter() - t0
         return self.events[n0:]
 
@@ -381,7 +380,7 @@ class World:
     def _end(self, why: str) -> None:
         self.done, self.ended_by = True, why
 
-    def _check(self) -> None:
+    def check(self) -> None:
         cfg = self.cfg
         s_prev = self.s_ego
         s_new, lat = self._project(self.x, self.y)
@@ -434,7 +433,7 @@ class World:
                     self._add("collision_not_at_fault", cat)
                 else:
                     self._add(kind, cat)
-        pc, ph, py = self._poles
+        pc, ph, py = self.poles
         near = np.hypot(pc[:, 0] - self.x, pc[:, 1] - self.y) < 6.0
         if near.any():
             hit = _obb_overlap(centre, np.array([l / 2, w / 2]), self.yaw, pc[near], ph[near], py[near])
@@ -468,8 +467,6 @@ class World:
     # ------------------------------------------------------------------ sensors
     def renderer(self):
         if self._renderer is None:
-            from data.synth_render import SceneRenderer
-
             key = (self.cm.cfg.location, self.image_size)
             cache = World._renderers
             if key not in cache or cache[key].cm is not self.cm:
@@ -495,7 +492,10 @@ class World:
             yw = np.append(yw, yw[-1] + 0.1 * w_rate)
         ts = int(round(t * 1e6))
         tsec = np.array([t] + [t + self.rig[ch]["offset_us"] / 1e6 for ch in CAMERAS])
-        ex, ey, eyaw = ego_poses_at(tt, xy, yw, tsec)
+        ex, ey, eyaw = ego_poses_at(tt, xy, yw, tsec)  # the poses as the world writes them
+        # the body's own pose at those times: where the renderer puts the camera rig (synth renders
+        # from the simulated body too, whatever reference point the written pose uses)
+        bx, by, byaw = body_poses_at(tt, xy, yw, tsec)
         eq = quat_yaw(eyaw)
         recs = [ego_pose_record(f"ego-{ts}-{c}", ts + (0 if c == 0 else self.rig[list(CAMERAS)[c - 1]]["offset_us"]),
                                 eq[c], ex[c], ey[c]) for c in range(len(tsec))]
@@ -505,17 +505,17 @@ class World:
             r = self.renderer()
             cols = getattr(self, "_cols", None)
             if cols is None:
-                cols = self._cols = np.array([r._colour(c_, n) for n, c_ in enumerate(self.live.cat)], float).reshape(-1, 3)
+                cols = self._cols = np.array([r.colour(c_, n) for n, c_ in enumerate(self.live.cat)], float).reshape(-1, 3)
             for c, ch in enumerate(CAMERAS, start=1):
                 oxy, oyaw, _, pres = self.objects(float(tsec[c]))
                 n = np.flatnonzero(pres)
                 size = self.live.obj_size
                 boxes = (np.concatenate([oxy[n], size[n, 2:3] / 2], 1), size[n], oyaw[n], cols[n])
-                kf.images[ch] = r.render_view(ch, (float(ex[c]), float(ey[c]), float(eyaw[c])), boxes,
+                kf.images[ch] = r.render_view(ch, (float(bx[c]), float(by[c]), float(byaw[c])), boxes,
                                               lights_t=float(tsec[c]))
             self.timings["render"] += time.perf_counter() - t0
         if t >= self.t - 1e-9:
-            self._frame = recs[0]
+            self.frame = recs[0]
         return kf
 
     # ------------------------------------------------------------------ the privileged driver
@@ -523,9 +523,7 @@ class World:
         """The simulator's own driver, privileged: IDM along the route (its leader, red lights,
         occupied crossings, curve speeds, from the world's state), rolled out for n x 0.5 s at 0.1 s
         with the leader at constant speed; -> waypoints (n, 2) in the ego frame of `frame`."""
-        from data.geometry import quat_to_matrix
-
-        frame = frame or self._frame
+        frame = frame or self.frame
         aux = self.live.probe(self._ego_dict(), self.k_sim)
         arcs = self._rollout(aux, n)
         gap = self._conflict_gap(arcs)  # yield to a vehicle or pedestrian whose path it would cross

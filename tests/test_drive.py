@@ -115,13 +115,13 @@ def _no_objects(w, boxes=()):
     yaw = np.array([b[2] for b in boxes], float)
     spd = np.array([b[4] for b in boxes], float)
     w.objects = lambda tau: (xy, yaw, spd, np.ones(len(boxes), bool))
-    w._poles = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+    w.poles = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
 
 
 def _drive_straight(w, seconds: float, acc: float = 0.0):
     for _ in range(int(round(seconds / w.cfg.ctrl_dt))):
-        w._tick(acc, 0.0)
-        w._check()
+        w.tick(acc, 0.0)
+        w.check()
         if w.done:
             break
 
@@ -182,11 +182,11 @@ def test_off_road_detected(boston):
                and not w.road.on_road((p + (d - 2.5) * n)[None])[0])
     _place(w, arc, 0.0)
     w.x, w.y = float(p[0] + off * n[0]), float(p[1] + off * n[1])
-    w._check()
+    w.check()
     assert "off_road" in [e.kind for e in w.events]
     _place(w, arc, 0.0)  # back on the lane: no new event
     w.offroad = False
-    w._check()
+    w.check()
     assert "off_road" not in [e.kind for e in w.events]
 
 
@@ -266,7 +266,7 @@ def test_expert_completes_its_routes_without_running_lights():
 def test_closed_loop_sample_matches_the_tables_for_a_logged_drive(boston):
     """Replaying the log's ego, the in-memory sample's ego status, CAN bus and cam2ego equal what
     build-tables + DrivingDataset make of the same poses (the same code path)."""
-    from vlp.config import Config
+    from vlp.model.config import Config
 
     cfg = Config()
     w = World(boston, WorldConfig(route_s=4.0)).reset((0, 0, 1, D.ROUTE_STREAM))
@@ -286,8 +286,8 @@ def test_closed_loop_sample_matches_the_tables_for_a_logged_drive(boston):
 
 def test_drive_cli_end_to_end_on_a_tiny_run(tmp_path, synth_root, capsys):
     from data.tables import build_tables
-    from vlp import config as C
-    from vlp.train import train
+    from vlp.model import config as C
+    from vlp.train.train import train
 
     work = tmp_path / "work"
     build_tables(synth_root, None, work, progress=False)
@@ -315,3 +315,27 @@ def test_drive_cli_end_to_end_on_a_tiny_run(tmp_path, synth_root, capsys):
     assert cli.main(["drive", "--baseline", "expert", "--work", str(work), "--dataroot", str(tmp_path),
                      "--routes", "1", "--out", str(out)]) == 2
     assert "map expansion" in capsys.readouterr().err
+
+
+def test_the_closed_loop_follows_the_written_pose_convention(monkeypatch):
+    """Were the world to write the ego pose at the rear axle (1.44 m behind the body centre), the
+    closed loop derives that offset from data/synth.py's `ego_poses_at`: the plans are read in that
+    frame and the expert still drives its route as before (same completion, no new infraction)."""
+    import data.synth_world as SW
+
+    wcfg = WorldConfig(route_s=10.0)
+    routes = D.make_routes(1, 2, ("boston-seaport",), wcfg)
+    base = D.drive(D.ExpertPlanner(), routes, wcfg, progress=False)["routes"][0]
+    orig = SW.ego_poses_at
+
+    def rear_axle(t, xy, yaw, tsec):
+        x, y, h = orig(t, xy, yaw, tsec)
+        return x - 1.44 * np.cos(h), y - 1.44 * np.sin(h), h
+
+    monkeypatch.setattr(SW, "ego_poses_at", rear_axle)
+    w = World(build_city("boston-seaport"), wcfg)
+    np.testing.assert_allclose(w.pose_xy(np.zeros(2), np.array(0.0)), [-1.44, 0.0], atol=1e-12)
+    moved = D.drive(D.ExpertPlanner(), routes, wcfg, progress=False)["routes"][0]
+    assert moved["ended_by"] == base["ended_by"] == "completed"
+    assert [e["kind"] for e in moved["events"]] == [e["kind"] for e in base["events"]]
+    assert abs(moved["seconds"] - base["seconds"]) <= 0.5

@@ -15,7 +15,10 @@ from __future__ import annotations
 
 import argparse
 
-from vlp.eval.drive import BASELINES
+from vlp.core.errors import VLPError
+from vlp.core.fileio import sha256_file, write_json_atomic, write_parquet_atomic
+
+BASELINES = ("expert", "const-vel", "ego-mlp", "ego-mlp-full")  # the planners vlp/eval/drive.py makes by name
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,14 +54,13 @@ def _dataset_info(work, dataroot) -> tuple[list, tuple, int]:
     import numpy as np
 
     from data.synth_map import build_city
-    from vlp.data import _col, load_table
-    from vlp.errors import VLPError
-    from vlp.fileio import sha256_file
+    from vlp.eval.metrics import table_column
+    from vlp.model.data import load_table
 
     samples = load_table(work, "samples")
-    locs = sorted(set(_col(samples, "location").astype(str).tolist()))
+    locs = sorted(set(table_column(samples, "location").astype(str).tolist()))
     cams = load_table(work, "cameras")
-    w, h = _col(cams, "width", (), np.int64), _col(cams, "height", (), np.int64)
+    w, h = table_column(cams, "width").astype(np.int64), table_column(cams, "height").astype(np.int64)
     if not len(w):
         raise VLPError(f"{work}: the cameras table has no rows")
     import hashlib
@@ -79,9 +81,7 @@ def _dataset_info(work, dataroot) -> tuple[list, tuple, int]:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from data.io import write_json_atomic, write_parquet_atomic
     from data.synth_world import INFRACTIONS, WorldConfig
-    from vlp.errors import VLPError
     from vlp.eval import drive as D
 
     if not (args.run or args.baseline):

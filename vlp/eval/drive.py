@@ -28,9 +28,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from data.ego_status import past_ego_motion
+from data.geometry import make_transform, quat_to_matrix
+from data.synth import CAMERAS as SYNTH_CAMERAS, camera_calibration, jpeg_bytes
+from data.synth_map import build_city
 from data.synth_world import INFRACTIONS, PLAN_DT, World, WorldConfig
-from vlp.errors import VLPError
-from vlp.log import get_logger
+from data.tables.cameras import cam2ego_transforms
+from data.tables.config import TablesConfig
+from data.tables.samples import command_ids
+from vlp.core.errors import VLPError
+from vlp.core.fileio import atomic_path
+from vlp.core.log import get_logger, progress as progress_bar
+from vlp.eval.baselines import EgoMLPConfig, const_velocity, ego_mlp_features, train_ego_mlp
+from vlp.eval.metrics import table_column
+from vlp.model.config import Config
+from vlp.model.data import CAMERAS, DrivingDataset, collate, load_table, resolve_samples, sample_item, to_device
+from vlp.model.image_cache import decode_resized
+from vlp.train.infer import load_model
 
 logger = get_logger(__name__)
 
@@ -38,7 +52,6 @@ logger = get_logger(__name__)
 # factor (it ends the route or removes distance from the completion instead, as on the leaderboard)
 PENALTY = {"collision_pedestrian": 0.50, "collision_vehicle": 0.60, "collision_static": 0.65, "red_light": 0.70}
 ROUTE_ENDING = ("route_deviation", "stuck", "timeout")
-BASELINES = ("expert", "const-vel", "ego-mlp", "ego-mlp-full")
 CITIES = ("boston-seaport", "singapore-onenorth")
 ROUTE_STREAM = 20  # the last entry of a route's seed: no training scene's seed has four entries
 
@@ -67,8 +80,6 @@ class Route:
 def make_routes(n_per_city: int, seed: int, cities=CITIES, wcfg: WorldConfig = WorldConfig(),
                 max_tries: int = 50) -> list[Route]:
     """n routes per city (see the module docstring), in city order."""
-    from data.synth_map import build_city
-
     routes = []
     for ci, loc in enumerate(cities):
         cm = build_city(loc)
@@ -94,14 +105,9 @@ class SampleBuilder:
     """The open-loop sample of each keyframe of one route, from the world's records (module docstring)."""
 
     def __init__(self, cfg, world: World, with_images: bool, jpeg_quality: int = 88):
-        from data.synth import CAMERAS as SYNTH_CAMERAS, camera_calibration
-        from data.tables.config import TablesConfig
-
         self.cfg, self.world, self.with_images, self.quality = cfg, world, with_images, jpeg_quality
         self.tcfg = TablesConfig()
         calib = {ch: camera_calibration("", "", cam) for ch, cam in world.rig.items()}
-        from vlp.data import CAMERAS
-
         assert set(CAMERAS) == set(SYNTH_CAMERAS)
         self.channels = CAMERAS
         self.K = np.array([calib[ch]["camera_intrinsic"] for ch in CAMERAS], np.float32)  # as the cameras table reads them
@@ -113,12 +119,6 @@ class SampleBuilder:
 
     def add(self, kf) -> object:
         """The SampleIndex of keyframe `kf` (the latest), its past the keyframes added before."""
-        from data.ego_status import past_ego_motion
-        from data.geometry import make_transform, quat_to_matrix
-        from data.tables.cameras import cam2ego_transforms
-        from data.tables.samples import command_ids
-        from vlp.data import sample_item
-
         self.frames.append(kf)
         n = len(self.frames)
         t = np.array([f.lidar_pose["translation"] for f in self.frames], np.float64)
@@ -153,19 +153,14 @@ class SampleBuilder:
         return item
 
     def _pixels(self, kf) -> np.ndarray:
-        from data.synth import _jpeg
-        from vlp.image_cache import decode_resized
-
         mc = self.cfg.model
         out = np.empty((len(self.channels), 3, mc.image_h, mc.image_w), np.uint8)
         for n, ch in enumerate(self.channels):
-            out[n] = decode_resized(io.BytesIO(_jpeg(kf.images[ch], self.quality)), mc.image_h, mc.image_w)
+            out[n] = decode_resized(io.BytesIO(jpeg_bytes(kf.images[ch], self.quality)), mc.image_h, mc.image_w)
         return out
 
     def batch(self) -> dict:
         """The collated batch of the latest sample (its history from the earlier ones)."""
-        from vlp.data import DrivingDataset, collate
-
         keep = self.items[-(self.cfg.model.history + 1):]
         ds = DrivingDataset(self.cfg, "", use_alp=False, use_slp=False, items=keep, verbose=False)
         ds.cache_enabled = False
@@ -196,16 +191,12 @@ class ConstVelPlanner(Planner):
     name = "const-vel"
 
     def plan(self, world, builder):
-        from vlp.baselines import const_velocity
-
         return const_velocity(builder.items[-1].ego_status[None])[0]
 
 
 def _full_features(status, can_bus, hist, hmask, cmd) -> np.ndarray:
     """ego-mlp-full's input: ego status (6), CAN bus (9), past trajectory (4 x 2) and its mask (4),
     the command one-hot (3): every past-only ego input the camera model may read."""
-    from vlp.baselines import ego_mlp_features
-
     base = ego_mlp_features(status, cmd)
     return np.concatenate([base, np.asarray(can_bus, np.float32), np.asarray(hist, np.float32).reshape(len(base), -1),
                            np.asarray(hmask, np.float32)], axis=1)
@@ -215,27 +206,22 @@ class EgoMLPPlanner(Planner):
     """The ego-status MLP (vlp.baselines), trained on WORK's train split; `full`: on every past-only ego input."""
 
     def __init__(self, work, full: bool = False, train_split: str = "train", progress: bool = False):
-        from vlp.baselines import EgoMLPConfig, ego_mlp_features, train_ego_mlp
-        from vlp.data import _col, load_table, resolve_samples
-
         self.name = "ego-mlp-full" if full else "ego-mlp"
         self.full = full
         samples = load_table(work, "samples")
         rows = resolve_samples(samples, train_split)
-        status = np.nan_to_num(_col(samples, "ego_status", (6,)))[rows]
-        cmd = _col(samples, "command_id", (), np.int64)[rows]
-        fut = _col(samples, "ego_fut_traj", (6, 2))[rows]
-        mask = _col(samples, "ego_fut_mask", (6,), bool)[rows] & np.isfinite(fut).all(-1)
+        status = np.nan_to_num(table_column(samples, "ego_status", (6,)).astype(np.float32))[rows]
+        cmd = table_column(samples, "command_id").astype(np.int64)[rows]
+        fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float32)[rows]
+        mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)
         if full:
-            feats = _full_features(status, np.nan_to_num(_col(samples, "can_bus", (9,)))[rows],
-                                   _col(samples, "ego_hist_traj", (4, 2))[rows], _col(samples, "ego_hist_mask", (4,), bool)[rows], cmd)
+            feats = _full_features(status, np.nan_to_num(table_column(samples, "can_bus", (9,)).astype(np.float32))[rows],
+                                   table_column(samples, "ego_hist_traj", (4, 2)).astype(np.float32)[rows], table_column(samples, "ego_hist_mask", (4,)).astype(bool)[rows], cmd)
         else:
             feats = ego_mlp_features(status, cmd)
         self.model = train_ego_mlp(feats, fut, mask, EgoMLPConfig(), progress=progress)
 
     def plan(self, world, builder):
-        from vlp.baselines import ego_mlp_features
-
         it = builder.items[-1]
         st, cmd = it.ego_status[None].astype(np.float32), np.array([it.command])
         if self.full:
@@ -251,8 +237,7 @@ class RunPlanner(Planner):
     needs_images = True
 
     def __init__(self, run_dir, device: str = "cpu", checkpoint=None):
-        from vlp import precision as P
-        from vlp.infer import load_model
+        from vlp.model import precision as P
 
         self.model, self.cfg = load_model(run_dir, device, checkpoint=checkpoint)
         self.device = device
@@ -262,9 +247,8 @@ class RunPlanner(Planner):
     def plan(self, world, builder):
         import torch
 
-        from vlp import precision as P
-        from vlp.data import to_device
-        from vlp.model import select_command
+        from vlp.model import precision as P
+        from vlp.model.model import select_command
 
         batch = to_device(builder.batch(), self.device)
         with torch.inference_mode(), P.autocast(self.prec, self.device):
@@ -273,8 +257,6 @@ class RunPlanner(Planner):
 
 
 def _default_cfg():
-    from vlp.config import Config
-
     return Config()
 
 
@@ -285,8 +267,6 @@ PREROLL = 4  # keyframes before t = 0 (the log's drive) that give the first samp
 
 def drive_route(planner: Planner, route: Route, wcfg: WorldConfig, image_size: tuple, gif: bool = False) -> dict:
     """One route in closed loop -> its row (scores, infractions, timings)."""
-    from data.synth_map import build_city
-
     cm = build_city(route.location)
     world = World(cm, wcfg, image_size).reset(route.seed)
     cfg = planner.cfg or _default_cfg()
@@ -341,8 +321,6 @@ def drive_route(planner: Planner, route: Route, wcfg: WorldConfig, image_size: t
 def drive(planner: Planner, routes: list[Route], wcfg: WorldConfig = WorldConfig(), image_size=(400, 225),
           gif_route: int | None = None, progress: bool = True) -> dict:
     """All routes -> {"routes": [row...], "summary": {...}}."""
-    from vlp.log import progress as progress_bar
-
     rows = []
     t0 = time.perf_counter()
     for r in progress_bar(routes, desc=f"drive {planner.name}", unit="route", disable=not progress):
@@ -421,8 +399,6 @@ def _gif_frame(world: World, kf, plan: np.ndarray):
 
 
 def write_gif(path, frames: list, fps: float = 2.0) -> None:
-    from vlp.fileio import atomic_path
-
     if not frames:
         raise VLPError("drive: no frames for the GIF")
     with atomic_path(path) as tmp:
