@@ -239,7 +239,7 @@ class TrafficSim:
         n_mov = len(routes)
         cats += _pick(rng, TRAFFIC_MIX[city], n_mov - 1)
         # ego: nuScenes' Renault Zoe as the world draws it (w, l, h; 4.08 m, the generator's bytes depend on it).
-        # Deliberately not vlp.contracts' EGO_LENGTH_M (4.084 m, the evaluation footprint): a world body, not a metric.
+        # Deliberately not vlp.core.contracts' EGO_LENGTH_M (4.084 m, the evaluation footprint): a world body, not a metric.
         size = np.concatenate([[[1.85, 4.08, 1.56]], _sizes(rng, cats[1:])])
         is_cyc = np.array([c == "vehicle.bicycle" for c in cats])
         v0 = tr.v0 * rng.uniform(0.8, 1.15, n_mov)

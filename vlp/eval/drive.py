@@ -10,7 +10,7 @@ At each keyframe (2 Hz) the planner gets the sample open loop would give it, bui
 code: the world writes the ego pose records (data/synth.py's functions) and renders the six
 cameras from the ego's actual pose; `SampleBuilder` turns them into the samples-table values
 (`data.ego_status.past_ego_motion` for ego_status / can_bus / history, `command_ids` for the
-route's command, `cam2ego_transforms` for the cameras) and `vlp.data.sample_item` /
+route's command, `cam2ego_transforms` for the cameras) and `vlp.model.data.sample_item` /
 `DrivingDataset.__getitem__` / `collate` into the model's batch (JPEG-encoded at the dataset's
 quality and decoded with the training decoder). The plan (the command's 6 waypoints) is tracked
 for 0.5 s, then the next keyframe.
@@ -203,7 +203,7 @@ def _full_features(status, can_bus, hist, hmask, cmd) -> np.ndarray:
 
 
 class EgoMLPPlanner(Planner):
-    """The ego-status MLP (vlp.baselines), trained on WORK's train split; `full`: on every past-only ego input."""
+    """The ego-status MLP (vlp.eval.baselines), trained on WORK's train split; `full`: on every past-only ego input."""
 
     def __init__(self, work, full: bool = False, train_split: str = "train", progress: bool = False):
         self.name = "ego-mlp-full" if full else "ego-mlp"
@@ -233,7 +233,7 @@ class EgoMLPPlanner(Planner):
 
 
 class RunPlanner(Planner):
-    """A trained run's driving model (vlp.infer.load_model), the route command's trajectory."""
+    """A trained run's driving model (vlp.train.infer.load_model), the route command's trajectory."""
     needs_images = True
 
     def __init__(self, run_dir, device: str = "cpu", checkpoint=None):
