@@ -16,11 +16,13 @@ from data.synth_sim import SimConfig, TrafficSim, simulate_scene
 from data.synth_world import World, WorldConfig
 from vlp.eval import drive as D
 
-# Digests of the batch simulator's scenes and of a small dataset, as the code before the step API
-# (commit 90bef28) wrote them. A deliberate change of the world's output updates them.
+# Digests of the batch simulator's scenes (as the code before the step API wrote them, commit 90bef28)
+# and of a small dataset (as main at dc6758f wrote it, rear-axle ego poses): the step-wise world and
+# the functions factored out of generate() change no byte. A deliberate change of the world's output
+# updates them.
 SCENE_DIGESTS = {"boston-seaport": "77105d6ce9ae9e175e28c9c1b1f40eeed9fe92789a36c422ac28debb6163c483",
                  "singapore-onenorth": "ec9a1fb6e7eab42186e1c34939a1a0014f31f471f77ea03dc22bae281f9d2316"}
-DATASET_DIGEST = "d035eca6a45988653b758c905c9db754690734874d5b50da19a121a6de84a820"  # 2 scenes, seed 3, 64x36
+DATASET_DIGEST = "237bc86e378aac1d7612670f3c87634abad03c069db594932bcc2d71dfa8b8a8"  # 2 scenes, seed 3, 64x36
 
 
 def _sim_digest(sim) -> str:
@@ -318,23 +320,21 @@ def test_drive_cli_end_to_end_on_a_tiny_run(tmp_path, synth_root, capsys):
 
 
 def test_the_closed_loop_follows_the_written_pose_convention(monkeypatch):
-    """Were the world to write the ego pose at the rear axle (1.44 m behind the body centre), the
-    closed loop derives that offset from data/synth.py's `ego_poses_at`: the plans are read in that
-    frame and the expert still drives its route as before (same completion, no new infraction)."""
+    """The world writes the ego pose at the rear axle (data/synth.py: REAR_AXLE_M behind the body
+    centre); the closed loop derives that offset from `ego_poses_at`, reads the plans in that frame, and
+    would follow a change of it: with the pose at the body centre instead, the expert drives its route
+    as before (same end, same infractions)."""
     import data.synth_world as SW
+    from data.synth import REAR_AXLE_M, body_poses_at
 
     wcfg = WorldConfig(route_s=10.0)
     routes = D.make_routes(1, 2, ("boston-seaport",), wcfg)
-    base = D.drive(D.ExpertPlanner(), routes, wcfg, progress=False)["routes"][0]
-    orig = SW.ego_poses_at
-
-    def rear_axle(t, xy, yaw, tsec):
-        x, y, h = orig(t, xy, yaw, tsec)
-        return x - 1.44 * np.cos(h), y - 1.44 * np.sin(h), h
-
-    monkeypatch.setattr(SW, "ego_poses_at", rear_axle)
     w = World(build_city("boston-seaport"), wcfg)
-    np.testing.assert_allclose(w.pose_xy(np.zeros(2), np.array(0.0)), [-1.44, 0.0], atol=1e-12)
+    np.testing.assert_allclose(w.pose_xy(np.zeros(2), np.array(0.0)), [-REAR_AXLE_M, 0.0], atol=1e-12)
+    base = D.drive(D.ExpertPlanner(), routes, wcfg, progress=False)["routes"][0]
+    monkeypatch.setattr(SW, "ego_poses_at", body_poses_at)
+    w = World(build_city("boston-seaport"), wcfg)
+    np.testing.assert_allclose(w.pose_xy(np.zeros(2), np.array(0.0)), [0.0, 0.0], atol=1e-12)
     moved = D.drive(D.ExpertPlanner(), routes, wcfg, progress=False)["routes"][0]
     assert moved["ended_by"] == base["ended_by"] == "completed"
     assert [e["kind"] for e in moved["events"]] == [e["kind"] for e in base["events"]]

@@ -16,15 +16,15 @@ from __future__ import annotations
 import argparse
 
 from vlp.core.errors import VLPError
+from vlp.eval.choices import DRIVE_PLANNERS
 from vlp.core.fileio import sha256_file, write_json_atomic, write_parquet_atomic
 
-BASELINES = ("expert", "const-vel", "ego-mlp", "ego-mlp-full")  # the planners vlp/eval/drive.py makes by name
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--run", help="a trained run folder (its checkpoints/last.pt unless --checkpoint names another)")
-    src.add_argument("--baseline", choices=BASELINES,
+    src.add_argument("--baseline", choices=DRIVE_PLANNERS,
                      help="expert: the simulator's IDM driver with privileged state; const-vel; ego-mlp / "
                           "ego-mlp-full: MLPs on the ego status (+ CAN bus and past trajectory), trained on "
                           "WORK's train split")

@@ -7,3 +7,4 @@ PROTOCOLS = ("stp3", "uniad", "vad", "pdms")  # evaluate --protocol (vlp/eval/ev
 L2_PROTOCOLS = PROTOCOLS[:3]  # the open-loop L2 / collision ones: experiment --protocol (PDMS there: experiment --pdms)
 BASELINES = ("const-vel", "const-vel-yaw", "ego-mlp", "ego-mlp-full")  # evaluate --baseline (vlp/eval/baselines.py)
 PDMS_BASELINES = ("gt", "pdm-ref")  # evaluate --baseline too: the GT future, the PDM score's reference (vlp/eval/pdms.py)
+DRIVE_PLANNERS = ("expert", "const-vel", "ego-mlp", "ego-mlp-full")  # drive --baseline (vlp/eval/drive.py)

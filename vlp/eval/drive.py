@@ -30,18 +30,19 @@ import numpy as np
 
 from data.ego_status import past_ego_motion
 from data.geometry import make_transform, quat_to_matrix
-from data.synth import CAMERAS as SYNTH_CAMERAS, camera_calibration, jpeg_bytes
+from data.synth import CAMERAS as SYNTH_CAMERAS, camera_calibration, jpeg_bytes, route_commands
 from data.synth_map import build_city
 from data.synth_world import INFRACTIONS, PLAN_DT, World, WorldConfig
 from data.tables.cameras import cam2ego_transforms
 from data.tables.config import TablesConfig
 from data.tables.samples import command_ids
+from vlp.core.contracts import COMMANDS
 from vlp.core.errors import VLPError
 from vlp.core.fileio import atomic_path
 from vlp.core.log import get_logger, progress as progress_bar
-from vlp.eval.baselines import EgoMLPConfig, const_velocity, ego_mlp_features, train_ego_mlp
+from vlp.eval.baselines import EgoMLPConfig, const_velocity, ego_mlp_features, ego_mlp_full_features, train_ego_mlp
 from vlp.eval.metrics import table_column
-from vlp.model.config import Config
+from vlp.model.config import Config, regime_of
 from vlp.model.data import CAMERAS, DrivingDataset, collate, load_table, resolve_samples, sample_item, to_device
 from vlp.model.image_cache import decode_resized
 from vlp.train.infer import load_model
@@ -130,19 +131,26 @@ class SampleBuilder:
         ego = past_ego_motion(t, R, ts, np.zeros(n, np.int64), prev, np.zeros((0, 3)), np.zeros((0, 3, 3)),
                               np.zeros(0, np.int64), np.zeros(0, np.int64), hist_steps=tc.hist_steps,
                               min_gap=tc.status_min_gap, max_dt=tc.max_time_diff)
-        # the route's command: VAD's rule on where the route goes in the next 3 s
-        p = self.world.route_command_point()
-        y = (R[-1][:2, :2].T @ (p - t[-1, :2]))[1]
-        cmd = int(command_ids(np.array([y]), tc.command_threshold)[0])
+        if self.cfg.data.command == "route":  # the route's turn at its next junction (data/synth.py's rule)
+            cmd = COMMANDS.index(route_commands(self.world.cm, self.world.log.routes[0],
+                                                np.array([[self.world.x, self.world.y]]))[0])
+        else:  # VAD's rule on where the route goes in the next 3 s
+            p = self.world.route_command_point()
+            y = (R[-1][:2, :2].T @ (p - t[-1, :2]))[1]
+            cmd = int(command_ids(np.array([y]), tc.command_threshold)[0])
         cam_q = np.array([kf.camera_poses[ch]["rotation"] for ch in self.channels], np.float64)
         cam_t = np.array([kf.camera_poses[ch]["translation"] for ch in self.channels], np.float64)
         cam2ego = cam2ego_transforms(self.s2e_q, self.s2e_t, cam_q, cam_t, np.broadcast_to(R[-1], (6, 3, 3)),
                                      np.broadcast_to(t[-1], (6, 3)))
         pixels = self._pixels(kf) if self.with_images and kf.images else None
         mc = self.cfg.model
+        status = ego.ego_status[-1].astype(np.float32)
+        if regime_of(mc) == "camera-only":  # as DrivingDataset: no ego pose reaches the model
+            status = np.zeros_like(status)
+            cam2ego = make_transform(self.s2e_q, self.s2e_t)  # the static calibration (static_cam2ego's)
         item = sample_item(mc, f"drive-{kf.timestamp}", [f"memory:{ch}" for ch in self.channels], self.K,
                            self.wh[:, 0], self.wh[:, 1], cam2ego, np.zeros((mc.fut_steps, 2), np.float32),
-                           np.zeros(mc.fut_steps, bool), cmd, ego.ego_status[-1].astype(np.float32),
+                           np.zeros(mc.fut_steps, bool), cmd, status,
                            make_transform(q[-1], t[-1]), self.items[-1].token if self.items else "",
                            ego.can_bus[-1].astype(np.float32) if mc.use_can_bus else np.zeros(9, np.float32),
                            ego.hist_traj[-1].astype(np.float32) if mc.use_ego_hist else np.zeros((4, 2), np.float32),
@@ -194,42 +202,35 @@ class ConstVelPlanner(Planner):
         return const_velocity(builder.items[-1].ego_status[None])[0]
 
 
-def _full_features(status, can_bus, hist, hmask, cmd) -> np.ndarray:
-    """ego-mlp-full's input: ego status (6), CAN bus (9), past trajectory (4 x 2) and its mask (4),
-    the command one-hot (3): every past-only ego input the camera model may read."""
-    base = ego_mlp_features(status, cmd)
-    return np.concatenate([base, np.asarray(can_bus, np.float32), np.asarray(hist, np.float32).reshape(len(base), -1),
-                           np.asarray(hmask, np.float32)], axis=1)
-
-
 class EgoMLPPlanner(Planner):
-    """The ego-status MLP (vlp.eval.baselines), trained on WORK's train split; `full`: on every past-only ego input."""
+    """The ego-status MLPs of vlp/eval/baselines.py (`ego-mlp`; `full`: `ego-mlp-full`, every ego input
+    the camera+ego model gets), trained on WORK's train split with the same features, which the closed
+    loop computes by the same functions from its in-memory samples rows."""
 
     def __init__(self, work, full: bool = False, train_split: str = "train", progress: bool = False):
         self.name = "ego-mlp-full" if full else "ego-mlp"
         self.full = full
         samples = load_table(work, "samples")
         rows = resolve_samples(samples, train_split)
-        status = np.nan_to_num(table_column(samples, "ego_status", (6,)).astype(np.float32))[rows]
-        cmd = table_column(samples, "command_id").astype(np.int64)[rows]
         fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float32)[rows]
         mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)
-        if full:
-            feats = _full_features(status, np.nan_to_num(table_column(samples, "can_bus", (9,)).astype(np.float32))[rows],
-                                   table_column(samples, "ego_hist_traj", (4, 2)).astype(np.float32)[rows], table_column(samples, "ego_hist_mask", (4,)).astype(bool)[rows], cmd)
-        else:
-            feats = ego_mlp_features(status, cmd)
-        self.model = train_ego_mlp(feats, fut, mask, EgoMLPConfig(), progress=progress)
+        self.model = train_ego_mlp(self._features(samples)[rows], fut, mask, EgoMLPConfig(), progress=progress)
+
+    def _features(self, samples) -> np.ndarray:
+        if self.full:
+            return ego_mlp_full_features(samples)
+        return ego_mlp_features(np.nan_to_num(table_column(samples, "ego_status", (6,)).astype(np.float32)),
+                                table_column(samples, "command_id").astype(np.int64))
 
     def plan(self, world, builder):
-        it = builder.items[-1]
-        st, cmd = it.ego_status[None].astype(np.float32), np.array([it.command])
-        if self.full:
-            h, m = it.hist_full
-            f = _full_features(st, it.can_bus_full[None], h[None], m[None], cmd)
-        else:
-            f = ego_mlp_features(st, cmd)
-        return self.model.predict(f)[0]
+        items = builder.items[-2:]  # the sample and its previous keyframe (the full MLP reads its CAN bus)
+        rows = {"ego_status": np.stack([it.ego_status for it in items]).astype(np.float32),
+                "command_id": np.array([it.command for it in items], np.int64),
+                "can_bus": np.stack([it.can_bus_full for it in items]),
+                "ego_hist_traj": np.stack([it.hist_full[0] for it in items]),
+                "ego_hist_mask": np.stack([it.hist_full[1] for it in items]),
+                "sample_token": np.array([it.token for it in items]), "prev_sample_token": np.array([it.prev for it in items])}
+        return self.model.predict(self._features(rows)[-1:])[0]
 
 
 class RunPlanner(Planner):

@@ -248,6 +248,7 @@ class DrivingDataset:
         self.image_cache = None  # vlp.model.image_cache.ImageCache when cfg.data.image_cache
         self.image_rows = None  # (n, 6) its rows of each sample's cameras
         if items is not None:  # samples built in memory (the closed loop): no tables, no files
+            self.pose_free = regime_of(cfg.model) == "camera-only"  # the items were built for it (sample_item's caller)
             self.items = list(items)
             self.hist_idx = history_indices(self.items, cfg.model.history)
             return
