@@ -68,11 +68,16 @@ class ModelConfig:
     images: bool = True  # False: the blind twin: the same network, inputs and training with every camera image (current and history) zeroed after normalisation, so the images' share of a result is one row's difference
     bev_pos: bool = True  # a learned projection of the cells' sine positional encoding added to the lifted BEV (the features ALP pools know where they are)
     fut_steps: int = 6  # future waypoints per command (3 s at 2 Hz)
+    # issue 19: a planner that starts at its blind twin's answer and learns what the cameras add
+    planner_base: str = "none"  # none: the ego query's head predicts the waypoints; ego-mlp: the waypoints are the `ego-mlp-full` MLP's (ego status + command + CAN bus + 2 s past trajectory, vlp.model.EgoBase) plus the ego query's head as a residual, its last layer zero-initialised (at init the planner outputs the MLP's trajectory)
+    planner_base_frozen: bool = True  # ego-mlp: the MLP is fitted on the train split before the first step (vlp.model.fit_ego_base, the baseline's recipe) and then kept fixed; false: it trains on with the rest
+    blind: bool = False  # the blind twin: the camera branch is removed (no backbone, depth net or splat; the lifted BEV is zeros, history frames likewise); positional encoding, CAN bus, BEV encoder, heads and planner as with images
     num_commands: int = 3  # right, left, straight (VAD's order)
 
 
 REGIMES = {  # train --regime NAME sets these model fields together
-    "camera-only": {"align_history": False, "use_can_bus": False, "use_ego_status": False, "use_ego_hist": False},
+    "camera-only": {"align_history": False, "use_can_bus": False, "use_ego_status": False, "use_ego_hist": False,
+                    "planner_base": "none"},
     "camera+ego": {"align_history": True, "use_can_bus": True, "use_ego_status": True},
 }
 
@@ -107,6 +112,7 @@ class TrainConfig:
     w_occ: float = 1.0  # weight of the occupancy loss
     focal_gamma: float = 2.0  # focal loss gamma for occupancy (0: plain BCE)
     occ_pos_weight: float = 2.0  # extra weight on positive occupancy cells (sparse classes)
+    occ_norm: str = "mean"  # mean: the (focal) BCE averaged over all cells; positives: each class's sum over cells divided by its positive cells (at least 1), classes averaged (RetinaNet's normalisation, per class)
     w_depth: float = 0.0  # weight of the training-only depth loss on the Lift-Splat bins from LIDAR_TOP points (vlp/model/depth.py); 0: off
     seed: int = 0
     num_workers: int = 0  # DataLoader workers (0: load in the training process)
@@ -350,5 +356,12 @@ def validate(cfg: Config) -> None:
         raise VLPError(f"config train.precision: {cfg.train.precision!r} is not one of {', '.join(PRECISIONS)}")
     if cfg.data.command not in ("gt-future", "route"):
         raise VLPError(f"config data.command: {cfg.data.command!r} is not gt-future or route")
+    if m.planner_base not in ("none", "ego-mlp"):
+        raise VLPError(f"config model.planner_base: {m.planner_base!r} is not none or ego-mlp")
+    if m.planner_base == "ego-mlp" and not (m.use_ego_status and m.use_can_bus and m.use_ego_hist):
+        raise VLPError("config model.planner_base=ego-mlp reads the ego status, CAN bus and past trajectory: "
+                       "it needs model.use_ego_status, model.use_can_bus and model.use_ego_hist true (camera+ego)")
+    if cfg.train.occ_norm not in ("mean", "positives"):
+        raise VLPError(f"config train.occ_norm: {cfg.train.occ_norm!r} is not mean or positives")
     if m.splat not in ("matmul", "index_add"):
         raise VLPError(f"config model.splat: {m.splat!r} is not matmul or index_add")

@@ -14,6 +14,10 @@ and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "oc
 "depth_logits": (B, N, D, fH, fW)}`. In the camera-only regime (`vlp.model.config.regime_of`) the model reads
 nothing derived from the ego poses: no status, no CAN bus, and history frames in their own frames.
 The BEV map follows `vlp/core/grid.py` (rows along x forward from x_min, columns along y left from y_min).
+With `planner_base = "ego-mlp"` the waypoints are `EgoBase` (the `ego-mlp-full` reference MLP on the
+ego inputs, fitted first by `fit_ego_base` and kept fixed) plus the ego query's head as a residual
+whose last layer starts at zero, so the planner starts at its blind reference and learns only what the
+BEV adds. With `blind` the camera branch is removed (the lifted BEV is zeros): the blind twin.
 The model holds no VLP parts: the adapters and logit scales live in the losses, so the
 inference model is the baseline's, parameter for parameter.
 
@@ -207,6 +211,97 @@ class DecoderLayer(nn.Module):
         return q + self.drop(self.ffn(self.norm_f(q)))  # (B, 1, C)
 
 
+EGO_FEATURES = 6 + 3 + CAN_BUS_DIM + HIST_STEPS * 3  # status, command one-hot, CAN bus, past positions + mask
+EGO_MLP_HIDDEN, EGO_MLP_LAYERS = 128, 2  # vlp.baselines.EgoMLPConfig's defaults
+
+
+def ego_features(command, ego_status, can_bus, ego_hist, ego_hist_mask) -> torch.Tensor:
+    """The ego inputs of camera+ego as one vector (B, 30): ego status (6), the command one-hot (3), the
+    CAN bus (9), the previous 4 keyframes' positions (8, 0 where masked) and their mask (4)."""
+    m = ego_hist_mask.float()[..., None]  # (B, 4, 1)
+    hist = torch.nan_to_num(ego_hist.float()) * m  # (B, 4, 2)
+    cmd = F.one_hot(command.long(), 3).float()  # (B, 3)
+    parts = [torch.nan_to_num(ego_status.float()), cmd, torch.nan_to_num(can_bus.float()), hist.flatten(1), m.flatten(1)]
+    return torch.cat(parts, 1)  # (B, 30)
+
+
+class EgoBase(nn.Module):
+    """The blind reference planner inside the model: AD-MLP on `ego_features` (normalised by the train
+    split's mean / std, buffers saved with the weights) -> (B, fut_steps, 2) positions, the same
+    network and recipe as `vlp.baselines.train_ego_mlp` (2 hidden layers of 128, ReLU)."""
+
+    def __init__(self, fut_steps: int):
+        super().__init__()
+        layers, d = [], EGO_FEATURES
+        for _ in range(EGO_MLP_LAYERS):
+            layers += [nn.Linear(d, EGO_MLP_HIDDEN), nn.ReLU()]
+            d = EGO_MLP_HIDDEN
+        layers.append(nn.Linear(d, fut_steps * 2))
+        self.net = nn.Sequential(*layers)
+        self.fut_steps = fut_steps
+        self.register_buffer("mean", torch.zeros(EGO_FEATURES))
+        self.register_buffer("std", torch.ones(EGO_FEATURES))
+
+    def forward(self, feats):
+        with torch.autocast(feats.device.type, enabled=False):
+            x = (feats.float() - self.mean) / self.std  # (B, 30)
+            return self.net(x).view(-1, self.fut_steps, 2)  # (B, T, 2)
+
+
+def fit_ego_base(base: EgoBase, feats: torch.Tensor, traj: torch.Tensor, mask: torch.Tensor, seed: int,
+                 lr: float = 1e-3, batch_size: int = 256, epochs: int = 150, max_steps: int = 2000) -> dict:
+    """Fit `base` in place on `feats (N, 30)`, GT `traj (N, T, 2)`, `mask (N, T)` with
+    `vlp.baselines.train_ego_mlp`'s recipe: inputs standardised, Adam, cosine to 1 %, L1 on the valid
+    steps, seeded init and shuffling (the CPU, one thread). Returns {"steps", "final_loss_l1"}."""
+    feats = feats.float().cpu()
+    mask = mask.bool().cpu()
+    traj = torch.where(mask[..., None], torch.nan_to_num(traj.float().cpu()), torch.zeros(()))
+    std = feats.std(0, unbiased=False)
+    base.mean.copy_(feats.mean(0))
+    base.std.copy_(torch.where(std > 1e-6, std, torch.ones(())))
+    torch.manual_seed(seed)
+    for mod in base.net:
+        if isinstance(mod, nn.Linear):
+            mod.reset_parameters()
+    params = list(base.net.parameters())
+    frozen = [not p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(params, lr=lr)
+    spe = (len(feats) + batch_size - 1) // batch_size
+    total = max(1, min(epochs * spe, max_steps))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
+    gen = torch.Generator().manual_seed(seed)
+    m = mask.float()[..., None]  # (N, T, 1)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    was = base.training
+    base.train()
+    step, loss_val = 0, float("nan")
+    try:
+        with torch.enable_grad():
+            while step < total:
+                perm = torch.randperm(len(feats), generator=gen)
+                for i in range(0, len(feats), batch_size):
+                    if step >= total:
+                        break
+                    step += 1
+                    b = perm[i : i + batch_size]
+                    pred = base(feats[b])  # (b, T, 2)
+                    loss = ((pred - traj[b]).abs() * m[b]).sum() / (m[b].sum() * 2).clamp(min=1)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    sched.step()
+                    loss_val = float(loss.detach())
+    finally:
+        torch.set_num_threads(threads)
+        base.train(was)
+        for p, f in zip(params, frozen):
+            p.requires_grad_(not f)
+    return {"steps": total, "final_loss_l1": loss_val}
+
+
 class Planner(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -221,8 +316,14 @@ class Planner(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(c, cfg.planner_heads, cfg.planner_ffn, cfg.dropout) for _ in range(cfg.planner_layers))
         self.norm = nn.LayerNorm(c)
         self.head = nn.Sequential(nn.Linear(c, c), nn.ReLU(), nn.Linear(c, cfg.num_commands * cfg.fut_steps * 2))
+        self.base = EgoBase(cfg.fut_steps) if cfg.planner_base == "ego-mlp" else None
+        if self.base is not None:  # the residual starts at 0: the planner starts at the base's trajectory
+            nn.init.zeros_(self.head[-1].weight)
+            nn.init.zeros_(self.head[-1].bias)
+            if cfg.planner_base_frozen:
+                self.base.requires_grad_(False)
 
-    def forward(self, bev, command, ego_status=None, ego_hist=None, ego_hist_mask=None):
+    def forward(self, bev, command, ego_status=None, ego_hist=None, ego_hist_mask=None, can_bus=None):
         B, C = bev.shape[:2]
         tokens = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
         keys = tokens + self.pos_proj(self.pos)[None]  # (B, H*W, C)
@@ -238,7 +339,13 @@ class Planner(nn.Module):
         ego_feat = self.norm(q[:, 0])  # (B, C)
         with torch.autocast(bev.device.type, enabled=False):  # waypoints in float32: bf16 would round 15 m to 6 cm steps
             deltas = self.head(ego_feat.float()).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
-        return ego_feat, deltas.cumsum(2)  # positions = cumulative per-step displacements
+        traj = deltas.cumsum(2)  # positions = cumulative per-step displacements
+        if self.base is not None:  # the ego MLP's trajectory for the given command, plus the BEV residual
+            if self.cfg.planner_base_frozen:
+                self.base.eval()
+            base = self.base(ego_features(command, ego_status, can_bus, ego_hist, ego_hist_mask))  # (B, T, 2)
+            traj = traj + base[:, None]
+        return ego_feat, traj
 
 
 class DrivingModel(nn.Module):
@@ -274,12 +381,17 @@ class DrivingModel(nn.Module):
     def encode(self, images, intrinsics, cam2ego, can_bus=None):
         """One keyframe per batch entry -> BEV (B, C, H, W) and depth logits (B, N, D, fH, fW)."""
         B, N, _, H, W = images.shape
-        x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
-        if not self.cfg.images:  # the blind twin (model.images=false): the mean image, nothing of the scene
-            x = torch.zeros_like(x)
-        x = x.contiguous(memory_format=self.memory_format)
-        feats = self.backbone(x)  # (B*N, C_b, fH, fW)
-        bev, depth_logits = self.lift(feats, intrinsics, cam2ego, (H, W))  # (B, C_img, bev_h, bev_w)
+        if self.cfg.blind:  # the blind twin (model.blind): no camera branch, the lifted BEV is zeros
+            g = self.grid
+            bev = torch.zeros(B, self.cfg.image_channels, g.bev_h, g.bev_w, device=images.device)
+            depth_logits = None
+        else:
+            x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
+            if not self.cfg.images:  # the blind twin (model.images=false): the mean image, nothing of the scene
+                x = torch.zeros_like(x)
+            x = x.contiguous(memory_format=self.memory_format)
+            feats = self.backbone(x)  # (B*N, C_b, fH, fW)
+            bev, depth_logits = self.lift(feats, intrinsics, cam2ego, (H, W))  # (B, C_img, bev_h, bev_w)
         if self.cfg.bev_pos:
             g = self.grid
             bev = bev + self.bev_pos(self.bev_sine).t().reshape(1, -1, g.bev_h, g.bev_w)  # where each cell is
@@ -315,7 +427,7 @@ class DrivingModel(nn.Module):
             bev = bev + self.temporal(torch.cat([bev, hist], 1))  # (B, C, bev_h, bev_w)
         occ_logits = self.occ_head(bev)  # (B, K, bev_h, bev_w)
         ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"), batch.get("ego_hist"),
-                                      batch.get("ego_hist_mask"))  # (B, C), (B, 3, 6, 2)
+                                      batch.get("ego_hist_mask"), batch.get("can_bus"))  # (B, C), (B, 3, 6, 2)
         return {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits, "depth_logits": depth_logits}
 
 

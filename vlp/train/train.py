@@ -37,7 +37,7 @@ from vlp.core.log import get_logger
 from vlp.train.monitor import VAL_SEED_OFFSET, open_tensorboard, tb_scalars, val_pass, val_subset
 from vlp.train.rng import rng_state, seed_all, set_rng_state
 from vlp.core.log import progress as progress_bar
-from vlp.model.model import DrivingModel, count_params, select_command
+from vlp.model.model import DrivingModel, count_params, ego_features, fit_ego_base, select_command
 from vlp.core.losses import ALPLoss, SLPLoss
 from vlp.model.depth import depth_loss
 from vlp.core.bank import TextBank, sample_negatives
@@ -105,14 +105,19 @@ def planning_loss(traj_all, command, gt, mask):
     return ((pred - gt).abs() * m).sum() / (m.sum() * 2).clamp(min=1.0)
 
 
-def occupancy_loss(logits, target, gamma: float, pos_weight: float):
-    """Focal BCE (gamma 0: plain BCE) over (B, K, H, W) occupancy logits, positives up-weighted."""
+def occupancy_loss(logits, target, gamma: float, pos_weight: float, norm: str = "mean"):
+    """Focal BCE (gamma 0: plain BCE) over (B, K, H, W) occupancy logits, positives up-weighted.
+    norm "mean": averaged over all cells; "positives": per class, the sum over the batch's cells divided
+    by that class's positive cells (at least 1), then averaged over the K classes."""
     t = target.float()
     bce = F.binary_cross_entropy_with_logits(logits.float(), t, reduction="none")  # (B, K, H, W) in float32
     if gamma > 0:
         p_t = torch.exp(-bce)
         bce = (1 - p_t) ** gamma * bce
     w = 1.0 + (pos_weight - 1.0) * t
+    if norm == "positives":
+        per_class = (w * bce).sum(dim=(0, 2, 3)) / t.sum(dim=(0, 2, 3)).clamp(min=1.0)  # (K,)
+        return per_class.mean()
     return (w * bce).mean()
 
 
@@ -139,10 +144,11 @@ class TrainModule(nn.Module):
         out = self.model(batch)
         losses = {
             "loss_plan": planning_loss(out["traj"], batch["command"], batch["traj"], batch["traj_mask"]),
-            "loss_occ": occupancy_loss(out["occ_logits"], batch["occ"], cfg.train.focal_gamma, cfg.train.occ_pos_weight),
+            "loss_occ": occupancy_loss(out["occ_logits"], batch["occ"], cfg.train.focal_gamma, cfg.train.occ_pos_weight,
+                                       cfg.train.occ_norm),
         }
         total = cfg.train.w_plan * losses["loss_plan"] + cfg.train.w_occ * losses["loss_occ"]
-        if cfg.train.w_depth > 0:
+        if cfg.train.w_depth > 0 and out["depth_logits"] is not None:  # (None: the blind twin has no depth bins)
             losses["loss_depth"] = depth_loss(out["depth_logits"], batch["depth"])
             total = total + cfg.train.w_depth * losses["loss_depth"]
         if self.alp is not None:
@@ -174,6 +180,22 @@ class TrainModule(nn.Module):
             return None
 
         return sample_negatives(self.neg_pools[paradigm], rows, k)
+
+
+def fit_planner_base(model: DrivingModel, dataset, seed: int) -> dict:
+    """Fit the planner's `EgoBase` (model.planner_base = ego-mlp) on every sample of the train `dataset`
+    with the reference MLP's recipe (`vlp.model.fit_ego_base`), before the first step; returns its summary."""
+    its = dataset.items
+    feats = ego_features(torch.tensor([it.command for it in its]), torch.from_numpy(np.stack([it.ego_status for it in its])),
+                         torch.from_numpy(np.stack([it.can_bus for it in its])), torch.from_numpy(np.stack([it.ego_hist for it in its])),
+                         torch.from_numpy(np.stack([it.ego_hist_mask for it in its])))  # (N, 30)
+    traj = torch.from_numpy(np.stack([it.traj for it in its]).astype(np.float32))  # (N, 6, 2)
+    mask = torch.from_numpy(np.stack([it.traj_mask for it in its])) & torch.isfinite(traj).all(-1)  # (N, 6)
+    base = model.planner.base
+    dev = base.mean.device
+    out = fit_ego_base(base.cpu(), feats, traj, mask, seed)
+    base.to(dev)
+    return out
 
 
 def make_adamw(groups, lr: float, fused: bool = True) -> torch.optim.AdamW:
@@ -311,6 +333,12 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
     val_ds, val_idx = val_subset(cfg, bank) if val_every > 0 else (None, [])
 
     module = TrainModule(cfg, text_dim).to(dist.device)
+    base_fit = None
+    if module.model.planner.base is not None and ckpt is None:  # (on resume the checkpoint holds it)
+        base_fit = fit_planner_base(module.model, dataset, cfg.train.seed)
+        log.info(f"planner base (ego-mlp on the ego inputs) fitted on {len(dataset)} train samples: "
+                 f"{base_fit['steps']} steps, final L1 {base_fit['final_loss_l1']:.4f}"
+                 f"{', then frozen' if cfg.model.planner_base_frozen else ''}")
     if cfg.train.channels_last:
         module.model.channels_last()
     prec = P.resolve(cfg.train.precision, dist.device)
@@ -356,7 +384,7 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
         doc["_run"] = {"text_dim": text_dim, "world_size": dist.world, "train_samples": len(dataset),
                        "steps_per_epoch": spe, "total_steps": total_steps, "n_params": count_params(module.model),
                        "skipped_missing_images": dataset.n_skipped, "precision": prec,
-                       "val_samples": len(val_idx), **(source or {})}
+                       "val_samples": len(val_idx), **({"planner_base_fit": base_fit} if base_fit else {}), **(source or {})}
         write_json_atomic(run / "config.json", doc)
         if resume:
             _trim_metrics(metrics_path, step)
