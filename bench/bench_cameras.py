@@ -37,11 +37,11 @@ def ego_mlp_full(run: Path, work: str, out: Path) -> dict:
     """Evaluate the frozen EgoBase of `run` (its BEV residual removed) on val; returns the public result."""
     import torch
 
-    from vlp.evaluate import _maybe_table, evaluate_predictions, load_table, split_rows, write_outputs
-    from vlp.evaluate import EvalConfig
-    from vlp.metrics import _column
-    from vlp.model import EgoBase, ego_features
-    from vlp.train import load_checkpoint
+    from vlp.eval.evaluate import _maybe_table, evaluate_predictions, load_table, split_rows, write_outputs
+    from vlp.eval.evaluate import EvalConfig
+    from vlp.eval.metrics import _column
+    from vlp.model.model import EgoBase, ego_features
+    from vlp.train.train import load_checkpoint
 
     ck = load_checkpoint(run / "checkpoints" / "last.pt")
     base = EgoBase(6)
@@ -80,11 +80,11 @@ def step_cost(data: str, work: str, steps: int) -> dict:
 
     import torch
 
-    from vlp import config as C
-    from vlp import precision as P
-    from vlp.config import REGIMES
-    from vlp.data import DrivingDataset, collate
-    from vlp.train import TrainModule, make_adamw
+    from vlp.model import config as C
+    from vlp.model import precision as P
+    from vlp.model.config import REGIMES
+    from vlp.model.data import DrivingDataset, collate
+    from vlp.train.train import TrainModule, make_adamw
 
     torch.set_num_threads(1)
     mods = {}
@@ -118,17 +118,17 @@ def step_cost(data: str, work: str, steps: int) -> dict:
 def per_sample(json_path: Path) -> dict:
     import pyarrow.parquet as pq
 
-    from vlp.evaluate import samples_path
-    from vlp.stats import per_sample_values
+    from vlp.eval.evaluate import samples_path
+    from vlp.eval.stats import per_sample_values
 
     return per_sample_values(pq.read_table(samples_path(json_path)).to_pydict(), "stp3")
 
 
 def departing_tokens(work: str, depart_m: float) -> set:
     """Val samples with a complete 3 s GT future whose farthest const-vel error exceeds `depart_m` metres."""
-    from vlp.baselines import const_velocity
-    from vlp.evaluate import load_table, split_rows
-    from vlp.metrics import _column
+    from vlp.eval.baselines import const_velocity
+    from vlp.eval.evaluate import load_table, split_rows
+    from vlp.eval.metrics import _column
 
     samples = load_table(work, "samples")
     rows = split_rows(samples, "val")
@@ -157,8 +157,8 @@ def main() -> None:
     ap.add_argument("--out", default="out/runs/ref")
     ap.add_argument("--depart-m", type=float, default=1.0)
     args = ap.parse_args()
-    from vlp.evaluate import evaluate_baseline
-    from vlp.stats import paired_interval
+    from vlp.eval.evaluate import evaluate_baseline
+    from vlp.eval.stats import paired_interval
 
     if args.cost_steps:
         cost = step_cost(args.data, args.work, args.cost_steps)
