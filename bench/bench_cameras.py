@@ -16,8 +16,7 @@ Each `--camera` / `--blind` / `--other` run must hold `eval-val.json` and its pe
 
 For each row: L2 avg / collision avg (stp3 protocol) over seeds, vehicle / pedestrian AP, and the
 scene-clustered paired bootstrap (`vlp.stats`) of `camera - ego-mlp-full` and `camera - blind` per sample,
-seeds pooled, on `val` and on the *departing* subset: val samples whose GT 3 s future is complete and
-departs from constant velocity (the GT's farthest waypoint error of const-vel > `--depart-m`; it brakes,
+seeds pooled, on `val` and on the scene-dependent split (`departing_tokens`: the GT 3 s future brakes,
 starts, stops or turns), its size printed.
 """
 from __future__ import annotations
@@ -124,9 +123,11 @@ def per_sample(json_path: Path) -> dict:
     return per_sample_values(pq.read_table(samples_path(json_path)).to_pydict(), "stp3")
 
 
-def departing_tokens(work: str, depart_m: float) -> set:
-    """Val samples with a complete 3 s GT future whose farthest const-vel error exceeds `depart_m` metres."""
-    from vlp.eval.baselines import const_velocity
+def departing_tokens(work: str) -> set:
+    """The scene-dependent split (i19-data's rule, `departs_from_constant_velocity` in its branch, repeated
+    here until it merges): val samples with a complete 3 s GT future whose step speeds span >= 1.5 m/s (it
+    brakes, starts or stops) or whose heading at the last waypoint (the last segment's direction) differs
+    from the current one by >= 15 degrees (it turns)."""
     from vlp.eval.evaluate import load_table, split_rows
     from vlp.eval.metrics import _column
 
@@ -134,9 +135,11 @@ def departing_tokens(work: str, depart_m: float) -> set:
     rows = split_rows(samples, "val")
     fut = _column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]
     mask = _column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)
-    cv = const_velocity(np.nan_to_num(_column(samples, "ego_status", (6,)).astype(np.float64)[rows]))
-    err = np.linalg.norm(np.nan_to_num(fut) - cv, axis=-1).max(1)
-    keep = mask.all(1) & (err > depart_m)
+    p = np.concatenate([np.zeros_like(fut[:, :1]), np.nan_to_num(fut)], axis=1)  # (N, 7, 2)
+    seg = np.diff(p, axis=1)  # (N, 6, 2)
+    v = np.hypot(seg[..., 0], seg[..., 1]) / 0.5
+    turn = np.degrees(np.abs(np.arctan2(seg[:, -1, 1], seg[:, -1, 0])))
+    keep = mask.all(1) & ((v.max(1) - v.min(1) >= 1.5) | (turn >= 15.0))
     return {str(t) for t in _column(samples, "sample_token")[rows][keep]}
 
 
@@ -155,7 +158,6 @@ def main() -> None:
     ap.add_argument("--blind", default="", help="their blind twins, the same seeds in the same order")
     ap.add_argument("--other", action="append", default=[], help="NAME=RUN,RUN: more rows")
     ap.add_argument("--out", default="out/runs/ref")
-    ap.add_argument("--depart-m", type=float, default=1.0)
     args = ap.parse_args()
     from vlp.eval.evaluate import evaluate_baseline
     from vlp.eval.stats import paired_interval
@@ -170,14 +172,16 @@ def main() -> None:
             return
     out = Path(args.out)
     rows: dict[str, list[Path]] = {}
-    for name in ("const-vel", "const-vel-yaw", "ego-mlp"):
-        evaluate_baseline(name, args.work, "val", out=out / name)
+    for name in ("const-vel", "const-vel-yaw", "ego-mlp"):  # (reused when already evaluated)
+        if not (out / name / "eval-val.json").exists():
+            evaluate_baseline(name, args.work, "val", out=out / name)
         rows[name] = [out / name / "eval-val.json"]
     cams = [Path(r) for r in args.camera.split(",")]
     rows["ego-mlp-full"] = []
     for r in cams:
         d = out / f"ego-mlp-full-{r.name}"
-        ego_mlp_full(r, args.work, d)
+        if not (d / "eval-val.json").exists():
+            ego_mlp_full(r, args.work, d)
         rows["ego-mlp-full"].append(d / "eval-val.json")
     rows["camera+ego"] = [r / "eval-val.json" for r in cams]
     if args.blind:
@@ -186,11 +190,11 @@ def main() -> None:
         name, runs = item.split("=", 1)
         rows[name] = [Path(r) / "eval-val.json" for r in runs.split(",")]
 
-    dep = departing_tokens(args.work, args.depart_m)
+    dep = departing_tokens(args.work)
     vals = {name: [per_sample(p) for p in paths] for name, paths in rows.items()}
     n_val = len(vals["const-vel"][0])
-    print(f"val: {n_val} evaluated samples; departing (const-vel error > {args.depart_m} m within 3 s): {len(dep)}")
-    print(f"{'row':<16} {'seeds':>5} {'L2 val':>12} {'L2 depart':>12} {'Col val %':>12} {'veh AP':>7} {'ped AP':>7}")
+    print(f"val: {n_val} evaluated samples; scene-dependent (departs from constant velocity): {len(dep)}")
+    print(f"{'row':<16} {'seeds':>5} {'L2 val':>12} {'L2 scene-dep':>12} {'Col val %':>12} {'veh AP':>7} {'ped AP':>7}")
     for name, paths in rows.items():
         l2 = [mean_over(v, "L2 avg", None) for v in vals[name]]
         l2d = [mean_over(v, "L2 avg", dep) for v in vals[name]]
@@ -206,7 +210,7 @@ def main() -> None:
                                                             "camera+ego", "blind twin")]
     for a, b in pairs:
         for metric in ("L2 avg", "Col% avg"):
-            for label, keep in (("val", None), ("depart", dep)):
+            for label, keep in (("val", None), ("scene-dep", dep)):
                 ra = [{t: v for t, v in x.items() if keep is None or t in keep} for x in vals[a]]
                 rb = vals[b] if len(vals[b]) == len(ra) else vals[b][: len(ra)]
                 iv = paired_interval(ra, rb, metric)
