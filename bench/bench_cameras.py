@@ -63,8 +63,8 @@ def ego_mlp_full(run: Path, work: str, out: Path) -> dict:
 
 
 COST_VARIANTS = {  # name -> model / train changes on top of preset small, camera+ego
-    "default (issue 10)": {},
-    "+ use_ego_hist": {"model": {"use_ego_hist": True}},
+    "default (issue 10)": {"model": {"planner_base": "none", "use_ego_hist": False}},
+    "+ use_ego_hist": {"model": {"planner_base": "none", "use_ego_hist": True}},
     "+ planner_base=ego-mlp": {"model": {"use_ego_hist": True, "planner_base": "ego-mlp"}},
     "+ blind (the twin)": {"model": {"use_ego_hist": True, "planner_base": "ego-mlp", "blind": True}},
     "+ occ_norm=positives": {"model": {"use_ego_hist": True, "planner_base": "ego-mlp"}, "train": {"occ_norm": "positives"}},
