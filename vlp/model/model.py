@@ -11,7 +11,7 @@
   hist_images (B, K, N, 3, H, W), hist_intrinsics, hist_cam2ego (each in its own ego frame), hist_T
              (B, K, 4, 4: history ego frame -> current), hist_can_bus (only when `history` = K > 0)
 and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "occ_logits": (B, K, H, W),
-"depth_logits": (B, N, D, fH, fW)}`. In the camera-only regime (`vlp.model.config.regime_of`) the model reads
+"depth_logits": (B, N, D, fH, fW) or None with `blind`}`. In the camera-only regime (`vlp.model.config.regime_of`) the model reads
 nothing derived from the ego poses: no status, no CAN bus, and history frames in their own frames.
 The BEV map follows `vlp/core/grid.py` (rows along x forward from x_min, columns along y left from y_min).
 With `planner_base = "ego-mlp"` the waypoints are `EgoBase` (the `ego-mlp-full` reference MLP on the
