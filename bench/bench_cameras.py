@@ -212,7 +212,8 @@ def main() -> None:
         for metric in ("L2 avg", "Col% avg"):
             for label, keep in (("val", None), ("scene-dep", dep)):
                 ra = [{t: v for t, v in x.items() if keep is None or t in keep} for x in vals[a]]
-                rb = vals[b] if len(vals[b]) == len(ra) else vals[b][: len(ra)]
+                n = min(len(ra), len(vals[b]))  # the seeds both rows have
+                ra, rb = ra[:n], vals[b][:n]
                 iv = paired_interval(ra, rb, metric)
                 if iv:
                     ratio = mean_over_all(ra, metric) / mean_over_all(rb, metric, keep)
