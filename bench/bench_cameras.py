@@ -36,9 +36,9 @@ def ego_mlp_full(run: Path, work: str, out: Path) -> dict:
     """Evaluate the frozen EgoBase of `run` (its BEV residual removed) on val; returns the public result."""
     import torch
 
-    from vlp.eval.evaluate import _maybe_table, evaluate_predictions, load_table, split_rows, write_outputs
+    from vlp.eval.evaluate import table_or_none, evaluate_predictions, load_table, split_rows, write_outputs
     from vlp.eval.evaluate import EvalConfig
-    from vlp.eval.metrics import _column
+    from vlp.eval.metrics import table_column
     from vlp.model.model import EgoBase, ego_features
     from vlp.train.train import load_checkpoint
 
@@ -47,17 +47,17 @@ def ego_mlp_full(run: Path, work: str, out: Path) -> dict:
     base.load_state_dict({k[len("planner.base."):]: v for k, v in ck["model"].items() if k.startswith("planner.base.")})
     samples, agents = load_table(work, "samples"), load_table(work, "agents")
     rows = split_rows(samples, "val")
-    f = ego_features(torch.from_numpy(_column(samples, "command_id").astype(np.int64)[rows]),
-                     torch.from_numpy(_column(samples, "ego_status", (6,)).astype(np.float32)[rows]),
-                     torch.from_numpy(_column(samples, "can_bus", (9,)).astype(np.float32)[rows]),
-                     torch.from_numpy(_column(samples, "ego_hist_traj", (4, 2)).astype(np.float32)[rows]),
-                     torch.from_numpy(_column(samples, "ego_hist_mask", (4,)).astype(bool)[rows]))
+    f = ego_features(torch.from_numpy(table_column(samples, "command_id").astype(np.int64)[rows]),
+                     torch.from_numpy(table_column(samples, "ego_status", (6,)).astype(np.float32)[rows]),
+                     torch.from_numpy(table_column(samples, "can_bus", (9,)).astype(np.float32)[rows]),
+                     torch.from_numpy(table_column(samples, "ego_hist_traj", (4, 2)).astype(np.float32)[rows]),
+                     torch.from_numpy(table_column(samples, "ego_hist_mask", (4,)).astype(bool)[rows]))
     with torch.no_grad():
         traj = base.eval()(f).numpy()
-    pred = {"sample_token": [str(t) for t in _column(samples, "sample_token")[rows]], "traj": traj.astype(np.float32),
+    pred = {"sample_token": [str(t) for t in table_column(samples, "sample_token")[rows]], "traj": traj.astype(np.float32),
             "n_params": sum(p.numel() for p in base.net.parameters()), "latency_ms": float("nan")}
     cfg = EvalConfig()
-    res = evaluate_predictions(pred, samples, agents, cfg, "val", lanes=_maybe_table(work, "lanes"))
+    res = evaluate_predictions(pred, samples, agents, cfg, "val", lanes=table_or_none(work, "lanes"))
     res["baseline"], res["regime"] = "ego-mlp-full", "ego inputs only"
     return write_outputs(out, "ego-mlp-full", "val", res, samples, agents, work, cfg)
 
@@ -124,23 +124,17 @@ def per_sample(json_path: Path) -> dict:
 
 
 def departing_tokens(work: str) -> set:
-    """The scene-dependent split (i19-data's rule, `departs_from_constant_velocity` in its branch, repeated
-    here until it merges): val samples with a complete 3 s GT future whose step speeds span >= 1.5 m/s (it
-    brakes, starts or stops) or whose heading at the last waypoint (the last segment's direction) differs
-    from the current one by >= 15 degrees (it turns)."""
+    """The scene-dependent split on val (`vlp.eval.metrics.departs_from_constant_velocity`: a complete 3 s
+    GT future that brakes, starts, stops or turns)."""
     from vlp.eval.evaluate import load_table, split_rows
-    from vlp.eval.metrics import _column
+    from vlp.eval.metrics import departs_from_constant_velocity, table_column
 
     samples = load_table(work, "samples")
     rows = split_rows(samples, "val")
-    fut = _column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]
-    mask = _column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)
-    p = np.concatenate([np.zeros_like(fut[:, :1]), np.nan_to_num(fut)], axis=1)  # (N, 7, 2)
-    seg = np.diff(p, axis=1)  # (N, 6, 2)
-    v = np.hypot(seg[..., 0], seg[..., 1]) / 0.5
-    turn = np.degrees(np.abs(np.arctan2(seg[:, -1, 1], seg[:, -1, 0])))
-    keep = mask.all(1) & ((v.max(1) - v.min(1) >= 1.5) | (turn >= 15.0))
-    return {str(t) for t in _column(samples, "sample_token")[rows][keep]}
+    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]
+    mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)
+    keep = departs_from_constant_velocity(np.nan_to_num(fut), mask)
+    return {str(t) for t in table_column(samples, "sample_token")[rows][keep]}
 
 
 def mean_over(vals: dict, metric: str, keep: set | None) -> float:
