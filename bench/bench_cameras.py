@@ -115,12 +115,12 @@ def step_cost(data: str, work: str, steps: int) -> dict:
 
 
 def per_sample(json_path: Path) -> dict:
-    import pyarrow.parquet as pq
+    from vlp.core.fileio import read_parquet
 
     from vlp.eval.evaluate import samples_path
     from vlp.eval.stats import per_sample_values
 
-    return per_sample_values(pq.read_table(samples_path(json_path)).to_pydict(), "stp3")
+    return per_sample_values(read_parquet(samples_path(json_path)).to_pydict(), "stp3")
 
 
 def departing_tokens(work: str) -> set:
