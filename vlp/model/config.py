@@ -65,13 +65,13 @@ class ModelConfig:
     use_can_bus: bool = True  # CAN-bus MLP (samples.can_bus: speed, accelerations, yaw rate, pose delta; past only) added to every BEV cell (VAD/UniAD)
     use_ego_status: bool = True  # ego status (vx, vy, ax, ay, yaw_rate, speed; past only) into the planner's ego query
     use_ego_hist: bool = False  # VAD's optional past ego trajectory (the previous 4 keyframes' positions) into the ego query
-    images: bool = True  # False: the blind twin: the same network, inputs and training with every camera image (current and history) zeroed after normalisation, so the images' share of a result is one row's difference
+    images: bool = True  # False: the blind twin: the same network, inputs and training with every camera image (current and history) zeroed after normalisation, so the images' share of a result is one row's difference (full compute; `experiment planning`'s blind-twin row). `blind` below is the cheaper twin (0.27x the step) that removes the branch instead
     bev_pos: bool = True  # a learned projection of the cells' sine positional encoding added to the lifted BEV (the features ALP pools know where they are)
     fut_steps: int = 6  # future waypoints per command (3 s at 2 Hz)
     # issue 19: a planner that starts at its blind twin's answer and learns what the cameras add
     planner_base: str = "none"  # none: the ego query's head predicts the waypoints; ego-mlp: the waypoints are the `ego-mlp-full` MLP's (ego status + command + CAN bus + 2 s past trajectory, vlp.model.EgoBase) plus the ego query's head as a residual, its last layer zero-initialised (at init the planner outputs the MLP's trajectory)
     planner_base_frozen: bool = True  # ego-mlp: the MLP is fitted on the train split before the first step (vlp.model.fit_ego_base, the baseline's recipe) and then kept fixed; false: it trains on with the rest
-    blind: bool = False  # the blind twin: the camera branch is removed (no backbone, depth net or splat; the lifted BEV is zeros, history frames likewise); positional encoding, CAN bus, BEV encoder, heads and planner as with images
+    blind: bool = False  # the blind twin: the camera branch is removed (no backbone, depth net or splat; the lifted BEV is zeros, history frames likewise); positional encoding, CAN bus, BEV encoder, heads and planner as with images (`bench/bench_cameras.py`'s twin; `images=false` above zeroes the images and keeps the compute)
     num_commands: int = 3  # right, left, straight (VAD's order)
 
 
