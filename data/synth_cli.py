@@ -5,6 +5,7 @@ import argparse
 import json
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import check_output_folder
 
 
 def _size(text: str) -> tuple:
@@ -36,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from data.synth import generate
 
     cities = tuple(c.strip() for c in args.cities.split(",") if c.strip())
+    check_output_folder(args.out)
     summary = generate(args.out, scenes=args.scenes, seed=args.seed, cities=cities, images=not args.no_images,
                        lidar=not (args.no_images or args.no_lidar),
                        image_size=_size(args.image_size), version=args.version, progress=not args.quiet,

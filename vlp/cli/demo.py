@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import check_output_folder
 from vlp.core.log import get_logger
 from vlp.experiments.launch import cli_argv, cli_env
 from vlp.model.config import option_ranges
@@ -47,7 +48,7 @@ def _embed_dtype() -> str:
 
 
 def run(args) -> int:
-    out = Path(args.out)
+    out = check_output_folder(args.out)
     dataroot, work = out / "dataroot", out / "work"
     times = {}
     if not (dataroot / "v1.0-synth" / "scene.json").exists():

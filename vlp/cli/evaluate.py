@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import check_output_folder
 from vlp.eval.choices import BASELINES, PDMS_BASELINES, PROTOCOLS
 
 
@@ -102,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
             raise VLPError("--baseline needs --work (the folder with tables/)")
         from vlp.eval.baselines import EgoMLPConfig
 
+        if args.out is not None:
+            check_output_folder(args.out)
         res = ev.evaluate_baseline(args.baseline, args.work, args.split, out=args.out, train_split=args.train_split,
                                    cfg=cfg, mlp_cfg=EgoMLPConfig(seed=args.seed), compare=compare, command=args.command,
                                    dataroot=args.dataroot)

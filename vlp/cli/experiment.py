@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import check_output_folder
 from vlp.eval.choices import L2_PROTOCOLS
 from vlp.model.config import REGIMES, option_ranges
 
@@ -85,7 +86,7 @@ def run(args) -> int:
         raise VLPError("--seeds must be >= 1")
     if args.jobs < 1:
         raise VLPError("--jobs must be >= 1")
-    setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=Path(args.out), lm=args.lm,
+    setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=check_output_folder(args.out), lm=args.lm,
                   seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
                   batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
                   pdms=args.pdms, jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()))

@@ -14,7 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from vlp.core.errors import VLPError
-from vlp.core.fileio import read_parquet, read_parquet_schema
+from vlp.core.fileio import check_output_file, read_parquet, read_parquet_schema
 from vlp.core.log import get_logger
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest, verify_listed_file
 
@@ -70,8 +70,8 @@ def run(args) -> int:
     from vlp.cli.export_targets import bank_targets  # numpy, pyarrow: only when the command runs
 
     log = get_logger(__name__)
-    out = Path(args.out)
-    bank_file_kind(out)  # refuse a bad suffix before loading anything
+    out = check_output_file(args.out, "--out")  # a device, pipe, link or folder: refused before loading anything
+    bank_file_kind(out)  # and a bad suffix
     work = Path(args.work)
     t0 = time.perf_counter()
     bank = TextBank.load(work, args.lm, variant=args.variant, keys=split_keys(work, args.variant, args.split),

@@ -1,4 +1,5 @@
-"""The file primitives of the core: atomic replace, sha256, verified reads, and the one Parquet reader/writer.
+"""The file primitives of the core: atomic replace, sha256, verified reads, the one Parquet
+reader/writer, the output-path checks and the one-writer lock.
 
 `data/io.py` re-exports the writers and sha256, so there is one home for each. Standard library
 at import (pyarrow is imported by the Parquet functions).
@@ -6,27 +7,95 @@ at import (pyarrow is imported by the Parquet functions).
 Atomic writes: write `x.tmp-<pid>` in the same folder, then `os.replace`. A crash leaves at most
 a stray temp file, never a half-written artifact under the final name. Readers never look at
 `*.tmp-*` files.
+
+Nothing that exists is destroyed by an output: `atomic_path` (so every writer built on it) refuses
+a path that exists and is not a regular file — a device (`/dev/full`, `/dev/null`), a named pipe,
+a symbolic link (its target would stay as it is and the link would become a file), a folder — with
+one line naming it. Writing to such a thing on purpose goes through stdout (`sql --out -`, then
+`> /dev/null`, `| tee fifo`, ...): the shell, not the toolkit, opens it.
+
+One writer: `writer_lock(folder)` holds an exclusive `fcntl.flock` on `folder/.vlp-lock` (the kernel
+releases it when the process exits, however it exits), so a second `train` into the same RUN, or a
+second build into the same WORK, is refused at once with the pid of the first.
 """
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import os
+import stat
 from pathlib import Path
 from typing import Any, Iterator
 
 from vlp.core.errors import VLPError
+
+STDOUT = "-"  # `--out -`: the result goes to stdout (the explicit way to write to a pipe or a device)
 
 
 def _tmp_path(path: Path) -> Path:
     return path.with_name(f"{path.name}.tmp-{os.getpid()}")
 
 
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a named pipe"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_output_file(path: str | os.PathLike, option: str = "output") -> Path:
+    """`path` as a file to (re)write: new, or an existing regular file (not a link). Anything else
+    that exists (a device, a named pipe, a symbolic link, a folder, a socket) is refused with one
+    line naming it, so writing the output can never replace it. An empty path is refused too."""
+    if str(path) == "":
+        raise VLPError(f"{option}: an empty path; give a file name")
+    p = Path(path)
+    try:
+        st = os.lstat(p)
+    except FileNotFoundError:
+        return p
+    except NotADirectoryError:
+        raise VLPError(f"{option} {p}: a folder on its path is a file") from None
+    if stat.S_ISREG(st.st_mode):
+        return p
+    what = _kind(st.st_mode)
+    extra = ""
+    if stat.S_ISLNK(st.st_mode):
+        extra = f" (to {os.readlink(p)}); give the target's own path, or remove the link"
+    elif stat.S_ISDIR(st.st_mode):
+        extra = "; give a file name inside it"
+    else:
+        extra = "; to write into it on purpose, write to stdout (`--out -` where the command has it) and redirect"
+    raise VLPError(f"{option} {p} exists and is {what}, not a regular file: refused, so that writing it cannot "
+                   f"replace it{extra}")
+
+
+def check_output_folder(path: str | os.PathLike, option: str = "--out") -> Path:
+    """`path` as a folder to write into: new, or an existing folder (a link to a folder is that folder).
+    A file, a device, a pipe, a dangling link or an empty path is refused with one line."""
+    if str(path).strip() == "":
+        raise VLPError(f"{option}: an empty path; give a folder (an empty --out would write into the current folder)")
+    p = Path(path)
+    if os.path.lexists(p) and not p.is_dir():
+        try:
+            what = _kind(os.stat(p).st_mode)
+        except OSError:
+            what = "a dangling symbolic link"
+        if what == "not a regular file":
+            what = "a file"
+        raise VLPError(f"{option} {p} exists and is {what}, not a folder; give a folder (new or existing)")
+    return p
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temp path next to `path`; on success it replaces `path` atomically."""
-    path = Path(path)
+    """Yield a temp path next to `path`; on success it replaces `path` atomically. `path` must be
+    new or a regular file (`check_output_file`): nothing else is ever replaced."""
+    path = check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_path(path)
     try:
@@ -34,6 +103,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         if tmp.exists():
             with open(tmp, "rb") as f:
                 os.fsync(f.fileno())
+        check_output_file(path)  # still so (it may have been replaced while we wrote)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -61,6 +131,8 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, indent: int | None = 2)
 def write_parquet_atomic(path: str | os.PathLike, table, **kwargs) -> None:
     """Write a pyarrow Table to Parquet atomically (zstd by default, page CRCs on): `write_parquet`."""
     write_parquet(path, table, **kwargs)
+
+
 # ----------------------------------------------------------------------------- verified reads
 #
 # Every file the toolkit reads back is checked where its bytes are used (docs/reliability.md,
@@ -193,3 +265,64 @@ def verify_parquet_pages(path: str | os.PathLike, fix: str | None = None) -> int
         why = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise VLPError(f"{path}: damaged Parquet file ({why}){'; ' + fix if fix else ''}") from None
     return n
+
+
+# ----------------------------------------------------------------------------- one writer
+
+LOCK_NAME = ".vlp-lock"
+_held: dict[str, list] = {}  # resolved lock path -> [fd, depth]: re-entrant within one process
+
+
+@contextlib.contextmanager
+def writer_lock(folder: str | os.PathLike, what: str = "folder", hint: str = "") -> Iterator[Path]:
+    """Hold the one-writer lock of `folder` (created if needed): an exclusive, non-blocking
+    `fcntl.flock` on `folder/.vlp-lock`, which records the holder's pid. A second process is refused
+    at once: VLPError '<what> <folder> is being written by pid N (<its command>); <hint>'. Re-entrant in
+    one process (build-prompts runs build-tables under the same lock). The kernel drops the lock when
+    the process ends, even on kill -9, so a stale lock file never blocks anyone."""
+    import fcntl
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / LOCK_NAME
+    key = str(lock.resolve())
+    if key in _held:
+        _held[key][1] += 1
+        try:
+            yield lock
+        finally:
+            _held[key][1] -= 1
+        return
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as e:
+        holder = _read_holder(fd)
+        os.close(fd)
+        if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            raise VLPError(f"{what} {folder} is being written by {holder}; wait for it to finish (or stop it)"
+                           f"{'; ' + hint if hint else ''}") from None
+        raise
+    try:
+        import sys
+
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {' '.join(sys.argv)[:400]}\n".encode(), 0)
+        _held[key] = [fd, 1]
+        yield lock
+    finally:
+        _held.pop(key, None)
+        with contextlib.suppress(OSError):
+            os.ftruncate(fd, 0)
+        os.close(fd)  # releases the flock
+
+
+def _read_holder(fd: int) -> str:
+    try:
+        text = os.pread(fd, 512, 0).decode(errors="replace").strip()
+    except OSError:
+        text = ""
+    pid, _, cmd = text.partition(" ")
+    if not pid.isdigit():
+        return "another process"
+    return f"pid {pid}" + (f" ({cmd})" if cmd else "")
