@@ -28,6 +28,14 @@ not even between two queries of one process: each query hashes what it reads. `v
 
 Stopping: the query runs in a worker thread while the main thread waits, so Ctrl-C (and
 SIGTERM, and `timeout`) reach DuckDB's `interrupt()` within a fraction of a second.
+`run_to_output` (the CLI) runs the query *and the writing of its output* in that worker: rows are
+streamed from DuckDB in record batches and written as they come (csv, json, parquet; the aligned
+table keeps its first 1,000 rows and counts the rest), so `timeout` bounds the whole command and
+its memory stays that of a batch, not of the result.
+
+Bounds: `threads` at most `max_threads()` (the CPU count x 4); DuckDB's `memory_limit` is set
+(default `DEFAULT_MEMORY_LIMIT`, half the machine's memory; `sql --memory-limit 4GB` or `25%`), so a
+large sort or join spills to the private temp folder instead of taking the machine.
 """
 from __future__ import annotations
 
@@ -41,7 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vlp.core.errors import VLPError
-from data.io import write_bytes_atomic, write_parquet_atomic
+from vlp.core.fileio import STDOUT, atomic_path, check_output_file, parquet_writer
 from vlp.core.log import get_logger
 from vlp.core.fileio import read_parquet_schema, verify_parquet_pages, verify_sha256_once
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest, verify_listed_file
@@ -53,6 +61,7 @@ RESULT_COLUMNS = ("run VARCHAR, split VARCHAR, protocol VARCHAR, sample_token VA
                   "scene_name VARCHAR, city VARCHAR, step INTEGER, t_s FLOAT, evaluated BOOLEAN, gt_valid BOOLEAN, "
                   "l2 FLOAT, col BOOLEAN, pred_col BOOLEAN, gt_col BOOLEAN, curb BOOLEAN, gt_curb BOOLEAN, file VARCHAR")
 EMBEDDING_COLUMNS = "text_hash VARCHAR, embedding FLOAT[], n_tokens INTEGER, truncated BOOLEAN, lm VARCHAR"
+BATCH_ROWS = 8192  # rows per record batch streamed from DuckDB to the output
 READ_STATEMENTS = ("SELECT",)  # StatementType names accepted as they are (DESCRIBE/SHOW/SUMMARIZE parse as SELECT)
 
 
@@ -260,15 +269,48 @@ def _results_sql(files: list[Path]) -> str:
             f"union_by_name = true, filename = true)")
 
 
+DEFAULT_MEMORY_LIMIT = "50%"  # of the machine's memory (DuckDB's own default is 80 %)
+THREADS_PER_CPU = 4  # sql --threads at most this many per CPU core
+_MEMORY = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(B|KB|MB|GB|TB|KiB|MiB|GiB|TiB|%)\s*$", re.IGNORECASE)
+
+
+def max_threads() -> int:
+    """The most DuckDB threads `sql` starts: the CPU count x THREADS_PER_CPU."""
+    return (os.cpu_count() or 1) * THREADS_PER_CPU
+
+
+def check_threads(threads) -> None:
+    if threads is None:
+        return
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1 or threads > max_threads():
+        raise VLPError(f"--threads {threads}: must be an integer in [1, {max_threads()}] ({os.cpu_count() or 1} CPUs x "
+                       f"{THREADS_PER_CPU}); more threads than that only wait for each other")
+
+
+def check_memory_limit(limit) -> str | None:
+    """'4GB', '512MiB', '25%' (of the machine's memory) -> the same, checked; None: DuckDB's default."""
+    if limit is None:
+        return None
+    m = _MEMORY.match(str(limit))
+    value = float(m.group(1)) if m else 0.0
+    if not m or value <= 0 or (m.group(2) == "%" and value > 100):
+        raise VLPError(f"--memory-limit {limit!r}: expected a size such as 4GB, 512MiB or 25% (of the machine's "
+                       "memory, at most 100%)")
+    return f"{m.group(1)}{m.group(2)}"
+
+
 class ReadOnlySQL:
     """An in-memory DuckDB with the WORK views, locked so queries can only read.
 
     Use as a context manager; `query(sql, timeout=None)` -> pyarrow.Table. `verify=False` skips the
     check of the view files (`verify_view_files`), with a warning."""
 
-    def __init__(self, work, threads: int | None = None, verify: bool = True, results=()):
+    def __init__(self, work, threads: int | None = None, verify: bool = True, results=(),
+                 memory_limit: str | None = DEFAULT_MEMORY_LIMIT):
         import duckdb
 
+        check_threads(threads)
+        memory_limit = check_memory_limit(memory_limit)
         self.work = Path(work)
         self.verify = verify
         self.files = find_view_files(self.work)
@@ -293,6 +335,8 @@ class ReadOnlySQL:
             con.execute(f"SET temp_directory = {_q(self._tmp)}")
             if threads:
                 con.execute(f"SET threads = {int(threads)}")
+            if memory_limit:
+                con.execute(f"SET memory_limit = {_q(memory_limit)}")
             con.execute(f"SET allowed_paths = [{allowed}]")
             con.execute("SET enable_external_access = false")
             con.execute("SET lock_configuration = true")
@@ -340,8 +384,12 @@ class ReadOnlySQL:
         raise VLPError(f"sql is read-only: {kind} statements are not allowed (use SELECT, WITH, DESCRIBE, "
                        "SHOW, SUMMARIZE or EXPLAIN)")
 
-    def query(self, sql: str, timeout: float | None = None):
-        """Run one read statement -> pyarrow.Table; `timeout` seconds at most (VLPError past it)."""
+    def query(self, sql: str, timeout: float | None = None, consume=None):
+        """Run one read statement -> pyarrow.Table; `timeout` seconds at most (VLPError past it).
+
+        `consume(batches, stopped)`: instead of the table, hand the result to `consume` as an iterator of
+        pyarrow RecordBatches, in the worker thread, under the same timeout and interrupts (`stopped()` is
+        true once the query should stop); -> what `consume` returns."""
         import duckdb
 
         self.check(sql)
@@ -358,7 +406,7 @@ class ReadOnlySQL:
             get_logger(__name__).warning("the files of the views were not verified (--no-verify): a corrupt table, "
                                          "prompts file, shard or result file gives wrong rows")
         try:
-            return self._execute(sql, timeout)
+            return self._execute(sql, timeout, consume)
         except duckdb.CatalogException as e:
             msg = str(e)
             if self.files.prompts is None and re.search(r"\bprompts\b", msg):
@@ -368,13 +416,26 @@ class ReadOnlySQL:
         except duckdb.Error as e:
             raise VLPError(_duck_message(e)) from None
 
-    def _execute(self, sql: str, timeout: float | None):
-        """The query in a worker thread; the main thread waits in short joins, so Ctrl-C, SIGTERM
-        (a handler that raises) and the timeout reach `interrupt()` at once, not when DuckDB returns."""
+    def _execute(self, sql: str, timeout: float | None, consume=None):
+        """The query (and `consume`, the writing of its output) in a worker thread; the main thread waits
+        in short waits, so Ctrl-C, SIGTERM (a handler that raises) and the timeout reach `interrupt()` at
+        once, not when DuckDB returns, and the output writer stops at its next batch."""
         import threading
         import time
 
         box: dict = {}
+        stop = threading.Event()
+
+        def batches(rel):
+            reader = rel.to_arrow_reader(BATCH_ROWS)
+
+            def each():
+                for batch in reader:
+                    if stop.is_set():
+                        raise VLPError("sql: stopped")
+                    yield batch
+
+            return _Batches(reader.schema, each())
 
         def work() -> None:
             try:
@@ -382,9 +443,12 @@ class ReadOnlySQL:
                 if rel is None:  # a statement without a result
                     import pyarrow as pa
 
-                    box["table"] = pa.table({})
-                else:
+                    box["table"] = pa.table({}) if consume is None else consume(_Batches(pa.schema([]), ()),
+                                                                                 stop.is_set)
+                elif consume is None:
                     box["table"] = rel.to_arrow_table()
+                else:
+                    box["table"] = consume(batches(rel), stop.is_set)
             except BaseException as e:  # noqa: BLE001 - handed to the main thread
                 box["error"] = e
             finally:
@@ -401,8 +465,10 @@ class ReadOnlySQL:
                 if deadline is not None and time.monotonic() >= deadline:
                     raise VLPError(f"sql: the query ran past --timeout {timeout:g} s and was stopped")
         except BaseException:
-            while not done.is_set():  # DuckDB checks for the interrupt often; repeat it if it came early
-                self.con.interrupt()
+            stop.set()
+            give_up = time.monotonic() + 5.0  # a writer blocked on a pipe nobody reads never returns
+            while not done.is_set() and time.monotonic() < give_up:  # DuckDB checks for the interrupt
+                self.con.interrupt()  # often; repeat it if it came early
                 done.wait(0.05)
             raise
         if "error" in box:
@@ -420,11 +486,27 @@ def _duck_message(e) -> str:
 
 
 def run_query(work, sql: str, threads: int | None = None, timeout: float | None = None, verify: bool = True,
-              results=()):
+              results=(), memory_limit: str | None = DEFAULT_MEMORY_LIMIT):
     """-> pyarrow.Table of the query's result (read-only; see ReadOnlySQL); `results`: folders searched for
     per-sample results."""
-    with ReadOnlySQL(work, threads=threads, verify=verify, results=results) as db:
+    with ReadOnlySQL(work, threads=threads, verify=verify, results=results, memory_limit=memory_limit) as db:
         return db.query(sql, timeout=timeout)
+
+
+def run_to_output(work, sql: str, fmt: str = "table", out=None, threads: int | None = None,
+                  timeout: float | None = None, verify: bool = True, results=(),
+                  memory_limit: str | None = DEFAULT_MEMORY_LIMIT, stdout=None) -> int:
+    """The query and the writing of its result (`write_batches`: streamed, atomic for a file) under one
+    `timeout` and the same interrupts (`sql` on the command line). -> rows written."""
+    if fmt not in FORMATS:
+        raise VLPError(f"unknown --format {fmt!r} (formats: {', '.join(FORMATS)})")
+    check_out(out, work)
+    if fmt == "parquet" and out is None:
+        raise VLPError("--format parquet needs --out FILE (or --out - for stdout)")
+    with ReadOnlySQL(work, threads=threads, verify=verify, results=results, memory_limit=memory_limit) as db:
+        return db.query(sql, timeout=timeout,
+                        consume=lambda batches, stopped: write_batches(batches, fmt, out=out, work=work,
+                                                                       stdout=stdout, stopped=stopped))
 
 
 # ----------------------------------------------------------------------------- output formats
@@ -449,11 +531,12 @@ def _cell(v, max_list: int = 8) -> str:
     return str(v).replace("\n", "\\n")
 
 
-def format_table(table, max_rows: int = 1000) -> str:
-    """Aligned text table (numbers right-aligned), like DuckDB's CLI, plus a row count."""
+def format_table(table, max_rows: int = 1000, total: int | None = None) -> str:
+    """Aligned text table (numbers right-aligned), like DuckDB's CLI, plus a row count (`total`, when
+    `table` holds only the first rows of the result)."""
     import pyarrow as pa
 
-    n = table.num_rows
+    n = table.num_rows if total is None else total
     if table.column_names == ["explain_key", "explain_value"]:  # EXPLAIN: print the plan as it is
         return "".join(f"{k}\n{v}\n" for k, v in zip(*(c.to_pylist() for c in table.columns)))
     shown = table.slice(0, max_rows) if n > max_rows else table
@@ -518,7 +601,7 @@ def format_json(table) -> str:
     return "[" + ",\n".join(rows) + "]\n"
 
 
-def format_csv(table) -> bytes:
+def format_csv(table, header: bool = True) -> bytes:
     """CSV with a header; nested values (lists, structs) written as JSON."""
     import io
 
@@ -533,7 +616,8 @@ def format_csv(table) -> bytes:
                            pa.string())
         cols.append(col)
     buf = io.BytesIO()
-    pacsv.write_csv(pa.table(cols, names=table.column_names), buf)
+    pacsv.write_csv(pa.table(cols, names=table.column_names), buf,
+                    write_options=pacsv.WriteOptions(include_header=header))
     return buf.getvalue()
 
 
@@ -541,32 +625,112 @@ FORMATS = ("table", "csv", "json", "parquet")
 
 
 def check_out(out, work) -> None:
-    """An output file inside WORK is refused: sql never writes under WORK."""
-    if out is None or work is None:
+    """`--out`: `-` (or none) is stdout; a file inside WORK is refused (sql never writes under WORK), and so
+    is a path that exists and is not a regular file (a device, pipe, link or folder: `vlp.core.fileio`)."""
+    if out is None or str(out) == STDOUT:
+        return
+    check_output_file(out, "--out")
+    if work is None:
         return
     o, w = Path(out).resolve(), Path(work).resolve()
     if o == w or w in o.parents:
         raise VLPError(f"--out {out} is inside the work folder {work}; sql never writes under WORK")
 
 
+class _Batches:
+    """An iterable of RecordBatches with the result's schema (what the writers read)."""
+
+    def __init__(self, schema, batches):
+        self.schema, self._batches = schema, batches
+
+    def __iter__(self):
+        return iter(self._batches)
+
+
 def write_result(table, fmt: str, out=None, work=None, stdout=None) -> None:
-    """Write the result to `out` (atomically) or stdout. `out` under WORK is refused."""
+    """Write a pyarrow Table to `out` (atomically) or stdout (`out` None or `-`). `out` under WORK is refused."""
+    write_batches(_Batches(table.schema, table.to_batches()), fmt, out=out, work=work, stdout=stdout)
+
+
+def write_batches(batches, fmt: str, out=None, work=None, stdout=None, stopped=lambda: False) -> int:
+    """Write a result given as record batches (`batches.schema`, iterable) as they come: to `out`
+    atomically (the temp file is removed if anything stops it), or to stdout when `out` is None or `-`.
+    `stopped()` is checked between batches (VLPError when true). -> rows written."""
+    import contextlib
     import sys
 
     if fmt not in FORMATS:
         raise VLPError(f"unknown --format {fmt!r} (formats: {', '.join(FORMATS)})")
     check_out(out, work)
+    to_stdout = out is None or str(out) == STDOUT
+    if fmt == "parquet" and out is None:
+        raise VLPError("--format parquet needs --out FILE (or --out - for stdout)")
+
+    def each():
+        for b in batches:
+            if stopped():
+                raise VLPError("sql: stopped while writing the output")
+            yield b
+
+    with contextlib.ExitStack() as stack:
+        if to_stdout:
+            stream = stdout or sys.stdout
+            stream.flush()
+            sink = stream.buffer if hasattr(stream, "buffer") else _TextSink(stream)
+        else:
+            sink = stack.enter_context(open(stack.enter_context(atomic_path(out)), "wb"))
+        n = _write_format(each(), batches.schema, fmt, sink)
+        sink.flush()
+    return n
+
+
+class _TextSink:
+    """A bytes sink over a text stream (a StringIO in tests)."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, data: bytes) -> None:
+        self.stream.write(data.decode())
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+def _write_format(batches, schema, fmt: str, sink) -> int:
+    import pyarrow as pa
+
+    n = 0
     if fmt == "parquet":
-        if out is None:
-            raise VLPError("--format parquet needs --out FILE")
-        write_parquet_atomic(out, table)
-        return
-    data = {"table": lambda: format_table(table).encode(), "csv": lambda: format_csv(table),
-            "json": lambda: format_json(table).encode()}[fmt]()
-    if out is not None:
-        write_bytes_atomic(out, data)
-    else:
-        stream = stdout or sys.stdout
-        stream.flush()
-        stream.buffer.write(data) if hasattr(stream, "buffer") else stream.write(data.decode())
-        stream.flush()
+        with parquet_writer(pa.PythonFile(sink, mode="w"), schema, compression="zstd") as w:
+            for b in batches:
+                w.write_batch(b)
+                n += b.num_rows
+        return n
+    if fmt == "table":  # the aligned table shows the first rows; the rest are counted
+        kept, max_rows = [], 1000
+        for b in batches:
+            if n < max_rows:
+                kept.append(b.slice(0, max_rows - n))
+            n += b.num_rows
+        sink.write(format_table(pa.Table.from_batches(kept, schema), max_rows=max_rows, total=n).encode())
+        return n
+    first = True
+    for b in batches:
+        t = pa.Table.from_batches([b], schema)
+        if fmt == "csv":
+            sink.write(format_csv(t, header=first))
+        else:
+            rows = [json.dumps(_plain(r), default=str, allow_nan=False) for r in _rows(t)]
+            if rows:
+                sink.write((("[" if first else ",\n") + ",\n".join(rows)).encode())
+                first = False
+                n += len(rows)
+            continue
+        first = False
+        n += b.num_rows
+    if fmt == "csv" and first:
+        sink.write(format_csv(pa.Table.from_batches([], schema), header=True))
+    elif fmt == "json":
+        sink.write(b"[]\n" if first else b"]\n")
+    return n
