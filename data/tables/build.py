@@ -1,12 +1,22 @@
-"""`build_tables`: all four tables, then the manifest (written last); `ensure_tables`: build them when missing or stale."""
+"""`build_tables`: all four tables, then the manifest (written last); `ensure_tables`: build them when missing or stale.
+
+A rebuild never touches the tables it replaces until the new ones are all written: they are built
+in `WORK/tables/.build-<pid>/` (beside the old ones, same file system), and only then is the old
+manifest withdrawn, each table moved into place (`os.replace`) and the new manifest written. A build
+that fails (a corrupt input, a full disk, Ctrl-C) leaves the old tables committed and loadable, and
+its staging folder is removed (or, after a kill -9, by the next build). The build holds the WORK's
+writer lock (`vlp.core.fileio.writer_lock`): a second build of the same WORK is refused.
+"""
 from __future__ import annotations
 
 import os
+import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import writer_lock
 from vlp.core.log import get_logger
 from data.tables.agents import AGENT_TABLES, agents_table
 from data.tables.cameras import cameras_table
@@ -37,12 +47,40 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
     version = nuscenes.resolve_version(root, version)
     nuscenes.require_tables(root, version)
     jobs = auto_jobs(root, version) if jobs is None else max(1, int(jobs))
-    out = tables_dir(work)
+    final = tables_dir(work)
+    with writer_lock(work, "WORK", "or use another --work"):
+        _remove_stale_staging(final)
+        out = final / f"{STAGING_PREFIX}{os.getpid()}"
+        out.mkdir(parents=True)
+        try:
+            return _build_into(root, version, cfg, jobs, progress, out, final)
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+
+
+STAGING_PREFIX = ".build-"
+
+
+def _remove_stale_staging(tables: Path) -> None:
+    """Staging folders of builds that died (kill -9): their pid no longer runs (the WORK lock is ours)."""
+    if not tables.is_dir():
+        return
+    for d in tables.glob(f"{STAGING_PREFIX}*"):
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _swap_in(out: Path, final: Path, names) -> None:
+    """Move the staged tables over the old ones: the old manifest is withdrawn first (so no manifest ever
+    points at a mix of old and new tables), the new one written last by the caller."""
+    (final / "manifest.json").unlink(missing_ok=True)
+    for name in names:
+        os.replace(out / f"{name}.parquet", final / f"{name}.parquet")
+
+
+def _build_into(root: Path, version: str, cfg: TablesConfig, jobs: int, progress: bool, out: Path,
+                final: Path) -> dict:
     log = BuildLog(progress)
     t0 = time.perf_counter()
-    # A rebuild first withdraws the old commit marker: a crash midway leaves no manifest
-    # pointing at a mix of old and new tables.
-    (out / "manifest.json").unlink(missing_ok=True)
 
     here = [t for t in nuscenes.TABLES if jobs == 1 or t not in AGENT_TABLES or t == "sample"]
     db = nuscenes.load(root, version, progress=progress, keyframes_only=True, tables=here)  # hashes what it parses
@@ -107,8 +145,9 @@ def build_tables(dataroot: str | os.PathLike, version: str | None, work: str | o
         "cpu_s": log.cpu,  # CPU time per stage (its process, all threads): the load-independent figure
         "total_s": round(time.perf_counter() - t0, 3),
     }
-    manifest = write_manifest(out / "manifest.json", manifest, "tables")
-    log.info(f"tables written to {out}: " + ", ".join(f"{n} {manifest['tables'][n]['rows']} rows"
+    _swap_in(out, final, TABLE_NAMES)
+    manifest = write_manifest(final / "manifest.json", manifest, "tables")
+    log.info(f"tables written to {final}: " + ", ".join(f"{n} {manifest['tables'][n]['rows']} rows"
                                                       for n in TABLE_NAMES) + f" in {manifest['total_s']:.1f} s")
     return manifest
 

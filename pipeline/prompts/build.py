@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import writer_lock
 from vlp.core.log import get_logger, progress as progress_bar
 from pipeline.prompts.config import PromptConfig, parse_variants
 from pipeline.prompts.render import prompt_schema, render_prompts, select_rows
@@ -133,7 +134,17 @@ def build_prompts(work, cfg: PromptConfig | None = None, dataroot=None, version=
 
     `log` (default: this module's logger at INFO) gets the summary lines; `tables_cfg` (a
     `data.tables.TablesConfig`, e.g. a wider range) is used when the tables are (re)built from
-    `dataroot`. -> the manifest dict, with "noop": True when nothing was rebuilt."""
+    `dataroot`. -> the manifest dict, with "noop": True when nothing was rebuilt. Holds the WORK's
+    writer lock (`vlp.core.fileio.writer_lock`; the tables build inside takes the same one): a second build
+    of the same WORK is refused."""
+    if dataroot is None and not (Path(work) / "tables" / "manifest.json").is_file():
+        raise VLPError(f"{Path(work) / 'tables'}: no derived tables; pass --dataroot/--version "
+                       "(or run `cli.py build-tables` first)")
+    with writer_lock(work, "WORK", "or use another --work"):
+        return _build_prompts(work, cfg, dataroot, version, progress, log, tables_cfg)
+
+
+def _build_prompts(work, cfg, dataroot, version, progress, log, tables_cfg) -> dict:
     log = log or logger.info
 
     from dataclasses import replace
