@@ -266,6 +266,8 @@ def embed_prompts(work: str | os.PathLike, lm: str | None = None, *, weights: st
         tok = tokenizer_info(spec, winfo)
     key = C.CacheKey(lm=spec.id, spec=spec.to_dict(), weights=winfo.to_dict(), dtype=store, compute_dtype=dtype,
                      tokenizer=tok)
+    # every check that can fail before anything is deleted (--rebuild, --repair) or allocated
+    check_run_options(spec, device, dtype, store, commit_every, len(texts), control=control is not None)
     cache = C.EmbeddingCache(work / "embeddings" / spec.id, key)
     cache.acquire(shard, exclusive=repair or rebuild, log=log.info)
     n_new = n_trunc = 0
@@ -311,6 +313,30 @@ def embed_prompts(work: str | os.PathLike, lm: str | None = None, *, weights: st
         committed=sum(h in done for h in texts), shard_texts=len(mine), shard_committed=sum(h in done for h in mine),
         seconds=time.perf_counter() - t0,
     )
+
+
+def check_run_options(spec, device: str, dtype: str, store: str, commit_every: int, n_texts: int,
+                      control: bool = False) -> None:
+    """What embed_prompts checks before it touches the cache (a `--rebuild` deletes it, a `--repair`
+    drops shards): the device exists, the compute dtype runs on it, the store dtype is known, and one
+    commit's vectors fit in memory. VLPError naming the option otherwise."""
+    from pipeline.lm_loading import DTYPES
+    from vlp.core.resources import check_device, check_fits
+
+    check_device(device)
+    if dtype not in DTYPES:
+        raise VLPError(f"--dtype {dtype!r}: one of {', '.join(DTYPES)}")
+    if store not in ("float16", "float32"):
+        raise VLPError(f"--store {store!r}: one of float16, float32")
+    if dtype == "fp16" and not str(device).startswith("cuda"):
+        raise VLPError("--dtype fp16 needs --device cuda; on CPU use bf16 or fp32")
+    rows = max(1, min(int(commit_every), int(n_texts)))
+    # one commit: the float32 vectors, their stored copy and the Arrow column; controls also hold a
+    # 4096-row block of 64-bit random bits and float32 temporaries while they draw
+    per_row = 4 + (2 if store == "float16" else 4) + 4
+    nbytes = rows * spec.dim * per_row + (min(rows, 4096) * spec.dim * 20 if control else 0)
+    check_fits(nbytes, f"--lm {spec.id}: {rows:,} rows x {spec.dim:,} dims per commit",
+               "lower --dim" + (" or --commit-every" if rows > 1 else "") if control else "lower --commit-every")
 
 
 def embed_pending(cache, spec, weights, pending: list[str], texts: dict[str, str], *, device: str = "cpu",
