@@ -412,7 +412,7 @@ def test_the_range_option_sets_in_range_and_the_lane_clip_and_the_manifest_recor
         assert all(-8 <= x <= 8 and -4 <= y <= 4 for x, y in pts)
     capsys.readouterr()
     assert main(["build-tables", "--dataroot", str(root), "--work", str(narrow), "--x-range=8,-8"]) == 2
-    assert "error: --x-range '8,-8': expected two increasing numbers" in capsys.readouterr().err
+    assert "error: --x-range '8,-8': expected two finite, increasing numbers" in capsys.readouterr().err
 
 
 def test_a_range_once_chosen_is_kept_by_later_builds_without_the_option(tmp_path, capsys):

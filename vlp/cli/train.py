@@ -8,14 +8,19 @@
 Config precedence: defaults <- --preset file <- --config file <- these flags <- --set section.key=value.
 A --config file is JSON nested as the presets are (`{"model": {...}, "train": {...}, "vlp": {...}}`),
 listing only what it changes; RUN/config.json records its path and sha256 (`_run.config_file`).
-With --resume the run's saved config is used; only --epochs/--max-steps/--device and
---set may change it (and --dataroot/--work/--lm to point at moved files).
+With --resume the run's saved config is used; only --epochs/--max-steps/--device (and
+--dataroot/--work/--lm to point at moved files) may change it, as flags or with --set, and so may
+the settings that do not change what is trained (`RESUME_FREE`: threads, workers, logging, caches);
+any other difference is refused, naming each key with the run's value and the one given.
+--out must be a folder (new or existing), never empty; one `train` at a time writes a RUN
+(`vlp.core.fileio.writer_lock`): a second into the same --out is refused with the first one's pid.
 """
 from __future__ import annotations
 
 import argparse
 
 from vlp.core.errors import VLPError
+from vlp.core.fileio import check_output_folder
 from vlp.model import config as C
 from vlp.model.config import DEVICES, PRECISIONS, REGIMES, VLP_MODES
 
@@ -60,6 +65,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override any config field, e.g. --set model.bev_channels=64 (repeatable)")
 
 
+# config keys a resumed run may change (as flags or --set): paths, the length of the run, and what does
+# not change the state it trains (threads, workers, logging, caches, the device)
+RESUME_FREE = {"data": {"dataroot", "work", "lm", "skip_missing", "cache_images", "image_cache"},
+               "train": {"epochs", "max_steps", "device", "num_workers", "threads", "log_every", "tensorboard",
+                         "compile"}}
+
+
+def resume_differences(saved: dict, cfg: dict) -> list[str]:
+    """'section.key (the run has A, given B)' for each config key that differs and may not change on resume."""
+    out = []
+    for section, fields in cfg.items():
+        for key, value in fields.items():
+            old = saved.get(section, {}).get(key)
+            if key in RESUME_FREE.get(section, ()) or old == value:
+                continue
+            out.append(f"{section}.{key} (the run has {old!r}, given {value!r})")
+    return out
+
+
 def _changes(args, saved=None) -> dict:
     """The flags given, as config changes. With `saved` (resume), a flag may only repeat the saved value,
     except the ones that do not change the run (paths, the LM id, epochs/max-steps, device)."""
@@ -76,10 +100,9 @@ def _changes(args, saved=None) -> dict:
         flags["model"].update(REGIMES[regime])
     changes = {s: {k: v for k, v in f.items() if v is not None} for s, f in flags.items()}
     if saved is not None:
-        free = {"data": {"dataroot", "work", "lm", "skip_missing"}, "train": {"epochs", "max_steps", "device"}}
         bad = [f"--{k.replace('_', '-')} {v} (the run has {getattr(getattr(saved, s), k)})"
                for s, f in changes.items() for k, v in f.items()
-               if k not in free.get(s, ()) and getattr(getattr(saved, s), k) != v]
+               if k not in RESUME_FREE.get(s, ()) and getattr(getattr(saved, s), k) != v]
         if bad:
             raise VLPError(f"--resume continues {args.out} with its saved config; these options differ from it: {', '.join(bad)}")
     return changes
@@ -89,18 +112,24 @@ def run(args) -> int:
     import os
     from pathlib import Path
 
-    out = Path(args.out)
+    out = check_output_folder(args.out)
     source = None
     if args.resume:
         from vlp.train.train import load_run_config
 
         if args.config:
             raise VLPError(f"--config applies to a new run; --resume continues {out} with its saved config "
-                           f"(change it with --set)")
+                           f"(it may change only {', '.join(f'{s}.{k}' for s, ks in RESUME_FREE.items() for k in sorted(ks))})")
         cfg = load_run_config(out)
+        saved = cfg.to_dict()
         C.apply(cfg, _changes(args, saved=cfg), source="option")
         if args.set_items:
             C.apply(cfg, C.parse_set(args.set_items), source="--set")
+            bad = resume_differences(saved, cfg.to_dict())
+            if bad:
+                raise VLPError(f"--resume continues {out} with its saved config; --set changes {', '.join(bad)}: "
+                               f"only {', '.join(f'{s}.{k}' for s, ks in RESUME_FREE.items() for k in sorted(ks))} may "
+                               f"change on resume (train a new run with --out NEW_RUN for the others)")
     else:
         cfg = C.build(args.preset, _changes(args), args.set_items, config_file=args.config)
         source = {"preset": args.preset,

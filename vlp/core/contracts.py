@@ -13,6 +13,9 @@ the first edit; `tests/test_contracts.py` greps the tree for copies.
 - **The ego box**: nuScenes' Renault Zoe footprint as ST-P3 / VAD use it, placed in our ego frame.
 """
 from __future__ import annotations
+
+import math
+
 from vlp.core.errors import VLPError
 
 # ------------------------------------------------------------------ prompt keys
@@ -114,8 +117,8 @@ def parse_range(spec: str, option: str) -> tuple[float, float]:
         lo, hi = (float(v) for v in str(spec).split(","))
     except ValueError:
         lo = hi = None
-    if lo is None or not lo < hi:
-        raise VLPError(f"{option} {spec!r}: expected two increasing numbers in metres, e.g. {option}=-30,30")
+    if lo is None or not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi:
+        raise VLPError(f"{option} {spec!r}: expected two finite, increasing numbers in metres, e.g. {option}=-30,30")
     return lo, hi
 
 

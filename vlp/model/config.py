@@ -210,6 +210,10 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
     if isinstance(default, tuple):
         if isinstance(value, (list, tuple)) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
             kind = type(default[0]) if default else float
+            if kind is int and any(isinstance(v, float) and not v.is_integer() for v in value):
+                raise VLPError(f"config {key}: expected a list of integers, got {value!r}")
+            if any(v != v or v in (float("inf"), float("-inf")) for v in value):
+                raise VLPError(f"config {key}: expected finite numbers, got {value!r}")
             return tuple(kind(v) for v in value)
         raise VLPError(f"config {key}: expected a list of numbers, got {value!r}")
     if isinstance(default, str):
@@ -333,13 +337,51 @@ def from_dict(d: dict) -> Config:
     return apply(Config(), {k: v for k, v in d.items() if k in SECTIONS}, source="config.json")
 
 
+# Model sizes fixed by the data (the targets `vlp/data.py` gives): a different value is refused here, not
+# as a shape error deep in torch. tests/test_safety.py checks them against their sources.
+DATA_FIXED = {
+    "num_classes": (5, "the occupancy classes the rasteriser draws (vehicle, pedestrian, divider, ped_crossing, "
+                       "boundary: vlp/data.py OCC_CLASSES)"),
+    "fut_steps": (6, "the future waypoints of the samples table (ego_fut_traj, 6 x 2: 3 s at 2 Hz)"),
+    "num_commands": (3, "the driving commands (right, left, straight: vlp/contracts.py COMMANDS)"),
+}
+MAX_HISTORY = 40  # previous keyframes: a 20 s nuScenes scene has about 40; older frames repeat its first
+MIN_FEATURE_PX = 2  # the backbone's output must keep at least this many pixels per side
+
+
+def _check_tuples(m: "ModelConfig") -> None:
+    """Tuple fields: length, order, positivity and finiteness."""
+    ch = m.backbone_channels
+    if len(ch) == 0 or any(not float(c).is_integer() or c < 1 for c in ch):
+        raise VLPError(f"config model.backbone_channels: expected a non-empty list of positive integers "
+                       f"(channels of the stem and each stage), got {list(ch)!r}")
+    for name in ("x_range", "y_range", "z_range"):
+        v = getattr(m, name)
+        if len(v) != 2 or any(x != x or x in (float("inf"), float("-inf")) for x in v) or not v[0] < v[1]:
+            raise VLPError(f"config model.{name}: expected two finite, increasing numbers in metres [low, high], "
+                           f"got {list(v)!r}")
+
+
 def validate(cfg: Config) -> None:
+    _check_tuples(cfg.model)
     for section in SECTIONS:  # every numeric field in its range (RANGES), whoever set it; first, so the
         for f in dataclasses.fields(getattr(cfg, section)):  # checks below see no zero divisor
             _check_range(f"{section}.{f.name}", getattr(getattr(cfg, section), f.name))
     if cfg.vlp.mode not in VLP_MODES:
         raise VLPError(f"config vlp.mode: {cfg.vlp.mode!r} is not one of {', '.join(VLP_MODES)}")
     m = cfg.model
+    for name, (want, why) in DATA_FIXED.items():
+        if getattr(m, name) != want:
+            raise VLPError(f"config model.{name}: must be {want}, {why}; got {getattr(m, name)!r}")
+    if m.history > MAX_HISTORY:
+        raise VLPError(f"config model.history: at most {MAX_HISTORY} previous keyframes (a 20 s scene has about 40; "
+                       f"older ones repeat its first frame), got {m.history}")
+    stride = 2 ** len(m.backbone_channels)
+    for name in ("image_h", "image_w"):
+        if getattr(m, name) < MIN_FEATURE_PX * stride:
+            raise VLPError(f"config model.{name}: at least {MIN_FEATURE_PX * stride} pixels (the backbone's "
+                           f"{len(m.backbone_channels)} stride-2 stages must leave {MIN_FEATURE_PX} per side), "
+                           f"got {getattr(m, name)}")
     if m.bev_channels % m.planner_heads:
         raise VLPError(f"config model.bev_channels={m.bev_channels} is not divisible by model.planner_heads={m.planner_heads}")
     if m.depth_max <= m.depth_min:  # (depth_bins >= 1: RANGES)

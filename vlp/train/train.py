@@ -248,10 +248,28 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def _trim_metrics(path: Path, step: int) -> None:
-    """On resume, drop metrics rows past the checkpoint's step (they will be redone)."""
+    """On resume, drop metrics rows past the checkpoint's step (they will be redone). A torn last line (a
+    crash mid-write) is dropped with a warning naming it; a damaged line before it is an error."""
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
+    lines = path.read_bytes().decode("utf-8", errors="replace").splitlines()
+    keep = []
+    for i, ln in enumerate(lines):
+        if not ln.strip():
+            continue
+        try:
+            row = json.loads(ln)
+            if not isinstance(row, dict):
+                raise ValueError("not an object")
+        except ValueError:
+            if all(not rest.strip() for rest in lines[i + 1:]):
+                log.warning(f"{path}: line {i + 1} is torn (a crash while it was written: {ln[:60]!r}); dropped it, "
+                            "the resumed run writes it again")
+                break
+            raise VLPError(f"{path}: line {i + 1} is not a JSON row ({ln[:60]!r}); the metrics are damaged before "
+                           "their end: restore the file, or train into a new --out") from None
+        if row.get("step", 0) <= step:
+            keep.append(ln)
     write_bytes_atomic(path, ("\n".join(keep) + "\n").encode() if keep else b"")
 
 
@@ -266,16 +284,58 @@ def kept_note(run: Path) -> str:
     return f"last good checkpoint {have} (step {step}) kept; continue with --resume"
 
 
+def step_bytes(cfg: Config, cameras: int = 6) -> int:
+    """A lower estimate of one training step's memory: the batch's camera images (uint8 as loaded and
+    collated, float32 in the model) of the current and `model.history` frames, the stem's activations
+    and the Lift-Splat frustum features (depth bins x image channels per feature pixel) of every frame
+    (the history frames are encoded together), and their BEVs."""
+    from vlp.model.depth import feature_hw
+
+    m = cfg.model
+    frames = cfg.train.batch_size * (m.history + 1) * cameras
+    fh, fw = feature_hw((m.image_h, m.image_w), len(m.backbone_channels))
+    per_camera = (3 * m.image_h * m.image_w * (2 + 4)  # uint8 sample + collated copy, float32 input
+                  + ((m.image_h + 1) // 2) * ((m.image_w + 1) // 2) * m.backbone_channels[0] * 4 * 3  # conv, BN, ReLU
+                  + fh * fw * m.depth_bins * m.image_channels * 4)  # the lifted frustum features
+    bev = cfg.train.batch_size * (m.history + 1) * m.bev_channels * m.bev_h * m.bev_w * 4
+    return frames * per_camera + bev
+
+
+def check_step_memory(cfg: Config) -> None:
+    """Refuse a config whose one step cannot fit in this machine's memory (`model.history` x batch x image
+    size), before anything is allocated: VLPError with the estimate instead of the OOM killer."""
+    from vlp.core.resources import check_fits
+
+    m = cfg.model
+    check_fits(step_bytes(cfg), f"a training step (batch {cfg.train.batch_size} x (model.history {m.history} + 1) "
+                                f"frames x 6 cameras at {m.image_w}x{m.image_h})",
+               "lower --history, --batch-size or model.image_h/image_w")
+
+
 # ---------------------------------------------------------------------- main loop
 def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True,
           verify_cache: bool = True, source: dict | None = None) -> dict:
     """Train; return a summary dict (steps, last losses, checkpoint path, best val). `verify_cache=False`
     skips the sha256 check of the embedding shards (never the default). `source`: where the config came
     from (`{"preset", "config_file": {"path", "sha256"} | None, "set"}`), recorded in config.json's
-    `_run` (on resume, the saved one is kept)."""
+    `_run` (on resume, the saved one is kept).
+
+    The run folder has one writer: rank 0 holds its lock (`vlp.core.fileio.writer_lock`) from before anything
+    is read or deleted until the end, so a second `train` into the same RUN is refused at once."""
+    from vlp.core.fileio import check_output_folder, writer_lock
+
+    run = check_output_folder(out_dir)
+    if int(os.environ.get("RANK", "0")) != 0:  # only rank 0 writes RUN
+        return _train(cfg, run, resume, progress, verify_cache, source)
+    with writer_lock(run, "RUN", "or train into another --out"):
+        return _train(cfg, run, resume, progress, verify_cache, source)
+
+
+def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cache: bool, source: dict | None) -> dict:
     from torch.utils.data import DataLoader
 
     run = Path(out_dir)
+    check_step_memory(cfg)  # before anything is loaded or allocated
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
     dist = Dist(cfg.train.device)
@@ -496,7 +556,20 @@ def _saved_run_info(run: Path) -> dict:
 
 
 def load_run_config(run: str | os.PathLike) -> Config:
+    """RUN/config.json -> Config; a missing, unreadable or malformed one is one line naming it."""
     path = Path(run) / "config.json"
     if not path.exists():
         raise VLPError(f"no run at {run} (missing {path})")
-    return from_dict(json.loads(path.read_text()))
+    hint = "restore it, or train into a new --out"
+    try:
+        doc = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise VLPError(f"{path}: not UTF-8 text (damaged); {hint}") from None
+    except ValueError as e:
+        raise VLPError(f"{path}: not valid JSON ({e}); {hint}") from None
+    if not isinstance(doc, dict):
+        raise VLPError(f"{path}: expected a JSON object of config sections, got {type(doc).__name__}; {hint}")
+    try:
+        return from_dict(doc)
+    except VLPError as e:
+        raise VLPError(f"{path}: {e}; {hint}") from None
