@@ -23,7 +23,7 @@ import pytest
 
 import cli
 from test_data import build_work
-from vlp.errors import VLPError
+from vlp.core.errors import VLPError
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -219,11 +219,11 @@ def test_a_dimension_that_cannot_fit_is_refused_before_allocating(world, capsys)
 
 
 def test_the_writer_lock_names_the_holder_and_dies_with_it(tmp_path):
-    from vlp.fileio import writer_lock
+    from vlp.core.fileio import writer_lock
 
     folder = tmp_path / "run"
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; sys.path.insert(0, sys.argv[1]); from vlp.fileio import writer_lock\n"
+        "import sys, time; sys.path.insert(0, sys.argv[1]); from vlp.core.fileio import writer_lock\n"
         "with writer_lock(sys.argv[2], 'RUN'):\n    print('held', flush=True); time.sleep(60)"), str(REPO), str(folder)],
         stdout=subprocess.PIPE, text=True)
     try:
@@ -270,11 +270,11 @@ def test_two_trains_into_the_same_run_the_second_refuses(world, tmp_path):
 
 def test_two_builds_of_the_same_work_the_second_refuses(synth_root_noimg, tmp_path):
     from data.tables import build_tables
-    from vlp.fileio import writer_lock
+    from vlp.core.fileio import writer_lock
 
     work = tmp_path / "w"
     holder = subprocess.Popen([sys.executable, "-c", (
-        "import sys, time; sys.path.insert(0, sys.argv[1]); from vlp.fileio import writer_lock\n"
+        "import sys, time; sys.path.insert(0, sys.argv[1]); from vlp.core.fileio import writer_lock\n"
         "with writer_lock(sys.argv[2], 'WORK'):\n    print('held', flush=True); time.sleep(60)"), str(REPO), str(work)],
         stdout=subprocess.PIPE, text=True)
     try:
@@ -305,9 +305,9 @@ def test_range_options_must_be_finite_and_increasing(synth_root_noimg, tmp_path,
 
 def test_the_data_fixed_sizes_match_their_sources():
     from data.tables import TablesConfig
-    from vlp.config import DATA_FIXED
-    from vlp.contracts import COMMANDS
-    from vlp.data import OCC_CLASSES
+    from vlp.model.config import DATA_FIXED
+    from vlp.core.contracts import COMMANDS
+    from vlp.model.data import OCC_CLASSES
 
     assert DATA_FIXED["num_classes"][0] == len(OCC_CLASSES)
     assert DATA_FIXED["num_commands"][0] == len(COMMANDS)
@@ -335,7 +335,7 @@ def test_the_data_fixed_sizes_match_their_sources():
     ("train.device=tpu", "train.device: 'tpu' is not cpu or cuda"),
 ])
 def test_set_values_are_bounded_in_config_validation(world, tmp_path, capsys, item, says):
-    from vlp import config as C
+    from vlp.model import config as C
 
     with pytest.raises(VLPError, match="^--set: config " + says.replace("[", r"\[").replace("(", r"\(")):
         C.build("tiny", set_items=[item])
@@ -360,9 +360,9 @@ def test_history_and_device_options_are_bounded(world, tmp_path, capsys):
 
 
 def test_a_step_that_cannot_fit_in_memory_is_refused_before_allocating(monkeypatch):
-    from vlp import config as C
+    from vlp.model import config as C
     from vlp.core import resources
-    from vlp.train import check_step_memory, step_bytes
+    from vlp.train.train import check_step_memory, step_bytes
 
     cfg = C.build("tiny", set_items=["model.history=40"])
     check_step_memory(cfg)  # fits here

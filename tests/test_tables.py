@@ -313,9 +313,12 @@ def test_load_table_names_the_file_and_the_command(tmp_path):
         load_table(tmp_path / "work", "nope")
 
 
-def test_a_crash_midway_leaves_no_manifest_and_readers_refuse(tmp_path, monkeypatch):
+def test_a_crash_midway_keeps_the_old_tables_committed(tmp_path, monkeypatch):
+    """The new tables are staged beside the old ones: a crash while they are built leaves the old commit."""
     root, work = _fixture_root(tmp_path), tmp_path / "work"
     build_tables(root, None, work, progress=False)
+    d = work / "tables"
+    before = {p.name: p.read_bytes() for p in d.iterdir() if p.is_file()}
     import data.tables.write
 
     real = data.tables.write.write_parquet_atomic
@@ -328,9 +331,32 @@ def test_a_crash_midway_leaves_no_manifest_and_readers_refuse(tmp_path, monkeypa
     monkeypatch.setattr(data.tables.write, "write_parquet_atomic", crash_on_lanes)  # where the build looks it up
     with pytest.raises(KeyboardInterrupt):
         build_tables(root, None, work, progress=False)
+    assert {p.name: p.read_bytes() for p in d.iterdir() if p.is_file()} == before  # untouched, still committed
+    assert not [p for p in d.iterdir() if ".tmp-" in p.name or p.name.startswith(".build-")]
+    assert load_table(work, "samples").num_rows > 0
+
+
+def test_a_crash_while_swapping_leaves_no_manifest_and_readers_refuse(tmp_path, monkeypatch):
+    """Swapping the staged tables in: the old manifest is withdrawn first, so a crash midway leaves no
+    manifest pointing at a mix of old and new tables."""
+    import os
+
+    root, work = _fixture_root(tmp_path), tmp_path / "work"
+    build_tables(root, None, work, progress=False)
+    real = os.replace
+
+    def crash_on_lanes(src, dst):
+        if ".build-" in str(src) and str(src).endswith("lanes.parquet"):  # the swap, not the staged write
+            raise KeyboardInterrupt
+        real(src, dst)
+
+    monkeypatch.setattr(os, "replace", crash_on_lanes)
+    with pytest.raises(KeyboardInterrupt):
+        build_tables(root, None, work, progress=False)
+    monkeypatch.undo()
     d = work / "tables"
     assert not (d / "manifest.json").exists()
-    assert not [p for p in d.iterdir() if ".tmp-" in p.name]
+    assert not [p for p in d.iterdir() if ".tmp-" in p.name or p.name.startswith(".build-")]
     with pytest.raises(VLPError, match="incomplete"):
         load_table(work, "samples")
 

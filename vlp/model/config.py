@@ -337,13 +337,13 @@ def from_dict(d: dict) -> Config:
     return apply(Config(), {k: v for k, v in d.items() if k in SECTIONS}, source="config.json")
 
 
-# Model sizes fixed by the data (the targets `vlp/data.py` gives): a different value is refused here, not
+# Model sizes fixed by the data (the targets `vlp/model/data.py` gives): a different value is refused here, not
 # as a shape error deep in torch. tests/test_safety.py checks them against their sources.
 DATA_FIXED = {
     "num_classes": (5, "the occupancy classes the rasteriser draws (vehicle, pedestrian, divider, ped_crossing, "
-                       "boundary: vlp/data.py OCC_CLASSES)"),
+                       "boundary: vlp/model/data.py OCC_CLASSES)"),
     "fut_steps": (6, "the future waypoints of the samples table (ego_fut_traj, 6 x 2: 3 s at 2 Hz)"),
-    "num_commands": (3, "the driving commands (right, left, straight: vlp/contracts.py COMMANDS)"),
+    "num_commands": (3, "the driving commands (right, left, straight: vlp/core/contracts.py COMMANDS)"),
 }
 MAX_HISTORY = 40  # previous keyframes: a 20 s nuScenes scene has about 40; older frames repeat its first
 MIN_FEATURE_PX = 2  # the backbone's output must keep at least this many pixels per side
