@@ -316,9 +316,9 @@ class ReadOnlySQL:
         self.files = find_view_files(self.work)
         self.result_files = find_result_files(self.work, results)
         self._tmp = tempfile.mkdtemp(prefix="vlp-sql-")
-        self.con = duckdb.connect(":memory:")
+        self.con = None
         try:
-            con = self.con
+            self.con = con = duckdb.connect(":memory:")
             for name, p in self.files.tables.items():
                 con.execute(f"CREATE VIEW {name} AS SELECT {_select_list(p)} FROM read_parquet({_q(p)})")
             if self.files.prompts is not None:
@@ -343,10 +343,14 @@ class ReadOnlySQL:
         except duckdb.Error as e:
             self.close()
             raise VLPError(f"{self.work}: could not open the views: {e}") from None
+        except BaseException:  # Ctrl-C / SIGTERM while the views open: the temp folder goes too
+            self.close()
+            raise
 
     def close(self) -> None:
         try:
-            self.con.close()
+            if self.con is not None:
+                self.con.close()
         finally:
             shutil.rmtree(self._tmp, ignore_errors=True)
 

@@ -194,7 +194,7 @@ def _cache_files(work: Path, lm: str) -> dict:
 def test_rebuild_and_repair_are_refused_before_the_cache_is_touched(world, capsys, extra, says):
     import torch
 
-    if "cuda" in " ".join(extra) and torch.cuda.is_available() and torch.cuda.device_count() > 7:
+    if ("cuda" in extra and torch.cuda.is_available()) or ("cuda:7" in extra and torch.cuda.device_count() > 7):
         pytest.skip("this machine has the CUDA device")
     work = world[1]
     dim = [] if "--dim" in extra else ["--dim", "8"]
