@@ -279,10 +279,13 @@ def writer_lock(folder: str | os.PathLike, what: str = "folder", hint: str = "")
     `fcntl.flock` on `folder/.vlp-lock`, which records the holder's pid. A second process is refused
     at once: VLPError '<what> <folder> is being written by pid N (<its command>); <hint>'. Re-entrant in
     one process (build-prompts runs build-tables under the same lock). The kernel drops the lock when
-    the process ends, even on kill -9, so a stale lock file never blocks anyone."""
+    the process ends, even on kill -9, so a stale lock file never blocks anyone. A folder this call
+    created that holds nothing but the lock at the end is removed (a command that failed early leaves
+    no empty RUN behind)."""
     import fcntl
 
     folder = Path(folder)
+    created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
     lock = folder / LOCK_NAME
     key = str(lock.resolve())
@@ -314,6 +317,11 @@ def writer_lock(folder: str | os.PathLike, what: str = "folder", hint: str = "")
         _held.pop(key, None)
         with contextlib.suppress(OSError):
             os.ftruncate(fd, 0)
+        if created:  # a command that failed before writing anything leaves no folder behind
+            with contextlib.suppress(OSError):
+                if [p.name for p in folder.iterdir()] == [LOCK_NAME]:
+                    lock.unlink()
+                    folder.rmdir()
         os.close(fd)  # releases the flock
 
 
