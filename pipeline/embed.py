@@ -33,8 +33,9 @@ import numpy as np
 
 from vlp.core.errors import VLPError
 from vlp.core.log import get_logger, progress as progress_bar
+from vlp.core.resources import check_device, check_fits
 from pipeline import cache as C
-from pipeline.lm_loading import load_lm, resolve_weights, tokenizer_info
+from pipeline.lm_loading import DTYPES, load_lm, resolve_weights, tokenizer_info
 from pipeline.lm_registry import DEFAULT_LM, get_spec, is_control
 from pipeline.controls import embed_control, resolve
 from vlp.core.fileio import read_parquet
@@ -320,9 +321,6 @@ def check_run_options(spec, device: str, dtype: str, store: str, commit_every: i
     """What embed_prompts checks before it touches the cache (a `--rebuild` deletes it, a `--repair`
     drops shards): the device exists, the compute dtype runs on it, the store dtype is known, and one
     commit's vectors fit in memory. VLPError naming the option otherwise."""
-    from pipeline.lm_loading import DTYPES
-    from vlp.core.resources import check_device, check_fits
-
     check_device(device)
     if dtype not in DTYPES:
         raise VLPError(f"--dtype {dtype!r}: one of {', '.join(DTYPES)}")

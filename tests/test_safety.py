@@ -22,8 +22,18 @@ import pyarrow.parquet as pq
 import pytest
 
 import cli
+from data.io import write_bytes_atomic, write_json_atomic
+from data.tables import TablesConfig, build_tables, load_table, read_manifest, tables_status
+from pipeline.sql import format_csv, format_json, format_table, max_threads, run_query, run_to_output
 from test_data import build_work
+from vlp.core import resources
+from vlp.core.contracts import COMMANDS
 from vlp.core.errors import VLPError
+from vlp.core.fileio import writer_lock
+from vlp.model import config as C
+from vlp.model.config import DATA_FIXED
+from vlp.model.data import OCC_CLASSES
+from vlp.train.train import check_step_memory, step_bytes
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -72,8 +82,6 @@ def hostile_outputs(tmp_path: Path) -> dict:
 
 
 def test_the_atomic_writer_refuses_what_is_not_a_regular_file_and_leaves_it_as_it_was(tmp_path):
-    from data.io import write_bytes_atomic, write_json_atomic
-
     for name, p in hostile_outputs(tmp_path).items():
         before = os.lstat(p)
         with pytest.raises(VLPError, match="not a regular file") as e:
@@ -141,8 +149,6 @@ def test_folder_outputs_refuse_an_empty_path_and_a_file(world, tmp_path, capsys,
 
 
 def test_a_rebuild_from_a_corrupt_dataroot_keeps_the_old_tables_committed(synth_root_noimg, tmp_path, capsys):
-    from data.tables import load_table, read_manifest, tables_status
-
     root = tmp_path / "d"
     shutil.copytree(synth_root_noimg, root)
     work = tmp_path / "w"
@@ -166,8 +172,6 @@ def test_a_rebuild_from_a_corrupt_dataroot_keeps_the_old_tables_committed(synth_
 
 
 def test_a_build_left_by_a_kill_is_cleaned_by_the_next_one(synth_root_noimg, tmp_path):
-    from data.tables import build_tables
-
     work = tmp_path / "w"
     stale = work / "tables" / ".build-999999"
     stale.mkdir(parents=True)
@@ -219,8 +223,6 @@ def test_a_dimension_that_cannot_fit_is_refused_before_allocating(world, capsys)
 
 
 def test_the_writer_lock_names_the_holder_and_dies_with_it(tmp_path):
-    from vlp.core.fileio import writer_lock
-
     folder = tmp_path / "run"
     holder = subprocess.Popen([sys.executable, "-c", (
         "import sys, time; sys.path.insert(0, sys.argv[1]); from vlp.core.fileio import writer_lock\n"
@@ -269,9 +271,6 @@ def test_two_trains_into_the_same_run_the_second_refuses(world, tmp_path):
 
 
 def test_two_builds_of_the_same_work_the_second_refuses(synth_root_noimg, tmp_path):
-    from data.tables import build_tables
-    from vlp.core.fileio import writer_lock
-
     work = tmp_path / "w"
     holder = subprocess.Popen([sys.executable, "-c", (
         "import sys, time; sys.path.insert(0, sys.argv[1]); from vlp.core.fileio import writer_lock\n"
@@ -304,11 +303,6 @@ def test_range_options_must_be_finite_and_increasing(synth_root_noimg, tmp_path,
 
 
 def test_the_data_fixed_sizes_match_their_sources():
-    from data.tables import TablesConfig
-    from vlp.model.config import DATA_FIXED
-    from vlp.core.contracts import COMMANDS
-    from vlp.model.data import OCC_CLASSES
-
     assert DATA_FIXED["num_classes"][0] == len(OCC_CLASSES)
     assert DATA_FIXED["num_commands"][0] == len(COMMANDS)
     assert DATA_FIXED["fut_steps"][0] == TablesConfig().fut_steps
@@ -332,11 +326,9 @@ def test_the_data_fixed_sizes_match_their_sources():
     ("model.image_h=1", "model.image_h: at least 16 pixels"),
     ("model.image_w=1", "model.image_w: at least 16 pixels"),
     ("model.history=100000", "model.history: at most 40"),
-    ("train.device=tpu", "train.device: 'tpu' is not cpu or cuda"),
+    ("train.device=tpu", "train.device: 'tpu' is not one of cpu, cuda"),
 ])
 def test_set_values_are_bounded_in_config_validation(world, tmp_path, capsys, item, says):
-    from vlp.model import config as C
-
     with pytest.raises(VLPError, match="^--set: config " + says.replace("[", r"\[").replace("(", r"\(")):
         C.build("tiny", set_items=[item])
     dataroot, work = world  # and from the command line: one line, exit 2, nothing written
@@ -360,10 +352,6 @@ def test_history_and_device_options_are_bounded(world, tmp_path, capsys):
 
 
 def test_a_step_that_cannot_fit_in_memory_is_refused_before_allocating(monkeypatch):
-    from vlp.model import config as C
-    from vlp.core import resources
-    from vlp.train.train import check_step_memory, step_bytes
-
     cfg = C.build("tiny", set_items=["model.history=40"])
     check_step_memory(cfg)  # fits here
     monkeypatch.setattr(resources, "available_memory", lambda: step_bytes(cfg) // 2)
@@ -437,8 +425,6 @@ def test_a_torn_last_metrics_line_is_dropped_on_resume_with_a_warning(a_run, tmp
 
 
 def test_sql_threads_have_a_maximum(world, capsys):
-    from pipeline.sql import max_threads
-
     assert max_threads() == (os.cpu_count() or 1) * 4
     assert cli.main(["sql", "--work", str(world[1]), "--threads", "100000", "SELECT count(*) FROM samples"]) == 2
     one_error_line(capsys, "--threads 100000", f"[1, {max_threads()}]")
@@ -446,8 +432,6 @@ def test_sql_threads_have_a_maximum(world, capsys):
 
 
 def test_sql_sets_a_memory_limit(world, capsys):
-    from pipeline.sql import run_query
-
     got = run_query(world[1], "SELECT current_setting('memory_limit') AS m", memory_limit="1GiB").column("m")[0].as_py()
     assert got == "1.0 GiB"
     def setting(**kw):
@@ -475,8 +459,6 @@ def test_sql_timeout_covers_writing_the_output(world, tmp_path, fmt):
 
 
 def test_sql_streamed_output_is_the_same_as_the_whole_table(world, tmp_path):
-    from pipeline.sql import format_csv, format_json, format_table, run_query, run_to_output
-
     work = world[1]
     q = "SELECT * FROM samples ORDER BY sample_token"
     table = run_query(work, q)

@@ -31,7 +31,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from vlp.core.errors import VLPError
-from vlp.core.fileio import write_bytes_atomic, write_json_atomic
+from vlp.core.fileio import check_output_folder, write_bytes_atomic, write_json_atomic, writer_lock
+from vlp.core.resources import check_fits
 from vlp.model.config import Config, from_dict
 from vlp.core.log import get_logger
 from vlp.train.monitor import VAL_SEED_OFFSET, open_tensorboard, tb_scalars, val_pass, val_subset
@@ -39,7 +40,7 @@ from vlp.train.rng import rng_state, seed_all, set_rng_state
 from vlp.core.log import progress as progress_bar
 from vlp.model.model import DrivingModel, count_params, select_command
 from vlp.core.losses import ALPLoss, SLPLoss
-from vlp.model.depth import depth_loss
+from vlp.model.depth import depth_loss, feature_hw
 from vlp.core.bank import TextBank, sample_negatives
 from vlp.core.sealed import seal, unseal
 from vlp.model.data import DrivingDataset, collate, to_device
@@ -289,8 +290,6 @@ def step_bytes(cfg: Config, cameras: int = 6) -> int:
     collated, float32 in the model) of the current and `model.history` frames, the stem's activations
     and the Lift-Splat frustum features (depth bins x image channels per feature pixel) of every frame
     (the history frames are encoded together), and their BEVs."""
-    from vlp.model.depth import feature_hw
-
     m = cfg.model
     frames = cfg.train.batch_size * (m.history + 1) * cameras
     fh, fw = feature_hw((m.image_h, m.image_w), len(m.backbone_channels))
@@ -304,8 +303,6 @@ def step_bytes(cfg: Config, cameras: int = 6) -> int:
 def check_step_memory(cfg: Config) -> None:
     """Refuse a config whose one step cannot fit in this machine's memory (`model.history` x batch x image
     size), before anything is allocated: VLPError with the estimate instead of the OOM killer."""
-    from vlp.core.resources import check_fits
-
     m = cfg.model
     check_fits(step_bytes(cfg), f"a training step (batch {cfg.train.batch_size} x (model.history {m.history} + 1) "
                                 f"frames x 6 cameras at {m.image_w}x{m.image_h})",
@@ -322,8 +319,6 @@ def train(cfg: Config, out_dir: str | os.PathLike, resume: bool = False, progres
 
     The run folder has one writer: rank 0 holds its lock (`vlp.core.fileio.writer_lock`) from before anything
     is read or deleted until the end, so a second `train` into the same RUN is refused at once."""
-    from vlp.core.fileio import check_output_folder, writer_lock
-
     run = check_output_folder(out_dir)
     if int(os.environ.get("RANK", "0")) != 0:  # only rank 0 writes RUN
         return _train(cfg, run, resume, progress, verify_cache, source)
