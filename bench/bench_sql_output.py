@@ -46,9 +46,9 @@ def main() -> None:
         tmp = Path(tmp)
         py = [sys.executable, str(REPO / "cli.py")]
         subprocess.run([*py, "-q", "synth", "--out", str(tmp / "d"), "--scenes", "1", "--no-images", "--quiet"],
-                       check=True, cwd=REPO)
+                       check=True, cwd=REPO, capture_output=True)
         subprocess.run([*py, "-q", "build-tables", "--dataroot", str(tmp / "d"), "--work", str(tmp / "w"), "--quiet"],
-                       check=True, cwd=REPO)
+                       check=True, cwd=REPO, capture_output=True)
         q = QUERY.format(rows=args.rows)
         res: dict = {"whole": [], "streamed": []}
         for _ in range(args.repeat):
