@@ -188,6 +188,15 @@ def test_manifest_is_checked_against_the_request_and_the_shards(work):
     _edit_manifest(work, shards=m["shards"] + [{"file": "part-00009.parquet", "rows": 1, "sha256": "0"}])
     with pytest.raises(VLPError, match="shard part-00009.parquet listed in the manifest is missing"):
         TextBank.load(work, LM)
+    # a manifest whose `shards` has the wrong type: one line naming the field, not a traceback (issue 22)
+    for bad, msg in [("part-00000.parquet", r"field 'shards' is a JSON str, expected a list"),
+                     ([["part-00000.parquet", 3]], r"shards\[0\] is a JSON list, expected an object"),
+                     ([{"file": "part-00000.parquet", "rows": "3"}], r"shards\[0\]: field 'rows' is '3', expected an integer >= 0"),
+                     ([{"file": "../x.parquet", "rows": 3}], r"shards\[0\]: field 'file' is '../x.parquet'"),
+                     ([{"file": "part-00000.parquet", "rows": 3, "sha256": 7}], r"shards\[0\]: field 'sha256' is 7")]:
+        _edit_manifest(work, shards=bad)
+        with pytest.raises(VLPError, match=msg):
+            TextBank.load(work, LM)
 
 
 def test_shard_checksums_are_verified_by_default(tmp_path):

@@ -57,7 +57,31 @@ def read_manifest(path: str | os.PathLike, kind: str, formats: int | Iterable[in
     if fmts is not None and m.get("format") not in fmts:
         reads = " or ".join(map(str, fmts))
         raise VLPError(f"{path}: manifest format {m.get('format')!r}, this version reads format {reads}; {rebuild}")
+    check_shard_list(m, path, rebuild)
     return m
+
+
+def check_shard_list(m: dict, path, rebuild: str) -> None:
+    """A manifest's `shards` (when present) is a list of objects, each with a `file` name (a plain
+    name inside the folder), a `rows` count (an integer >= 0) and, where recorded, a `sha256` string:
+    anything else is a one-line VLPError naming the file and the entry, not a traceback later."""
+    if "shards" not in m:
+        return
+    shards = m["shards"]
+    if not isinstance(shards, list):
+        raise VLPError(f"{path}: field 'shards' is a JSON {type(shards).__name__}, expected a list; {rebuild}")
+    for i, s in enumerate(shards):
+        where = f"{path}: shards[{i}]"
+        if not isinstance(s, dict):
+            raise VLPError(f"{where} is a JSON {type(s).__name__}, expected an object; {rebuild}")
+        f = s.get("file")
+        if not isinstance(f, str) or not f or "/" in f or "\\" in f or f in (".", ".."):
+            raise VLPError(f"{where}: field 'file' is {f!r}, expected a file name in the folder; {rebuild}")
+        r = s.get("rows")
+        if not isinstance(r, int) or isinstance(r, bool) or r < 0:
+            raise VLPError(f"{where}: field 'rows' is {r!r}, expected an integer >= 0; {rebuild}")
+        if "sha256" in s and not isinstance(s["sha256"], str):
+            raise VLPError(f"{where}: field 'sha256' is {s['sha256']!r}, expected a hex string; {rebuild}")
 
 
 def write_manifest(path: str | os.PathLike, manifest: dict[str, Any], kind: str, indent: int | None = 2) -> dict:

@@ -142,6 +142,8 @@ def train_ego_mlp(feats: np.ndarray, traj: np.ndarray, mask: np.ndarray, cfg: Eg
     """Fit the MLP: `feats (N, 9)`, GT `traj (N, 6, 2)`, `mask (N, 6)`; L1 on the valid steps."""
     import torch
 
+    from vlp.model.model import fit_l1  # defers torch: this module stays light for the CLI
+
     if len(feats) == 0:
         raise VLPError("ego-mlp: the train split has no samples")
     mask = np.asarray(mask, dtype=bool)
@@ -165,35 +167,12 @@ def train_ego_mlp(feats: np.ndarray, traj: np.ndarray, mask: np.ndarray, cfg: Eg
     torch.set_num_threads(1)  # a small MLP: threading only adds overhead (and contention)
     bar = progress_bar(total=total, desc="ego-mlp", unit="step", disable=not progress, leave=False)
     try:
-        loss_val = _fit(net, opt, sched, x, y, m, cfg.batch_size, gen, total, bar)
+        loss_val = fit_l1(net, opt, sched, x, y, m, cfg.batch_size, gen, total, on_step=lambda: bar.update(1))
     finally:
         bar.close()
         torch.set_num_threads(threads)
     info = {"n_train": int(len(x)), "steps": total, "final_loss_l1": loss_val, "train_s": time.perf_counter() - t0}
     return EgoMLP(net, mean.astype(np.float32), std, cfg, info)
-
-
-def _fit(net, opt, sched, x, y, m, batch_size: int, gen, total: int, bar) -> float:
-    """The training loop over shuffled epochs for `total` steps; returns the last batch's L1 loss."""
-    import torch
-
-    loss_val, step = float("nan"), 0
-    while step < total:
-        perm = torch.randperm(len(x), generator=gen)
-        for i in range(0, len(x), batch_size):
-            if step >= total:
-                break
-            step += 1
-            bar.update(1)
-            b = perm[i : i + batch_size]
-            pred = net(x[b]).reshape(-1, N_STEPS, 2)  # (B, 6, 2)
-            loss = ((pred - y[b]).abs() * m[b]).sum() / (m[b].sum() * 2).clamp(min=1)  # mean L1 over valid coords
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            loss_val = float(loss.detach())
-    return loss_val
 
 
 # --------------------------------------------------------------------------- predict-style dicts

@@ -248,6 +248,32 @@ class EgoBase(nn.Module):
             return self.net(x).view(-1, self.fut_steps, 2)  # (B, T, 2)
 
 
+def fit_l1(net: nn.Module, opt, sched, x: torch.Tensor, y: torch.Tensor, m: torch.Tensor, batch_size: int,
+           gen: torch.Generator, total: int, on_step=None) -> float:
+    """The ego MLPs' training loop: `total` steps over shuffled epochs of masked mean L1 between
+    `net(x)` (reshaped to `y`'s (B, T, 2)) and `y`, weighted by `m` (N, T, 1); `on_step()` after each
+    step (a progress bar). Shared by the in-model base (`fit_ego_base`) and `vlp.eval.baselines`, so
+    both fit with one recipe. Returns the last batch's loss."""
+    loss_val, step = float("nan"), 0
+    while step < total:
+        perm = torch.randperm(len(x), generator=gen)
+        for i in range(0, len(x), batch_size):
+            if step >= total:
+                break
+            step += 1
+            b = perm[i : i + batch_size]
+            pred = net(x[b]).reshape(y[b].shape)  # (b, T, 2)
+            loss = ((pred - y[b]).abs() * m[b]).sum() / (m[b].sum() * 2).clamp(min=1)  # mean L1 over valid coords
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            loss_val = float(loss.detach())
+            if on_step is not None:
+                on_step()
+    return loss_val
+
+
 def fit_ego_base(base: EgoBase, feats: torch.Tensor, traj: torch.Tensor, mask: torch.Tensor, seed: int,
                  lr: float = 1e-3, batch_size: int = 256, epochs: int = 150, max_steps: int = 2000) -> dict:
     """Fit `base` in place on `feats (N, 30)`, GT `traj (N, T, 2)`, `mask (N, T)` with
@@ -277,23 +303,9 @@ def fit_ego_base(base: EgoBase, feats: torch.Tensor, traj: torch.Tensor, mask: t
     torch.set_num_threads(1)
     was = base.training
     base.train()
-    step, loss_val = 0, float("nan")
     try:
         with torch.enable_grad():
-            while step < total:
-                perm = torch.randperm(len(feats), generator=gen)
-                for i in range(0, len(feats), batch_size):
-                    if step >= total:
-                        break
-                    step += 1
-                    b = perm[i : i + batch_size]
-                    pred = base(feats[b])  # (b, T, 2)
-                    loss = ((pred - traj[b]).abs() * m[b]).sum() / (m[b].sum() * 2).clamp(min=1)
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    opt.step()
-                    sched.step()
-                    loss_val = float(loss.detach())
+            loss_val = fit_l1(base, opt, sched, feats, traj, m, batch_size, gen, total)
     finally:
         torch.set_num_threads(threads)
         base.train(was)
