@@ -65,19 +65,16 @@ def run(args) -> int:
         if (run_dir / "checkpoints" / "last.pt").exists():
             train.append("--resume")
         times[f"train {vlp}"] = _stage(f"train (--vlp {vlp})", train)
-    compare = []
-    for name in ("const-vel", "ego-mlp"):
-        times[name] = _stage(f"baseline {name}", ["evaluate", "--baseline", name, "--work", str(work), "--split", "val",
-                                                 "--plots", "0"])
-        compare.append(str(work / "baselines" / name / "eval-val.json"))
+    compare = []  # `evaluate --run` adds the reference rows (const-vel, const-vel-yaw, ego-mlp, ego-mlp-full) itself
     if not args.no_baseline:
         times["evaluate none"] = _stage("evaluate (no VLP)", ["evaluate", "--run", str(runs[0][1]), "--split", "val",
                                                               "--plots", "0"])
         compare.insert(0, str(runs[0][1] / "eval-val.json"))
     times[f"evaluate {args.vlp}"] = _stage("evaluate (VLP), side by side",
-                                           ["evaluate", "--run", str(runs[-1][1]), "--split", "val", "--compare", *compare])
+                                           ["evaluate", "--run", str(runs[-1][1]), "--split", "val",
+                                            *(["--compare", *compare] if compare else [])])
     log.info("\nOne seed on a small synthetic dataset: differences between the rows are not evidence of an effect; "
-             "`python cli.py experiment planning` compares over seeds. The ego-status baselines (const-vel, ego-mlp) "
-             "use no camera at all and are the open-loop sanity anchor (AD-MLP's point).")
+             "`python cli.py experiment planning` compares over seeds. The reference rows (const-vel, const-vel-yaw, ego-mlp, ego-mlp-full: "
+             "ego-mlp-full gets exactly the camera+ego model's ego inputs) use no camera at all and are the open-loop sanity anchor (AD-MLP's point).")
     log.info("stage times (s): " + ", ".join(f"{k} {v:.1f}" for k, v in times.items()))
     return 0
