@@ -78,6 +78,9 @@ def worker(rank, world, init_file, out_dir):
         dist.barrier()  # no rank tears gloo down while the other still talks to it (SIGABRT under load)
     finally:
         dist.destroy_process_group()
+    # The results are on disk: skip the interpreter's teardown, where gloo's threads can still abort
+    # the process under load ("terminate called without an active exception", SIGABRT)
+    os._exit(0)
 
 
 def test_two_gloo_ranks_give_the_single_process_loss_and_gradients(tmp_path):
