@@ -29,6 +29,7 @@ from vlp.eval.metrics import (
     DT_S,
     OBSTACLE_CATEGORIES,
     OCC_CLASSES,
+    gt_futures_of,
     table_column,
     DEPARTS_SPEED_RANGE_MPS,
     DEPARTS_TURN_DEG,
@@ -114,14 +115,7 @@ def require_columns(table, name: str, columns) -> None:
 
 def _gt_for(samples, tokens: list[str]):
     """GT trajectories `(N, 6, 2)`, masks `(N, 6)` and samples-table rows for the predicted tokens."""
-    all_tokens = table_column(samples, "sample_token").astype(str)
-    index = {t: i for i, t in enumerate(all_tokens)}
-    missing = [t for t in tokens if t not in index]
-    if missing:
-        raise VLPError(f"samples table has no sample_token {missing[0]!r} ({len(missing)} predicted samples missing)")
-    rows = np.array([index[t] for t in tokens], dtype=np.int64)
-    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]  # (N, 6, 2)
-    mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)  # (N, 6)
+    fut, mask, rows = gt_futures_of(samples, tokens)
     return np.where(mask[..., None], fut, 0.0), mask, rows
 
 

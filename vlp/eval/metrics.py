@@ -47,6 +47,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from vlp.core.contracts import EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M
+from vlp.core.errors import VLPError
 from vlp.core.grid import BEVGrid
 
 # Horizons reported (seconds) and the keyframe period.
@@ -156,6 +157,21 @@ def table_column(table: Any, name: str, shape: tuple = ()) -> np.ndarray:
     n = len(table[name]) if isinstance(table, Mapping) else table.num_rows
     return arr.reshape((n, *shape)) if shape else arr
 
+
+
+def gt_futures_of(samples: Any, tokens: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The predicted tokens' GT: futures `(N, 6, 2)` as stored (NaN where unknown), their valid mask
+    `(N, 6)` (listed valid and finite) and the rows into the samples table. A token the table lacks
+    is a VLPError. Shared by the open-loop evaluation and the PDM score, which zero them their own way."""
+    all_tokens = table_column(samples, "sample_token").astype(str)
+    index = {t: i for i, t in enumerate(all_tokens)}
+    missing = [t for t in tokens if t not in index]
+    if missing:
+        raise VLPError(f"samples table has no sample_token {missing[0]!r} ({len(missing)} predicted samples missing)")
+    rows = np.array([index[t] for t in tokens], dtype=np.int64)
+    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]  # (N, 6, 2)
+    mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)  # (N, 6)
+    return fut, mask, rows
 
 def obstacles_from_agents(agents: Any, sample_tokens, n_steps: int = 6) -> Obstacles:
     """Collect the obstacle boxes of the given samples from the agents table.

@@ -41,7 +41,7 @@ from vlp.core.contracts import EGO_CENTRE_X_M, EGO_LENGTH_M, EGO_WIDTH_M
 from vlp.core.errors import VLPError
 from vlp.eval.baselines import const_velocity
 from vlp.eval.choices import PDMS_BASELINES
-from vlp.eval.metrics import table_column
+from vlp.eval.metrics import gt_futures_of, table_column
 from vlp.eval.report import align_columns
 
 # state array columns (NAVSIM's StateIndex)
@@ -1059,14 +1059,8 @@ def dataroot_for(work, dataroot=None) -> str:
 
 def gt_futures(samples, tokens):
     """-> (rows into the samples table, GT futures (N, 6, 2), full-future mask (N,))."""
-    all_tok = table_column(samples, "sample_token").astype(str)
-    index = {t: i for i, t in enumerate(all_tok)}
-    missing = [t for t in tokens if t not in index]
-    if missing:
-        raise VLPError(f"samples table has no sample_token {missing[0]!r} ({len(missing)} predicted samples missing)")
-    rows = np.array([index[t] for t in tokens], dtype=np.int64)
-    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float64)[rows]
-    full = (table_column(samples, "ego_fut_mask", (6,)).astype(bool)[rows] & np.isfinite(fut).all(-1)).all(1)
+    fut, mask, rows = gt_futures_of(samples, tokens)
+    full = mask.all(1)
     return rows, np.where(np.isfinite(fut), fut, 0.0), full
 
 
