@@ -107,6 +107,7 @@ class TrainConfig:
     weight_decay: float = 0.01  # AdamW, the paper's
     warmup_steps: int = 0  # linear warm-up before the cosine decay
     min_lr_ratio: float = 0.01  # cosine decays to lr * min_lr_ratio
+    planner_lr_mult: float = 1.0  # the planner's parameters (ego query, its decoder, the waypoint head) train at lr x this (1: one lr for all)
     grad_clip: float = 35.0  # max global grad norm (VAD uses 35)
     w_plan: float = 1.0  # weight of the planning L1 loss
     w_occ: float = 1.0  # weight of the occupancy loss
@@ -180,7 +181,7 @@ RANGES: dict[str, tuple[float, float | None, bool]] = {
     "vlp.negatives": (0, None, False),
     "train.epochs": (1, None, False), "train.max_steps": (0, None, False), "train.batch_size": (1, None, False),
     "train.lr": (0, None, True), "train.weight_decay": (0, None, False), "train.warmup_steps": (0, None, False),
-    "train.min_lr_ratio": (0, 1, False), "train.grad_clip": (0, None, True), "train.w_plan": (0, None, False),
+    "train.min_lr_ratio": (0, 1, False), "train.planner_lr_mult": (0, None, True), "train.grad_clip": (0, None, True), "train.w_plan": (0, None, False),
     "train.w_occ": (0, None, False), "train.focal_gamma": (0, None, False), "train.occ_pos_weight": (0, None, False),
     "train.w_depth": (0, None, False), "train.seed": (0, None, False), "train.num_workers": (0, None, False),
     "train.threads": (0, None, False), "train.log_every": (1, None, False), "train.val_every": (0, None, False),

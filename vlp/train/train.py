@@ -199,6 +199,27 @@ def fit_planner_base(model: DrivingModel, dataset, seed: int) -> dict:
     return out
 
 
+def param_groups(module: torch.nn.Module, tcfg) -> list[dict]:
+    """AdamW's parameter groups: weight decay on matrices only; with `train.planner_lr_mult != 1` the
+    planner's parameters (`model.planner`) form their own groups at lr x planner_lr_mult (the same
+    cosine schedule scales every group). With the default 1 the groups are the two of before, so older
+    checkpoints' optimizer states still load."""
+    params = [p for p in module.parameters() if p.requires_grad]
+    mult = float(getattr(tcfg, "planner_lr_mult", 1.0))
+    planner = {id(p) for p in module.model.planner.parameters()} if mult != 1.0 else set()
+    groups = []
+    for scale, sel in ((1.0, lambda p: id(p) not in planner), (mult, lambda p: id(p) in planner)):
+        part = [p for p in params if sel(p)]
+        if not part:
+            continue
+        for members, wd in (([p for p in part if p.ndim >= 2], tcfg.weight_decay), ([p for p in part if p.ndim < 2], 0.0)):
+            g = {"params": members, "weight_decay": wd}
+            if scale != 1.0:
+                g["lr"] = tcfg.lr * scale
+            groups.append(g)
+    return groups
+
+
 def make_adamw(groups, lr: float, fused: bool = True) -> torch.optim.AdamW:
     """AdamW, fused into one kernel per step where torch supports it for these parameters (CPU since
     torch 2.4, CUDA), else the per-parameter loop."""
@@ -401,11 +422,7 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
     bank_emb = bank.emb.to(dist.device) if bank is not None else None
     if bank is not None and cfg.vlp.negatives:
         module.neg_pools = {p: torch.from_numpy(bank.paradigm_rows(p)).to(dist.device) for p in ("alp", "slp")}
-    params = [p for p in module.parameters() if p.requires_grad]
-    decay = [p for p in params if p.ndim >= 2]
-    no_decay = [p for p in params if p.ndim < 2]
-    opt = make_adamw([{"params": decay, "weight_decay": cfg.train.weight_decay},
-                      {"params": no_decay, "weight_decay": 0.0}], lr=cfg.train.lr)
+    opt = make_adamw(param_groups(module, cfg.train), lr=cfg.train.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_lambda(total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
     step = 0
     best_val = None  # {"step", "l2"} of checkpoints/best.pt
