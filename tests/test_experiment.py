@@ -143,9 +143,14 @@ def test_run_one_skips_a_finished_run_and_resumes_a_started_one(tmp_path, monkey
     calls.clear()
     assert X.run_one(row, 0, setup)["L2"]["avg"] == 1.0
     assert calls == []  # finished: not retrained, not re-evaluated
-    (run_dir / "eval-val.samples.parquet").unlink()  # an eval from before per-sample results existed
+    assert X.results_dir_for(row, 0, setup).is_relative_to(setup.out / "results")  # committed
+    # an eval from before per-sample results existed, never committed: evaluated again, not retrained
+    import shutil
+
+    shutil.rmtree(X.results_dir_for(row, 0, setup))
+    (run_dir / "eval-val.samples.parquet").unlink()
     assert X.run_one(row, 0, setup)["_samples_file"].endswith("eval-val.samples.parquet")
-    assert [c[0] for c in calls] == ["evaluate"]  # evaluated again, not retrained
+    assert [c[0] for c in calls] == ["evaluate"]
 
 
 def test_identical_runs_are_shared_across_experiments(tmp_path):

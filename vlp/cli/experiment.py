@@ -19,8 +19,22 @@ Every table gives, per row, the paired difference to its baseline (same sample, 
 95 % interval from a scene-clustered bootstrap pooling the seeds and its p-value (vlp/eval/stats.py),
 and the curb collision rate (Curb%) beside L2 and Col%.
 
-Resumable: rerun the same command and finished runs are not retrained. Runs the experiments share
-(baseline, VLP full/minilm) are trained once. `--jobs 2` runs two trainings side by side.
+Every table also carries `--protocol vad`'s L2 / collision (VAD's own metric code), the PDM score and its
+sub-scores (`evaluate --protocol pdms`), the closed-loop driving score, route completion and success rate
+on held-out routes (`cli.py drive`, `--drive-routes` per city; paired by route), per-class AP / IoU, the
+per-seed block and the runs' wall and CPU time; a column that was not run says so ("not run"), never 0.
+
+Results live in the repository: each finished run's evaluation outputs (not its checkpoints) are committed
+to `--results` (default docs/results/runs/<run key>/seed-<s>/, with a manifest of sha256s written last).
+Rerun the same command, on this machine or on a fresh clone, and every run whose results are committed is
+skipped; the rest run. `--tables-only` recomputes every table and figure from that folder alone (no data,
+no training); `--plan` prints the runs it would do, those already done, and the compute they need (from
+the measured experiment-times.json). Runs the experiments share (baseline, VLP full/minilm) are trained
+once. `--jobs 2` runs two trainings side by side.
+
+    python cli.py experiment planning --dataroot D --work W --out out/exp --seeds 5 --plan
+    python cli.py experiment planning --dataroot D --work W --out out/exp --seeds 5 --jobs 2
+    python cli.py experiment planning --dataroot D --work W --out out/exp --seeds 5 --tables-only
 """
 from __future__ import annotations
 
@@ -62,9 +76,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--protocol", choices=L2_PROTOCOLS, default="stp3",
                    help="evaluation protocol of every run (cli.py evaluate --protocol); default stp3")
-    p.add_argument("--pdms", action="store_true",
+    p.add_argument("--pdms", action=argparse.BooleanOptionalAction, default=True,
                    help="also score every run with NAVSIM's PDM score (evaluate --protocol pdms): PDMS, NC, DAC, "
-                        "TTC, EP and C columns (not for long-tail)")
+                        "TTC, EP and C columns (default on; --no-pdms)")
+    p.add_argument("--vad", action=argparse.BooleanOptionalAction, default=True,
+                   help="also evaluate every run with VAD's own collision code (evaluate --protocol vad) (default on)")
+    p.add_argument("--drive-routes", type=int, default=5, metavar="N",
+                   help="closed loop: `cli.py drive` every run on N held-out routes per city (the eval split's city "
+                        "for new-city); driving score, route completion, success rate columns (default 5; 0: off)")
+    p.add_argument("--drive-seed", type=int, default=0, help="seed of the closed-loop route draw (default 0)")
+    p.add_argument("--results", default=None, metavar="DIR",
+                   help="the committed results folder (default docs/results/runs in this checkout; with --quick "
+                        "OUT/quick/results)")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--tables-only", action="store_true",
+                      help="recompute every table and figure from --results alone: nothing is trained or evaluated; "
+                           "runs without committed results say 'not run'")
+    what.add_argument("--plan", action="store_true",
+                      help="print the runs it would do, which are already done, and the compute estimate; run nothing")
     p.add_argument("--regime", choices=list(REGIMES),
                    help="the model's inputs for every run (default: the preset's, camera+ego); part of the runs' keys")
     p.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
@@ -80,19 +109,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from vlp.experiments.experiment import Setup, run_experiment
+    from vlp.experiments.experiment import Setup, plan, run_experiment
+    from vlp.experiments.results import DEFAULT_RESULTS
 
     if args.seeds < 1:
         raise VLPError("--seeds must be >= 1")
     if args.jobs < 1:
         raise VLPError("--jobs must be >= 1")
+    if args.drive_routes < 0:
+        raise VLPError(f"--drive-routes must be >= 0, got {args.drive_routes}")
     setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=check_output_folder(args.out), lm=args.lm,
                   seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
                   batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
-                  pdms=args.pdms, jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()))
+                  pdms=args.pdms, vad=args.vad, drive_routes=args.drive_routes, drive_seed=args.drive_seed,
+                  jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()),
+                  tables_only=args.tables_only)
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1
         setup.out = setup.out / "quick"
+        setup.drive_routes = min(setup.drive_routes, 1)
+    setup.results = Path(args.results) if args.results else (setup.out / "results" if args.quick else DEFAULT_RESULTS)
+    if args.plan:
+        print(plan(args.name, setup), end="")
+        return 0
     exp_dir = run_experiment(args.name, setup)
     print((exp_dir / "results.md").read_text(), end="")  # the result table, on stdout
     return 0

@@ -20,7 +20,7 @@ from typing import Any, Iterable
 from vlp.core.errors import VLPError
 from vlp.core.fileio import verify_sha256_once, write_json_atomic
 
-KINDS = ("tables", "prompts", "embeddings", "images")
+KINDS = ("tables", "prompts", "embeddings", "images", "results")  # results: vlp/experiments/results.py
 EMBEDDINGS_FORMAT = 1  # WORK/embeddings/<lm>/: written by pipeline/cache.py, read by vlp/core/bank.py; bump when stored rows change meaning
 
 

@@ -176,3 +176,35 @@ def plot_bev_grid(items: list[dict], path, title: str = "", cols: int = 3,
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_paired_differences(panels: list[tuple[str, list[tuple[str, float, float, float]]]], path, title: str = "") -> None:
+    """One panel per metric: each row's paired difference to its baseline (a dot) with its 95 % interval
+    (a bar), rows top to bottom, a line at 0. `panels`: [(metric label, [(row, mean, lo, hi), ...]), ...];
+    a row without an interval (not run) is listed with no mark."""
+    plt = _plt()
+    n = max(len(panels), 1)
+    cols = min(n, 4)
+    nrows = (n + cols - 1) // cols
+    n_rows = max((len(p[1]) for p in panels), default=1)
+    fig, axes = plt.subplots(nrows, cols, figsize=(3.4 * cols, 0.9 + 0.32 * n_rows * nrows), squeeze=False)
+    for ax in axes.flat:
+        ax.set_axis_off()
+    for ax, (label, rows) in zip(axes.flat, panels):
+        ax.set_axis_on()
+        y = np.arange(len(rows))[::-1]
+        for yi, (name, m, lo, hi) in zip(y, rows):
+            if m is None or not np.isfinite(m):
+                ax.text(0.0, yi, "not run", fontsize=6, ha="center", va="center", color="#9e9e9e")
+                continue
+            colour = "#c62828" if lo > 0 or hi < 0 else "#1565c0"  # red: the interval excludes 0
+            ax.errorbar([m], [yi], xerr=[[m - lo], [hi - m]], fmt="o", color=colour, ms=4, capsize=3, lw=1.2)
+        ax.axvline(0.0, color="black", lw=0.8)
+        ax.set_yticks(y, [r[0] for r in rows], fontsize=6)
+        ax.tick_params(axis="x", labelsize=6)
+        ax.set_title(f"d {label}", fontsize=8)
+        ax.grid(axis="x", alpha=0.3)
+    fig.suptitle((title + "\n" if title else "") + "row - baseline, 95 % bootstrap interval (red: excludes 0)",
+                 fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)

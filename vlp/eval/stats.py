@@ -56,7 +56,7 @@ def cluster_bootstrap(d: np.ndarray, clusters, n_boot: int = N_BOOT, seed: int =
     return out
 
 
-def per_sample_values(table: dict, protocol: str) -> dict:
+def per_sample_values(table: dict, protocol: str, scene_dependent: bool = False) -> dict:
     """{sample_token: (scene, {"L2 avg": m, "Col% avg": %, "Curb% avg": %})} from per-sample results rows.
 
     `table`: columns of a `<stem>.samples.parquet` (`sample_token, scene_token, scene_name, step,
@@ -92,8 +92,50 @@ def per_sample_values(table: dict, protocol: str) -> dict:
             per = np.mean([v[:, :k].mean(1) for k in HORIZON_STEPS], axis=0)
         out_vals[label] = scale * per
     keep = evaluated if protocol != "uniad" else np.ones(len(uniq), bool)
+    if scene_dependent:  # only the scene-dependent split's samples (vlp.eval.metrics.departs_from_constant_velocity)
+        if table.get("scene_dependent") is None:
+            return {}
+        keep = keep & np.asarray(table["scene_dependent"], dtype=bool)[order].reshape(len(uniq), T)[:, 0]
     return {str(uniq[i]): (str(scenes[i]), {k: float(v[i]) for k, v in out_vals.items()})
             for i in np.flatnonzero(keep)}
+
+
+PDMS_VALUES = {"PDMS %": "pdms", "NC %": "nc", "DAC %": "dac", "TTC %": "ttc", "EP %": "ep", "C %": "c"}
+
+
+def pdms_sample_values(table: dict, only=None) -> dict:
+    """{sample_token: (scene, {"PDMS %": ..., "NC %": ...})} from a PDM score's per-sample results
+    (`eval-<split>-pdms.samples.parquet`, vlp.eval.pdms.SAMPLE_COLUMNS), in %; only evaluated samples
+    (and, with `only`, a set of sample tokens, e.g. the scene-dependent split's)."""
+    toks = [str(t) for t in table["sample_token"]]
+    scene_col = "scene_token" if any(table.get("scene_token") or []) else "scene_name"
+    out = {}
+    for i, tok in enumerate(toks):
+        if not table["evaluated"][i] or (only is not None and tok not in only):
+            continue
+        vals = {label: 100.0 * float(table[col][i]) for label, col in PDMS_VALUES.items()
+                if col in table and table[col][i] is not None}
+        out[tok] = (str(table[scene_col][i]), vals)
+    return out
+
+
+def route_values(table: dict) -> dict:
+    """{route key: (route key, {"DS": driving score, "RC %": completion, "success %": 0 | 100})} from a
+    closed-loop run's `drive.routes.parquet` (vlp/cli/drive.py): the unit paired and resampled is the
+    route (its location and the seed the world was drawn from: the same route for every planner)."""
+    out = {}
+    for i in range(len(table["route"])):
+        key = f"{table['location'][i]}/{table['seed'][i]}"
+        out[key] = (key, {"DS": float(table["driving_score"][i]), "RC %": 100.0 * float(table["completion"][i]),
+                          "success %": 100.0 * float(bool(table["success"][i]))})
+    return out
+
+
+def scene_dependent_tokens(table: dict) -> set:
+    """The sample tokens an open-loop per-sample results file flags as scene-dependent."""
+    if table.get("scene_dependent") is None:
+        return set()
+    return {str(t) for t, f in zip(table["sample_token"], table["scene_dependent"]) if f}
 
 
 def paired_interval(row_seeds: list, base_seeds: list, metric: str, **kw) -> dict | None:

@@ -1,43 +1,52 @@
 """The paper's experiments: train and evaluate several variants over the same data and seeds.
 
-Each (variant, seed) is one run folder `OUT/runs/<key>/seed-<s>/` produced by the same `cli.py train`
-and `cli.py evaluate` a user runs by hand (each its own process, so training runs without the LM code
-loaded). The key is the training command without its seed, so a run two experiments share (the
-baseline, VLP with the full prompts and minilm) is trained once. Resumable: a run whose eval JSON
-exists is not retrained (one without its per-sample results, from before they existed, is evaluated
-again), a run with a checkpoint but no eval is resumed. `jobs` runs that many
+Each (variant, seed) is one run folder `OUT/runs/<key>/seed-<s>/` produced by the same `cli.py train`,
+`cli.py evaluate` and `cli.py drive` a user runs by hand (each its own process, so training runs without the
+LM code loaded). The key is the training command without its seed, so a run two experiments share (the
+baseline, VLP with the full prompts and minilm) is trained once.
+
+Results live in the repository: each finished run's evaluation outputs (eval JSON and per-sample Parquet of
+the protocol, of `--protocol vad` and of the PDM score, the closed-loop drive.json / drive.routes.parquet,
+experiment-times.json, config.json; never checkpoints) are committed to `RESULTS/<key>/seed-<s>/` with a
+manifest of their sha256 written last (vlp/experiments/results.py; RESULTS defaults to docs/results/runs/).
+A run whose committed results hold every file the invocation asks for is skipped, so the runner started on
+a fresh clone continues with what is missing; `tables_only` recomputes every table and figure from RESULTS
+alone. Resumable below that too: a run folder with a checkpoint but no eval is resumed. `jobs` runs that many
 (variant, seed) pairs side by side, each with cpu_count / jobs torch threads. The summary is
-`OUT/<experiment>/results.md` (mean +- std over seeds, the change vs the baseline row in %, and the
-paired difference's 95 % scene-bootstrap interval and p-value, `vlp/eval/stats.py`),
-`results.json` (with each row's run folders), and `results.png`.
+`OUT/<experiment>/results.md` (vlp/experiments/tables.py), `results.json`, `results.png` and `paired.png`.
 """
 from __future__ import annotations
 
 import fcntl
 import hashlib
 import json
-import math
 import os
+import platform
 import subprocess
 import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vlp.eval.choices import BASELINES
+from vlp.eval.choices import BASELINES, DRIVE_PLANNERS
 from vlp.core.contracts import VARIANTS, gets_prompt
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 from vlp.core.errors import VLPError
-from vlp.core.fileio import read_parquet, write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from vlp.core.fileio import read_parquet, sha256_file, write_bytes_atomic, write_json_atomic, write_parquet_atomic
 from vlp.core.log import get_logger, progress
-from vlp.eval.stats import N_BOOT, paired_interval, per_sample_values
+from vlp.eval.stats import pdms_sample_values, scene_dependent_tokens
 from vlp.eval.evaluate import EvalConfig, eval_stem, samples_path
 from vlp.eval import evaluate as ev
 from vlp.train.infer import predict
 from vlp.experiments.launch import cli_argv, cli_env
+from vlp.experiments.results import DEFAULT_RESULTS, commit, has, read_committed
+from vlp.experiments.tables import (ALL_METRICS, DRIVE_METRICS, INTERVAL_METRICS, INTERVALS, METRICS, PDMS_METRICS,
+                                    PERCEPTION_METRICS, VAD_METRICS, markdown, plot_bars, plot_paired, run_time,
+                                    summarise)
 
 logger = get_logger(__name__)
 
+DRIVE_CITIES = ("boston-seaport", "singapore-onenorth")  # the synthetic world's (vlp.eval.drive.CITIES)
 EXPERIMENTS = ("planning", "new-city", "prompt-fields", "lm", "long-tail")
 LONG_TAIL_LABELS = ("construction_vehicle", "bus", "motorcycle", "bicycle", "trailer")
 # `lm`: two pretrained LMs and the controls (pipeline/controls.py); any other cache in WORK adds a row
@@ -104,8 +113,13 @@ class Setup:
     set_items: list = field(default_factory=list)
     protocol: str = "stp3"
     pdms: bool = False  # also `evaluate --protocol pdms` every run: PDMS columns (PDMS_METRICS)
+    vad: bool = False  # also `evaluate --protocol vad` every run: VAD's collision code (VAD_METRICS)
+    drive_routes: int = 0  # closed loop: `cli.py drive` on this many held-out routes per city (0: off)
+    drive_seed: int = 0  # the route draw's seed (the same routes for every row and seed: paired by route)
     jobs: int = 1  # (row, seed) runs side by side
     rows: tuple = ()  # a subset of the experiment's rows by name (empty: all)
+    results: Path | None = None  # the committed results folder (None: OUT/results; the CLI's default DEFAULT_RESULTS)
+    tables_only: bool = False  # read the committed results alone: no training, no evaluation, no data
 
 
 def plan_rows(name: str, setup: Setup) -> list[Row]:
@@ -139,7 +153,9 @@ def _slug(name: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in name.replace("+", "plus-")).strip("_")
 
 
-def run_cli(argv: list[str], log: Path, threads: int = 0) -> None:
+def run_cli(argv: list[str], log: Path, threads: int = 0) -> float:
+    """`python -m cli ARGV` as a child process, its output appended to `log`; -> the child's CPU seconds
+    (user + system, its own waited-for children included). A failure is a VLPError with the log's tail."""
     log.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     if threads > 0:  # torch reads these at start-up for its intra-op pool
@@ -147,10 +163,18 @@ def run_cli(argv: list[str], log: Path, threads: int = 0) -> None:
     with open(log, "ab") as f:
         f.write(f"\n$ python cli.py {' '.join(argv)}\n".encode())
         f.flush()
-        rc = subprocess.call(cli_argv(argv), stdout=f, stderr=f, env=cli_env(env))
+        proc = subprocess.Popen(cli_argv(argv), stdout=f, stderr=f, env=cli_env(env))
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+        proc.returncode = rc = os.waitstatus_to_exitcode(status)
     if rc != 0:
         tail = log.read_text(errors="replace").strip().splitlines()[-5:]
         raise VLPError(f"`python cli.py {' '.join(argv)}` failed (exit {rc}); log {log}:\n  " + "\n  ".join(tail))
+    return usage.ru_utime + usage.ru_stime
 
 
 def eval_name(split: str, protocol: str) -> str:
@@ -191,75 +215,263 @@ def run_dir_for(row: Row, seed: int, setup: Setup) -> Path:
     return setup.out / "runs" / f"{_slug(name + '_' + row.train_split)}-{key}" / f"seed-{seed}"
 
 
-def run_reference(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
-    """Evaluate (fitting the MLPs on the row's train split with this seed) one reference planner; cached."""
+def results_dir_for(row: Row, seed: int, setup: Setup) -> Path:
+    """The committed results folder of a (row, seed): RESULTS/<run key>/seed-<s>/ (vlp/experiments/results.py)."""
     run_dir = run_dir_for(row, seed, setup)
-    eval_path = run_dir / eval_name(row.eval_split, setup.protocol)
-    if eval_path.exists():
-        return _with_samples(json.loads(eval_path.read_text()), eval_path)
-    command = next((i.split("=", 1)[1] for i in setup.set_items if i.startswith("data.command=")), "gt-future")
-    run_cli(["evaluate", "--baseline", row.reference, "--work", str(setup.work), "--split", row.eval_split,
-          "--train-split", row.train_split, "--seed", str(seed), "--protocol", setup.protocol, "--plots", "0",
-          "--command", command, "--out", str(run_dir)], run_dir.parent / f"seed-{seed}.log", threads)
-    return _with_samples(json.loads(eval_path.read_text()), eval_path)
+    return results_root(setup) / run_dir.parent.name / run_dir.name
 
 
-def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
-    """Train (or resume) and evaluate one (row, seed); return the eval result (with `setup.pdms`, the PDM
-    score's result under `_pdms`, in %)."""
-    res = run_reference(row, seed, setup, threads) if row.reference else _run_one(row, seed, setup, threads)
+def results_root(setup: Setup) -> Path:
+    return Path(setup.results) if setup.results else setup.out / "results"
+
+
+def long_tail_name(split: str, protocol: str) -> str:
+    return f"eval-long-tail-{_slug(split)}" + ("" if protocol == "stp3" else f"-{protocol}") + ".json"
+
+
+def drive_cities(row: Row) -> list[str]:
+    """The locations a row's closed loop drives in: its eval split's city (`city:X`), else every city."""
+    for part in row.eval_split.split("&"):
+        if part.startswith("city:"):
+            return [c for c in DRIVE_CITIES if c.startswith(part[len("city:"):])]
+    return []
+
+
+def drive_dir(row: Row, setup: Setup) -> str:
+    cities = drive_cities(row)
+    return f"drive-{'-'.join(cities) or 'all'}-{setup.drive_routes}x-seed{setup.drive_seed}"
+
+
+def stage_files(row: Row, setup: Setup, long_tail: bool = False) -> dict:
+    """{stage: the files it writes in the run folder (relative)}: `eval` (the experiment's protocol), `vad`,
+    `pdms` (when the setup asks for them) and `drive` (closed loop: a trained run or a reference planner that
+    `cli.py drive` has; not for long-tail)."""
+    def ev(protocol):
+        name = long_tail_name(row.eval_split, protocol) if long_tail else eval_name(row.eval_split, protocol)
+        return name, samples_path(Path(name)).name
+
+    out = {"eval": ev(setup.protocol)}
+    if setup.vad and setup.protocol != "vad":
+        out["vad"] = ev("vad")
     if setup.pdms:
-        run_dir = run_dir_for(row, seed, setup)
-        path = run_dir / eval_name(row.eval_split, "pdms")
-        if not path.exists():
-            if row.reference:
-                argv = ["evaluate", "--baseline", row.reference, "--work", str(setup.work), "--dataroot",
-                        str(setup.dataroot), "--split", row.eval_split, "--train-split", row.train_split, "--seed",
-                        str(seed), "--protocol", "pdms", "--plots", "0", "--out", str(run_dir)]
-            else:
-                argv = ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", "pdms"]
-            run_cli(argv, run_dir.parent / f"seed-{seed}.log", threads)
-        pd = json.loads(path.read_text())
+        out["pdms"] = ev("pdms")
+    if setup.drive_routes > 0 and not long_tail and (not row.reference or row.reference in DRIVE_PLANNERS):
+        d = drive_dir(row, setup)
+        out["drive"] = (f"{d}/drive.json", f"{d}/drive.routes.parquet")
+    return out
+
+
+def identity(row: Row, seed: int, setup: Setup) -> dict:
+    """What names a committed run in its manifest."""
+    run_dir = run_dir_for(row, seed, setup)
+    return {"run": f"{run_dir.parent.name}/{run_dir.name}", "seed": seed, "reference": row.reference or None,
+            "train_args": None if row.reference else train_args(row, setup), "train_split": row.train_split,
+            "eval_split": row.eval_split}
+
+
+def load_run(folder: Path, man: dict | None, files: dict, setup: Setup) -> dict | None:
+    """One (row, seed)'s result from its committed folder (None when nothing is committed): the eval JSON of
+    the protocol, with `_vad`, `_pdms` (in %), `_pdms_sd`, `_drive`, `_times` and the per-sample files where
+    committed (vlp/experiments/tables.py reads them)."""
+    if man is None:
+        return None
+
+    def read(rel):
+        return json.loads((folder / rel).read_text())
+
+    main, main_samples = files["eval"]
+    res = read(main) if has(man, main) else {"_main_missing": True}
+    if has(man, main_samples):
+        res["_samples_file"] = str(folder / main_samples)
+    if "vad" in files and has(man, files["vad"][0]):
+        res["_vad"] = read(files["vad"][0])
+        if has(man, files["vad"][1]):
+            res["_vad_samples_file"] = str(folder / files["vad"][1])
+    elif setup.protocol == "vad" and not res.get("_main_missing"):
+        res["_vad"] = {k: v for k, v in res.items() if not k.startswith("_")}
+        res["_vad_samples_file"] = res.get("_samples_file")
+    if "pdms" in files and has(man, files["pdms"][0]):
+        pd = read(files["pdms"][0])
         pd["pdms"] = {k: None if v is None else 100.0 * v for k, v in (pd.get("pdms") or {}).items()}
         res["_pdms"] = pd
+        if has(man, files["pdms"][1]):
+            res["_pdms_samples_file"] = str(folder / files["pdms"][1])
+            res["_pdms_sd"] = _pdms_scene_dependent(res)
+    if "drive" in files and has(man, files["drive"][0]):
+        res["_drive"] = {k: v for k, v in read(files["drive"][0]).items() if k != "per_route"}
+        if has(man, files["drive"][1]):
+            res["_routes_file"] = str(folder / files["drive"][1])
+    if has(man, "experiment-times.json"):
+        res["_times"] = read("experiment-times.json")
     return res
 
 
-def _run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict:
+def _pdms_scene_dependent(res: dict) -> dict:
+    """The mean PDMS (%) over the scene-dependent samples (flagged in the open-loop per-sample file)."""
+    if not res.get("_samples_file"):
+        return {}
+    only = scene_dependent_tokens(read_parquet(res["_samples_file"]).to_pydict())
+    vals = [v["PDMS %"] for v in pdms_sample_values(read_parquet(res["_pdms_samples_file"]).to_pydict(), only).values()
+            if "PDMS %" in v]
+    return {"PDMS": sum(vals) / len(vals) if vals else None, "n": len(vals)}
+
+
+def _complete(man: dict | None, files: dict) -> bool:
+    return man is not None and all(has(man, rel) for rels in files.values() for rel in rels)
+
+
+def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict | None:
+    """One (row, seed): read from its committed results when they hold every file the setup asks for;
+    otherwise train (or resume) and evaluate what is missing, commit, and read back. With
+    `setup.tables_only` nothing runs (None when nothing is committed)."""
+    folder = results_dir_for(row, seed, setup)
+    files = stage_files(row, setup)
+    man = read_committed(folder)
+    if setup.tables_only or _complete(man, files):
+        return load_run(folder, man, files, setup)
     run_dir = run_dir_for(row, seed, setup)
-    eval_path = run_dir / eval_name(row.eval_split, setup.protocol)
-    if _evaluated(eval_path, run_dir):
-        return _with_samples(json.loads(eval_path.read_text()), eval_path)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
-    lock = run_dir.parent / f"seed-{seed}.lock"
-    with open(lock, "a") as lf:
+    with open(run_dir.parent / f"seed-{seed}.lock", "a") as lf:
         try:  # two experiments started side by side must not train the same run twice
             fcntl.flock(lf, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             logger.info(f"experiment: {run_dir} is being trained by another process; waiting for it")
             fcntl.flock(lf, fcntl.LOCK_EX)
-        if _evaluated(eval_path, run_dir):
-            return _with_samples(json.loads(eval_path.read_text()), eval_path)
-        log = run_dir.parent / f"seed-{seed}.log"
-        evaluate = ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
-                    "--plots", "0", "--no-references"]  # the experiment's reference rows are evaluated once per seed
-        if eval_path.exists():  # evaluated before per-sample results existed: evaluate the checkpoint again
-            run_cli(evaluate, log, threads)
-            return _with_samples(json.loads(eval_path.read_text()), eval_path)
+        man = read_committed(folder)
+        if not _complete(man, files):
+            if _produce(row, seed, setup, threads, files, man):
+                commit(run_dir, folder, identity(row, seed, setup))
+            man = read_committed(folder)
+    return load_run(folder, man, files, setup)
+
+
+def _can_evaluate(row: Row, run_dir: Path, folder: Path, man: dict | None) -> bool:
+    """A reference planner always; a trained run when its checkpoint is here and is the committed run's."""
+    if row.reference:
+        return True
+    cfg = run_dir / "config.json"
+    if not (run_dir / "checkpoints" / "last.pt").exists():
+        return False
+    return not has(man, "config.json") or (cfg.exists() and sha256_file(cfg) == man["files"]["config.json"]["sha256"])
+
+
+def _produce(row: Row, seed: int, setup: Setup, threads: int, files: dict, man: dict | None) -> bool:
+    """Make the stages the committed results lack, in the run folder; -> whether it holds anything to commit."""
+    run_dir, folder = run_dir_for(row, seed, setup), results_dir_for(row, seed, setup)
+    made = False
+    main_json, main_samples = files["eval"]
+    if not has(man, main_json) or (not has(man, main_samples) and _can_evaluate(row, run_dir, folder, man)):
+        (run_reference if row.reference else train_and_evaluate)(row, seed, setup, threads)
+        made = True
+    for stage in ("vad", "pdms", "drive"):
+        if stage not in files or all(has(man, rel) for rel in files[stage]):
+            continue
+        if (run_dir / files[stage][0]).exists():
+            made = True
+            continue
+        if not _can_evaluate(row, run_dir, folder, man):
+            logger.warning(f"experiment: {folder} has no {stage} results and {run_dir} no checkpoint of that run to "
+                           f"make them: its {stage} columns say 'not run' (delete {folder} to redo the run)")
+            continue
         t0 = time.perf_counter()
+        cpu = run_cli(stage_argv(stage, row, seed, setup), run_dir.parent / f"seed-{seed}.log", threads)
+        record_time(run_dir, folder, man, stage, time.perf_counter() - t0, cpu, row, setup, threads)
+        made = True
+    return made
+
+
+def stage_argv(stage: str, row: Row, seed: int, setup: Setup) -> list[str]:
+    """The `cli.py evaluate` (vad, pdms) or `cli.py drive` command of one stage of a (row, seed)."""
+    run_dir = run_dir_for(row, seed, setup)
+    if stage == "drive":
+        argv = ["drive", *(["--baseline", row.reference] if row.reference else ["--run", str(run_dir)]),
+                "--work", str(setup.work), "--dataroot", str(setup.dataroot), "--routes", str(setup.drive_routes),
+                "--seed", str(setup.drive_seed), "--out", str(run_dir / drive_dir(row, setup))]
+        cities = drive_cities(row)
+        return argv + (["--cities", ",".join(cities)] if cities else [])
+    if row.reference:
+        return ["evaluate", "--baseline", row.reference, "--work", str(setup.work), "--dataroot", str(setup.dataroot),
+                "--split", row.eval_split, "--train-split", row.train_split, "--seed", str(seed), "--protocol", stage,
+                "--plots", "0", "--command", _command(setup), "--out", str(run_dir)]
+    return ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", stage, "--plots", "0",
+            "--no-references"]
+
+
+def _command(setup: Setup) -> str:
+    return next((i.split("=", 1)[1] for i in setup.set_items if i.startswith("data.command=")), "gt-future")
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def record_time(run_dir: Path, folder: Path, man: dict | None, stage: str, wall: float, cpu, row: Row, setup: Setup,
+                threads: int) -> None:
+    """Add one stage's wall and CPU seconds to the run's experiment-times.json (format 2: per stage, with the
+    CPU and what sizes the run, which `--plan` matches on)."""
+    path = run_dir / "experiment-times.json"
+    times = json.loads(path.read_text()) if path.exists() else (
+        json.loads((folder / "experiment-times.json").read_text()) if has(man, "experiment-times.json") else {})
+    times.setdefault("stages", {})[stage] = {"wall_s": wall, "cpu_s": cpu}
+    if stage == "drive":
+        times["stages"][stage]["routes"] = setup.drive_routes * max(1, len(drive_cities(row)) or len(DRIVE_CITIES))
+    times.update(format=2, threads=threads, cpu=cpu_name(), nproc=os.cpu_count(), size=size_key(row, setup))
+    if stage in ("train", "eval"):
+        times[f"{stage}_s"] = wall  # format 1's fields
+    write_json_atomic(path, times)
+
+
+def size_key(row: Row, setup: Setup) -> dict:
+    """What a run's compute depends on (the `--plan` estimate matches measured runs on it)."""
+    return {"reference": row.reference or None, "preset": None if row.reference else setup.preset,
+            "train_split": row.train_split, "eval_split": row.eval_split, "epochs": setup.epochs,
+            "max_steps": setup.max_steps, "batch_size": setup.batch_size}
+
+
+def run_reference(row: Row, seed: int, setup: Setup, threads: int = 0) -> None:
+    """Evaluate (fitting the MLPs on the row's train split with this seed) one reference planner."""
+    run_dir = run_dir_for(row, seed, setup)
+    if (run_dir / eval_name(row.eval_split, setup.protocol)).exists():
+        return
+    t0 = time.perf_counter()
+    cpu = run_cli(["evaluate", "--baseline", row.reference, "--work", str(setup.work), "--split", row.eval_split,
+                   "--train-split", row.train_split, "--seed", str(seed), "--protocol", setup.protocol, "--plots", "0",
+                   "--command", _command(setup), "--out", str(run_dir)], run_dir.parent / f"seed-{seed}.log", threads)
+    record_time(run_dir, results_dir_for(row, seed, setup), None, "eval", time.perf_counter() - t0, cpu, row, setup,
+                threads)
+
+
+def train_and_evaluate(row: Row, seed: int, setup: Setup, threads: int = 0) -> None:
+    """Train (or resume) and evaluate one (row, seed) in its run folder (under the caller's lock). A run whose
+    eval is there with its per-sample results (or cannot be redone: no checkpoint) is left alone; one without
+    per-sample results is evaluated again."""
+    run_dir = run_dir_for(row, seed, setup)
+    eval_path = run_dir / eval_name(row.eval_split, setup.protocol)
+    if _evaluated(eval_path, run_dir):
+        return
+    log = run_dir.parent / f"seed-{seed}.log"
+    folder = results_dir_for(row, seed, setup)
+    evaluate = ["evaluate", "--run", str(run_dir), "--split", row.eval_split, "--protocol", setup.protocol,
+                "--plots", "0", "--no-references"]  # the experiment's reference rows are evaluated once per seed
+    if not eval_path.exists():
         train = ["train", "--dataroot", str(setup.dataroot), "--work", str(setup.work), "--out", str(run_dir),
                  "--no-progress"]
         if (run_dir / "checkpoints" / "last.pt").exists():
             train += ["--resume", *_length_args(setup)]
         else:
             train += [*train_args(row, setup), "--seed", str(seed)]
-        run_cli(train, log, threads)
-        t_train = time.perf_counter() - t0
-        run_cli(evaluate, log, threads)
-        res = _with_samples(json.loads(eval_path.read_text()), eval_path)
-        times = {"train_s": t_train, "eval_s": time.perf_counter() - t0 - t_train, "threads": threads}
-        write_json_atomic(run_dir / "experiment-times.json", times)
-        return res
+        t0 = time.perf_counter()
+        cpu = run_cli(train, log, threads)
+        record_time(run_dir, folder, None, "train", time.perf_counter() - t0, cpu, row, setup, threads)
+    t0 = time.perf_counter()
+    cpu = run_cli(evaluate, log, threads)
+    record_time(run_dir, folder, None, "eval", time.perf_counter() - t0, cpu, row, setup, threads)
 
 
 def ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
@@ -286,227 +498,77 @@ def ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
             run_cli(["embed", "--work", str(setup.work), "--lm", lm, "--dtype", dtype], log)
 
 
-METRICS = [("L2 1s", ("L2", "1s")), ("L2 2s", ("L2", "2s")), ("L2 3s", ("L2", "3s")), ("L2 avg", ("L2", "avg")),
-           ("Col% 1s", ("col", "1s")), ("Col% 2s", ("col", "2s")), ("Col% 3s", ("col", "3s")),
-           ("Col% avg", ("col", "avg")),
-           ("Curb% 1s", ("curb", "1s")), ("Curb% 2s", ("curb", "2s")), ("Curb% 3s", ("curb", "3s")),
-           ("L2 avg scene-dep.", ("scene_dependent", "L2", "avg")), ("Col% avg scene-dep.", ("scene_dependent", "col", "avg"))]
-PDMS_METRICS = [(f"{k} %", ("_pdms", "pdms", k)) for k in ("PDMS", "NC", "DAC", "TTC", "EP", "C")]  # Setup.pdms
-INTERVAL_METRICS = ("L2 avg", "Col% avg", "Curb% avg")  # paired scene-bootstrap intervals (vlp/eval/stats.py)
-
-
 def _evaluated(eval_path: Path, run_dir: Path) -> bool:
     """The run's eval is there with its per-sample results (or cannot be redone: no checkpoint)."""
     return eval_path.exists() and (samples_path(eval_path).exists()
                                    or not (run_dir / "checkpoints" / "last.pt").exists())
 
 
-def _with_samples(res: dict, eval_path: Path) -> dict:
-    """An eval result with the path of its per-sample results (absent for results of format 1)."""
-    p = samples_path(eval_path)
-    if p.exists():
-        res["_samples_file"] = str(p)
-    return res
-
-
-def _per_sample(res: dict | None, protocol: str):
-    """`vlp.eval.stats.per_sample_values` of a result's per-sample file, or None without one."""
-    if not res or not res.get("_samples_file"):
-        return None
-
-    return per_sample_values(read_parquet(res["_samples_file"]).to_pydict(), protocol)
-
-
-def _get(res: dict, path: tuple):
-    v = res
-    for k in path:
-        v = v.get(k) if isinstance(v, dict) else None
-    return None if v is None else float(v)
-
-
-def _mean_std(vals: list) -> tuple[float, float]:
-    vals = [v for v in vals if v is not None and math.isfinite(v)]
-    if not vals:
-        return float("nan"), float("nan")
-    m = sum(vals) / len(vals)
-    s = math.sqrt(sum((v - m) ** 2 for v in vals) / (len(vals) - 1)) if len(vals) > 1 else 0.0
-    return m, s
-
-
-def summarise(name: str, rows: list[Row], results: dict, setup: Setup, extra_metrics=()) -> dict:
-    metrics = METRICS + list(extra_metrics)
-    summary = {"experiment": name, "protocol": setup.protocol, "seeds": list(setup.seeds), "rows": []}
-    regimes = sorted({x.get("regime") for r in rows if not r.reference for x in results[r.name] if x and x.get("regime")})
-    summary["command"] = sorted({x.get("command") or "gt-future" for r in rows if not r.reference
-                                 for x in results[r.name] if x}) or ["gt-future"]
-    summary["regime"] = " / ".join(regimes) or "unknown"
-    base_by_group = {r.group: r.name for r in rows if r.baseline}
-    for r in rows:
-        per_seed = results[r.name]
-        entry = {"name": r.name, "kind": r.kind, "vlp": r.vlp, "lm": r.lm, "variant": r.variant, "train_split": r.train_split,
-                 "eval_split": r.eval_split, "n_evaluated": [x.get("n_evaluated") for x in per_seed], "metrics": {}}
-        for label, path in metrics:
-            m, s = _mean_std([_get(x, path) for x in per_seed])
-            entry["metrics"][label] = {"mean": m, "std": s, "per_seed": [_get(x, path) for x in per_seed]}
-        summary["rows"].append(entry)
-    by_name = {e["name"]: e for e in summary["rows"]}
-    per_sample = {r.name: [_per_sample(x, setup.protocol) for x in results[r.name]] for r in rows}
-    for r, e in zip(rows, summary["rows"]):
-        base_name = base_by_group.get(r.group, "")
-        if base_name and base_name != r.name:
-            e["paired_ci"] = {m: paired_interval(per_sample[r.name], per_sample[base_name], m)
-                              for m in INTERVAL_METRICS}
-        base = by_name.get(base_by_group.get(r.group, ""))
-        for label, _ in metrics:
-            b = base["metrics"][label]["mean"] if base else float("nan")
-            v = e["metrics"][label]["mean"]
-            e["metrics"][label]["change_pct"] = (100.0 * (v - b) / b) if base and b and math.isfinite(b) else None
-            if base and base is not e:  # same seed, same data: the per-seed difference removes the seed's share
-                d = [x - y for x, y in zip(e["metrics"][label]["per_seed"], base["metrics"][label]["per_seed"])
-                     if x is not None and y is not None and math.isfinite(x) and math.isfinite(y)]
-                dm, ds = _mean_std(d)
-                e["metrics"][label]["paired_delta"] = {"mean": dm, "std": ds, "n": len(d)}
-    return summary
-
-
-def markdown(summary: dict, setup: Setup, wall_s: float) -> str:
-    rows = summary["rows"]
-    labels = list(rows[0]["metrics"]) if rows else []
-    head = ["row", "train", "eval", *labels, "change L2 avg", "change Col avg", "paired d L2 avg (m)",
-            "paired d Col avg (%)", *(h for m in INTERVAL_METRICS for h in (f"d {m} 95% CI", f"p {m}"))]
-    lines = [f"# Experiment `{summary['experiment']}`", "",
-             f"Regime {summary.get('regime', 'unknown')} (vlp.model.config.regime_of); "
-             f"protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
-             f"dataroot `{setup.dataroot}`; wall time of this invocation {wall_s / 60:.1f} min "
-             f"(--jobs {summary.get('jobs', 1)}); the runs' own train + eval time, summed over runs (a run shared "
-             f"with another experiment counts here too): {summary.get('run_s', 0.0) / 60:.1f} min. "
-             "Values are mean +- std over seeds "
-             "(a single seed shows its value alone); "
-             "changes are relative to the group's baseline row (negative is better); a paired d is the "
-             "mean +- std over seeds of (row - baseline) with the same seed. "
-             "A `d ... 95% CI` is the interval of the mean paired difference (row - baseline, the same sample "
-             "and seed) from a scene-clustered bootstrap pooling the seeds: each of "
-             f"{N_BOOT} replicates draws the eval split's scenes with replacement and keeps every frame of a "
-             "drawn scene, for every seed, together (frames of a scene are not independent); the interval is "
-             "the 2.5 / 97.5 percentiles, `p` the two-sided bootstrap p-value of no difference "
-             "(vlp/eval/stats.py). Curb% is the share of planned steps whose ego footprint crosses a road "
-             "boundary (BEV-Planner's curb collision rate; vlp/eval/curb.py).", "",
-             f"Driving command of the trained rows: {', '.join(summary.get('command', ['gt-future']))} "
-             "(gt-future = VAD's rule on the GT future's last point, the default, as VAD / UniAD / VLP evaluate; "
-             "`--set data.command=route` gives the synthetic route's turn at its next junction, known before the "
-             "ego gets there). Reference rows (" + ", ".join(REFERENCES) + ") see no camera: constant velocity "
-             "(straight / with yaw rate), the status + command MLP, and the same MLP fed every ego input "
-             "camera+ego gets (ego-mlp-full); the blind twin is the baseline's network and training with every "
-             "image zeroed. `scene-dep.` columns: the scene-dependent split (the samples whose GT 3 s future "
-             "brakes, starts, stops or turns; vlp.eval.metrics.departs_from_constant_velocity).", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for e in rows:
-        cells = [e["name"] + (f" ({e['kind']})" if e.get("kind") else ""), f"`{e['train_split']}`", f"`{e['eval_split']}`"]
-        for label in labels:
-            m = e["metrics"][label]
-            n_ok = sum(v is not None and math.isfinite(v) for v in m["per_seed"])
-            if label == "params":  # the inference model's: the same for every seed
-                cells.append("n/a" if not math.isfinite(m["mean"]) else f"{m['mean']:,.0f}")
-                continue
-            cells.append("n/a" if not math.isfinite(m["mean"]) else
-                         f"{m['mean']:.3f} +- {m['std']:.3f}" if n_ok > 1 else f"{m['mean']:.3f}")
-        for label in ("L2 avg", "Col% avg"):
-            c = e["metrics"].get(label, {}).get("change_pct")
-            cells.append("-" if c is None else f"{c:+.1f} %")
-        for label in ("L2 avg", "Col% avg"):
-            d = e["metrics"].get(label, {}).get("paired_delta")
-            cells.append("-" if not d or not d["n"] else f"{d['mean']:+.3f}" if d["n"] == 1 else
-                         f"{d['mean']:+.3f} +- {d['std']:.3f}")
-        for label in INTERVAL_METRICS:
-            ci = (e.get("paired_ci") or {}).get(label)
-            ok = ci is not None and math.isfinite(ci["lo"])
-            cells += [f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]" if ok else "-",
-                      f"{ci['p']:.3f}" if ok else "-"]
-        lines.append("| " + " | ".join(cells) + " |")
-    n_eval = {e["name"]: e["n_evaluated"] for e in rows}
-    scenes = {ci["n_clusters"] for e in rows for ci in (e.get("paired_ci") or {}).values() if ci}
-    if scenes:
-        lines += ["", "Scenes resampled by the bootstrap: " + ", ".join(str(n) for n in sorted(scenes)) + "."
-                  + (" With fewer than 10 scenes the intervals are too narrow to trust (a bootstrap sees only the "
-                     "scenes it has)." if min(scenes) < 10 else "")]
-    lines += ["", "Samples evaluated per seed: " + "; ".join(f"{k}: {v}" for k, v in n_eval.items()), ""]
-    if len(summary["seeds"]) > 1:
-        seeds = summary["seeds"]
-        lines += ["Per seed:", "", "| row | " + " | ".join(f"L2 avg s{s}" for s in seeds) + " | "
-                  + " | ".join(f"Col% avg s{s}" for s in seeds) + " |", "|" + "---|" * (1 + 2 * len(seeds))]
-        for e in rows:
-            vals = [v for label in ("L2 avg", "Col% avg") for v in e["metrics"][label]["per_seed"]]
-            lines.append(f"| {e['name']} | " + " | ".join("n/a" if v is None else f"{v:.3f}" for v in vals) + " |")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def plot(summary: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = summary["rows"]
-    names = [e["name"] for e in rows]
-    fig, axes = plt.subplots(1, 2, figsize=(max(8, 1.6 * len(rows)), 4))
-    for ax, label, unit in ((axes[0], "L2 avg", "m"), (axes[1], "Col% avg", "%")):
-        m = [e["metrics"][label]["mean"] for e in rows]
-        s = [e["metrics"][label]["std"] for e in rows]
-        ax.bar(range(len(rows)), m, yerr=s, capsize=4, color=["#888" if "baseline" in n else "#3a7" for n in names])
-        for i, e in enumerate(rows):
-            for v in e["metrics"][label]["per_seed"]:
-                if v is not None:
-                    ax.plot(i, v, "k.", ms=4)
-        ax.set_xticks(range(len(rows)), names, rotation=30, ha="right")
-        ax.set_ylabel(f"{label} ({unit})")
-        ax.set_title(f"{label} (bars: mean +- std; dots: seeds)", fontsize=10)
-    fig.suptitle(f"experiment {summary['experiment']} ({summary['protocol']}, seeds {summary['seeds']})")
-    fig.tight_layout()
-    tmp = path.with_name(path.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-
-
 def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
-    """Re-evaluate the planning runs on the val samples that hold an in-range long-tail agent."""
-    import numpy as np
-
-    samples = ev.load_table(setup.work, "samples")
-    agents_full = ev.load_table(setup.work, "agents")
-    lanes = ev.table_or_none(setup.work, "lanes")
-    cols = agents_full.select(["sample_token", "label", "in_range"]).to_pydict()
-    label = np.asarray(cols["label"], dtype=object)
-    alp = gets_prompt(label, np.asarray(cols["in_range"], dtype=object)) & np.isin(label, LONG_TAIL_LABELS)
-    lt = set(np.asarray(cols["sample_token"], dtype=object)[alp].tolist())
+    """Re-evaluate the planning runs on the val samples that hold an in-range long-tail agent (under the
+    experiment's protocol, and vad / pdms as the setup asks), committed beside the runs' other results."""
     out = {}
+    tokens = None
     for r in rows:
         out[r.name] = []
         for seed in setup.seeds:
-            run_dir = run_dir_for(r, seed, setup)
-            proto = "" if setup.protocol == "stp3" else f"-{setup.protocol}"
-            cache = run_dir / f"eval-long-tail-{_slug(r.eval_split)}{proto}.json"
-            if cache.exists():
-                out[r.name].append(_with_samples(json.loads(cache.read_text()), cache))
-                continue
-            if not (run_dir / "checkpoints" / "last.pt").exists():
-                raise VLPError(f"long-tail re-evaluates the planning runs; {run_dir} has no checkpoint: run "
-                               f"`python cli.py experiment planning ...` with the same --out first")
-            pred = predict(run_dir, r.eval_split, dataroot=setup.dataroot, work=setup.work)
-            keep = np.array([t in lt for t in pred["sample_token"]])
-            if not keep.any():
-                raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
-            sub = {k: ([v[i] for i in np.flatnonzero(keep)] if isinstance(v, list) else
-                       v[keep] if isinstance(v, np.ndarray) and len(v) == len(keep) else v) for k, v in pred.items()}
-            full = ev.evaluate_predictions(sub, samples, agents_full, ev.EvalConfig(protocol=setup.protocol),
-                                           split=f"{r.eval_split} (long-tail samples)", lanes=lanes)
-
-            write_parquet_atomic(ev.samples_path(cache), ev.sample_results(full, samples, ev.run_id(run_dir)))
-            res = ev.public(full)
-            write_json_atomic(cache, res)
-            out[r.name].append(_with_samples(res, cache))
+            folder = results_dir_for(r, seed, setup)
+            files = stage_files(r, setup, long_tail=True)
+            man = read_committed(folder)
+            if not setup.tables_only and not _complete(man, files):
+                tokens = tokens if tokens is not None else _long_tail_tokens(setup)
+                if _long_tail_run(r, seed, setup, files, man, tokens):
+                    commit(run_dir_for(r, seed, setup), folder, identity(r, seed, setup))
+                man = read_committed(folder)
+            out[r.name].append(load_run(folder, man, files, setup))
     return out
+
+
+def _long_tail_tokens(setup: Setup) -> set:
+    import numpy as np
+
+    agents = ev.load_table(setup.work, "agents")
+    cols = agents.select(["sample_token", "label", "in_range"]).to_pydict()
+    label = np.asarray(cols["label"], dtype=object)
+    alp = gets_prompt(label, np.asarray(cols["in_range"], dtype=object)) & np.isin(label, LONG_TAIL_LABELS)
+    return set(np.asarray(cols["sample_token"], dtype=object)[alp].tolist())
+
+
+def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | None, lt: set) -> bool:
+    import numpy as np
+
+    from vlp.eval import pdms
+
+    run_dir, folder = run_dir_for(r, seed, setup), results_dir_for(r, seed, setup)
+    todo = [st for st, rels in files.items() if not all(has(man, x) for x in rels)
+            and not (run_dir / rels[0]).exists()]
+    if not todo:
+        return any((run_dir / rels[0]).exists() for rels in files.values())
+    if not _can_evaluate(r, run_dir, folder, man):
+        if not has(man, files["eval"][0]):
+            raise VLPError(f"long-tail re-evaluates the planning runs; {run_dir} has no checkpoint (and {folder} no "
+                           f"long-tail results): run `python cli.py experiment planning ...` with the same --out first")
+        logger.warning(f"experiment: {folder} has no long-tail {', '.join(todo)} results and no checkpoint to make them")
+        return False
+    t0, c0 = time.perf_counter(), time.process_time()
+    pred = predict(run_dir, r.eval_split, dataroot=setup.dataroot, work=setup.work)
+    keep = np.array([t in lt for t in pred["sample_token"]])
+    if not keep.any():
+        raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
+    sub = {k: ([v[i] for i in np.flatnonzero(keep)] if isinstance(v, list) else
+               v[keep] if isinstance(v, np.ndarray) and len(v) == len(keep) else v) for k, v in pred.items()}
+    samples, agents = ev.load_table(setup.work, "samples"), ev.load_table(setup.work, "agents")
+    lanes = ev.table_or_none(setup.work, "lanes")
+    for st in todo:
+        protocol = {"eval": setup.protocol, "vad": "vad", "pdms": "pdms"}[st]
+        dataroot = pdms.dataroot_for(setup.work, setup.dataroot) if protocol == "pdms" else None
+        full = ev.evaluate_predictions(sub, samples, agents, ev.EvalConfig(protocol=protocol),
+                                       split=f"{r.eval_split} (long-tail samples)", lanes=lanes, dataroot=dataroot)
+        cache = run_dir / files[st][0]
+        write_parquet_atomic(ev.samples_path(cache), ev.sample_results(full, samples, ev.run_id(run_dir)))
+        write_json_atomic(cache, ev.public(full))
+    record_time(run_dir, folder, man, "long-tail", time.perf_counter() - t0, time.process_time() - c0, r, setup, 0)
+    return True
 
 
 def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
@@ -546,40 +608,138 @@ def select_rows(rows: list[Row], names) -> list[Row]:
     return [r for r in rows if r.name in set(names)]
 
 
-def run_experiment(name: str, setup: Setup) -> Path:
+def experiment_rows(name: str, setup: Setup) -> list[Row]:
+    """The rows an invocation covers: the experiment's (or `setup.rows` of them) and, but for long-tail, the
+    reference rows."""
     rows = select_rows(plan_rows(name, setup), setup.rows)
+    return rows if name == "long-tail" else rows + reference_rows(rows)
+
+
+def run_experiment(name: str, setup: Setup) -> Path:
+    """Run (or, with `setup.tables_only`, only read) every (row, seed) and write OUT/<name>/results.md, .json,
+    results.png (L2 / collision per row) and paired.png (the paired differences with their intervals)."""
+    rows = experiment_rows(name, setup)
     exp_dir = setup.out / name
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    extra = ()
     if name == "long-tail":
         results = long_tail_results(rows, setup, exp_dir)
-        extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian")]
     else:
-        ensure_inputs(rows, setup, exp_dir)
-        rows = rows + reference_rows(rows)
+        if not setup.tables_only:
+            ensure_inputs(rows, setup, exp_dir)
         results = run_all(name, rows, setup)
-        if name == "planning":
-            extra = [(f"IoU {c}", ("iou", c)) for c in ("vehicle", "pedestrian", "divider")] + [
-                ("params", ("n_params",)), ("ms/sample", ("latency_ms",))]
-    if setup.pdms and name != "long-tail":
-        extra = list(extra) + PDMS_METRICS
-    summary = summarise(name, rows, results, setup, extra)
-    run_s = 0.0
+    summary = summarise(name, rows, results, setup)
     for r, e in zip(rows, summary["rows"]):
-        e["run_dirs"] = [str(run_dir_for(r, sd, setup)) for sd in setup.seeds]
-        for d in e["run_dirs"]:
-            t = Path(d) / "experiment-times.json"
-            if t.exists():
-                tt = json.loads(t.read_text())
-                run_s += tt.get("train_s", 0.0) + tt.get("eval_s", 0.0)
-    summary["run_s"] = run_s  # train + eval time of the runs, whichever invocation (or experiment) trained them
+        e["results_dirs"] = [str(results_dir_for(r, sd, setup)) for sd in setup.seeds]
     summary["jobs"] = setup.jobs
+    summary["tables_only"] = setup.tables_only
     wall = time.perf_counter() - t0
     summary["wall_s"] = wall
     write_json_atomic(exp_dir / "results.json", summary)
-    md = markdown(summary, setup, wall)
-    write_bytes_atomic(exp_dir / "results.md", md.encode())
-    plot(summary, exp_dir / "results.png")
-    logger.info(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}")
+    write_bytes_atomic(exp_dir / "results.md", markdown(summary, setup, wall).encode())
+    plot_bars(summary, exp_dir / "results.png")
+    plot_paired(summary, exp_dir / "paired.png")
+    logger.info(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}, "
+                f"{exp_dir / 'paired.png'}")
     return exp_dir
+
+
+# --------------------------------------------------------------------------- sizing (`experiment ... --plan`)
+
+
+def measured_times(setup: Setup) -> list[dict]:
+    """Every experiment-times.json of format 2 in the run folders (OUT/runs) and the committed results."""
+    found = {}
+    for root in (results_root(setup), setup.out / "runs"):
+        for p in sorted(Path(root).glob("*/seed-*/experiment-times.json")):
+            try:
+                t = json.loads(p.read_text())
+            except (OSError, ValueError):
+                continue
+            if isinstance(t, dict) and t.get("format") == 2 and isinstance(t.get("stages"), dict):
+                found[(p.parent.parent.name, p.parent.name)] = t  # a run folder's copy wins (it is the newer)
+    return list(found.values())
+
+
+def _median(xs: list) -> float:
+    xs = sorted(xs)
+    n = len(xs)
+    return float("nan") if not n else xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
+
+
+def estimate(stage: str, row: Row, setup: Setup, measured: list[dict]) -> tuple[float, float, int] | None:
+    """(wall s, CPU s, n measured) of one stage of one (row, seed) from the measured runs of the same size
+    (`size_key`), else of the same preset or reference planner; closed loop scaled per route. None: none measured."""
+    key = size_key(row, setup)
+    loose = lambda t: (t.get("size") or {}).get("reference") == key["reference"] and (  # noqa: E731
+        key["reference"] or (t.get("size") or {}).get("preset") == key["preset"])
+    for match in (lambda t: t.get("size") == key, loose):
+        got = [t["stages"][stage] for t in measured if stage in t["stages"] and match(t)]
+        if not got:
+            continue
+        if stage == "drive":
+            routes = setup.drive_routes * (len(drive_cities(row)) or len(DRIVE_CITIES))
+            scale = [routes / max(1, g.get("routes") or 1) for g in got]
+        else:
+            scale = [1.0] * len(got)
+        wall = _median([g["wall_s"] * k for g, k in zip(got, scale)])
+        cpu = _median([(g.get("cpu_s") or float("nan")) * k for g, k in zip(got, scale)])
+        return wall, cpu, len(got)
+    return None
+
+
+def plan(name: str, setup: Setup) -> str:
+    """What `experiment NAME` would do, without running anything: per (row, seed) what is committed and what
+    is to do, and the compute it needs, from measured experiment-times.json."""
+    rows = experiment_rows(name, setup)
+    measured = measured_times(setup)
+    long_tail = name == "long-tail"
+    head = ["row", "seed", "status", "to do", "est. wall (min)", "est. CPU (min)"]
+    lines, todo_wall, todo_cpu, unknown, n_done, n_todo = [], 0.0, 0.0, set(), 0, 0
+    for r in rows:
+        for seed in setup.seeds:
+            folder, run_dir = results_dir_for(r, seed, setup), run_dir_for(r, seed, setup)
+            files = stage_files(r, setup, long_tail=long_tail)
+            man = read_committed(folder)
+            missing = [st for st, rels in files.items() if not all(has(man, x) for x in rels)]
+            if not missing:
+                n_done += 1
+                lines.append([r.name, str(seed), "done (committed)", "-", "-", "-"])
+                continue
+            status = "partly committed" if man else "not committed"
+            stages = [st for st in missing if not (run_dir / files[st][0]).exists()]
+            if man and has(man, files["eval"][0]) and not _can_evaluate(r, run_dir, folder, man):
+                lines.append([r.name, str(seed), status, f"cannot make {', '.join(stages)}: no checkpoint here",
+                              "-", "-"])
+                continue
+            n_todo += 1
+            ckpt = (run_dir / "checkpoints" / "last.pt").exists()
+            if "eval" in stages and not r.reference and not long_tail:
+                stages = ["train"] + stages
+                status += ", checkpoint here (resumed)" if ckpt else ""
+            names = ["long-tail" if long_tail and st in ("eval", "vad", "pdms") else st for st in stages]
+            wall = cpu = 0.0
+            for st in dict.fromkeys(names):
+                e = estimate(st, r, setup, measured)
+                if e is None:
+                    unknown.add(st if not r.reference else f"{st} ({r.reference})")
+                    continue
+                wall, cpu = wall + e[0], cpu + e[1]
+            todo_wall, todo_cpu = todo_wall + wall, todo_cpu + cpu
+            lines.append([r.name, str(seed), status + ("" if stages else ", outputs in the run folder to commit"),
+                          ", ".join(names) or "commit", f"{wall / 60:.1f}", f"{cpu / 60:.1f}"])
+    out = [f"experiment {name}: plan (nothing is run); results folder {results_root(setup)}, runs {setup.out / 'runs'}",
+           "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    out += ["| " + " | ".join(x) + " |" for x in lines]
+    cpus = sorted({t.get("cpu", "?") for t in measured})
+    out += ["", f"{n_done} of {n_done + n_todo} (row, seed) runs done; {n_todo} to do. Estimated compute of what is "
+                f"to do, one run at a time: wall {todo_wall / 3600:.2f} h, CPU {todo_cpu / 3600:.2f} h (medians of "
+                f"{len(measured)} measured runs' experiment-times.json; measured on: {'; '.join(cpus) or 'none'})."]
+    if setup.jobs > 1:
+        out.append(f"With --jobs {setup.jobs} the wall time is shorter only where the machine has the cores: on 2 "
+                   "cores two runs side by side gave ~1.35x the throughput of one (docs/results.md).")
+    if unknown:
+        out.append(f"Not in the estimate (no measured run of that kind): {', '.join(sorted(unknown))}. Measure one "
+                   f"with `python cli.py experiment {name} ... --rows baseline --seeds 1` (the same options), then "
+                   "plan again.")
+    return "\n".join(out) + "\n"
