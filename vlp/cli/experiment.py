@@ -43,11 +43,13 @@ import argparse
 from vlp.core.errors import VLPError
 from vlp.core.fileio import check_output_folder
 from vlp.eval.choices import L2_PROTOCOLS
+from vlp.experiments.results import DEFAULT_RESULTS
 from vlp.model.config import REGIMES, option_ranges
 
 # the options handed to every `train` run take the config fields' ranges (vlp/model/config.py RANGES)
 OPTION_RANGES = option_ranges({"--epochs": "train.epochs", "--max-steps": "train.max_steps",
                                "--batch-size": "train.batch_size"})
+OPTION_RANGES.update({"--drive-routes": (0, None, False), "--drive-seed": (0, None, False)})  # 0 routes: off
 
 
 def _regime_items(args) -> list[str]:
@@ -64,8 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = __doc__.split("\n", 1)[1]
     p.add_argument("name", choices=EXPERIMENTS)
-    p.add_argument("--dataroot", required=True, help="nuScenes-format dataroot (images)")
-    p.add_argument("--work", required=True, help="WORK folder (tables, prompts, embeddings)")
+    p.add_argument("--dataroot", help="nuScenes-format dataroot (images); not needed by --tables-only and --plan")
+    p.add_argument("--work", help="WORK folder (tables, prompts, embeddings); not needed by --tables-only and --plan")
     p.add_argument("--out", required=True, help="experiments folder: OUT/<name>/results.md; runs go to OUT/runs/<key>/seed-<s>/ "
                         "(shared by the experiments that train the same thing)")
     p.add_argument("--lm", default="minilm", help="LM of the VLP rows (default minilm)")
@@ -110,15 +112,16 @@ def run(args) -> int:
     from pathlib import Path
 
     from vlp.experiments.experiment import Setup, plan, run_experiment
-    from vlp.experiments.results import DEFAULT_RESULTS
 
     if args.seeds < 1:
         raise VLPError("--seeds must be >= 1")
     if args.jobs < 1:
         raise VLPError("--jobs must be >= 1")
+    if not (args.tables_only or args.plan) and not (args.dataroot and args.work):
+        raise VLPError(f"experiment {args.name}: --dataroot and --work are needed to run (not for --tables-only or --plan)")
     if args.drive_routes < 0:
         raise VLPError(f"--drive-routes must be >= 0, got {args.drive_routes}")
-    setup = Setup(dataroot=Path(args.dataroot), work=Path(args.work), out=check_output_folder(args.out), lm=args.lm,
+    setup = Setup(dataroot=Path(args.dataroot or "."), work=Path(args.work or "."), out=check_output_folder(args.out), lm=args.lm,
                   seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
                   batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
                   pdms=args.pdms, vad=args.vad, drive_routes=args.drive_routes, drive_seed=args.drive_seed,

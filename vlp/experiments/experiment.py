@@ -37,6 +37,7 @@ from vlp.core.log import get_logger, progress
 from vlp.eval.stats import pdms_sample_values, scene_dependent_tokens
 from vlp.eval.evaluate import EvalConfig, eval_stem, samples_path
 from vlp.eval import evaluate as ev
+from vlp.eval import pdms
 from vlp.train.infer import predict
 from vlp.experiments.launch import cli_argv, cli_env
 from vlp.experiments.results import DEFAULT_RESULTS, commit, has, read_committed
@@ -120,6 +121,7 @@ class Setup:
     rows: tuple = ()  # a subset of the experiment's rows by name (empty: all)
     results: Path | None = None  # the committed results folder (None: OUT/results; the CLI's default DEFAULT_RESULTS)
     tables_only: bool = False  # read the committed results alone: no training, no evaluation, no data
+    figures: bool = True  # results.png and paired.png beside the tables
 
 
 def plan_rows(name: str, setup: Setup) -> list[Row]:
@@ -311,8 +313,8 @@ def _pdms_scene_dependent(res: dict) -> dict:
     if not res.get("_samples_file"):
         return {}
     only = scene_dependent_tokens(read_parquet(res["_samples_file"]).to_pydict())
-    vals = [v["PDMS %"] for v in pdms_sample_values(read_parquet(res["_pdms_samples_file"]).to_pydict(), only).values()
-            if "PDMS %" in v]
+    per = pdms_sample_values(read_parquet(res["_pdms_samples_file"]).to_pydict(), only)
+    vals = [v["PDMS %"] for _, v in per.values() if "PDMS %" in v]
     return {"PDMS": sum(vals) / len(vals) if vals else None, "n": len(vals)}
 
 
@@ -537,8 +539,6 @@ def _long_tail_tokens(setup: Setup) -> set:
 def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | None, lt: set) -> bool:
     import numpy as np
 
-    from vlp.eval import pdms
-
     run_dir, folder = run_dir_for(r, seed, setup), results_dir_for(r, seed, setup)
     todo = [st for st, rels in files.items() if not all(has(man, x) for x in rels)
             and not (run_dir / rels[0]).exists()]
@@ -637,8 +637,9 @@ def run_experiment(name: str, setup: Setup) -> Path:
     summary["wall_s"] = wall
     write_json_atomic(exp_dir / "results.json", summary)
     write_bytes_atomic(exp_dir / "results.md", markdown(summary, setup, wall).encode())
-    plot_bars(summary, exp_dir / "results.png")
-    plot_paired(summary, exp_dir / "paired.png")
+    if setup.figures:
+        plot_bars(summary, exp_dir / "results.png")
+        plot_paired(summary, exp_dir / "paired.png")
     logger.info(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}, "
                 f"{exp_dir / 'paired.png'}")
     return exp_dir

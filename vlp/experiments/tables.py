@@ -164,7 +164,8 @@ def _paired(rows, results, summary, base_by_group, metrics, protocol) -> None:
         for label, _ in metrics:
             b = base["metrics"][label]["mean"] if base else float("nan")
             v = e["metrics"][label]["mean"]
-            e["metrics"][label]["change_pct"] = (100.0 * (v - b) / b) if base and b and math.isfinite(b) else None
+            e["metrics"][label]["change_pct"] = (100.0 * (v - b) / b) if (
+                base and b and math.isfinite(b) and math.isfinite(v)) else None
             if base and base is not e:  # same seed, same data: the per-seed difference removes the seed's share
                 d = [x - y for x, y in zip(e["metrics"][label]["per_seed"], base["metrics"][label]["per_seed"])
                      if x is not None and y is not None]
@@ -255,8 +256,7 @@ def markdown(summary: dict, setup, wall_s: float | None = None) -> str:
     if have < n:
         lines += [f"**Partial: {have} of {n} runs have results**; the others say `not run`.", ""]
     lines += [f"Regime {summary.get('regime', 'unknown')} (vlp.model.config.regime_of); "
-              f"protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}; "
-              f"dataroot `{setup.dataroot}`. The runs' own time, summed over runs (a run shared with another "
+              f"protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}. The runs' own time, summed over runs (a run shared with another "
               f"experiment counts here too): wall {summary.get('run_s', 0.0) / 60:.1f} min, CPU "
               f"{summary.get('run_cpu_s', 0.0) / 60:.1f} min. "
               "Values are mean +- std over seeds (a single seed shows its value alone; `(k/n seeds)` when only k "
