@@ -381,3 +381,22 @@ def test_the_command_line_tables_only_and_plan_need_no_data_and_a_bad_file_is_ex
     assert cli.main([*common, "--tables-only"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(bad) in err
+
+
+def test_long_tail_reads_its_committed_results_and_says_what_to_run_without_them(tmp_path, monkeypatch):
+    monkeypatch.setattr(X, "predict", lambda *a, **k: pytest.fail("long-tail predicted with committed results"))
+    setup = _setup(tmp_path, seeds=(0,), pdms=False, vad=False, drive_routes=0, rows=("baseline",))
+    row = X.plan_rows("long-tail", setup)[0]
+    with pytest.raises(VLPError, match="experiment planning"):  # no checkpoint, nothing committed
+        X.run_experiment("long-tail", setup)
+    run = X.run_dir_for(row, 0, setup)
+    run.mkdir(parents=True, exist_ok=True)
+    _eval(run, X.long_tail_name("val", "stp3")[: -len(".json")], "stp3", False)
+    R.commit(run, X.results_dir_for(row, 0, setup), X.identity(row, 0, setup))
+    import shutil
+
+    shutil.rmtree(setup.out)  # a fresh clone: the results folder alone
+    md = (X.run_experiment("long-tail", setup) / "results.md").read_text()
+    line = next(x for x in md.splitlines() if x.startswith("| baseline |"))
+    l2 = json.loads((X.results_dir_for(row, 0, setup) / "eval-long-tail-val.json").read_text())["L2"]["avg"]
+    assert f"| {l2:.3f} |" in line

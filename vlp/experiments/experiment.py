@@ -510,7 +510,13 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     """Re-evaluate the planning runs on the val samples that hold an in-range long-tail agent (under the
     experiment's protocol, and vad / pdms as the setup asks), committed beside the runs' other results."""
     out = {}
-    tokens = None
+    memo: dict = {}
+
+    def tokens() -> set:  # read the tables only when a run is to be re-evaluated
+        if "lt" not in memo:
+            memo["lt"] = _long_tail_tokens(setup)
+        return memo["lt"]
+
     for r in rows:
         out[r.name] = []
         for seed in setup.seeds:
@@ -518,7 +524,6 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
             files = stage_files(r, setup, long_tail=True)
             man = read_committed(folder)
             if not setup.tables_only and not _complete(man, files):
-                tokens = tokens if tokens is not None else _long_tail_tokens(setup)
                 if _long_tail_run(r, seed, setup, files, man, tokens):
                     commit(run_dir_for(r, seed, setup), folder, identity(r, seed, setup))
                 man = read_committed(folder)
@@ -536,7 +541,8 @@ def _long_tail_tokens(setup: Setup) -> set:
     return set(np.asarray(cols["sample_token"], dtype=object)[alp].tolist())
 
 
-def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | None, lt: set) -> bool:
+def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | None, tokens) -> bool:
+    """Evaluate the long-tail stages a planning run's committed results lack (`tokens()`: the long-tail samples)."""
     import numpy as np
 
     run_dir, folder = run_dir_for(r, seed, setup), results_dir_for(r, seed, setup)
@@ -552,6 +558,7 @@ def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | Non
         return False
     t0, c0 = time.perf_counter(), time.process_time()
     pred = predict(run_dir, r.eval_split, dataroot=setup.dataroot, work=setup.work)
+    lt = tokens()
     keep = np.array([t in lt for t in pred["sample_token"]])
     if not keep.any():
         raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
@@ -689,6 +696,10 @@ def estimate(stage: str, row: Row, setup: Setup, measured: list[dict]) -> tuple[
     return None
 
 
+def _hours(s: float) -> str:
+    return "unknown" if s != s else f"{s / 60:.1f} min" if s < 3600 else f"{int(s // 3600)} h {int(s % 3600 // 60):02d} min"
+
+
 def plan(name: str, setup: Setup) -> str:
     """What `experiment NAME` would do, without running anything: per (row, seed) what is committed and what
     is to do, and the compute it needs, from measured experiment-times.json."""
@@ -734,7 +745,7 @@ def plan(name: str, setup: Setup) -> str:
     out += ["| " + " | ".join(x) + " |" for x in lines]
     cpus = sorted({t.get("cpu", "?") for t in measured})
     out += ["", f"{n_done} of {n_done + n_todo} (row, seed) runs done; {n_todo} to do. Estimated compute of what is "
-                f"to do, one run at a time: wall {todo_wall / 3600:.2f} h, CPU {todo_cpu / 3600:.2f} h (medians of "
+                f"to do, one run at a time: wall {_hours(todo_wall)}, CPU {_hours(todo_cpu)} (medians of "
                 f"{len(measured)} measured runs' experiment-times.json; measured on: {'; '.join(cpus) or 'none'})."]
     if setup.jobs > 1:
         out.append(f"With --jobs {setup.jobs} the wall time is shorter only where the machine has the cores: on 2 "
