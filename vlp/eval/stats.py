@@ -15,7 +15,11 @@ fixed, so a table is reproducible.
 
 Per-sample values come from the evaluation's per-sample results (`<stem>.samples.parquet`): a
 sample's `L2 avg` is the mean over the horizons 1, 2, 3 s of its horizon values, so the split's
-`L2 avg` is the mean of these over the evaluated samples (likewise `Col% avg`, `Curb% avg`).
+`L2 avg` is the mean of these over the evaluated samples (likewise `Col% avg`, `Curb% avg`); with
+`scene_dependent=True` only the samples the file flags as scene-dependent. The PDM score's per-sample
+file gives `PDMS %` and its sub-scores per sample (`pdms_sample_values`). Closed loop
+(`route_values`, a run's `drive.routes.parquet`): the unit is the **route**, paired by its location and
+world seed (the same route for every planner and seed) and resampled as the cluster.
 """
 from __future__ import annotations
 

@@ -275,6 +275,8 @@ def markdown(summary: dict, setup, wall_s: float | None = None) -> str:
               + ", ".join(BASELINES) + ") see no camera; the blind twin is the baseline's network and training "
               "with every image zeroed.", ""]
     for i, (title, metrics, intervals, note) in enumerate(SECTIONS):
+        if metrics is DRIVE_METRICS and summary["experiment"] == "long-tail":
+            note = "Closed loop does not apply to long-tail (a re-evaluation of open-loop samples): `not run`."
         lines += _section(title.format(protocol=summary["protocol"]), note.format(drive=drive), metrics, intervals,
                           rows, first=i == 0)
     scenes = {ci["n_clusters"] for e in rows for lab, ci in (e.get("paired_ci") or {}).items()
