@@ -11,7 +11,10 @@
 # 400x225 camera JPEGs): 1,760 keyframes, 28 train scenes (1,120 samples) and 16 val scenes (640 samples),
 # so the tables' scene-clustered intervals resample 16 scenes; training costs what the former 36-scene
 # default (8 val scenes) did. With the `small` preset (8 epochs, batch 4) one run is 2,240 optimizer steps.
-# Every step is resumable: rerun the same command and finished stages and runs are skipped.
+# Every step is resumable: rerun the same command and finished stages and runs are skipped. Each finished
+# run's evaluation outputs are committed to docs/results/runs/ (EXTRA="--results DIR" for another folder):
+# `git add docs/results/runs` keeps them, and the same command on a fresh clone skips them; add
+# EXTRA=--plan to size what is left, EXTRA=--tables-only to recompute the tables from the results alone.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DIR=${1:-out/bench}

@@ -113,7 +113,7 @@ def _setup(tmp_path, out="o", **kw):
 def runner(monkeypatch):
     calls = []
     monkeypatch.setattr(X, "run_cli", fake_cli(calls))
-    monkeypatch.setattr(X, "ensure_inputs", lambda rows, setup, exp_dir: None)
+    monkeypatch.setattr(X, "ensure_inputs", lambda rows, setup, exp_dir: calls.append(["inputs", *(r.name for r in rows)]))
     forget_verified()
     return calls
 
@@ -154,6 +154,8 @@ def test_a_fresh_clone_skips_every_committed_run_and_runs_the_rest(tmp_path, run
     clone = _setup(tmp_path, out="fresh-clone")  # no out/ folder, no checkpoints: the results folder alone
     clone.rows = ("baseline", "+SLP", "+ALP")
     X.run_experiment("planning", clone)
+    assert ["inputs", "+ALP"] in runner  # prompts / embeddings for the run to train alone
+    runner[:] = [c for c in runner if c[0] != "inputs"]
     trained = {Path(c[c.index("--out") + 1]).parent for c in runner if c[0] == "train"}
     alp = X.plan_rows("planning", clone)[2]
     assert trained == {X.run_dir_for(alp, 0, clone).parent}  # +ALP alone; baseline, +SLP and the references skipped
@@ -183,6 +185,8 @@ def test_tables_only_prints_the_live_runs_tables_from_the_results_folder_alone(t
     again = _setup(tmp_path, out="clone", tables_only=True, rows=("baseline", "+SLP"), figures=True)
     exp2 = X.run_experiment("planning", again)
     assert runner == []  # nothing trained or evaluated, no data read
+    X.run_experiment("planning", _setup(tmp_path, out="clone2", rows=("baseline", "+SLP")))
+    assert runner == []  # the same without --tables-only: every run is committed, no inputs built
     assert _tables((exp2 / "results.md").read_text()) == _tables(live)
     assert "--tables-only" in (exp2 / "results.md").read_text().splitlines()[-1]
     assert (exp2 / "paired.png").read_bytes()[:4] == b"\x89PNG" and (exp2 / "results.png").exists()

@@ -632,8 +632,10 @@ def run_experiment(name: str, setup: Setup) -> Path:
     if name == "long-tail":
         results = long_tail_results(rows, setup, exp_dir)
     else:
-        if not setup.tables_only:
-            ensure_inputs(rows, setup, exp_dir)
+        to_train = [] if setup.tables_only else [r for r in rows if not r.reference and not all(
+            has(read_committed(results_dir_for(r, sd, setup)), stage_files(r, setup)["eval"][0]) for sd in setup.seeds)]
+        if to_train:  # prompts and embeddings only for runs still to train (a fresh clone with every run committed needs none)
+            ensure_inputs(to_train, setup, exp_dir)
         results = run_all(name, rows, setup)
     summary = summarise(name, rows, results, setup)
     for r, e in zip(rows, summary["rows"]):
