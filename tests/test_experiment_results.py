@@ -404,3 +404,25 @@ def test_long_tail_reads_its_committed_results_and_says_what_to_run_without_them
     line = next(x for x in md.splitlines() if x.startswith("| baseline |"))
     l2 = json.loads((X.results_dir_for(row, 0, setup) / "eval-long-tail-val.json").read_text())["L2"]["avg"]
     assert f"| {l2:.3f} |" in line
+
+
+def test_a_failing_stage_commits_what_was_done_before_it(tmp_path, monkeypatch):
+    calls = []
+    ok = fake_cli(calls)
+
+    def no_drive(argv, log, threads=0):
+        if argv[0] == "drive":
+            raise VLPError("`python cli.py drive ...` failed (exit 2): not a synthetic dataroot")
+        return ok(argv, log, threads)
+
+    monkeypatch.setattr(X, "run_cli", no_drive)
+    setup = _setup(tmp_path, seeds=(0,))
+    row = X.plan_rows("planning", setup)[0]
+    with pytest.raises(VLPError, match="not a synthetic dataroot"):
+        X.run_one(row, 0, setup)
+    files = R.read_committed(X.results_dir_for(row, 0, setup))["files"]
+    assert {"eval-val.json", "eval-val-vad.json", "eval-val-pdms.json"} <= set(files)
+    assert not any(f.startswith("drive-") for f in files)
+    setup.drive_routes = 0
+    calls.clear()
+    assert X.run_one(row, 0, setup)["_pdms"] and calls == []  # the rest is committed: nothing redone

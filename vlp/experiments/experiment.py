@@ -341,8 +341,12 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict | None:
             fcntl.flock(lf, fcntl.LOCK_EX)
         man = read_committed(folder)
         if not _complete(man, files):
-            if _produce(row, seed, setup, threads, files, man):
-                commit(run_dir, folder, identity(row, seed, setup))
+            made = []
+            try:
+                _produce(row, seed, setup, threads, files, man, made)
+            finally:  # what is done is committed, also when a later stage fails (e.g. drive on a non-synthetic dataroot)
+                if made:
+                    commit(run_dir, folder, identity(row, seed, setup))
             man = read_committed(folder)
     return load_run(folder, man, files, setup)
 
@@ -357,19 +361,19 @@ def _can_evaluate(row: Row, run_dir: Path, folder: Path, man: dict | None) -> bo
     return not has(man, "config.json") or (cfg.exists() and sha256_file(cfg) == man["files"]["config.json"]["sha256"])
 
 
-def _produce(row: Row, seed: int, setup: Setup, threads: int, files: dict, man: dict | None) -> bool:
-    """Make the stages the committed results lack, in the run folder; -> whether it holds anything to commit."""
+def _produce(row: Row, seed: int, setup: Setup, threads: int, files: dict, man: dict | None, made: list) -> None:
+    """Make the stages the committed results lack, in the run folder; each stage that leaves something to
+    commit is appended to `made`."""
     run_dir, folder = run_dir_for(row, seed, setup), results_dir_for(row, seed, setup)
-    made = False
     main_json, main_samples = files["eval"]
     if not has(man, main_json) or (not has(man, main_samples) and _can_evaluate(row, run_dir, folder, man)):
         (run_reference if row.reference else train_and_evaluate)(row, seed, setup, threads)
-        made = True
+        made.append("eval")
     for stage in ("vad", "pdms", "drive"):
         if stage not in files or all(has(man, rel) for rel in files[stage]):
             continue
         if (run_dir / files[stage][0]).exists():
-            made = True
+            made.append(stage)
             continue
         if not _can_evaluate(row, run_dir, folder, man):
             logger.warning(f"experiment: {folder} has no {stage} results and {run_dir} no checkpoint of that run to "
@@ -378,8 +382,7 @@ def _produce(row: Row, seed: int, setup: Setup, threads: int, files: dict, man: 
         t0 = time.perf_counter()
         cpu = run_cli(stage_argv(stage, row, seed, setup), run_dir.parent / f"seed-{seed}.log", threads)
         record_time(run_dir, folder, man, stage, time.perf_counter() - t0, cpu, row, setup, threads)
-        made = True
-    return made
+        made.append(stage)
 
 
 def stage_argv(stage: str, row: Row, seed: int, setup: Setup) -> list[str]:
