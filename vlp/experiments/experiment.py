@@ -40,10 +40,8 @@ from vlp.eval import evaluate as ev
 from vlp.eval import pdms
 from vlp.train.infer import predict
 from vlp.experiments.launch import cli_argv, cli_env
-from vlp.experiments.results import DEFAULT_RESULTS, commit, has, read_committed
-from vlp.experiments.tables import (ALL_METRICS, DRIVE_METRICS, INTERVAL_METRICS, INTERVALS, METRICS, PDMS_METRICS,
-                                    PERCEPTION_METRICS, VAD_METRICS, markdown, plot_bars, plot_paired, run_time,
-                                    summarise)
+from vlp.experiments.results import commit, has, read_committed
+from vlp.experiments.tables import PDMS_METRICS, markdown, plot_bars, plot_paired, summarise  # noqa: F401 (PDMS_METRICS: the columns' names)
 
 logger = get_logger(__name__)
 
