@@ -151,6 +151,8 @@ def main() -> None:
     ap.add_argument("--camera", default="", help="comma-separated runs (planner_base=ego-mlp), one per seed")
     ap.add_argument("--blind", default="", help="their blind twins, the same seeds in the same order")
     ap.add_argument("--other", action="append", default=[], help="NAME=RUN,RUN: more rows")
+    ap.add_argument("--pair", action="append", default=[], help="A=B: also the paired difference of row A minus row B "
+                    "(e.g. an --other camera-only row and its blind twin)")
     ap.add_argument("--out", default="out/runs/ref")
     args = ap.parse_args()
     from vlp.eval.evaluate import evaluate_baseline
@@ -183,6 +185,9 @@ def main() -> None:
     for item in args.other:
         name, runs = item.split("=", 1)
         rows[name] = [Path(r) / "eval-val.json" for r in runs.split(",")]
+    for r in [r for paths in rows.values() for r in paths]:
+        if not r.exists():
+            raise SystemExit(f"{r}: missing (cli.py evaluate --run RUN --split val writes it)")
 
     dep = departing_tokens(args.work)
     vals = {name: [per_sample(p) for p in paths] for name, paths in rows.items()}
@@ -202,6 +207,11 @@ def main() -> None:
     pairs = [("camera+ego", "ego-mlp-full")] + ([("camera+ego", "blind twin"), ("blind twin", "ego-mlp-full")] if args.blind else [])
     pairs += [(n, "ego-mlp-full") for n in rows if n not in ("const-vel", "const-vel-yaw", "ego-mlp", "ego-mlp-full",
                                                             "camera+ego", "blind twin")]
+    for item in args.pair:
+        a, b = item.split("=", 1)
+        if a not in rows or b not in rows:
+            raise SystemExit(f"--pair {item}: rows are {', '.join(rows)}")
+        pairs.append((a, b))
     for a, b in pairs:
         for metric in ("L2 avg", "Col% avg"):
             for label, keep in (("val", None), ("scene-dep", dep)):
