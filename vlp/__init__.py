@@ -25,7 +25,7 @@ _EXPORTS = {
     # data parallel (vlp/core/dist.py)
     "gather_cat": "vlp.core.dist",
     # text bank (vlp/core/bank.py, vlp/core/bank_file.py)
-    "TextBank": "vlp.core.bank", "sample_negatives": "vlp.core.bank",
+    "TextBank": "vlp.core.bank", "sample_negatives": "vlp.core.bank", "NegativePool": "vlp.core.bank",
     "load_bank_file": "vlp.core.bank", "save_bank_file": "vlp.core.bank_file",
     # the host's ground truth in the bank file, and the head that turns it into the losses
     "BankTargets": "vlp.core.targets", "VLPHead": "vlp.core.head", "VLPTargets": "vlp.core.head",

@@ -180,6 +180,77 @@ def sample_negatives(pool, exclude, k: int, generator=None):
     return cand[pick]  # (k,)
 
 
+def negative_seed(seed: int, step: int, rank: int, paradigm: str) -> int:
+    """The seed of the generator that draws step `step`'s extra negatives of `paradigm` on `rank`: a
+    function of (train.seed, step, rank, loss) only, so the negatives do not depend on the global RNG
+    (dropout, the val pass), a rerun or `--resume` draws the same ones, and every rank draws its own."""
+    return ((int(seed) * 1_000_003 + int(step)) * 4096 + int(rank)) * 2 + (paradigm == "slp")
+
+
+class NegativePool:
+    """The texts one VLP loss draws its extra negatives (`vlp.negatives`) from: the distinct bank rows
+    of the *training* samples' prompts of that loss (never a val / test text), each with the scenes it
+    occurs in.
+
+    `draw(rows, scenes, k, generator)`: `k` rows uniformly without replacement from the pool minus
+    - the batch's own texts `rows` (a bank row is one distinct text, so no negative is a text identical
+      to a positive), and
+    - every text of the batch's `scenes`: neighbouring keyframes of one scene have near-identical
+      prompts (the same command, a trajectory a few decimetres apart), false negatives that no feature
+      can tell apart. A scene not in the pool (e.g. a val scene) excludes nothing.
+
+    Built from `(row, scene)` pairs: `rows (P,) int64`, `scenes` (P,) scene names (str).
+    """
+
+    def __init__(self, rows, scenes):
+        import torch
+
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        scenes = np.asarray(scenes, dtype=str).reshape(-1)
+        if len(rows) != len(scenes):
+            raise ValueError(f"rows ({len(rows)}) and scenes ({len(scenes)}) must pair up")
+        if len(rows) and rows.min() < 0:
+            raise ValueError("rows must be bank rows (>= 0)")
+        self.rows = torch.from_numpy(np.unique(rows))  # (R,) sorted distinct texts
+        order = np.argsort(scenes, kind="stable")
+        names, start = np.unique(scenes[order], return_index=True)
+        bounds = np.append(start, len(order))
+        self.scene_rows = {str(n): torch.from_numpy(np.unique(rows[order[bounds[i]:bounds[i + 1]]]))
+                           for i, n in enumerate(names)}  # {scene: (r,) its distinct texts}
+
+    @classmethod
+    def from_items(cls, items, paradigm: str) -> "NegativePool":
+        """The pool of `paradigm` (`alp` | `slp`) over dataset items (`vlp.model.data.SampleIndex`:
+        `scene`, `slp_row` / `ego_row`, `fg_rows`, `lane_rows`)."""
+        rows, scenes = [], []
+        for it in items:
+            r = ([it.slp_row] if paradigm == "slp" else [it.ego_row, *it.fg_rows.tolist(), *it.lane_rows.tolist()])
+            r = [x for x in r if x >= 0]
+            rows += r
+            scenes += [it.scene] * len(r)
+        return cls(rows, scenes)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def to(self, device) -> "NegativePool":
+        self.rows = self.rows.to(device)
+        self.scene_rows = {k: v.to(device) for k, v in self.scene_rows.items()}
+        return self
+
+    def excluded(self, rows, scenes=()):
+        """`(E,)` the rows a batch with texts `rows` from `scenes` may not draw."""
+        import torch
+
+        rows = torch.as_tensor(rows, dtype=torch.long, device=self.rows.device).reshape(-1)
+        more = [self.scene_rows[s] for s in dict.fromkeys(scenes) if s in self.scene_rows]
+        return torch.cat([rows, *more]) if more else rows
+
+    def draw(self, rows, scenes, k: int, generator=None):
+        """`(K,) int64` extra negatives for a batch of texts `rows` from `scenes` (see the class doc)."""
+        return sample_negatives(self.rows, self.excluded(rows, scenes), k, generator=generator)
+
+
 class TextBank:
     """Embeddings of one LM and prompt variant: `emb (M, D)`, `dim`, `rows(keys)`.
 

@@ -42,6 +42,7 @@ from vlp.train.infer import predict
 from vlp.experiments.launch import cli_argv, cli_env
 from vlp.experiments.results import commit, has, read_committed
 from vlp.experiments.tables import PDMS_METRICS, markdown, plot_bars, plot_paired, summarise  # noqa: F401 (PDMS_METRICS: the columns' names)
+from vlp.model.config import VLPConfig
 
 logger = get_logger(__name__)
 
@@ -81,6 +82,7 @@ class Row:
 # The reference rows every planning table carries (issue 19), evaluated per seed through the same metrics and
 # split as the trained rows (`cli.py evaluate --baseline`): no camera at all.
 REFERENCES = BASELINES
+VLP_DEFAULTS = VLPConfig()  # the VLP rows' loss settings: the config's defaults, written into their run keys
 BLIND_TWIN = "baseline, blind twin (images zeroed)"
 
 
@@ -187,6 +189,9 @@ def train_args(row: Row, setup: Setup) -> list[str]:
             "--val-split", row.eval_split]
     if row.vlp != "none":  # a baseline never reads the LM cache: one baseline for every LM and variant
         args += ["--lm", row.lm, "--variant", row.variant]
+        # the SLP bank negatives (issue 23), named so a run trained under another default is not reused;
+        # the setup's --set items come after and win (--set vlp.negatives=0: in-batch only)
+        args += ["--set", f"vlp.negatives={VLP_DEFAULTS.negatives}", "--set", f"vlp.negatives_for={VLP_DEFAULTS.negatives_for}"]
     if setup.batch_size:
         args += ["--batch-size", str(setup.batch_size)]
     for item in list(setup.set_items) + list(row.sets):

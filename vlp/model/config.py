@@ -22,6 +22,7 @@ from vlp.core.fileio import sha256_file
 
 PRESET_DIR = Path(__file__).parent / "presets"
 VLP_MODES = ("none", "slp", "alp", "alp,slp")
+NEGATIVES_FOR = ("slp", "alp", "alp,slp")  # vlp.negatives_for: the losses that take bank negatives
 # train.precision's values (the one list: validate, `train --precision` and vlp/model/precision.py use it):
 # name -> the torch dtype autocast runs in (None: no autocast; `auto` picks one for the device)
 PRECISIONS = {"auto": None, "fp32": None, "bf16": "bfloat16", "fp16": "float16"}
@@ -95,7 +96,8 @@ class VLPConfig:
     w_slp: float = 1.0  # weight of L_slp
     lane_width_m: float = 1.0  # width of a lane element's thin polyline mask for ALP
     gather: bool = False  # all-gather contrastive features across DDP ranks for more negatives
-    negatives: int = 0  # K texts drawn from the text bank per step as extra ALP / SLP negatives (0: in-batch only)
+    negatives: int = 64  # K texts drawn from the text bank per step as extra negatives of the losses in `negatives_for` (0: in-batch only); drawn uniformly from the training samples' texts minus the batch's own texts and every text of the batch's scenes, seeded by (train.seed, step, rank): vlp.core.bank.NegativePool
+    negatives_for: str = "slp"  # which losses get the K bank negatives: slp | alp | alp,slp
 
 
 @dataclass
@@ -159,6 +161,11 @@ class Config:
     @property
     def use_slp(self) -> bool:
         return "slp" in self.vlp.mode.split(",")
+
+    def negatives_of(self, paradigm: str) -> int:
+        """K bank negatives per step for the `paradigm` (`alp` | `slp`) loss: vlp.negatives where
+        vlp.negatives_for names it, else 0."""
+        return self.vlp.negatives if paradigm in self.vlp.negatives_for.split(",") else 0
 
 
 SECTIONS = {"model": ModelConfig, "vlp": VLPConfig, "train": TrainConfig, "data": DataConfig}
@@ -376,6 +383,8 @@ def validate(cfg: Config) -> None:
             _check_range(f"{section}.{f.name}", getattr(getattr(cfg, section), f.name))
     if cfg.vlp.mode not in VLP_MODES:
         raise VLPError(f"config vlp.mode: {cfg.vlp.mode!r} is not one of {', '.join(VLP_MODES)}")
+    if cfg.vlp.negatives_for not in NEGATIVES_FOR:
+        raise VLPError(f"config vlp.negatives_for: {cfg.vlp.negatives_for!r} is not one of {', '.join(NEGATIVES_FOR)}")
     m = cfg.model
     for name, (want, why) in DATA_FIXED.items():
         if getattr(m, name) != want:

@@ -195,6 +195,7 @@ class SampleIndex:
     lidar_file: str = ""  # LIDAR_TOP keyframe file (only when the depth loss is on)
     lidar2ego: np.ndarray = None  # (4, 4) lidar -> current ego frame
     pixels: np.ndarray = None  # (6, 3, H, W) uint8 images held in memory (the closed loop's), else None: decode `files`
+    scene: str = ""  # the sample's scene_token ("" when unknown): bank negatives skip the batch's scenes (vlp.core.bank.NegativePool)
 
 
 def sample_item(mc, token: str, files: list, intrinsic, width, height, cam2ego, traj, traj_mask, command_id,
@@ -286,6 +287,8 @@ class DrivingDataset:
             s_status = np.zeros_like(s_status)
         s_pose = ego_poses(samples)  # (S, 4, 4)
         s_prev = _col(samples, "prev_sample_token").astype(str)
+        s_scene = (_col(samples, "scene_token").astype(str) if "scene_token" in samples.column_names
+                   else np.full(len(s_tok), "", dtype=object))
         n_s = len(s_tok)
         s_can = _col(samples, "can_bus", (9,)) if mc.use_can_bus else np.zeros((n_s, 9), np.float32)
         depth_on = self.cfg.train.w_depth > 0
@@ -349,6 +352,7 @@ class DrivingDataset:
                 lanes=[(l_kind[j], l_pts[j]) for j in ln], fg_boxes=a_box[fg],
                 lidar_file=str(self.dataroot / s_lidar[r]) if depth_on else "", lidar2ego=s_l2e[r],
             )
+            item.scene = s_scene[r]
             pending.append((item, [a_tok[j] for j in fg], [l_tok[j] for j in ln]))
         self.n_skipped = len(missing)
         if missing and verbose:
@@ -468,7 +472,7 @@ class DrivingDataset:
         if "images" not in cached:
             cached = {"images": self.images(i), **cached}
         out = {
-            "index": i, "sample_token": item.token, "intrinsics": item.intrinsics, "cam2ego": item.cam2ego,
+            "index": i, "sample_token": item.token, "scene": item.scene, "intrinsics": item.intrinsics, "cam2ego": item.cam2ego,
             "command": item.command, "ego_status": item.ego_status.astype(np.float32),
             "traj": item.traj.astype(np.float32), "traj_mask": item.traj_mask, **cached,
         }
@@ -500,6 +504,7 @@ def collate(items: list[dict]) -> dict:
     out = {
         "index": torch.tensor([it["index"] for it in items]),
         "sample_token": [it["sample_token"] for it in items],
+        "scene": [it.get("scene", "") for it in items],
         "images": torch.from_numpy(np.stack([it["images"] for it in items])),  # (B, 6, 3, H, W) uint8
         "intrinsics": torch.from_numpy(np.stack([it["intrinsics"] for it in items])),  # (B, 6, 3, 3)
         "cam2ego": torch.from_numpy(np.stack([it["cam2ego"] for it in items])),  # (B, 6, 4, 4)

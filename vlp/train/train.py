@@ -41,7 +41,7 @@ from vlp.core.log import progress as progress_bar
 from vlp.model.model import DrivingModel, count_params, ego_features, fit_ego_base, select_command
 from vlp.core.losses import ALPLoss, SLPLoss
 from vlp.model.depth import depth_loss, feature_hw
-from vlp.core.bank import TextBank, sample_negatives
+from vlp.core.bank import NegativePool, TextBank, negative_seed
 from vlp.core.sealed import seal, unseal
 from vlp.model.data import DrivingDataset, collate, to_device
 from vlp.model import precision as P
@@ -131,7 +131,9 @@ class TrainModule(nn.Module):
         self.model = DrivingModel(cfg.model)
         c = cfg.model.bev_channels
         self.alp = self.slp = None
-        self.neg_pools: dict = {}  # {"alp" | "slp": (R,) bank rows} for vlp.negatives (set by train())
+        self.neg_pools: dict = {}  # {"alp" | "slp": NegativePool} for vlp.negatives (set by train())
+        self.neg_step = 0  # the optimizer step the next forward belongs to: seeds its negatives (set by train())
+        self.neg_rank = 0  # this process's rank: each rank draws its own negatives
         if cfg.use_alp or cfg.use_slp:
             if cfg.use_alp:
                 self.alp = ALPLoss(text_dim, c)
@@ -156,7 +158,7 @@ class TrainModule(nn.Module):
             rows = batch["alp_rows"]  # (M,)
             text_a = bank_emb[rows].float() if text is None else text["alp"]  # (M, D) the cache lookup
             bev, masks, bidx = out["bev"], batch["alp_masks"], batch["alp_batch"]
-            neg = self._negatives("alp", rows, bank_emb)  # (K,) bank rows or None
+            neg = self.negatives("alp", rows, batch.get("scene", ()), bank_emb)  # (K,) bank rows or None
             # the loss all-gathers over the ranks itself when `gather` (vlp.core.losses)
             la = self.alp(bev, masks, bidx, text_a, rows, *(() if neg is None else (bank_emb[neg].float(), neg)), gather=gather)
             losses["loss_alp"] = la["loss_alp"]
@@ -166,7 +168,7 @@ class TrainModule(nn.Module):
             rows = batch["slp_rows"]  # (B,)
             text_s = bank_emb[rows].float() if text is None else text["slp"]  # (B, D)
             ego = out["ego_feat"]
-            neg = self._negatives("slp", rows, bank_emb)  # (K,) bank rows or None
+            neg = self.negatives("slp", rows, batch.get("scene", ()), bank_emb)  # (K,) bank rows or None
             ls = self.slp(ego, text_s, rows, *(() if neg is None else (bank_emb[neg].float(), neg)), gather=gather)
             losses["loss_slp"] = ls["loss_slp"]
             losses["slp_acc"] = ls.get("slp_acc", torch.tensor(float("nan")))
@@ -174,13 +176,16 @@ class TrainModule(nn.Module):
         losses["loss"] = total
         return losses
 
-    def _negatives(self, paradigm: str, rows, bank_emb):
-        """vlp.negatives bank rows of `paradigm` not among the batch's `rows` (None when off)."""
-        k = self.cfg.vlp.negatives
-        if not k or bank_emb is None:
+    def negatives(self, paradigm: str, rows, scenes, bank_emb):
+        """K = `cfg.negatives_of(paradigm)` bank rows drawn from the pool of `paradigm` (the training
+        texts minus the batch's `rows` and its `scenes`' texts, `NegativePool`) by a generator seeded
+        with (train.seed, step, rank, paradigm); None when off or without a pool."""
+        k = self.cfg.negatives_of(paradigm)
+        pool = self.neg_pools.get(paradigm)
+        if not k or bank_emb is None or pool is None:
             return None
-
-        return sample_negatives(self.neg_pools[paradigm], rows, k)
+        g = torch.Generator().manual_seed(negative_seed(self.cfg.train.seed, self.neg_step, self.neg_rank, paradigm))
+        return pool.draw(rows, scenes, k, generator=g)
 
 
 def fit_planner_base(model: DrivingModel, dataset, seed: int) -> dict:
@@ -420,8 +425,10 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
     prec = P.resolve(cfg.train.precision, dist.device)
     scaler = P.grad_scaler(prec, dist.device)
     bank_emb = bank.emb.to(dist.device) if bank is not None else None
-    if bank is not None and cfg.vlp.negatives:
-        module.neg_pools = {p: torch.from_numpy(bank.paradigm_rows(p)).to(dist.device) for p in ("alp", "slp")}
+    module.neg_rank = dist.rank
+    if bank is not None:  # the training split's texts of each loss that takes bank negatives
+        module.neg_pools = {p: NegativePool.from_items(dataset.items, p).to(dist.device)
+                            for p, on in (("alp", cfg.use_alp), ("slp", cfg.use_slp)) if on and cfg.negatives_of(p)}
     opt = make_adamw(param_groups(module, cfg.train), lr=cfg.train.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_lambda(total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
     step = 0
@@ -538,6 +545,7 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
                                 generator=torch.Generator().manual_seed(cfg.train.seed * 100003 + epoch))
             for batch in loader:
                 batch = to_device(batch, dist.device)
+                module.neg_step = step  # this step's bank negatives (seeded by it)
                 with P.autocast(prec, dist.device):
                     losses = net(batch, bank_emb, gather)
                 loss = losses["loss"]
