@@ -267,16 +267,19 @@ def test_the_chosen_default_reaches_the_demo_and_every_vlp_row_of_the_experiment
     with pytest.raises(C.VLPError, match="negatives_for"):
         C.build("tiny", set_items=["vlp.negatives_for=lanes"])
     setup = Setup(Path("d"), Path("w"), Path("o"))
+    n_slp = 0
     for name in EXPERIMENTS:
         if name == "lm":
             continue  # its rows come from the caches on disk; the same Row defaults as the others
         for row in plan_rows(name, setup):
             args = train_args(row, setup)
             sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]
-            if row.vlp == "none":
+            if "slp" not in row.vlp.split(","):  # the baseline, +ALP: the setting does not touch them, nor their keys
                 assert not any(s.startswith("vlp.negatives") for s in sets)
             else:  # named in the run's key, so a run trained before the default changed is not reused
                 assert f"vlp.negatives={CHOSEN_K}" in sets and "vlp.negatives_for=slp" in sets
+                n_slp += 1
+    assert n_slp >= 8  # +SLP, ALP+SLP, the new-city and prompt-field VLP rows
     off = Setup(Path("d"), Path("w"), Path("o"), set_items=["vlp.negatives=0"])
     args = train_args(plan_rows("planning", off)[-2], off)
     sets = [args[i + 1] for i, a in enumerate(args) if a == "--set"]

@@ -189,8 +189,8 @@ def train_args(row: Row, setup: Setup) -> list[str]:
             "--val-split", row.eval_split]
     if row.vlp != "none":  # a baseline never reads the LM cache: one baseline for every LM and variant
         args += ["--lm", row.lm, "--variant", row.variant]
-        # the SLP bank negatives (issue 23), named so a run trained under another default is not reused;
-        # the setup's --set items come after and win (--set vlp.negatives=0: in-batch only)
+    if "slp" in row.vlp.split(","):  # SLP's bank negatives (issue 23), named so a run trained under another
+        # default is not reused; the setup's --set items come after and win (--set vlp.negatives=0: in-batch only)
         args += ["--set", f"vlp.negatives={VLP_DEFAULTS.negatives}", "--set", f"vlp.negatives_for={VLP_DEFAULTS.negatives_for}"]
     if setup.batch_size:
         args += ["--batch-size", str(setup.batch_size)]
