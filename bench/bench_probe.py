@@ -12,7 +12,9 @@ precision) gives every train and val sample's
 - `bev-ahead`: the final BEV averaged over the cells ahead of the ego (x 0 - 30 m, |y| < 7.5 m);
 
 a ridge probe (closed form, standardised features, lambda chosen on the train split by 5-fold scene CV)
-is fitted on train and scored on val: AUC of "stop ahead", R^2 of the stop gap (samples with one) and of
+is fitted on train and scored on val (what a planner trained on train faces), and, as `(val CV)`, fitted
+and scored within val by 4-fold cross-validation over val scenes (whether the features hold it at all on
+scenes the model never trained on, a train / val shift of the features aside): AUC of "stop ahead", R^2 of the stop gap (samples with one) and of
 the IDM acceleration. The blind twin's features know the ego's motion only (a braking ego has a stop
 ahead), so `camera - blind` is what the images add to the features, whether or not the planner uses it.
 The difference's interval is a scene-clustered bootstrap over val scenes (runs paired by seed).
@@ -151,6 +153,18 @@ def main() -> None:
                     sel = ytr["stop"] if key == "gap" else np.ones(len(ttr), bool)
                     pred[key] = predict(Xva, fit_probe(Xtr[sel], yt[sel], gtr[sel]))
                 results.setdefault((kind, name), []).append((tva, pred, yva))
+                # the same probe fitted within val (4-fold over val scenes): is it decodable at all, train/val shift aside
+                gva = np.array([scene[t] for t in tva])
+                ids = np.unique(gva)
+                fold = np.array([{s: i % 4 for i, s in enumerate(ids)}[g] for g in gva])
+                cv = {k: np.zeros(len(tva)) for k in ("stop", "acc", "gap")}
+                Xv = (fva[name] - fva[name].mean(0)) / (fva[name].std(0) + 1e-6)
+                for k in range(4):
+                    tr_, te_ = fold != k, fold == k
+                    for key, yt in (("stop", yva["stop"].astype(np.float64)), ("acc", yva["acc"]), ("gap", yva["gap"])):
+                        sel = tr_ & yva["stop"] if key == "gap" else tr_
+                        cv[key][te_] = predict(Xv[te_], fit_probe(Xv[sel], yt[sel], gva[sel]))
+                results.setdefault((kind, name + " (val CV)"), []).append((tva, cv, yva))
 
     print(f"# bench_probe: CPU {cpu_name()}; camera {cams}; blind {blinds}; targets: the simulated ego's IDM inputs "
           f"(stop ahead = a red-light stop line or busy crossing within {GAP_CLIP_M:.0f} m)")
@@ -163,7 +177,7 @@ def main() -> None:
         print(f"| {name} | {kind} | " + " | ".join(cells) + " |")
     # camera - blind, scene-clustered bootstrap over val scenes, seeds paired
     rng = np.random.default_rng(0)
-    for name in ("ego", "bev-ahead"):
+    for name in ("ego", "bev-ahead", "ego (val CV)", "bev-ahead (val CV)"):
         cam, bl = results[("camera", name)], results[("blind", name)]
         tv = cam[0][0]
         scn = np.array([scene[t] for t in tv])
