@@ -317,6 +317,10 @@ def test_drive_cli_end_to_end_on_a_tiny_run(tmp_path, synth_root, capsys):
     assert cli.main(["drive", "--baseline", "expert", "--work", str(work), "--dataroot", str(tmp_path),
                      "--routes", "1", "--out", str(out)]) == 2
     assert "map expansion" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.main(["drive", "--run", str(tmp_path / "run"), "--work", str(work), "--dataroot", str(synth_root),
+                  "--routes", "1", "--threads", "0", "--out", str(out)])
+    assert e.value.code == 2 and "--threads" in capsys.readouterr().err
 
 
 def test_the_closed_loop_follows_the_written_pose_convention(monkeypatch):
@@ -339,3 +343,106 @@ def test_the_closed_loop_follows_the_written_pose_convention(monkeypatch):
     assert moved["ended_by"] == base["ended_by"] == "completed"
     assert [e["kind"] for e in moved["events"]] == [e["kind"] for e in base["events"]]
     assert abs(moved["seconds"] - base["seconds"]) <= 0.5
+
+
+# --------------------------------------------------------------------------- the camera planner's fast path
+
+
+def _random_run(path: Path, overrides: dict) -> Path:
+    """A run folder (config.json + checkpoints/last.pt) of a randomly initialised `tiny` model whose
+    BatchNorm statistics are not the identity (so eval mode matters), no training needed."""
+    import torch
+
+    from vlp.core.fileio import write_json_atomic
+    from vlp.model import config as C
+    from vlp.model.model import DrivingModel
+    from vlp.train.train import ckpt_dir, save_checkpoint
+
+    cfg = C.build("tiny", overrides)
+    torch.manual_seed(0)
+    model = DrivingModel(cfg.model)
+    g = torch.Generator().manual_seed(1)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.1)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+    path.mkdir(parents=True)
+    write_json_atomic(path / "config.json", cfg.to_dict())
+    save_checkpoint(ckpt_dir(path) / "last.pt", {"model": model.state_dict()})
+    return path
+
+
+def _plans(planner, routes, wcfg) -> list:
+    """The plans `planner` makes driving `routes` (every planning step's waypoints)."""
+    got = []
+    plan = planner.plan
+    planner.plan = lambda world, builder: got.append(plan(world, builder)) or got[-1]
+    D.drive(planner, routes, wcfg, (160, 90), progress=False)
+    return got
+
+
+@pytest.mark.usefixtures("one_thread")
+@pytest.mark.parametrize("regime,history", [("camera+ego", 1), ("camera-only", 1), ("camera+ego", 2)])
+def test_reused_history_frames_give_the_plain_paths_plans_bit_for_bit(tmp_path, regime, history):
+    """RunPlanner's fast path (a history frame that was an earlier step's current frame is not run
+    through the cameras again: its image features, or in camera-only its BEV, are kept) plans exactly
+    what recomputing every frame plans, and does skip the work."""
+    from vlp.model.config import REGIMES
+
+    run = _random_run(tmp_path / "run", {"model": {**REGIMES[regime], "history": history}})
+    wcfg = WorldConfig(route_s=4.0, slack_s=0.0)
+    routes = D.make_routes(1, 0, ("boston-seaport",), wcfg)
+    fast, plain = D.RunPlanner(run), D.RunPlanner(run, reuse=False)
+    calls = {}
+    for name, pl in (("fast", fast), ("plain", plain)):
+        calls[name] = {"image_features": 0, "history_bev": 0}
+        for fn in calls[name]:
+            real = getattr(pl.model, fn)
+            setattr(pl.model, fn, lambda *a, _real=real, _fn=fn, _c=calls[name], **k: _c.__setitem__(_fn, _c[_fn] + 1) or _real(*a, **k))
+    a, b = _plans(fast, routes, wcfg), _plans(plain, routes, wcfg)
+    steps = len(a)
+    assert steps == len(b) >= 6
+    for pa, pb in zip(a, b):
+        np.testing.assert_array_equal(pa, pb)
+    # the plain path runs the cameras of the current frame and of the history frames (one call) at each
+    # step; the fast one only the current frame's once the history frames were current frames (from
+    # step `history` on: before, the history holds the log's frames before t = 0)
+    assert calls["plain"]["image_features"] == 2 * steps
+    assert calls["fast"]["image_features"] == steps + history
+    assert calls["plain"]["history_bev"] == steps
+    assert calls["fast"]["history_bev"] == (history if regime == "camera-only" else steps)
+    # not vacuous: the plans read the history frames' pixels (features of another frame would change them)
+    import torch
+
+    batch = fast._frames[0].batch()
+    with torch.inference_mode():
+        other = dict(batch, hist_images=batch["hist_images"].flip(-1))
+        assert not torch.equal(plain.model(batch)["traj"], plain.model(other)["traj"])
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_blind_twin_plans_the_same_without_rendering_the_cameras(tmp_path):
+    """A model that reads no pixel gets blank images (no cameras rendered) and plans what it plans with them."""
+    run = _random_run(tmp_path / "run", {"model": {"blind": True}})
+    wcfg = WorldConfig(route_s=3.0, slack_s=0.0)
+    routes = D.make_routes(1, 1, ("singapore-onenorth",), wcfg)
+    blank = D.RunPlanner(run)
+    assert not blank.needs_images
+    seen = D.RunPlanner(run)
+    seen.needs_images = True  # the cameras rendered, as open loop's images
+    a, b = _plans(blank, routes, wcfg), _plans(seen, routes, wcfg)
+    assert len(a) == len(b) >= 4
+    for pa, pb in zip(a, b):
+        np.testing.assert_array_equal(pa, pb)
+    row = D.drive(blank, routes, wcfg, (160, 90), progress=False)["routes"][0]
+    assert row["render_s"] == 0.0
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_a_run_trained_with_the_depth_loss_drives(tmp_path):
+    """The depth loss's target (from a lidar sweep the closed loop does not have) is no model input: a
+    run trained with it (the small preset's `train.w_depth`) drives."""
+    run = _random_run(tmp_path / "run", {"train": {"w_depth": 1.0}})
+    wcfg = WorldConfig(route_s=2.0, slack_s=0.0)
+    res = D.drive(D.RunPlanner(run), D.make_routes(1, 0, ("boston-seaport",), wcfg), wcfg, (160, 90), progress=False)
+    assert res["summary"]["steps"] >= 3 and res["summary"]["cpu_ms_per_step"]["model"] > 0

@@ -259,9 +259,9 @@ def test_history_bevs_have_no_gradient_keep_batchnorm_stats_and_are_aligned_by_t
     seen = []
     real = model.encode
 
-    def spy(images, intrinsics, cam2ego, can_bus=None):
+    def spy(images, intrinsics, cam2ego, can_bus=None, **kw):
         seen.append((torch.is_grad_enabled(), model.training, cam2ego.clone()))
-        return real(images, intrinsics, cam2ego, can_bus)
+        return real(images, intrinsics, cam2ego, can_bus, **kw)
 
     monkeypatch.setattr(model, "encode", spy)
     bn = model.bev_encoder[0][1]

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (drive.json, drive.routes.parquet)")
     p.add_argument("--gif", type=int, default=None, metavar="ROUTE", help="also write a GIF of this route")
     p.add_argument("--device", default="cpu", help="torch device of the run's model (default cpu)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads of the run's model (default 1: a batch of one frame gains little from a "
+                        "second thread, and on a busy machine two threads wait on each other; see docs/benchmarks.md)")
     p.add_argument("--worst", type=int, default=5, help="worst routes listed (default 5)")
 
 
@@ -104,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
         cities = want
     wcfg = WorldConfig(route_s=args.seconds, slack_s=args.slack_seconds, reactive=not args.non_reactive)
     if args.run:
+        import torch
+
+        torch.set_num_threads(args.threads)
         planner = D.RunPlanner(args.run, args.device, checkpoint=args.checkpoint)
     elif args.baseline == "expert":
         planner = D.ExpertPlanner()
@@ -170,7 +176,9 @@ def _table(name: str, wcfg, s: dict) -> str:
              "infractions (count, per km): " + ", ".join(f"{k} {v} ({s['infractions_per_km'][k]:.2f})"
                                                          for k, v in inf.items() if v) or "none",
              f"collisions not at fault (ego at rest / hit from behind; no penalty): {s['collision_not_at_fault']}",
-             "ms per planning step: " + ", ".join(f"{k} {v:.1f}" for k, v in s["ms_per_step"].items())]
+             "ms per planning step (wall): " + ", ".join(f"{k} {v:.1f}" for k, v in s["ms_per_step"].items())
+             + f" (of the model: inputs {s['inputs_ms_per_step']:.1f}); CPU: "
+             + ", ".join(f"{k} {s['cpu_ms_per_step'][k]:.1f}" for k in s["ms_per_step"])]
     return "\n".join(lines)
 
 

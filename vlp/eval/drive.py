@@ -24,7 +24,7 @@ from __future__ import annotations
 import io
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -43,7 +43,8 @@ from vlp.core.log import get_logger, progress as progress_bar
 from vlp.eval.baselines import EgoMLPConfig, const_velocity, ego_mlp_features, ego_mlp_full_features, train_ego_mlp
 from vlp.eval.metrics import table_column
 from vlp.model.config import Config, regime_of
-from vlp.model.data import CAMERAS, DrivingDataset, collate, load_table, resolve_samples, sample_item, to_device
+from vlp.model.data import (CAMERAS, DrivingDataset, collate, history_indices, load_table, resolve_samples,
+                            sample_item, to_device)
 from vlp.model.image_cache import decode_resized
 from vlp.train.infer import load_model
 
@@ -102,6 +103,13 @@ def make_routes(n_per_city: int, seed: int, cities=CITIES, wcfg: WorldConfig = W
 # --------------------------------------------------------------------------- the model's inputs
 
 
+def reads_pixels(mc) -> bool:
+    """Whether a model's output depends on the camera pixels: not for the blind twins (`model.blind`
+    removes the camera branch, `model.images=false` zeroes the images), which the closed loop then
+    gives blank images of the same shape instead of rendering the cameras."""
+    return bool(mc.images) and not mc.blind
+
+
 class SampleBuilder:
     """The open-loop sample of each keyframe of one route, from the world's records (module docstring)."""
 
@@ -115,6 +123,11 @@ class SampleBuilder:
         self.s2e_q = np.array([calib[ch]["rotation"] for ch in CAMERAS], np.float64)
         self.s2e_t = np.array([calib[ch]["translation"] for ch in CAMERAS], np.float64)
         self.wh = np.array([world.image_size] * len(CAMERAS), np.float64)
+        mc = cfg.model
+        # a model that reads no pixel (reads_pixels) gets blank images where open loop would decode the files
+        self.blank = None if reads_pixels(mc) else np.zeros((len(CAMERAS), 3, mc.image_h, mc.image_w), np.uint8)
+        # the model's inputs only: no depth target (a training loss's; the closed loop has no lidar sweep)
+        self.ds_cfg = replace(cfg, train=replace(cfg.train, w_depth=0.0))
         self.frames: list = []  # Keyframe
         self.items: list = []   # SampleIndex
 
@@ -142,7 +155,7 @@ class SampleBuilder:
         cam_t = np.array([kf.camera_poses[ch]["translation"] for ch in self.channels], np.float64)
         cam2ego = cam2ego_transforms(self.s2e_q, self.s2e_t, cam_q, cam_t, np.broadcast_to(R[-1], (6, 3, 3)),
                                      np.broadcast_to(t[-1], (6, 3)))
-        pixels = self._pixels(kf) if self.with_images and kf.images else None
+        pixels = self._pixels(kf) if self.with_images and kf.images else self.blank
         mc = self.cfg.model
         status = ego.ego_status[-1].astype(np.float32)
         if regime_of(mc) == "camera-only":  # as DrivingDataset: no ego pose reaches the model
@@ -170,9 +183,14 @@ class SampleBuilder:
     def batch(self) -> dict:
         """The collated batch of the latest sample (its history from the earlier ones)."""
         keep = self.items[-(self.cfg.model.history + 1):]
-        ds = DrivingDataset(self.cfg, "", use_alp=False, use_slp=False, items=keep, verbose=False)
+        ds = DrivingDataset(self.ds_cfg, "", use_alp=False, use_slp=False, items=keep, verbose=False)
         ds.cache_enabled = False
         return collate([ds[len(ds) - 1]])
+
+    def history_tokens(self) -> list:
+        """The tokens of the latest sample's K history frames, most recent first, as `batch()` picks them."""
+        keep = self.items[-(self.cfg.model.history + 1):]
+        return [keep[j].token for j in history_indices(keep, self.cfg.model.history)[-1]]
 
 
 # --------------------------------------------------------------------------- planners
@@ -234,16 +252,26 @@ class EgoMLPPlanner(Planner):
 
 
 class RunPlanner(Planner):
-    """A trained run's driving model (vlp.train.infer.load_model), the route command's trajectory."""
+    """A trained run's driving model (vlp.train.infer.load_model), the route command's trajectory.
+
+    `reuse` (default on): a history frame that was the current frame of an earlier planning step of the
+    route is not run through the cameras again. Its `image_features` (backbone + depth net: they depend
+    on the pixels alone) are kept from that step; with `align_history` off (camera-only) its whole BEV is,
+    since the history frame then enters in its own ego frame with its own inputs. In eval mode the kept
+    tensors are the ones recomputing gives, so the plan is the same bit for bit (tests/test_drive.py).
+    A model that reads no pixel (`reads_pixels`: the blind twins) gets blank images, no cameras rendered."""
     needs_images = True
 
-    def __init__(self, run_dir, device: str = "cpu", checkpoint=None):
+    def __init__(self, run_dir, device: str = "cpu", checkpoint=None, reuse: bool = True):
         from vlp.model import precision as P
 
         self.model, self.cfg = load_model(run_dir, device, checkpoint=checkpoint)
         self.device = device
         self.prec = P.resolve(self.cfg.train.precision, device)
         self.name = f"run:{run_dir}"
+        self.needs_images = reads_pixels(self.cfg.model)
+        self.reuse = reuse
+        self._frames = (None, {})  # (the route's SampleBuilder, {token: (frame_feats, frame_bev)})
 
     def plan(self, world, builder):
         import torch
@@ -253,8 +281,37 @@ class RunPlanner(Planner):
 
         batch = to_device(builder.batch(), self.device)
         with torch.inference_mode(), P.autocast(self.prec, self.device):
-            out = self.model(batch)
+            if self.reuse:
+                self._reuse(builder, batch)
+            out = self.model(batch, keep_frame=self.reuse)
+            if self.reuse:
+                self._keep(builder, batch, out)
         return select_command(out["traj"], batch["command"]).float().cpu().numpy()[0]
+
+    def _reuse(self, builder, batch: dict) -> None:
+        """Put the kept parts of the history frames into `batch` (all K kept, else none)."""
+        import torch
+
+        from vlp.model.model import stack_history
+
+        owner, kept = self._frames
+        if owner is not builder:  # a new route: its tokens start again at t = 0
+            self._frames = (builder, {})
+            return
+        toks = builder.history_tokens()
+        if not toks or not all(t in kept for t in toks):
+            return
+        if not self.cfg.model.align_history:
+            batch["hist_bev"] = stack_history(torch.cat([kept[t][1] for t in toks]), 1, len(toks))  # (1, K*C, H, W)
+        elif kept[toks[0]][0] is not None:
+            batch["hist_feats"] = torch.cat([kept[t][0] for t in toks])  # (K*N, D + C_img, fH, fW)
+
+    def _keep(self, builder, batch: dict, out: dict) -> None:
+        _, kept = self._frames
+        kept[batch["sample_token"][0]] = (out["frame_feats"], out["frame_bev"])
+        live = {it.token for it in builder.items[-self.cfg.model.history:]} if self.cfg.model.history else set()
+        for t in [t for t in kept if t not in live]:  # only the frames a later step's history can name
+            del kept[t]
 
 
 def _default_cfg():
@@ -274,27 +331,32 @@ def drive_route(planner: Planner, route: Route, wcfg: WorldConfig, image_size: t
     images = planner.needs_images
     builder = SampleBuilder(cfg, world, images)
     times = {"render": 0.0, "model": 0.0, "sim": 0.0, "inputs": 0.0}
+    cpu = {"render": 0.0, "model": 0.0, "sim": 0.0, "inputs": 0.0}  # time.process_time (all threads); model includes inputs
     frames = []
     hist_img = images and cfg.model.history > 0
     for j in range(PREROLL, 0, -1):  # the past: the log's ego (images only where the history reads them)
         builder.add(world.sensors(-PLAN_DT * j, images=hist_img and j <= cfg.model.history))
     steps = 0
     while not world.done:
-        r0 = world.timings["render"]
+        r0, c0 = world.timings["render"], time.process_time()
         kf = world.sensors(images=images or gif)
         times["render"] += world.timings["render"] - r0
+        c1 = time.process_time()
         t0 = time.perf_counter()
         builder.add(kf)
-        t1 = time.perf_counter()
+        t1, c2 = time.perf_counter(), time.process_time()
         plan = np.asarray(planner.plan(world, builder), np.float64).reshape(-1, 2)
-        t2 = time.perf_counter()
+        t2, c3 = time.perf_counter(), time.process_time()
         if not np.isfinite(plan).all():
             raise VLPError(f"drive: planner {planner.name} returned a non-finite plan on route {route.index}")
         s0 = world.timings["sim"]
         world.step(plan)
         times["sim"] += world.timings["sim"] - s0
+        c4 = time.process_time()
         times["inputs"] += t1 - t0
         times["model"] += t2 - t1
+        for k, a, b in (("render", c0, c1), ("inputs", c1, c2), ("model", c1, c3), ("sim", c3, c4)):
+            cpu[k] += b - a
         steps += 1
         if gif:
             frames.append(_gif_frame(world, kf, plan))
@@ -313,6 +375,7 @@ def drive_route(planner: Planner, route: Route, wcfg: WorldConfig, image_size: t
         "steps": steps, **{k: counts[k] for k in INFRACTIONS}, "collision_not_at_fault": not_at_fault,
         "offroad_m": round(world.offroad_m, 2), "events": [e.as_dict() for e in world.events],
         "render_s": times["render"], "model_s": times["model"] + times["inputs"], "sim_s": times["sim"],
+        "inputs_s": times["inputs"], **{f"{k}_cpu_s": v for k, v in cpu.items()},
     }
     if gif:
         row["_frames"] = frames
@@ -341,6 +404,11 @@ def summarise(rows: list[dict], wall_s: float = 0.0) -> dict:
         "infractions": inf, "infractions_per_km": {k: (v / km if km > 0 else float("nan")) for k, v in inf.items()},
         "collision_not_at_fault": int(sum(r["collision_not_at_fault"] for r in rows)), "km_driven": km,
         "ms_per_step": {k: 1000.0 * sum(r[f"{k}_s"] for r in rows) / steps for k in ("render", "model", "sim")},
+        # the model's share of it spent on its inputs (the sample, the JPEG round trip; the rest: the batch
+        # and the forward), and the process CPU time (all threads) of each part
+        "inputs_ms_per_step": 1000.0 * sum(r.get("inputs_s", 0.0) for r in rows) / steps,
+        "cpu_ms_per_step": {k: 1000.0 * sum(r.get(f"{k}_cpu_s", 0.0) for r in rows) / steps
+                            for k in ("render", "model", "sim", "inputs")},
         "steps": steps, "wall_s": wall_s,
     }
 

@@ -162,11 +162,12 @@ class LiftSplat(nn.Module):
         out = torch.bmm(S, f)  # (B, G, C)
         return out.view(B, g.bev_h, g.bev_w, C).permute(0, 3, 1, 2)  # (B, C, H, W), channels-last memory
 
-    def forward(self, img_feats, intrinsics, cam2ego, image_hw):
-        """-> BEV (B, C_img, H, W) and the depth logits (B, N, D, fH, fW) (for a depth loss)."""
+    def forward(self, out, intrinsics, cam2ego, image_hw):
+        """The depth net's output `out` (B*N, D + C_img, fH, fW) (`DrivingModel.image_features`) -> BEV
+        (B, C_img, H, W) and the depth logits (B, N, D, fH, fW) (for a depth loss)."""
         B, N = intrinsics.shape[:2]
-        fH, fW = img_feats.shape[-2:]
-        out = self.depth_net(img_feats).view(B, N, self.D + self.C, fH, fW)
+        fH, fW = out.shape[-2:]
+        out = out.view(B, N, self.D + self.C, fH, fW)
         depth_logits = out[:, :, : self.D]  # (B, N, D, fH, fW)
         depth_prob = depth_logits.float().softmax(2)  # (B, N, D, fH, fW)
         feats = out[:, :, self.D :]  # (B, N, C_img, fH, fW)
@@ -390,19 +391,31 @@ class DrivingModel(nn.Module):
         self.memory_format = torch.channels_last
         return self.to(memory_format=torch.channels_last)
 
-    def encode(self, images, intrinsics, cam2ego, can_bus=None):
-        """One keyframe per batch entry -> BEV (B, C, H, W) and depth logits (B, N, D, fH, fW)."""
+    def image_features(self, images):
+        """The cameras' part of a keyframe that depends on its pixels alone (no calibration, no pose): the
+        backbone and the depth net, (B, N, 3, H, W) uint8 -> (B*N, D + C_img, fH, fW); None for the blind
+        twin (no camera branch). In eval mode a frame's features are the same tensor whether it is the
+        current frame or a history frame, so the closed loop reuses them (vlp/eval/drive.py)."""
+        if self.cfg.blind:
+            return None
+        B, N, _, H, W = images.shape
+        x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
+        if not self.cfg.images:  # the blind twin (model.images=false): the mean image, nothing of the scene
+            x = torch.zeros_like(x)
+        x = x.contiguous(memory_format=self.memory_format)
+        return self.lift.depth_net(self.backbone(x))  # (B*N, D + C_img, fH, fW)
+
+    def encode(self, images, intrinsics, cam2ego, can_bus=None, feats=None):
+        """One keyframe per batch entry -> BEV (B, C, H, W) and depth logits (B, N, D, fH, fW).
+        `feats`: the frame's `image_features(images)` when the caller has them (then the backbone is skipped)."""
         B, N, _, H, W = images.shape
         if self.cfg.blind:  # the blind twin (model.blind): no camera branch, the lifted BEV is zeros
             g = self.grid
             bev = torch.zeros(B, self.cfg.image_channels, g.bev_h, g.bev_w, device=images.device)
             depth_logits = None
         else:
-            x = (images.reshape(B * N, 3, H, W).float() - self.mean) / self.std  # (B*N, 3, H, W)
-            if not self.cfg.images:  # the blind twin (model.images=false): the mean image, nothing of the scene
-                x = torch.zeros_like(x)
-            x = x.contiguous(memory_format=self.memory_format)
-            feats = self.backbone(x)  # (B*N, C_b, fH, fW)
+            if feats is None:
+                feats = self.image_features(images)
             bev, depth_logits = self.lift(feats, intrinsics, cam2ego, (H, W))  # (B, C_img, bev_h, bev_w)
         if self.cfg.bev_pos:
             g = self.grid
@@ -416,7 +429,8 @@ class DrivingModel(nn.Module):
         """The K previous keyframes' BEVs (B, K*C, H, W), without gradients and with BatchNorm in eval
         mode (VAD's obtain_history_bev). camera+ego (`align_history`): each history frame's cameras are
         moved into the current ego frame with the ego poses (`hist_T`), so its BEV is splatted aligned;
-        camera-only: in its own ego frame, and no pose reaches the model."""
+        camera-only: in its own ego frame, and no pose reaches the model. `batch["hist_feats"]`
+        (B*K*N, D + C_img, fH, fW), when present: the history frames' `image_features`, computed before."""
         imgs = batch["hist_images"]  # (B, K, N, 3, H, W)
         B, K = imgs.shape[:2]
         cam2ego = batch["hist_cam2ego"]  # (B, K, N, 4, 4), each in its own ego frame
@@ -424,23 +438,42 @@ class DrivingModel(nn.Module):
             cam2ego = batch["hist_T"][:, :, None].float() @ cam2ego.float()  # -> the current ego frame
         can = batch["hist_can_bus"].flatten(0, 1) if self.can_mlp is not None else None
         was = self.training
-        self.eval()
+        if was:
+            self.eval()
         try:
             with torch.no_grad():
-                h, _ = self.encode(imgs.flatten(0, 1), batch["hist_intrinsics"].flatten(0, 1), cam2ego.flatten(0, 1), can)
+                h, _ = self.encode(imgs.flatten(0, 1), batch["hist_intrinsics"].flatten(0, 1), cam2ego.flatten(0, 1), can,
+                                   feats=batch.get("hist_feats"))
         finally:
-            self.train(was)
-        return h.reshape(B, K * h.shape[1], *h.shape[2:])  # (B, K*C, H, W)
+            if was:
+                self.train(was)
+        return stack_history(h, B, K)  # (B, K*C, H, W)
 
-    def forward(self, batch: dict) -> dict:
-        bev, depth_logits = self.encode(batch["images"], batch["intrinsics"], batch["cam2ego"], batch.get("can_bus"))
+    def forward(self, batch: dict, keep_frame: bool = False) -> dict:
+        """The outputs of the module docstring. `batch["hist_bev"]` (B, K*C, H, W), when present, is the
+        history BEVs (`history_bev`'s, e.g. `stack_history` of the earlier frames' `frame_bev`: equal to
+        recomputing them in eval mode where the history is not re-aligned, `align_history` off). With
+        `keep_frame` the output also holds this frame's reusable parts: `frame_feats` (its
+        `image_features`, None when blind) and `frame_bev` (its BEV before the temporal fusion)."""
+        feats = self.image_features(batch["images"]) if keep_frame else None
+        bev, depth_logits = self.encode(batch["images"], batch["intrinsics"], batch["cam2ego"], batch.get("can_bus"),
+                                        feats=feats)
+        frame_bev = bev
         if self.temporal is not None:
-            hist = self.history_bev(batch).to(bev.dtype)
-            bev = bev + self.temporal(torch.cat([bev, hist], 1))  # (B, C, bev_h, bev_w)
+            hist = batch["hist_bev"] if "hist_bev" in batch else self.history_bev(batch)
+            bev = bev + self.temporal(torch.cat([bev, hist.to(bev.dtype)], 1))  # (B, C, bev_h, bev_w)
         occ_logits = self.occ_head(bev)  # (B, K, bev_h, bev_w)
         ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"), batch.get("ego_hist"),
                                       batch.get("ego_hist_mask"), batch.get("can_bus"))  # (B, C), (B, 3, 6, 2)
-        return {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits, "depth_logits": depth_logits}
+        out = {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits, "depth_logits": depth_logits}
+        if keep_frame:
+            out["frame_feats"], out["frame_bev"] = feats, frame_bev
+        return out
+
+
+def stack_history(h, B: int, K: int):
+    """History BEVs (B*K, C, H, W), batch-major -> (B, K*C, H, W), the temporal fusion's input layout."""
+    return h.reshape(B, K * h.shape[1], *h.shape[2:])
 
 
 def select_command(traj, command):
