@@ -1,16 +1,22 @@
 """Benchmark of closed-loop driving (`cli.py drive`, vlp/eval/drive.py) in one run.
 
-    python bench/bench_drive.py [--routes-per-city 25] [--seconds 20] [--camera-routes 50] [--run RUN]
+    python bench/bench_drive.py [--routes-per-city 25] [--seconds 20] [--camera-routes 50]
+        [--run LABEL=RUN ... --work WORK] [--threads 1[,2]] [--plain-too]
 
 Draws 2 x `--routes-per-city` routes (50 by default) of `--seconds` and drives them with the
-rule-based expert (privileged), const-vel, ego-mlp and ego-mlp-full (trained on a small synthetic
-dataset's train split), then the camera planner (`--run`, else a `tiny` run trained here for a
-few steps on that dataset: its score means nothing, its timing is the figure) on the first
-`--camera-routes` routes. Prints each planner's driving score, route completion, success rate and
-infractions, the camera planner's time per planning step split into render / model (inputs +
-forward) / sim, the wall time extrapolated to all routes, and the determinism check (the expert
-and const-vel on 4 routes twice: the same driving scores to the last digit). The dataset images
-are 400x225 (synth's default), so the render time is the dataset's.
+rule-based expert (privileged), const-vel, ego-mlp and ego-mlp-full (trained on `--work`'s train
+split, else on a small synthetic dataset's), then each camera planner (`--run LABEL=RUN`,
+repeatable: e.g. camera+ego, camera-only and blind twin runs of one dataset; else a `tiny` run
+trained here for a few steps on that dataset: its score means nothing, its timing is the figure)
+on the same `--camera-routes` routes (spread over both cities), one row each. Prints each
+planner's driving score, route completion, success rate and infractions; for each camera row its
+time per planning step split into render / inputs (sample + JPEG round trip) / model (batch +
+forward) / sim, wall and process CPU time, and the time extrapolated to all routes; then the
+determinism check (the expert and const-vel on 4 routes twice: the same driving scores to the last
+digit). `--threads 1,2` drives each camera run once per torch thread count; `--plain-too` also
+without the planner's reuse of history frames (RunPlanner(reuse=False): every frame through the
+cameras each step), for the side-by-side. The dataset images are 400x225 (synth's default), so the
+render time is the dataset's.
 """
 from __future__ import annotations
 
@@ -61,8 +67,12 @@ def main() -> None:
     ap.add_argument("--routes-per-city", type=int, default=25)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--camera-routes", type=int, default=None, help="routes the camera planner drives (default all)")
-    ap.add_argument("--run", default=None, help="a trained camera run (default: train a tiny one here)")
-    ap.add_argument("--work", default=None, help="WORK of --run's dataset (for the ego MLPs)")
+    ap.add_argument("--run", action="append", default=[], metavar="LABEL=RUN",
+                    help="a trained camera run and its row's label (repeatable; a bare RUN is labelled 'camera'; "
+                         "default: train a tiny one here)")
+    ap.add_argument("--work", default=None, help="WORK of the runs' dataset (for the ego MLPs)")
+    ap.add_argument("--threads", default="1", help="torch threads of the camera planners, a comma list (default 1)")
+    ap.add_argument("--plain-too", action="store_true", help="also drive each camera run without history reuse")
     ap.add_argument("--train-steps", type=int, default=20, help="steps of the tiny run (default 20)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--non-reactive", action="store_true")
@@ -73,17 +83,20 @@ def main() -> None:
     from data.synth_world import WorldConfig
     from vlp.eval import drive as D
 
-    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    runs = [(r.split("=", 1) if "=" in r else ("camera", r)) for r in a.run]
+    threads = [int(t) for t in a.threads.split(",")]
+    torch.set_num_threads(threads[0])
     print(f"CPU: {cpu_name()}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start "
           f"(the machine is shared with other jobs: timings are upper bounds)")
     tmp = tempfile.TemporaryDirectory(prefix="bench_drive_")
     t0 = time.perf_counter()
-    if a.run:
+    if runs:
         if not a.work:
             raise SystemExit("--run needs --work")
-        run, work = Path(a.run), Path(a.work)
+        work = Path(a.work)
     else:
         _, work, run = tiny_run(Path(tmp.name), a.train_steps)
+        runs = [("camera (tiny)", run)]
         print(f"tiny run: 8 scenes at 400x225, {a.train_steps} steps, {time.perf_counter() - t0:.0f} s")
     wcfg = WorldConfig(route_s=a.seconds, reactive=not a.non_reactive)
     t1 = time.perf_counter()
@@ -103,18 +116,31 @@ def main() -> None:
         print(line(name, res["summary"]), flush=True)
     n_cam = len(routes) if a.camera_routes is None else min(a.camera_routes, len(routes))
     cam_routes = routes[::max(1, len(routes) // n_cam)][:n_cam]  # both cities
-    pl = D.RunPlanner(run)
-    res = D.drive(pl, cam_routes, wcfg, (400, 225), progress=True)
-    s = res["summary"]
-    print(line("camera (tiny)", s))
-    ms = s["ms_per_step"]
-    per_step = sum(ms.values()) / 1000.0
     full_steps = len(routes) * (a.seconds / 0.5)
-    print(f"\ncamera planner, per planning step (ms): render {ms['render']:.0f} (6 cameras at 400x225), "
-          f"model {ms['model']:.0f} (inputs + forward), sim {ms['sim']:.0f}; {s['steps']} steps in {s['wall_s']:.0f} s")
-    print(f"extrapolated to {len(routes)} routes x {a.seconds:g} s ({full_steps:.0f} steps, every route driven to its "
-          f"end): {full_steps * per_step / 60:.1f} min (goal <= 15 min on 2 cores)"
-          + ("" if n_cam == len(routes) else f"; measured on {n_cam} routes"))
+    split = []
+    print(f"\n{'camera planner':<34}{'routes':>7}{'DS':>9}{'RC %':>12}{'success %':>10}{'wall s':>9}  infractions")
+    for label, run in runs:
+        for th in threads:
+            for reuse in ((True, False) if a.plain_too else (True,)):
+                torch.set_num_threads(th)
+                name = label + (f", {th} threads" if len(threads) > 1 else "") + ("" if reuse else ", plain")
+                res = D.drive(D.RunPlanner(run, reuse=reuse), cam_routes, wcfg, (400, 225), progress=False)
+                print(line(name.ljust(34), res["summary"]), flush=True)
+                split.append((name, res["summary"]))
+    torch.set_num_threads(threads[0])
+    print(f"\ncamera planners, ms per planning step on {n_cam} routes (6 cameras at 400x225), wall / process CPU "
+          f"(all threads); render 0 = a blind twin (no pixel read, no camera rendered)")
+    print(f"{'camera planner':<34}{'steps':>6}{'render':>13}{'inputs':>13}{'model':>13}{'sim':>13}{'total':>13}"
+          f"{f'{len(routes)} routes, min':>17}")
+    for name, s in split:
+        ms, cpu = s["ms_per_step"], s["cpu_ms_per_step"]
+        inp, cinp = s["inputs_ms_per_step"], cpu["inputs"]
+        parts = [(ms["render"], cpu["render"]), (inp, cinp), (ms["model"] - inp, cpu["model"] - cinp), (ms["sim"], cpu["sim"])]
+        tot = (sum(ms.values()), sum(cpu[k] for k in ("render", "model", "sim")))
+        cells = "".join(f"{w:>7.0f} /{c:>4.0f}" for w, c in parts + [tot])
+        print(f"{name[:34]:<34}{s['steps']:>6}{cells}{full_steps * tot[0] / 60000:>10.1f} /{full_steps * tot[1] / 60000:>5.1f}")
+    print(f"(the last column: {len(routes)} routes x {a.seconds:g} s = {full_steps:.0f} steps, every route driven to "
+          f"its end, at the wall / CPU time per step measured here; goal <= 15 min on 2 cores)")
     # determinism
     few = routes[:2] + routes[-2:]
     same = True

@@ -13,7 +13,11 @@ cameras from the ego's actual pose; `SampleBuilder` turns them into the samples-
 route's command, `cam2ego_transforms` for the cameras) and `vlp.model.data.sample_item` /
 `DrivingDataset.__getitem__` / `collate` into the model's batch (JPEG-encoded at the dataset's
 quality and decoded with the training decoder). The plan (the command's 6 waypoints) is tracked
-for 0.5 s, then the next keyframe.
+for 0.5 s, then the next keyframe. A trained run's planner (`RunPlanner`) does not run a history
+frame through the cameras again when an earlier step did (its image features, or in camera-only its
+BEV, are kept: the same tensors, so the same plan), and a blind twin gets blank images instead of
+rendered ones (it reads no pixel). Each step's time is split into render / inputs / model / sim,
+wall and process CPU (`summarise`).
 
 Scores (docs/metrics.md "Closed loop"): per route, driving score = 100 x route completion x the
 product of the penalty factors of its infractions (PENALTY); overall, the mean driving score,
