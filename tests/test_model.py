@@ -278,3 +278,28 @@ def test_history_bevs_have_no_gradient_keep_batchnorm_stats_and_are_aligned_by_t
     out = model(b)
     out["traj"].sum().backward()
     assert model.temporal[0].weight.grad is not None and model.temporal[0].weight.grad.abs().sum() > 0
+
+
+def test_history_parts_computed_before_give_the_same_outputs_in_eval_mode():
+    """A history frame's `image_features` (and, not re-aligned, its BEV: `frame_bev` of the step where it
+    was the current frame) passed in give the outputs recomputing gives, bit for bit, in eval mode."""
+    from vlp.model.model import stack_history
+
+    for align in (True, False):
+        cfg = C.build("tiny", {"model": {"history": 1, "align_history": align}})
+        torch.manual_seed(0)
+        model = DrivingModel(cfg.model).eval()
+        b = tiny_batch(cfg, B=1)
+        # the history frame as a current frame of its own (its own pose, cameras and CAN bus)
+        prev = dict(b, images=b["hist_images"][:, 0], intrinsics=b["hist_intrinsics"][:, 0],
+                    cam2ego=b["hist_cam2ego"][:, 0], can_bus=b["hist_can_bus"][:, 0])
+        with torch.inference_mode():
+            was = model(prev, keep_frame=True)
+            ref = model(b)
+            got = model(dict(b, hist_feats=was["frame_feats"]))
+            assert torch.equal(got["traj"], ref["traj"]) and torch.equal(got["bev"], ref["bev"])
+            if not align:
+                got = model(dict(b, hist_bev=stack_history(was["frame_bev"], 1, 1)))
+                assert torch.equal(got["traj"], ref["traj"]) and torch.equal(got["bev"], ref["bev"])
+            else:  # aligned by the poses, the frame's own BEV is not its history BEV
+                assert not torch.equal(model(dict(b, hist_bev=was["frame_bev"]))["bev"], ref["bev"])

@@ -9,7 +9,8 @@
   can_bus    (B, 9) float (only read when `use_can_bus`; added to every BEV cell, as VAD/UniAD)
   ego_hist   (B, 4, 2) + ego_hist_mask (B, 4) (only read when `use_ego_hist`)
   hist_images (B, K, N, 3, H, W), hist_intrinsics, hist_cam2ego (each in its own ego frame), hist_T
-             (B, K, 4, 4: history ego frame -> current), hist_can_bus (only when `history` = K > 0)
+             (B, K, 4, 4: history ego frame -> current), hist_can_bus (only when `history` = K > 0);
+  optional: hist_feats or hist_bev, the history frames' parts computed before (`forward`'s doc)
 and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "occ_logits": (B, K, H, W),
 "depth_logits": (B, N, D, fH, fW) or None with `blind`}`. In the camera-only regime (`vlp.model.config.regime_of`) the model reads
 nothing derived from the ego poses: no status, no CAN bus, and history frames in their own frames.
