@@ -372,11 +372,19 @@ def _random_run(path: Path, overrides: dict) -> Path:
     return path
 
 
-def _plans(planner, routes, wcfg) -> list:
-    """The plans `planner` makes driving `routes` (every planning step's waypoints)."""
+def _plans(planner, routes, wcfg, builders: list | None = None) -> list:
+    """The plans `planner` makes driving `routes` (every planning step's waypoints); `builders` gets the
+    SampleBuilder of each step."""
     got = []
     plan = planner.plan
-    planner.plan = lambda world, builder: got.append(plan(world, builder)) or got[-1]
+
+    def spy(world, builder):
+        if builders is not None:
+            builders.append(builder)
+        got.append(plan(world, builder))
+        return got[-1]
+
+    planner.plan = spy
     D.drive(planner, routes, wcfg, (160, 90), progress=False)
     return got
 
@@ -399,7 +407,8 @@ def test_reused_history_frames_give_the_plain_paths_plans_bit_for_bit(tmp_path, 
         for fn in calls[name]:
             real = getattr(pl.model, fn)
             setattr(pl.model, fn, lambda *a, _real=real, _fn=fn, _c=calls[name], **k: _c.__setitem__(_fn, _c[_fn] + 1) or _real(*a, **k))
-    a, b = _plans(fast, routes, wcfg), _plans(plain, routes, wcfg)
+    builders = []
+    a, b = _plans(fast, routes, wcfg, builders), _plans(plain, routes, wcfg)
     steps = len(a)
     assert steps == len(b) >= 6
     for pa, pb in zip(a, b):
@@ -414,7 +423,7 @@ def test_reused_history_frames_give_the_plain_paths_plans_bit_for_bit(tmp_path, 
     # not vacuous: the plans read the history frames' pixels (features of another frame would change them)
     import torch
 
-    batch = fast._frames[0].batch()
+    batch = builders[-1].batch()
     with torch.inference_mode():
         other = dict(batch, hist_images=batch["hist_images"].flip(-1))
         assert not torch.equal(plain.model(batch)["traj"], plain.model(other)["traj"])
