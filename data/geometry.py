@@ -7,6 +7,8 @@ pose is the heading of its rotated x axis in the xy plane (devkit `quaternion_ya
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -128,3 +130,21 @@ def global_to_ego_xy(points_xy: np.ndarray, ego_yaw_cos_sin: tuple[np.ndarray, n
     dx = points_xy[..., 0] - ego_xy[..., 0]
     dy = points_xy[..., 1] - ego_xy[..., 1]
     return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+
+
+def obb_overlap(c1, h1, yaw1, c2, h2, yaw2) -> np.ndarray:
+    """Separating-axis test in the xy plane of one box (centre (2,), half sizes (2,) (l/2, w/2), yaw) against many
+    (centres (n, 2), half sizes (n, 2), yaws (n,)) -> (n,) bool."""
+    d = c2 - c1[None]
+    u1 = np.array([[math.cos(yaw1), math.sin(yaw1)], [-math.sin(yaw1), math.cos(yaw1)]])  # (2 axes, 2)
+    u2 = np.stack([np.stack([np.cos(yaw2), np.sin(yaw2)], -1), np.stack([-np.sin(yaw2), np.cos(yaw2)], -1)], 1)  # (n, 2, 2)
+    sep = np.zeros(len(c2), bool)
+    for a in range(2):  # box 1's axes
+        ax = u1[a]
+        r2 = np.abs(u2[:, 0] @ ax) * h2[:, 0] + np.abs(u2[:, 1] @ ax) * h2[:, 1]
+        sep |= np.abs(d @ ax) > h1[a] + r2
+    for a in range(2):  # the others' axes
+        ax = u2[:, a]  # (n, 2)
+        r1 = np.abs(ax @ u1[0]) * h1[0] + np.abs(ax @ u1[1]) * h1[1]
+        sep |= np.abs((d * ax).sum(1)) > r1 + h2[:, a]
+    return ~sep

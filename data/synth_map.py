@@ -315,9 +315,15 @@ def build_city(location: str) -> CityMap:
         nd["polygon"] = hull
         nd["cycle"] = 2 * (CityMap.GREEN + CityMap.CLEAR)
         nd["offset"] = float(rng.uniform(0, nd["cycle"]))
-        # approach order by angle so the phases go round
+        # approach order by angle so the phases go round (phase = index % 2: opposite arms green together)
         ang = [np.arctan2(*(ends[si][0] - centre)[::-1]) for si, _ in nd["approaches"]]
-        nd["approaches"] = [nd["approaches"][k] for k in np.argsort(ang)]
+        order = [int(k) for k in np.argsort(ang)]
+        if len(order) == 3:  # a T-junction: the through road's two arms share a phase, the stem (index 1) the other
+            a_s = [ang[k] for k in order]
+            opp = [max(abs((a_s[i] - a_s[j] + np.pi) % (2 * np.pi) - np.pi) for j in range(3) if j != i) for i in range(3)]
+            stem = int(np.argmin(opp))
+            order = order[stem - 1:] + order[:stem - 1]
+        nd["approaches"] = [nd["approaches"][k] for k in order]
 
     # ---- lanes, dividers, crossings, walkways, parking ----
     lanes: list[Lane] = []

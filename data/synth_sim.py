@@ -3,12 +3,18 @@ vehicles, pedestrians, cyclists and static objects.
 
 Vehicles (the ego among them) follow lanes along routes through the intersection connectors
 with the Intelligent Driver Model: they keep a time gap to their leader (same lane or the
-next two lanes of their route, or a vehicle already in the intersection that merges into the
-lane they are heading for), slow down for curves (lateral acceleration limit), stop at
-red lights (one approach of an intersection is green at a time) when they can do so
-comfortably, and yield to pedestrians on crossings. Pedestrians walk along sidewalks or
-cross at crossings; static objects (barriers, cones, construction zones, parked cars and
-bicycles) stand still. Everything is vectorised over the scene's objects with numpy.
+next two lanes of their route, a vehicle already in the intersection that merges into the
+lane they are heading for, or one that took the other branch of their lane's fork and is not
+yet clear of it), slow down for curves (lateral acceleration limit), stop at red lights (two
+phases: opposite approaches are green together) when they can do so comfortably, yield to
+pedestrians on crossings, and give way in the intersections by a right-of-way rule with gap
+acceptance (`TrafficSim._give_way`; the conflict zones of every pair of connectors are computed
+once per city, `_CityIndex._conflicts`): the committed (past the stop line, or unable to stop
+before it) go before the others, by when they committed; the others in the order straight,
+kerb-side turn, turn across the traffic (a left turner in Boston waits for the oncoming
+traffic). No two vehicles overlap at the first step (`TrafficSim._spawn_check`). Pedestrians walk
+along sidewalks or cross at crossings; static objects (barriers, cones, construction zones, parked
+cars and bicycles) stand still. Everything is vectorised over the scene's objects with numpy.
 """
 from __future__ import annotations
 
@@ -16,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from data.geometry import obb_overlap
 from data.synth_map import LANE_W, CityMap, polyline_frame
 
 
@@ -89,6 +96,14 @@ TRAFFIC = {
 EGO_TURN_W = {"left": 0.42, "right": 0.42, "straight": 0.16}
 TRAFFIC_TURN_W = {"left": 0.2, "right": 0.2, "straight": 0.6}
 
+# right of way in the intersections (TrafficSim._accel): two connectors conflict where a CONFLICT_BOX_M box
+# (length, width: a large car's) centred on one overlaps one centred on the other (on parallel lanes 3.5 m apart
+# they never do); longer or wider vehicles widen the zone. A vehicle gives way while a vehicle with priority
+# would be in their conflict zone within YIELD_MARGIN_S of when it would be
+CONFLICT_BOX_M = (5.2, 2.3)
+CONFLICT_BOX_LONG_M = (12.5, 3.1)  # for any pair with a vehicle longer or wider than CONFLICT_BOX_M
+YIELD_MARGIN_S = 1.0
+
 
 @dataclass
 class SceneSim:
@@ -151,6 +166,75 @@ class _CityIndex:
             self.lane_s.append(s)
             self.lane_h.append(head)
             self.lane_vlim.append(np.sqrt(2.5 / np.maximum(kappa, 1e-4)))
+        self._conflicts(cm)
+
+    def _conflicts(self, cm: CityMap) -> None:
+        """Right-of-way tables of the intersection connectors (built once per city).
+
+        Per lane (-1 for road lanes): `conn_id` its row in the connector tables, `conn_in` the road lane
+        it leaves, `conn_node` / `conn_appr` that lane's intersection and light approach, `conn_rank`
+        0 straight, 1 the kerb-side turn, 2 the turn across the oncoming traffic. Per ordered pair of
+        connectors (a, b) of one intersection, in two tables (`[0]` for a CONFLICT_BOX_M box, `[1]` for a
+        CONFLICT_BOX_LONG_M one): `zone0[t][a, b]`, `zone1[t][a, b]` the arc lengths along a between which
+        the box centred on a's centre line overlaps one somewhere on b's (inf where never), and
+        `pair_kind[t][a, b]`: 0 none, 1 crossing, 2 merging (the same outgoing lane), 3 diverging (the same
+        incoming lane)."""
+        n = len(cm.lanes)
+        conns = [ln for ln in cm.lanes if ln.kind == "connector"]
+        self.conn_id = np.full(n, -1, int)
+        self.conn_in = np.full(n, -1, int)
+        self.conn_node = np.zeros(n, int)
+        self.conn_appr = np.zeros(n, int)
+        self.conn_rank = np.zeros(n, int)
+        kerb_turn = "right" if cm.cfg.drive_side == "right" else "left"
+        by_node: dict = {}
+        for c, ln in enumerate(conns):
+            src = cm.lanes[ln.incoming[0]]
+            self.conn_id[ln.idx], self.conn_in[ln.idx] = c, src.idx
+            self.conn_node[ln.idx], self.conn_appr[ln.idx] = src.node_end, src.approach
+            self.conn_rank[ln.idx] = 0 if ln.turn == "straight" else (1 if ln.turn == kerb_turn else 2)
+            by_node.setdefault(src.node_end, []).append(c)
+        C = len(conns)
+        inc = np.array([ln.incoming[0] for ln in conns])
+        out = np.array([ln.outgoing[0] for ln in conns])
+        kind = np.where(inc[:, None] == inc[None, :], 3, np.where(out[:, None] == out[None, :], 2, 1)).astype(np.int8)
+        dense = []
+        for c, ln in enumerate(conns):  # every connector's centre line at 0.5 m, with its heading
+            q = np.linspace(0.0, ln.length, max(2, int(np.ceil(ln.length / 0.5)) + 1))
+            ls, pts = self.lane_s[ln.idx], ln.pts
+            dense.append((np.full(len(q), c), q, np.stack([np.interp(q, ls, pts[:, 0]), np.interp(q, ls, pts[:, 1])], 1),
+                          np.interp(q, ls, self.lane_h[ln.idx])))
+        # one table per reference box: cars (CONFLICT_BOX_M) and long vehicles (CONFLICT_BOX_LONG_M)
+        self.zone0, self.zone1, self.pair_kind = [], [], []
+        for box in (CONFLICT_BOX_M, CONFLICT_BOX_LONG_M):
+            half = np.array(box) / 2
+            z0, z1 = np.full((C, C), np.inf), np.full((C, C), -np.inf)
+            for cs in by_node.values():  # all pairs of an intersection's connectors at once
+                cid, q, p, h = (np.concatenate([dense[c][f] for c in cs]) for f in range(4))
+                u = np.stack([np.cos(h), np.sin(h)], 1)
+                ia, ib = np.nonzero((np.linalg.norm(p[:, None] - p[None], axis=2) < 2 * np.hypot(*half))
+                                    & (cid[:, None] != cid[None, :]))
+                hit = _boxes_overlap(p[ib] - p[ia], u[ia], u[ib], half)
+                ia, ib = ia[hit], ib[hit]
+                np.minimum.at(z0, (cid[ia], cid[ib]), q[ia])
+                np.maximum.at(z1, (cid[ia], cid[ib]), q[ia])
+            self.zone0.append(z0)
+            self.zone1.append(z1)
+            self.pair_kind.append(np.where(np.isfinite(z0), kind, 0).astype(np.int8))
+
+
+def _boxes_overlap(d: np.ndarray, cs1: np.ndarray, cs2: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Pairwise separating-axis test of equal boxes (half sizes (2,): along, across): centre offsets d (N, 2)
+    from box 1 to box 2, headings as (cos, sin) cs1, cs2 (N, 2) -> (N,) bool."""
+    c = np.abs(cs1[:, 0] * cs2[:, 0] + cs1[:, 1] * cs2[:, 1])  # |cos| of the relative heading
+    sn = np.abs(cs1[:, 0] * cs2[:, 1] - cs1[:, 1] * cs2[:, 0])
+    r_along = half[0] * (1 + c) + half[1] * sn  # both boxes' extents along either box's own axis
+    r_across = half[1] * (1 + c) + half[0] * sn
+    sep = np.zeros(len(d), bool)
+    for u in (cs1, cs2):
+        sep |= np.abs(d[:, 0] * u[:, 0] + d[:, 1] * u[:, 1]) > r_along
+        sep |= np.abs(-d[:, 0] * u[:, 1] + d[:, 1] * u[:, 0]) > r_across
+    return ~sep
 
 
 _INDEX: dict = {}
@@ -182,6 +266,60 @@ def _dist_to(points: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Min distance of each of points (P,2) to any of ref (R,2)."""
     d = np.linalg.norm(points[:, None, :] - ref[None, :, :], axis=2)  # (P, R)
     return d.min(1)
+
+
+def _route_arrays(cm: CityMap, idx: _CityIndex, routes: list) -> tuple:
+    """The vehicles' routes as arrays: per vehicle its lanes, their start arc lengths and lengths, the
+    route's total length (n, Kmax); stop points (lights and crossings, (n, 2 Kmax)); the concatenated
+    polylines (x, y, arc length offset by m * GAP, heading, curve speed limit)."""
+    n_mov = len(routes)
+    Kmax = max(len(r) for r in routes) + 2
+    r_lanes = np.full((n_mov, Kmax), -1, int)
+    r_start = np.full((n_mov, Kmax), np.inf)
+    r_len = np.zeros((n_mov, Kmax))
+    r_total = np.zeros(n_mov)
+    P = 2 * Kmax
+    st_s = np.full((n_mov, P), np.inf)  # route arc length of the stop point (front bumper)
+    st_kind = np.zeros((n_mov, P), int)  # 0 light, 1 crossing
+    st_a = np.zeros((n_mov, P), int)     # node | crossing
+    st_b = np.zeros((n_mov, P), int)     # approach
+    all_x, all_y, all_s, all_h, all_vlim = [], [], [], [], []
+    for m, r in enumerate(routes):
+        lens = idx.lane_len[r]
+        starts = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
+        r_lanes[m, :len(r)] = r
+        r_start[m, :len(r)] = starts
+        r_len[m, :len(r)] = lens
+        r_total[m] = starts[-1] + lens[-1]
+        hs, h_prev = [], None
+        for j, li in enumerate(r):
+            h = idx.lane_h[li] if j == 0 else idx.lane_h[li][1:]
+            if h_prev is not None:
+                h = h + 2 * np.pi * np.round((h_prev - h[0]) / (2 * np.pi))
+            hs.append(h)
+            h_prev = h[-1]
+        all_x.append(np.concatenate([idx.lane_pts_[r[0]][:, 0]] + [idx.lane_pts_[i][1:, 0] for i in r[1:]]))
+        all_y.append(np.concatenate([idx.lane_pts_[r[0]][:, 1]] + [idx.lane_pts_[i][1:, 1] for i in r[1:]]))
+        all_s.append(np.concatenate([idx.lane_s[r[0]]] + [idx.lane_s[i][1:] + st for i, st in zip(r[1:], starts[1:])])
+                     + m * GAP)
+        all_h.append(np.concatenate(hs))
+        all_vlim.append(np.concatenate([idx.lane_vlim[r[0]]] + [idx.lane_vlim[i][1:] for i in r[1:]]))
+        p = 0
+        for j, li in enumerate(r):
+            ln = cm.lanes[li]
+            if ln.kind != "road":
+                continue
+            if j + 1 < len(r):  # stop line at the lane's end
+                st_s[m, p], st_kind[m, p], st_a[m, p], st_b[m, p] = starts[j] + lens[j] - 5.5, 0, ln.node_end, ln.approach
+                p += 1
+                st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + lens[j] - 5.5, 1, ln.cross_end
+                p += 1
+            if j > 0:  # the crossing just after the intersection
+                st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + 0.5, 1, ln.cross_start
+                p += 1
+    ax, ay, as_, ah, avl = map(np.concatenate, (all_x, all_y, all_s, all_h, all_vlim))
+    st_node = np.where(st_kind == 0, st_a, 0)
+    return (Kmax, r_lanes, r_start, r_len, r_total, st_s, st_kind, st_a, st_b, st_node, ax, ay, as_, ah, avl)
 
 
 class TrafficSim:
@@ -258,52 +396,8 @@ class TrafficSim:
         length = size[:, 1]
 
         # ---- route arrays: concatenated polylines, lanes, stop points ----
-        Kmax = max(len(r) for r in routes) + 2
-        r_lanes = np.full((n_mov, Kmax), -1, int)
-        r_start = np.full((n_mov, Kmax), np.inf)
-        r_len = np.zeros((n_mov, Kmax))
-        r_total = np.zeros(n_mov)
-        P = 2 * Kmax
-        st_s = np.full((n_mov, P), np.inf)  # route arc length of the stop point (front bumper)
-        st_kind = np.zeros((n_mov, P), int)  # 0 light, 1 crossing
-        st_a = np.zeros((n_mov, P), int)     # node | crossing
-        st_b = np.zeros((n_mov, P), int)     # approach
-        all_x, all_y, all_s, all_h, all_vlim = [], [], [], [], []
-        for m, r in enumerate(routes):
-            lens = idx.lane_len[r]
-            starts = np.concatenate([[0.0], np.cumsum(lens)[:-1]])
-            r_lanes[m, :len(r)] = r
-            r_start[m, :len(r)] = starts
-            r_len[m, :len(r)] = lens
-            r_total[m] = starts[-1] + lens[-1]
-            hs, h_prev = [], None
-            for j, li in enumerate(r):
-                h = idx.lane_h[li] if j == 0 else idx.lane_h[li][1:]
-                if h_prev is not None:
-                    h = h + 2 * np.pi * np.round((h_prev - h[0]) / (2 * np.pi))
-                hs.append(h)
-                h_prev = h[-1]
-            all_x.append(np.concatenate([idx.lane_pts_[r[0]][:, 0]] + [idx.lane_pts_[i][1:, 0] for i in r[1:]]))
-            all_y.append(np.concatenate([idx.lane_pts_[r[0]][:, 1]] + [idx.lane_pts_[i][1:, 1] for i in r[1:]]))
-            all_s.append(np.concatenate([idx.lane_s[r[0]]] + [idx.lane_s[i][1:] + st for i, st in zip(r[1:], starts[1:])])
-                         + m * GAP)
-            all_h.append(np.concatenate(hs))
-            all_vlim.append(np.concatenate([idx.lane_vlim[r[0]]] + [idx.lane_vlim[i][1:] for i in r[1:]]))
-            p = 0
-            for j, li in enumerate(r):
-                ln = cm.lanes[li]
-                if ln.kind != "road":
-                    continue
-                if j + 1 < len(r):  # stop line at the lane's end
-                    st_s[m, p], st_kind[m, p], st_a[m, p], st_b[m, p] = starts[j] + lens[j] - 5.5, 0, ln.node_end, ln.approach
-                    p += 1
-                    st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + lens[j] - 5.5, 1, ln.cross_end
-                    p += 1
-                if j > 0:  # the crossing just after the intersection
-                    st_s[m, p], st_kind[m, p], st_a[m, p] = starts[j] + 0.5, 1, ln.cross_start
-                    p += 1
-        ax, ay, as_, ah, avl = map(np.concatenate, (all_x, all_y, all_s, all_h, all_vlim))
-        st_node = np.where(st_kind == 0, st_a, 0)
+        (Kmax, r_lanes, r_start, r_len, r_total, st_s, st_kind, st_a, st_b, st_node,
+         ax, ay, as_, ah, avl) = _route_arrays(cm, idx, routes)
 
         # ---- pedestrians crossing: start times, speeds (occupancy of crossings per step) ----
         near_cross = np.nonzero(_dist_to(idx.cross_mid, ego_route_pts) < cfg.near_radius + 20)[0]
@@ -343,6 +437,10 @@ class TrafficSim:
         self.ax, self.ay, self.as_, self.ah, self.avl = ax, ay, as_, ah, avl
         self.occ, self.n_cross = occ, n_cross
         self.is_conn = np.array([ln.kind == "connector" for ln in cm.lanes])
+        self.idx = idx
+        # right of way: the connector each vehicle is committed to (-1: none) and the step it committed
+        self.commit_conn = np.full(n_mov, -1, int)
+        self.commit_k = np.full(n_mov, -1, int)
         self.ego_route_pts = ego_route_pts
         tk = t[key_steps]
 
@@ -500,6 +598,45 @@ class TrafficSim:
         self.obj_size = np.concatenate([size[1:]] + [g[1] for g in self._groups])
         self.obj_role = np.concatenate([np.where(is_cyc[1:], 4, 0)] + [g[2] for g in self._groups])
         self._tk = tk
+        self._spawn_check()
+
+    @classmethod
+    def hand_built(cls, cm: CityMap, routes: list, s0, v, cfg: SimConfig = SimConfig(), t0: float = 0.0,
+                   v0: float | None = None) -> "TrafficSim":
+        """A world of only the given vehicles (hand-built cases): `routes` (lists of lane indices, road lane,
+        connector, road lane, ...), start arc lengths `s0` and speeds `v` (n,); cars of 4.6 x 1.9 m with the
+        desired speed `v0` (default the city's), a time gap of 1.3 s and a_max 1.6 m/s^2; no pedestrians and
+        no objects; the lights at time t0 + t (t from -cfg.warmup). Vehicle 0 is the 'ego' as in any scene."""
+        self = cls.__new__(cls)
+        self.cm, self.cfg = cm, cfg
+        idx = city_index(cm)
+        n_steps = int(round((cfg.warmup + cfg.duration) / cfg.dt))
+        warm = int(round(cfg.warmup / cfg.dt))
+        K = int(round(cfg.duration / cfg.dt)) // cfg.key_every
+        self.n_steps, self.warm, self.K = n_steps, warm, K
+        self.key_steps = warm + cfg.key_every * np.arange(K)
+        self.t = (np.arange(n_steps) - warm) * cfg.dt + t0
+        n = len(routes)
+        (self.Kmax, self.r_lanes, self.r_start, self.r_len, self.r_total, self.st_s, self.st_kind, self.st_a, self.st_b,
+         self.st_node, self.ax, self.ay, self.as_, self.ah, self.avl) = _route_arrays(cm, idx, [list(r) for r in routes])
+        self.s, self.v = np.array(s0, float), np.array(v, float)
+        self.S_rec, self.V_rec, self.k = np.zeros((n_steps, n)), np.zeros((n_steps, n)), 0
+        self.n_mov, self.routes, self.cats = n, [list(r) for r in routes], ["ego"] + ["vehicle.car"] * (n - 1)
+        self.size = np.tile([[1.9, 4.6, 1.7]], (n, 1))
+        self.is_cyc = np.zeros(n, bool)
+        self.v0 = np.full(n, TRAFFIC[cm.cfg.city].v0 if v0 is None else v0)
+        self.T_gap, self.a_max, self.length = np.full(n, 1.3), np.full(n, 1.6), self.size[:, 1].copy()
+        self.kerb = -1.0 if cm.cfg.drive_side == "right" else 1.0
+        self.n_cross = len(cm.crossings)
+        self.occ = np.zeros((n_steps, self.n_cross + 1), bool)
+        self.is_conn = np.array([ln.kind == "connector" for ln in cm.lanes])
+        self.idx = idx
+        self.commit_conn, self.commit_k = np.full(n, -1, int), np.full(n, -1, int)
+        self.ego_route_pts = np.concatenate([cm.lanes[i].pts for i in routes[0]])
+        self._groups, self._tk = [], self.t[self.key_steps]
+        self.cat, self.obj_size, self.obj_role = self.cats[1:], self.size[1:], np.zeros(n - 1, int)
+        self._spawn_check()
+        return self
 
     # ------------------------------------------------------------------ the vehicles
     def _accel(self, s: np.ndarray, v: np.ndarray, k: int, ego: dict | None = None):
@@ -523,22 +660,54 @@ class TrafficSim:
         g = np.where((lane[None, :] == lane[:, None]) & (s_in[None, :] > s_in[:, None]), s_in[None, :] - s_in[:, None], np.inf)
         g = np.minimum(g, np.where(lane[None, :] == lane1[:, None], (L0 - s_in)[:, None] + s_in[None, :], np.inf))
         g = np.minimum(g, np.where(lane[None, :] == lane2[:, None], (L0 - s_in + L1)[:, None] + s_in[None, :], np.inf))
+        on_conn = self.is_conn[np.maximum(lane, 0)] & (lane >= 0)
+        # right of way: the connector each vehicle is on (or has just left, its rear still on it) or heads for
+        # next, where it starts along the route, and against each other vehicle's connector: the kind of
+        # conflict and its zone for i's body centre along i's connector (arc lengths): the car table, or the
+        # long one where either vehicle is larger, widened beyond its box
+        idx = self.idx
+        lane_p = r_lanes[ar, np.maximum(j - 1, 0)]
+        tail = active & ~on_conn & (j > 0) & (lane >= 0) & self.is_conn[np.maximum(lane_p, 0)] & (s_in < length / 2)
+        ahead = active & (lane >= 0) & (lane1 >= 0) & self.is_conn[np.maximum(lane1, 0)]
+        nc = np.where(on_conn, lane, np.where(tail, lane_p, np.where(ahead, lane1, -1)))
+        c0 = np.where(on_conn, r_start[ar, j], np.where(tail, r_start[ar, np.maximum(j - 1, 0)],
+                                                        r_start[ar, np.minimum(j + 1, Kmax - 1)]))
+        c0 = np.where(nc >= 0, c0, 0.0)
+        cc = np.maximum(np.where(nc >= 0, idx.conn_id[np.maximum(nc, 0)], -1), 0)
+        has = (nc >= 0)[:, None] & (nc >= 0)[None, :] & ~np.eye(n_mov, dtype=bool)
+        big = (length > CONFLICT_BOX_M[0]) | (self.size[:, 0] > CONFLICT_BOX_M[1])
+        pair, lng = (cc[:, None], cc[None, :]), big[:, None] | big[None, :]
+        kind = np.where(has, np.where(lng, idx.pair_kind[1][pair], idx.pair_kind[0][pair]), 0)  # (n, n)
+        ext = np.maximum(length - CONFLICT_BOX_LONG_M[0], 0) / 2 + np.maximum(self.size[:, 0] - CONFLICT_BOX_LONG_M[1], 0) / 2
+        e = ext[:, None] + ext[None, :]
+        z0 = np.where(lng, idx.zone0[1][pair], idx.zone0[0][pair]) - e  # (n, n)
+        z1 = np.where(lng, idx.zone1[1][pair], idx.zone1[0][pair]) + e
+        g_lane = np.where(np.eye(n_mov, dtype=bool), np.inf, g)
+        first = (g_lane - (length[:, None] + length[None, :]) / 2).min(1)  # bumper gap to the lane leader
+        committed, commit = self._commitment(s, v, k, nc, c0, first)
         # merges: vehicles heading for the same road lane from different lanes (e.g. a left turn and
         # the opposite right turn) queue by their distance to where the paths join; the leader must
         # already be on its connector: one still waiting at its own (red) light leads nobody, else
-        # the ego would wait at a green light for a bus stopped at the cross street's red one
-        on_conn = self.is_conn[np.maximum(lane, 0)] & (lane >= 0)
+        # the ego would wait at a green light for a bus stopped at the cross street's red one. Two
+        # committed vehicles take turns by the right of way instead (`_give_way`)
         ml = np.where(on_conn, lane1, r_lanes[ar, np.minimum(j + 2, Kmax - 1)])
         dm = np.where(on_conn, L0 - s_in, L0 - s_in + L1)
         ml = np.where(active & (dm < 40.0), ml, -3 - ar)
         merge = (ml[None, :] == ml[:, None]) & (lane[None, :] != lane[:, None]) & (dm[None, :] < dm[:, None])
         merge &= on_conn[None, :]  # a merge leader is already in the intersection (one waiting at its own light is not)
+        merge &= ~(committed[:, None] & committed[None, :])
         g = np.minimum(g, np.where(merge, dm[:, None] - dm[None, :], np.inf))
+        # diverging: a vehicle that took another connector from the same lane leads until it is clear of the fork
+        p_rel = s - c0  # body centre relative to the connector's start
+        div = (kind == 3) & on_conn[None, :] & (p_rel[None, :] > p_rel[:, None]) & (p_rel[None, :] < z1.T)
+        g = np.minimum(g, np.where(div, p_rel[None, :] - p_rel[:, None], np.inf))
         g[np.eye(n_mov, dtype=bool)] = np.inf
         gap = g - (length[:, None] + length[None, :]) / 2
         lead = np.argmin(gap, axis=1)
         gap_l = gap[ar, lead]
         dv = v - v[lead]
+        gap_y, give = self._give_way(s, v, k, nc, c0, kind, z0, z1, committed, commit[1], first,
+                                     np.where(np.isfinite(gap_l), lead, -1), gap_l)
         if ego is not None:  # any vehicle with the driven ego's box in its path corridor ahead follows it
             X, Y, H = self.vehicle_poses(s)
             rx, ry = ego["xy"][0] - X, ego["xy"][1] - Y
@@ -550,6 +719,7 @@ class TrafficSim:
             gc = np.where((lon > 0) & (lon < 40.0) & (np.abs(lat) < self.size[:, 0] / 2 + half_w + 0.4),
                           lon - length / 2 - half_l, np.inf)
             gc[0] = np.inf
+            gc[give[0]] = np.inf  # but not one the ego gives way to (the ego is outside their conflict zone)
             use = gc < gap_l
             gap_l = np.where(use, gc, gap_l)
             dv = np.where(use, v - ego["v"] * np.cos(dh), dv)
@@ -561,6 +731,7 @@ class TrafficSim:
         can = (v[:, None] ** 2 <= 2 * 5.0 * np.maximum(dist, 0) + 0.5) & (dist > -0.5)
         dist = np.where((red | busy) & can, dist, np.inf)
         gap_o = dist.min(1)
+        gap_o = np.minimum(gap_o, gap_y)
         # curve speed limit ahead (braking at b_cmf to the lowest limit within 30 m)
         q = (s + ar * GAP)[:, None] + _LOOK[None, :]
         vl = np.interp(q, self.as_, self.avl)
@@ -575,8 +746,68 @@ class TrafficSim:
         acc_o = a_max * (free - np.where(np.isfinite(gap_o), (so / np.maximum(gap_o, 0.05)) ** 2, 0))
         acc = np.clip(np.minimum(acc_l, acc_o), -9.0, a_max)
         aux = {"gap_lead": float(gap_l[0]), "v_lead": float(v[0] - dv[0]), "gap_stop": float(gap_o[0]),
-               "v_cap": float(v0e[0]), "acc": float(acc[0])}
-        return acc, active, aux
+               "v_cap": float(v0e[0]), "acc": float(acc[0]), "give_way": bool(np.isfinite(gap_y[0]))}
+        return acc, active, aux, commit
+
+    def _commitment(self, s, v, k, nc, c0, first):
+        """-> (committed (n,) bool, the commitments after this step: (connector (n,), step (n,))). A vehicle
+        is committed to its connector once its front is 0.5 m past the stop line, or once it can no longer
+        stop there (5 m/s^2, the red-light rule) with no leader before the line; the step it committed
+        orders the committed ones (`_give_way`)."""
+        d_stop = c0 - STOP_LINE_M - (s + self.length / 2)
+        committed = (nc >= 0) & ((d_stop < -0.5) | ((v**2 > 2 * 5.0 * np.maximum(d_stop, 0) + 0.5) & (first > d_stop)))
+        ck = np.where(committed, np.where(committed & (self.commit_conn == nc), self.commit_k, k), -1)
+        return committed, (np.where(committed, nc, -1), ck)
+
+    def _give_way(self, s, v, k, nc, c0, kind, z0, z1, committed, ck, first, lead, gap_lead):
+        """Right of way in the intersections: -> (the stop-point gap of each vehicle that gives way (n,), inf
+        for the others; give (n, n): i gives way to j).
+
+        Each vehicle on or heading for a connector gives way to another whose connector's path crosses or
+        merges into its own (`_CityIndex._conflicts`: zones z0, z1 (n, n) along i's connector) when that one
+        has priority and would be in their conflict zone within YIELD_MARGIN_S of the time it would be there
+        (gap acceptance: the other's earliest arrival, accelerating, against its own exit; the other's exit
+        at its present speed). Priority: committed (`_commitment`) before uncommitted; among the committed,
+        the one in the zone, then the earlier commitment; among the uncommitted, straight before the
+        kerb-side turn before the turn across the traffic, then the nearer to its stop line, then the lower
+        index. A vehicle does not count while its leader is between it and the zone; an uncommitted one
+        counts only while first in its lane, facing no red light and not surely waiting itself (for one
+        that stays a threat); nobody gives way to its own follower. An uncommitted one waits at its stop line, a committed one 1 m before
+        the zone. Each relation is a strict order, so no two vehicles wait for each other."""
+        idx, n = self.idx, self.n_mov
+        has = nc >= 0
+        nc0 = np.maximum(nc, 0)
+        d_stop = c0 - STOP_LINE_M - (s + self.length / 2)  # the front bumper to the stop line before the connector
+        conflict = (kind == 1) | (kind == 2)
+        if not conflict.any():
+            return np.full(n, np.inf), np.zeros((n, n), bool)
+        d_in = c0[:, None] + z0 - s[:, None]   # (n, n) i's body centre to its zone with j
+        d_out = c0[:, None] + z1 - s[:, None]  # i's body centre to the zone's end
+        t_in = _t_reach(d_in, v, self.a_max, self.v0)
+        t_out = _t_reach(d_out, v, self.a_max, self.v0)
+        t_out_now = np.maximum(d_out, 0) / np.maximum(v, 0.5)[:, None]
+        red = idx.cm.light_red(idx.conn_node[nc0], idx.conn_appr[nc0], float(self.t[k]))
+        threat = committed | (has & ~red & (first > d_stop))  # (n,) of j
+        rank = idx.conn_rank[nc0]
+        ar = np.arange(n)
+        before = (rank[None, :] < rank[:, None]) | ((rank[None, :] == rank[:, None]) & (
+            (d_stop[None, :] < d_stop[:, None]) | ((d_stop[None, :] == d_stop[:, None]) & (ar[None, :] < ar[:, None]))))
+        j_in = (d_in.T <= 0) & (d_out.T > 0)
+        earlier = (ck[None, :] < ck[:, None]) | ((ck[None, :] == ck[:, None]) & before)
+        both = committed[:, None] & committed[None, :]
+        prio = np.where(both, j_in | earlier, committed[None, :] | (~committed[:, None] & before))
+        overlap = (t_in.T < t_out + YIELD_MARGIN_S) & (t_out_now.T > t_in - YIELD_MARGIN_S)
+        could = conflict & prio & overlap & (d_out.T > 0) & (d_in > 0) & (lead[None, :] != ar[:, None])
+        # j is no threat to i while its leader is between it and their zone (it cannot get there first)
+        threat2 = threat[None, :] & ~(gap_lead[None, :] < d_in.T - 0.5)
+        give = could & threat2
+        # an uncommitted vehicle that surely waits this step (it gives way to one that is committed or does
+        # not give way itself: that one stays a threat) is no threat to anyone
+        sure = threat & (committed | ~give.any(1))
+        waits = ~committed & (give & sure[None, :]).any(1)
+        give = could & threat2 & ~waits[None, :]
+        stop_at = np.where(committed[:, None], d_in - 1.0, d_stop[:, None])
+        return np.where(give, stop_at, np.inf).min(1), give
 
     def step(self, ego: dict | None = None) -> dict:
         """Advance the vehicles one step (cfg.dt) and record them; -> vehicle 0's IDM inputs.
@@ -588,7 +819,7 @@ class TrafficSim:
             raise IndexError(f"the scene has {self.n_steps} steps")
         if ego is not None:
             self.s[0], self.v[0] = ego["s"], ego["v"]
-        acc, active, aux = self._accel(self.s, self.v, k, ego)
+        acc, active, aux, (self.commit_conn, self.commit_k) = self._accel(self.s, self.v, k, ego)
         v = np.maximum(0.0, self.v + acc * self.cfg.dt)
         s = np.where(active, self.s + v * self.cfg.dt, self.s)
         if ego is not None:
@@ -605,6 +836,38 @@ class TrafficSim:
         s, v = self.S_rec[k - 1].copy(), self.V_rec[k - 1].copy()
         s[0], v[0] = ego["s"], ego["v"]
         return self._accel(s, v, k, ego)[2]
+
+    def _spawn_check(self) -> None:
+        """No overlap at the first step: a vehicle whose box overlaps one drawn before it (the ego first) or
+        a parked vehicle or static object is dropped (set at its route's end: never present, nobody's leader);
+        a vehicle's starting speed is capped to what it can stop from before its next stop line."""
+        X, Y, H = self.vehicle_poses(self.s)
+        half = np.stack([self.length / 2, self.size[:, 0] / 2], 1) + SPAWN_MARGIN_M
+        sxy, syaw, shalf = [np.zeros((0, 2))], [np.zeros(0)], [np.zeros((0, 2))]
+        for cats, sizes, role, at in self._groups:
+            if role[0] in (1, 3):  # parked vehicles and static objects stand still
+                gx, gy, _ = at(self.t[:1])
+                sxy.append(gx[0]); syaw.append(gy[0]); shalf.append(sizes[:, [1, 0]] / 2)
+        sxy, syaw, shalf = np.concatenate(sxy), np.concatenate(syaw), np.concatenate(shalf)
+        keep = np.zeros(self.n_mov, bool)
+        keep[0] = True
+        for m in range(1, self.n_mov):
+            c = np.array([X[m], Y[m]])
+            prev = np.flatnonzero(keep[:m] & (np.hypot(X[:m] - X[m], Y[:m] - Y[m]) < 25.0))
+            near = np.hypot(sxy[:, 0] - X[m], sxy[:, 1] - Y[m]) < 25.0
+            hit = obb_overlap(c, half[m], H[m], np.stack([X[prev], Y[prev]], 1), half[prev], H[prev]).any() or \
+                obb_overlap(c, half[m], H[m], sxy[near], shalf[near], syaw[near]).any()
+            keep[m] = not hit
+        self.s = np.where(keep, self.s, self.r_total)
+        self.dropped = np.flatnonzero(~keep)
+        # and nobody starts too fast to stop at the next stop line (4 m/s^2): none is committed to a connector
+        # before the first step, when nobody could have given way to it
+        ar = np.arange(self.n_mov)
+        j = np.clip((self.s[:, None] >= self.r_start).sum(1) - 1, 0, self.Kmax - 2)
+        nxt = self.r_lanes[ar, j + 1]
+        d = self.r_start[ar, j + 1] - STOP_LINE_M - (self.s + self.length / 2)
+        cap = keep & (nxt >= 0) & self.is_conn[np.maximum(nxt, 0)] & (d > 0)
+        self.v = np.where(cap, np.minimum(self.v, np.sqrt(2 * 4.0 * np.maximum(d, 0.0))), self.v)
 
     def vehicle_poses(self, S: np.ndarray) -> tuple:
         """Box centres and headings of the vehicles at route arc lengths S (..., n_mov): X, Y, H."""
@@ -662,6 +925,21 @@ class TrafficSim:
                         size=self.obj_size, xy=np.concatenate(obj_xy, axis=1), yaw=np.concatenate(obj_yaw, axis=1),
                         speed=np.concatenate(obj_spd, axis=1), present=np.concatenate(obj_pres, axis=1),
                         role=self.obj_role, events=events, ego_route=tuple(int(i) for i in self.routes[0]))
+
+
+STOP_LINE_M = 5.5  # the stop line lies this far before a road lane's end (where its connectors start)
+SPAWN_MARGIN_M = 0.1  # metres added to each vehicle's half sizes in the spawn check
+
+
+def _t_reach(d: np.ndarray, v: np.ndarray, a: np.ndarray, v_max: np.ndarray) -> np.ndarray:
+    """Seconds to cover distances d (n, m) (0 where d <= 0) from speeds v (n,) accelerating at a (n,) up to
+    v_max (n,) (at least v and 0.5 m/s)."""
+    v, a = v[:, None], a[:, None]
+    vm = np.maximum(np.maximum(v_max[:, None], v), 0.5)
+    d = np.maximum(d, 0.0)
+    d_acc = (vm**2 - v**2) / (2 * a)
+    t_acc = (np.sqrt(v**2 + 2 * a * np.minimum(d, d_acc)) - v) / a
+    return t_acc + np.maximum(d - d_acc, 0.0) / vm
 
 
 GAP = 10000.0  # route arc lengths of vehicle m are offset by m * GAP (one np.interp over all routes)

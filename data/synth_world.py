@@ -23,7 +23,8 @@ log's ego is. `step(plan)` advances 0.5 s (one planning period, 2 Hz):
   `route_s + slack_s`: ends).
 
 The route is the log's ego path over its first `route_s` seconds: its length is what route
-completion divides by. `sensors()` gives what the car's sensors see at the current keyframe: the
+completion divides by; reaching within `end_tol_m` of its end completes it (a route may end where the
+log's driver stopped at a stop line). `sensors()` gives what the car's sensors see at the current keyframe: the
 ego pose records (LIDAR_TOP keyframe and each camera at its own trigger offset, written by
 data/synth.py's `ego_poses_at` / `ego_pose_record`, so a change of the world's pose convention
 carries over) and, on request, the six camera images rendered (data/synth_render.py) from those
@@ -37,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from data.geometry import quat_to_matrix
+from data.geometry import obb_overlap, quat_to_matrix
 from data.synth import CAMERAS, body_poses_at, camera_rig, ego_pose_record, ego_poses_at, quat_yaw
 from data.synth_map import CityMap
 from data.synth_render import SceneRenderer, light_boxes
@@ -64,24 +65,7 @@ class WorldConfig:
     deviation_m: float = 8.0    # this far from the route: route deviation (ends)
     stuck_s: float = 20.0       # moving less than 1 m in this long: stuck (ends)
     on_route_m: float = 2.5     # within this of the route centreline: the ego is on its lane (IDM leaders)
-
-
-def _obb_overlap(c1, h1, yaw1, c2, h2, yaw2) -> np.ndarray:
-    """Separating-axis test of one box (centre (2,), half sizes (2,) (l/2, w/2), yaw) against many
-    (centres (n, 2), half sizes (n, 2), yaws (n,)) -> (n,) bool."""
-    d = c2 - c1[None]
-    u1 = np.array([[math.cos(yaw1), math.sin(yaw1)], [-math.sin(yaw1), math.cos(yaw1)]])  # (2 axes, 2)
-    u2 = np.stack([np.stack([np.cos(yaw2), np.sin(yaw2)], -1), np.stack([-np.sin(yaw2), np.cos(yaw2)], -1)], 1)  # (n, 2, 2)
-    sep = np.zeros(len(c2), bool)
-    for a in range(2):  # box 1's axes
-        ax = u1[a]
-        r2 = np.abs(u2[:, 0] @ ax) * h2[:, 0] + np.abs(u2[:, 1] @ ax) * h2[:, 1]
-        sep |= np.abs(d @ ax) > h1[a] + r2
-    for a in range(2):  # the others' axes
-        ax = u2[:, a]  # (n, 2)
-        r1 = np.abs(ax @ u1[0]) * h1[0] + np.abs(ax @ u1[1]) * h1[1]
-        sep |= np.abs((d * ax).sum(1)) > r1 + h2[:, a]
-    return ~sep
+    end_tol_m: float = 0.5      # this close to the route's end is its end (a route may end at a stop line)
 
 
 class _RoadMask:
@@ -419,7 +403,7 @@ class World:
         near = pres & (np.hypot(xy[:, 0] - self.x, xy[:, 1] - self.y) < 12.0)
         idx = np.flatnonzero(near)
         if len(idx):
-            hit = _obb_overlap(centre, np.array([l / 2, w / 2]), self.yaw, xy[idx], size[idx][:, [1, 0]] / 2, yaw[idx])
+            hit = obb_overlap(centre, np.array([l / 2, w / 2]), self.yaw, xy[idx], size[idx][:, [1, 0]] / 2, yaw[idx])
             for n in idx[hit]:
                 if ("o", int(n)) in self.hit:
                     continue
@@ -436,7 +420,7 @@ class World:
         pc, ph, py = self.poles
         near = np.hypot(pc[:, 0] - self.x, pc[:, 1] - self.y) < 6.0
         if near.any():
-            hit = _obb_overlap(centre, np.array([l / 2, w / 2]), self.yaw, pc[near], ph[near], py[near])
+            hit = obb_overlap(centre, np.array([l / 2, w / 2]), self.yaw, pc[near], ph[near], py[near])
             for n in np.flatnonzero(near)[hit]:
                 if ("p", int(n)) not in self.hit:
                     self.hit.add(("p", int(n)))
@@ -445,7 +429,7 @@ class World:
         if lat >= cfg.deviation_m:
             self._add("route_deviation")
             self._end("route_deviation")
-        elif self.s_ego >= self.s_end:
+        elif self.s_ego >= self.s_end - cfg.end_tol_m:
             self._end("completed")
         self.moved.append((self.t, self.x, self.y))
         while self.moved and self.moved[0][0] < self.t - cfg.stuck_s - 1e-9:
@@ -580,7 +564,7 @@ class World:
             tau = 0.1 * j
             p, h = self.route_point(np.array(self.s_ego + arcs[j - 1]))
             oxy = xy[idx] + (spd[idx] * tau)[:, None] * np.stack([np.cos(yaw[idx]), np.sin(yaw[idx])], 1)
-            hit = _obb_overlap(p, np.array([self.body[1] / 2 + 0.8, self.body[0] / 2 + 0.3]), float(h), oxy, size, yaw[idx])
+            hit = obb_overlap(p, np.array([self.body[1] / 2 + 0.8, self.body[0] / 2 + 0.3]), float(h), oxy, size, yaw[idx])
             if hit.any():
                 gap = float(arcs[j - 1]) - 2.0
                 if gap <= 0.0 and self.v > 0.5:

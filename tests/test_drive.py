@@ -16,13 +16,13 @@ from data.synth_sim import SimConfig, TrafficSim, simulate_scene
 from data.synth_world import World, WorldConfig
 from vlp.eval import drive as D
 
-# Digests of the batch simulator's scenes (as the code before the step API wrote them, commit 90bef28)
-# and of a small dataset (as main at dc6758f wrote it, rear-axle ego poses): the step-wise world and
-# the functions factored out of generate() change no byte. A deliberate change of the world's output
-# updates them.
-SCENE_DIGESTS = {"boston-seaport": "77105d6ce9ae9e175e28c9c1b1f40eeed9fe92789a36c422ac28debb6163c483",
-                 "singapore-onenorth": "ec9a1fb6e7eab42186e1c34939a1a0014f31f471f77ea03dc22bae281f9d2316"}
-DATASET_DIGEST = "237bc86e378aac1d7612670f3c87634abad03c069db594932bcc2d71dfa8b8a8"  # 2 scenes, seed 3, 64x36
+# Digests of the batch simulator's scenes and of a small dataset (rear-axle ego poses), as the right-of-way
+# rule, the spawn check and the T-junctions' light phases (branch i20-sim) write them: the step-wise world
+# and the functions factored out of generate() change no byte. A deliberate change of the world's output
+# updates them (before: 77105d6c... / ec9a1fb6... and 237bc86e..., main at dc6758f).
+SCENE_DIGESTS = {"boston-seaport": "d90b57a43be6bbb85c854ec328bafb3265a127f5865426fe219e809b4b9b6cee",
+                 "singapore-onenorth": "47af8d50b3b53887ecd5c00b97027b244c09a90f526218c3ad7371a4fc7554a0"}
+DATASET_DIGEST = "cd2742e529695cdea08eb39cc945bc41d85a589c0665c2b338b8a851543baffe"  # 2 scenes, seed 3, 64x36
 
 
 def _sim_digest(sim) -> str:
