@@ -157,12 +157,11 @@ def test_no_two_vehicles_or_a_vehicle_and_a_static_object_overlap_at_the_first_s
         X, Y, H = sim.vehicle_poses(sim.s)
         on = np.flatnonzero(sim.s < sim.r_total - 1.0)
         half = np.stack([sim.length / 2, sim.size[:, 0] / 2], 1)
-        for cats, sizes, role, at in sim._groups:
-            if role[0] not in (1, 3):
-                continue
-            gx, gy, _ = at(sim.t[:1])
-            for m in on:
-                assert not obb_overlap(np.array([X[m], Y[m]]), half[m], H[m], gx[0], sizes[:, [1, 0]] / 2, gy[0]).any()
+        xy, yaw, _, _ = sim.objects_at(float(sim.t[0]), sim.s, sim.v)  # every object column at the first step
+        still = np.isin(sim.obj_role, (1, 3))  # parked vehicles and static objects
+        for m in on:
+            assert not obb_overlap(np.array([X[m], Y[m]]), half[m], H[m], xy[still], sim.obj_size[still][:, [1, 0]] / 2,
+                                   yaw[still]).any()
     assert dropped > 0  # the draws do overlap sometimes: the check is exercised
 
 
