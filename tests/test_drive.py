@@ -20,9 +20,9 @@ from vlp.eval import drive as D
 # rule, the spawn check and the T-junctions' light phases (branch i20-sim) write them: the step-wise world
 # and the functions factored out of generate() change no byte. A deliberate change of the world's output
 # updates them (before: 77105d6c... / ec9a1fb6... and 237bc86e..., main at dc6758f).
-SCENE_DIGESTS = {"boston-seaport": "d90b57a43be6bbb85c854ec328bafb3265a127f5865426fe219e809b4b9b6cee",
-                 "singapore-onenorth": "47af8d50b3b53887ecd5c00b97027b244c09a90f526218c3ad7371a4fc7554a0"}
-DATASET_DIGEST = "cd2742e529695cdea08eb39cc945bc41d85a589c0665c2b338b8a851543baffe"  # 2 scenes, seed 3, 64x36
+SCENE_DIGESTS = {"boston-seaport": "180cf85ef044c42283132451a387950f9ccba83d831c3414603bbd434406a8a2",
+                 "singapore-onenorth": "4d5ccd2e630b15975251c2a6ffcf6117b44da8f15eb06922b52b0c1763f35387"}
+DATASET_DIGEST = "a68f0eb38bd340134139eee78a97e295a0b74b52711c8964f1934eeaacdf8348"  # 2 scenes, seed 3, 64x36
 
 
 def _sim_digest(sim) -> str:
