@@ -566,7 +566,7 @@ def test_an_ego_stopped_at_a_red_light_sees_the_red_lamp_in_cam_front():
 def _stop_causes(n_scenes: int) -> dict:
     """Every keyframe where the ego stands still, by what the cameras show ahead of it: a vehicle or
     object in its lane within 15 m, a pedestrian on a crossing within 25 m, a red or amber lamp
-    facing it within 45 m; else "none"."""
+    facing it within 45 m, a moving vehicle within 30 m ahead (one it gives way to); else "none"."""
     import collections
 
     import shapely
@@ -591,6 +591,8 @@ def _stop_causes(n_scenes: int) -> dict:
         elif j is not None and cm.light_state(lt["node"][j:j + 1], lt["approach"][j:j + 1],
                                               float(sim.t[st]))[0] != cm.GREEN_STATE:
             out["red or amber light"] += 1
+        elif (here & np.isin(sim.role, (0, 4)) & (f < 30) & (np.abs(lat) < 30) & (sim.speed[k] > 0.5)).any():
+            out["a moving vehicle ahead it gives way to"] += 1  # the right of way (data/synth_sim.py)
         else:
             out["none"] += 1
     return dict(out)
