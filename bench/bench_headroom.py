@@ -25,7 +25,6 @@ how much of each target a planner could reach by seeing the things that drive th
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 import tempfile
 import time
@@ -36,18 +35,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.bench_drive import cpu_name  # noqa: E402
+
 GAP_CLIP_M = 60.0  # gaps beyond this (or no leader / stop point) read as "nothing ahead"
 GROUPS = {"lead": [0, 1, 2], "stop": [3, 4], "curve": [5], "idm-acc": [6]}
 ROWS = [("lead", ["lead"]), ("stop", ["stop"]), ("curve", ["curve"]), ("lead+stop+curve", ["lead", "stop", "curve"]),
         ("idm-acc", ["idm-acc"]), ("all", ["lead", "stop", "curve", "idm-acc"])]
-
-
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        return next(l.split(":", 1)[1].strip() for l in out.splitlines() if l.startswith("Model name"))
-    except Exception:  # noqa: BLE001
-        return "unknown CPU"
 
 
 def ego_idm_inputs(samples, seed: int) -> np.ndarray:
