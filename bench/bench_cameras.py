@@ -73,45 +73,15 @@ COST_VARIANTS = {  # name -> model / train changes on top of preset small, camer
 
 def step_cost(data: str, work: str, steps: int) -> dict:
     """Median CPU seconds of one training step (1 thread, bf16, not compiled) per variant, interleaved
-    on the same 3 batches (bench_planner.history_cost's method)."""
-    import statistics
-    import time
-
-    import torch
-
+    on the same 3 batches (`bench_planner.interleaved_step_cpu`)."""
+    from bench.bench_planner import interleaved_step_cpu
     from vlp.model import config as C
-    from vlp.model import precision as P
     from vlp.model.config import REGIMES
-    from vlp.model.data import DrivingDataset, collate
-    from vlp.train.train import TrainModule, make_adamw
 
-    torch.set_num_threads(1)
-    mods = {}
-    for name, ch in COST_VARIANTS.items():
-        cfg = C.build("small", {"data": {"dataroot": data, "work": work}, "vlp": {"mode": "none"},
-                                "model": {**REGIMES["camera+ego"], **ch.get("model", {})}, "train": ch.get("train", {})})
-        ds = DrivingDataset(cfg, "train", verbose=False)
-        idx = np.random.default_rng(0).permutation(len(ds))[: 3 * cfg.train.batch_size]
-        bs = cfg.train.batch_size
-        batches = [collate([ds[int(i)] for i in idx[j * bs:(j + 1) * bs]]) for j in range(3)]
-        torch.manual_seed(0)
-        m = TrainModule(cfg, None)
-        m.model.channels_last()
-        mods[name] = (cfg, m, make_adamw([p for p in m.parameters() if p.requires_grad], lr=2e-4), batches,
-                      P.resolve(cfg.train.precision, "cpu"))
-    cpu = {k: [] for k in mods}
-    for r in range(steps + 1):
-        for name, (cfg, m, opt, batches, prec) in mods.items():
-            b = batches[r % 3]
-            c0 = time.process_time()
-            with P.autocast(prec, "cpu"):
-                loss = m(b, None)["loss"]
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if r:
-                cpu[name].append(time.process_time() - c0)
-    return {k: statistics.median(v) for k, v in cpu.items()}
+    return interleaved_step_cpu({name: C.build("small", {"data": {"dataroot": data, "work": work}, "vlp": {"mode": "none"},
+                                                         "model": {**REGIMES["camera+ego"], **ch.get("model", {})},
+                                                         "train": ch.get("train", {})})
+                                 for name, ch in COST_VARIANTS.items()}, steps)
 
 
 def per_sample(json_path: Path) -> dict:

@@ -46,23 +46,20 @@ def sh(argv: list[str], log: Path | None = None, env=None) -> None:
             out.close()
 
 
-def history_cost(data: Path, work: Path, preset: str, ks: list[int], steps: int, regime: str) -> dict:
-    """Median CPU seconds of one training step (1 thread) per history length, interleaved on the same batches."""
+def interleaved_step_cpu(cfgs: dict, steps: int) -> dict:
+    """{name: median CPU seconds of one training step} for each built config in `cfgs` ({name: Config}):
+    1 thread, each model on the same 3 train batches, the models interleaved step by step so that machine
+    noise falls on all of them alike; the first round is not timed."""
     import numpy as np
     import torch
 
-    from vlp.model import config as C
     from vlp.model import precision as P
     from vlp.model.data import DrivingDataset, collate
     from vlp.train.train import TrainModule, make_adamw
 
     torch.set_num_threads(1)
-    from vlp.model.config import REGIMES
-
     mods = {}
-    for k in ks:
-        cfg = C.build(preset, {"data": {"dataroot": str(data), "work": str(work)}, "vlp": {"mode": "none"},
-                               "model": {**REGIMES[regime], "history": k}})
+    for name, cfg in cfgs.items():
         ds = DrivingDataset(cfg, "train", verbose=False)
         idx = np.random.default_rng(0).permutation(len(ds))[: 3 * cfg.train.batch_size]
         bs = cfg.train.batch_size
@@ -70,10 +67,11 @@ def history_cost(data: Path, work: Path, preset: str, ks: list[int], steps: int,
         torch.manual_seed(0)
         m = TrainModule(cfg, None)
         m.model.channels_last()
-        mods[k] = (m, make_adamw(m.parameters(), lr=2e-4), batches, P.resolve(cfg.train.precision, "cpu"))
-    cpu = {k: [] for k in ks}
+        mods[name] = (m, make_adamw([p for p in m.parameters() if p.requires_grad], lr=2e-4), batches,
+                      P.resolve(cfg.train.precision, "cpu"))
+    cpu = {name: [] for name in mods}
     for r in range(steps + 1):
-        for k, (m, opt, batches, prec) in mods.items():
+        for name, (m, opt, batches, prec) in mods.items():
             b = batches[r % 3]
             c0 = time.process_time()
             with P.autocast(prec, "cpu"):
@@ -82,8 +80,17 @@ def history_cost(data: Path, work: Path, preset: str, ks: list[int], steps: int,
             loss.backward()
             opt.step()
             if r:
-                cpu[k].append(time.process_time() - c0)
-    return {k: statistics.median(v) for k, v in cpu.items()}
+                cpu[name].append(time.process_time() - c0)
+    return {name: statistics.median(v) for name, v in cpu.items()}
+
+
+def history_cost(data: Path, work: Path, preset: str, ks: list[int], steps: int, regime: str) -> dict:
+    """Median CPU seconds of one training step (1 thread) per history length, interleaved on the same batches."""
+    from vlp.model import config as C
+    from vlp.model.config import REGIMES
+
+    return interleaved_step_cpu({k: C.build(preset, {"data": {"dataroot": str(data), "work": str(work)}, "vlp": {"mode": "none"},
+                                                    "model": {**REGIMES[regime], "history": k}}) for k in ks}, steps)
 
 
 def reference_table(work: Path, seeds: list[int], presets=("small", "base")) -> None:
