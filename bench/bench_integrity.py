@@ -66,17 +66,13 @@ def row(name: str, checked: float, unchecked: float | None) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--dataroot")
-    ap.add_argument("--work")
-    ap.add_argument("--lm", default="minilm")
+    from bench_vlp_step import add_world_arguments, in_world
+
+    add_world_arguments(ap)
     ap.add_argument("--preset", default="small")
     ap.add_argument("--rounds", type=int, default=7, help="interleaved rounds per measurement (medians)")
     ap.add_argument("--steps", type=int, default=5, help="timed train steps")
-    ap.add_argument("--scenes", type=int, default=2, help="scenes to synthesise when no --work is given")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args()
-    from bench_vlp_step import in_world
-
     in_world(args, run_bench)
 
 

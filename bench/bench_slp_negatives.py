@@ -26,20 +26,16 @@ sys.path.insert(0, str(REPO / "bench"))
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--dataroot")
-    ap.add_argument("--work")
-    ap.add_argument("--lm", default="minilm")
+    from bench_vlp_step import add_world_arguments, in_world
+
+    add_world_arguments(ap)
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--batch-size", type=int, default=2)
     ap.add_argument("--ks", default="16,64,256", help="the K values timed beside K = 0")
     ap.add_argument("--steps", type=int, default=30, help="timed rounds (one step of each mode per round)")
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--batches", type=int, default=4, help="distinct real batches cycled")
-    ap.add_argument("--scenes", type=int, default=2, help="scenes to synthesise when no --work is given")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args()
-    from bench_vlp_step import in_world
-
     in_world(args, run_bench)
 
 

@@ -65,25 +65,21 @@ def matmul_peak(device, dtype, n: int = 2048, reps: int = 5) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--dataroot")
-    ap.add_argument("--work")
-    ap.add_argument("--lm", default="minilm")
+    from bench_vlp_step import add_world_arguments, in_world
+
+    add_world_arguments(ap)
     ap.add_argument("--vlp", default="alp,slp", choices=("alp,slp", "none"), help="none: the driving model alone (no bank needed)")
     ap.add_argument("--preset", default="small")
     ap.add_argument("--batch-size", type=int, default=0, help="samples per step (0: the preset's)")
     ap.add_argument("--steps", type=int, default=8, help="timed rounds (one step of each path per round)")
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--batches", type=int, default=3, help="distinct real batches cycled")
-    ap.add_argument("--scenes", type=int, default=2, help="scenes to synthesise when no --work is given")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     ap.add_argument("--compile", action="store_true", help="also time the default path under torch.compile")
     ap.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE",
                     help="config overrides for every path, e.g. model.history=0 (the model before issue 10)")
     ap.add_argument("--paths", default=",".join(PATHS), help="comma-separated subset of: " + ", ".join(PATHS))
     args = ap.parse_args()
-    from bench_vlp_step import in_world
-
     in_world(args, run_bench)
 
 

@@ -56,19 +56,26 @@ def clip_rn101_text_tower():
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--dataroot")
-    ap.add_argument("--work")
-    ap.add_argument("--lm", default="minilm", help="the bank whose key->row index and texts are used")
+    add_world_arguments(ap, lm_help="the bank whose key->row index and texts are used",
+                        threads_help="torch threads (0: torch's default); with 1, the CPU-time column is the work done, "
+                                     "robust to other processes on the machine")
     ap.add_argument("--preset", default="small")
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--steps", type=int, default=15, help="timed rounds (one step of each mode per round)")
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--batches", type=int, default=4, help="distinct real batches cycled")
-    ap.add_argument("--scenes", type=int, default=2, help="scenes to synthesise when no --work is given")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default); with 1, the CPU-time "
-                    "column is the work done, robust to other processes on the machine")
     args = ap.parse_args()
     in_world(args, run_bench)
+
+
+def add_world_arguments(ap, lm_help: str | None = None, threads_help: str = "torch threads (0: torch's default)") -> None:
+    """The options `in_world` reads, shared by the benches that time training steps on a world:
+    --dataroot / --work (an existing one) or --scenes (one built here), the LM of the bank, --threads."""
+    ap.add_argument("--dataroot")
+    ap.add_argument("--work")
+    ap.add_argument("--lm", default="minilm", help=lm_help)
+    ap.add_argument("--scenes", type=int, default=2, help="scenes to synthesise when no --work is given")
+    ap.add_argument("--threads", type=int, default=0, help=threads_help)
 
 
 def in_world(args, fn) -> None:
