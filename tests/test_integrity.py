@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import cli
+from cli_errors import one_error_line
 from test_data import build_work
 
 REPO = Path(__file__).resolve().parents[1]
@@ -37,16 +38,6 @@ def world(tmp_path_factory):
     assert cli.main(["train", "--dataroot", str(dataroot), "--work", str(work), "--lm", "fake", "--preset", "tiny",
                      "--out", str(run), "--max-steps", "2", "--no-progress"]) == 0
     return dataroot, work, run
-
-
-def one_error_line(capsys, *must_contain: str) -> str:
-    """stderr holds exactly one `error: ...` line, no traceback, and it contains each of `must_contain`."""
-    err = capsys.readouterr().err
-    lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
-    assert len(lines) == 1 and "Traceback" not in err, err
-    for s in must_contain:
-        assert s in lines[0], (s, lines[0])
-    return lines[0]
 
 
 def copy_work(work: Path, dst: Path) -> Path:

@@ -25,6 +25,7 @@ import cli
 from data.io import write_bytes_atomic, write_json_atomic
 from data.tables import TablesConfig, build_tables, load_table, read_manifest, tables_status
 from pipeline.sql import format_csv, format_json, format_table, max_threads, run_query, run_to_output
+from cli_errors import one_error_line
 from test_data import build_work
 from vlp.core import resources
 from vlp.core.contracts import COMMANDS
@@ -47,15 +48,6 @@ def world(tmp_path_factory):
     dataroot, work = build_work(root)
     assert cli.main(["embed", "--work", str(work), "--lm", "random", "--dim", "8", "--no-progress"]) == 0
     return dataroot, work
-
-
-def one_error_line(capsys, *must_contain: str) -> str:
-    err = capsys.readouterr().err
-    lines = [ln for ln in err.splitlines() if ln.startswith("error: ")]
-    assert len(lines) == 1 and "Traceback" not in err, err
-    for s in must_contain:
-        assert s in lines[0], (s, lines[0])
-    return lines[0]
 
 
 def run_cli(*argv, env=None, timeout=120, stdout=subprocess.PIPE) -> subprocess.CompletedProcess:
