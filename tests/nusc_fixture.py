@@ -204,3 +204,19 @@ def straight_road_map(location: str) -> dict:
         "drivable_area": [], "road_block": [], "walkway": [], "stop_line": [], "carpark_area": [],
         "traffic_light": [], "arcline_path_3": {}, "connectivity": {}, "lane_connector": [],
     }
+
+
+def parked_car_world(dst: Path) -> tuple[Path, Path]:
+    """(dataroot, WORK with its tables built) of a two-scene hand-made dataroot under `dst`: train drives
+    straight at 5 m/s; val moves at 5 m/s for one keyframe, then stops at x = 5, with a car parked at
+    x = 15 (x in [13, 17]). No lanes or arclines: a road polygon only."""
+    from data.tables import build_tables
+
+    fx = NuscFixture()
+    fx.add_scene("scene-0001", "boston-seaport", poses=[(2.5 * i, 0.0, 0.0) for i in range(10)])
+    val = fx.add_scene("scene-0002", "boston-seaport", poses=[(0.0, 0, 0), (2.5, 0, 0)] + [(5.0, 0, 0)] * 6)
+    fx.add_instance("vehicle.car", [(tok, (15.0, 0.0, 0.0), 0.0) for tok in val], size=(2.0, 4.0, 1.5))
+    fx.splits = {"train": ["scene-0001"], "val": ["scene-0002"]}
+    root, work = fx.write(Path(dst) / "root"), Path(dst) / "work"
+    build_tables(root, None, work, progress=False)
+    return root, work

@@ -259,17 +259,11 @@ def test_eval_file_names_are_safe_for_split_specs():
 
 def test_baselines_on_tables_built_from_a_nuscenes_format_dataroot(tmp_path, capsys):
     """The real path: build-tables output, split resolution from vlp_splits.json, the agents' futures."""
-    tables = pytest.importorskip("data.tables")
-    from nusc_fixture import NuscFixture
+    pytest.importorskip("data.tables")
+    from nusc_fixture import parked_car_world
 
-    fx = NuscFixture()
-    fx.add_scene("scene-0001", "boston-seaport", poses=[(2.5 * i, 0.0, 0.0) for i in range(10)])
     # val: the ego moves at 5 m/s for one keyframe, then stops at x = 5; a car is parked at x = 15 (x in [13, 17])
-    val = fx.add_scene("scene-0002", "boston-seaport", poses=[(0.0, 0, 0), (2.5, 0, 0)] + [(5.0, 0, 0)] * 6)
-    fx.add_instance("vehicle.car", [(tok, (15.0, 0.0, 0.0), 0.0) for tok in val], size=(2.0, 4.0, 1.5))
-    fx.splits = {"train": ["scene-0001"], "val": ["scene-0002"]}
-    root, work = fx.write(tmp_path / "root"), tmp_path / "work"
-    tables.build_tables(root, None, work, progress=False)
+    root, work = parked_car_world(tmp_path)
 
     assert cli.main(["evaluate", "--baseline", "const-vel", "--work", str(work), "--split", "val", "--plots", "1"]) == 0
     res = json.loads((work / "baselines" / "const-vel" / "eval-val.json").read_text())

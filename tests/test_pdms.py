@@ -9,7 +9,7 @@ import pytest
 import cli
 from data.nuscenes import MapData
 from data.tables import build_tables, load_table
-from nusc_fixture import NuscFixture
+from nusc_fixture import parked_car_world
 from vlp.eval import pdms
 from vlp.eval.metrics import table_column
 
@@ -285,13 +285,7 @@ def test_pdms_on_a_nuscenes_format_dataroot_without_lane_centrelines(tmp_path, c
     (the route is the GT path itself), a car parked ahead of the ego."""
     import pyarrow.parquet as pq
 
-    fx = NuscFixture()
-    fx.add_scene("scene-0001", "boston-seaport", poses=[(2.5 * i, 0.0, 0.0) for i in range(10)])
-    val = fx.add_scene("scene-0002", "boston-seaport", poses=[(0.0, 0, 0), (2.5, 0, 0)] + [(5.0, 0, 0)] * 6)
-    fx.add_instance("vehicle.car", [(tok, (15.0, 0.0, 0.0), 0.0) for tok in val], size=(2.0, 4.0, 1.5))
-    fx.splits = {"train": ["scene-0001"], "val": ["scene-0002"]}
-    root, work = fx.write(tmp_path / "root"), tmp_path / "work"
-    build_tables(root, None, work, progress=False)
+    root, work = parked_car_world(tmp_path)
     scores = {}
     for b in ("gt", "const-vel"):
         assert cli.main(["evaluate", "--baseline", b, "--work", str(work), "--split", "val", "--protocol", "pdms"]) == 0
