@@ -210,18 +210,15 @@ def param_groups(module: torch.nn.Module, tcfg) -> list[dict]:
     cosine schedule scales every group). With the default 1 the groups are the two of before, so older
     checkpoints' optimizer states still load."""
     params = [p for p in module.parameters() if p.requires_grad]
-    mult = float(getattr(tcfg, "planner_lr_mult", 1.0))
+    mult = float(tcfg.planner_lr_mult)
     planner = {id(p) for p in module.model.planner.parameters()} if mult != 1.0 else set()
     groups = []
-    for scale, sel in ((1.0, lambda p: id(p) not in planner), (mult, lambda p: id(p) in planner)):
-        part = [p for p in params if sel(p)]
+    for scale, part in ((1.0, [p for p in params if id(p) not in planner]), (mult, [p for p in params if id(p) in planner])):
         if not part:
             continue
-        for members, wd in (([p for p in part if p.ndim >= 2], tcfg.weight_decay), ([p for p in part if p.ndim < 2], 0.0)):
-            g = {"params": members, "weight_decay": wd}
-            if scale != 1.0:
-                g["lr"] = tcfg.lr * scale
-            groups.append(g)
+        lr = {"lr": tcfg.lr * scale} if scale != 1.0 else {}
+        groups += [{"params": [p for p in part if p.ndim >= 2], "weight_decay": tcfg.weight_decay, **lr},
+                   {"params": [p for p in part if p.ndim < 2], "weight_decay": 0.0, **lr}]
     return groups
 
 
