@@ -193,6 +193,15 @@ def test_jobs_run_side_by_side_with_split_threads(tmp_path, monkeypatch):
     res = X.run_all("planning", rows, setup)
     assert peak[0] == 2 and seen_threads == {1}
     assert [r["L2"]["avg"] for r in res["baseline"]] == [1.0, 2.0]  # results land in seed order
+    # --threads N overrides the split, also for one job (a 1-thread run beside other work)
+    setup.jobs, setup.threads = 1, 1
+    seen_threads.clear()
+    X.run_all("planning", rows, setup)
+    assert seen_threads == {1}
+    setup.threads = 0
+    seen_threads.clear()
+    X.run_all("planning", rows, setup)
+    assert seen_threads == {0}  # one job, no --threads: torch's default
 
 
 def test_inputs_reembed_new_variants_with_the_caches_compute_dtype(tmp_path, monkeypatch):
@@ -351,3 +360,15 @@ def test_pdms_columns_come_from_each_runs_pdms_evaluation(tmp_path, monkeypatch)
     assert "PDMS %" in X.markdown(s, setup, 1.0)
     calls.clear()
     assert X.run_one(rows[0], 0, setup)["_pdms"]["pdms"]["NC"] == 100.0 and calls == []  # not evaluated again
+
+
+def test_rows_selects_a_name_that_holds_commas(tmp_path):
+    setup = _setup(tmp_path)
+    rows = X.plan_rows("planning", setup)
+    # what the CLI hands on: --rows split at every comma
+    pieces = tuple("baseline,+ALP+SLP (VLP),baseline, blind twin (images zeroed)".split(","))
+    picked = [r.name for r in X.select_rows(rows, pieces)]
+    assert picked == ["baseline", "+ALP+SLP (VLP)", X.BLIND_TWIN]
+    assert [r.name for r in X.select_rows(rows, ("baseline",))] == ["baseline"]
+    with pytest.raises(VLPError, match="no row 'blind'"):
+        X.select_rows(rows, ("baseline", "blind"))

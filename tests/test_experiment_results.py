@@ -338,6 +338,10 @@ def test_plan_says_what_it_cannot_estimate(tmp_path, monkeypatch):
     monkeypatch.setattr(X, "run_cli", lambda *a, **k: pytest.fail("plan ran something"))
     text = X.plan("planning", _setup(tmp_path, rows=("baseline",), seeds=(0,)))
     assert "0 of 5 (row, seed) runs done; 5 to do" in text and "Not in the estimate" in text and "--rows baseline" in text
+    # nothing measured: no row reads as 0 minutes, and the total is a lower bound
+    base = [x for x in text.splitlines() if x.startswith("| baseline | 0 |")]
+    assert len(base) == 1 and base[0].rstrip().endswith("| not measured | not measured |")
+    assert "wall at least 0.0 min, CPU at least 0.0 min" in text
 
 
 def test_paired_figure_has_a_panel_per_interval_metric(tmp_path, runner):

@@ -103,6 +103,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jobs", type=int, default=1,
                    help="runs side by side, each with cpu_count/JOBS torch threads (default 1; on a 2-core CPU "
                         "--jobs 2 gives ~1.35x the throughput of one 2-thread run)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch threads of each run (default: cpu_count / --jobs; torch's own default with --jobs 1); "
+                        "recorded in experiment-times.json")
     p.add_argument("--rows", help="only these rows, comma-separated names as in the table (e.g. "
                    "'baseline,VLP no-traj'); the summary then covers them alone")
     p.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny preset, 4 steps per run")
@@ -117,6 +120,8 @@ def run(args) -> int:
         raise VLPError("--seeds must be >= 1")
     if args.jobs < 1:
         raise VLPError("--jobs must be >= 1")
+    if args.threads is not None and args.threads < 1:
+        raise VLPError("--threads must be >= 1")
     if not (args.tables_only or args.plan) and not (args.dataroot and args.work):
         raise VLPError(f"experiment {args.name}: --dataroot and --work are needed to run (not for --tables-only or --plan)")
     if args.drive_routes < 0:
@@ -125,7 +130,7 @@ def run(args) -> int:
                   seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
                   batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
                   pdms=args.pdms, vad=args.vad, drive_routes=args.drive_routes, drive_seed=args.drive_seed,
-                  jobs=args.jobs, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()),
+                  jobs=args.jobs, threads=args.threads or 0, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()),
                   tables_only=args.tables_only)
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1

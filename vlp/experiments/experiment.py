@@ -118,6 +118,7 @@ class Setup:
     drive_routes: int = 0  # closed loop: `cli.py drive` on this many held-out routes per city (0: off)
     drive_seed: int = 0  # the route draw's seed (the same routes for every row and seed: paired by route)
     jobs: int = 1  # (row, seed) runs side by side
+    threads: int = 0  # torch threads of each run (0: cpu_count / jobs, or torch's default with one job)
     rows: tuple = ()  # a subset of the experiment's rows by name (empty: all)
     results: Path | None = None  # the committed results folder (None: OUT/results; the CLI's default DEFAULT_RESULTS)
     tables_only: bool = False  # read the committed results alone: no training, no evaluation, no data
@@ -589,7 +590,7 @@ def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
     jobs = [(r, s) for s in setup.seeds for r in rows]
     results = {r.name: [None] * len(setup.seeds) for r in rows}
     n = max(1, min(setup.jobs, len(jobs)))
-    threads = max(1, (os.cpu_count() or 1) // n) if n > 1 else 0
+    threads = setup.threads or (max(1, (os.cpu_count() or 1) // n) if n > 1 else 0)
     bar = progress(total=len(jobs), desc=f"experiment {name}", unit="run", logger=logger)
     with ThreadPoolExecutor(max_workers=n) as pool:
         pending = {pool.submit(run_one, r, s, setup, threads): (r, s) for r, s in jobs}
@@ -609,11 +610,23 @@ def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
     return results
 
 
+def join_row_names(pieces, known) -> list[str]:
+    """`--rows` split at its commas, with the pieces of a name that holds commas (the blind twin's) joined
+    again: at each piece the longest run of pieces that spells a known name, else the piece alone."""
+    pieces, out, i = [p.strip() for p in pieces], [], 0
+    while i < len(pieces):
+        j = next((j for j in range(len(pieces), i + 1, -1) if ", ".join(pieces[i:j]) in known), i + 1)
+        out.append(", ".join(pieces[i:j]))
+        i = j
+    return out
+
+
 def select_rows(rows: list[Row], names) -> list[Row]:
     """The rows named (in the experiment's order); an unknown name is an error listing the rows."""
     if not names:
         return rows
     known = [r.name for r in rows]
+    names = join_row_names(names, known)
     unknown = [n for n in names if n not in known]
     if unknown:
         raise VLPError(f"--rows: no row {', '.join(map(repr, unknown))}; this experiment's rows: "
@@ -739,21 +752,28 @@ def plan(name: str, setup: Setup) -> str:
                 status += ", checkpoint here (resumed)" if ckpt else ""
             names = ["long-tail" if long_tail and st in ("eval", "vad", "pdms") else st for st in stages]
             wall = cpu = 0.0
+            n_known = n_unknown = 0
             for st in dict.fromkeys(names):
                 e = estimate(st, r, setup, measured)
                 if e is None:
                     unknown.add(st if not r.reference else f"{st} ({r.reference})")
+                    n_unknown += 1
                     continue
+                n_known += 1
                 wall, cpu = wall + e[0], cpu + e[1]
             todo_wall, todo_cpu = todo_wall + wall, todo_cpu + cpu
+            # a stage nobody measured is never shown as 0 min
+            est = (lambda v: "not measured" if n_unknown and not n_known else
+                   f"{v / 60:.1f} + unmeasured stages" if n_unknown else f"{v / 60:.1f}")
             lines.append([r.name, str(seed), status + ("" if stages else ", outputs in the run folder to commit"),
-                          ", ".join(names) or "commit", f"{wall / 60:.1f}", f"{cpu / 60:.1f}"])
+                          ", ".join(names) or "commit", est(wall), est(cpu)])
     out = [f"experiment {name}: plan (nothing is run); results folder {results_root(setup)}, runs {setup.out / 'runs'}",
            "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     out += ["| " + " | ".join(x) + " |" for x in lines]
     cpus = sorted({t.get("cpu", "?") for t in measured})
     out += ["", f"{n_done} of {n_done + n_todo} (row, seed) runs done; {n_todo} to do. Estimated compute of what is "
-                f"to do, one run at a time: wall {_hours(todo_wall)}, CPU {_hours(todo_cpu)} (medians of "
+                f"to do, one run at a time: wall {'at least ' if unknown else ''}{_hours(todo_wall)}, CPU "
+                f"{'at least ' if unknown else ''}{_hours(todo_cpu)} (medians of "
                 f"{len(measured)} measured runs' experiment-times.json; measured on: {'; '.join(cpus) or 'none'})."]
     if setup.jobs > 1:
         out.append(f"With --jobs {setup.jobs} the wall time is shorter only where the machine has the cores: on 2 "
