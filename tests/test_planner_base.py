@@ -105,6 +105,37 @@ def test_blind_twin_reads_no_image_and_keeps_the_rest_of_the_network():
     assert set(model.state_dict()) == set(seeing.state_dict())  # the same network, parameter for parameter
 
 
+def test_residual_ego_starts_at_the_base_and_its_head_reads_the_standardised_ego_inputs():
+    cfg = C.build("tiny", {"model": dict(BASE, residual_ego=True)})
+    torch.manual_seed(0)
+    model = DrivingModel(cfg.model).train()
+    base = model.planner.base
+    base.mean.copy_(torch.linspace(-1, 1, EGO_FEATURES))
+    base.std.copy_(torch.linspace(0.5, 2, EGO_FEATURES))
+    b = batch_for(cfg)
+    feats = ego_features(b["command"], b["ego_status"], b["can_bus"], b["ego_hist"], b["ego_hist_mask"])
+    out = model(b)
+    for k in range(3):  # the residual's last layer starts at 0: the base's trajectory
+        assert torch.equal(out["traj"][:, k].detach(), base(feats).detach())
+    assert model.planner.head[0].in_features == cfg.model.bev_channels + EGO_FEATURES
+    # the head's input is [ego query feature, (feats - mean) / std]: recompute its first layer by hand
+    seen = {}
+    h = model.planner.head[0].register_forward_hook(lambda m, i, o: seen.update(x=i[0]))
+    model(b)
+    h.remove()
+    assert torch.allclose(seen["x"][:, cfg.model.bev_channels:], (feats - base.mean) / base.std)
+    out["traj"].square().sum().backward()
+    g = model.planner.head[-1].weight.grad
+    assert g is not None and g.abs().sum() > 0
+    assert all(p.grad is None for p in base.parameters())  # the base stays frozen
+    with pytest.raises(VLPError, match="residual_ego.*planner_base=ego-mlp"):
+        C.build("tiny", {"model": {"residual_ego": True}})
+    from vlp.model.config import REGIMES
+
+    C.apply(cfg, {"model": REGIMES["camera-only"]})  # camera-only reads no ego input: both go off together
+    assert cfg.model.planner_base == "none" and not cfg.model.residual_ego
+
+
 def test_planner_base_needs_the_ego_inputs_and_camera_only_turns_it_off():
     with pytest.raises(VLPError, match="planner_base=ego-mlp"):
         C.build("tiny", {"model": {"planner_base": "ego-mlp"}})  # use_ego_hist is off by default

@@ -72,13 +72,14 @@ class ModelConfig:
     # issue 19: a planner that starts at its blind twin's answer and learns what the cameras add
     planner_base: str = "none"  # none: the ego query's head predicts the waypoints; ego-mlp: the waypoints are the `ego-mlp-full` MLP's (ego status + command + CAN bus + 2 s past trajectory, vlp.model.EgoBase) plus the ego query's head as a residual, its last layer zero-initialised (at init the planner outputs the MLP's trajectory)
     planner_base_frozen: bool = True  # ego-mlp: the MLP is fitted on the train split before the first step (vlp.model.fit_ego_base, the baseline's recipe) and then kept fixed; false: it trains on with the rest
+    residual_ego: bool = False  # ego-mlp: the residual head reads, beside the ego query's feature, the base's standardised ego inputs (what `ego-mlp-full` reads): a residual MLP on exactly these inputs beats the frozen base by ~5 % (bench/bench_frontcrop.py's blank band), which the ego query alone, at batch 4, does not find
     blind: bool = False  # the blind twin: the camera branch is removed (no backbone, depth net or splat; the lifted BEV is zeros, history frames likewise); positional encoding, CAN bus, BEV encoder, heads and planner as with images (`bench/bench_cameras.py`'s twin; `images=false` above zeroes the images and keeps the compute)
     num_commands: int = 3  # right, left, straight (VAD's order)
 
 
 REGIMES = {  # train --regime NAME sets these model fields together
     "camera-only": {"align_history": False, "use_can_bus": False, "use_ego_status": False, "use_ego_hist": False,
-                    "planner_base": "none"},
+                    "planner_base": "none", "residual_ego": False},
     "camera+ego": {"align_history": True, "use_can_bus": True, "use_ego_status": True},
 }
 
@@ -410,6 +411,9 @@ def validate(cfg: Config) -> None:
         raise VLPError(f"config data.command: {cfg.data.command!r} is not gt-future or route")
     if m.planner_base not in ("none", "ego-mlp"):
         raise VLPError(f"config model.planner_base: {m.planner_base!r} is not none or ego-mlp")
+    if m.residual_ego and m.planner_base != "ego-mlp":
+        raise VLPError("config model.residual_ego reads the planner base's standardised ego inputs: it needs "
+                       "model.planner_base=ego-mlp")
     if m.planner_base == "ego-mlp" and not (m.use_ego_status and m.use_can_bus and m.use_ego_hist):
         raise VLPError("config model.planner_base=ego-mlp reads the ego status, CAN bus and past trajectory: "
                        "it needs model.use_ego_status, model.use_can_bus and model.use_ego_hist true (camera+ego)")

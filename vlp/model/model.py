@@ -329,7 +329,8 @@ class Planner(nn.Module):
         self.pos_proj = nn.Linear(c, c)
         self.layers = nn.ModuleList(DecoderLayer(c, cfg.planner_heads, cfg.planner_ffn, cfg.dropout) for _ in range(cfg.planner_layers))
         self.norm = nn.LayerNorm(c)
-        self.head = nn.Sequential(nn.Linear(c, c), nn.ReLU(), nn.Linear(c, cfg.num_commands * cfg.fut_steps * 2))
+        head_in = c + (EGO_FEATURES if cfg.residual_ego else 0)  # residual_ego: + the base's standardised inputs
+        self.head = nn.Sequential(nn.Linear(head_in, c), nn.ReLU(), nn.Linear(c, cfg.num_commands * cfg.fut_steps * 2))
         self.base = EgoBase(cfg.fut_steps) if cfg.planner_base == "ego-mlp" else None
         if self.base is not None:  # the residual starts at 0: the planner starts at the base's trajectory
             nn.init.zeros_(self.head[-1].weight)
@@ -351,13 +352,17 @@ class Planner(nn.Module):
         for layer in self.layers:
             q = layer(q, keys, tokens)  # (B, 1, C)
         ego_feat = self.norm(q[:, 0])  # (B, C)
+        feats = None if self.base is None else ego_features(command, ego_status, can_bus, ego_hist, ego_hist_mask)
         with torch.autocast(bev.device.type, enabled=False):  # waypoints in float32: bf16 would round 15 m to 6 cm steps
-            deltas = self.head(ego_feat.float()).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
+            head_in = ego_feat.float()
+            if self.cfg.residual_ego:  # (B, C + 30): the ego inputs as the base reads them
+                head_in = torch.cat([head_in, (feats.float() - self.base.mean) / self.base.std], 1)
+            deltas = self.head(head_in).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
         traj = deltas.cumsum(2)  # positions = cumulative per-step displacements
         if self.base is not None:  # the ego MLP's trajectory for the given command, plus the BEV residual
             if self.cfg.planner_base_frozen:
                 self.base.eval()
-            base = self.base(ego_features(command, ego_status, can_bus, ego_hist, ego_hist_mask))  # (B, T, 2)
+            base = self.base(feats)  # (B, T, 2)
             traj = traj + base[:, None]
         return ego_feat, traj
 

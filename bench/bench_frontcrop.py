@@ -1,0 +1,258 @@
+"""Can the front camera, seen sharper, tell the planner what its ego inputs cannot? A probe for issue 19 (not a test).
+
+    .venv/bin/python bench/bench_frontcrop.py --dataroot D --work W [--seeds 0,1,2] [--epochs 30]
+
+`bench_headroom.py` showed that knowing where the ego must stop (a red light, a busy crossing) would take
+`ego-mlp-full` to ~0.89x on val, and `bench_probe.py` that the `small` camera planner's features hold no more
+about stopping than its blind twin's. A red lamp is 0.5 x 0.42 m, at the far side of the junction: at the
+model's 176x96 input it is 2-3 px at 25 m, at the dataset's 400x225 JPEG 5-6 px. This benchmark asks
+whether that pixel budget is the bottleneck, with the least model that could use it: a 4-layer CNN on the
+horizon band of CAM_FRONT (the rows where lamps appear from 8 m to far away), max-pooled, feeding a
+residual MLP on top of the frozen `ego-mlp-full` (the `small` planner's `planner_base=ego-mlp` recipe),
+its last layer zero-initialised. Rows, all on the same base and seeds:
+
+- `+ residual, blank band`: the same head and training with the band zeroed (the probe's blind twin: what
+  the extra training alone buys);
+- `+ residual, band at 176x96`: the band cut from the image the model sees, upsampled back to the full-res
+  band's size (the same CNN; only the information differs);
+- `+ residual, band at 400x225`: the band at the JPEG's resolution.
+
+Each row: stp3 L2 avg on val and on the scene-dependent split, its ratio to `ego-mlp-full`, and the paired
+scene-clustered bootstrap against the base and against the blind band (seeds pooled). CPU and wall time printed.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bench.bench_drive import cpu_name  # noqa: E402
+
+MODEL_HW = (96, 176)  # the `small` preset's image_h, image_w
+SHIFT_PX = 24  # augmentation: horizontal shift of the band
+BOTTLENECK = 8  # image features handed to the residual head
+
+
+def band_rows(height: int, cy: float, fy: float, cam_h: float) -> tuple[int, int]:
+    """Rows of the horizon band that hold the lamps (3.85 m red to 2.95 m green above the road) from 8 m on."""
+    top = cy - fy * (3.85 + 0.3 - cam_h) / 8.0
+    bot = cy + 4
+    return max(0, int(np.floor(top))), min(height, int(np.ceil(bot)))
+
+
+def load_bands(dataroot: Path, work: Path, tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """(N, 3, h, W) uint8 full-res bands and (N, 3, h, W) bands cut from the 176x96 image, upsampled back."""
+    from PIL import Image
+
+    from vlp.eval.evaluate import load_table
+    from vlp.eval.metrics import table_column
+
+    cams = load_table(work, "cameras")
+    chan = table_column(cams, "channel").astype(str)
+    front = np.nonzero(chan == "CAM_FRONT")[0]
+    tok = table_column(cams, "sample_token").astype(str)[front]
+    fname = table_column(cams, "filename").astype(str)[front]
+    K = table_column(cams, "intrinsic", (3, 3))[front]
+    h_img = table_column(cams, "height")[front]
+    t_s2e = table_column(cams, "sensor2ego_translation", (3,))[front]
+    at = {t: i for i, t in enumerate(tok)}
+    j0 = at[tokens[0]]
+    r0, r1 = band_rows(int(h_img[j0]), float(K[j0, 1, 2]), float(K[j0, 1, 1]), float(t_s2e[j0, 2]))
+    full, low = [], []
+    for t in tokens:
+        j = at[t]
+        with Image.open(dataroot / fname[j]) as im:
+            im = im.convert("RGB")
+            W, H = im.size
+            small = im.resize((MODEL_HW[1], MODEL_HW[0]), Image.BILINEAR).resize((W, H), Image.BILINEAR)
+            full.append(np.asarray(im)[r0:r1].transpose(2, 0, 1))
+            low.append(np.asarray(small)[r0:r1].transpose(2, 0, 1))
+    return np.stack(full), np.stack(low), (r0, r1)
+
+
+def augment(ib, gen):
+    """Train-time augmentation of a uint8 batch (B, 3, h, W) as float: a horizontal shift of up to SHIFT_PX
+    (where a lamp sits across the road varies; its colour and height do not) and a brightness gain."""
+    import torch
+
+    x = ib.float()
+    k = int(torch.randint(-SHIFT_PX, SHIFT_PX + 1, (1,), generator=gen))
+    x = torch.roll(x, k, dims=3)
+    gain = 0.8 + 0.4 * torch.rand(len(x), 1, 1, 1, generator=gen)
+    return (x * gain).clamp(0, 255)
+
+
+def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int):
+    """The CNN + residual head, trained with L1 on the train rows; -> predict(rows) -> (n, 6, 2).
+    The image path ends in a BOTTLENECK-wide layer with dropout: what a lamp tells is a few numbers, and with
+    28 train scenes a wide path memorises the scenes (v1 of this probe, 64 features, no augmentation: the
+    400x225 band was 0.050 m worse on val than the blank band while 0.12 lower in train loss)."""
+    import torch
+    import torch.nn as nn
+
+    torch.manual_seed(seed)
+    mean, std = feats[tr].mean(0), feats[tr].std(0)
+    std = np.where(std > 1e-6, std, 1.0)
+    x = torch.from_numpy(((feats - mean) / std).astype(np.float32))
+    img = torch.from_numpy(bands)  # uint8
+    base = torch.from_numpy(base_pred.astype(np.float32))
+    y = torch.from_numpy(np.where(mask[..., None], np.nan_to_num(fut), 0.0).astype(np.float32))
+    m = torch.from_numpy(mask.astype(np.float32))[..., None]
+
+    class Net(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.cnn = nn.Sequential(
+                nn.Conv2d(3, 16, 5, 2, 2), nn.ReLU(), nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(),
+                nn.Conv2d(32, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU())
+            self.neck = nn.Sequential(nn.Linear(64, BOTTLENECK), nn.Dropout(0.2))
+            self.head = nn.Sequential(nn.Linear(x.shape[1] + BOTTLENECK, 128), nn.ReLU(), nn.Linear(128, 128),
+                                      nn.ReLU(), nn.Linear(128, 12))
+            nn.init.zeros_(self.head[-1].weight)
+            nn.init.zeros_(self.head[-1].bias)
+
+        def forward(self, xb, ib):
+            f = self.neck(self.cnn(ib / 255.0 - 0.5).amax(dim=(2, 3)))  # max-pool: a lamp is a few pixels
+            return self.head(torch.cat([xb, f], 1)).reshape(-1, 6, 2)
+
+    net = Net()
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    bs = 32
+    steps = epochs * ((len(tr) + bs - 1) // bs)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-3, total_steps=steps, pct_start=0.1)
+    gen = torch.Generator().manual_seed(seed)
+    tr_t = torch.from_numpy(tr)
+    net.train()
+    loss = torch.tensor(0.0)
+    for _ in range(epochs):
+        perm = tr_t[torch.randperm(len(tr_t), generator=gen)]
+        for k in range(0, len(perm), bs):
+            b = perm[k:k + bs]
+            pred = base[b] + net(x[b], augment(img[b], gen))
+            loss = ((pred - y[b]).abs() * m[b]).sum() / m[b].sum().clamp(min=1)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+    net.eval()
+
+    def predict(rows: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            r = torch.from_numpy(rows)
+            return (base[r] + torch.cat([net(x[r[k:k + 128]], img[r[k:k + 128]].float())
+                                         for k in range(0, len(r), 128)])).numpy()
+
+    return predict, loss.item()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--dataroot", required=True, help="the default benchmark dataset (synth --scenes 44 --val-scenes 16 --seed 0)")
+    ap.add_argument("--work", required=True, help="its WORK folder (tables)")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--train-scenes", default="all",
+                    help="comma-separated numbers of train scenes (the first K by scene name) for a data-size trend; "
+                         "every size is fitted on the same val split (default: all)")
+    ap.add_argument("--rows", default="blank band,band at 176x96,band at 400x225", help="which band rows")
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+
+    import torch
+
+    from vlp.eval.baselines import EgoMLPConfig, ego_mlp_full_features, train_ego_mlp
+    from vlp.eval.evaluate import load_table
+    from vlp.eval.metrics import departs_from_constant_velocity, l2_per_step, table_column
+    from vlp.eval.stats import cluster_bootstrap
+
+    torch.set_num_threads(args.threads)
+    t0, c0 = time.perf_counter(), time.process_time()
+    samples = load_table(Path(args.work), "samples")
+    tokens = table_column(samples, "sample_token").astype(str)
+    feats = ego_mlp_full_features(samples)
+    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float32)
+    mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool) & np.isfinite(fut).all(-1)
+    split = table_column(samples, "split").astype(str)
+    scene = table_column(samples, "scene_token").astype(str)
+    tr_all = np.nonzero(split == "train")[0]
+    va = np.nonzero((split == "val") & mask.all(1))[0]
+    dep = departs_from_constant_velocity(fut[va], mask[va])
+    names = table_column(samples, "scene_name").astype(str)
+    train_names = sorted(set(names[tr_all]))
+    sizes = [len(train_names)] if args.train_scenes == "all" else [int(k) for k in args.train_scenes.split(",")]
+    if max(sizes) > len(train_names):
+        raise SystemExit(f"--train-scenes: the dataset has {len(train_names)} train scenes, asked for {max(sizes)}")
+    full, low, (r0, r1) = load_bands(Path(args.dataroot), Path(args.work), tokens)
+    t_load = time.perf_counter() - t0
+    every_band = {"blank band": np.zeros_like(full), "band at 176x96": low, "band at 400x225": full}
+    bands = {k: every_band[k] for k in (r.strip() for r in args.rows.split(",")) if k}
+    print(f"# bench_frontcrop: {len(train_names)} train scenes ({len(tr_all)} samples), {len(va)} val samples, "
+          f"{int(dep.sum())} scene-dependent; CAM_FRONT rows {r0}-{r1} of the JPEG; seeds {seeds}, {args.epochs} "
+          f"epochs, band features {BOTTLENECK} (dropout 0.2), shift +-{SHIFT_PX} px; {args.threads} thread(s); "
+          f"CPU {cpu_name()}", flush=True)
+
+    def stp3(pred: np.ndarray) -> np.ndarray:
+        l2 = l2_per_step(pred, fut[va])
+        return np.mean([l2[:, :k].mean(1) for k in (2, 4, 6)], axis=0)
+
+    cl = np.tile(scene[va], len(seeds))
+    cld = np.tile(scene[va][dep], len(seeds))
+
+    def ci(a, b, sel, c):
+        r = cluster_bootstrap((a[:, sel] - b[:, sel]).ravel(), c)
+        return f"{r['mean']:+.4f} [{r['lo']:+.4f}, {r['hi']:+.4f}]"
+
+    every = np.ones(len(va), bool)
+    trend = []
+    for n_sc in sizes:
+        tr = tr_all[np.isin(names[tr_all], train_names[:n_sc])]
+        res = {"ego-mlp-full": []}
+        res.update({k: [] for k in bands})
+        times = {k: [] for k in bands}
+        for s in seeds:
+            mlp = train_ego_mlp(feats[tr], fut[tr], mask[tr], EgoMLPConfig(seed=s))
+            base_pred = mlp.predict(feats)
+            res["ego-mlp-full"].append(stp3(base_pred[va]))
+            for k, b in bands.items():
+                t1 = time.perf_counter()
+                predict, last = fit_residual(feats, b, base_pred, fut, mask, tr, s, args.epochs)
+                res[k].append(stp3(predict(va)))
+                times[k].append(time.perf_counter() - t1)
+                print(f"  {n_sc} scenes, seed {s}, {k}: val {res[k][-1].mean():.4f} (base "
+                      f"{res['ego-mlp-full'][-1].mean():.4f}), last train loss {last:.4f}, {times[k][-1]:.0f} s", flush=True)
+        R = {k: np.stack(v) for k, v in res.items()}  # (S, n)
+        print(f"\n## {n_sc} train scenes ({len(tr)} samples)")
+        print("| row | L2 avg val (m) | x ego-mlp-full | diff to base [95 %] | diff to blank band [95 %] | "
+              "L2 scene-dep. (m) | x ego-mlp-full | diff to base [95 %] | diff to blank band [95 %] | fit s (median) |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        b0 = R["ego-mlp-full"]
+        for k, v in R.items():
+            blank = R.get("blank band")
+            base_row, no_blank = k == "ego-mlp-full", k == "ego-mlp-full" or blank is None or k == "blank band"
+            fit = f"{np.median(times[k]):.0f}" if k in times else ""
+            print(f"| {k if base_row else '+ residual, ' + k} | {v.mean():.4f} | {v.mean() / b0.mean():.3f} | "
+                  f"{'' if base_row else ci(v, b0, every, cl)} | {'' if no_blank else ci(v, blank, every, cl)} | "
+                  f"{v[:, dep].mean():.4f} | {v[:, dep].mean() / b0[:, dep].mean():.3f} | "
+                  f"{'' if base_row else ci(v, b0, dep, cld)} | {'' if no_blank else ci(v, blank, dep, cld)} | {fit} |")
+        trend.append((n_sc, len(tr), {k: (v.mean(), v[:, dep].mean()) for k, v in R.items()}))
+        print(f"targets (issue 19, for the camera+ego planner): <= 0.90 x ego-mlp-full on val = {0.9 * b0.mean():.4f} m; "
+              f"<= 0.80 x on the scene-dependent split = {0.8 * b0[:, dep].mean():.4f} m", flush=True)
+    if len(trend) > 1:
+        keys = list(trend[0][2])
+        print("\n## data-size trend: L2 avg val / scene-dep. (m)")
+        print("| train scenes | samples | " + " | ".join(keys) + " |")
+        print("|---|---|" + "---|" * len(keys))
+        for n_sc, n_s, v in trend:
+            print(f"| {n_sc} | {n_s} | " + " | ".join(f"{v[k][0]:.4f} / {v[k][1]:.4f}" for k in keys) + " |")
+    print(f"wall {time.perf_counter() - t0:.0f} s (images {t_load:.0f} s), CPU {time.process_time() - c0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
