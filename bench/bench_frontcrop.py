@@ -33,6 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.bench_drive import cpu_name  # noqa: E402
+from bench.bench_headroom import planning_arrays  # noqa: E402
 
 MODEL_HW = (96, 176)  # the `small` preset's image_h, image_w
 SHIFT_PX = 24  # augmentation: horizontal shift of the band
@@ -167,23 +168,16 @@ def main() -> None:
 
     import torch
 
-    from vlp.eval.baselines import EgoMLPConfig, ego_mlp_full_features, train_ego_mlp
+    from vlp.eval.baselines import EgoMLPConfig, train_ego_mlp
     from vlp.eval.evaluate import load_table
-    from vlp.eval.metrics import departs_from_constant_velocity, l2_per_step, table_column
+    from vlp.eval.metrics import l2_per_step, table_column
     from vlp.eval.stats import cluster_bootstrap
 
     torch.set_num_threads(args.threads)
     t0, c0 = time.perf_counter(), time.process_time()
     samples = load_table(Path(args.work), "samples")
     tokens = table_column(samples, "sample_token").astype(str)
-    feats = ego_mlp_full_features(samples)
-    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float32)
-    mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool) & np.isfinite(fut).all(-1)
-    split = table_column(samples, "split").astype(str)
-    scene = table_column(samples, "scene_token").astype(str)
-    tr_all = np.nonzero(split == "train")[0]
-    va = np.nonzero((split == "val") & mask.all(1))[0]
-    dep = departs_from_constant_velocity(fut[va], mask[va])
+    feats, fut, mask, scene, tr_all, va, dep = planning_arrays(samples)
     names = table_column(samples, "scene_name").astype(str)
     train_names = sorted(set(names[tr_all]))
     sizes = [len(train_names)] if args.train_scenes == "all" else [int(k) for k in args.train_scenes.split(",")]

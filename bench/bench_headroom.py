@@ -69,6 +69,22 @@ def ego_idm_inputs(samples, seed: int) -> np.ndarray:
     return np.array([feats(aux[n][k]) for n, k in zip(names, frame)], dtype=np.float32)
 
 
+def planning_arrays(samples) -> tuple:
+    """What the reference-MLP benchmarks fit and score on, from the samples table: `ego-mlp-full`'s inputs
+    (N, F), the GT future (N, 6, 2) and its mask (N, 6), the scene tokens (N,), the train rows, the val rows
+    with a full future, and which of those are in the scene-dependent split."""
+    from vlp.eval.baselines import ego_mlp_full_features
+    from vlp.eval.metrics import departs_from_constant_velocity, table_column
+
+    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float32)
+    mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool) & np.isfinite(fut).all(-1)
+    split = table_column(samples, "split").astype(str)
+    tr = np.nonzero(split == "train")[0]
+    va = np.nonzero((split == "val") & mask.all(1))[0]
+    return (ego_mlp_full_features(samples), fut, mask, table_column(samples, "scene_token").astype(str), tr, va,
+            departs_from_constant_velocity(fut[va], mask[va]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=44)
@@ -81,9 +97,9 @@ def main() -> None:
 
     from data.synth import generate
     from data.tables import build_tables
-    from vlp.eval.baselines import EgoMLPConfig, ego_mlp_full_features, train_ego_mlp
+    from vlp.eval.baselines import EgoMLPConfig, train_ego_mlp
     from vlp.eval.evaluate import load_table
-    from vlp.eval.metrics import departs_from_constant_velocity, l2_per_step, table_column
+    from vlp.eval.metrics import l2_per_step
     from vlp.eval.stats import cluster_bootstrap
 
     t0 = time.perf_counter()
@@ -94,14 +110,7 @@ def main() -> None:
         build_tables(data, None, work, progress=False)
     samples = load_table(work, "samples")
     idm = ego_idm_inputs(samples, args.seed)
-    base = ego_mlp_full_features(samples)
-    fut = table_column(samples, "ego_fut_traj", (6, 2)).astype(np.float32)
-    mask = table_column(samples, "ego_fut_mask", (6,)).astype(bool) & np.isfinite(fut).all(-1)
-    split = table_column(samples, "split").astype(str)
-    scene = table_column(samples, "scene_token").astype(str)
-    tr = np.nonzero(split == "train")[0]
-    va = np.nonzero((split == "val") & mask.all(1))[0]
-    dep = departs_from_constant_velocity(fut[va], mask[va])
+    base, fut, mask, scene, tr, va, dep = planning_arrays(samples)
 
     def per_sample(feats: np.ndarray, s: int) -> np.ndarray:
         m = train_ego_mlp(feats[tr], fut[tr], mask[tr], EgoMLPConfig(seed=s))
