@@ -430,3 +430,11 @@ def test_a_failing_stage_commits_what_was_done_before_it(tmp_path, monkeypatch):
     setup.drive_routes = 0
     calls.clear()
     assert X.run_one(row, 0, setup)["_pdms"] and calls == []  # the rest is committed: nothing redone
+
+
+def test_the_header_names_the_training_options_every_trained_row_shares(tmp_path, runner):
+    _, exp = _live(tmp_path, runner, set_items=["model.planner_base=none"])
+    head = (exp / "results.md").read_text().split("###")[0]
+    assert "preset small with `--set model.planner_base=none` for every trained row." in head
+    _, plain = _live(tmp_path, runner, out="plain")
+    assert "for every trained row" not in (plain / "results.md").read_text().split("###")[0]

@@ -256,7 +256,10 @@ def markdown(summary: dict, setup, wall_s: float | None = None) -> str:
     if have < n:
         lines += [f"**Partial: {have} of {n} runs have results**; the others say `not run`.", ""]
     lines += [f"Regime {summary.get('regime', 'unknown')} (vlp.model.config.regime_of); "
-              f"protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}. The runs' own time, summed over runs (a run shared with another "
+              f"protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}"
+              + (f" with {' '.join('`--set ' + i + '`' for i in setup.set_items)} for every trained row"
+                 if getattr(setup, "set_items", None) else "")
+              + ". The runs' own time, summed over runs (a run shared with another "
               f"experiment counts here too): wall {summary.get('run_s', 0.0) / 60:.1f} min, CPU "
               f"{summary.get('run_cpu_s', 0.0) / 60:.1f} min. "
               "Values are mean +- std over seeds (a single seed shows its value alone; `(k/n seeds)` when only k "
