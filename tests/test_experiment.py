@@ -372,3 +372,14 @@ def test_rows_selects_a_name_that_holds_commas(tmp_path):
     assert [r.name for r in X.select_rows(rows, ("baseline",))] == ["baseline"]
     with pytest.raises(VLPError, match="no row 'blind'"):
         X.select_rows(rows, ("baseline", "blind"))
+
+
+def test_seeds_take_a_count_or_a_list(tmp_path):
+    import argparse
+
+    from vlp.cli.experiment import seed_list
+
+    assert seed_list("3") == (0, 1, 2) and seed_list("1,2") == (1, 2) and seed_list("4") == (0, 1, 2, 3)
+    for bad in ("0", "-1", "1,1", "a", "1,-2", ""):
+        with pytest.raises(argparse.ArgumentTypeError):
+            seed_list(bad)

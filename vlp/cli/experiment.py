@@ -52,6 +52,22 @@ OPTION_RANGES = option_ranges({"--epochs": "train.epochs", "--max-steps": "train
 OPTION_RANGES.update({"--drive-routes": (0, None, False), "--drive-seed": (0, None, False)})  # 0 routes: off
 
 
+def seed_list(text: str) -> tuple:
+    """--seeds: "N" -> (0, ..., N-1); "a,b,..." -> those seeds, in order, each once."""
+    try:
+        if "," not in text:
+            n = int(text)
+            if n < 1:
+                raise ValueError
+            return tuple(range(n))
+        seeds = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seeds >= 1 or a list like 1,2; got {text!r}") from None
+    if min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"seeds must be >= 0 and each listed once; got {text!r}")
+    return seeds
+
+
 def _regime_items(args) -> list[str]:
     """--regime NAME as `--set model.*` items (vlp.model.config.REGIMES)."""
     if not getattr(args, "regime", None):
@@ -71,7 +87,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="experiments folder: OUT/<name>/results.md; runs go to OUT/runs/<key>/seed-<s>/ "
                         "(shared by the experiments that train the same thing)")
     p.add_argument("--lm", default="minilm", help="LM of the VLP rows (default minilm)")
-    p.add_argument("--seeds", type=int, default=3, help="number of seeds (0..N-1); default 3")
+    p.add_argument("--seeds", type=seed_list, default=(0, 1, 2),
+                   help="N: seeds 0..N-1 (default 3); or a comma-separated list (e.g. 1,2: the tables of those "
+                        "seeds alone, with --tables-only)")
     p.add_argument("--preset", default="small", help="model preset; default small")
     p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
     p.add_argument("--max-steps", type=int, help="stop each training after N steps")
@@ -116,8 +134,6 @@ def run(args) -> int:
 
     from vlp.experiments.experiment import Setup, plan, run_experiment
 
-    if args.seeds < 1:
-        raise VLPError("--seeds must be >= 1")
     if args.jobs < 1:
         raise VLPError("--jobs must be >= 1")
     if args.threads is not None and args.threads < 1:
@@ -127,7 +143,7 @@ def run(args) -> int:
     if args.drive_routes < 0:
         raise VLPError(f"--drive-routes must be >= 0, got {args.drive_routes}")
     setup = Setup(dataroot=Path(args.dataroot or "."), work=Path(args.work or "."), out=check_output_folder(args.out), lm=args.lm,
-                  seeds=tuple(range(args.seeds)), preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
+                  seeds=args.seeds, preset=args.preset, epochs=args.epochs, max_steps=args.max_steps,
                   batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
                   pdms=args.pdms, vad=args.vad, drive_routes=args.drive_routes, drive_seed=args.drive_seed,
                   jobs=args.jobs, threads=args.threads or 0, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()),
