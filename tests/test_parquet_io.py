@@ -47,7 +47,7 @@ def test_pages_carry_crcs_and_a_flipped_byte_is_refused_naming_the_file(tmp_path
     assert read_parquet(p).equals(t) and verify_parquet_pages(p) == 50_000
     assert parquet_file(p).read().equals(t)
     _flip_in_page(p)
-    try:  # unchecked, pyarrow returns wrong values (pyarrow <= 26) or fails on a page it cannot decode (27)
+    try:  # unchecked, pyarrow returns wrong values (the versions before 27) or fails on a page it cannot decode (27.0)
         assert pq.read_table(p).column("x").to_numpy().sum() != t.column("x").to_numpy().sum()
     except OSError as e:
         assert "CRC" not in str(e) and str(p) not in str(e)  # and then says neither what nor which file
