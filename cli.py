@@ -46,7 +46,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 # (tests/test_integrity.py checks that every command's numeric options have a range).
 MINIMUM: dict[str, float] = {
     "--batch-size": 1, "--batch-tokens": 1, "--commit-every": 1, "--epochs": 1, "--jobs": 1,
-    "--limit": 0, "--plots": 0, "--scenes": 1, "--seed": 0, "--seeds": 1,
+    "--limit": 0, "--plots": 0, "--scenes": 1, "--seed": 0,
     "--threads": 1, "--timeout": 0.001, "--dim": 1, "--val-scenes": 0,
     "--ego-centre-x": 0,
     "--routes": 1, "--seconds": 1, "--slack-seconds": 0, "--gif": 0, "--worst": 0,

@@ -33,7 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.bench_drive import cpu_name  # noqa: E402
-from bench.bench_headroom import planning_arrays  # noqa: E402
+from bench.bench_headroom import planning_arrays, stp3_per_sample  # noqa: E402
 
 MODEL_HW = (96, 176)  # the `small` preset's image_h, image_w
 SHIFT_PX = 24  # augmentation: horizontal shift of the band
@@ -193,8 +193,7 @@ def main() -> None:
           f"CPU {cpu_name()}", flush=True)
 
     def stp3(pred: np.ndarray) -> np.ndarray:
-        l2 = l2_per_step(pred, fut[va])
-        return np.mean([l2[:, :k].mean(1) for k in (2, 4, 6)], axis=0)
+        return stp3_per_sample(l2_per_step(pred, fut[va]))
 
     cl = np.tile(scene[va], len(seeds))
     cld = np.tile(scene[va][dep], len(seeds))

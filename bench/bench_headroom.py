@@ -69,6 +69,14 @@ def ego_idm_inputs(samples, seed: int) -> np.ndarray:
     return np.array([feats(aux[n][k]) for n, k in zip(names, frame)], dtype=np.float32)
 
 
+def stp3_per_sample(l2: np.ndarray) -> np.ndarray:
+    """(n, 6) per-step L2 -> (n,) each sample's stp3 L2 avg (the mean over the 1 / 2 / 3 s horizons of the
+    mean over each horizon's steps), what the benchmarks pair per sample."""
+    from vlp.eval.stats import HORIZON_STEPS
+
+    return np.mean([l2[:, :k].mean(1) for k in HORIZON_STEPS], axis=0)
+
+
 def planning_arrays(samples) -> tuple:
     """What the reference-MLP benchmarks fit and score on, from the samples table: `ego-mlp-full`'s inputs
     (N, F), the GT future (N, 6, 2) and its mask (N, 6), the scene tokens (N,), the train rows, the val rows
@@ -114,8 +122,7 @@ def main() -> None:
 
     def per_sample(feats: np.ndarray, s: int) -> np.ndarray:
         m = train_ego_mlp(feats[tr], fut[tr], mask[tr], EgoMLPConfig(seed=s))
-        l2 = l2_per_step(m.predict(feats[va]), fut[va])  # (n, 6)
-        return np.mean([l2[:, :k].mean(1) for k in (2, 4, 6)], axis=0)  # stp3 avg per sample
+        return stp3_per_sample(l2_per_step(m.predict(feats[va]), fut[va]))
 
     ref = np.stack([per_sample(base, s) for s in mlp_seeds])  # (S, n)
     print(f"# bench_headroom: default benchmark dataset synth --scenes {args.scenes} --val-scenes {args.val_scenes} "

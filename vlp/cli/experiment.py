@@ -136,8 +136,6 @@ def run(args) -> int:
 
     if args.jobs < 1:
         raise VLPError("--jobs must be >= 1")
-    if args.threads is not None and args.threads < 1:
-        raise VLPError("--threads must be >= 1")
     if not (args.tables_only or args.plan) and not (args.dataroot and args.work):
         raise VLPError(f"experiment {args.name}: --dataroot and --work are needed to run (not for --tables-only or --plan)")
     if args.drive_routes < 0:

@@ -258,7 +258,7 @@ def markdown(summary: dict, setup, wall_s: float | None = None) -> str:
     lines += [f"Regime {summary.get('regime', 'unknown')} (vlp.model.config.regime_of); "
               f"protocol {summary['protocol']}; seeds {summary['seeds']}; preset {setup.preset}"
               + (f" with {' '.join('`--set ' + i + '`' for i in setup.set_items)} for every trained row"
-                 if getattr(setup, "set_items", None) else "")
+                 if setup.set_items else "")
               + ". The runs' own time, summed over runs (a run shared with another "
               f"experiment counts here too): wall {summary.get('run_s', 0.0) / 60:.1f} min, CPU "
               f"{summary.get('run_cpu_s', 0.0) / 60:.1f} min. "

@@ -244,10 +244,13 @@ class EgoBase(nn.Module):
         self.register_buffer("mean", torch.zeros(EGO_FEATURES))
         self.register_buffer("std", torch.ones(EGO_FEATURES))
 
+    def standardise(self, feats):
+        """`ego_features` (B, 30) as the MLP reads them: (feats - train mean) / train std, float32."""
+        return (feats.float() - self.mean) / self.std
+
     def forward(self, feats):
         with torch.autocast(feats.device.type, enabled=False):
-            x = (feats.float() - self.mean) / self.std  # (B, 30)
-            return self.net(x).view(-1, self.fut_steps, 2)  # (B, T, 2)
+            return self.net(self.standardise(feats)).view(-1, self.fut_steps, 2)  # (B, T, 2)
 
 
 def fit_l1(net: nn.Module, opt, sched, x: torch.Tensor, y: torch.Tensor, m: torch.Tensor, batch_size: int,
@@ -356,7 +359,7 @@ class Planner(nn.Module):
         with torch.autocast(bev.device.type, enabled=False):  # waypoints in float32: bf16 would round 15 m to 6 cm steps
             head_in = ego_feat.float()
             if self.cfg.residual_ego:  # (B, C + 30): the ego inputs as the base reads them
-                head_in = torch.cat([head_in, (feats.float() - self.base.mean) / self.base.std], 1)
+                head_in = torch.cat([head_in, self.base.standardise(feats)], 1)
             deltas = self.head(head_in).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
         traj = deltas.cumsum(2)  # positions = cumulative per-step displacements
         if self.base is not None:  # the ego MLP's trajectory for the given command, plus the BEV residual
