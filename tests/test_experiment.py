@@ -277,6 +277,38 @@ def test_tables_give_a_scene_bootstrap_interval_of_the_paired_difference(tmp_pat
     assert "Scenes resampled by the bootstrap: 8." in md
 
 
+def test_versus_pairs_every_row_with_the_named_row_instead_of_the_baseline(tmp_path):
+    import numpy as np
+
+    setup = _setup(tmp_path)
+    setup.versus = "+SLP"
+    rows = X.plan_rows("planning", setup)[:3]  # baseline, +SLP, +ALP
+    rng = np.random.default_rng(1)
+    results = {"baseline": [], "+SLP": [], "+ALP": []}
+    for s in setup.seeds:
+        b = 1.0 + rng.normal(0, 0.3, 40)
+        for name, shift in (("baseline", 0.0), ("+SLP", -0.2), ("+ALP", -0.1)):
+            results[name].append({**_res(b.mean() + shift, 0.0),
+                                  "_samples_file": _samples_file(tmp_path / f"{name}{s}.parquet", b + shift)})
+    summary = X.summarise("planning", rows, results, setup)
+    base, slp, alp = summary["rows"]
+    assert summary["versus"] == "+SLP" and "paired_ci" not in slp
+    assert alp["paired_ci"]["L2 avg"]["mean"] == pytest.approx(0.1)  # +ALP - +SLP, not +ALP - baseline
+    assert base["paired_ci"]["L2 avg"]["mean"] == pytest.approx(0.2)
+    assert alp["metrics"]["L2 avg"]["paired_delta"]["mean"] == pytest.approx(0.1)
+    md = X.markdown(summary, setup, 1.0)
+    assert "relative to the row `+SLP` (--versus)" in md and "(row - `+SLP`, the same sample" in md
+    # a row that is not in the invocation is an error that lists the rows
+    setup.versus = "VLP nope"
+    with pytest.raises(VLPError, match="--versus: no row 'VLP nope'.*'baseline'"):
+        X.experiment_rows("planning", setup)
+    setup.versus, setup.rows = "+SLP", ("baseline",)
+    with pytest.raises(VLPError, match=r"--versus: no row '\+SLP'.*'baseline', 'const-vel'"):
+        X.experiment_rows("planning", setup)
+    setup.rows = ("baseline", "+SLP")
+    assert [r.name for r in X.experiment_rows("planning", setup)][:2] == ["baseline", "+SLP"]
+
+
 def test_results_without_per_sample_files_show_no_interval(tmp_path):
     setup = _setup(tmp_path)
     rows = X.plan_rows("planning", setup)[:2]

@@ -178,10 +178,11 @@ def plot_bev_grid(items: list[dict], path, title: str = "", cols: int = 3,
     _save(fig, path)
 
 
-def plot_paired_differences(panels: list[tuple[str, list[tuple[str, float, float, float]]]], path, title: str = "") -> None:
-    """One panel per metric: each row's paired difference to its baseline (a dot) with its 95 % interval
-    (a bar), rows top to bottom, a line at 0. `panels`: [(metric label, [(row, mean, lo, hi), ...]), ...];
-    a row without an interval (not run) is listed with no mark."""
+def plot_paired_differences(panels: list[tuple[str, list[tuple[str, float, float, float]]]], path, title: str = "",
+                            versus: str = "baseline") -> None:
+    """One panel per metric: each row's paired difference to its baseline (or to the row `versus`: a dot)
+    with its 95 % interval (a bar), rows top to bottom, a line at 0. `panels`: [(metric label, [(row, mean,
+    lo, hi), ...]), ...]; a row without an interval (not run) is listed with no mark."""
     plt = _plt()
     n = max(len(panels), 1)
     cols = min(n, 4)
@@ -204,7 +205,7 @@ def plot_paired_differences(panels: list[tuple[str, list[tuple[str, float, float
         ax.tick_params(axis="x", labelsize=6)
         ax.set_title(f"d {label}", fontsize=8)
         ax.grid(axis="x", alpha=0.3)
-    fig.suptitle((title + "\n" if title else "") + "row - baseline, 95 % bootstrap interval (red: excludes 0)",
+    fig.suptitle((title + "\n" if title else "") + f"row - {versus}, 95 % bootstrap interval (red: excludes 0)",
                  fontsize=8)
     fig.tight_layout()
     _save(fig, path)

@@ -123,6 +123,7 @@ class Setup:
     results: Path | None = None  # the committed results folder (None: OUT/results; the CLI's default DEFAULT_RESULTS)
     tables_only: bool = False  # read the committed results alone: no training, no evaluation, no data
     figures: bool = True  # results.png and paired.png beside the tables
+    versus: str = ""  # pair every row with this row instead of its group's baseline (empty: the baselines)
 
 
 def plan_rows(name: str, setup: Setup) -> list[Row]:
@@ -638,7 +639,11 @@ def experiment_rows(name: str, setup: Setup) -> list[Row]:
     """The rows an invocation covers: the experiment's (or `setup.rows` of them) and, but for long-tail, the
     reference rows."""
     rows = select_rows(plan_rows(name, setup), setup.rows)
-    return rows if name == "long-tail" else rows + reference_rows(rows)
+    rows = rows if name == "long-tail" else rows + reference_rows(rows)
+    if setup.versus and setup.versus not in {r.name for r in rows}:
+        raise VLPError(f"--versus: no row {setup.versus!r} among this invocation's rows (--rows names them): "
+                       + ", ".join(repr(r.name) for r in rows))
+    return rows
 
 
 def run_experiment(name: str, setup: Setup) -> Path:

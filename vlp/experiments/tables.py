@@ -128,7 +128,9 @@ def summarise(name: str, rows: list, results: dict, setup, extra_metrics=()) -> 
     summary["command"] = sorted({x.get("command") or "gt-future" for x in trained}) or ["gt-future"]
     summary["n_runs"] = sum(len(results[r.name]) for r in rows)
     summary["n_runs_with_results"] = sum(1 for r in rows for x in results[r.name] if x and not x.get("_main_missing"))
-    base_by_group = {r.group: r.name for r in rows if r.baseline}
+    versus = setup.versus
+    base_by_group = {r.group: versus for r in rows} if versus else {r.group: r.name for r in rows if r.baseline}
+    summary["versus"] = versus or None  # None: each row against its group's baseline
     for r in rows:
         per_seed = results[r.name]
         entry = {"name": r.name, "kind": r.kind, "vlp": r.vlp, "lm": r.lm, "variant": r.variant,
@@ -250,6 +252,8 @@ def markdown(summary: dict, setup, wall_s: float | None = None) -> str:
     results, so `--tables-only` prints the same text as the run that made them."""
     rows = summary["rows"]
     n, have = summary.get("n_runs", 0), summary.get("n_runs_with_results", 0)
+    versus = summary.get("versus")
+    ref, ref_row = (f"`{versus}`", f"row `{versus}` (--versus)") if versus else ("baseline", "group's baseline row")
     drive = (f"{setup.drive_routes} routes per city (route seed {setup.drive_seed})" if setup.drive_routes
              else "the held-out routes (not run: `--drive-routes 0`)")
     lines = [f"# Experiment `{summary['experiment']}`", ""]
@@ -264,9 +268,9 @@ def markdown(summary: dict, setup, wall_s: float | None = None) -> str:
               f"{summary.get('run_cpu_s', 0.0) / 60:.1f} min. "
               "Values are mean +- std over seeds (a single seed shows its value alone; `(k/n seeds)` when only k "
               "have it); `not run`: the evaluation was not done for this run, `n/a`: it was, and has no such "
-              "value. Changes are relative to the group's baseline row (negative is better for L2 / collision); "
-              "a paired d is the mean +- std over seeds of (row - baseline) with the same seed. "
-              "A `d ... 95% CI` is the interval of the mean paired difference (row - baseline, the same sample "
+              f"value. Changes are relative to the {ref_row} (negative is better for L2 / collision); "
+              f"a paired d is the mean +- std over seeds of (row - {ref}) with the same seed. "
+              f"A `d ... 95% CI` is the interval of the mean paired difference (row - {ref}, the same sample "
               "and seed) from a scene-clustered bootstrap pooling the seeds: each of "
               f"{N_BOOT} replicates draws the eval split's scenes with replacement and keeps every frame of a "
               "drawn scene, for every seed, together (closed loop: routes instead of scenes); the interval is "
@@ -380,4 +384,5 @@ def paired_panels(summary: dict) -> list:
 def plot_paired(summary: dict, path: Path) -> None:
     """The figure of the paired differences with their intervals across rows, one panel per metric."""
     plot_paired_differences(paired_panels(summary), path,
-                            title=f"experiment {summary['experiment']} ({summary['protocol']}, seeds {summary['seeds']})")
+                            title=f"experiment {summary['experiment']} ({summary['protocol']}, seeds {summary['seeds']})",
+                            versus=summary.get("versus") or "baseline")
