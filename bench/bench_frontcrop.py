@@ -15,7 +15,13 @@ its last layer zero-initialised. Rows, all on the same base and seeds:
   the extra training alone buys);
 - `+ residual, band at 176x96`: the band cut from the image the model sees, upsampled back to the full-res
   band's size (the same CNN; only the information differs);
-- `+ residual, band at 400x225`: the band at the JPEG's resolution.
+- `+ residual, band at 400x225`: the band at the JPEG's resolution;
+- `+ residual, band at 400x225 + stop target` (`--stop-target`): the same, with the image path *told what to
+  look for*: during training only, a linear head on the band's features also predicts the simulated ego's
+  stop point (a red-light stop line or busy crossing within 60 m: its flag, BCE, and its gap, L1), the
+  simulator's own input to the ego's IDM (`bench_headroom.ego_idm_inputs`, re-simulated from `--data-seed`).
+  At val only the image is read. Its row also gives how well the band alone tells the stop flag on val
+  (accuracy and AUC) and the privileged reference: the same residual fed the true stop point instead of an image.
 
 Each row: stp3 L2 avg on val and on the scene-dependent split, its ratio to `ego-mlp-full`, and the paired
 scene-clustered bootstrap against the base and against the blind band (seeds pooled). CPU and wall time printed.
@@ -38,6 +44,9 @@ from bench.bench_headroom import planning_arrays, stp3_per_sample  # noqa: E402
 MODEL_HW = (96, 176)  # the `small` preset's image_h, image_w
 SHIFT_PX = 24  # augmentation: horizontal shift of the band
 BOTTLENECK = 8  # image features handed to the residual head
+STOP_ROW = "band at 400x225 + stop target"
+TRUE_STOP_ROW = "true stop point (privileged)"
+ROW_NAMES = ["blank band", "band at 176x96", "band at 400x225", STOP_ROW, TRUE_STOP_ROW]
 
 
 def band_rows(height: int, cy: float, fy: float, cam_h: float) -> tuple[int, int]:
@@ -89,8 +98,11 @@ def augment(ib, gen):
     return (x * gain).clamp(0, 255)
 
 
-def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int):
-    """The CNN + residual head, trained with L1 on the train rows; -> predict(rows) -> (n, 6, 2).
+def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int, stop=None, stop_w: float = 1.0):
+    """The CNN + residual head, trained with L1 on the train rows; -> predict(rows) -> (n, 6, 2), and
+    stop_logit(rows) -> (n,) the stop head's logit (None without `stop`).
+    `stop` (N, 2): [gap to the stop point / GAP_CLIP_M, flag], a training-only target of a linear head on the
+    band's features (before the dropout), weighted `stop_w`: BCE on the flag, L1 on the gap where flagged.
     The image path ends in a BOTTLENECK-wide layer with dropout: what a lamp tells is a few numbers, and with
     28 train scenes a wide path memorises the scenes (v1 of this probe, 64 features, no augmentation: the
     400x225 band was 0.050 m worse on val than the blank band while 0.12 lower in train loss)."""
@@ -105,6 +117,7 @@ def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int)
     base = torch.from_numpy(base_pred.astype(np.float32))
     y = torch.from_numpy(np.where(mask[..., None], np.nan_to_num(fut), 0.0).astype(np.float32))
     m = torch.from_numpy(mask.astype(np.float32))[..., None]
+    st = None if stop is None else torch.from_numpy(stop.astype(np.float32))
 
     class Net(nn.Module):
         def __init__(self):
@@ -112,7 +125,9 @@ def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int)
             self.cnn = nn.Sequential(
                 nn.Conv2d(3, 16, 5, 2, 2), nn.ReLU(), nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(),
                 nn.Conv2d(32, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU())
-            self.neck = nn.Sequential(nn.Linear(64, BOTTLENECK), nn.Dropout(0.2))
+            self.neck = nn.Linear(64, BOTTLENECK)
+            self.drop = nn.Dropout(0.2)
+            self.stop = nn.Linear(BOTTLENECK, 2)  # [gap, flag logit]; trained only with a `stop` target
             self.head = nn.Sequential(nn.Linear(x.shape[1] + BOTTLENECK, 128), nn.ReLU(), nn.Linear(128, 128),
                                       nn.ReLU(), nn.Linear(128, 12))
             nn.init.zeros_(self.head[-1].weight)
@@ -120,7 +135,7 @@ def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int)
 
         def forward(self, xb, ib):
             f = self.neck(self.cnn(ib / 255.0 - 0.5).amax(dim=(2, 3)))  # max-pool: a lamp is a few pixels
-            return self.head(torch.cat([xb, f], 1)).reshape(-1, 6, 2)
+            return self.head(torch.cat([xb, self.drop(f)], 1)).reshape(-1, 6, 2), self.stop(f)
 
     net = Net()
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
@@ -135,21 +150,46 @@ def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int)
         perm = tr_t[torch.randperm(len(tr_t), generator=gen)]
         for k in range(0, len(perm), bs):
             b = perm[k:k + bs]
-            pred = base[b] + net(x[b], augment(img[b], gen))
-            loss = ((pred - y[b]).abs() * m[b]).sum() / m[b].sum().clamp(min=1)
+            res, sp = net(x[b], augment(img[b], gen))
+            loss = (((base[b] + res) - y[b]).abs() * m[b]).sum() / m[b].sum().clamp(min=1)
+            if st is not None:
+                flag = st[b, 1]
+                aux = nn.functional.binary_cross_entropy_with_logits(sp[:, 1], flag)
+                aux = aux + ((sp[:, 0] - st[b, 0]).abs() * flag).sum() / flag.sum().clamp(min=1)
+                loss = loss + stop_w * aux
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
     net.eval()
 
-    def predict(rows: np.ndarray) -> np.ndarray:
+    def run(rows: np.ndarray):
         with torch.no_grad():
             r = torch.from_numpy(rows)
-            return (base[r] + torch.cat([net(x[r[k:k + 128]], img[r[k:k + 128]].float())
-                                         for k in range(0, len(r), 128)])).numpy()
+            out = [net(x[r[k:k + 128]], img[r[k:k + 128]].float()) for k in range(0, len(r), 128)]
+            return base[r] + torch.cat([o[0] for o in out]), torch.cat([o[1] for o in out])
 
-    return predict, loss.item()
+    def predict(rows: np.ndarray) -> np.ndarray:
+        return run(rows)[0].numpy()
+
+    def stop_logit(rows: np.ndarray) -> np.ndarray:
+        return run(rows)[1][:, 1].numpy()
+
+    return predict, (stop_logit if st is not None else None), loss.item()
+
+
+def auc(score: np.ndarray, label: np.ndarray) -> float:
+    """ROC AUC by the rank statistic (ties averaged); nan with one class."""
+    pos, neg = label.astype(bool), ~label.astype(bool)
+    if not pos.any() or not neg.any():
+        return float("nan")
+    order = np.argsort(score, kind="stable")
+    ranks = np.empty(len(score))
+    ranks[order] = np.arange(1, len(score) + 1)
+    for v in np.unique(score):  # average the ranks of ties
+        t = score == v
+        ranks[t] = ranks[t].mean()
+    return float((ranks[pos].sum() - pos.sum() * (pos.sum() + 1) / 2) / (pos.sum() * neg.sum()))
 
 
 def main() -> None:
@@ -162,7 +202,12 @@ def main() -> None:
     ap.add_argument("--train-scenes", default="all",
                     help="comma-separated numbers of train scenes (the first K by scene name) for a data-size trend; "
                          "every size is fitted on the same val split (default: all)")
-    ap.add_argument("--rows", default="blank band,band at 176x96,band at 400x225", help="which band rows")
+    ap.add_argument("--rows", default="blank band,band at 176x96,band at 400x225",
+                    help=f"which rows, comma-separated, of: {', '.join(ROW_NAMES)}")
+    ap.add_argument("--stop-target", action="store_true",
+                    help=f"add the rows '{STOP_ROW}' and '{TRUE_STOP_ROW}' (training-only stop-point target)")
+    ap.add_argument("--stop-weight", type=float, default=1.0, help="weight of the stop target's loss")
+    ap.add_argument("--data-seed", type=int, default=0, help="the synthetic dataset's seed (re-simulated for the stop target)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
 
@@ -185,8 +230,23 @@ def main() -> None:
         raise SystemExit(f"--train-scenes: the dataset has {len(train_names)} train scenes, asked for {max(sizes)}")
     full, low, (r0, r1) = load_bands(Path(args.dataroot), Path(args.work), tokens)
     t_load = time.perf_counter() - t0
-    every_band = {"blank band": np.zeros_like(full), "band at 176x96": low, "band at 400x225": full}
-    bands = {k: every_band[k] for k in (r.strip() for r in args.rows.split(",")) if k}
+    blank = np.zeros_like(full)
+    every_band = {"blank band": blank, "band at 176x96": low, "band at 400x225": full, STOP_ROW: full,
+                  TRUE_STOP_ROW: blank}
+    names_asked = [r.strip() for r in args.rows.split(",") if r.strip()]
+    names_asked += [r for r in (STOP_ROW, TRUE_STOP_ROW) if args.stop_target and r not in names_asked]
+    unknown = [r for r in names_asked if r not in every_band]
+    if unknown:
+        raise SystemExit(f"--rows: unknown row(s) {unknown}; known: {ROW_NAMES}")
+    bands = {k: every_band[k] for k in names_asked}
+    stop = None
+    if STOP_ROW in bands or TRUE_STOP_ROW in bands:
+        from bench.bench_headroom import GAP_CLIP_M, GROUPS, ego_idm_inputs
+
+        idm = ego_idm_inputs(samples, args.data_seed)[:, GROUPS["stop"]]  # [gap clipped at GAP_CLIP_M, flag]
+        stop = np.stack([idm[:, 0] / GAP_CLIP_M, idm[:, 1]], 1).astype(np.float32)
+        print(f"# stop target: a stop point within {GAP_CLIP_M:.0f} m on {stop[tr_all, 1].mean():.1%} of train and "
+              f"{stop[va, 1].mean():.1%} of val samples (re-simulated, dataset seed {args.data_seed})", flush=True)
     print(f"# bench_frontcrop: {len(train_names)} train scenes ({len(tr_all)} samples), {len(va)} val samples, "
           f"{int(dep.sum())} scene-dependent; CAM_FRONT rows {r0}-{r1} of the JPEG; seeds {seeds}, {args.epochs} "
           f"epochs, band features {BOTTLENECK} (dropout 0.2), shift +-{SHIFT_PX} px; {args.threads} thread(s); "
@@ -209,17 +269,26 @@ def main() -> None:
         res = {"ego-mlp-full": []}
         res.update({k: [] for k in bands})
         times = {k: [] for k in bands}
+        reads = {k: [] for k in bands}
         for s in seeds:
             mlp = train_ego_mlp(feats[tr], fut[tr], mask[tr], EgoMLPConfig(seed=s))
             base_pred = mlp.predict(feats)
             res["ego-mlp-full"].append(stp3(base_pred[va]))
             for k, b in bands.items():
                 t1 = time.perf_counter()
-                predict, last = fit_residual(feats, b, base_pred, fut, mask, tr, s, args.epochs)
+                f_in = np.concatenate([feats, stop], 1) if k == TRUE_STOP_ROW else feats
+                predict, stop_logit, last = fit_residual(f_in, b, base_pred, fut, mask, tr, s, args.epochs,
+                                                         stop=stop if k == STOP_ROW else None, stop_w=args.stop_weight)
                 res[k].append(stp3(predict(va)))
                 times[k].append(time.perf_counter() - t1)
+                read = ""
+                if stop_logit is not None:  # does the band alone tell the stop flag on val?
+                    lg, lab = stop_logit(va), stop[va, 1]
+                    reads[k].append((float(((lg > 0) == (lab > 0.5)).mean()), auc(lg, lab)))
+                    read = f", val stop flag from the band: accuracy {reads[k][-1][0]:.3f}, AUC {reads[k][-1][1]:.3f}"
                 print(f"  {n_sc} scenes, seed {s}, {k}: val {res[k][-1].mean():.4f} (base "
-                      f"{res['ego-mlp-full'][-1].mean():.4f}), last train loss {last:.4f}, {times[k][-1]:.0f} s", flush=True)
+                      f"{res['ego-mlp-full'][-1].mean():.4f}), last train loss {last:.4f}, {times[k][-1]:.0f} s{read}",
+                      flush=True)
         R = {k: np.stack(v) for k, v in res.items()}  # (S, n)
         print(f"\n## {n_sc} train scenes ({len(tr)} samples)")
         print("| row | L2 avg val (m) | x ego-mlp-full | diff to base [95 %] | diff to blank band [95 %] | "
@@ -227,13 +296,19 @@ def main() -> None:
         print("|---|---|---|---|---|---|---|---|---|---|")
         b0 = R["ego-mlp-full"]
         for k, v in R.items():
-            blank = R.get("blank band")
-            base_row, no_blank = k == "ego-mlp-full", k == "ego-mlp-full" or blank is None or k == "blank band"
+            blank_row = R.get("blank band")
+            base_row, no_blank = k == "ego-mlp-full", k == "ego-mlp-full" or blank_row is None or k == "blank band"
             fit = f"{np.median(times[k]):.0f}" if k in times else ""
             print(f"| {k if base_row else '+ residual, ' + k} | {v.mean():.4f} | {v.mean() / b0.mean():.3f} | "
-                  f"{'' if base_row else ci(v, b0, every, cl)} | {'' if no_blank else ci(v, blank, every, cl)} | "
+                  f"{'' if base_row else ci(v, b0, every, cl)} | {'' if no_blank else ci(v, blank_row, every, cl)} | "
                   f"{v[:, dep].mean():.4f} | {v[:, dep].mean() / b0[:, dep].mean():.3f} | "
-                  f"{'' if base_row else ci(v, b0, dep, cld)} | {'' if no_blank else ci(v, blank, dep, cld)} | {fit} |")
+                  f"{'' if base_row else ci(v, b0, dep, cld)} | {'' if no_blank else ci(v, blank_row, dep, cld)} | {fit} |")
+        for k, v in reads.items():
+            if v:
+                a = np.array(v)
+                print(f"{k}: val stop flag read from the band alone: accuracy {a[:, 0].mean():.3f}, AUC "
+                      f"{np.nanmean(a[:, 1]):.3f} (seed mean; always the majority class: "
+                      f"{max(stop[va, 1].mean(), 1 - stop[va, 1].mean()):.3f})")
         trend.append((n_sc, len(tr), {k: (v.mean(), v[:, dep].mean()) for k, v in R.items()}))
         print(f"targets (issue 19, for the camera+ego planner): <= 0.90 x ego-mlp-full on val = {0.9 * b0.mean():.4f} m; "
               f"<= 0.80 x on the scene-dependent split = {0.8 * b0[:, dep].mean():.4f} m", flush=True)
