@@ -33,7 +33,9 @@ def value_cell(m: dict, label: str) -> str:
 def diff_cell(ci: dict | None, decimals: int) -> str:
     if not ci or not math.isfinite(ci.get("lo", float("nan"))):
         return ""
-    return f"{ci['mean']:+.{decimals}f} [{ci['lo']:+.{decimals}f}, {ci['hi']:+.{decimals}f}]"
+    k, n = ci.get("n_seeds"), ci.get("n_seeds_asked")
+    seeds = f" ({k}/{n} seeds)" if k is not None and n is not None and k < n else ""
+    return f"{ci['mean']:+.{decimals}f} [{ci['lo']:+.{decimals}f}, {ci['hi']:+.{decimals}f}]{seeds}"
 
 
 def compact(summary: dict, rows: list[str] | None = None) -> str:

@@ -38,5 +38,7 @@ def test_compact_reads_means_seeds_and_intervals_from_the_summary():
     summary["versus"] = "VLP"
     assert "d = row minus `VLP`" in C.compact(summary)
     assert C.compact(summary, ["VLP"]).count("\n| VLP") == 1 and "| baseline" not in C.compact(summary, ["VLP"])
+    summary["rows"][1]["paired_ci"]["L2 avg"].update(n_seeds=1, n_seeds_asked=2)  # paired on the common seed
+    assert "| -0.123 [-0.200, -0.010] (1/2 seeds) |" in C.compact(summary)
     with pytest.raises(SystemExit, match="no row"):
         C.compact(summary, ["nope"])

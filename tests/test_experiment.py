@@ -274,7 +274,13 @@ def test_tables_give_a_scene_bootstrap_interval_of_the_paired_difference(tmp_pat
     md = X.markdown(summary, setup, 1.0)
     assert "d L2 avg 95% CI" in md and "p L2 avg" in md and "scene-clustered bootstrap" in md
     assert f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]" in md
-    assert "Scenes resampled by the bootstrap: 8." in md
+    assert "Scenes resampled by the bootstrap: 8." in md and "seeds)" not in md.split("| +SLP |")[1].split("\n")[0]
+    # a row that lacks a seed's per-sample results is paired on the seeds it has, and its cell says so
+    results["+SLP"][1] = _res(0.8, 0.0)
+    summary = X.summarise("planning", rows, results, setup)
+    one = summary["rows"][1]["paired_ci"]["L2 avg"]
+    assert (one["n_seeds"], one["n_seeds_asked"], one["n"]) == (1, 2, 40)
+    assert f"{one['mean']:+.3f} [{one['lo']:+.3f}, {one['hi']:+.3f}] (1/2 seeds)" in X.markdown(summary, setup, 1.0)
 
 
 def test_versus_pairs_every_row_with_the_named_row_instead_of_the_baseline(tmp_path):

@@ -70,3 +70,7 @@ def test_per_sample_values_are_the_horizon_means_averaged_and_pair_by_token():
     r = paired_interval([vals], [base], "L2 avg", n_boot=200)
     assert r["mean"] == pytest.approx((1.5 + 1.0 / 3) / 2) and r["n"] == 2 and r["n_clusters"] == 2
     assert paired_interval([vals], [None], "L2 avg") is None  # a seed without per-sample results: no interval
+    assert r["n_seeds"] == 1 and r["n_seeds_asked"] == 1
+    # two seeds asked, the baseline has only the first: paired on that one seed, and it says so
+    two = paired_interval([vals, vals], [base, None], "L2 avg", n_boot=200)
+    assert two["mean"] == pytest.approx(r["mean"]) and two["n"] == 2 and (two["n_seeds"], two["n_seeds_asked"]) == (1, 2)

@@ -145,12 +145,14 @@ def scene_dependent_tokens(table: dict) -> set:
 def paired_interval(row_seeds: list, base_seeds: list, metric: str, **kw) -> dict | None:
     """Scene-clustered bootstrap of `row - baseline` for one metric, seeds pooled.
 
-    `row_seeds`, `base_seeds`: per seed, `per_sample_values(...)` dicts (or None when a seed has
-    no per-sample results: then None). Samples are paired by token within a seed."""
-    if not row_seeds or any(x is None for x in row_seeds + base_seeds):
+    `row_seeds`, `base_seeds`: per seed, `per_sample_values(...)` dicts (None where a seed has no
+    per-sample results). Samples are paired by token within a seed, over the seeds both have; the
+    result says how many that was (`n_seeds` of `n_seeds_asked`); None when no seed has both."""
+    pairs = [(r, b) for r, b in zip(row_seeds, base_seeds) if r is not None and b is not None]
+    if not pairs:
         return None
     d, scenes = [], []
-    for row, base in zip(row_seeds, base_seeds):
+    for row, base in pairs:
         for tok, (scene, vals) in row.items():
             if tok in base and metric in vals and metric in base[tok][1]:
                 x, y = vals[metric], base[tok][1][metric]
@@ -159,4 +161,5 @@ def paired_interval(row_seeds: list, base_seeds: list, metric: str, **kw) -> dic
                     scenes.append(scene)
     if not d:
         return None
-    return cluster_bootstrap(np.asarray(d), np.asarray(scenes, dtype=object), **kw)
+    return {**cluster_bootstrap(np.asarray(d), np.asarray(scenes, dtype=object), **kw), "n_seeds": len(pairs),
+            "n_seeds_asked": max(len(row_seeds), len(base_seeds))}

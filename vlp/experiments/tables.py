@@ -197,7 +197,9 @@ def _ci_cells(e: dict, label: str) -> list[str]:
     ci = e["paired_ci"].get(label)
     if ci is None or not math.isfinite(ci["lo"]):
         return [NOT_RUN, NOT_RUN]
-    return [f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]", f"{ci['p']:.3f}"]
+    k, n = ci.get("n_seeds"), ci.get("n_seeds_asked")
+    seeds = f" ({k}/{n} seeds)" if k is not None and n is not None and k < n else ""  # paired on the common seeds
+    return [f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]{seeds}", f"{ci['p']:.3f}"]
 
 
 SECTIONS = (
@@ -271,7 +273,8 @@ def markdown(summary: dict, setup, wall_s: float | None = None) -> str:
               f"value. Changes are relative to the {ref_row} (negative is better for L2 / collision); "
               f"a paired d is the mean +- std over seeds of (row - {ref}) with the same seed. "
               f"A `d ... 95% CI` is the interval of the mean paired difference (row - {ref}, the same sample "
-              "and seed) from a scene-clustered bootstrap pooling the seeds: each of "
+              "and seed) from a scene-clustered bootstrap pooling the seeds both rows have (`(k/n seeds)` "
+              "after it when that is fewer than asked): each of "
               f"{N_BOOT} replicates draws the eval split's scenes with replacement and keeps every frame of a "
               "drawn scene, for every seed, together (closed loop: routes instead of scenes); the interval is "
               "the 2.5 / 97.5 percentiles, `p` the two-sided bootstrap p-value of no difference "
