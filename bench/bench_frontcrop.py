@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from bench.bench_drive import cpu_name  # noqa: E402
 from bench.bench_headroom import planning_arrays, stp3_per_sample  # noqa: E402
+from bench.bench_probe import auc  # noqa: E402
 
 MODEL_HW = (96, 176)  # the `small` preset's image_h, image_w
 SHIFT_PX = 24  # augmentation: horizontal shift of the band
@@ -99,8 +100,8 @@ def augment(ib, gen):
 
 
 def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int, stop=None, stop_w: float = 1.0):
-    """The CNN + residual head, trained with L1 on the train rows; -> predict(rows) -> (n, 6, 2), and
-    stop_logit(rows) -> (n,) the stop head's logit (None without `stop`).
+    """The CNN + residual head, trained with L1 on the train rows; -> predict(rows) -> ((n, 6, 2) plans,
+    (n,) the stop head's logits: meaningful only when trained with `stop`), and the last train loss.
     `stop` (N, 2): [gap to the stop point / GAP_CLIP_M, flag], a training-only target of a linear head on the
     band's features (before the dropout), weighted `stop_w`: BCE on the flag, L1 on the gap where flagged.
     The image path ends in a BOTTLENECK-wide layer with dropout: what a lamp tells is a few numbers, and with
@@ -163,33 +164,14 @@ def fit_residual(feats, bands, base_pred, fut, mask, tr, seed: int, epochs: int,
             sched.step()
     net.eval()
 
-    def run(rows: np.ndarray):
+    def predict(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         with torch.no_grad():
             r = torch.from_numpy(rows)
             out = [net(x[r[k:k + 128]], img[r[k:k + 128]].float()) for k in range(0, len(r), 128)]
-            return base[r] + torch.cat([o[0] for o in out]), torch.cat([o[1] for o in out])
+            return (base[r] + torch.cat([o[0] for o in out])).numpy(), torch.cat([o[1] for o in out])[:, 1].numpy()
 
-    def predict(rows: np.ndarray) -> np.ndarray:
-        return run(rows)[0].numpy()
+    return predict, loss.item()
 
-    def stop_logit(rows: np.ndarray) -> np.ndarray:
-        return run(rows)[1][:, 1].numpy()
-
-    return predict, (stop_logit if st is not None else None), loss.item()
-
-
-def auc(score: np.ndarray, label: np.ndarray) -> float:
-    """ROC AUC by the rank statistic (ties averaged); nan with one class."""
-    pos, neg = label.astype(bool), ~label.astype(bool)
-    if not pos.any() or not neg.any():
-        return float("nan")
-    order = np.argsort(score, kind="stable")
-    ranks = np.empty(len(score))
-    ranks[order] = np.arange(1, len(score) + 1)
-    for v in np.unique(score):  # average the ranks of ties
-        t = score == v
-        ranks[t] = ranks[t].mean()
-    return float((ranks[pos].sum() - pos.sum() * (pos.sum() + 1) / 2) / (pos.sum() * neg.sum()))
 
 
 def main() -> None:
@@ -277,13 +259,14 @@ def main() -> None:
             for k, b in bands.items():
                 t1 = time.perf_counter()
                 f_in = np.concatenate([feats, stop], 1) if k == TRUE_STOP_ROW else feats
-                predict, stop_logit, last = fit_residual(f_in, b, base_pred, fut, mask, tr, s, args.epochs,
-                                                         stop=stop if k == STOP_ROW else None, stop_w=args.stop_weight)
-                res[k].append(stp3(predict(va)))
+                predict, last = fit_residual(f_in, b, base_pred, fut, mask, tr, s, args.epochs,
+                                             stop=stop if k == STOP_ROW else None, stop_w=args.stop_weight)
+                plan, lg = predict(va)
+                res[k].append(stp3(plan))
                 times[k].append(time.perf_counter() - t1)
                 read = ""
-                if stop_logit is not None:  # does the band alone tell the stop flag on val?
-                    lg, lab = stop_logit(va), stop[va, 1]
+                if k == STOP_ROW:  # does the band alone tell the stop flag on val?
+                    lab = stop[va, 1]
                     reads[k].append((float(((lg > 0) == (lab > 0.5)).mean()), auc(lg, lab)))
                     read = f", val stop flag from the band: accuracy {reads[k][-1][0]:.3f}, AUC {reads[k][-1][1]:.3f}"
                 print(f"  {n_sc} scenes, seed {s}, {k}: val {res[k][-1].mean():.4f} (base "

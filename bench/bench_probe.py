@@ -94,11 +94,17 @@ def fit_probe(Xtr, ytr, groups) -> np.ndarray:
 
 
 def auc(score: np.ndarray, label: np.ndarray) -> float:
-    pos, neg = score[label], score[~label]
-    if len(pos) == 0 or len(neg) == 0:
+    """ROC AUC by the rank statistic, tied scores sharing their mean rank; nan with one class."""
+    pos = label.astype(bool)
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if n_pos == 0 or n_neg == 0:
         return float("nan")
-    r = np.argsort(np.argsort(np.r_[pos, neg])) + 1.0  # ranks (ties are rare for float scores)
-    return float((r[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+    order = np.argsort(score, kind="stable")
+    ranks = np.empty(len(score))
+    ranks[order] = np.arange(1, len(score) + 1)
+    _, tie = np.unique(score, return_inverse=True)
+    ranks = (np.bincount(tie, ranks) / np.bincount(tie))[tie]  # the mean rank of each group of ties
+    return float((ranks[pos].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def r2(pred: np.ndarray, y: np.ndarray) -> float:
