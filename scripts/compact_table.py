@@ -15,6 +15,11 @@ import math
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's packages (vlp, data), as bench/ does
+
+from vlp.experiments.experiment import join_row_names  # noqa: E402
+from vlp.experiments.tables import NA, NOT_RUN, seeds_note  # noqa: E402
+
 VALUES = [("L2 avg", "L2 avg (m)"), ("L2 avg scene-dep.", "L2 scene-dep."), ("Col% avg", "Col% avg"),
           ("PDMS %", "PDMS"), ("DS", "DS"), ("AP vehicle", "veh. AP")]
 DIFFS = [("L2 avg", "d L2 avg [95 %]", 3), ("Col% avg", "d Col% avg [95 %]", 2), ("PDMS %", "d PDMS % [95 %]", 2),
@@ -25,7 +30,7 @@ DECIMALS = {"PDMS %": 1, "DS": 1}
 def value_cell(m: dict, label: str) -> str:
     ok = [v for v, s in zip(m["per_seed"], m["status"]) if s == "ok" and v is not None]
     if not ok:
-        return "not run" if all(s == "not run" for s in m["status"]) else "n/a"
+        return NOT_RUN if all(s == NOT_RUN for s in m["status"]) else NA
     d = DECIMALS.get(label, 3)
     return f"{m['mean']:.{d}f}" + (f" +- {m['std']:.{d}f}" if len(ok) > 1 else "")
 
@@ -33,15 +38,14 @@ def value_cell(m: dict, label: str) -> str:
 def diff_cell(ci: dict | None, decimals: int) -> str:
     if not ci or not math.isfinite(ci.get("lo", float("nan"))):
         return ""
-    k, n = ci.get("n_seeds"), ci.get("n_seeds_asked")
-    seeds = f" ({k}/{n} seeds)" if k is not None and n is not None and k < n else ""
-    return f"{ci['mean']:+.{decimals}f} [{ci['lo']:+.{decimals}f}, {ci['hi']:+.{decimals}f}]{seeds}"
+    return f"{ci['mean']:+.{decimals}f} [{ci['lo']:+.{decimals}f}, {ci['hi']:+.{decimals}f}]{seeds_note(ci)}"
 
 
 def compact(summary: dict, rows: list[str] | None = None) -> str:
     entries = summary["rows"]
     if rows:
         known = {e["name"] for e in entries}
+        rows = join_row_names(rows, known)  # a name with commas in it (the blind twin's) is one row
         missing = [r for r in rows if r not in known]
         if missing:
             raise SystemExit(f"--rows: no row {missing} in this results.json; its rows: {sorted(known)}")
@@ -61,7 +65,7 @@ def compact(summary: dict, rows: list[str] | None = None) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("results", help="an experiment's results.json")
-    ap.add_argument("--rows", help="only these rows, comma-separated")
+    ap.add_argument("--rows", help="only these rows, comma-separated (as `cli.py experiment --rows`)")
     args = ap.parse_args()
     path = Path(args.results)
     try:

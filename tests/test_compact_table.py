@@ -40,5 +40,7 @@ def test_compact_reads_means_seeds_and_intervals_from_the_summary():
     assert C.compact(summary, ["VLP"]).count("\n| VLP") == 1 and "| baseline" not in C.compact(summary, ["VLP"])
     summary["rows"][1]["paired_ci"]["L2 avg"].update(n_seeds=1, n_seeds_asked=2)  # paired on the common seed
     assert "| -0.123 [-0.200, -0.010] (1/2 seeds) |" in C.compact(summary)
+    summary["rows"].append(_row("baseline, blind twin (images zeroed)", [1.0, 1.0]))  # a name with a comma
+    assert C.compact(summary, "VLP,baseline, blind twin (images zeroed)".split(",")).count("\n| ") == 2
     with pytest.raises(SystemExit, match="no row"):
         C.compact(summary, ["nope"])

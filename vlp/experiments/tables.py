@@ -191,15 +191,19 @@ def cell(m: dict, label: str = "") -> str:
     return text + (f" ({len(st) - missing}/{len(st)} seeds)" if missing else "")
 
 
+def seeds_note(ci: dict) -> str:
+    """" (k/n seeds)" after an interval paired on fewer seeds than asked (`stats.paired_interval`), else ""."""
+    k, n = ci.get("n_seeds"), ci.get("n_seeds_asked")
+    return f" ({k}/{n} seeds)" if k is not None and n is not None and k < n else ""
+
+
 def _ci_cells(e: dict, label: str) -> list[str]:
     if "paired_ci" not in e:
         return ["-", "-"]  # the baseline itself
     ci = e["paired_ci"].get(label)
     if ci is None or not math.isfinite(ci["lo"]):
         return [NOT_RUN, NOT_RUN]
-    k, n = ci.get("n_seeds"), ci.get("n_seeds_asked")
-    seeds = f" ({k}/{n} seeds)" if k is not None and n is not None and k < n else ""  # paired on the common seeds
-    return [f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]{seeds}", f"{ci['p']:.3f}"]
+    return [f"{ci['mean']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]{seeds_note(ci)}", f"{ci['p']:.3f}"]
 
 
 SECTIONS = (
