@@ -77,6 +77,28 @@ def test_lm_experiment_rows_are_two_lms_and_the_controls_plus_any_other_cache(tm
     assert [r.lm for r in X.plan_rows("lm", _setup(tmp_path)) if not r.baseline][-1] == "gpt2"
 
 
+def test_lm_rows_with_slp_alone_reuse_the_planning_slp_run(tmp_path):
+    setup = _setup(tmp_path)
+    setup.losses = "slp"
+    rows = X.plan_rows("lm", setup)
+    vlp = [r for r in rows if not r.baseline]
+    assert [r.name for r in vlp] == ["+SLP minilm", "+SLP mpnet", "+SLP random", "+SLP shuffled:minilm", "+SLP fields"]
+    assert {r.vlp for r in vlp} == {"slp"} and rows[0].vlp == "none"
+    # the minilm row trains what the planning experiment's +SLP row trains: one run, shared
+    slp = {r.name: r for r in X.plan_rows("planning", _setup(tmp_path))}["+SLP"]
+    assert X.run_dir_for(vlp[0], 0, setup) == X.run_dir_for(slp, 0, _setup(tmp_path))
+    assert X.run_dir_for(vlp[2], 0, setup) != X.run_dir_for(vlp[0], 0, setup)
+    # ALP+SLP's rows keep their names and runs; the spelling of --losses does not matter
+    setup.losses = "slp,alp"
+    assert [r.name for r in X.plan_rows("lm", setup)][1] == "VLP minilm"
+    assert [r.vlp for r in X.plan_rows("prompt-fields", setup)][1:] == ["alp,slp"] * len(X.VARIANTS)
+    setup.losses = "alp"
+    assert all(r.name.startswith("+ALP ") and r.vlp == "alp" for r in X.plan_rows("prompt-fields", setup)[1:])
+    setup.losses = "slp,depth"
+    with pytest.raises(VLPError, match="--losses 'slp,depth'.*alp,slp, slp, alp"):
+        X.plan_rows("lm", setup)
+
+
 def test_lm_table_names_each_rows_kind(tmp_path):
     setup = _setup(tmp_path, seeds=(0,))
     rows = X.plan_rows("lm", setup)

@@ -129,6 +129,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--versus", default="", metavar="ROW",
                    help="pair every row with this row instead of its group's baseline (e.g. 'VLP minilm': does a "
                         "control do as well as the LM?); the row must be among the experiment's (or --rows') rows")
+    p.add_argument("--losses", default="alp,slp", metavar="LOSSES",
+                   help="the VLP losses of the lm and prompt-fields rows: alp,slp (default; rows 'VLP minilm', ...), "
+                        "slp ('+SLP minilm', '+SLP random', ...) or alp ('+ALP ...'): is SLP's gain alone the language?")
     p.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny preset, 4 steps per run")
 
 
@@ -148,7 +151,8 @@ def run(args) -> int:
                   batch_size=args.batch_size, set_items=_regime_items(args) + args.set_items, protocol=args.protocol,
                   pdms=args.pdms, vad=args.vad, drive_routes=args.drive_routes, drive_seed=args.drive_seed,
                   jobs=args.jobs, threads=args.threads or 0, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()),
-                  tables_only=args.tables_only, versus=args.versus.strip())
+                  tables_only=args.tables_only, versus=args.versus.strip(),
+                  losses=args.losses)
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1
         setup.out = setup.out / "quick"

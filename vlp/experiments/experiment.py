@@ -124,10 +124,27 @@ class Setup:
     tables_only: bool = False  # read the committed results alone: no training, no evaluation, no data
     figures: bool = True  # results.png and paired.png beside the tables
     versus: str = ""  # pair every row with this row instead of its group's baseline (empty: the baselines)
+    losses: str = "alp,slp"  # the VLP losses of the `lm` and `prompt-fields` rows (LOSS_LABELS names them)
+
+
+# what an `lm` / `prompt-fields` row's name starts with, by its losses (`experiment --losses`): "VLP minilm" is
+# ALP+SLP with minilm's targets, "+SLP random" SLP alone with the random control's (its run is the planning
+# experiment's "+SLP" run when the targets are the LM's)
+LOSS_LABELS = {"alp,slp": "VLP", "slp": "+SLP", "alp": "+ALP"}
+
+
+def vlp_losses(losses: str) -> str:
+    """`losses` in `Row.vlp`'s spelling (alp before slp); an unknown value is an error naming the allowed ones."""
+    key = ",".join(sorted(x.strip() for x in losses.split(",") if x.strip()))
+    if key not in LOSS_LABELS:
+        raise VLPError(f"--losses {losses!r}: expected one of {', '.join(LOSS_LABELS)}")
+    return key
 
 
 def plan_rows(name: str, setup: Setup) -> list[Row]:
     lm = setup.lm
+    losses = vlp_losses(setup.losses)
+    label = LOSS_LABELS[losses]
     if name == "planning" or name == "long-tail":
         rows = [Row("baseline", vlp="none", lm=lm, baseline=True), Row("+SLP", vlp="slp", lm=lm),
                 Row("+ALP", vlp="alp", lm=lm), Row("+ALP+SLP (VLP)", vlp="alp,slp", lm=lm)]
@@ -144,12 +161,12 @@ def plan_rows(name: str, setup: Setup) -> list[Row]:
         return rows
     if name == "prompt-fields":
         return [Row("baseline", vlp="none", lm=lm, baseline=True)] + [
-            Row(f"VLP {v}", variant=v, lm=lm) for v in VARIANTS]
+            Row(f"{label} {v}", vlp=losses, variant=v, lm=lm) for v in VARIANTS]
     if name == "lm":
         found = sorted(p.parent.name for p in (setup.work / "embeddings").glob("*/manifest.json"))
         lms = list(LM_ROWS) + [m for m in found if m not in LM_ROWS]
         return [Row("baseline", vlp="none", lm=lm, baseline=True)] + [
-            Row(f"VLP {m}", lm=m, kind=lm_kind(m)) for m in lms]
+            Row(f"{label} {m}", vlp=losses, lm=m, kind=lm_kind(m)) for m in lms]
     raise VLPError(f"unknown experiment {name!r}; experiments: {', '.join(EXPERIMENTS)}")
 
 
