@@ -45,6 +45,7 @@ CAMERAS: tuple[str, ...] = (
 )
 LIDAR = "LIDAR_TOP"
 ROUTE_COMMANDS_FILE = "vlp_route_commands.json"  # the synthetic generator's route commands (data/synth.py)
+STOP_POINTS_FILE = "vlp_stop_points.json"  # the synthetic generator's ego stop points (data/synth.py), a training-only target
 
 QUAT_TOL = 1e-3  # |norm(q) - 1| above this is a non-unit quaternion (an error)
 # Global x, y of a pose or box: nuScenes' largest map (boston-seaport) spans about 3 km, so a coordinate
@@ -132,7 +133,7 @@ def input_files(dataroot: str | os.PathLike, version: str) -> list[Path]:
     """Every input file the derived tables depend on (for the fingerprint)."""
     root = Path(dataroot)
     files = [root / version / f"{t}.json" for t in TABLES]
-    for name in ("vlp_splits.json", ROUTE_COMMANDS_FILE):
+    for name in ("vlp_splits.json", ROUTE_COMMANDS_FILE, STOP_POINTS_FILE):
         extra = root / version / name
         if extra.is_file():
             files.append(extra)

@@ -5,6 +5,8 @@
     out/<version>/{attribute,calibrated_sensor,category,ego_pose,instance,log,map,sample,
                    sample_annotation,sample_data,scene,sensor,visibility}.json
     out/<version>/vlp_splits.json          {"train": [scene names], "val": [scene names]}
+    out/<version>/vlp_route_commands.json  the route's command per sample (ROUTE_COMMAND_RULE)
+    out/<version>/vlp_stop_points.json     the ego's gap to its stop point per sample (STOP_POINT_RULE)
     out/maps/expansion/<location>.json     map expansion v1.3 (see data/synth_map.py)
     out/maps/<token>.png                   map.json's semantic-prior masks (drivable area, 0.5 m/px)
     out/samples/CAM_*/<log>__<CAM>__<timestamp>.jpg   (unless images=False)
@@ -34,7 +36,7 @@ import numpy as np
 
 from vlp.core.contracts import EGO_CENTRE_X_M
 from vlp.core.errors import VLPError
-from data.nuscenes import ROUTE_COMMANDS_FILE
+from data.nuscenes import ROUTE_COMMANDS_FILE, STOP_POINTS_FILE
 from data.io import atomic_path, write_bytes_atomic, write_json_atomic
 from data.synth_map import build_city
 from data.synth_sim import SimConfig, simulate_scene
@@ -118,6 +120,11 @@ REAR_AXLE_M = EGO_CENTRE_X_M
 # ROUTE_COMMANDS_FILE (data/nuscenes.py, the reader's name): {"rule": ..., "commands": {sample token: left|right|straight}}
 ROUTE_COMMAND_RULE = ("the turn of the next junction connector on the ego's planned route that the body centre has "
                       "not yet left (known before the ego gets there); straight when no junction is left")
+# STOP_POINTS_FILE: {"rule": ..., "gap_m": {sample token: metres, or null where the ego brakes for no stop point}}
+STOP_POINT_RULE = ("the simulated ego's own IDM input at the keyframe: the distance (m) from its front bumper to the "
+                   "nearest point it must stop at and can still stop for (a red light's stop line, a crossing a "
+                   "pedestrian occupies, a vehicle it gives way to); null where there is none. A training-only target "
+                   "the synthetic world knows and nuScenes does not annotate")
 
 
 def sensor_to_rear_axle(t) -> list:
@@ -384,6 +391,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
         solid = {loc: light_boxes(cm)[:3] for loc, cm in maps.items()}  # what the lidar sees besides the objects
     per_scene = []  # seconds per scene (sim + tables + images)
     route_cmds: dict = {}  # sample token -> the route's command at its next junction (vlp_route_commands.json)
+    stop_gaps: dict = {}  # sample token -> the ego's gap to its stop point, m, or None (vlp_stop_points.json)
 
     it = progress_bar(range(cfg.scenes), desc="synth scenes", unit="scene", disable=not progress)
     import time
@@ -466,6 +474,8 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
             ann_recs, inst_recs = _annotations(sim, inr, vis, pts, radar, sample_t, tok, cat_tok, attr_tok)
             cmds = _commands(np.stack([rx[:, 0], ry[:, 0]], 1), eyaw[:, 0])  # the rear axle's, as the tables'
             route_cmds.update(zip(sample_t, route_commands(cm, sim.ego_route, ego_xy)))
+            stop_gaps.update(zip(sample_t, [round(float(g), 3) if math.isfinite(g) else None
+                                            for g in sim.ego_stop_gap[ks]]))
             for c_ in cmds:
                 cmd_count[city][c_] += 1
             for r in inst_recs:
@@ -519,6 +529,7 @@ def generate(out, scenes: int = 20, seed: int = 0, cities=KNOWN_CITIES, images: 
         splits = scene_splits(names, cfg)
         write_json_atomic(vdir / "vlp_splits.json", splits)
         write_json_atomic(vdir / ROUTE_COMMANDS_FILE, {"rule": ROUTE_COMMAND_RULE, "commands": route_cmds}, indent=None)
+        write_json_atomic(vdir / STOP_POINTS_FILE, {"rule": STOP_POINT_RULE, "gap_m": stop_gaps}, indent=None)
         write_json_atomic(vdir / "scene.json", scenes_rec)
 
     total = sum(cat_count.values())

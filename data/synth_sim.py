@@ -122,6 +122,7 @@ class SceneSim:
     role: np.ndarray       # (N,) 0 moving vehicle, 1 parked, 2 walker, 3 static, 4 cyclist
     events: dict           # for the scene description: turns, stops
     ego_route: tuple = ()  # the ego's planned route: lane indices into the city map, in order
+    ego_stop_gap: np.ndarray | None = None  # (S,) the ego IDM's gap (m) from its front to the stop point it brakes for (a red light's stop line, an occupied crossing, a vehicle it gives way to), inf where none; set by `simulate_scene`
 
 
 def _pick(rng: np.random.Generator, mix: dict, n: int) -> list:
@@ -954,9 +955,10 @@ def _cross_u(t: np.ndarray, t0: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.
 def simulate_scene(cm: CityMap, rng: np.random.Generator, cfg: SimConfig = SimConfig()) -> SceneSim:
     """The batch world: a `TrafficSim` stepped to its end with vehicle 0 (the ego) driving by IDM."""
     sim = TrafficSim(cm, rng, cfg)
-    for _ in range(sim.n_steps):
-        sim.step()
-    return sim.scene()
+    gaps = np.array([sim.step()["gap_stop"] for _ in range(sim.n_steps)], dtype=np.float64)
+    scene = sim.scene()
+    scene.ego_stop_gap = gaps
+    return scene
 
 
 def _ego_events(xy, yaw, v, turns) -> dict:

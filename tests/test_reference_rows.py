@@ -141,3 +141,40 @@ def test_the_samples_table_carries_the_route_command_beside_vads(synth_root_noim
     # where VAD's rule already sees a turn, the route agrees on its side almost always
     turning = gt != 2
     assert (route[turning] == gt[turning]).mean() > 0.8
+
+
+def test_the_samples_table_carries_the_synthetic_egos_stop_point(synth_root_noimg, tmp_path):
+    """vlp_stop_points.json (data.synth.STOP_POINT_RULE) -> samples.stop_gap_m: where the ego has a stop point
+    within 60 m it brakes (its 3 s future falls short of constant speed by metres), elsewhere it does not;
+    no file (real nuScenes) is null, and a broken file is an error naming it."""
+    import json
+    import shutil
+
+    from conftest import SYNTH_VERSION
+    from data.tables import build_tables, load_table
+    from vlp.core.errors import VLPError
+
+    build_tables(synth_root_noimg, SYNTH_VERSION, tmp_path / "w", progress=False, jobs=1)
+    s = load_table(tmp_path / "w", "samples")
+    assert s.column("stop_gap_m").null_count == 0
+    gap = s.column("stop_gap_m").to_numpy()
+    assert (gap >= 0).all()
+    fut = np.asarray(s.column("ego_fut_traj").to_pylist())[:, 5]
+    full = np.asarray(s.column("fut_valid").to_pylist())
+    speed = np.asarray(s.column("ego_status").to_pylist())[:, 5]
+    short = speed * 3.0 - np.linalg.norm(fut, axis=1)  # how far the 3 s future falls short of constant speed
+    near, far = full & (gap < 60), full & (gap >= 60)
+    assert near.sum() >= 10 and far.sum() >= 10
+    assert short[near].mean() > 2.0 > 0.5 > short[far].mean()
+
+    root = tmp_path / "d"
+    shutil.copytree(synth_root_noimg, root)
+    f = root / SYNTH_VERSION / "vlp_stop_points.json"
+    f.unlink()
+    build_tables(root, SYNTH_VERSION, tmp_path / "w2", progress=False, jobs=1)
+    col = load_table(tmp_path / "w2", "samples").column("stop_gap_m")
+    assert col.null_count == len(col) == len(s)
+    tok = s.column("sample_token")[0].as_py()
+    f.write_text(json.dumps({"rule": "", "gap_m": {tok: -1.0}}))
+    with pytest.raises(VLPError, match=r"vlp_stop_points.json: not a stop-point file.*-1.0"):
+        build_tables(root, SYNTH_VERSION, tmp_path / "w3", progress=False, jobs=1)

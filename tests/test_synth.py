@@ -670,5 +670,5 @@ def test_the_synth_command_writes_a_dataroot_and_prints_its_summary(tmp_path, ca
     s = json.loads(capsys.readouterr().out)
     assert s["scenes"] == 1 and s["samples"] == 40 and s["annotations"] > 0 and set(s["command_shares"]) == {"boston"}
     assert sorted(p.name for p in (tmp_path / "v1.0-mini-synth").glob("*.json")) == sorted(
-        [f"{t}.json" for t in TABLES] + ["vlp_splits.json", "vlp_route_commands.json"])
+        [f"{t}.json" for t in TABLES] + ["vlp_splits.json", "vlp_route_commands.json", "vlp_stop_points.json"])
     assert not (tmp_path / "maps" / "expansion" / "singapore-onenorth.json").exists()

@@ -15,7 +15,7 @@ import numpy as np
 from vlp.core.errors import VLPError
 from data.tables.config import COMMANDS, TablesConfig, fixed_list_array
 from data.tables.log import BuildLog
-from data.nuscenes import CAMERAS, LIDAR, LOCATIONS, ROUTE_COMMANDS_FILE, check_coordinates
+from data.nuscenes import CAMERAS, LIDAR, LOCATIONS, ROUTE_COMMANDS_FILE, STOP_POINTS_FILE, check_coordinates
 from data.splits import SPLITS_META_KEY, SPLITS_SOURCE_META_KEY, check_split_lists, load_split_lists, scene_split_names
 from data.geometry import make_transform, matrix_yaw, quat_to_matrix
 from data.ego_status import CAN_BUS_FIELDS, past_ego_motion
@@ -248,6 +248,7 @@ def samples_table(db, scenes: _Scenes, smp: SampleOrder, sd: KeyframeSampleData,
     sample_tok = np.asarray(db.strings("sample", "token"), dtype=object)[smp.rows]
     prev_tok = np.where(has_p, sample_tok[np.maximum(prev, 0)], "")
     next_tok = np.where(has_n, sample_tok[np.maximum(nxt, 0)], "")
+    stop_gap = _stop_gaps(db, sample_tok)
     sc = smp.scene_of
     col = lambda lst: [lst[i] for i in sc]  # noqa: E731
     table = pa.table({
@@ -267,6 +268,7 @@ def samples_table(db, scenes: _Scenes, smp: SampleOrder, sd: KeyframeSampleData,
         "command": pa.array([COMMANDS[i] for i in cmd_id], pa.string()),
         "command_id": pa.array(cmd_id.astype(np.int8)),
         "route_command_id": pa.array(_route_command_ids(db, sample_tok).astype(np.int8)),
+        "stop_gap_m": pa.array(stop_gap, pa.float32(), mask=np.isnan(stop_gap)),
         "fut_valid": pa.array(mask.all(axis=1)),
         "ego_status": fixed_list_array(ego.ego_status.astype(np.float32), 6),
         "ego_status_valid": pa.array(ego.valid),
@@ -302,6 +304,28 @@ def _route_command_ids(db, sample_tok) -> np.ndarray:
                 out[k] = ids[c]
     except (ValueError, KeyError, TypeError, AttributeError) as e:
         raise VLPError(f"{path}: not a route-command file ({{\"commands\": {{sample token: {'|'.join(COMMANDS)}}}}}): "
+                       f"{type(e).__name__} {e}") from None
+    return out
+
+
+def _stop_gaps(db, sample_tok) -> np.ndarray:
+    """The ego's gap to its stop point per sample (m; +inf where it brakes for none) from
+    DATAROOT/<version>/vlp_stop_points.json (the synthetic generator's, data.synth.STOP_POINT_RULE); NaN where
+    the file is absent (real nuScenes) or does not list the sample (the table's null)."""
+    path = Path(db.dataroot) / db.version / STOP_POINTS_FILE
+    out = np.full(len(sample_tok), np.nan, dtype=np.float32)
+    if not path.is_file():
+        return out
+    try:
+        gaps = json.loads(path.read_text())["gap_m"]
+        for k, tok in enumerate(sample_tok):
+            if tok in gaps:
+                g = gaps[tok]
+                if g is not None and not (isinstance(g, (int, float)) and not isinstance(g, bool) and g >= 0):
+                    raise ValueError(f"sample {tok}: gap {g!r} is not a number >= 0 or null")
+                out[k] = np.inf if g is None else g
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise VLPError(f"{path}: not a stop-point file ({{\"gap_m\": {{sample token: metres >= 0 or null}}}}): "
                        f"{type(e).__name__} {e}") from None
     return out
 
