@@ -118,6 +118,7 @@ class TrainConfig:
     occ_pos_weight: float = 2.0  # extra weight on positive occupancy cells (sparse classes)
     occ_norm: str = "mean"  # mean: the (focal) BCE averaged over all cells; positives: each class's sum over cells divided by its positive cells (at least 1), classes averaged (RetinaNet's normalisation, per class)
     w_depth: float = 0.0  # weight of the training-only depth loss on the Lift-Splat bins from LIDAR_TOP points (vlp/model/depth.py); 0: off
+    w_stop: float = 0.0  # weight of the training-only stop-point loss (issue 19): a linear head on the ego query's feature predicts whether the ego has a stop point within STOP_CLIP_M (BCE) and its gap (L1, where it has), the target samples.stop_gap_m (synthetic data only: real nuScenes has none); the head is dropped after training, like ALP's / SLP's; 0: off
     seed: int = 0
     num_workers: int = 0  # DataLoader workers (0: load in the training process)
     threads: int = 0  # torch intra-op threads (0: torch's default; 1 is often faster on a busy shared machine)
@@ -191,7 +192,7 @@ RANGES: dict[str, tuple[float, float | None, bool]] = {
     "train.lr": (0, None, True), "train.weight_decay": (0, None, False), "train.warmup_steps": (0, None, False),
     "train.min_lr_ratio": (0, 1, False), "train.planner_lr_mult": (0, None, True), "train.grad_clip": (0, None, True), "train.w_plan": (0, None, False),
     "train.w_occ": (0, None, False), "train.focal_gamma": (0, None, False), "train.occ_pos_weight": (0, None, False),
-    "train.w_depth": (0, None, False), "train.seed": (0, None, False), "train.num_workers": (0, None, False),
+    "train.w_depth": (0, None, False), "train.w_stop": (0, None, False), "train.seed": (0, None, False), "train.num_workers": (0, None, False),
     "train.threads": (0, None, False), "train.log_every": (1, None, False), "train.val_every": (0, None, False),
     "train.val_samples": (1, None, False),
 }

@@ -44,7 +44,8 @@ VEHICLE_LABELS = frozenset({"car", "truck", "bus", "trailer", "construction_vehi
 OCC_LINE_WIDTH_M = 1.0  # width of divider / boundary lines in the occupancy GT
 
 
-OPTIONAL_STACKED = ("depth", "can_bus", "ego_hist", "ego_hist_mask", "hist_images", "hist_intrinsics", "hist_cam2ego", "hist_T",
+STOP_CLIP_M = 60.0  # the stop-point target (train.w_stop): a stop point within this many metres is flagged, its gap clipped here
+OPTIONAL_STACKED = ("stop", "depth", "can_bus", "ego_hist", "ego_hist_mask", "hist_images", "hist_intrinsics", "hist_cam2ego", "hist_T",
                     "hist_can_bus")
 
 
@@ -132,6 +133,27 @@ def _col(table, name: str, shape: tuple = (), dtype=None) -> np.ndarray:
     return np.asarray(arr, dtype=dtype) if dtype is not None else np.asarray(arr)
 
 
+def stop_gaps(samples, work) -> np.ndarray:
+    """(S,) samples.stop_gap_m, for the stop-point loss (train.w_stop); an error naming the table where the
+    column is absent (tables built before it: rebuild them) or null (a dataset without stop points: real nuScenes)."""
+    where = f"samples table in {work}"
+    if "stop_gap_m" not in samples.column_names:
+        raise VLPError(f"train.w_stop > 0 needs column stop_gap_m, which the {where} lacks: it was built before the "
+                       f"column existed; rebuild it (`cli.py build-tables --force`)")
+    col = samples.column("stop_gap_m")
+    if col.null_count:
+        raise VLPError(f"train.w_stop > 0 needs each sample's stop point: {col.null_count} of {len(col)} rows of the "
+                       f"{where} have none (stop_gap_m is null: the dataset writes no vlp_stop_points.json, as real "
+                       f"nuScenes does not; only the synthetic world knows where its ego must stop)")
+    return _col(samples, "stop_gap_m", (), np.float32)
+
+
+def stop_target(gap: float) -> np.ndarray:
+    """(2,) float32 [gap clipped at STOP_CLIP_M / STOP_CLIP_M, flag: a stop point within STOP_CLIP_M]."""
+    flag = float(gap < STOP_CLIP_M)
+    return np.array([min(gap, STOP_CLIP_M) / STOP_CLIP_M, flag], np.float32)
+
+
 def _polylines(lanes) -> list:
     """lanes.points (list<FLOAT[2]>) -> per-row (K, 2) float32 views into one flat array (vectorised)."""
     import pyarrow as pa
@@ -196,6 +218,7 @@ class SampleIndex:
     lidar2ego: np.ndarray = None  # (4, 4) lidar -> current ego frame
     pixels: np.ndarray = None  # (6, 3, H, W) uint8 images held in memory (the closed loop's), else None: decode `files`
     scene: str = ""  # the sample's scene_token ("" when unknown): bank negatives skip the batch's scenes (vlp.core.bank.NegativePool)
+    stop_gap: float = float("nan")  # samples.stop_gap_m (m, inf: no stop point), read only with train.w_stop > 0
 
 
 def sample_item(mc, token: str, files: list, intrinsic, width, height, cam2ego, traj, traj_mask, command_id,
@@ -292,6 +315,7 @@ class DrivingDataset:
         n_s = len(s_tok)
         s_can = _col(samples, "can_bus", (9,)) if mc.use_can_bus else np.zeros((n_s, 9), np.float32)
         depth_on = self.cfg.train.w_depth > 0
+        s_stop = stop_gaps(samples, self.work) if self.cfg.train.w_stop > 0 else np.full(n_s, np.nan, np.float32)
         s_lidar = _col(samples, "lidar_filename").astype(str) if depth_on else np.full(n_s, "", dtype=object)
         s_l2e = _col(samples, "lidar2ego", (4, 4), np.float64) if depth_on else np.zeros((n_s, 4, 4))
         if mc.use_ego_hist:
@@ -353,6 +377,7 @@ class DrivingDataset:
                 lidar_file=str(self.dataroot / s_lidar[r]) if depth_on else "", lidar2ego=s_l2e[r],
             )
             item.scene = s_scene[r]
+            item.stop_gap = float(s_stop[r])
             pending.append((item, [a_tok[j] for j in fg], [l_tok[j] for j in ln]))
         self.n_skipped = len(missing)
         if missing and verbose:
@@ -431,6 +456,8 @@ class DrivingDataset:
         out = {"occ": occ}
         if self.cfg.train.w_depth > 0:
             out["depth"] = self.depth_target(item)
+        if self.cfg.train.w_stop > 0:
+            out["stop"] = stop_target(item.stop_gap)
         if self.use_alp:
             masks = [box_masks(ego_box(), g)]  # the ego footprint at the origin
             if len(item.fg_boxes):

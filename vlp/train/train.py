@@ -139,6 +139,9 @@ class TrainModule(nn.Module):
                 self.alp = ALPLoss(text_dim, c)
             if cfg.use_slp:
                 self.slp = SLPLoss(text_dim, c)
+        # the stop-point head (train.w_stop, issue 19): training-only, as ALP's / SLP's projections; made last so
+        # that every other parameter starts as it does without it
+        self.stop = nn.Linear(c, 2) if cfg.train.w_stop > 0 else None  # [gap / STOP_CLIP_M, flag logit]
 
     def forward(self, batch: dict, bank_emb: torch.Tensor | None, gather: bool = False, text: dict | None = None) -> dict:
         """Loss dict. Text embeddings are `bank_emb[rows]` (the cache lookup), or given in `text`
@@ -173,6 +176,10 @@ class TrainModule(nn.Module):
             losses["loss_slp"] = ls["loss_slp"]
             losses["slp_acc"] = ls.get("slp_acc", torch.tensor(float("nan")))
             total = total + cfg.vlp.w_slp * ls["loss_slp"]
+        if self.stop is not None:
+            ls = stop_loss(self.stop(out["ego_feat"].float()), batch["stop"])
+            losses.update(ls)
+            total = total + cfg.train.w_stop * ls["loss_stop"]
         losses["loss"] = total
         return losses
 
@@ -186,6 +193,18 @@ class TrainModule(nn.Module):
             return None
         g = torch.Generator().manual_seed(negative_seed(self.cfg.train.seed, self.neg_step, self.neg_rank, paradigm))
         return pool.draw(rows, scenes, k, generator=g)
+
+
+def stop_loss(pred: torch.Tensor, target: torch.Tensor) -> dict:
+    """The stop-point loss: pred (B, 2) [gap, flag logit], target (B, 2) [gap / STOP_CLIP_M, flag]
+    (vlp.model.data.stop_target) -> BCE on the flag plus L1 on the gap where flagged (`loss_stop`), and the
+    batch's flag accuracy (`stop_acc`, logged)."""
+    flag = target[:, 1]
+    with torch.autocast(pred.device.type, enabled=False):
+        pred = pred.float()
+        bce = F.binary_cross_entropy_with_logits(pred[:, 1], flag)
+        l1 = ((pred[:, 0] - target[:, 0]).abs() * flag).sum() / flag.sum().clamp(min=1)
+    return {"loss_stop": bce + l1, "stop_acc": ((pred[:, 1] > 0).float() == flag).float().mean().detach()}
 
 
 def fit_planner_base(model: DrivingModel, dataset, seed: int) -> dict:
@@ -432,7 +451,7 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
     best_val = None  # {"step", "l2"} of checkpoints/best.pt
     if ckpt is not None:
         module.model.load_state_dict(ckpt["model"])
-        for name in ("alp", "slp"):
+        for name in ("alp", "slp", "stop"):
             part = getattr(module, name)
             if part is not None:
                 part.load_state_dict(ckpt["losses"][name])
@@ -483,7 +502,7 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
             torch.distributed.all_gather_object(allr, rngs[0])
             rngs = allr
         return {"format": CKPT_FORMAT, "model": module.model.state_dict(),
-                "losses": {n: getattr(module, n).state_dict() for n in ("alp", "slp") if getattr(module, n) is not None},
+                "losses": {n: getattr(module, n).state_dict() for n in ("alp", "slp", "stop") if getattr(module, n) is not None},
                 "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
                 "rng": rngs, "step": step, "precision": prec, "best_val": best_val,
                 "config": cfg.to_dict(), "text_dim": text_dim, "lm": cfg.data.lm if bank is not None else None,
