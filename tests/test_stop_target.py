@@ -49,6 +49,7 @@ def test_training_with_the_stop_target_learns_it_and_leaves_the_rest_as_it_was(s
     work = tmp_path / "work"
     build_tables(synth_root, SYNTH_VERSION, work, progress=False, jobs=1)
     cfg = _cfg(synth_root, work, 1.0, steps=40)
+    cfg.train.val_every, cfg.train.val_samples, cfg.data.val_split = 20, 16, "val"
     ds = DrivingDataset(cfg, "all", verbose=False)
     stops = np.stack([ds[i]["stop"] for i in range(len(ds))])
     assert 0.1 < stops[:, 1].mean() < 0.9  # both kinds of sample are in the data
@@ -65,6 +66,8 @@ def test_training_with_the_stop_target_learns_it_and_leaves_the_rest_as_it_was(s
     assert out["step"] == 40 and all(np.isfinite(r["loss_stop"]) and 0 <= r["stop_acc"] <= 1 for r in rows)
     first, last = np.mean([r["loss_stop"] for r in rows[:10]]), np.mean([r["loss_stop"] for r in rows[-10:]])
     assert last < first  # it trains
+    val = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines() if '"split"' in x]
+    assert len(val) == 2 and all(np.isfinite(r["loss_stop"]) and 0 <= r["stop_acc"] <= 1 for r in val)
     ckpt = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     assert set(ckpt["losses"]["stop"]) == {"weight", "bias"}  # so that a resumed run goes on with it
 

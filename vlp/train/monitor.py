@@ -70,7 +70,7 @@ def val_pass(module: "TrainModule", dataset, indices: list[int], batch_size: int
                     losses = module(batch, bank_emb)
                 b = len(batch["sample_token"])
                 for k, v in losses.items():
-                    if k.startswith("loss"):
+                    if k.startswith("loss") or k == "stop_acc":  # (the stop head's flag accuracy: does the feature hold it?)
                         sums[k] = sums.get(k, 0.0) + float(v) * b
                 s, n = planning_l2(outputs["traj"], batch["command"], batch["traj"], batch["traj_mask"])
                 l2_sum, l2_n = l2_sum + float(s), l2_n + float(n)
