@@ -70,6 +70,15 @@ def test_training_with_the_stop_target_learns_it_and_leaves_the_rest_as_it_was(s
     assert len(val) == 2 and all(np.isfinite(r["loss_stop"]) and 0 <= r["stop_acc"] <= 1 for r in val)
     ckpt = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=False)
     assert set(ckpt["losses"]["stop"]) == {"weight", "bias"}  # so that a resumed run goes on with it
+    # the head is training's alone: the run plans on a dataset without stop points (as real nuScenes)
+    from vlp.train.infer import predict
+
+    root = tmp_path / "no-stops"
+    shutil.copytree(synth_root, root)
+    (root / SYNTH_VERSION / "vlp_stop_points.json").unlink()
+    build_tables(root, SYNTH_VERSION, tmp_path / "w2", progress=False, jobs=1)
+    pred = predict(tmp_path / "run", "val", dataroot=root, work=tmp_path / "w2", progress=False)
+    assert len(pred["sample_token"]) == 80 and np.isfinite(pred["traj"]).all()
 
 
 def test_a_dataset_without_stop_points_or_old_tables_is_an_error_naming_the_table(synth_root_noimg, tmp_path):

@@ -130,8 +130,8 @@ class SampleBuilder:
         mc = cfg.model
         # a model that reads no pixel (reads_pixels) gets blank images where open loop would decode the files
         self.blank = None if reads_pixels(mc) else np.zeros((len(CAMERAS), 3, mc.image_h, mc.image_w), np.uint8)
-        # the model's inputs only: no depth target (a training loss's; the closed loop has no lidar sweep)
-        self.ds_cfg = replace(cfg, train=replace(cfg.train, w_depth=0.0))
+        # the model's inputs only: no depth or stop target (training losses'; the closed loop has no lidar sweep)
+        self.ds_cfg = replace(cfg, train=replace(cfg.train, w_depth=0.0, w_stop=0.0))
         self.frames: list = []  # Keyframe
         self.items: list = []   # SampleIndex
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +57,9 @@ def predict(run_dir, split: str, dataroot=None, work=None, batch_size: int = 8, 
 
     model, cfg = load_model(run_dir, device, checkpoint=checkpoint)
     prec = P.resolve(precision or cfg.train.precision, device)
-    ds = DrivingDataset(cfg, split, bank=None, use_alp=False, use_slp=False, dataroot=dataroot, work=work)
+    # the model's inputs only: no training-only target (the depth bins' lidar, the stop point nuScenes lacks)
+    ds_cfg = replace(cfg, train=replace(cfg.train, w_depth=0.0, w_stop=0.0))
+    ds = DrivingDataset(ds_cfg, split, bank=None, use_alp=False, use_slp=False, dataroot=dataroot, work=work)
     ds.cache_enabled = False  # one pass: do not hold the images
     subset = ds if not limit or limit >= len(ds) else torch.utils.data.Subset(ds, np.linspace(0, len(ds) - 1, limit).astype(int).tolist())
     loader = torch.utils.data.DataLoader(subset, batch_size=batch_size, shuffle=False, collate_fn=collate)
