@@ -19,7 +19,8 @@ its last layer zero-initialised. Rows, all on the same base and seeds:
 - `+ residual, band at 400x225 + stop target` (`--stop-target`): the same, with the image path *told what to
   look for*: during training only, a linear head on the band's features also predicts the simulated ego's
   stop point (a red-light stop line or busy crossing within 60 m: its flag, BCE, and its gap, L1), the
-  simulator's own input to the ego's IDM (`bench_headroom.ego_idm_inputs`, re-simulated from `--data-seed`).
+  simulator's own input to the ego's IDM (the samples table's `stop_gap_m`, or for a dataset written before the
+  synthetic world wrote it, `bench_headroom.ego_idm_inputs` re-simulated from `--data-seed`).
   At val only the image is read. Its row also gives how well the band alone tells the stop flag on val
   (accuracy and AUC) and the privileged reference: the same residual fed the true stop point instead of an image.
 
@@ -223,12 +224,20 @@ def main() -> None:
     bands = {k: every_band[k] for k in names_asked}
     stop = None
     if STOP_ROW in bands or TRUE_STOP_ROW in bands:
-        from bench.bench_headroom import GAP_CLIP_M, GROUPS, ego_idm_inputs
+        from vlp.model.data import STOP_CLIP_M, stop_target
 
-        idm = ego_idm_inputs(samples, args.data_seed)[:, GROUPS["stop"]]  # [gap clipped at GAP_CLIP_M, flag]
-        stop = np.stack([idm[:, 0] / GAP_CLIP_M, idm[:, 1]], 1).astype(np.float32)
-        print(f"# stop target: a stop point within {GAP_CLIP_M:.0f} m on {stop[tr_all, 1].mean():.1%} of train and "
-              f"{stop[va, 1].mean():.1%} of val samples (re-simulated, dataset seed {args.data_seed})", flush=True)
+        if "stop_gap_m" in samples.column_names and not samples.column("stop_gap_m").null_count:
+            # the dataset's own (data.synth writes it; the model's train.w_stop target, the same rule)
+            stop = np.stack([stop_target(g) for g in samples.column("stop_gap_m").to_numpy()])
+            source = "samples.stop_gap_m"
+        else:  # a dataset written before the synthetic world wrote its stop points
+            from bench.bench_headroom import GAP_CLIP_M, GROUPS, ego_idm_inputs
+
+            idm = ego_idm_inputs(samples, args.data_seed)[:, GROUPS["stop"]]  # [gap clipped at GAP_CLIP_M, flag]
+            stop = np.stack([idm[:, 0] / GAP_CLIP_M, idm[:, 1]], 1).astype(np.float32)
+            source = f"re-simulated, dataset seed {args.data_seed}"
+        print(f"# stop target: a stop point within {STOP_CLIP_M:.0f} m on {stop[tr_all, 1].mean():.1%} of train and "
+              f"{stop[va, 1].mean():.1%} of val samples ({source})", flush=True)
     print(f"# bench_frontcrop: {len(train_names)} train scenes ({len(tr_all)} samples), {len(va)} val samples, "
           f"{int(dep.sum())} scene-dependent; CAM_FRONT rows {r0}-{r1} of the JPEG; seeds {seeds}, {args.epochs} "
           f"epochs, band features {BOTTLENECK} (dropout 0.2), shift +-{SHIFT_PX} px; {args.threads} thread(s); "

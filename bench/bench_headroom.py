@@ -36,8 +36,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.bench_drive import cpu_name  # noqa: E402
+from vlp.model.data import STOP_CLIP_M  # noqa: E402
 
-GAP_CLIP_M = 60.0  # gaps beyond this (or no leader / stop point) read as "nothing ahead"
+GAP_CLIP_M = STOP_CLIP_M  # gaps beyond this (or no leader / stop point) read as "nothing ahead" (the model's stop target's clip)
 GROUPS = {"lead": [0, 1, 2], "stop": [3, 4], "curve": [5], "idm-acc": [6]}
 ROWS = [("lead", ["lead"]), ("stop", ["stop"]), ("curve", ["curve"]), ("lead+stop+curve", ["lead", "stop", "curve"]),
         ("idm-acc", ["idm-acc"]), ("all", ["lead", "stop", "curve", "idm-acc"])]
