@@ -22,7 +22,9 @@ from vlp.eval import drive as D
 # updates them (before: 77105d6c... / ec9a1fb6... and 237bc86e..., main at dc6758f).
 SCENE_DIGESTS = {"boston-seaport": "180cf85ef044c42283132451a387950f9ccba83d831c3414603bbd434406a8a2",
                  "singapore-onenorth": "4d5ccd2e630b15975251c2a6ffcf6117b44da8f15eb06922b52b0c1763f35387"}
-DATASET_DIGEST = "a68f0eb38bd340134139eee78a97e295a0b74b52711c8964f1934eeaacdf8348"  # 2 scenes, seed 3, 64x36
+DATASET_DIGEST = "3c41440f4240000ebaa5e40a537b5421d79be5fee7f52944608f2e72d3f36d90"  # 2 scenes, seed 3, 64x36
+# the same without vlp_stop_points.json, the one file added since (issue 19's stop target): the digest of before
+DATASET_DIGEST_WITHOUT_STOP_POINTS = "a68f0eb38bd340134139eee78a97e295a0b74b52711c8964f1934eeaacdf8348"
 
 
 def _sim_digest(sim) -> str:
@@ -51,6 +53,9 @@ def test_dataset_synth_writes_unchanged(tmp_path):
     lines = sorted(f"{hashlib.sha256(p.read_bytes()).hexdigest()}  ./{p.relative_to(tmp_path)}"
                    for p in tmp_path.rglob("*") if p.is_file())
     assert hashlib.sha256("\n".join(lines).encode()).hexdigest() == DATASET_DIGEST
+    rest = [ln for ln in lines if not ln.endswith("/vlp_stop_points.json")]  # every other byte is as it was
+    assert len(rest) == len(lines) - 1
+    assert hashlib.sha256("\n".join(rest).encode()).hexdigest() == DATASET_DIGEST_WITHOUT_STOP_POINTS
 
 
 def test_step_api_is_the_batch_simulator(boston):
