@@ -27,14 +27,16 @@ def test_it_gives_the_committed_tables_interval_with_the_sign_turned():
         pytest.fail("the committed learned-planner runs are part of the repository")
     ci = next(e for e in json.loads(TABLE.read_text())["rows"] if "blind twin" in e["name"])["paired_ci"]
     text = P.table(BASE, TWIN)
-    assert "seeds 0, 1," in text  # the two seeds both runs have
+    both = sorted({p.name for p in BASE.glob("seed-*")} & {p.name for p in TWIN.glob("seed-*")})
+    assert len(both) == ci["L2 avg"]["n_seeds"] >= 2  # the seeds both runs have, as the table pairs them
+    assert f"seeds {', '.join(b.split('-')[1] for b in both)}," in text
     for label, key in (("L2 avg (m)", "L2 avg"), ("L2 scene-dep. (m)", "L2 avg scene-dep.")):
         cells = _ci_row(text, label)
         assert int(cells[1]) == ci[key]["n"] and int(cells[2]) == ci[key]["n_clusters"]
         c = ci[key]
         assert cells[5] == f"{-c['mean']:+.3f} [{-c['hi']:+.3f}, {-c['lo']:+.3f}]"
         assert float(cells[3]) - float(cells[4]) == pytest.approx(-c["mean"], abs=1.5e-3)
-    assert _ci_row(P.table(BASE, TWIN, seeds={0}), "L2 avg (m)")[1] == str(ci["L2 avg"]["n"] // 2)
+    assert _ci_row(P.table(BASE, TWIN, seeds={0}), "L2 avg (m)")[1] == str(ci["L2 avg"]["n"] // len(both))
 
 
 def test_one_seeds_folder_and_missing_seeds_are_clear(tmp_path):
