@@ -16,13 +16,12 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository's packages (vlp, data), as bench/ does
 
 from vlp.core.errors import VLPError  # noqa: E402
 from vlp.core.fileio import read_parquet  # noqa: E402
-from vlp.eval.stats import cluster_bootstrap, pdms_sample_values, per_sample_values, scene_dependent_tokens  # noqa: E402
+from vlp.eval.stats import (cluster_bootstrap, paired_values, pdms_sample_values, per_sample_values,  # noqa: E402
+                            scene_dependent_tokens)
 
 METRICS = [("L2 avg", "L2 avg (m)", 3, "main"), ("L2 avg", "L2 scene-dep. (m)", 3, "sd"),
            ("Col% avg", "Col% avg", 2, "main"), ("PDMS %", "PDMS", 2, "pdms"), ("PDMS %", "PDMS scene-dep.", 2, "pdms-sd")]
@@ -54,21 +53,6 @@ def sample_values(folder: Path, split: str) -> dict:
     return out
 
 
-def pair(a: dict, b: dict, metric: str) -> tuple:
-    """Pooled over seeds: (A values, B values, A - B, scenes) of the samples both have."""
-    xa, xb, scenes = [], [], []
-    for s in sorted(set(a) & set(b)):
-        for tok, (scene, vals) in a[s].items():
-            if tok in b[s] and metric in vals and metric in b[s][tok][1]:
-                x, y = vals[metric], b[s][tok][1][metric]
-                if np.isfinite(x) and np.isfinite(y):
-                    xa.append(x)
-                    xb.append(y)
-                    scenes.append(scene)
-    xa, xb = np.asarray(xa), np.asarray(xb)
-    return xa, xb, xa - xb, np.asarray(scenes, dtype=object)
-
-
 def table(run_a: Path, run_b: Path, seeds=None, split: str = "val") -> str:
     fa, fb = seed_folders(run_a, seeds), seed_folders(run_b, seeds)
     if -1 in fa or -1 in fb:  # one seed's folder pairs with one seed of the other side
@@ -84,13 +68,12 @@ def table(run_a: Path, run_b: Path, seeds=None, split: str = "val") -> str:
              "stp3 protocol; A - B paired by sample, scene-clustered bootstrap 95 % interval", "",
              "| metric | n samples | scenes | A | B | A - B [95 %] | p |", "|---|---|---|---|---|---|---|"]
     for metric, label, d, source in METRICS:
-        a = {s: va[s].get(source) for s in common if va[s].get(source) is not None}
-        b = {s: vb[s].get(source) for s in common if vb[s].get(source) is not None}
-        xa, xb, diff, scenes = pair(a, b, metric)
-        if not len(diff):
+        xa, xb, scenes, _ = paired_values([va[s].get(source) for s in common], [vb[s].get(source) for s in common],
+                                          metric)  # the experiment tables' pairing (vlp.eval.stats.paired_interval)
+        if not len(xa):
             continue
-        ci = cluster_bootstrap(diff, scenes)
-        lines.append(f"| {label} | {len(diff)} | {ci['n_clusters']} | {xa.mean():.{d}f} | {xb.mean():.{d}f} | "
+        ci = cluster_bootstrap(xa - xb, scenes)
+        lines.append(f"| {label} | {len(xa)} | {ci['n_clusters']} | {xa.mean():.{d}f} | {xb.mean():.{d}f} | "
                      f"{ci['mean']:+.{d}f} [{ci['lo']:+.{d}f}, {ci['hi']:+.{d}f}] | {ci['p']:.3f} |")
     return "\n".join(lines) + "\n"
 

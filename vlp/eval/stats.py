@@ -148,18 +148,24 @@ def paired_interval(row_seeds: list, base_seeds: list, metric: str, **kw) -> dic
     `row_seeds`, `base_seeds`: per seed, `per_sample_values(...)` dicts (None where a seed has no
     per-sample results). Samples are paired by token within a seed, over the seeds both have; the
     result says how many that was (`n_seeds` of `n_seeds_asked`); None when no seed has both."""
-    pairs = [(r, b) for r, b in zip(row_seeds, base_seeds) if r is not None and b is not None]
-    if not pairs:
+    x, y, scenes, n_pairs = paired_values(row_seeds, base_seeds, metric)
+    if not n_pairs or not len(x):
         return None
-    d, scenes = [], []
+    return {**cluster_bootstrap(x - y, scenes, **kw), "n_seeds": n_pairs,
+            "n_seeds_asked": max(len(row_seeds), len(base_seeds))}
+
+
+def paired_values(row_seeds: list, base_seeds: list, metric: str) -> tuple:
+    """The samples `paired_interval` pairs, pooled over the seeds both have: (row values (M,), baseline
+    values (M,), their scenes (M,), how many seeds were paired); only samples with a finite value on both sides."""
+    pairs = [(r, b) for r, b in zip(row_seeds, base_seeds) if r is not None and b is not None]
+    x, y, scenes = [], [], []
     for row, base in pairs:
         for tok, (scene, vals) in row.items():
             if tok in base and metric in vals and metric in base[tok][1]:
-                x, y = vals[metric], base[tok][1][metric]
-                if np.isfinite(x) and np.isfinite(y):
-                    d.append(x - y)
+                a, b = vals[metric], base[tok][1][metric]
+                if np.isfinite(a) and np.isfinite(b):
+                    x.append(a)
+                    y.append(b)
                     scenes.append(scene)
-    if not d:
-        return None
-    return {**cluster_bootstrap(np.asarray(d), np.asarray(scenes, dtype=object), **kw), "n_seeds": len(pairs),
-            "n_seeds_asked": max(len(row_seeds), len(base_seeds))}
+    return np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(scenes, dtype=object), len(pairs)
