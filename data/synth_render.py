@@ -196,14 +196,16 @@ class SceneRenderer:
     def render(self, channel: str, pose: tuple, sim, k: int, t: float | None = None):
         """The view of `channel` with the ego at `pose` (x, y, yaw), sim's objects at keyframe k and
         the traffic lights at time t (s since the first keyframe; default: keyframe k's)."""
-        key = (id(sim), k)
-        if getattr(self, "_box_key", None) != key:
-            if getattr(self, "_col_key", None) != id(sim):
+        # The caches hold the sim itself, not its id(): a freed scene's id can be the next scene's, and
+        # an id-keyed cache then painted the new scene's objects in the old scene's colours (or failed
+        # with an IndexError where the new scene had more objects).
+        if getattr(self, "_box_sim", None) is not sim or self._box_k != k:
+            if getattr(self, "_col_sim", None) is not sim:
                 self._cols = np.array([self.colour(c, n) for n, c in enumerate(sim.cat)], float).reshape(-1, 3)
-                self._col_key = id(sim)
+                self._col_sim = sim
             n, centres, sizes, yaws = sim_boxes(sim, k)
             self._boxes = (centres, sizes, yaws, self._cols[n])
-            self._box_key = key
+            self._box_sim, self._box_k = sim, k
         t = float(sim.t[sim.key_steps[k]]) if t is None else float(t)
         return self.render_view(channel, pose, self._boxes, lights_t=t)
 

@@ -672,3 +672,39 @@ def test_the_synth_command_writes_a_dataroot_and_prints_its_summary(tmp_path, ca
     assert sorted(p.name for p in (tmp_path / "v1.0-mini-synth").glob("*.json")) == sorted(
         [f"{t}.json" for t in TABLES] + ["vlp_splits.json", "vlp_route_commands.json", "vlp_stop_points.json"])
     assert not (tmp_path / "maps" / "expansion" / "singapore-onenorth.json").exists()
+
+
+def test_a_renderer_paints_each_scene_in_its_own_colours_after_another_scene():
+    """A renderer that drew one scene draws the next one as a fresh renderer would. The colour cache
+    once keyed on id(sim): CPython hands a freed scene's id to the next SceneSim, so the next scene was
+    painted in the freed scene's colours (an IndexError where it had more objects)."""
+    import dataclasses
+
+    from data.synth import camera_rig
+    from data.synth_map import build_city
+    from data.synth_render import SceneRenderer
+    from data.synth_sim import SceneSim, SimConfig, simulate_scene
+
+    W, H = 200, 112
+    cm = build_city("boston-seaport")
+    sim = simulate_scene(cm, np.random.default_rng([0, 2, 0]), SimConfig())
+    fields = {f.name: getattr(sim, f.name) for f in dataclasses.fields(SceneSim)}
+    st = sim.key_steps[0]
+    pose = (float(sim.ego_xy[st, 0]), float(sim.ego_xy[st, 1]), float(sim.ego_yaw[st]))
+    cams = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+
+    def views(r, s):
+        return [np.asarray(r.render(ch, pose, s, 0).convert("RGB")) for ch in cams]
+
+    fresh = views(SceneRenderer(cm, camera_rig((W, H)), (W, H)), sim)
+    r = SceneRenderer(cm, camera_rig((W, H)), (W, H))
+    grey = SceneSim(**{**fields, "cat": ["unknown"] * len(sim.cat)})  # the same boxes, other colours
+    before = views(r, grey)
+    assert any((a != b).any() for a, b in zip(before, fresh)), "the two scenes must look different"
+    freed = id(grey)
+    del grey
+    again = SceneSim(**fields)  # in CPython this one usually takes the freed scene's id
+    reused = id(again) == freed
+    after = views(r, again)
+    for ch, a, b in zip(cams, after, fresh):
+        assert (a == b).all(), f"{ch}: the second scene is not drawn as a fresh renderer draws it (id reused: {reused})"
