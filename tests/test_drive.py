@@ -3,6 +3,7 @@ infractions in hand-built cases, the CARLA-style scores (vlp/eval/drive.py) and 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 from pathlib import Path
@@ -460,3 +461,29 @@ def test_a_run_trained_with_the_depth_loss_drives(tmp_path):
     wcfg = WorldConfig(route_s=2.0, slack_s=0.0)
     res = D.drive(D.RunPlanner(run), D.make_routes(1, 0, ("boston-seaport",), wcfg), wcfg, (160, 90), progress=False)
     assert res["summary"]["steps"] >= 3 and res["summary"]["cpu_ms_per_step"]["model"] > 0
+
+
+@pytest.mark.usefixtures("one_thread")
+def test_a_front_band_run_drives_on_the_band_the_dataset_would_cut(tmp_path):
+    """model.front_band in the closed loop: each step's band is CAM_FRONT's rendered view, JPEG round trip
+    and rows as DrivingDataset cuts them from the files; the images=false twin gets a blank band."""
+    from data.synth import jpeg_bytes
+    from vlp.model.band import decode_band
+
+    run = _random_run(tmp_path / "run", {"model": {"front_band": True, "front_band_w": 160}})
+    wcfg = WorldConfig(route_s=2.0, slack_s=0.0)
+    routes = D.make_routes(1, 0, ("boston-seaport",), wcfg)
+    builders = []
+    plans = _plans(D.RunPlanner(run), routes, wcfg, builders)
+    assert len(plans) >= 3 and all(np.isfinite(p).all() for p in plans)
+    b = builders[-1]
+    H, r0, r1 = b.band_geom
+    assert (H, r1 - r0) == (90, b.items[-1].band.shape[1]) and r0 < 45 < r1  # the horizon is in the band
+    kf = b.frames[-1]
+    want = decode_band(io.BytesIO(jpeg_bytes(kf.images["CAM_FRONT"], b.quality)), 160, H, r0, r1)
+    np.testing.assert_array_equal(b.items[-1].band, want)
+    assert b.batch()["front_band"].shape == (1, 3, r1 - r0, 160) and want.any()
+    zeroed = _random_run(tmp_path / "zeroed", {"model": {"front_band": True, "front_band_w": 160, "images": False}})
+    builders = []
+    _plans(D.RunPlanner(zeroed), routes, wcfg, builders)
+    assert not builders[-1].items[-1].band.any()

@@ -49,6 +49,7 @@ from vlp.eval.metrics import table_column
 from vlp.model.config import Config, regime_of
 from vlp.model.data import (CAMERAS, DrivingDataset, collate, history_indices, load_table, resolve_samples,
                             sample_item, to_device)
+from vlp.model.band import BAND_CHANNEL, band_geometry, decode_band
 from vlp.model.image_cache import decode_resized
 from vlp.train.infer import load_model
 
@@ -130,6 +131,12 @@ class SampleBuilder:
         mc = cfg.model
         # a model that reads no pixel (reads_pixels) gets blank images where open loop would decode the files
         self.blank = None if reads_pixels(mc) else np.zeros((len(CAMERAS), 3, mc.image_h, mc.image_w), np.uint8)
+        self.band_geom = self.blank_band = None
+        if mc.front_band:  # CAM_FRONT's horizon band, placed as DrivingDataset places it (from the same calibration)
+            f = CAMERAS.index(BAND_CHANNEL)
+            self.band_geom = band_geometry(self.K[f], self.wh[f, 0], self.wh[f, 1], float(self.s2e_t[f, 2]), mc.front_band_w)
+            H, r0, r1 = self.band_geom
+            self.blank_band = None if reads_pixels(mc) else np.zeros((3, r1 - r0, mc.front_band_w), np.uint8)
         # the model's inputs only: no depth or stop target (training losses'; the closed loop has no lidar sweep)
         self.ds_cfg = replace(cfg, train=replace(cfg.train, w_depth=0.0, w_stop=0.0))
         self.frames: list = []  # Keyframe
@@ -172,6 +179,8 @@ class SampleBuilder:
                            ego.can_bus[-1].astype(np.float32) if mc.use_can_bus else np.zeros(9, np.float32),
                            ego.hist_traj[-1].astype(np.float32) if mc.use_ego_hist else np.zeros((4, 2), np.float32),
                            ego.hist_mask[-1] if mc.use_ego_hist else np.zeros(4, bool), pixels=pixels)
+        if mc.front_band:
+            item.band = self._band(kf) if self.with_images and kf.images else self.blank_band
         item.can_bus_full = ego.can_bus[-1].astype(np.float32)  # for ego-mlp-full (not a model input)
         item.hist_full = (ego.hist_traj[-1].astype(np.float32), ego.hist_mask[-1])
         self.items.append(item)
@@ -183,6 +192,10 @@ class SampleBuilder:
         for n, ch in enumerate(self.channels):
             out[n] = decode_resized(io.BytesIO(jpeg_bytes(kf.images[ch], self.quality)), mc.image_h, mc.image_w)
         return out
+
+    def _band(self, kf) -> np.ndarray:
+        H, r0, r1 = self.band_geom
+        return decode_band(io.BytesIO(jpeg_bytes(kf.images[BAND_CHANNEL], self.quality)), self.cfg.model.front_band_w, H, r0, r1)
 
     def batch(self) -> dict:
         """The collated batch of the latest sample (its history from the earlier ones)."""

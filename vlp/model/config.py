@@ -75,6 +75,10 @@ class ModelConfig:
     residual_ego: bool = False  # ego-mlp: the residual head reads, beside the ego query's feature, the base's standardised ego inputs (what `ego-mlp-full` reads): a residual MLP on exactly these inputs beats the frozen base by ~5 % (bench/bench_frontcrop.py's blank band), which the ego query alone, at batch 4, does not find
     blind: bool = False  # the blind twin: the camera branch is removed (no backbone, depth net or splat; the lifted BEV is zeros, history frames likewise); positional encoding, CAN bus, BEV encoder, heads and planner as with images (`bench/bench_cameras.py`'s twin; `images=false` above zeroes the images and keeps the compute)
     num_commands: int = 3  # right, left, straight (VAD's order)
+    # issue 19: the front camera's horizon band, seen sharper (vlp/model/band.py, bench/bench_frontcrop.py)
+    front_band: bool = False  # a small CNN on CAM_FRONT's horizon band (the rows where traffic lamps appear from 8 m on) at `front_band_w` px wide (the synthetic JPEG's own 400: 2.3x the `small` backbone's pixels), max-pooled into `front_band_dim` features that the planner's waypoint head reads beside the ego query (dropout 0.2; train-time horizontal shift and brightness jitter); with train.w_stop the stop head reads these features instead of the ego query's (the image path told where the ego must stop). The blind twins zero it (`images=false`) or drop it (`blind`) with the cameras
+    front_band_w: int = 400  # the band's width in pixels (the image resized to it, aspect kept)
+    front_band_dim: int = 8  # the band's features: a narrow bottleneck (a wide one memorised 28 train scenes in the probe)
 
 
 REGIMES = {  # train --regime NAME sets these model fields together
@@ -185,7 +189,7 @@ RANGES: dict[str, tuple[float, float | None, bool]] = {
     "model.bev_channels": (1, None, False), "model.bev_blocks": (0, None, False), "model.num_classes": (1, None, False),
     "model.planner_layers": (1, None, False), "model.planner_heads": (1, None, False), "model.planner_ffn": (1, None, False),
     "model.dropout": (0, 1, False), "model.history": (0, None, False), "model.fut_steps": (1, None, False),
-    "model.num_commands": (1, None, False),
+    "model.num_commands": (1, None, False), "model.front_band_w": (32, None, False), "model.front_band_dim": (1, None, False),
     "vlp.w_alp": (0, None, False), "vlp.w_slp": (0, None, False), "vlp.lane_width_m": (0, None, True),
     "vlp.negatives": (0, None, False),
     "train.epochs": (1, None, False), "train.max_steps": (0, None, False), "train.batch_size": (1, None, False),

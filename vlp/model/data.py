@@ -32,6 +32,7 @@ from vlp.core.log import get_logger
 from data.geometry import invert_transform, make_transform
 from data.tables import load_table as _load, tables_range
 from data.splits import resolve_split
+from vlp.model.band import BAND_CHANNEL, band_geometry, decode_band
 from vlp.model.image_cache import ImageCache, decode_resized
 from vlp.core.raster import box_masks, ego_box, polygon_masks, polyline_masks
 from data.lidar import points_to_ego, read_pcd_bin
@@ -45,7 +46,7 @@ OCC_LINE_WIDTH_M = 1.0  # width of divider / boundary lines in the occupancy GT
 
 
 STOP_CLIP_M = 60.0  # the stop-point target (train.w_stop): a stop point within this many metres is flagged, its gap clipped here
-OPTIONAL_STACKED = ("stop", "depth", "can_bus", "ego_hist", "ego_hist_mask", "hist_images", "hist_intrinsics", "hist_cam2ego", "hist_T",
+OPTIONAL_STACKED = ("front_band", "stop", "depth", "can_bus", "ego_hist", "ego_hist_mask", "hist_images", "hist_intrinsics", "hist_cam2ego", "hist_T",
                     "hist_can_bus")
 
 
@@ -219,6 +220,7 @@ class SampleIndex:
     pixels: np.ndarray = None  # (6, 3, H, W) uint8 images held in memory (the closed loop's), else None: decode `files`
     scene: str = ""  # the sample's scene_token ("" when unknown): bank negatives skip the batch's scenes (vlp.core.bank.NegativePool)
     stop_gap: float = float("nan")  # samples.stop_gap_m (m, inf: no stop point), read only with train.w_stop > 0
+    band: np.ndarray = None  # (3, h, w) uint8 CAM_FRONT's horizon band held in memory (the closed loop's), else None: decode files[0] (model.front_band only)
 
 
 def sample_item(mc, token: str, files: list, intrinsic, width, height, cam2ego, traj, traj_mask, command_id,
@@ -271,6 +273,7 @@ class DrivingDataset:
         self.cache_enabled = cfg.data.cache_images
         self.image_cache = None  # vlp.model.image_cache.ImageCache when cfg.data.image_cache
         self.image_rows = None  # (n, 6) its rows of each sample's cameras
+        self.band_geom = None  # model.front_band: (resized height, r0, r1) of CAM_FRONT's band (vlp/model/band.py)
         if items is not None:  # samples built in memory (the closed loop): no tables, no files
             self.pose_free = regime_of(cfg.model) == "camera-only"  # the items were built for it (sample_item's caller)
             self.items = list(items)
@@ -330,6 +333,13 @@ class DrivingDataset:
         c_h = _col(cameras, "height", (), np.float64)
         c_K = _col(cameras, "intrinsic", (3, 3))
         c_T = static_cam2ego(cameras) if self.pose_free else _col(cameras, "cam2ego", (4, 4))
+        if mc.front_band:  # one band geometry for the dataset: the first CAM_FRONT row's calibration
+            front = np.nonzero(c_chan == BAND_CHANNEL)[0]
+            if not len(front):
+                raise VLPError(f"cameras table: no {BAND_CHANNEL} row; model.front_band reads that camera")
+            j = front[0]
+            self.band_geom = band_geometry(c_K[j], c_w[j], c_h[j], float(_col(cameras, "sensor2ego_translation", (3,))[j, 2]),
+                                           mc.front_band_w)
         cam_by_sample = _group(c_tok)
 
         a_tok = _col(agents, "token").astype(str)
@@ -432,6 +442,15 @@ class DrivingDataset:
             return self.image_cache.get(self.image_rows[i])
         return self.load_images(self.items[i])
 
+    def load_band(self, item: SampleIndex) -> np.ndarray:
+        """CAM_FRONT's horizon band (3, h, front_band_w) uint8 (model.front_band): the item's own, or decoded."""
+        if item.band is not None:
+            return item.band
+        if self.band_geom is None:
+            raise VLPError(f"sample {item.token}: model.front_band needs CAM_FRONT's band, and this in-memory sample has none")
+        H, r0, r1 = self.band_geom
+        return decode_band(item.files[CAMERAS.index(BAND_CHANNEL)], self.cfg.model.front_band_w, H, r0, r1)
+
     def targets(self, item: SampleIndex) -> dict:
         """Occupancy GT (K, H, W) bool and the ALP masks/rows (rasterised with vlp/core/raster.py)."""
         g = self.grid
@@ -493,6 +512,8 @@ class DrivingDataset:
             cached = self.targets(item)
             if self.image_cache is None:  # without the disk cache, keep the decoded images in memory too
                 cached["images"] = self.load_images(item)
+            if self.cfg.model.front_band:
+                cached["front_band"] = self.load_band(item)
             if self.cache_enabled:
                 self._cache[i] = cached
         item = self.items[i]

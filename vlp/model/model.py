@@ -10,9 +10,11 @@
   ego_hist   (B, 4, 2) + ego_hist_mask (B, 4) (only read when `use_ego_hist`)
   hist_images (B, K, N, 3, H, W), hist_intrinsics, hist_cam2ego (each in its own ego frame), hist_T
              (B, K, 4, 4: history ego frame -> current), hist_can_bus (only when `history` = K > 0);
+  front_band (B, 3, h, w) uint8 (only with `front_band`: CAM_FRONT's horizon band, vlp/model/band.py)
   optional: hist_feats or hist_bev, the history frames' parts computed before (`forward`'s doc)
 and returns `{"bev": (B, C, H, W), "ego_feat": (B, C), "traj": (B, 3, 6, 2), "occ_logits": (B, K, H, W),
-"depth_logits": (B, N, D, fH, fW) or None with `blind`}`. In the camera-only regime (`vlp.model.config.regime_of`) the model reads
+"depth_logits": (B, N, D, fH, fW) or None with `blind`}`, plus "band_feat" (B, front_band_dim) with
+`front_band`. In the camera-only regime (`vlp.model.config.regime_of`) the model reads
 nothing derived from the ego poses: no status, no CAN bus, and history frames in their own frames.
 The BEV map follows `vlp/core/grid.py` (rows along x forward from x_min, columns along y left from y_min).
 With `planner_base = "ego-mlp"` the waypoints are `EgoBase` (the `ego-mlp-full` reference MLP on the
@@ -319,6 +321,41 @@ def fit_ego_base(base: EgoBase, feats: torch.Tensor, traj: torch.Tensor, mask: t
     return {"steps": total, "final_loss_l1": loss_val}
 
 
+BAND_SHIFT_PX = 24  # front band, training only: a horizontal shift of up to this many pixels (where a lamp
+BAND_GAIN = (0.8, 1.2)  # sits across the road varies; its colour and height do not) and a brightness gain
+
+
+class FrontBand(nn.Module):
+    """CAM_FRONT's horizon band (B, 3, h, w) uint8 -> (B, dim) features: four stride-2 convolutions, a max
+    over the band (a lamp is a few pixels anywhere in it), a linear bottleneck (bench/bench_frontcrop.py's
+    probe, whose told band reached 0.79 - 0.84x `ego-mlp-full` at 160 train scenes). `zero_input`: the
+    blind twin's band (`images=false`), the same compute on a blank band."""
+
+    def __init__(self, dim: int, zero_input: bool = False):
+        super().__init__()
+        self.zero_input = zero_input
+        self.cnn = nn.Sequential(
+            nn.Conv2d(3, 16, 5, 2, 2), nn.ReLU(), nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(),
+            nn.Conv2d(32, 32, 3, 2, 1), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1), nn.ReLU())
+        self.neck = nn.Linear(64, dim)
+
+    @torch.compiler.disable
+    def augment(self, x: torch.Tensor) -> torch.Tensor:
+        """Training only: one horizontal shift for the batch, a brightness gain per sample (float in, 0-255)."""
+        k = int(torch.randint(-BAND_SHIFT_PX, BAND_SHIFT_PX + 1, (1,)))
+        gain = BAND_GAIN[0] + (BAND_GAIN[1] - BAND_GAIN[0]) * torch.rand(len(x), 1, 1, 1, device=x.device)
+        return (torch.roll(x, k, dims=3) * gain).clamp(0, 255)
+
+    def forward(self, band: torch.Tensor) -> torch.Tensor:
+        x = band.float()
+        if self.training:
+            x = self.augment(x)
+        x = x / 255.0 - 0.5
+        if self.zero_input:
+            x = torch.zeros_like(x)
+        return self.neck(self.cnn(x).amax(dim=(2, 3)))  # (B, dim)
+
+
 class Planner(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -333,6 +370,8 @@ class Planner(nn.Module):
         self.layers = nn.ModuleList(DecoderLayer(c, cfg.planner_heads, cfg.planner_ffn, cfg.dropout) for _ in range(cfg.planner_layers))
         self.norm = nn.LayerNorm(c)
         head_in = c + (EGO_FEATURES if cfg.residual_ego else 0)  # residual_ego: + the base's standardised inputs
+        head_in += cfg.front_band_dim if cfg.front_band else 0  # front_band: + the band's features
+        self.band_drop = nn.Dropout(0.2) if cfg.front_band else None
         self.head = nn.Sequential(nn.Linear(head_in, c), nn.ReLU(), nn.Linear(c, cfg.num_commands * cfg.fut_steps * 2))
         self.base = EgoBase(cfg.fut_steps) if cfg.planner_base == "ego-mlp" else None
         if self.base is not None:  # the residual starts at 0: the planner starts at the base's trajectory
@@ -341,7 +380,7 @@ class Planner(nn.Module):
             if cfg.planner_base_frozen:
                 self.base.requires_grad_(False)
 
-    def forward(self, bev, command, ego_status=None, ego_hist=None, ego_hist_mask=None, can_bus=None):
+    def forward(self, bev, command, ego_status=None, ego_hist=None, ego_hist_mask=None, can_bus=None, band_feat=None):
         B, C = bev.shape[:2]
         tokens = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
         keys = tokens + self.pos_proj(self.pos)[None]  # (B, H*W, C)
@@ -360,6 +399,8 @@ class Planner(nn.Module):
             head_in = ego_feat.float()
             if self.cfg.residual_ego:  # (B, C + 30): the ego inputs as the base reads them
                 head_in = torch.cat([head_in, self.base.standardise(feats)], 1)
+            if self.band_drop is not None:  # (B, ... + front_band_dim): what the front band saw
+                head_in = torch.cat([head_in, self.band_drop(band_feat.float())], 1)
             deltas = self.head(head_in).view(B, self.cfg.num_commands, self.cfg.fut_steps, 2)  # (B, 3, 6, 2)
         traj = deltas.cumsum(2)  # positions = cumulative per-step displacements
         if self.base is not None:  # the ego MLP's trajectory for the given command, plus the BEV residual
@@ -391,6 +432,8 @@ class DrivingModel(nn.Module):
         self.temporal = ConvBNReLU(c * (cfg.history + 1), c, k=1) if cfg.history > 0 else None
         self.occ_head = nn.Sequential(ConvBNReLU(c, c), nn.Conv2d(c, cfg.num_classes, 1))
         self.planner = Planner(cfg)
+        # the front band (issue 19); the blind twins: zeroed with the images (images=false) or removed (blind)
+        self.front_band = FrontBand(cfg.front_band_dim, zero_input=not cfg.images) if cfg.front_band and not cfg.blind else None
         self.register_buffer("mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1) * 255, persistent=False)
         self.register_buffer("std", torch.tensor(IMAGE_STD).view(1, 3, 1, 1) * 255, persistent=False)
         self.memory_format = torch.contiguous_format  # channels_last(): NHWC activations for the convolutions
@@ -472,9 +515,17 @@ class DrivingModel(nn.Module):
             hist = batch["hist_bev"] if "hist_bev" in batch else self.history_bev(batch)
             bev = bev + self.temporal(torch.cat([bev, hist.to(bev.dtype)], 1))  # (B, C, bev_h, bev_w)
         occ_logits = self.occ_head(bev)  # (B, K, bev_h, bev_w)
+        band_feat = None
+        if self.cfg.front_band:
+            if self.front_band is None:  # blind: no camera branch, no band
+                band_feat = bev.new_zeros(bev.shape[0], self.cfg.front_band_dim, dtype=torch.float32)
+            else:
+                band_feat = self.front_band(batch["front_band"])  # (B, front_band_dim)
         ego_feat, traj = self.planner(bev, batch["command"], batch.get("ego_status"), batch.get("ego_hist"),
-                                      batch.get("ego_hist_mask"), batch.get("can_bus"))  # (B, C), (B, 3, 6, 2)
+                                      batch.get("ego_hist_mask"), batch.get("can_bus"), band_feat)  # (B, C), (B, 3, 6, 2)
         out = {"bev": bev, "ego_feat": ego_feat, "traj": traj, "occ_logits": occ_logits, "depth_logits": depth_logits}
+        if band_feat is not None:
+            out["band_feat"] = band_feat
         if keep_frame:
             out["frame_feats"], out["frame_bev"] = feats, frame_bev
         return out

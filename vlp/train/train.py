@@ -141,7 +141,9 @@ class TrainModule(nn.Module):
                 self.slp = SLPLoss(text_dim, c)
         # the stop-point head (train.w_stop, issue 19): training-only, as ALP's / SLP's projections; made last so
         # that every other parameter starts as it does without it
-        self.stop = nn.Linear(c, 2) if cfg.train.w_stop > 0 else None  # [gap / STOP_CLIP_M, flag logit]
+        # with model.front_band it reads the band's features: the image path told where the ego must stop
+        stop_in = cfg.model.front_band_dim if cfg.model.front_band else c
+        self.stop = nn.Linear(stop_in, 2) if cfg.train.w_stop > 0 else None  # [gap / STOP_CLIP_M, flag logit]
 
     def forward(self, batch: dict, bank_emb: torch.Tensor | None, gather: bool = False, text: dict | None = None) -> dict:
         """Loss dict. Text embeddings are `bank_emb[rows]` (the cache lookup), or given in `text`
@@ -177,7 +179,7 @@ class TrainModule(nn.Module):
             losses["slp_acc"] = ls.get("slp_acc", torch.tensor(float("nan")))
             total = total + cfg.vlp.w_slp * ls["loss_slp"]
         if self.stop is not None:
-            ls = stop_loss(self.stop(out["ego_feat"].float()), batch["stop"])
+            ls = stop_loss(self.stop(out["band_feat" if cfg.model.front_band else "ego_feat"].float()), batch["stop"])
             losses.update(ls)
             total = total + cfg.train.w_stop * ls["loss_stop"]
         losses["loss"] = total
