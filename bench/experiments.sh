@@ -35,8 +35,11 @@ if [ ! -f "$D/v1.0-synth/scene.json" ]; then
 fi
 "$PY" cli.py build-tables --dataroot "$D" --work "$W"
 "$PY" cli.py build-prompts --dataroot "$D" --work "$W" --variants full,no-label,no-bbox,no-traj,no-command
-DTYPE=fp32
-if grep -qE 'amx_bf16|avx512_bf16' /proc/cpuinfo 2>/dev/null; then DTYPE=bf16; fi
+# The committed runs under docs/results/runs/ trained on minilm computed in fp32 (docs/results.md, Setup): the run
+# key names the LM, not its vectors, so a WORK embedded otherwise would be compared with them as if it were the
+# same. Runs trained since 2026-12-25 record their cache (embeddings.json) and the runner refuses a mismatch.
+# EMBED_DTYPE=bf16 embeds faster on a CPU with bf16 (AMX / AVX512-BF16); then add EXTRA="--results DIR".
+DTYPE=${EMBED_DTYPE:-fp32}
 [ -f "$W/embeddings/$LM/manifest.json" ] || "$PY" cli.py embed --work "$W" --lm "$LM" --dtype "$DTYPE"
 for name in $EXPERIMENTS; do
   echo "== experiment $name ($(date -u +%H:%M:%S))"

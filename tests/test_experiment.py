@@ -443,3 +443,41 @@ def test_seeds_take_a_count_or_a_list(tmp_path):
     for bad in ("0", "-1", "1,1", "a", "1,-2", ""):
         with pytest.raises(argparse.ArgumentTypeError):
             seed_list(bad)
+
+
+def test_a_committed_run_on_other_embeddings_than_the_works_is_refused(tmp_path, monkeypatch):
+    """The run key names the LM, not its vectors: a committed VLP run that recorded its embedding cache
+    (RUN/embeddings.json) is only read beside this WORK when the WORK's cache is the same one."""
+    setup = _setup(tmp_path, seeds=(0,))
+    row = next(r for r in X.plan_rows("planning", setup) if r.vlp == "alp,slp")
+    run_dir = X.run_dir_for(row, 0, setup)
+    cache = setup.work / "embeddings" / row.lm / "manifest.json"
+    cache.parent.mkdir(parents=True)
+    fp32 = {"lm": row.lm, "cache_key": "a" * 64, "compute_dtype": "fp32", "dtype": "float16"}
+    cache.write_text(json.dumps(fp32))
+    calls = []
+
+    def fake_cli(argv, log, threads=0):
+        calls.append(argv[0])
+        if argv[0] == "train":  # as cli.py train: the checkpoint and the record of its embeddings
+            (run_dir / "checkpoints").mkdir(parents=True)
+            (run_dir / "checkpoints" / "last.pt").write_bytes(b"x")
+            (run_dir / "embeddings.json").write_text(json.dumps(fp32))
+        if argv[0] == "evaluate":
+            (run_dir / "eval-val.json").write_text(json.dumps(_res(1.0, 0.1)))
+            (run_dir / "eval-val.samples.parquet").write_bytes(b"x")
+
+    monkeypatch.setattr(X, "run_cli", fake_cli)
+    assert X.run_one(row, 0, setup)["L2"]["avg"] == 1.0 and calls == ["train", "evaluate"]
+    folder = X.results_dir_for(row, 0, setup)
+    assert json.loads((folder / "embeddings.json").read_text()) == fp32  # committed with the results
+    calls.clear()
+    assert X.run_one(row, 0, setup)["L2"]["avg"] == 1.0 and calls == []  # the same cache: read
+    cache.write_text(json.dumps({**fp32, "cache_key": "b" * 64, "compute_dtype": "bf16"}))  # embedded again in bf16
+    with pytest.raises(VLPError, match=rf"{folder} was trained on {row.lm} cache aaaaaaaaaaaa \(computed in fp32.*"
+                                       rf"holds {row.lm} cache bbbbbbbbbbbb \(computed in bf16.*--lm {row.lm} --dtype fp32 --rebuild"):
+        X.run_one(row, 0, setup)
+    assert calls == []
+    # the tables alone (no WORK) read it as committed
+    tables = X.Setup(dataroot=None, work=None, out=setup.out, seeds=(0,), tables_only=True)
+    assert X.run_one(row, 0, tables)["L2"]["avg"] == 1.0

@@ -221,3 +221,31 @@ def test_a_compiled_training_step_matches_the_eager_loss_and_resumes(world, tmp_
     cfg.train.max_steps = 3
     out = train(cfg, tmp_path / "compiled", resume=True, progress=False)
     assert out["step"] == 3
+
+
+def test_the_run_records_its_embeddings_and_resume_refuses_other_vectors(world, tmp_path):
+    """RUN/embeddings.json names the cache the run trained on (its key covers the LM's compute dtype: minilm
+    in bf16 and in fp32 are different vectors under one LM name); a resume on another cache is refused."""
+    import shutil
+
+    from vlp.train.train import train
+
+    work = tmp_path / "work"
+    shutil.copytree(world[1], work)
+    man = work / "embeddings" / "fake" / "manifest.json"
+    m = json.loads(man.read_text())
+    man.write_text(json.dumps({**m, "cache_key": "a" * 64, "compute_dtype": "fp32"}))
+    run = tmp_path / "run"
+    train(cfg_for(world, data={"work": str(work)}, train={"max_steps": 1}), run, progress=False)
+    assert json.loads((run / "embeddings.json").read_text()) == {
+        "lm": "fake", "cache_key": "a" * 64, "compute_dtype": "fp32", "dtype": "float32"}
+    train(cfg_for(world, data={"work": str(work)}, train={"max_steps": 2}), run, resume=True, progress=False)  # same cache
+    man.write_text(json.dumps({**m, "cache_key": "b" * 64, "compute_dtype": "bf16"}))
+    before = (run / "checkpoints" / "last.pt").read_bytes()
+    with pytest.raises(VLPError, match=r"trained on fake cache aaaaaaaaaaaa \(computed in fp32, stored float32\), but "
+                                       r"fake's cache is now fake cache bbbbbbbbbbbb \(computed in bf16"):
+        train(cfg_for(world, data={"work": str(work)}, train={"max_steps": 3}), run, resume=True, progress=False)
+    assert (run / "checkpoints" / "last.pt").read_bytes() == before  # nothing lost
+    # a run without VLP reads no embeddings and records none
+    train(cfg_for(world, vlp={"mode": "none"}, train={"max_steps": 1}), tmp_path / "plain", progress=False)
+    assert not (tmp_path / "plain" / "embeddings.json").exists()

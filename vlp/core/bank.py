@@ -553,6 +553,27 @@ class TextBank:
         return cls(emb, all_keys, key_rows, hashes, lm, variant, work, manifest)
 
 
+EMBEDDINGS_RECORD = "embeddings.json"  # a run folder's record of the embedding cache it trained on
+
+
+def embeddings_identity(manifest: dict) -> dict:
+    """What names the embeddings a run trained on, from their cache's manifest: the LM and the cache key
+    (pipeline/cache.py: the LM's weights and tokenizer, the compute and stored dtype, the pooling, ...; a
+    control's key includes its source cache's), with the two dtypes spelled out for the error messages."""
+    m = manifest if isinstance(manifest, dict) else {}
+    return {"lm": m.get("lm"), "cache_key": m.get("cache_key"), "compute_dtype": m.get("compute_dtype"),
+            "dtype": m.get("dtype")}
+
+
+def same_embeddings(a: dict, b: dict) -> bool:
+    return (a.get("lm"), a.get("cache_key")) == (b.get("lm"), b.get("cache_key"))
+
+
+def describe_embeddings(e: dict) -> str:
+    return (f"{e.get('lm')} cache {str(e.get('cache_key'))[:12]} (computed in {e.get('compute_dtype')}, "
+            f"stored {e.get('dtype')})")
+
+
 def load_bank_file(path, dtype=None, expect_dim: int | None = None) -> TextBank:
     """An exported bank file (`.safetensors` | `.npz`, `vlp/core/bank_file.py`) -> `TextBank` (numpy + torch only).
 

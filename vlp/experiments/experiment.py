@@ -285,6 +285,30 @@ def stage_files(row: Row, setup: Setup, long_tail: bool = False) -> dict:
     return out
 
 
+def check_embeddings(folder: Path, man: dict, row: Row, setup: Setup) -> None:
+    """A committed run that records its embeddings (RUN/embeddings.json, written by `train` since 2026-12-25)
+    is compared with runs trained on this WORK only when this WORK's cache of its LM is the same one: the
+    run key names the LM, not its vectors (e.g. minilm computed in bf16 vs fp32). A mismatch is an error
+    naming both caches and the way out."""
+    from vlp.core.bank import EMBEDDINGS_RECORD, describe_embeddings, embeddings_identity, same_embeddings
+
+    if not has(man, EMBEDDINGS_RECORD) or setup.work is None:
+        return
+    was = json.loads((folder / EMBEDDINGS_RECORD).read_text())
+    lm = was.get("lm") or row.lm
+    cache = setup.work / "embeddings" / str(lm) / "manifest.json"
+    try:
+        now = embeddings_identity(json.loads(cache.read_text()))
+    except (OSError, ValueError):
+        return  # not embedded yet: ensure_inputs embeds it (and the next run_one checks it)
+    if not same_embeddings(was, now):
+        dtype = was.get("compute_dtype")
+        raise VLPError(f"{folder} was trained on {describe_embeddings(was)}, but {cache.parent} holds "
+                       f"{describe_embeddings(now)}: runs on the two would be compared as if on the same vectors. "
+                       f"Embed as the committed run was (`python cli.py embed --work {setup.work} --lm {lm}"
+                       f"{' --dtype ' + dtype if dtype else ''} --rebuild`), or pass --results DIR for runs of your own")
+
+
 def identity(row: Row, seed: int, setup: Setup) -> dict:
     """What names a committed run in its manifest."""
     run_dir = run_dir_for(row, seed, setup)
@@ -351,6 +375,8 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict | None:
     folder = results_dir_for(row, seed, setup)
     files = stage_files(row, setup)
     man = read_committed(folder)
+    if not setup.tables_only and man is not None:
+        check_embeddings(folder, man, row, setup)
     if setup.tables_only or _complete(man, files):
         return load_run(folder, man, files, setup)
     run_dir = run_dir_for(row, seed, setup)

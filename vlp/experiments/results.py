@@ -30,7 +30,7 @@ RESULTS_FORMAT = 1
 DEFAULT_RESULTS = SOURCE_ROOT / "docs" / "results" / "runs"  # in the repository: a fresh clone holds it
 MANIFEST = "manifest.json"
 # a run folder's result files (relative paths, fnmatch); checkpoints/, model.pt, logs and plots stay out
-RESULT_PATTERNS = ("config.json", "experiment-times.json", "eval-*.json", "eval-*.samples.parquet",
+RESULT_PATTERNS = ("config.json", "embeddings.json", "experiment-times.json", "eval-*.json", "eval-*.samples.parquet",
                    "drive-*/drive.json", "drive-*/drive.routes.parquet")
 
 

@@ -41,7 +41,8 @@ from vlp.core.log import progress as progress_bar
 from vlp.model.model import DrivingModel, count_params, ego_features, fit_ego_base, select_command
 from vlp.core.losses import ALPLoss, SLPLoss
 from vlp.model.depth import depth_loss, feature_hw
-from vlp.core.bank import NegativePool, TextBank, negative_seed
+from vlp.core.bank import (EMBEDDINGS_RECORD, NegativePool, TextBank, describe_embeddings, embeddings_identity,
+                           negative_seed, same_embeddings)
 from vlp.core.sealed import seal, unseal
 from vlp.model.data import DrivingDataset, collate, to_device
 from vlp.model import precision as P
@@ -195,6 +196,25 @@ class TrainModule(nn.Module):
             return None
         g = torch.Generator().manual_seed(negative_seed(self.cfg.train.seed, self.neg_step, self.neg_rank, paradigm))
         return pool.draw(rows, scenes, k, generator=g)
+
+
+def record_embeddings(run: Path, bank: TextBank, resume: bool) -> None:
+    """RUN/embeddings.json: which embedding cache the run trains on (vlp.core.bank.embeddings_identity), so that
+    a run and its comparisons can be tied to the same vectors (the experiment runner checks a committed run's
+    against the WORK it would be compared with). A resumed run must find the same cache."""
+    now = embeddings_identity(bank.manifest)
+    path = Path(run) / EMBEDDINGS_RECORD
+    if resume and path.exists():
+        try:
+            was = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise VLPError(f"{path}: unreadable ({e}); the run's record of its embeddings") from None
+        if not same_embeddings(was, now):
+            raise VLPError(f"--resume: {run} trained on {describe_embeddings(was)}, but {bank.lm}'s cache is now "
+                           f"{describe_embeddings(now)}; embed again as before or start a new run")
+        return
+    Path(run).mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, now)
 
 
 def stop_loss(pred: torch.Tensor, target: torch.Tensor) -> dict:
@@ -412,6 +432,7 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
         bank = TextBank.load(cfg.data.work, cfg.data.lm, variant=cfg.data.variant, progress=progress and dist.main,
                               verify_sha256=verify_cache)
         text_dim = int(bank.dim)
+        record_embeddings(run, bank, resume=ckpt is not None)
     if ckpt is not None:
         saved_dim, saved_lm = ckpt.get("text_dim"), ckpt["config"]["data"]["lm"]
         if (saved_dim or None) != (text_dim or None):
