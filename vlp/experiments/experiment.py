@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from vlp.eval.choices import BASELINES, DRIVE_PLANNERS
+from vlp.core.bank import EMBEDDINGS_RECORD, describe_embeddings, embeddings_identity, same_embeddings
 from vlp.core.contracts import VARIANTS, gets_prompt
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 from vlp.core.errors import VLPError
@@ -290,8 +291,6 @@ def check_embeddings(folder: Path, man: dict, row: Row, setup: Setup) -> None:
     is compared with runs trained on this WORK only when this WORK's cache of its LM is the same one: the
     run key names the LM, not its vectors (e.g. minilm computed in bf16 vs fp32). A mismatch is an error
     naming both caches and the way out."""
-    from vlp.core.bank import EMBEDDINGS_RECORD, describe_embeddings, embeddings_identity, same_embeddings
-
     if not has(man, EMBEDDINGS_RECORD) or setup.work is None:
         return
     was = json.loads((folder / EMBEDDINGS_RECORD).read_text())
