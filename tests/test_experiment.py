@@ -481,3 +481,29 @@ def test_a_committed_run_on_other_embeddings_than_the_works_is_refused(tmp_path,
     # the tables alone (no WORK) read it as committed
     tables = X.Setup(dataroot=None, work=None, out=setup.out, seeds=(0,), tables_only=True)
     assert X.run_one(row, 0, tables)["L2"]["avg"] == 1.0
+
+
+def test_keep_going_runs_the_others_marks_the_failed_run_and_fails_at_the_end(tmp_path, monkeypatch):
+    setup = _setup(tmp_path, seeds=(0, 1))
+    rows = [r for r in X.plan_rows("planning", setup) if r.name in ("baseline", "+SLP")]
+    calls = []
+
+    def fake_run_one(row, seed, s, threads=0):
+        calls.append((row.name, seed))
+        if (row.name, seed) == ("baseline", 0):
+            raise VLPError("`python cli.py train ...` failed (exit 1); log x.log:\n  Traceback ...")
+        return _res(1.0 + seed, 0.1)
+
+    monkeypatch.setattr(X, "run_one", fake_run_one)
+    with pytest.raises(VLPError, match="failed"):  # without --keep-going the first failure stops the invocation
+        X.run_all("planning", rows, setup)
+    setup.keep_going, setup.figures, failed, calls[:] = True, False, [], []
+    res = X.run_all("planning", rows, setup, failed)
+    assert sorted(calls) == [("+SLP", 0), ("+SLP", 1), ("baseline", 0), ("baseline", 1)]  # every run was tried
+    assert res["baseline"][0] is None and res["baseline"][1]["L2"]["avg"] == 2.0 and res["+SLP"][0]["L2"]["avg"] == 1.0
+    assert failed == [("baseline", 0, "`python cli.py train ...` failed (exit 1); log x.log:")]
+    monkeypatch.setattr(X, "experiment_rows", lambda name, s: rows)
+    monkeypatch.setattr(X, "ensure_inputs", lambda *a: None)
+    with pytest.raises(VLPError, match=r"planning: 1 run\(s\) failed .*not run.*\n  baseline seed 0: `python cli.py train"):
+        X.run_experiment("planning", setup)
+    assert "not run" in (setup.out / "planning" / "results.md").read_text()  # the tables were written first

@@ -132,6 +132,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--losses", default="alp,slp", metavar="LOSSES",
                    help="the VLP losses of the lm and prompt-fields rows: alp,slp (default; rows 'VLP minilm', ...), "
                         "slp ('+SLP minilm', '+SLP random', ...) or alp ('+ALP ...'): is SLP's gain alone the language?")
+    p.add_argument("--keep-going", action="store_true",
+                   help="a run that fails does not stop the others: the tables mark it 'not run' and the command "
+                        "exits 2 at the end, naming each failed run and its error (a rerun resumes them)")
     p.add_argument("--quick", action="store_true", help="smoke run: 1 seed, tiny preset, 4 steps per run")
 
 
@@ -152,7 +155,7 @@ def run(args) -> int:
                   pdms=args.pdms, vad=args.vad, drive_routes=args.drive_routes, drive_seed=args.drive_seed,
                   jobs=args.jobs, threads=args.threads or 0, rows=tuple(n.strip() for n in (args.rows or "").split(",") if n.strip()),
                   tables_only=args.tables_only, versus=args.versus.strip(),
-                  losses=args.losses)
+                  losses=args.losses, keep_going=args.keep_going)
     if args.quick:
         setup.seeds, setup.preset, setup.max_steps, setup.epochs = (0,), "tiny", 4, 1
         setup.out = setup.out / "quick"

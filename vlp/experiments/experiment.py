@@ -123,6 +123,7 @@ class Setup:
     rows: tuple = ()  # a subset of the experiment's rows by name (empty: all)
     results: Path | None = None  # the committed results folder (None: OUT/results; the CLI's default DEFAULT_RESULTS)
     tables_only: bool = False  # read the committed results alone: no training, no evaluation, no data
+    keep_going: bool = False  # a failed run does not stop the others: the tables mark it 'not run', and the invocation fails at the end naming it
     figures: bool = True  # results.png and paired.png beside the tables
     versus: str = ""  # pair every row with this row instead of its group's baseline (empty: the baselines)
     losses: str = "alp,slp"  # the VLP losses of the `lm` and `prompt-fields` rows (LOSS_LABELS names them)
@@ -628,8 +629,10 @@ def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | Non
     return True
 
 
-def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
-    """Every (row, seed), `setup.jobs` at a time; {row name: [eval result per seed]}."""
+def run_all(name: str, rows: list[Row], setup: Setup, failed: list | None = None) -> dict:
+    """Every (row, seed), `setup.jobs` at a time; {row name: [eval result per seed]}. With `setup.keep_going` a
+    run that fails (an Exception: VLPError, a failed stage) is appended to `failed` as (row name, seed, the
+    error's first line), its result left None, and the other runs go on."""
     jobs = [(r, s) for s in setup.seeds for r in rows]
     results = {r.name: [None] * len(setup.seeds) for r in rows}
     n = max(1, min(setup.jobs, len(jobs)))
@@ -642,8 +645,16 @@ def run_all(name: str, rows: list[Row], setup: Setup) -> dict:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
                     r, s = pending.pop(fut)
-                    results[r.name][setup.seeds.index(s)] = fut.result()
-                    bar.set_postfix_str(f"done {r.name} seed {s}")
+                    try:
+                        results[r.name][setup.seeds.index(s)] = fut.result()
+                        bar.set_postfix_str(f"done {r.name} seed {s}")
+                    except Exception as e:
+                        if not setup.keep_going:
+                            raise
+                        line = (str(e).strip().splitlines() or [type(e).__name__])[0]
+                        (failed if failed is not None else []).append((r.name, s, line))
+                        logger.error(f"experiment: {r.name} seed {s} failed, the other runs go on (--keep-going): {line}")
+                        bar.set_postfix_str(f"failed {r.name} seed {s}")
                     bar.update(1)
         except BaseException:
             for fut in pending:
@@ -695,6 +706,7 @@ def run_experiment(name: str, setup: Setup) -> Path:
     exp_dir = setup.out / name
     exp_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    failed: list = []  # --keep-going: (row, seed, error) of the runs that failed
     if name == "long-tail":
         results = long_tail_results(rows, setup, exp_dir)
     else:
@@ -702,7 +714,7 @@ def run_experiment(name: str, setup: Setup) -> Path:
             has(read_committed(results_dir_for(r, sd, setup)), stage_files(r, setup)["eval"][0]) for sd in setup.seeds)]
         if to_train:  # prompts and embeddings only for runs still to train (a fresh clone with every run committed needs none)
             ensure_inputs(to_train, setup, exp_dir)
-        results = run_all(name, rows, setup)
+        results = run_all(name, rows, setup, failed)
     summary = summarise(name, rows, results, setup)
     for r, e in zip(rows, summary["rows"]):
         e["results_dirs"] = [str(results_dir_for(r, sd, setup)) for sd in setup.seeds]
@@ -717,6 +729,9 @@ def run_experiment(name: str, setup: Setup) -> Path:
         plot_paired(summary, exp_dir / "paired.png")
     logger.info(f"wrote {exp_dir / 'results.md'}, {exp_dir / 'results.json'}, {exp_dir / 'results.png'}, "
                 f"{exp_dir / 'paired.png'}")
+    if failed:
+        raise VLPError(f"experiment {name}: {len(failed)} run(s) failed (the tables in {exp_dir} mark them 'not run'; "
+                       f"a rerun resumes them):\n  " + "\n  ".join(f"{r} seed {s}: {e}" for r, s, e in failed))
     return exp_dir
 
 
