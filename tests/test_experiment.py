@@ -440,7 +440,8 @@ def test_seeds_take_a_count_or_a_list(tmp_path):
     from vlp.cli.experiment import seed_list
 
     assert seed_list("3") == (0, 1, 2) and seed_list("1,2") == (1, 2) and seed_list("4") == (0, 1, 2, 3)
-    for bad in ("0", "-1", "1,1", "a", "1,-2", ""):
+    assert seed_list("3,") == (3,)  # one seed alone ("3" is three seeds)
+    for bad in ("0", "-1", "1,1", "a", "1,-2", "", ",", "3,,3"):
         with pytest.raises(argparse.ArgumentTypeError):
             seed_list(bad)
 

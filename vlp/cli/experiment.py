@@ -53,14 +53,16 @@ OPTION_RANGES.update({"--drive-routes": (0, None, False), "--drive-seed": (0, No
 
 
 def seed_list(text: str) -> tuple:
-    """--seeds: "N" -> (0, ..., N-1); "a,b,..." -> those seeds, in order, each once."""
+    """--seeds: "N" -> (0, ..., N-1); "a,b,..." -> those seeds, in order, each once; "a," -> seed a alone."""
     try:
         if "," not in text:
             n = int(text)
             if n < 1:
                 raise ValueError
             return tuple(range(n))
-        seeds = tuple(int(x) for x in text.split(","))
+        seeds = tuple(int(x) for x in text.split(",") if x.strip())  # "3,": seed 3 alone
+        if not seeds:
+            raise ValueError
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number of seeds >= 1 or a list like 1,2; got {text!r}") from None
     if min(seeds) < 0 or len(set(seeds)) != len(seeds):
@@ -89,7 +91,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lm", default="minilm", help="LM of the VLP rows (default minilm)")
     p.add_argument("--seeds", type=seed_list, default=(0, 1, 2),
                    help="N: seeds 0..N-1 (default 3); or a comma-separated list (e.g. 1,2: the tables of those "
-                        "seeds alone, with --tables-only)")
+                        "seeds alone, with --tables-only; 3, for seed 3 alone)")
     p.add_argument("--preset", default="small", help="model preset; default small")
     p.add_argument("--epochs", type=int, help="training epochs (default: the preset's)")
     p.add_argument("--max-steps", type=int, help="stop each training after N steps")
