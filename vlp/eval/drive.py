@@ -166,7 +166,9 @@ class SampleBuilder:
         cam_t = np.array([kf.camera_poses[ch]["translation"] for ch in self.channels], np.float64)
         cam2ego = cam2ego_transforms(self.s2e_q, self.s2e_t, cam_q, cam_t, np.broadcast_to(R[-1], (6, 3, 3)),
                                      np.broadcast_to(t[-1], (6, 3)))
-        pixels = self._pixels(kf) if self.with_images and kf.images else self.blank
+        # each camera through the JPEG round trip once: the images and (model.front_band) CAM_FRONT's band
+        jpegs = {ch: jpeg_bytes(kf.images[ch], self.quality) for ch in self.channels} if self.with_images and kf.images else None
+        pixels = self._pixels(jpegs) if jpegs else self.blank
         mc = self.cfg.model
         status = ego.ego_status[-1].astype(np.float32)
         if regime_of(mc) == "camera-only":  # as DrivingDataset: no ego pose reaches the model
@@ -180,22 +182,22 @@ class SampleBuilder:
                            ego.hist_traj[-1].astype(np.float32) if mc.use_ego_hist else np.zeros((4, 2), np.float32),
                            ego.hist_mask[-1] if mc.use_ego_hist else np.zeros(4, bool), pixels=pixels)
         if mc.front_band:
-            item.band = self._band(kf) if self.with_images and kf.images else self.blank_band
+            item.band = self._band(jpegs[BAND_CHANNEL]) if jpegs else self.blank_band
         item.can_bus_full = ego.can_bus[-1].astype(np.float32)  # for ego-mlp-full (not a model input)
         item.hist_full = (ego.hist_traj[-1].astype(np.float32), ego.hist_mask[-1])
         self.items.append(item)
         return item
 
-    def _pixels(self, kf) -> np.ndarray:
+    def _pixels(self, jpegs: dict) -> np.ndarray:
         mc = self.cfg.model
         out = np.empty((len(self.channels), 3, mc.image_h, mc.image_w), np.uint8)
         for n, ch in enumerate(self.channels):
-            out[n] = decode_resized(io.BytesIO(jpeg_bytes(kf.images[ch], self.quality)), mc.image_h, mc.image_w)
+            out[n] = decode_resized(io.BytesIO(jpegs[ch]), mc.image_h, mc.image_w)
         return out
 
-    def _band(self, kf) -> np.ndarray:
+    def _band(self, jpeg: bytes) -> np.ndarray:
         H, r0, r1 = self.band_geom
-        return decode_band(io.BytesIO(jpeg_bytes(kf.images[BAND_CHANNEL], self.quality)), self.cfg.model.front_band_w, H, r0, r1)
+        return decode_band(io.BytesIO(jpeg), self.cfg.model.front_band_w, H, r0, r1)
 
     def batch(self) -> dict:
         """The collated batch of the latest sample (its history from the earlier ones)."""
