@@ -499,6 +499,9 @@ def test_keep_going_runs_the_others_marks_the_failed_run_and_fails_at_the_end(tm
     with pytest.raises(VLPError, match="failed"):  # without --keep-going the first failure stops the invocation
         X.run_all("planning", rows, setup)
     setup.keep_going, setup.figures, failed, calls[:] = True, False, [], []
+    with pytest.raises(VLPError, match="failed"):  # nowhere to report it: not swallowed
+        X.run_all("planning", rows, setup)
+    calls[:] = []
     res = X.run_all("planning", rows, setup, failed)
     assert sorted(calls) == [("+SLP", 0), ("+SLP", 1), ("baseline", 0), ("baseline", 1)]  # every run was tried
     assert res["baseline"][0] is None and res["baseline"][1]["L2"]["avg"] == 2.0 and res["+SLP"][0]["L2"]["avg"] == 1.0

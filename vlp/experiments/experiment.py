@@ -630,9 +630,10 @@ def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | Non
 
 
 def run_all(name: str, rows: list[Row], setup: Setup, failed: list | None = None) -> dict:
-    """Every (row, seed), `setup.jobs` at a time; {row name: [eval result per seed]}. With `setup.keep_going` a
-    run that fails (an Exception: VLPError, a failed stage) is appended to `failed` as (row name, seed, the
-    error's first line), its result left None, and the other runs go on."""
+    """Every (row, seed), `setup.jobs` at a time; {row name: [eval result per seed]}. With `setup.keep_going` and
+    a `failed` list, a run that fails (an Exception: VLPError, a failed stage) is appended to it as (row name,
+    seed, the error's first line), its result left None, and the other runs go on; without a list to report
+    it in, a failure stops the invocation as without keep_going."""
     jobs = [(r, s) for s in setup.seeds for r in rows]
     results = {r.name: [None] * len(setup.seeds) for r in rows}
     n = max(1, min(setup.jobs, len(jobs)))
@@ -649,10 +650,10 @@ def run_all(name: str, rows: list[Row], setup: Setup, failed: list | None = None
                         results[r.name][setup.seeds.index(s)] = fut.result()
                         bar.set_postfix_str(f"done {r.name} seed {s}")
                     except Exception as e:
-                        if not setup.keep_going:
+                        if not setup.keep_going or failed is None:
                             raise
                         line = (str(e).strip().splitlines() or [type(e).__name__])[0]
-                        (failed if failed is not None else []).append((r.name, s, line))
+                        failed.append((r.name, s, line))
                         logger.error(f"experiment: {r.name} seed {s} failed, the other runs go on (--keep-going): {line}")
                         bar.set_postfix_str(f"failed {r.name} seed {s}")
                     bar.update(1)
