@@ -24,6 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.bench_drive import cpu_name  # noqa: E402
+from bench.bench_train import timed_step  # noqa: E402
 
 
 def main() -> None:
@@ -78,16 +79,7 @@ def main() -> None:
 
     def step(name, batch):
         m, opt, scaler = mods[name]
-        t0, c0 = time.perf_counter(), time.process_time()
-        with P.autocast(prec, device):
-            loss = m(batch, None)["loss"]
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(m.parameters(), 35.0)
-        scaler.step(opt)
-        scaler.update()
-        return time.perf_counter() - t0, time.process_time() - c0
+        return timed_step(m, opt, prec, scaler, batch, None, device)
 
     wall = {k: [] for k in mods}
     cpu = {k: [] for k in mods}

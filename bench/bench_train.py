@@ -83,6 +83,33 @@ def main() -> None:
     in_world(args, run_bench)
 
 
+def timed_step(module, opt, prec: str, scaler, batch: dict, emb, device, fn=None) -> tuple[float, float]:
+    """One full optimizer step of a TrainModule (`fn`: a compiled form of it, default the module): autocast
+    forward, backward through the grad scaler, grad clip at 35 (VAD's), AdamW step -> (wall s, CPU s)."""
+    import torch
+
+    from vlp.model import precision as P
+
+    fn = module if fn is None else fn
+
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+
+    sync()
+    t0, c0 = time.perf_counter(), time.process_time()
+    with P.autocast(prec, device):
+        loss = fn(batch, emb)["loss"]
+    opt.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    scaler.unscale_(opt)
+    torch.nn.utils.clip_grad_norm_(module.parameters(), 35.0)
+    scaler.step(opt)
+    scaler.update()
+    sync()
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
 def run_bench(args, dataroot: Path, work: Path) -> None:
     import numpy as np
     import torch
@@ -151,24 +178,9 @@ def run_bench(args, dataroot: Path, work: Path) -> None:
         paths["compiled"] = (module, make_adamw(module.parameters(), lr=2e-4), prec, P.grad_scaler(prec, device),
                              torch.compile(module))
 
-    def sync():
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-
     def step(name: str, batch: dict) -> tuple[float, float]:
         module, opt, prec, scaler, fn = paths[name]
-        sync()
-        t0, c0 = time.perf_counter(), time.process_time()
-        with P.autocast(prec, device):
-            loss = fn(batch, emb)["loss"]
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(module.parameters(), 35.0)
-        scaler.step(opt)
-        scaler.update()
-        sync()
-        return time.perf_counter() - t0, time.process_time() - c0
+        return timed_step(module, opt, prec, scaler, batch, emb, device, fn)
 
     flops = {}
     for name, (module, opt, prec, scaler, fn) in paths.items():
