@@ -220,11 +220,12 @@ def evaluate_predictions(pred: dict, samples, agents, cfg: EvalConfig = EvalConf
     return res
 
 
-def scene_dependent_result(res: dict, aggregation: str) -> dict:
+def scene_dependent_result(res: dict, aggregation: str, keep: np.ndarray | None = None) -> dict:
     """The same metrics on the scene-dependent split (`vlp.eval.metrics.departs_from_constant_velocity`: the samples
-    whose GT 3 s future brakes, starts, stops or turns), from the per-sample arrays of `res`."""
+    whose GT 3 s future brakes, starts, stops or turns), from the per-sample arrays of `res` (`keep`: the split's
+    flags where they are known already, as in a per-sample results file)."""
     arr = res["_arrays"]
-    keep = departs_from_constant_velocity(arr["gt"], arr["gt_mask"])
+    keep = departs_from_constant_velocity(arr["gt"], arr["gt_mask"]) if keep is None else np.asarray(keep, bool)
     arr["scene_dependent"] = keep
     out = {"rule": f"GT future complete and its step speeds span >= {DEPARTS_SPEED_RANGE_MPS:g} m/s (brakes, starts, "
                    f"stops) or its heading at 3 s differs by >= {DEPARTS_TURN_DEG:g} deg (turns)",
@@ -296,6 +297,90 @@ def sample_results(result: dict, samples, run: str):
         "gt_curb": flat(arr.get("gt_curb"), bool),
         "scene_dependent": pa.array(np.repeat(np.asarray(arr.get("scene_dependent", np.zeros(N, bool)), bool), T)),
     })
+
+
+# what a result restricted to a subset of its samples cannot carry over from the whole (perception is not a
+# per-sample mean; `files` lists the whole evaluation's plots)
+SUBSET_DROPPED = ("iou", "occupancy", "perception", "files")
+
+
+def subset_result(result: dict, table, keep_tokens, split: str, source: str) -> tuple[dict, object]:
+    """An evaluation result and its per-sample table restricted to the samples in `keep_tokens`, from a
+    result's public JSON and its per-sample results table (`sample_results`) alone: no prediction is made.
+
+    Every planning metric is a mean over per-sample (and per-step) values that the table holds, so the subset's
+    L2, collision, curb, scene-dependent and PDM score values are those an evaluation of the same predictions
+    on the subset gives (to the table's float32 rounding; tests/test_long_tail.py checks it). Perception (AP,
+    IoU) is not per-sample: it is left out. `source` (the file the table came from) is recorded as
+    `derived_from`. A table that does not hold one row per (sample, step) in order is a VLPError."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    protocol = result.get("protocol")
+    have = set(table.column_names)
+    need = ("sample_token", "evaluated") + (pdms.SUBSCORES + ("pdms",) if protocol == "pdms" else
+                                            ("step", "gt_valid", "l2", "col", "pred_col", "gt_col", "scene_dependent"))
+    missing = [c for c in need if c not in have]
+    if missing:
+        raise VLPError(f"{source}: no column {missing[0]!r} (needed to restrict the {protocol} results to a subset); "
+                       "evaluate the run again")
+    keep_tokens = set(map(str, keep_tokens))
+    mask = np.array([t in keep_tokens for t in table.column("sample_token").to_pylist()], dtype=bool)
+    sub = table.filter(pa.array(mask)).set_column(
+        table.column_names.index("split"), "split", pa.array([split] * int(mask.sum()), pa.string())) \
+        if "split" in have else table.filter(pa.array(mask))
+    out = {k: v for k, v in result.items() if k not in SUBSET_DROPPED and not k.startswith("_")}
+    out.update(split=split, derived_from=f"{source}, restricted to the {split} samples (no prediction made)")
+    if protocol == "pdms":
+        ev_ = np.asarray(sub.column("evaluated").to_pylist(), bool)
+        n = sub.num_rows
+
+        def mean(name):
+            v = np.asarray(sub.column(name).to_numpy(zero_copy_only=False), np.float64)[ev_]
+            return float(v.mean()) if len(v) else float("nan")
+
+        out.update(n_samples=n, n_evaluated=int(ev_.sum()), n_excluded_no_full_future=int(n - ev_.sum()),
+                   pdms={("PDMS" if k == "pdms" else k.upper()): mean(k) for k in ("pdms", *pdms.SUBSCORES)})
+        if "ref_pdms" in have:
+            out["reference"] = {"PDMS": mean("ref_pdms"), "progress_m": mean("ref_progress_m")}
+        if "progress_m" in have:
+            out["progress_m"] = mean("progress_m")
+        return public(out), sub
+    tokens = sub.column("sample_token").to_pylist()
+    steps = np.asarray(sub.column("step").to_numpy(), np.int64)
+    T = int(steps.max()) + 1 if len(steps) else 6
+    N = len(tokens) // T
+    if N * T != len(tokens) or not (steps.reshape(N, T) == np.arange(T)).all() or \
+            any(len(set(tokens[i * T:(i + 1) * T])) != 1 for i in range(N)):
+        raise VLPError(f"{source}: not one row per (sample, step) in step order; evaluate the run again")
+
+    def grid(name, kind):
+        col = sub.column(name)
+        if col.null_count == len(col) and len(col):
+            return None
+        return np.asarray(pc.fill_null(col, False).to_numpy(zero_copy_only=False), kind).reshape(N, T)
+
+    l2, gt_mask = grid("l2", np.float64), grid("gt_valid", bool)
+    aggregation = "stp3" if protocol == "vad" else protocol
+    plan = planning_from_arrays(l2, grid("pred_col", bool), grid("gt_col", bool), gt_mask, aggregation)
+    out.update(n_samples=plan["n_samples"], n_evaluated=plan["n_evaluated"], n_excluded_no_full_future=plan["n_excluded"],
+               n_masked_steps=plan["n_masked_steps"], n_gt_collision_steps=plan["n_gt_collision_steps"],
+               L2=plan["L2"], col=plan["col"], per_step=plan["per_step"])
+    if isinstance(out.get("collision_setup"), dict):
+        out["collision_setup"] = {k: v for k, v in out["collision_setup"].items() if k != "n_obstacle_box_steps"}
+    curb = grid("curb", bool) if "curb" in have else None
+    gt_curb = grid("gt_curb", bool) if "gt_curb" in have else None
+    if curb is not None:
+        out["curb"] = aggregate_planning(l2, curb, gt_mask, aggregation)["col"]
+        out["per_step"]["curb"] = aggregate_planning(l2, curb, gt_mask, aggregation)["per_step"]["col"]
+        if gt_curb is not None:
+            out["gt_curb"] = aggregate_planning(l2, gt_curb, gt_mask, aggregation)["col"]
+    else:
+        out["curb"] = {k: float("nan") for k in plan["col"]}
+        out.pop("gt_curb", None)
+    res = {"_arrays": {"gt_mask": gt_mask, "curb": curb, **plan["_arrays"]}, "n_evaluated": plan["n_evaluated"]}
+    out["scene_dependent"] = scene_dependent_result(res, aggregation, grid("scene_dependent", bool)[:, 0])
+    return public(out), sub
 
 
 def public(result: dict) -> dict:

@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import platform
+import shutil
 import subprocess
 import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
@@ -474,6 +475,10 @@ def record_time(run_dir: Path, folder: Path, man: dict | None, stage: str, wall:
     times.setdefault("stages", {})[stage] = {"wall_s": wall, "cpu_s": cpu}
     if stage == "drive":
         times["stages"][stage]["routes"] = setup.drive_routes * max(1, len(drive_cities(row)) or len(DRIVE_CITIES))
+    if stage == "long-tail" and "cpu" in times:  # added later, maybe elsewhere: the run's own machine stays named
+        times["stages"][stage].update(threads=threads, cpu=cpu_name(), nproc=os.cpu_count())
+        write_json_atomic(path, times)
+        return
     times.update(format=2, threads=threads, cpu=cpu_name(), nproc=os.cpu_count(), size=size_key(row, setup))
     if stage in ("train", "eval"):
         times[f"{stage}_s"] = wall  # format 1's fields
@@ -602,9 +607,14 @@ def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | Non
     if not todo:
         return any((run_dir / rels[0]).exists() for rels in files.values())
     if not _can_evaluate(r, run_dir, folder, man):
+        whole = stage_files(r, setup)
+        if man is not None and all(all(has(man, x) for x in whole[st]) for st in todo):
+            _long_tail_derived(r, seed, setup, files, whole, man, todo, tokens)
+            return False  # committed by _long_tail_derived
         if not has(man, files["eval"][0]):
             raise VLPError(f"long-tail re-evaluates the planning runs; {run_dir} has no checkpoint (and {folder} no "
-                           f"long-tail results): run `python cli.py experiment planning ...` with the same --out first")
+                           f"long-tail results nor per-sample results of its own evaluation to restrict): run "
+                           f"`python cli.py experiment planning ...` with the same --out first")
         logger.warning(f"experiment: {folder} has no long-tail {', '.join(todo)} results and no checkpoint to make them")
         return False
     t0, c0 = time.perf_counter(), time.process_time()
@@ -627,6 +637,37 @@ def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | Non
         write_json_atomic(cache, ev.public(full))
     record_time(run_dir, folder, man, "long-tail", time.perf_counter() - t0, time.process_time() - c0, r, setup, 0)
     return True
+
+
+def _long_tail_derived(r: Row, seed: int, setup: Setup, files: dict, whole: dict, man: dict, todo: list, tokens) -> None:
+    """The long-tail stages of a run with no checkpoint here, from its committed per-sample results of the whole
+    split (`ev.subset_result`: the same values a re-evaluation gives, perception aside), committed beside them."""
+    import tempfile
+
+    import pyarrow.parquet as pq
+
+    folder = results_dir_for(r, seed, setup)
+    t0, c0 = time.perf_counter(), time.process_time()
+    lt = tokens()
+    split = f"{r.eval_split} (long-tail samples)"
+    parent = run_dir_for(r, seed, setup).parent
+    parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f"{folder.name}.tmp-long-tail-", dir=parent) as tmp:
+        stage = Path(tmp)
+        for rel in ("config.json", "experiment-times.json"):  # the same training: commit keeps the folder's files
+            if has(man, rel):
+                shutil.copyfile(folder / rel, stage / rel)
+        for st in todo:
+            src_json, src_samples = (folder / x for x in whole[st])
+            full = json.loads(src_json.read_text())
+            sub, table = ev.subset_result(full, pq.read_table(src_samples), lt, split, src_samples.name)
+            if table.num_rows == 0:
+                raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
+            write_parquet_atomic(stage / files[st][1], table)
+            write_json_atomic(stage / files[st][0], sub)
+        record_time(stage, folder, man, "long-tail", time.perf_counter() - t0, time.process_time() - c0, r, setup, 0)
+        commit(stage, folder, identity(r, seed, setup))
+    logger.info(f"experiment: {folder}: long-tail {', '.join(todo)} from its committed per-sample results")
 
 
 def run_all(name: str, rows: list[Row], setup: Setup, failed: list | None = None) -> dict:
