@@ -115,6 +115,9 @@ class TrainConfig:
     warmup_steps: int = 0  # linear warm-up before the cosine decay
     min_lr_ratio: float = 0.01  # cosine decays to lr * min_lr_ratio
     planner_lr_mult: float = 1.0  # the planner's parameters (ego query, its decoder, the waypoint head) train at lr x this (1: one lr for all)
+    head_epochs: int = 0  # issue 19, after the main schedule: the planner's waypoint head (with model.front_band the band's CNN, with w_stop the stop head) trained again for this many epochs at the front-band probe's pace (bench/bench_frontcrop.py: AdamW at head_lr in OneCycleLR's shape, batch head_batch_size, the band augmented), on the frozen model's ego features computed once per train sample; every other weight stays as the main schedule left it; 0: off
+    head_lr: float = 1e-3  # the head stage's peak lr (OneCycleLR's shape: up from lr/25 over 10 % of the steps, then a cosine)
+    head_batch_size: int = 32  # the head stage's samples per step
     grad_clip: float = 35.0  # max global grad norm (VAD uses 35)
     w_plan: float = 1.0  # weight of the planning L1 loss
     w_occ: float = 1.0  # weight of the occupancy loss
@@ -194,7 +197,7 @@ RANGES: dict[str, tuple[float, float | None, bool]] = {
     "vlp.negatives": (0, None, False),
     "train.epochs": (1, None, False), "train.max_steps": (0, None, False), "train.batch_size": (1, None, False),
     "train.lr": (0, None, True), "train.weight_decay": (0, None, False), "train.warmup_steps": (0, None, False),
-    "train.min_lr_ratio": (0, 1, False), "train.planner_lr_mult": (0, None, True), "train.grad_clip": (0, None, True), "train.w_plan": (0, None, False),
+    "train.min_lr_ratio": (0, 1, False), "train.planner_lr_mult": (0, None, True), "train.head_epochs": (0, None, False), "train.head_lr": (0, None, True), "train.head_batch_size": (1, None, False), "train.grad_clip": (0, None, True), "train.w_plan": (0, None, False),
     "train.w_occ": (0, None, False), "train.focal_gamma": (0, None, False), "train.occ_pos_weight": (0, None, False),
     "train.w_depth": (0, None, False), "train.w_stop": (0, None, False), "train.seed": (0, None, False), "train.num_workers": (0, None, False),
     "train.threads": (0, None, False), "train.log_every": (1, None, False), "train.val_every": (0, None, False),

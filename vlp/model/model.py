@@ -394,8 +394,14 @@ class Planner(nn.Module):
         for layer in self.layers:
             q = layer(q, keys, tokens)  # (B, 1, C)
         ego_feat = self.norm(q[:, 0])  # (B, C)
+        return ego_feat, self.decode(ego_feat, command, ego_status, ego_hist, ego_hist_mask, can_bus, band_feat)
+
+    def decode(self, ego_feat, command, ego_status=None, ego_hist=None, ego_hist_mask=None, can_bus=None, band_feat=None):
+        """The waypoints (B, 3, T, 2) from the ego query's feature (B, C): the head (+ the frozen base). Apart
+        from `forward` so that `train.head_epochs` can train the head on the frozen model's ego features."""
+        B = ego_feat.shape[0]
         feats = None if self.base is None else ego_features(command, ego_status, can_bus, ego_hist, ego_hist_mask)
-        with torch.autocast(bev.device.type, enabled=False):  # waypoints in float32: bf16 would round 15 m to 6 cm steps
+        with torch.autocast(ego_feat.device.type, enabled=False):  # waypoints in float32: bf16 would round 15 m to 6 cm steps
             head_in = ego_feat.float()
             if self.cfg.residual_ego:  # (B, C + 30): the ego inputs as the base reads them
                 head_in = torch.cat([head_in, self.base.standardise(feats)], 1)
@@ -408,7 +414,7 @@ class Planner(nn.Module):
                 self.base.eval()
             base = self.base(feats)  # (B, T, 2)
             traj = traj + base[:, None]
-        return ego_feat, traj
+        return traj
 
 
 class DrivingModel(nn.Module):

@@ -245,6 +245,115 @@ def fit_planner_base(model: DrivingModel, dataset, seed: int) -> dict:
     return out
 
 
+def one_cycle_lambda(total: int, warm_share: float = 0.1, start: float = 1 / 25, end: float = 1e-4):
+    """OneCycleLR's shape as a LambdaLR factor (the probe's schedule; defined for any number of steps, one
+    included): from `start` up to 1 over the first `warm_share` of the steps, then a cosine down to `end`."""
+    warm = max(1, round(warm_share * total))
+
+    def f(s: int) -> float:
+        if s < warm:
+            return start + (1 - start) * s / warm
+        t = min(1.0, (s - warm) / max(1, total - warm))
+        return end + (1 - end) * 0.5 * (1 + math.cos(math.pi * t))
+    return f
+
+
+HEAD_KEYS = ("command", "ego_status", "ego_hist", "ego_hist_mask", "can_bus", "traj", "traj_mask", "stop", "front_band")
+
+
+def head_parts(module: "TrainModule") -> list[nn.Module]:
+    """What `train.head_epochs` trains: the planner's waypoint head, the front band (its CNN and dropout) and
+    the stop head, where the model has them."""
+    m = module.model
+    return [p for p in (m.planner.head, m.front_band, m.planner.band_drop, module.stop) if p is not None]
+
+
+def head_stage(module: "TrainModule", dataset, cfg: Config, prec: str, device, progress: bool = True) -> dict:
+    """`train.head_epochs` (issue 19): after the main schedule, train the planner's waypoint head (+ the front band's
+    CNN, + the stop head) again at the front-band probe's pace (bench/bench_frontcrop.py: AdamW at `head_lr`,
+    OneCycleLR's shape (`one_cycle_lambda`), batch `head_batch_size`, the band augmented as in training) on the frozen model's
+    ego features, computed once per train sample in eval mode. The main schedule's small lr and batch leave the
+    head where it started (its last layer's weight norm 0.08 after 2,240 steps); the probe needs ~30 epochs at
+    batch 32. Every other weight stays as it was; the loss is the planning L1 (+ `w_stop` x the stop loss).
+    Deterministic for a seed (its own generator). -> {"epochs", "steps", "samples", "loss_plan", ...}."""
+    from torch.utils.data import DataLoader
+
+    tc = cfg.train
+    model = module.model
+    was = module.training
+    module.eval()
+    cache: dict = {k: [] for k in ("ego_feat", *HEAD_KEYS)}
+    loader = DataLoader(dataset, batch_size=tc.batch_size, shuffle=False, collate_fn=collate)
+    bar = progress_bar(total=len(dataset), disable=not progress, desc="head stage: ego features", unit="sample", logger=log)
+    with torch.no_grad():
+        for batch in loader:
+            batch = to_device(batch, device)
+            with P.autocast(prec, device):
+                out = model(batch)
+            cache["ego_feat"].append(out["ego_feat"].float())
+            for k in HEAD_KEYS:
+                if batch.get(k) is not None:
+                    cache[k].append(batch[k])
+            bar.update(len(batch["command"]))
+    bar.close()
+    data = {k: torch.cat(v) for k, v in cache.items() if v}
+    n = len(data["ego_feat"])
+    parts = head_parts(module)
+    params = [p for part in parts for p in part.parameters()]
+    frozen = {id(p): p.requires_grad for p in module.parameters()}
+    for p in module.parameters():
+        p.requires_grad_(False)
+    for p in params:
+        p.requires_grad_(True)
+    bs = min(tc.head_batch_size, n)
+    spe = max(1, n // bs)
+    total = tc.head_epochs * spe
+    opt = torch.optim.AdamW(params, lr=tc.head_lr, weight_decay=1e-4)  # the probe's
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, one_cycle_lambda(total))
+    gen = torch.Generator().manual_seed(tc.seed * 7919 + 23)
+    cpu_rng = torch.get_rng_state()  # the band's augmentation draws from the global RNG: seeded here, restored after
+    torch.manual_seed(tc.seed * 7919 + 29)
+    for part in parts:
+        part.train()
+    sums: dict = {}
+    bar = progress_bar(total=total, disable=not progress, desc="head stage", unit="step", logger=log)
+    try:
+        for _ in range(tc.head_epochs):
+            perm = torch.randperm(n, generator=gen)
+            for i in range(spe):
+                b = perm[i * bs:(i + 1) * bs].to(device)
+                band_feat = None
+                if cfg.model.front_band:
+                    band_feat = (model.front_band(data["front_band"][b]) if model.front_band is not None
+                                 else data["ego_feat"].new_zeros(len(b), cfg.model.front_band_dim))
+                get = lambda k: data[k][b] if k in data else None  # noqa: E731
+                traj = model.planner.decode(data["ego_feat"][b], data["command"][b], get("ego_status"), get("ego_hist"),
+                                            get("ego_hist_mask"), get("can_bus"), band_feat)
+                losses = {"loss_plan": planning_loss(traj, data["command"][b], data["traj"][b], data["traj_mask"][b])}
+                loss = tc.w_plan * losses["loss_plan"]
+                if module.stop is not None:
+                    ls = stop_loss(module.stop(band_feat if cfg.model.front_band else data["ego_feat"][b]), data["stop"][b])
+                    losses.update(ls)
+                    loss = loss + tc.w_stop * ls["loss_stop"]
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
+                opt.step()
+                sched.step()
+                for k, v in losses.items():  # the last epoch's means
+                    sums.setdefault(k, []).append(float(v.detach()))
+                    sums[k] = sums[k][-spe:]
+                bar.update(1)
+    finally:
+        bar.close()
+        torch.set_rng_state(cpu_rng)
+        for p in module.parameters():
+            p.requires_grad_(frozen[id(p)])
+        module.train(was)
+    return {"epochs": tc.head_epochs, "steps": total, "samples": n, "batch_size": bs, "lr": tc.head_lr,
+            **{k: float(np.mean(v)) for k, v in sums.items()}}
+
+
 def param_groups(module: torch.nn.Module, tcfg) -> list[dict]:
     """AdamW's parameter groups: weight decay on matrices only; with `train.planner_lr_mult != 1` the
     planner's parameters (`model.planner`) form their own groups at lr x planner_lr_mult (the same
@@ -472,6 +581,9 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_lambda(total_steps, cfg.train.warmup_steps, cfg.train.min_lr_ratio))
     step = 0
     best_val = None  # {"step", "l2"} of checkpoints/best.pt
+    head_info = None  # train.head_epochs: the head stage's summary once it is done (in the checkpoint)
+    if cfg.train.head_epochs > 0 and dist.enabled:
+        raise VLPError("train.head_epochs runs in one process: train without torchrun (or with --set train.head_epochs=0)")
     if ckpt is not None:
         module.model.load_state_dict(ckpt["model"])
         for name in ("alp", "slp", "stop"):
@@ -484,6 +596,7 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
             scaler.load_state_dict(ckpt["scaler"])
         step = int(ckpt["step"])
         best_val = ckpt.get("best_val")
+        head_info = ckpt.get("head_stage")
         set_rng_state(ckpt["rng"][min(dist.rank, len(ckpt["rng"]) - 1)])
     net = module
     if dist.enabled:
@@ -527,7 +640,7 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
         return {"format": CKPT_FORMAT, "model": module.model.state_dict(),
                 "losses": {n: getattr(module, n).state_dict() for n in ("alp", "slp", "stop") if getattr(module, n) is not None},
                 "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
-                "rng": rngs, "step": step, "precision": prec, "best_val": best_val,
+                "rng": rngs, "step": step, "precision": prec, "best_val": best_val, "head_stage": head_info,
                 "config": cfg.to_dict(), "text_dim": text_dim, "lm": cfg.data.lm if bank is not None else None,
                 "world_size": dist.world, "n_params": count_params(module.model)}
 
@@ -625,13 +738,25 @@ def _train(cfg: Config, out_dir: Path, resume: bool, progress: bool, verify_cach
                 checkpoint(None)
             if writer is not None:
                 writer.flush()
+        if cfg.train.head_epochs > 0 and head_info is None and step >= stop_at:
+            bar.close()
+            t0 = time.perf_counter()
+            head_info = head_stage(module, dataset, cfg, prec, dist.device, progress=progress and dist.main)
+            head_info["wall_s"] = time.perf_counter() - t0
+            log.info(f"head stage: {head_info['epochs']} epochs, {head_info['steps']} steps at batch "
+                     f"{head_info['batch_size']}; last epoch's planning L1 {head_info['loss_plan']:.4f} "
+                     f"({head_info['wall_s']:.0f} s)")
+            log_row("head", {"step": step, "split": "head", **head_info})
+            if val_every:
+                validate_now(step // spe)
+            checkpoint(None)  # last.pt now holds the head stage (a run killed before this redoes it on --resume)
     finally:
         bar.close()
         if writer is not None:
             writer.close()
         dist.close()
     return {"step": step, "total_steps": total_steps, "losses": last_losses, "checkpoint": str(ckpt_dir(run) / "last.pt"),
-            "best_val": best_val}
+            "best_val": best_val, "head_stage": head_info}
 
 
 def _saved_run_info(run: Path) -> dict:
