@@ -318,7 +318,7 @@ def head_stage(module: "TrainModule", dataset, cfg: Config, prec: str, device, p
     sums: dict = {}
     bar = progress_bar(total=total, disable=not progress, desc="head stage", unit="step", logger=log)
     try:
-        for _ in range(tc.head_epochs):
+        for epoch in range(tc.head_epochs):
             perm = torch.randperm(n, generator=gen)
             for i in range(spe):
                 b = perm[i * bs:(i + 1) * bs].to(device)
@@ -344,6 +344,9 @@ def head_stage(module: "TrainModule", dataset, cfg: Config, prec: str, device, p
                     sums.setdefault(k, []).append(float(v.detach()))
                     sums[k] = sums[k][-spe:]
                 bar.update(1)
+            if not progress:  # a line per epoch where no bar shows (the experiment runner's --no-progress)
+                log.info(f"head stage epoch {epoch + 1}/{tc.head_epochs}: planning L1 {np.mean(sums['loss_plan']):.4f}"
+                         + (f", stop accuracy {np.mean(sums['stop_acc']):.3f}" if "stop_acc" in sums else ""))
     finally:
         bar.close()
         torch.set_rng_state(cpu_rng)
