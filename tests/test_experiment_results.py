@@ -438,3 +438,22 @@ def test_the_header_names_the_training_options_every_trained_row_shares(tmp_path
     assert "preset small with `--set model.planner_base=none` for every trained row." in head
     _, plain = _live(tmp_path, runner, out="plain")
     assert "for every trained row" not in (plain / "results.md").read_text().split("###")[0]
+
+
+def test_a_committed_run_of_another_dataset_is_refused_naming_it(tmp_path, runner, monkeypatch):
+    """The run key names the training command, not the data: a results folder holds one dataset's runs, and a
+    committed run whose samples are not the WORK's eval split is an error, not a silent reuse (a 176-scene
+    experiment once read the default dataset's committed reference rows)."""
+    setup = _setup(tmp_path, seeds=(0,), rows=("baseline",))
+    X.run_experiment("planning", setup)  # commits the stand-in runs: samples s0 .. s23
+    n = len(runner)
+    monkeypatch.setattr(X, "_split_tokens", lambda s, split: {f"s{i}" for i in range(N_SCENES * PER_SCENE)})
+    X.run_experiment("planning", setup)  # the same dataset: read back, nothing run
+    assert len(runner) == n
+    other = {f"t{i}" for i in range(N_SCENES * PER_SCENE)}
+    monkeypatch.setattr(X, "_split_tokens", lambda s, split: other)
+    with pytest.raises(VLPError, match=r"holds results of another dataset: 24 of the 24 samples .* --results DIR"):
+        X.run_experiment("planning", setup)
+    assert len(runner) == n  # nothing trained over it
+    X.run_experiment("planning", X.Setup(**{**setup.__dict__, "tables_only": True}))  # tables read what is there
+

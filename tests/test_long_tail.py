@@ -135,3 +135,10 @@ def test_long_tail_of_a_run_without_its_checkpoint_restricts_the_committed_resul
     # and the table reads it back from the repository alone
     md = (X.run_experiment("long-tail", X.Setup(**{**setup.__dict__, "tables_only": True})) / "results.md").read_text()
     assert f"| {lt['L2']['avg']:.3f} |" in next(x for x in md.splitlines() if x.startswith("| baseline |"))
+
+
+def test_the_dataset_check_reads_the_eval_split_of_the_work_tables(work, tmp_path):
+    samples = load_table(work, "samples")
+    setup = X.Setup(dataroot=tmp_path / "d", work=work, out=tmp_path / "o")
+    assert X._split_tokens(setup, "val") == set(_noisy_predictions(samples)["sample_token"])
+    assert X._split_tokens(X.Setup(dataroot=tmp_path, work=tmp_path / "none", out=tmp_path), "val") is None

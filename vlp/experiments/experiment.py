@@ -310,6 +310,43 @@ def check_embeddings(folder: Path, man: dict, row: Row, setup: Setup) -> None:
                        f"{' --dtype ' + dtype if dtype else ''} --rebuild`), or pass --results DIR for runs of your own")
 
 
+_SPLIT_TOKENS: dict = {}  # (samples table, its mtime, split) -> that split's sample tokens
+
+
+def _split_tokens(setup: Setup, split: str) -> set | None:
+    """The sample tokens of `split` in WORK's samples table (None when WORK has no tables yet)."""
+    path = setup.work / "tables" / "samples.parquet" if setup.work is not None else None
+    if path is None or not path.exists():
+        return None
+    key = (str(path.resolve()), path.stat().st_mtime_ns, split)
+    if key not in _SPLIT_TOKENS:
+        samples = ev.load_table(setup.work, "samples")
+        rows = ev.split_rows(samples, split)
+        tokens = samples.column("sample_token").to_pylist()
+        _SPLIT_TOKENS[key] = {str(tokens[i]) for i in rows.tolist()}
+    return _SPLIT_TOKENS[key]
+
+
+def check_dataset(folder: Path, man: dict, row: Row, setup: Setup) -> None:
+    """A committed run is of this WORK's dataset. The run key names the training command, not the data, so one
+    results folder holds one dataset's runs: every sample that the run's committed per-sample results name must
+    be in WORK's eval split. Otherwise (another dataset's results: another synthetic world, nuScenes against the
+    synthetic default, a dataset of other scenes) a VLPError names the folder, the counts and `--results`."""
+    rel = samples_path(Path(eval_name(row.eval_split, setup.protocol))).as_posix()
+    if not has(man, rel):
+        return
+    split = _split_tokens(setup, row.eval_split)
+    if split is None:
+        return  # no tables yet: the run cannot start either, and says so
+    tokens = set(read_parquet(folder / rel, columns=["sample_token"]).column("sample_token").to_pylist())
+    foreign = tokens - split
+    if foreign:
+        raise VLPError(f"{folder} holds results of another dataset: {len(foreign)} of the {len(tokens)} samples its "
+                       f"{rel} names are not in the {row.eval_split!r} split of {setup.work} (e.g. {sorted(foreign)[0]}). "
+                       f"A results folder holds one dataset's runs (the run key names the training command, not the "
+                       f"data): pass --results DIR for this dataset's")
+
+
 def identity(row: Row, seed: int, setup: Setup) -> dict:
     """What names a committed run in its manifest."""
     run_dir = run_dir_for(row, seed, setup)
@@ -377,6 +414,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict | None:
     files = stage_files(row, setup)
     man = read_committed(folder)
     if not setup.tables_only and man is not None:
+        check_dataset(folder, man, row, setup)
         check_embeddings(folder, man, row, setup)
     if setup.tables_only or _complete(man, files):
         return load_run(folder, man, files, setup)
@@ -579,6 +617,8 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
             folder = results_dir_for(r, seed, setup)
             files = stage_files(r, setup, long_tail=True)
             man = read_committed(folder)
+            if not setup.tables_only and man is not None:
+                check_dataset(folder, man, r, setup)
             if not setup.tables_only and not _complete(man, files):
                 if _long_tail_run(r, seed, setup, files, man, tokens):
                     commit(run_dir_for(r, seed, setup), folder, identity(r, seed, setup))
