@@ -447,11 +447,11 @@ def test_a_committed_run_of_another_dataset_is_refused_naming_it(tmp_path, runne
     setup = _setup(tmp_path, seeds=(0,), rows=("baseline",))
     X.run_experiment("planning", setup)  # commits the stand-in runs: samples s0 .. s23
     n = len(runner)
-    monkeypatch.setattr(X, "_split_tokens", lambda s, split: {f"s{i}" for i in range(N_SCENES * PER_SCENE)})
+    monkeypatch.setattr(X, "split_tokens", lambda s, split: {f"s{i}" for i in range(N_SCENES * PER_SCENE)})
     X.run_experiment("planning", setup)  # the same dataset: read back, nothing run
     assert len(runner) == n
     other = {f"t{i}" for i in range(N_SCENES * PER_SCENE)}
-    monkeypatch.setattr(X, "_split_tokens", lambda s, split: other)
+    monkeypatch.setattr(X, "split_tokens", lambda s, split: other)
     with pytest.raises(VLPError, match=r"holds results of another dataset: 24 of the 24 samples .* --results DIR"):
         X.run_experiment("planning", setup)
     assert len(runner) == n  # nothing trained over it

@@ -118,7 +118,7 @@ def test_long_tail_of_a_run_without_its_checkpoint_restricts_the_committed_resul
     times_before = json.loads((folder / "experiment-times.json").read_text())
     shutil.rmtree(setup.out)  # a fresh clone: no checkpoint, only the committed results
     keep = {f"s{i}" for i in range(0, 24, 5)}
-    monkeypatch.setattr(X, "_long_tail_tokens", lambda s: keep)
+    monkeypatch.setattr(X, "long_tail_tokens", lambda s: keep)
     monkeypatch.setattr(X, "predict", lambda *a, **k: pytest.fail("long-tail predicted without a checkpoint"))
     X.run_experiment("long-tail", setup)
     man = R.read_committed(folder)
@@ -140,5 +140,5 @@ def test_long_tail_of_a_run_without_its_checkpoint_restricts_the_committed_resul
 def test_the_dataset_check_reads_the_eval_split_of_the_work_tables(work, tmp_path):
     samples = load_table(work, "samples")
     setup = X.Setup(dataroot=tmp_path / "d", work=work, out=tmp_path / "o")
-    assert X._split_tokens(setup, "val") == set(_noisy_predictions(samples)["sample_token"])
-    assert X._split_tokens(X.Setup(dataroot=tmp_path, work=tmp_path / "none", out=tmp_path), "val") is None
+    assert X.split_tokens(setup, "val") == set(_noisy_predictions(samples)["sample_token"])
+    assert X.split_tokens(X.Setup(dataroot=tmp_path, work=tmp_path / "none", out=tmp_path), "val") is None

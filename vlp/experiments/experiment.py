@@ -313,7 +313,7 @@ def check_embeddings(folder: Path, man: dict, row: Row, setup: Setup) -> None:
 _SPLIT_TOKENS: dict = {}  # (samples table, its mtime, split) -> that split's sample tokens
 
 
-def _split_tokens(setup: Setup, split: str) -> set | None:
+def split_tokens(setup: Setup, split: str) -> set | None:
     """The sample tokens of `split` in WORK's samples table (None when WORK has no tables yet)."""
     path = setup.work / "tables" / "samples.parquet" if setup.work is not None else None
     if path is None or not path.exists():
@@ -335,7 +335,7 @@ def check_dataset(folder: Path, man: dict, row: Row, setup: Setup) -> None:
     rel = samples_path(Path(eval_name(row.eval_split, setup.protocol))).as_posix()
     if not has(man, rel):
         return
-    split = _split_tokens(setup, row.eval_split)
+    split = split_tokens(setup, row.eval_split)
     if split is None:
         return  # no tables yet: the run cannot start either, and says so
     tokens = set(read_parquet(folder / rel, columns=["sample_token"]).column("sample_token").to_pylist())
@@ -608,7 +608,7 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
 
     def tokens() -> set:  # read the tables only when a run is to be re-evaluated
         if "lt" not in memo:
-            memo["lt"] = _long_tail_tokens(setup)
+            memo["lt"] = long_tail_tokens(setup)
         return memo["lt"]
 
     for r in rows:
@@ -627,7 +627,8 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     return out
 
 
-def _long_tail_tokens(setup: Setup) -> set:
+def long_tail_tokens(setup: Setup) -> set:
+    """The val sample tokens with an in-range long-tail agent (LONG_TAIL_LABELS, among the agents ALP prompts)."""
     import numpy as np
 
     agents = ev.load_table(setup.work, "agents")
