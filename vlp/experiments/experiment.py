@@ -685,8 +685,6 @@ def _long_tail_derived(r: Row, seed: int, setup: Setup, files: dict, whole: dict
     split (`ev.subset_result`: the same values a re-evaluation gives, perception aside), committed beside them."""
     import tempfile
 
-    import pyarrow.parquet as pq
-
     folder = results_dir_for(r, seed, setup)
     t0, c0 = time.perf_counter(), time.process_time()
     lt = tokens()
@@ -701,7 +699,7 @@ def _long_tail_derived(r: Row, seed: int, setup: Setup, files: dict, whole: dict
         for st in todo:
             src_json, src_samples = (folder / x for x in whole[st])
             full = json.loads(src_json.read_text())
-            sub, table = ev.subset_result(full, pq.read_table(src_samples), lt, split, src_samples.name)
+            sub, table = ev.subset_result(full, read_parquet(src_samples), lt, split, src_samples.name)
             if table.num_rows == 0:
                 raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
             write_parquet_atomic(stage / files[st][1], table)
