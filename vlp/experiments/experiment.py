@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import platform
+import shutil
 import subprocess
 import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
@@ -309,6 +310,43 @@ def check_embeddings(folder: Path, man: dict, row: Row, setup: Setup) -> None:
                        f"{' --dtype ' + dtype if dtype else ''} --rebuild`), or pass --results DIR for runs of your own")
 
 
+_SPLIT_TOKENS: dict = {}  # (samples table, its mtime, split) -> that split's sample tokens
+
+
+def split_tokens(setup: Setup, split: str) -> set | None:
+    """The sample tokens of `split` in WORK's samples table (None when WORK has no tables yet)."""
+    path = setup.work / "tables" / "samples.parquet" if setup.work is not None else None
+    if path is None or not path.exists():
+        return None
+    key = (str(path.resolve()), path.stat().st_mtime_ns, split)
+    if key not in _SPLIT_TOKENS:
+        samples = ev.load_table(setup.work, "samples")
+        rows = ev.split_rows(samples, split)
+        tokens = samples.column("sample_token").to_pylist()
+        _SPLIT_TOKENS[key] = {str(tokens[i]) for i in rows.tolist()}
+    return _SPLIT_TOKENS[key]
+
+
+def check_dataset(folder: Path, man: dict, row: Row, setup: Setup) -> None:
+    """A committed run is of this WORK's dataset. The run key names the training command, not the data, so one
+    results folder holds one dataset's runs: every sample that the run's committed per-sample results name must
+    be in WORK's eval split. Otherwise (another dataset's results: another synthetic world, nuScenes against the
+    synthetic default, a dataset of other scenes) a VLPError names the folder, the counts and `--results`."""
+    rel = samples_path(Path(eval_name(row.eval_split, setup.protocol))).as_posix()
+    if not has(man, rel):
+        return
+    split = split_tokens(setup, row.eval_split)
+    if split is None:
+        return  # no tables yet: the run cannot start either, and says so
+    tokens = set(read_parquet(folder / rel, columns=["sample_token"]).column("sample_token").to_pylist())
+    foreign = tokens - split
+    if foreign:
+        raise VLPError(f"{folder} holds results of another dataset: {len(foreign)} of the {len(tokens)} samples its "
+                       f"{rel} names are not in the {row.eval_split!r} split of {setup.work} (e.g. {sorted(foreign)[0]}). "
+                       f"A results folder holds one dataset's runs (the run key names the training command, not the "
+                       f"data): pass --results DIR for this dataset's")
+
+
 def identity(row: Row, seed: int, setup: Setup) -> dict:
     """What names a committed run in its manifest."""
     run_dir = run_dir_for(row, seed, setup)
@@ -376,6 +414,7 @@ def run_one(row: Row, seed: int, setup: Setup, threads: int = 0) -> dict | None:
     files = stage_files(row, setup)
     man = read_committed(folder)
     if not setup.tables_only and man is not None:
+        check_dataset(folder, man, row, setup)
         check_embeddings(folder, man, row, setup)
     if setup.tables_only or _complete(man, files):
         return load_run(folder, man, files, setup)
@@ -474,6 +513,10 @@ def record_time(run_dir: Path, folder: Path, man: dict | None, stage: str, wall:
     times.setdefault("stages", {})[stage] = {"wall_s": wall, "cpu_s": cpu}
     if stage == "drive":
         times["stages"][stage]["routes"] = setup.drive_routes * max(1, len(drive_cities(row)) or len(DRIVE_CITIES))
+    if stage == "long-tail" and "cpu" in times:  # added later, maybe elsewhere: the run's own machine stays named
+        times["stages"][stage].update(threads=threads, cpu=cpu_name(), nproc=os.cpu_count())
+        write_json_atomic(path, times)
+        return
     times.update(format=2, threads=threads, cpu=cpu_name(), nproc=os.cpu_count(), size=size_key(row, setup))
     if stage in ("train", "eval"):
         times[f"{stage}_s"] = wall  # format 1's fields
@@ -565,7 +608,7 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
 
     def tokens() -> set:  # read the tables only when a run is to be re-evaluated
         if "lt" not in memo:
-            memo["lt"] = _long_tail_tokens(setup)
+            memo["lt"] = long_tail_tokens(setup)
         return memo["lt"]
 
     for r in rows:
@@ -574,6 +617,8 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
             folder = results_dir_for(r, seed, setup)
             files = stage_files(r, setup, long_tail=True)
             man = read_committed(folder)
+            if not setup.tables_only and man is not None:
+                check_dataset(folder, man, r, setup)
             if not setup.tables_only and not _complete(man, files):
                 if _long_tail_run(r, seed, setup, files, man, tokens):
                     commit(run_dir_for(r, seed, setup), folder, identity(r, seed, setup))
@@ -582,7 +627,8 @@ def long_tail_results(rows: list[Row], setup: Setup, exp_dir: Path) -> dict:
     return out
 
 
-def _long_tail_tokens(setup: Setup) -> set:
+def long_tail_tokens(setup: Setup) -> set:
+    """The val sample tokens with an in-range long-tail agent (LONG_TAIL_LABELS, among the agents ALP prompts)."""
     import numpy as np
 
     agents = ev.load_table(setup.work, "agents")
@@ -602,9 +648,14 @@ def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | Non
     if not todo:
         return any((run_dir / rels[0]).exists() for rels in files.values())
     if not _can_evaluate(r, run_dir, folder, man):
+        whole = stage_files(r, setup)
+        if man is not None and all(all(has(man, x) for x in whole[st]) for st in todo):
+            _long_tail_derived(r, seed, setup, files, whole, man, todo, tokens)
+            return False  # committed by _long_tail_derived
         if not has(man, files["eval"][0]):
             raise VLPError(f"long-tail re-evaluates the planning runs; {run_dir} has no checkpoint (and {folder} no "
-                           f"long-tail results): run `python cli.py experiment planning ...` with the same --out first")
+                           f"long-tail results nor per-sample results of its own evaluation to restrict): run "
+                           f"`python cli.py experiment planning ...` with the same --out first")
         logger.warning(f"experiment: {folder} has no long-tail {', '.join(todo)} results and no checkpoint to make them")
         return False
     t0, c0 = time.perf_counter(), time.process_time()
@@ -627,6 +678,35 @@ def _long_tail_run(r: Row, seed: int, setup: Setup, files: dict, man: dict | Non
         write_json_atomic(cache, ev.public(full))
     record_time(run_dir, folder, man, "long-tail", time.perf_counter() - t0, time.process_time() - c0, r, setup, 0)
     return True
+
+
+def _long_tail_derived(r: Row, seed: int, setup: Setup, files: dict, whole: dict, man: dict, todo: list, tokens) -> None:
+    """The long-tail stages of a run with no checkpoint here, from its committed per-sample results of the whole
+    split (`ev.subset_result`: the same values a re-evaluation gives, perception aside), committed beside them."""
+    import tempfile
+
+    folder = results_dir_for(r, seed, setup)
+    t0, c0 = time.perf_counter(), time.process_time()
+    lt = tokens()
+    split = f"{r.eval_split} (long-tail samples)"
+    parent = run_dir_for(r, seed, setup).parent
+    parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f"{folder.name}.tmp-long-tail-", dir=parent) as tmp:
+        stage = Path(tmp)
+        for rel in ("config.json", "experiment-times.json"):  # the same training: commit keeps the folder's files
+            if has(man, rel):
+                shutil.copyfile(folder / rel, stage / rel)
+        for st in todo:
+            src_json, src_samples = (folder / x for x in whole[st])
+            full = json.loads(src_json.read_text())
+            sub, table = ev.subset_result(full, read_parquet(src_samples), lt, split, src_samples.name)
+            if table.num_rows == 0:
+                raise VLPError(f"no {r.eval_split} sample holds an in-range long-tail agent ({', '.join(LONG_TAIL_LABELS)})")
+            write_parquet_atomic(stage / files[st][1], table)
+            write_json_atomic(stage / files[st][0], sub)
+        record_time(stage, folder, man, "long-tail", time.perf_counter() - t0, time.process_time() - c0, r, setup, 0)
+        commit(stage, folder, identity(r, seed, setup))
+    logger.info(f"experiment: {folder}: long-tail {', '.join(todo)} from its committed per-sample results")
 
 
 def run_all(name: str, rows: list[Row], setup: Setup, failed: list | None = None) -> dict:
