@@ -187,7 +187,7 @@ def cell(m: dict, label: str = "") -> str:
     if label == "params":  # the inference model's: the same for every seed
         return f"{m['mean']:,.0f}"
     text = f"{m['mean']:.3f} +- {m['std']:.3f}" if len(ok) > 1 else f"{m['mean']:.3f}"
-    missing = sum(s == NOT_RUN for s in st)
+    missing = sum(s != "ok" for s in st)  # not run, or run without it (a long-tail result made from committed samples)
     return text + (f" ({len(st) - missing}/{len(st)} seeds)" if missing else "")
 
 
