@@ -13,7 +13,7 @@ P = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(P)
 RUNS = REPO / "docs" / "results" / "runs"
 BASE, TWIN = RUNS / "none_train-2becda6555", RUNS / "none_train-13c1b3e0af"  # learned planner, its blind twin
-TABLE = REPO / "docs" / "results" / "issue23" / "learned-planner" / "planning" / "results.json"
+TABLE = REPO / "docs" / "results" / "issue23" / "learned-planner-5-seeds" / "planning" / "results.json"  # every seed both runs have
 
 
 def _ci_row(text: str, label: str) -> list:
