@@ -108,3 +108,21 @@ def test_the_head_stage_options_are_checked():
     for field, bad in (("head_epochs", -1), ("head_lr", 0), ("head_batch_size", 0)):
         with pytest.raises(VLPError, match=f"train.{field}"):
             C.build("tiny", {"train": {field: bad}})
+
+
+def test_the_head_can_be_the_probes_and_is_unchanged_by_default(tables):
+    from vlp.model.model import DrivingModel
+
+    root, work = tables
+    torch.manual_seed(0)
+    default = DrivingModel(_cfg(root, work, 0).model).planner.head
+    assert [type(m).__name__ for m in default] == ["Linear", "ReLU", "Linear"]  # the committed runs' head
+    assert default[0].out_features == _cfg(root, work, 0).model.bev_channels
+    probe = DrivingModel(_cfg(root, work, 0, head_layers=2, head_width=128).model).planner.head
+    assert [m.out_features for m in probe if isinstance(m, torch.nn.Linear)] == [128, 128, default[-1].out_features]
+    assert probe[0].in_features == default[0].in_features
+    on_base = DrivingModel(_cfg(root, work, 0, head_layers=2, head_width=128, planner_base="ego-mlp",
+                                use_ego_hist=True).model).planner.head
+    assert not on_base[-1].weight.any() and not on_base[-1].bias.any()  # the residual still starts at the frozen base
+    with pytest.raises(VLPError, match="model.head_layers"):
+        _cfg(root, work, 0, head_layers=0)

@@ -79,6 +79,8 @@ class ModelConfig:
     front_band: bool = False  # a small CNN on CAM_FRONT's horizon band (the rows where traffic lamps appear from 8 m on) at `front_band_w` px wide (the synthetic JPEG's own 400: 2.3x the `small` backbone's pixels), max-pooled into `front_band_dim` features that the planner's waypoint head reads beside the ego query (dropout 0.2; train-time horizontal shift and brightness jitter); with train.w_stop the stop head reads these features instead of the ego query's (the image path told where the ego must stop). The blind twins zero it (`images=false`) or drop it (`blind`) with the cameras
     front_band_w: int = 400  # the band's width in pixels (the image resized to it, aspect kept)
     front_band_dim: int = 8  # the band's features: a narrow bottleneck (a wide one memorised 28 train scenes in the probe)
+    head_layers: int = 1  # hidden layers of the planner's waypoint head (issue 19: bench_frontcrop.py's residual, the learner that used the band, has 2)
+    head_width: int = 0  # their width (0: bev_channels; the probe's residual: 128)
 
 
 REGIMES = {  # train --regime NAME sets these model fields together
@@ -192,7 +194,7 @@ RANGES: dict[str, tuple[float, float | None, bool]] = {
     "model.bev_channels": (1, None, False), "model.bev_blocks": (0, None, False), "model.num_classes": (1, None, False),
     "model.planner_layers": (1, None, False), "model.planner_heads": (1, None, False), "model.planner_ffn": (1, None, False),
     "model.dropout": (0, 1, False), "model.history": (0, None, False), "model.fut_steps": (1, None, False),
-    "model.num_commands": (1, None, False), "model.front_band_w": (32, None, False), "model.front_band_dim": (1, None, False),
+    "model.num_commands": (1, None, False), "model.front_band_w": (32, None, False), "model.front_band_dim": (1, None, False), "model.head_layers": (1, None, False), "model.head_width": (0, None, False),
     "vlp.w_alp": (0, None, False), "vlp.w_slp": (0, None, False), "vlp.lane_width_m": (0, None, True),
     "vlp.negatives": (0, None, False),
     "train.epochs": (1, None, False), "train.max_steps": (0, None, False), "train.batch_size": (1, None, False),

@@ -372,7 +372,11 @@ class Planner(nn.Module):
         head_in = c + (EGO_FEATURES if cfg.residual_ego else 0)  # residual_ego: + the base's standardised inputs
         head_in += cfg.front_band_dim if cfg.front_band else 0  # front_band: + the band's features
         self.band_drop = nn.Dropout(0.2) if cfg.front_band else None
-        self.head = nn.Sequential(nn.Linear(head_in, c), nn.ReLU(), nn.Linear(c, cfg.num_commands * cfg.fut_steps * 2))
+        w = cfg.head_width or c
+        hidden = [nn.Linear(head_in, w), nn.ReLU()]
+        for _ in range(cfg.head_layers - 1):
+            hidden += [nn.Linear(w, w), nn.ReLU()]
+        self.head = nn.Sequential(*hidden, nn.Linear(w, cfg.num_commands * cfg.fut_steps * 2))
         self.base = EgoBase(cfg.fut_steps) if cfg.planner_base == "ego-mlp" else None
         if self.base is not None:  # the residual starts at 0: the planner starts at the base's trajectory
             nn.init.zeros_(self.head[-1].weight)
