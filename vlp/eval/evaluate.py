@@ -371,8 +371,8 @@ def subset_result(result: dict, table, keep_tokens, split: str, source: str) -> 
     curb = grid("curb", bool) if "curb" in have else None
     gt_curb = grid("gt_curb", bool) if "gt_curb" in have else None
     if curb is not None:
-        out["curb"] = aggregate_planning(l2, curb, gt_mask, aggregation)["col"]
-        out["per_step"]["curb"] = aggregate_planning(l2, curb, gt_mask, aggregation)["per_step"]["col"]
+        cr = aggregate_planning(l2, curb, gt_mask, aggregation)
+        out["curb"], out["per_step"]["curb"] = cr["col"], cr["per_step"]["col"]
         if gt_curb is not None:
             out["gt_curb"] = aggregate_planning(l2, gt_curb, gt_mask, aggregation)["col"]
     else:

@@ -332,7 +332,7 @@ def check_dataset(folder: Path, man: dict, row: Row, setup: Setup) -> None:
     results folder holds one dataset's runs: every sample that the run's committed per-sample results name must
     be in WORK's eval split. Otherwise (another dataset's results: another synthetic world, nuScenes against the
     synthetic default, a dataset of other scenes) a VLPError names the folder, the counts and `--results`."""
-    rel = samples_path(Path(eval_name(row.eval_split, setup.protocol))).as_posix()
+    rel = stage_files(row, setup)["eval"][1]  # the eval's per-sample results
     if not has(man, rel):
         return
     split = split_tokens(setup, row.eval_split)
@@ -515,9 +515,8 @@ def record_time(run_dir: Path, folder: Path, man: dict | None, stage: str, wall:
         times["stages"][stage]["routes"] = setup.drive_routes * max(1, len(drive_cities(row)) or len(DRIVE_CITIES))
     if stage == "long-tail" and "cpu" in times:  # added later, maybe elsewhere: the run's own machine stays named
         times["stages"][stage].update(threads=threads, cpu=cpu_name(), nproc=os.cpu_count())
-        write_json_atomic(path, times)
-        return
-    times.update(format=2, threads=threads, cpu=cpu_name(), nproc=os.cpu_count(), size=size_key(row, setup))
+    else:
+        times.update(format=2, threads=threads, cpu=cpu_name(), nproc=os.cpu_count(), size=size_key(row, setup))
     if stage in ("train", "eval"):
         times[f"{stage}_s"] = wall  # format 1's fields
     write_json_atomic(path, times)

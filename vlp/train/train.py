@@ -249,12 +249,10 @@ def one_cycle_lambda(total: int, warm_share: float = 0.1, start: float = 1 / 25,
     """OneCycleLR's shape as a LambdaLR factor (the probe's schedule; defined for any number of steps, one
     included): from `start` up to 1 over the first `warm_share` of the steps, then a cosine down to `end`."""
     warm = max(1, round(warm_share * total))
+    cosine = cosine_lambda(total, warm, end)  # the decay after the warm-up: the main schedule's cosine
 
     def f(s: int) -> float:
-        if s < warm:
-            return start + (1 - start) * s / warm
-        t = min(1.0, (s - warm) / max(1, total - warm))
-        return end + (1 - end) * 0.5 * (1 + math.cos(math.pi * t))
+        return start + (1 - start) * s / warm if s < warm else cosine(s)
     return f
 
 
@@ -316,19 +314,23 @@ def head_stage(module: "TrainModule", dataset, cfg: Config, prec: str, device, p
     for part in parts:
         part.train()
     sums: dict = {}
+
+    def get(k, b):
+        return data[k][b] if k in data else None
+
     bar = progress_bar(total=total, disable=not progress, desc="head stage", unit="step", logger=log)
     try:
         for epoch in range(tc.head_epochs):
             perm = torch.randperm(n, generator=gen)
+            sums = {}  # this epoch's losses (the summary gives the last epoch's means)
             for i in range(spe):
                 b = perm[i * bs:(i + 1) * bs].to(device)
                 band_feat = None
                 if cfg.model.front_band:
                     band_feat = (model.front_band(data["front_band"][b]) if model.front_band is not None
                                  else data["ego_feat"].new_zeros(len(b), cfg.model.front_band_dim))
-                get = lambda k: data[k][b] if k in data else None  # noqa: E731
-                traj = model.planner.decode(data["ego_feat"][b], data["command"][b], get("ego_status"), get("ego_hist"),
-                                            get("ego_hist_mask"), get("can_bus"), band_feat)
+                traj = model.planner.decode(data["ego_feat"][b], data["command"][b], get("ego_status", b),
+                                            get("ego_hist", b), get("ego_hist_mask", b), get("can_bus", b), band_feat)
                 losses = {"loss_plan": planning_loss(traj, data["command"][b], data["traj"][b], data["traj_mask"][b])}
                 loss = tc.w_plan * losses["loss_plan"]
                 if module.stop is not None:
@@ -340,9 +342,8 @@ def head_stage(module: "TrainModule", dataset, cfg: Config, prec: str, device, p
                 torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
                 opt.step()
                 sched.step()
-                for k, v in losses.items():  # the last epoch's means
+                for k, v in losses.items():
                     sums.setdefault(k, []).append(float(v.detach()))
-                    sums[k] = sums[k][-spe:]
                 bar.update(1)
             if not progress:  # a line per epoch where no bar shows (the experiment runner's --no-progress)
                 log.info(f"head stage epoch {epoch + 1}/{tc.head_epochs}: planning L1 {np.mean(sums['loss_plan']):.4f}"
