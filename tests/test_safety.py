@@ -30,7 +30,7 @@ from test_data import build_work
 from vlp.core import resources
 from vlp.core.contracts import COMMANDS
 from vlp.core.errors import VLPError
-from vlp.core.fileio import writer_lock
+from vlp.core.fileio import INPUTS_LOCK_NAME, writer_lock
 from vlp.model import config as C
 from vlp.model.config import DATA_FIXED
 from vlp.model.data import OCC_CLASSES
@@ -231,6 +231,41 @@ def test_the_writer_lock_names_the_holder_and_dies_with_it(tmp_path):
     with writer_lock(folder, "RUN"):
         with writer_lock(folder, "RUN"):  # re-entrant in one process
             pass
+
+
+def test_a_waiting_lock_says_whom_it_waits_for_and_gets_the_lock_when_the_holder_ends(tmp_path):
+    """The experiment runner's inputs lock (two experiments on one WORK): the second waits, it is not refused."""
+    folder = tmp_path / "work"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; sys.path.insert(0, sys.argv[1]); from vlp.core.fileio import writer_lock, INPUTS_LOCK_NAME\n"
+        "with writer_lock(sys.argv[2], 'WORK', name=INPUTS_LOCK_NAME):\n    print('held', flush=True); sys.stdin.readline(); "
+        "time.sleep(0.5)\nprint('released', time.time(), flush=True)"),
+        str(REPO), str(folder)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    said = []
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with writer_lock(folder, "WORK"):  # the WORK's writer lock is another file: not held
+            pass
+        with pytest.raises(VLPError, match=f"WORK {folder} is being written by pid {holder.pid}"):
+            with writer_lock(folder, "WORK", name=INPUTS_LOCK_NAME):  # without `wait`: refused
+                pass
+
+        def release(msg):  # called before the wait blocks: let the holder end, as another experiment would
+            said.extend([msg, time.monotonic()])
+            holder.stdin.write("done\n")
+            holder.stdin.flush()
+
+        with writer_lock(folder, "WORK", name=INPUTS_LOCK_NAME, wait=release) as lock:
+            waited = time.monotonic() - said[1]
+            assert waited >= 0.4  # it blocked until the holder let go (0.5 s after being told to)
+            assert holder.stdout.readline().split()[0] == "released"
+            assert holder.wait(timeout=60) == 0
+            assert lock.name == INPUTS_LOCK_NAME
+            assert lock.read_text().split()[0] == str(os.getpid())
+    finally:
+        holder.kill()
+        holder.wait()
+    assert len(said) == 2 and said[0].startswith(f"waiting for WORK {folder}: held by pid {holder.pid}")
 
 
 def test_two_trains_into_the_same_run_the_second_refuses(world, tmp_path):

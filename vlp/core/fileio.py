@@ -27,7 +27,7 @@ import json
 import os
 import stat
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from vlp.core.errors import VLPError
 
@@ -270,14 +270,19 @@ def verify_parquet_pages(path: str | os.PathLike, fix: str | None = None) -> int
 # ----------------------------------------------------------------------------- one writer
 
 LOCK_NAME = ".vlp-lock"
+INPUTS_LOCK_NAME = ".vlp-inputs-lock"  # the experiment runner's: one experiment at a time prepares a WORK's inputs
 _held: dict[str, list] = {}  # resolved lock path -> [fd, depth]: re-entrant within one process
 
 
 @contextlib.contextmanager
-def writer_lock(folder: str | os.PathLike, what: str = "folder", hint: str = "") -> Iterator[Path]:
+def writer_lock(folder: str | os.PathLike, what: str = "folder", hint: str = "", name: str = LOCK_NAME,
+                wait: Callable[[str], None] | None = None) -> Iterator[Path]:
     """Hold the one-writer lock of `folder` (created if needed): an exclusive, non-blocking
-    `fcntl.flock` on `folder/.vlp-lock`, which records the holder's pid. A second process is refused
-    at once: VLPError '<what> <folder> is being written by pid N (<its command>); <hint>'. Re-entrant in
+    `fcntl.flock` on `folder/<name>` (`.vlp-lock`), which records the holder's pid. A second process is
+    refused at once: VLPError '<what> <folder> is being written by pid N (<its command>); <hint>'; with
+    `wait` (a logger) it is told 'waiting for <what> <folder>: held by pid N (...)' instead and blocks until
+    the holder is done (the experiment runner: two experiments on one WORK prepare its inputs in turn, under
+    a lock of their own, `INPUTS_LOCK_NAME`, since the commands they run take `.vlp-lock`). Re-entrant in
     one process (build-prompts runs build-tables under the same lock). The kernel drops the lock when
     the process ends, even on kill -9, so a stale lock file never blocks anyone. A folder this call
     created that holds nothing but the lock at the end is removed (a command that failed early leaves
@@ -287,7 +292,7 @@ def writer_lock(folder: str | os.PathLike, what: str = "folder", hint: str = "")
     folder = Path(folder)
     created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
-    lock = folder / LOCK_NAME
+    lock = folder / name
     key = str(lock.resolve())
     if key in _held:
         _held[key][1] += 1
@@ -301,11 +306,19 @@ def writer_lock(folder: str | os.PathLike, what: str = "folder", hint: str = "")
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as e:
         holder = _read_holder(fd)
-        os.close(fd)
-        if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+        if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            os.close(fd)
+            raise
+        if wait is None:
+            os.close(fd)
             raise VLPError(f"{what} {folder} is being written by {holder}; wait for it to finish (or stop it)"
                            f"{'; ' + hint if hint else ''}") from None
-        raise
+        wait(f"waiting for {what} {folder}: held by {holder}")
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)  # blocks until the holder is done (or dies)
+        except BaseException:
+            os.close(fd)
+            raise
     try:
         import sys
 
@@ -319,7 +332,7 @@ def writer_lock(folder: str | os.PathLike, what: str = "folder", hint: str = "")
             os.ftruncate(fd, 0)
         if created:  # a command that failed before writing anything leaves no folder behind
             with contextlib.suppress(OSError):
-                if [p.name for p in folder.iterdir()] == [LOCK_NAME]:
+                if [p.name for p in folder.iterdir()] == [lock.name]:
                     lock.unlink()
                     folder.rmdir()
         os.close(fd)  # releases the flock

@@ -34,7 +34,8 @@ from vlp.core.bank import EMBEDDINGS_RECORD, describe_embeddings, embeddings_ide
 from vlp.core.contracts import VARIANTS, gets_prompt
 from vlp.core.manifest import EMBEDDINGS_FORMAT, read_manifest
 from vlp.core.errors import VLPError
-from vlp.core.fileio import read_parquet, sha256_file, write_bytes_atomic, write_json_atomic, write_parquet_atomic
+from vlp.core.fileio import (INPUTS_LOCK_NAME, read_parquet, sha256_file, write_bytes_atomic, write_json_atomic,
+                             write_parquet_atomic, writer_lock)
 from vlp.core.log import get_logger, progress
 from vlp.eval.stats import pdms_sample_values, scene_dependent_tokens
 from vlp.eval.evaluate import EvalConfig, eval_stem, samples_path
@@ -570,7 +571,14 @@ def train_and_evaluate(row: Row, seed: int, setup: Setup, threads: int = 0) -> N
 
 
 def ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
-    """Prompts for every variant the rows use and embeddings for every LM (no-ops when present)."""
+    """Prompts for every variant the rows use and embeddings for every LM (no-ops when present). Two
+    experiments on one WORK (two streams of runs) take turns here, under the WORK's inputs lock: the second
+    waits for the first's build-prompts / embed, which would otherwise refuse it (the WORK's writer lock)."""
+    with writer_lock(setup.work, "the inputs of WORK", name=INPUTS_LOCK_NAME, wait=logger.info):
+        _ensure_inputs(rows, setup, exp_dir)
+
+
+def _ensure_inputs(rows: list[Row], setup: Setup, exp_dir: Path) -> None:
     variants = {r.variant for r in rows} | {"full"}
     man = setup.work / "prompts" / "manifest.json"
     if man.exists():  # keep the variants already rendered (another experiment's): asking for fewer rebuilds
