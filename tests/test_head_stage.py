@@ -126,3 +126,29 @@ def test_the_head_can_be_the_probes_and_is_unchanged_by_default(tables):
     assert not on_base[-1].weight.any() and not on_base[-1].bias.any()  # the residual still starts at the frozen base
     with pytest.raises(VLPError, match="model.head_layers"):
         _cfg(root, work, 0, head_layers=0)
+
+
+def test_a_head_that_does_not_read_the_ego_query_plans_the_same_for_any_query_feature(tables):
+    """model.head_query=false: the waypoints depend on the ego inputs and the band, not on the ego query's feature
+    (the probe's residual); by default they do depend on it. A head with nothing left to read is refused."""
+    from vlp.model.model import DrivingModel
+
+    root, work = tables
+    B = 5
+    gen = torch.Generator().manual_seed(0)
+    inputs = dict(command=torch.tensor([0, 1, 2, 2, 1]), ego_status=torch.randn(B, 6, generator=gen),
+                  ego_hist=torch.randn(B, 4, 2, generator=gen), ego_hist_mask=torch.ones(B, 4, dtype=torch.bool),
+                  can_bus=torch.randn(B, 9, generator=gen), band_feat=torch.randn(B, 8, generator=gen))
+    plans = {}
+    for reads in (True, False):
+        torch.manual_seed(0)
+        planner = DrivingModel(_cfg(root, work, 0, head_layers=2, head_width=16, planner_base="ego-mlp", use_ego_hist=True,
+                                    residual_ego=True, head_query=reads).model).planner.eval()
+        torch.nn.init.normal_(planner.head[-1].weight)  # a trained residual, not the zero one it starts at
+        c = planner.norm.normalized_shape[0]
+        with torch.no_grad():
+            plans[reads] = [planner.decode(torch.randn(B, c, generator=gen), **inputs) for _ in range(2)]
+    assert torch.equal(plans[False][0], plans[False][1])
+    assert not torch.allclose(plans[True][0], plans[True][1])
+    with pytest.raises(VLPError, match="model.head_query=false leaves the waypoint head nothing to read"):
+        _cfg(root, work, 0, front_band=False, head_query=False)

@@ -81,6 +81,7 @@ class ModelConfig:
     front_band_dim: int = 8  # the band's features: a narrow bottleneck (a wide one memorised 28 train scenes in the probe)
     head_layers: int = 1  # hidden layers of the planner's waypoint head (issue 19: bench_frontcrop.py's residual, the learner that used the band, has 2)
     head_width: int = 0  # their width (0: bev_channels; the probe's residual: 128)
+    head_query: bool = True  # the waypoint head reads the ego query's feature (C wide, no dropout); false: it reads only the ego inputs (residual_ego) and the band, as bench_frontcrop.py's residual does (the feature is zeroed at the head's input: same weights' shapes, so a checkpoint loads either way). The ego query still trains (occupancy, SLP) and ALP / SLP still shape the BEV
 
 
 REGIMES = {  # train --regime NAME sets these model fields together
@@ -421,6 +422,9 @@ def validate(cfg: Config) -> None:
         raise VLPError(f"config data.command: {cfg.data.command!r} is not gt-future or route")
     if m.planner_base not in ("none", "ego-mlp"):
         raise VLPError(f"config model.planner_base: {m.planner_base!r} is not none or ego-mlp")
+    if not m.head_query and not (m.residual_ego or m.front_band):
+        raise VLPError("config model.head_query=false leaves the waypoint head nothing to read: set model.residual_ego=true "
+                       "or model.front_band=true (or keep model.head_query=true)")
     if m.residual_ego and m.planner_base != "ego-mlp":
         raise VLPError("config model.residual_ego reads the planner base's standardised ego inputs: it needs "
                        "model.planner_base=ego-mlp")

@@ -406,7 +406,7 @@ class Planner(nn.Module):
         B = ego_feat.shape[0]
         feats = None if self.base is None else ego_features(command, ego_status, can_bus, ego_hist, ego_hist_mask)
         with torch.autocast(ego_feat.device.type, enabled=False):  # waypoints in float32: bf16 would round 15 m to 6 cm steps
-            head_in = ego_feat.float()
+            head_in = ego_feat.float() if self.cfg.head_query else torch.zeros_like(ego_feat, dtype=torch.float32)
             if self.cfg.residual_ego:  # (B, C + 30): the ego inputs as the base reads them
                 head_in = torch.cat([head_in, self.base.standardise(feats)], 1)
             if self.band_drop is not None:  # (B, ... + front_band_dim): what the front band saw
