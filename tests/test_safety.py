@@ -239,7 +239,7 @@ def test_a_waiting_lock_says_whom_it_waits_for_and_gets_the_lock_when_the_holder
     holder = subprocess.Popen([sys.executable, "-c", (
         "import sys, time; sys.path.insert(0, sys.argv[1]); from vlp.core.fileio import writer_lock, INPUTS_LOCK_NAME\n"
         "with writer_lock(sys.argv[2], 'WORK', name=INPUTS_LOCK_NAME):\n    print('held', flush=True); sys.stdin.readline(); "
-        "time.sleep(0.5)\nprint('released', time.time(), flush=True)"),
+        "time.sleep(0.5)\nprint('released', flush=True)"),
         str(REPO), str(folder)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     said = []
     try:
@@ -258,7 +258,7 @@ def test_a_waiting_lock_says_whom_it_waits_for_and_gets_the_lock_when_the_holder
         with writer_lock(folder, "WORK", name=INPUTS_LOCK_NAME, wait=release) as lock:
             waited = time.monotonic() - said[1]
             assert waited >= 0.4  # it blocked until the holder let go (0.5 s after being told to)
-            assert holder.stdout.readline().split()[0] == "released"
+            assert holder.stdout.readline().strip() == "released"
             assert holder.wait(timeout=60) == 0
             assert lock.name == INPUTS_LOCK_NAME
             assert lock.read_text().split()[0] == str(os.getpid())
